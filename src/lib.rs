@@ -1,0 +1,14 @@
+//! vloc: visual localization by image retrieval and map-based navigation.
+//!
+//! Data flows one way:
+//! `image -> features -> index -> pose (localize) -> graph state (map) -> plan -> action`.
+//! The CLI (`cli`) and the HTTP service (`server`) are thin callers of these modules.
+
+pub mod cli;
+pub mod dataset;
+pub mod env;
+pub mod features;
+pub mod geometry;
+pub mod util;
+
+pub use geometry::{Action, Pose};
