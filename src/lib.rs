@@ -7,6 +7,7 @@
 pub mod cli;
 pub mod dataset;
 pub mod env;
+pub mod eval;
 pub mod features;
 pub mod geometry;
 pub mod util;
