@@ -10,6 +10,7 @@ pub mod env;
 pub mod eval;
 pub mod features;
 pub mod geometry;
+pub mod ignet;
 pub mod util;
 
 pub use geometry::{Action, Pose};

@@ -1,0 +1,26 @@
+//! IG-Net (ICLR 2024 submission, sec. 3-4 and appendix A.1) reimplemented in candle: the fusion
+//! transformer over frozen image embeddings, its auxiliary decoders and losses, offline training.
+//!
+//! Choices the paper leaves open are written down where they are made: token layout and sizes in
+//! `model`, target normalisation in `targets`, sampling and the epoch size in `train`.
+
+pub mod losses;
+pub mod model;
+pub mod targets;
+pub mod train;
+
+pub use losses::Ablation;
+pub use model::{IgNet, IgNetConfig};
+pub use train::{train, IgNetPolicy, NavTrajectory, TrainConfig, TrainData, TrainedIgNet};
+
+#[derive(Debug, thiserror::Error)]
+pub enum IgNetError {
+    #[error("training data: {0}")]
+    Data(String),
+    #[error("checkpoint {path}: {message}")]
+    Checkpoint { path: String, message: String },
+    #[error("training diverged (non-finite loss) in epoch {epoch}")]
+    Diverged { epoch: usize },
+    #[error("model: {0}")]
+    Candle(#[from] candle_core::Error),
+}
