@@ -67,3 +67,78 @@ mod tests {
         assert_eq!(std::fs::read_dir(p.parent().unwrap()).unwrap().count(), 1);
     }
 }
+
+/// Why an encoded image was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum ImageDecodeError {
+    #[error("empty image body")]
+    Empty,
+    #[error("not a PNG or JPEG image ({0})")]
+    UnsupportedFormat(String),
+    #[error("image is {width}x{height} = {pixels} pixels, over the limit of {limit} pixels")]
+    TooLarge { width: u32, height: u32, pixels: u64, limit: u64 },
+    #[error("undecodable image: {0}")]
+    Undecodable(String),
+}
+
+/// Decode a PNG or JPEG from memory into RGB8, checking the pixel count from the header
+/// *before* decoding, so a small file that declares a huge image costs nothing.
+pub fn decode_image(bytes: &[u8], max_pixels: u64) -> Result<image::RgbImage, ImageDecodeError> {
+    if bytes.is_empty() {
+        return Err(ImageDecodeError::Empty);
+    }
+    let fmt = image::guess_format(bytes).map_err(|e| ImageDecodeError::UnsupportedFormat(e.to_string()))?;
+    if !matches!(fmt, image::ImageFormat::Png | image::ImageFormat::Jpeg) {
+        return Err(ImageDecodeError::UnsupportedFormat(format!("{fmt:?}")));
+    }
+    let reader = || image::ImageReader::with_format(std::io::Cursor::new(bytes), fmt);
+    let (width, height) = reader().into_dimensions().map_err(|e| ImageDecodeError::Undecodable(e.to_string()))?;
+    let pixels = width as u64 * height as u64;
+    if pixels > max_pixels {
+        return Err(ImageDecodeError::TooLarge { width, height, pixels, limit: max_pixels });
+    }
+    if pixels == 0 {
+        return Err(ImageDecodeError::Undecodable("zero-sized image".into()));
+    }
+    let mut r = reader();
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(width);
+    limits.max_image_height = Some(height);
+    r.limits(limits);
+    let img = r.decode().map_err(|e| ImageDecodeError::Undecodable(e.to_string()))?;
+    Ok(img.to_rgb8())
+}
+
+/// Read and decode an image file (PNG or JPEG), naming the file in the error.
+pub fn load_image(path: &Path) -> anyhow::Result<image::RgbImage> {
+    use anyhow::Context;
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read image {}", path.display()))?;
+    decode_image(&bytes, u64::MAX).with_context(|| format!("image {}", path.display()))
+}
+
+#[cfg(test)]
+mod decode_tests {
+    use super::*;
+
+    fn png(w: u32, h: u32) -> Vec<u8> {
+        let mut out = std::io::Cursor::new(Vec::new());
+        image::RgbImage::from_pixel(w, h, image::Rgb([1, 2, 3])).write_to(&mut out, image::ImageFormat::Png).unwrap();
+        out.into_inner()
+    }
+
+    #[test]
+    fn decodes_and_refuses_by_reason() {
+        let img = decode_image(&png(5, 4), 100).unwrap();
+        assert_eq!(img.dimensions(), (5, 4));
+        assert!(matches!(decode_image(&[], 100), Err(ImageDecodeError::Empty)));
+        assert!(matches!(decode_image(b"hello world", 100), Err(ImageDecodeError::UnsupportedFormat(_))));
+        assert!(matches!(decode_image(&png(20, 10), 100), Err(ImageDecodeError::TooLarge { pixels: 200, .. })));
+        let mut truncated = png(64, 64);
+        truncated.truncate(truncated.len() / 2);
+        assert!(matches!(decode_image(&truncated, 1 << 20), Err(ImageDecodeError::Undecodable(_))));
+        // A GIF is a real image but not an accepted format.
+        let mut gif = std::io::Cursor::new(Vec::new());
+        image::RgbImage::new(2, 2).write_to(&mut gif, image::ImageFormat::Png).unwrap();
+        assert!(decode_image(b"GIF89a\x01\x00\x01\x00\x00\x00\x00;", 100).is_err());
+    }
+}
