@@ -1,0 +1,315 @@
+//! Building blocks shared by the extractors: BatchNorm folding, TF "SAME" padding, a direct
+//! depthwise convolution (candle 0.11 would split `groups = C` into C separate convs), pointwise
+//! convolutions as one matmul, and descriptor post-processing.
+
+use candle_core::{CpuStorage, CustomOp1, DType, Layout, Module, Result, Shape, Tensor, D};
+use candle_nn::VarBuilder;
+use rayon::prelude::*;
+
+/// Fold an inference-mode BatchNorm (`{prefix}.weight/bias/running_mean/running_var`) into the
+/// preceding bias-free convolution: returns `(w * s, beta - mean * s)` with `s = gamma / sqrt(var + eps)`,
+/// `w` of shape `(cout, ...)`. Done once at load, so the forward pass has no BatchNorm at all.
+pub fn fold_bn(w: &Tensor, bn: VarBuilder, eps: f64) -> Result<(Tensor, Tensor)> {
+    let c = w.dim(0)?;
+    let gamma = bn.get(c, "weight")?;
+    let beta = bn.get(c, "bias")?;
+    let mean = bn.get(c, "running_mean")?;
+    let var = bn.get(c, "running_var")?;
+    let scale = (gamma / (var + eps)?.sqrt()?)?;
+    let mut bshape = vec![c];
+    bshape.extend(std::iter::repeat_n(1, w.rank() - 1));
+    let w = w.broadcast_mul(&scale.reshape(bshape)?)?;
+    let b = (beta - (mean * &scale)?)?;
+    Ok((w, b))
+}
+
+/// TF/Keras "SAME" padding for one spatial dimension: output `ceil(n / stride)`, the extra pixel
+/// (when the total is odd) goes at the end. Returns `(before, after)`.
+pub fn same_padding(n: usize, k: usize, stride: usize) -> (usize, usize) {
+    let out = n.div_ceil(stride);
+    let total = ((out - 1) * stride + k).saturating_sub(n);
+    (total / 2, total - total / 2)
+}
+
+/// Activation fused into a convolution's output.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Act {
+    None,
+    Relu,
+    Relu6,
+}
+
+impl Act {
+    #[inline]
+    fn apply(self, v: f32) -> f32 {
+        match self {
+            Act::None => v,
+            Act::Relu => v.max(0.0),
+            Act::Relu6 => v.clamp(0.0, 6.0),
+        }
+    }
+
+    pub fn tensor(self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            Act::None => Ok(x.clone()),
+            Act::Relu => x.relu(),
+            Act::Relu6 => x.clamp(0f32, 6f32),
+        }
+    }
+}
+
+/// Depthwise k x k convolution with TF "SAME" padding, a per-channel bias and a fused activation,
+/// on NCHW f32. One output plane per (image, channel), planes in parallel; within a plane each
+/// kernel tap adds `w * input_row[shifted]` to a whole output row, so the inner loop is a
+/// contiguous axpy for stride 1. Summation order differs from a framework's, results agree to
+/// float rounding.
+#[derive(Debug, Clone)]
+pub struct DepthwiseConv {
+    /// `(c, k, k)` row-major, BatchNorm already folded in.
+    weight: Vec<f32>,
+    bias: Vec<f32>,
+    channels: usize,
+    k: usize,
+    stride: usize,
+    act: Act,
+}
+
+impl DepthwiseConv {
+    /// `weight` of shape `(c, 1, k, k)` (PyTorch depthwise layout), `bias` of shape `(c,)`.
+    pub fn new(weight: &Tensor, bias: &Tensor, stride: usize, act: Act) -> Result<Self> {
+        let (c, one, k, k2) = weight.dims4()?;
+        if one != 1 || k != k2 {
+            candle_core::bail!("depthwise weight must be (c, 1, k, k), got {:?}", weight.dims());
+        }
+        Ok(Self {
+            weight: weight.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?,
+            bias: bias.to_dtype(DType::F32)?.to_vec1()?,
+            channels: c,
+            k,
+            stride,
+            act,
+        })
+    }
+
+    fn plane(&self, c: usize, src: &[f32], h: usize, w: usize, dst: &mut [f32], oh: usize, ow: usize) {
+        let (k, s) = (self.k, self.stride);
+        let (pt, _) = same_padding(h, k, s);
+        let (pl, _) = same_padding(w, k, s);
+        let wk = &self.weight[c * k * k..(c + 1) * k * k];
+        dst.fill(self.bias[c]);
+        for oy in 0..oh {
+            let out = &mut dst[oy * ow..(oy + 1) * ow];
+            for ky in 0..k {
+                let iy = (oy * s + ky) as isize - pt as isize;
+                if iy < 0 || iy >= h as isize {
+                    continue;
+                }
+                let row = &src[iy as usize * w..(iy as usize + 1) * w];
+                for kx in 0..k {
+                    let wv = wk[ky * k + kx];
+                    // Output columns whose input column ox*s + kx - pl lies inside the row.
+                    let lo = pl.saturating_sub(kx).div_ceil(s);
+                    let hi_excl = if w + pl > kx { (w + pl - kx - 1) / s + 1 } else { 0 };
+                    let hi_excl = hi_excl.min(ow);
+                    if lo >= hi_excl {
+                        continue;
+                    }
+                    let start = lo * s + kx - pl;
+                    if s == 1 {
+                        let n = hi_excl - lo;
+                        for (o, i) in out[lo..hi_excl].iter_mut().zip(&row[start..start + n]) {
+                            *o += wv * i;
+                        }
+                    } else {
+                        for (j, o) in out[lo..hi_excl].iter_mut().enumerate() {
+                            *o += wv * row[start + j * s];
+                        }
+                    }
+                }
+            }
+        }
+        if self.act != Act::None {
+            for v in dst.iter_mut() {
+                *v = self.act.apply(*v);
+            }
+        }
+    }
+}
+
+impl CustomOp1 for DepthwiseConv {
+    fn name(&self) -> &'static str {
+        "depthwise-conv-same"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (n, c, h, w) = layout.shape().dims4()?;
+        if c != self.channels {
+            candle_core::bail!("depthwise conv: input has {c} channels, weights {}", self.channels);
+        }
+        let src = match storage {
+            CpuStorage::F32(v) => v.as_slice(),
+            _ => candle_core::bail!("depthwise conv: f32 input expected"),
+        };
+        let (start, end) = layout
+            .contiguous_offsets()
+            .ok_or_else(|| candle_core::Error::Msg("depthwise conv: contiguous input expected".into()))?;
+        let src = &src[start..end];
+        let (oh, ow) = (h.div_ceil(self.stride), w.div_ceil(self.stride));
+        let mut dst = vec![0f32; n * c * oh * ow];
+        dst.par_chunks_mut(oh * ow).enumerate().for_each(|(p, out)| {
+            let plane = &src[p * h * w..(p + 1) * h * w];
+            self.plane(p % c, plane, h, w, out, oh, ow);
+        });
+        Ok((CpuStorage::F32(dst), Shape::from((n, c, oh, ow))))
+    }
+}
+
+impl Module for DepthwiseConv {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        x.contiguous()?.apply_op1_no_bwd(self)
+    }
+}
+
+/// 1x1 convolution as one matmul per batch, `(cout, cin) x (cin, h*w)`, plus bias and activation.
+#[derive(Debug, Clone)]
+pub struct PointwiseConv {
+    /// `(cout, cin)`
+    weight: Tensor,
+    /// `(cout, 1)` for broadcasting over pixels
+    bias: Tensor,
+    act: Act,
+}
+
+impl PointwiseConv {
+    /// `weight` of shape `(cout, cin, 1, 1)` or `(cout, cin)`; `bias` `(cout,)`.
+    pub fn new(weight: &Tensor, bias: &Tensor, act: Act) -> Result<Self> {
+        let cout = weight.dim(0)?;
+        let weight = weight.reshape((cout, ()))?.contiguous()?;
+        Ok(Self { weight, bias: bias.reshape((cout, 1))?, act })
+    }
+}
+
+impl Module for PointwiseConv {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (n, c, h, w) = x.dims4()?;
+        let cout = self.weight.dim(0)?;
+        let x = x.reshape((n, c, h * w))?;
+        let y = self.weight.broadcast_left(n)?.matmul(&x)?.broadcast_add(&self.bias)?;
+        self.act.tensor(&y)?.reshape((n, cout, h, w))
+    }
+}
+
+/// A dense k x k convolution with TF "SAME" padding (asymmetric when needed), bias and activation.
+#[derive(Debug, Clone)]
+pub struct SameConv {
+    weight: Tensor,
+    bias: Tensor,
+    stride: usize,
+    act: Act,
+}
+
+impl SameConv {
+    pub fn new(weight: Tensor, bias: &Tensor, stride: usize, act: Act) -> Result<Self> {
+        let cout = weight.dim(0)?;
+        Ok(Self { weight, bias: bias.reshape((1, cout, 1, 1))?, stride, act })
+    }
+}
+
+impl Module for SameConv {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (_, _, h, w) = x.dims4()?;
+        let k = self.weight.dim(2)?;
+        let (pt, pb) = same_padding(h, k, self.stride);
+        let (pl, pr) = same_padding(w, k, self.stride);
+        let x = x.pad_with_zeros(2, pt, pb)?.pad_with_zeros(3, pl, pr)?;
+        let y = x.conv2d(&self.weight, 0, self.stride, 1, 1)?.broadcast_add(&self.bias)?;
+        self.act.tensor(&y)
+    }
+}
+
+/// Rows of a `(n, d)` tensor as L2-normalised vectors (a zero row stays zero rather than NaN).
+pub fn l2_rows(x: &Tensor) -> Result<Vec<Vec<f32>>> {
+    let rows: Vec<Vec<f32>> = x.to_dtype(DType::F32)?.to_vec2()?;
+    Ok(rows.into_iter().map(l2_normalise).collect())
+}
+
+pub fn l2_normalise(mut v: Vec<f32>) -> Vec<f32> {
+    let norm = v.iter().map(|x| (*x as f64) * (*x as f64)).sum::<f64>().sqrt();
+    if norm > 0.0 {
+        let inv = (1.0 / norm) as f32;
+        v.iter_mut().for_each(|x| *x *= inv);
+    }
+    v
+}
+
+/// Global average pool over the spatial dims: `(n, c, h, w) -> (n, c)`.
+pub fn global_avg_pool(x: &Tensor) -> Result<Tensor> {
+    x.flatten_from(2)?.mean(D::Minus1)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn same_padding_matches_tf() {
+        // TF: out = ceil(n/s), pad_total = max((out-1)*s + k - n, 0), extra pixel at the end.
+        assert_eq!(same_padding(224, 3, 2), (0, 1));
+        assert_eq!(same_padding(112, 3, 1), (1, 1));
+        assert_eq!(same_padding(28, 5, 2), (1, 2));
+        assert_eq!(same_padding(7, 5, 1), (2, 2));
+        assert_eq!(same_padding(1, 3, 2), (1, 1));
+    }
+
+    /// The direct depthwise kernel equals candle's grouped conv2d on the explicitly padded input,
+    /// for both strides and odd/even sizes.
+    #[test]
+    fn depthwise_matches_grouped_conv() {
+        let dev = Device::Cpu;
+        for &(k, s, h, w) in &[(3, 1, 7, 9), (3, 2, 8, 8), (5, 2, 9, 6), (5, 1, 4, 5), (3, 2, 1, 1)] {
+            let c = 4;
+            let x = Tensor::randn(0f32, 1., (2, c, h, w), &dev).unwrap();
+            let wt = Tensor::randn(0f32, 1., (c, 1, k, k), &dev).unwrap();
+            let b = Tensor::randn(0f32, 1., c, &dev).unwrap();
+            let op = DepthwiseConv::new(&wt, &b, s, Act::None).unwrap();
+            let got = op.forward(&x).unwrap();
+            let (pt, pb) = same_padding(h, k, s);
+            let (pl, pr) = same_padding(w, k, s);
+            let xp = x.pad_with_zeros(2, pt, pb).unwrap().pad_with_zeros(3, pl, pr).unwrap();
+            let want = xp
+                .conv2d(&wt, 0, s, 1, c)
+                .unwrap()
+                .broadcast_add(&b.reshape((1, c, 1, 1)).unwrap())
+                .unwrap();
+            assert_eq!(got.dims(), want.dims(), "k{k} s{s} {h}x{w}");
+            let diff = (got - want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(diff < 1e-5, "k{k} s{s} {h}x{w}: max diff {diff}");
+        }
+    }
+
+    #[test]
+    fn pointwise_matches_conv2d() {
+        let dev = Device::Cpu;
+        let x = Tensor::randn(0f32, 1., (3, 5, 4, 6), &dev).unwrap();
+        let wt = Tensor::randn(0f32, 1., (7, 5, 1, 1), &dev).unwrap();
+        let b = Tensor::randn(0f32, 1., 7, &dev).unwrap();
+        let got = PointwiseConv::new(&wt, &b, Act::Relu6).unwrap().forward(&x).unwrap();
+        let want = x
+            .conv2d(&wt, 0, 1, 1, 1)
+            .unwrap()
+            .broadcast_add(&b.reshape((1, 7, 1, 1)).unwrap())
+            .unwrap()
+            .clamp(0f32, 6f32)
+            .unwrap();
+        let diff = (got - want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(diff < 1e-5, "max diff {diff}");
+    }
+
+    #[test]
+    fn l2_normalise_unit_and_zero() {
+        let v = l2_normalise(vec![3.0, 4.0]);
+        assert!((v[0] - 0.6).abs() < 1e-7 && (v[1] - 0.8).abs() < 1e-7);
+        assert_eq!(l2_normalise(vec![0.0, 0.0]), vec![0.0, 0.0]);
+    }
+}

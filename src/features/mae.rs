@@ -1,0 +1,212 @@
+//! The MAE (He et al.) ViT encoder, as IG-Net uses it: Hugging Face `ViTMAEModel` /
+//! `ViTMAEForPreTraining` key names (`vit.` prefix optional):
+//! `embeddings.{cls_token, position_embeddings, patch_embeddings.projection}`,
+//! `encoder.layer.N.{layernorm_before, attention.attention.{query,key,value},
+//! attention.output.dense, layernorm_after, intermediate.dense, output.dense}`, `layernorm`.
+//!
+//! At inference there is no random masking: every patch is kept (the order of kept patches does not
+//! matter for either pooling). The fixed sin-cos `position_embeddings` (1, 1 + patches, hidden) are
+//! read from the checkpoint. Pre-LN blocks, exact (erf) GELU, LayerNorm eps 1e-12 as in the HF config.
+
+use candle_core::{Module, Result, Tensor, D};
+use candle_nn::{layer_norm, linear, LayerNorm, LayerNormConfig, Linear, VarBuilder};
+
+/// Which token(s) make the descriptor.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Pool {
+    /// The CLS token after the final LayerNorm.
+    #[default]
+    Cls,
+    /// The mean of the patch tokens after the final LayerNorm.
+    MeanPatch,
+}
+
+impl Pool {
+    pub fn describe(&self) -> String {
+        match self {
+            Pool::Cls => "CLS token after the final LayerNorm (768-d)".into(),
+            Pool::MeanPatch => "mean of patch tokens after the final LayerNorm (768-d)".into(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Config {
+    pub image_size: usize,
+    pub patch: usize,
+    pub hidden: usize,
+    pub layers: usize,
+    pub heads: usize,
+    pub mlp: usize,
+    pub ln_eps: f64,
+}
+
+impl Config {
+    /// `facebook/vit-mae-base`: ViT-B/16 at 224.
+    pub fn vit_base_patch16_224() -> Self {
+        Self { image_size: 224, patch: 16, hidden: 768, layers: 12, heads: 12, mlp: 3072, ln_eps: 1e-12 }
+    }
+
+    /// `facebook/vit-mae-large`: ViT-L/16 at 224.
+    pub fn vit_large_patch16_224() -> Self {
+        Self { image_size: 224, patch: 16, hidden: 1024, layers: 24, heads: 16, mlp: 4096, ln_eps: 1e-12 }
+    }
+
+    pub fn patches(&self) -> usize {
+        (self.image_size / self.patch).pow(2)
+    }
+
+    /// Multiply-accumulates per image (patch embedding, attention projections, scores, MLP).
+    pub fn macs(&self) -> u64 {
+        let (n, t, d) = (self.patches() as u64, self.patches() as u64 + 1, self.hidden as u64);
+        let per_layer = 4 * t * d * d + 2 * t * t * d + 2 * t * d * self.mlp as u64;
+        n * 3 * (self.patch * self.patch) as u64 * d + self.layers as u64 * per_layer
+    }
+}
+
+#[derive(Debug, Clone)]
+struct Attention {
+    query: Linear,
+    key: Linear,
+    value: Linear,
+    out: Linear,
+    heads: usize,
+}
+
+impl Attention {
+    fn new(vb: VarBuilder, c: &Config) -> Result<Self> {
+        let a = vb.pp("attention");
+        Ok(Self {
+            query: linear(c.hidden, c.hidden, a.pp("query"))?,
+            key: linear(c.hidden, c.hidden, a.pp("key"))?,
+            value: linear(c.hidden, c.hidden, a.pp("value"))?,
+            out: linear(c.hidden, c.hidden, vb.pp("output").pp("dense"))?,
+            heads: c.heads,
+        })
+    }
+}
+
+impl Module for Attention {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (n, t, d) = x.dims3()?;
+        let hd = d / self.heads;
+        let split = |y: Tensor| y.reshape((n, t, self.heads, hd))?.transpose(1, 2)?.contiguous();
+        let q = split(self.query.forward(x)?)?;
+        let k = split(self.key.forward(x)?)?;
+        let v = split(self.value.forward(x)?)?;
+        let scores = (q.matmul(&k.t()?)? / (hd as f64).sqrt())?;
+        let probs = candle_nn::ops::softmax_last_dim(&scores)?;
+        let ctx = probs.matmul(&v)?.transpose(1, 2)?.reshape((n, t, d))?;
+        self.out.forward(&ctx)
+    }
+}
+
+#[derive(Debug, Clone)]
+struct Block {
+    ln1: LayerNorm,
+    attn: Attention,
+    ln2: LayerNorm,
+    fc1: Linear,
+    fc2: Linear,
+}
+
+impl Block {
+    fn new(vb: VarBuilder, c: &Config) -> Result<Self> {
+        let ln = LayerNormConfig { eps: c.ln_eps, ..Default::default() };
+        Ok(Self {
+            ln1: layer_norm(c.hidden, ln, vb.pp("layernorm_before"))?,
+            attn: Attention::new(vb.pp("attention"), c)?,
+            ln2: layer_norm(c.hidden, ln, vb.pp("layernorm_after"))?,
+            fc1: linear(c.hidden, c.mlp, vb.pp("intermediate").pp("dense"))?,
+            fc2: linear(c.mlp, c.hidden, vb.pp("output").pp("dense"))?,
+        })
+    }
+}
+
+impl Module for Block {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let x = (x + self.attn.forward(&self.ln1.forward(x)?)?)?;
+        let h = self.fc1.forward(&self.ln2.forward(&x)?)?.gelu_erf()?;
+        x + self.fc2.forward(&h)?
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct MaeEncoder {
+    patch_weight: Tensor,
+    patch_bias: Tensor,
+    cls: Tensor,
+    pos: Tensor,
+    blocks: Vec<Block>,
+    norm: LayerNorm,
+    pool: Pool,
+    pub config: Config,
+}
+
+impl MaeEncoder {
+    pub fn new(vb: VarBuilder, config: Config, pool: Pool) -> Result<Self> {
+        let vb = if vb.contains_tensor("vit.embeddings.cls_token") { vb.pp("vit") } else { vb };
+        let c = &config;
+        let e = vb.pp("embeddings");
+        let proj = e.pp("patch_embeddings").pp("projection");
+        let patch_weight = proj.get((c.hidden, 3, c.patch, c.patch), "weight")?;
+        let patch_bias = proj.get(c.hidden, "bias")?.reshape((1, c.hidden, 1, 1))?;
+        let cls = e.get((1, 1, c.hidden), "cls_token")?;
+        let pos = e.get((1, c.patches() + 1, c.hidden), "position_embeddings")?;
+        let blocks = (0..c.layers)
+            .map(|i| Block::new(vb.pp("encoder").pp("layer").pp(i), c))
+            .collect::<Result<Vec<_>>>()?;
+        let norm = layer_norm(c.hidden, LayerNormConfig { eps: c.ln_eps, ..Default::default() }, vb.pp("layernorm"))?;
+        Ok(Self { patch_weight, patch_bias, cls, pos, blocks, norm, pool, config })
+    }
+
+    /// `(n, 3, s, s)` -> the final-LayerNorm tokens `(n, 1 + patches, hidden)`, CLS first.
+    pub fn tokens(&self, x: &Tensor) -> Result<Tensor> {
+        let (n, _, h, w) = x.dims4()?;
+        if h != self.config.image_size || w != self.config.image_size {
+            candle_core::bail!(
+                "MAE encoder expects {0}x{0} input (fixed position embeddings), got {h}x{w}",
+                self.config.image_size
+            );
+        }
+        let p = self.config.patch;
+        let patches = x
+            .conv2d(&self.patch_weight, 0, p, 1, 1)?
+            .broadcast_add(&self.patch_bias)?
+            .flatten_from(2)?
+            .transpose(1, 2)?;
+        let np = patches.dim(1)?;
+        let patches = patches.broadcast_add(&self.pos.narrow(1, 1, np)?)?;
+        let cls = (&self.cls + self.pos.narrow(1, 0, 1)?)?.broadcast_as((n, 1, self.config.hidden))?;
+        let mut t = Tensor::cat(&[&cls, &patches], 1)?.contiguous()?;
+        for b in &self.blocks {
+            t = b.forward(&t)?;
+        }
+        self.norm.forward(&t)
+    }
+}
+
+impl Module for MaeEncoder {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let t = self.tokens(x)?;
+        match self.pool {
+            Pool::Cls => t.narrow(1, 0, 1)?.squeeze(1),
+            Pool::MeanPatch => {
+                let np = t.dim(1)? - 1;
+                t.narrow(1, 1, np)?.mean(D::Minus2)
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn vit_b16_is_17_6_gmac() {
+        let g = Config::vit_base_patch16_224().macs() as f64 / 1e9;
+        assert!((17.4..17.7).contains(&g), "{g}");
+        assert_eq!(Config::vit_base_patch16_224().patches(), 196);
+    }
+}
