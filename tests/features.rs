@@ -1,0 +1,188 @@
+//! Feature extractors against independent references (numpy / onnxruntime, run by
+//! tests/reference/reference.py into a temp dir), batched-vs-single agreement, the loader API.
+//!
+//! The Python checks need `.venv` (made by ./setup.sh). Without it they skip with a note, except
+//! under CI (env `CI` set), where a missing venv or missing Lite0 weights is a failure.
+
+use candle_core::{DType, Device, Module, Tensor};
+use candle_nn::VarBuilder;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use vloc::features::{self, efficientnet_lite0, mae, vgg16};
+
+const REL_TOL: f32 = 1e-4;
+
+fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// The venv's python, or None (skip) when absent outside CI.
+fn python() -> Option<PathBuf> {
+    let py = repo().join(".venv/bin/python");
+    if py.is_file() {
+        return Some(py);
+    }
+    if std::env::var_os("CI").is_some() {
+        panic!("{} missing under CI: run ./setup.sh", py.display());
+    }
+    eprintln!("note: skipping reference check: {} missing (run ./setup.sh)", py.display());
+    None
+}
+
+fn lite0_weights() -> Option<PathBuf> {
+    let p = repo().join("models/efficientnet-lite0.safetensors");
+    if p.is_file() {
+        return Some(p);
+    }
+    if std::env::var_os("CI").is_some() {
+        panic!("{} missing under CI: run ./setup.sh", p.display());
+    }
+    eprintln!("note: skipping: {} missing (run ./setup.sh)", p.display());
+    None
+}
+
+/// Run `reference.py <cmd> --out DIR [extra]`; returns the temp dir holding its outputs.
+fn reference(py: &Path, cmd: &str, extra: &[&str]) -> tempfile::TempDir {
+    let dir = tempfile::tempdir().unwrap();
+    let status = Command::new(py)
+        .arg(repo().join("tests/reference/reference.py"))
+        .arg(cmd)
+        .arg("--out")
+        .arg(dir.path())
+        .args(extra)
+        .status()
+        .expect("run reference.py");
+    assert!(status.success(), "reference.py {cmd} failed: {status}");
+    dir
+}
+
+fn load_st(path: &Path) -> std::collections::HashMap<String, Tensor> {
+    candle_core::safetensors::load(path, &Device::Cpu).unwrap()
+}
+
+fn vb(path: &Path) -> VarBuilder<'static> {
+    features::open_weights(path, &Device::Cpu).unwrap().0
+}
+
+/// Max abs difference and max abs difference relative to the reference's largest magnitude.
+fn compare(what: &str, got: &Tensor, want: &Tensor) -> (f32, f32) {
+    assert_eq!(got.dims(), want.dims(), "{what}: shape");
+    let g: Vec<f32> = got.flatten_all().unwrap().to_dtype(DType::F32).unwrap().to_vec1().unwrap();
+    let w: Vec<f32> = want.flatten_all().unwrap().to_vec1().unwrap();
+    let abs = g.iter().zip(&w).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+    let scale = w.iter().map(|v| v.abs()).fold(0f32, f32::max);
+    assert!(scale > 0.0, "{what}: reference is all zeros");
+    let rel = abs / scale;
+    eprintln!("{what}: max abs diff {abs:.3e}, relative {rel:.3e} (scale {scale:.3})");
+    assert!(rel <= REL_TOL, "{what}: relative difference {rel:.3e} > {REL_TOL:e} (max abs {abs:.3e})");
+    (abs, rel)
+}
+
+#[test]
+fn lite0_real_weights_match_numpy_reference() {
+    let (Some(py), Some(w)) = (python(), lite0_weights()) else { return };
+    let dir = reference(&py, "lite0", &["--weights", w.to_str().unwrap()]);
+    let r = load_st(&dir.path().join("lite0.safetensors"));
+    let model = efficientnet_lite0::EfficientNetLite::new(vb(&w), efficientnet_lite0::Config::lite0()).unwrap();
+    let pooled = model.pooled(&r["input"]).unwrap();
+    compare("lite0 pooled (1280)", &pooled, &r["pooled"]);
+    compare("lite0 logits (1000)", &model.logits(&pooled).unwrap(), &r["logits"]);
+}
+
+#[test]
+fn vgg16_torchvision_and_timm_layouts_match_onnxruntime() {
+    let Some(py) = python() else { return };
+    let dir = reference(&py, "vgg16", &[]);
+    let d = dir.path();
+    let r = load_st(&d.join("vgg16.safetensors"));
+    // Real size: torchvision keys, fc 4096, safetensors.
+    let m = vgg16::Vgg16::new(vb(&d.join("vgg16_tv.safetensors")), vgg16::Config::vgg16(), vgg16::Output::Fc7).unwrap();
+    let p5 = m.pool5(&r["input"]).unwrap();
+    compare("vgg16 pool5", &p5, &r["pool5"]);
+    compare("vgg16 fc7 (torchvision safetensors)", &m.fc7(&p5).unwrap(), &r["fc7"]);
+    // GeM on pool5 = the documented option; checked against the reference pool5 directly.
+    let gem_want = vgg16::gem(&r["pool5"], 3.0).unwrap();
+    let gm = vgg16::Vgg16::new(vb(&d.join("vgg16_tv.safetensors")), vgg16::Config::vgg16(), vgg16::Output::Pool5Gem { p: 3.0 }).unwrap();
+    compare("vgg16 pool5 GeM", &gm.forward(&r["input"]).unwrap(), &gem_want);
+    drop((m, gm));
+    // Key layouts on a narrow fc (512): timm safetensors and a torchvision zip .pth.
+    let small = vgg16::Config { fc: 512, ..vgg16::Config::vgg16() };
+    for f in ["vgg16_timm_small.safetensors", "vgg16_tv_small.pth"] {
+        let m = vgg16::Vgg16::new(vb(&d.join(f)), small.clone(), vgg16::Output::Fc7).unwrap();
+        compare(&format!("vgg16 fc7 ({f})"), &m.forward(&r["input_small"]).unwrap(), &r["fc7_small"]);
+    }
+}
+
+fn mae_small() -> mae::Config {
+    mae::Config { hidden: 64, layers: 2, heads: 4, mlp: 128, ..mae::Config::vit_base_patch16_224() }
+}
+
+#[test]
+fn mae_encoder_matches_numpy_reference() {
+    let Some(py) = python() else { return };
+    let dir = reference(&py, "mae", &[]);
+    let d = dir.path();
+    let r = load_st(&d.join("mae.safetensors"));
+    for f in ["mae_small.safetensors", "mae_small_noprefix.safetensors"] {
+        for (pool, key) in [(mae::Pool::Cls, "cls"), (mae::Pool::MeanPatch, "mean")] {
+            let m = mae::MaeEncoder::new(vb(&d.join(f)), mae_small(), pool).unwrap();
+            compare(&format!("mae {key} ({f})"), &m.forward(&r["input"]).unwrap(), &r[key]);
+        }
+    }
+    // Batched and single-image forward passes agree.
+    let m = mae::MaeEncoder::new(vb(&d.join("mae_small.safetensors")), mae_small(), mae::Pool::Cls).unwrap();
+    let both = m.forward(&r["input"]).unwrap();
+    let one = m.forward(&r["input"].narrow(0, 1, 1).unwrap()).unwrap();
+    compare("mae batch vs single", &one, &both.narrow(0, 1, 1).unwrap());
+}
+
+fn test_images() -> Vec<image::RgbImage> {
+    // Three different synthetic scenes of different sizes (preprocessing resizes them).
+    vec![
+        image::RgbImage::from_fn(320, 240, |x, y| image::Rgb([(x % 256) as u8, (y % 256) as u8, ((x * y) % 256) as u8])),
+        image::RgbImage::from_fn(256, 256, |x, y| image::Rgb([if (x / 32 + y / 32) % 2 == 0 { 230 } else { 20 }, 90, 160])),
+        image::RgbImage::from_fn(200, 300, |x, y| image::Rgb([((x + 2 * y) % 256) as u8, 255 - (y % 256) as u8, 40])),
+    ]
+}
+
+#[test]
+fn lite0_batched_and_single_embeddings_agree_and_are_unit() {
+    let Some(w) = lite0_weights() else { return };
+    let ex = features::load("efficientnet-lite0", Some(&w)).unwrap();
+    assert_eq!((ex.name(), ex.dim()), ("efficientnet-lite0", 1280));
+    assert_eq!(ex.weights_sha256(), vloc::util::sha256_file(&w).unwrap());
+    assert!(ex.preprocessing().contains("(x - 127) / 128"));
+    let imgs = test_images();
+    let batch = ex.embed(&imgs).unwrap();
+    assert_eq!(batch.len(), 3);
+    for (i, img) in imgs.iter().enumerate() {
+        let single = ex.embed(std::slice::from_ref(img)).unwrap().remove(0);
+        let norm: f32 = single.iter().map(|v| v * v).sum::<f32>().sqrt();
+        assert!((norm - 1.0).abs() < 1e-5, "norm {norm}");
+        let diff = single.iter().zip(&batch[i]).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        assert!(diff < 1e-5, "image {i}: batched vs single differ by {diff}");
+    }
+    // Different scenes give different descriptors (cosine well below 1).
+    let cos: f32 = batch[0].iter().zip(&batch[1]).map(|(a, b)| a * b).sum();
+    assert!(cos < 0.99, "cosine {cos}");
+    // The trait's embed is exactly preprocess_for(name) + forward + L2: one preprocessing function.
+    let x = features::preprocess_for("efficientnet-lite0").unwrap().tensor(&imgs[..1], &Device::Cpu).unwrap();
+    let m = efficientnet_lite0::EfficientNetLite::new(vb(&w), efficientnet_lite0::Config::lite0()).unwrap();
+    let raw: Vec<f32> = m.forward(&x).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+    let raw = features::layers::l2_normalise(raw);
+    let diff = raw.iter().zip(&batch[0]).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+    assert!(diff < 1e-6, "embed vs preprocess+forward: {diff}");
+}
+
+#[test]
+fn loader_errors_name_the_file() {
+    let d = tempfile::tempdir().unwrap();
+    let missing = d.path().join("vgg16.safetensors");
+    let msg = features::load("vgg16", Some(&missing)).err().unwrap().to_string();
+    assert!(msg.contains("vgg16.safetensors") && msg.contains("--weights"), "{msg}");
+    assert!(matches!(features::load("resnet", None), Err(features::FeatureError::UnknownModel(_))));
+    // Weights of the wrong model: a clear error naming a missing tensor, not a panic.
+    let Some(w) = lite0_weights() else { return };
+    let msg = features::load("vgg16", Some(&w)).err().unwrap().to_string();
+    assert!(msg.contains("efficientnet-lite0.safetensors"), "{msg}");
+}
