@@ -4,7 +4,9 @@
 
 use clap::{Parser, Subcommand};
 
+mod bench;
 mod dataset;
+mod features;
 
 pub const EXIT_OK: i32 = 0;
 pub const EXIT_FAILURE: i32 = 1;
@@ -25,6 +27,15 @@ pub enum Command {
     /// Posed-image sets: validate, import from COLMAP.
     #[command(subcommand)]
     Dataset(dataset::DatasetCmd),
+    /// Image feature extractors: embed images.
+    #[command(subcommand)]
+    Features(features::FeaturesCmd),
+    /// The model manifest: list models and their weights.
+    #[command(subcommand)]
+    Models(features::ModelsCmd),
+    /// Speed benchmarks.
+    #[command(subcommand)]
+    Bench(bench::BenchCmd),
 }
 
 /// Parse the command line, run, and return the process exit code.
@@ -39,6 +50,9 @@ pub fn main() -> i32 {
     init_tracing(&cli.log);
     let result = match cli.command {
         Command::Dataset(c) => dataset::run(c),
+        Command::Features(c) => features::run(c),
+        Command::Models(c) => features::run_models(c),
+        Command::Bench(c) => bench::run(c),
     };
     match result {
         Ok(()) => EXIT_OK,
@@ -64,9 +78,18 @@ pub struct BadInput(pub String);
 
 fn exit_code(e: &anyhow::Error) -> i32 {
     for cause in e.chain() {
-        if cause.is::<BadInput>() || cause.is::<crate::dataset::DatasetError>() {
+        if cause.is::<BadInput>() || cause.is::<crate::dataset::DatasetError>() || is_bad_feature_input(cause) {
             return EXIT_BAD_INPUT;
         }
     }
     EXIT_FAILURE
+}
+
+/// Feature errors caused by the input (unknown model, missing/bad weights file, bad image) -> exit 2.
+fn is_bad_feature_input(cause: &(dyn std::error::Error + 'static)) -> bool {
+    use crate::features::FeatureError as F;
+    matches!(
+        cause.downcast_ref::<F>(),
+        Some(F::UnknownModel(_) | F::MissingWeights { .. } | F::BadWeights { .. } | F::BadImage { .. })
+    )
 }

@@ -13,6 +13,7 @@ use image::RgbImage;
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
 
+pub mod bench;
 pub mod efficientnet_lite0;
 pub mod layers;
 pub mod mae;
@@ -120,6 +121,34 @@ pub fn models_dir() -> PathBuf {
 /// Where a model's default weights live.
 pub fn default_weights_path(name: &str) -> Result<PathBuf, FeatureError> {
     Ok(models_dir().join(model_entry(name)?.file))
+}
+
+/// Decode an image file to RGB; the error names the file.
+pub fn read_image(path: &Path) -> Result<RgbImage, FeatureError> {
+    image::open(path)
+        .map(|i| i.to_rgb8())
+        .map_err(|e| FeatureError::BadImage { what: path.display().to_string(), message: e.to_string() })
+}
+
+/// One model of the manifest and whether its default weights file is present.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ModelStatus {
+    #[serde(flatten)]
+    pub entry: ModelEntry,
+    pub path: String,
+    pub present: bool,
+}
+
+/// Every manifest model with the state of its default weights (for `vloc models list`).
+pub fn models_status() -> Result<Vec<ModelStatus>, FeatureError> {
+    let dir = models_dir();
+    Ok(manifest()?
+        .into_iter()
+        .map(|entry| {
+            let path = dir.join(&entry.file);
+            ModelStatus { present: path.is_file(), path: path.display().to_string(), entry }
+        })
+        .collect())
 }
 
 /// Descriptor options that change what a model outputs (not which weights it uses).

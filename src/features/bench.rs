@@ -1,0 +1,207 @@
+//! The extractor speed benchmark (`vloc bench features`): candle forward passes at 224x224 per model
+//! and batch size, next to onnxruntime on the same machine in the same run (the venv's python runs
+//! `tests/reference/onnx_models.py bench`, the same graphs the agreement checks use).
+//!
+//! VGG16 and the ViT run on random weights (speed does not depend on the values); Lite0 on its
+//! real weights when present. Timing: one warm-up pass, then the median of `iters` passes.
+
+use super::{efficientnet_lite0, mae, open_weights, vgg16, FeatureError};
+use candle_core::{DType, Device, Module, Shape, Tensor};
+use candle_nn::{Init, VarBuilder};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Hands out random tensors of whatever shape a model asks for: N(0, 1/fan_in) for weights,
+/// ones for BatchNorm variances (so the folded scale stays finite), small noise for 1-d params.
+struct RandomWeights;
+
+impl candle_nn::var_builder::SimpleBackend for RandomWeights {
+    fn get(&self, s: Shape, name: &str, _h: Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        let dims = s.dims();
+        let t = if name.ends_with("running_var") {
+            Tensor::ones(dims, DType::F32, dev)?
+        } else if dims.len() >= 2 {
+            let fan_in: usize = dims[1..].iter().product();
+            Tensor::randn(0f32, (1.0 / fan_in as f64).sqrt() as f32, dims, dev)?
+        } else {
+            Tensor::randn(0f32, 0.1, dims, dev)?
+        };
+        t.to_dtype(dtype)
+    }
+    fn get_unchecked(&self, name: &str, _dtype: DType, _dev: &Device) -> candle_core::Result<Tensor> {
+        candle_core::bail!("random weights: no shape for {name}")
+    }
+    fn contains_tensor(&self, _name: &str) -> bool {
+        // Makes the loaders pick their first layout (torchvision for VGG16, `vit.` for the MAE).
+        true
+    }
+}
+
+pub fn random_weights() -> VarBuilder<'static> {
+    VarBuilder::from_backend(Box::new(RandomWeights), DType::F32, Device::Cpu)
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchRow {
+    pub model: String,
+    pub batch: usize,
+    pub weights: String,
+    pub ms_per_image: f64,
+    pub images_per_s: f64,
+    pub gflop_per_s: f64,
+    pub reference: String,
+    pub ref_ms_per_image: Option<f64>,
+    pub ref_gflop_per_s: Option<f64>,
+    /// vloc images/s divided by the reference's (> 1: vloc is faster).
+    pub speed_ratio: Option<f64>,
+}
+
+pub struct BenchConfig {
+    pub models: Vec<String>,
+    pub batches: Vec<usize>,
+    pub iters: usize,
+    /// The venv python for onnxruntime; None skips the reference.
+    pub python: Option<PathBuf>,
+    /// Directory of `onnx_models.py`.
+    pub reference_dir: PathBuf,
+}
+
+impl Default for BenchConfig {
+    fn default() -> Self {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let local = Path::new(".venv/bin/python");
+        let python = if local.is_file() { Some(local.to_path_buf()) } else { Some(root.join(".venv/bin/python")) }
+            .filter(|p| p.is_file());
+        let rd = Path::new("tests/reference");
+        Self {
+            models: super::MODEL_NAMES.iter().map(|s| s.to_string()).collect(),
+            batches: vec![1, 8],
+            iters: 3,
+            python,
+            reference_dir: if rd.join("onnx_models.py").is_file() { rd.to_path_buf() } else { root.join("tests/reference") },
+        }
+    }
+}
+
+/// Multiply-accumulates per 224x224 image.
+pub fn macs(model: &str) -> Result<u64, FeatureError> {
+    Ok(match model {
+        "efficientnet-lite0" => efficientnet_lite0::Config::lite0().macs(224),
+        "vgg16" => vgg16::Config::vgg16().macs(224),
+        "mae-vit-b16" => mae::Config::vit_base_patch16_224().macs(),
+        other => return Err(FeatureError::UnknownModel(other.to_string())),
+    })
+}
+
+fn build(model: &str) -> Result<(Box<dyn Module>, String, Option<PathBuf>), FeatureError> {
+    Ok(match model {
+        "efficientnet-lite0" => {
+            let path = super::default_weights_path(model)?;
+            let (vb, label) = if path.is_file() {
+                (open_weights(&path, &Device::Cpu)?.0, "real".to_string())
+            } else {
+                (random_weights(), "random".to_string())
+            };
+            let m = efficientnet_lite0::EfficientNetLite::new(vb, efficientnet_lite0::Config::lite0())?;
+            (Box::new(m), label, Some(path).filter(|p| p.is_file()))
+        }
+        "vgg16" => (Box::new(vgg16::Vgg16::new(random_weights(), vgg16::Config::vgg16(), vgg16::Output::Fc7)?), "random".into(), None),
+        "mae-vit-b16" => (
+            Box::new(mae::MaeEncoder::new(random_weights(), mae::Config::vit_base_patch16_224(), mae::Pool::Cls)?),
+            "random".into(),
+            None,
+        ),
+        other => return Err(FeatureError::UnknownModel(other.to_string())),
+    })
+}
+
+#[derive(serde::Deserialize)]
+struct RefLine {
+    batch: usize,
+    ms_per_image: f64,
+}
+
+fn run_reference(cfg: &BenchConfig, model: &str, weights: Option<&Path>) -> Result<Vec<RefLine>, String> {
+    let py = cfg.python.as_ref().ok_or("no .venv (run ./setup.sh)")?;
+    let batches: Vec<String> = cfg.batches.iter().map(|b| b.to_string()).collect();
+    let mut cmd = std::process::Command::new(py);
+    cmd.arg(cfg.reference_dir.join("onnx_models.py"))
+        .args(["bench", "--model", model, "--batch", &batches.join(","), "--iters", &cfg.iters.to_string()])
+        .args(["--threads", &rayon::current_num_threads().to_string()]);
+    if let Some(w) = weights {
+        cmd.arg("--weights").arg(w);
+    }
+    let out = cmd.output().map_err(|e| format!("cannot run {}: {e}", py.display()))?;
+    if !out.status.success() {
+        return Err(format!("onnx_models.py failed: {}", String::from_utf8_lossy(&out.stderr).trim()));
+    }
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .filter(|l| !l.trim().is_empty())
+        .map(|l| serde_json::from_str::<RefLine>(l).map_err(|e| format!("bad line '{l}': {e}")))
+        .collect()
+}
+
+/// Run the benchmark; one row per model and batch size.
+pub fn run(cfg: &BenchConfig) -> Result<Vec<BenchRow>, FeatureError> {
+    let pb = crate::util::progress((cfg.models.len() * (cfg.batches.len() + 1)) as u64, "bench");
+    let mut rows = Vec::new();
+    for model in &cfg.models {
+        let flop = 2.0 * macs(model)? as f64;
+        let (m, weights, wpath) = build(model)?;
+        let mut ours = Vec::new();
+        for &b in &cfg.batches {
+            let x = Tensor::randn(0f32, 1., (b, 3, 224, 224), &Device::Cpu)?;
+            m.forward(&x)?; // warm-up
+            let mut t = Vec::with_capacity(cfg.iters);
+            for _ in 0..cfg.iters.max(1) {
+                let t0 = Instant::now();
+                m.forward(&x)?;
+                t.push(t0.elapsed().as_secs_f64());
+            }
+            t.sort_by(|a, b| a.total_cmp(b));
+            ours.push((b, t[t.len() / 2]));
+            pb.inc(1);
+        }
+        drop(m);
+        let reference = run_reference(cfg, model, wpath.as_deref());
+        pb.inc(1);
+        for (b, secs) in ours {
+            let ref_ms = reference.as_ref().ok().and_then(|r| r.iter().find(|l| l.batch == b)).map(|l| l.ms_per_image);
+            let ms = 1e3 * secs / b as f64;
+            rows.push(BenchRow {
+                model: model.clone(),
+                batch: b,
+                weights: weights.clone(),
+                ms_per_image: ms,
+                images_per_s: 1e3 / ms,
+                gflop_per_s: flop / (ms * 1e-3) / 1e9,
+                reference: match &reference {
+                    Ok(_) => "onnxruntime".into(),
+                    Err(e) => format!("n/a: {e}"),
+                },
+                ref_ms_per_image: ref_ms,
+                ref_gflop_per_s: ref_ms.map(|r| flop / (r * 1e-3) / 1e9),
+                speed_ratio: ref_ms.map(|r| r / ms),
+            });
+        }
+    }
+    pb.finish_and_clear();
+    Ok(rows)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn random_weights_build_every_model_shape() {
+        // The benchmark's models load from the random backend (tiny forward on Lite0 only: cheap).
+        let m = efficientnet_lite0::EfficientNetLite::new(random_weights(), efficientnet_lite0::Config::lite0()).unwrap();
+        let y = m.forward(&Tensor::zeros((1, 3, 64, 64), DType::F32, &Device::Cpu).unwrap()).unwrap();
+        assert_eq!(y.dims(), &[1, 1280]);
+        assert!(macs("vgg16").unwrap() > macs("mae-vit-b16").unwrap() / 2);
+        assert!(macs("nope").is_err());
+    }
+}
