@@ -186,3 +186,46 @@ fn loader_errors_name_the_file() {
     let msg = features::load("vgg16", Some(&w)).err().unwrap().to_string();
     assert!(msg.contains("efficientnet-lite0.safetensors"), "{msg}");
 }
+
+#[test]
+fn cli_embed_json_and_models_list() {
+    let Some(w) = lite0_weights() else { return };
+    let d = tempfile::tempdir().unwrap();
+    let mut paths = Vec::new();
+    for (i, img) in test_images().into_iter().take(2).enumerate() {
+        let p = d.path().join(format!("img{i}.png"));
+        img.save(&p).unwrap();
+        paths.push(p);
+    }
+    let out = Command::new(env!("CARGO_BIN_EXE_vloc"))
+        .args(["features", "embed", "--model", "efficientnet-lite0", "--json", "--weights"])
+        .arg(&w)
+        .args(&paths)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let lines: Vec<serde_json::Value> =
+        String::from_utf8_lossy(&out.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(lines.len(), 2);
+    // The CLI's descriptors are the library's (same preprocessing function, same model).
+    let ex = features::load("efficientnet-lite0", Some(&w)).unwrap();
+    let lib = ex.embed(&[features::read_image(&paths[1]).unwrap()]).unwrap().remove(0);
+    let o = &lines[1];
+    assert_eq!(o["image"], paths[1].display().to_string());
+    assert_eq!((o["model"].as_str(), o["dim"].as_u64()), (Some("efficientnet-lite0"), Some(1280)));
+    let cli: Vec<f32> = o["descriptor"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32).collect();
+    let diff = cli.iter().zip(&lib).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+    assert!(diff < 1e-6, "CLI vs library descriptor: {diff}");
+    // Bad input exits 2 and names the file.
+    let out = Command::new(env!("CARGO_BIN_EXE_vloc"))
+        .args(["features", "embed", "--weights"])
+        .arg(&w)
+        .arg(d.path().join("missing.jpg"))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("missing.jpg"));
+    let out = Command::new(env!("CARGO_BIN_EXE_vloc")).args(["models", "list", "--json"]).output().unwrap();
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v.as_array().unwrap().len(), 3);
+}
