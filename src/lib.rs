@@ -9,6 +9,8 @@ pub mod dataset;
 pub mod env;
 pub mod features;
 pub mod geometry;
+pub mod index;
+pub mod localize;
 pub mod util;
 
 pub use geometry::{Action, Pose};

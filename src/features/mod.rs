@@ -32,3 +32,10 @@ pub trait FeatureExtractor: Send + Sync {
     /// Embed a batch of images (any size; preprocessing resizes/crops as the model needs).
     fn embed(&self, images: &[RgbImage]) -> Result<Vec<Vec<f32>>, FeatureError>;
 }
+
+/// Load an extractor by model name (optionally from an explicit weights file).
+// replaced by the features branch
+pub fn load(name: &str, weights: Option<&std::path::Path>) -> Result<Box<dyn FeatureExtractor>, FeatureError> {
+    let _ = weights;
+    Err(FeatureError::UnknownModel(name.to_string()))
+}

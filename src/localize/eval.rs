@@ -1,0 +1,358 @@
+//! Localization accuracy against ground truth: `vloc eval localization`.
+//!
+//! Errors: translation = 3-D distance between estimated and true position (m), yaw = absolute
+//! wrapped difference (deg). A query that could not be localized (undecodable image, extractor
+//! failure) counts as infinitely wrong, so failures can only make the figures worse. Medians
+//! are then `inf` (JSON `null`) when at least half the queries failed.
+
+use super::{estimate, Estimator, LocalizeError, Localizer, Match};
+use crate::dataset::PosedImageSet;
+use crate::geometry::Pose;
+use crate::index::{load_rgb, SearchMode};
+use rayon::prelude::*;
+use serde::Serialize;
+use std::fmt::Write as _;
+
+/// (translation m, yaw deg) accuracy bands reported.
+pub const BANDS: [(f64, f64); 4] = [(0.25, 2.0), (0.5, 5.0), (1.0, 10.0), (5.0, 45.0)];
+/// (top-N, within metres) retrieval recalls reported.
+pub const RECALLS: [(usize, f64); 4] = [(1, 1.0), (5, 1.0), (1, 25.0), (5, 25.0)];
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Band {
+    pub translation_m: f64,
+    pub yaw_deg: f64,
+    pub percent: f64,
+}
+
+/// Accuracy of one estimator over a query set.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Accuracy {
+    pub estimator: String,
+    pub queries: usize,
+    pub failures: usize,
+    /// `inf` (JSON null) when half or more of the queries failed.
+    pub median_translation_m: f64,
+    pub median_yaw_deg: f64,
+    pub mean_translation_m: f64,
+    pub within: Vec<Band>,
+}
+
+/// Median of values that may contain +inf (sorted with total order; even count -> mean of the
+/// middle two). Empty -> NaN-free `inf`: there is nothing to be accurate about.
+pub fn median(values: &[f64]) -> f64 {
+    if values.is_empty() {
+        return f64::INFINITY;
+    }
+    let mut v = values.to_vec();
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        let (a, b) = (v[n / 2 - 1], v[n / 2]);
+        if a.is_infinite() || b.is_infinite() {
+            f64::INFINITY
+        } else {
+            0.5 * (a + b)
+        }
+    }
+}
+
+/// Summarise per-query errors `(translation m, yaw rad)`; `None` = failure (infinite error).
+pub fn accuracy(estimator: &str, errors: &[Option<(f64, f64)>]) -> Accuracy {
+    let t: Vec<f64> = errors.iter().map(|e| e.map_or(f64::INFINITY, |e| e.0)).collect();
+    let y: Vec<f64> = errors.iter().map(|e| e.map_or(f64::INFINITY, |e| e.1.to_degrees())).collect();
+    let n = errors.len();
+    let pct = |c: usize| if n == 0 { 0.0 } else { 100.0 * c as f64 / n as f64 };
+    let within = BANDS
+        .iter()
+        .map(|&(tm, yd)| Band {
+            translation_m: tm,
+            yaw_deg: yd,
+            percent: pct(t.iter().zip(&y).filter(|(a, b)| **a <= tm && **b <= yd).count()),
+        })
+        .collect();
+    Accuracy {
+        estimator: estimator.into(),
+        queries: n,
+        failures: errors.iter().filter(|e| e.is_none()).count(),
+        median_translation_m: median(&t),
+        median_yaw_deg: median(&y),
+        mean_translation_m: if n == 0 { f64::INFINITY } else { t.iter().sum::<f64>() / n as f64 },
+        within,
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RetrievalRecall {
+    pub top_n: usize,
+    pub within_m: f64,
+    pub percent: f64,
+}
+
+/// Recall@N within d: share of queries with at least one of the first N retrieved images
+/// within d metres (3-D) of the true position. `None` = failed query (counts as a miss).
+pub fn retrieval_recall(truth: &[Pose], retrieved: &[Option<Vec<Pose>>]) -> Vec<RetrievalRecall> {
+    assert_eq!(truth.len(), retrieved.len());
+    let n = truth.len();
+    RECALLS
+        .iter()
+        .map(|&(top_n, d)| {
+            let hits = truth
+                .iter()
+                .zip(retrieved)
+                .filter(|(t, r)| r.as_ref().is_some_and(|r| r.iter().take(top_n).any(|p| p.distance(t) <= d)))
+                .count();
+            RetrievalRecall { top_n, within_m: d, percent: if n == 0 { 0.0 } else { 100.0 * hits as f64 / n as f64 } }
+        })
+        .collect()
+}
+
+/// HNSW vs exact search on the real query descriptors.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct AnnRecall {
+    pub k: usize,
+    pub ef: usize,
+    /// Share of queries whose HNSW top-1 is the exact top-1.
+    pub recall_at_1: f64,
+    /// Mean |HNSW top-k ∩ exact top-k| / k.
+    pub recall_at_k: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct LocalizationReport {
+    pub index: String,
+    pub queries_dir: String,
+    pub model: String,
+    pub database_images: usize,
+    pub queries: usize,
+    pub k: usize,
+    pub search: String,
+    pub consensus_radius_m: f64,
+    pub accuracy: Vec<Accuracy>,
+    pub retrieval: Vec<RetrievalRecall>,
+    /// Absent when the index has no HNSW graph.
+    pub ann: Option<AnnRecall>,
+    /// Query images that failed (decode or extractor errors), with the reason.
+    pub failed: Vec<(String, String)>,
+    pub seconds: f64,
+}
+
+fn fmt_m(v: f64) -> String {
+    if v.is_finite() { format!("{v:.3}") } else { "inf".into() }
+}
+
+impl LocalizationReport {
+    pub fn to_markdown(&self) -> String {
+        let mut s = String::new();
+        let _ = writeln!(
+            s,
+            "Localization: index `{}` ({} images, model {}), queries `{}` ({}), k = {}, search {}\n",
+            self.index, self.database_images, self.model, self.queries_dir, self.queries, self.k, self.search
+        );
+        let _ = write!(s, "| estimator | median m | median deg | mean m | failures |");
+        for b in BANDS {
+            let _ = write!(s, " <= {} m, {} deg |", b.0, b.1);
+        }
+        let _ = writeln!(s);
+        let _ = writeln!(s, "|---|---|---|---|---|{}", "---|".repeat(BANDS.len()));
+        for a in &self.accuracy {
+            let _ = write!(
+                s,
+                "| {} | {} | {} | {} | {} |",
+                a.estimator,
+                fmt_m(a.median_translation_m),
+                if a.median_yaw_deg.is_finite() { format!("{:.2}", a.median_yaw_deg) } else { "inf".into() },
+                fmt_m(a.mean_translation_m),
+                a.failures
+            );
+            for b in &a.within {
+                let _ = write!(s, " {:.1}% |", b.percent);
+            }
+            let _ = writeln!(s);
+        }
+        let _ = writeln!(s, "\n| retrieval | {} |", self.retrieval.iter().map(|r| format!("R@{} <= {} m", r.top_n, r.within_m)).collect::<Vec<_>>().join(" | "));
+        let _ = writeln!(s, "|---|{}", "---|".repeat(self.retrieval.len()));
+        let _ = writeln!(s, "| % queries | {} |", self.retrieval.iter().map(|r| format!("{:.1}%", r.percent)).collect::<Vec<_>>().join(" | "));
+        match &self.ann {
+            Some(a) => {
+                let _ = writeln!(
+                    s,
+                    "\nHNSW (ef = {}) vs exact: recall@1 {:.4}, recall@{} {:.4}",
+                    a.ef, a.recall_at_1, a.k, a.recall_at_k
+                );
+            }
+            None => {
+                let _ = writeln!(s, "\nHNSW vs exact: the index has no HNSW graph (exact search only).");
+            }
+        }
+        if !self.failed.is_empty() {
+            let _ = writeln!(s, "\n{} failed queries (counted as infinite error), first: {} ({})", self.failed.len(), self.failed[0].0, self.failed[0].1);
+        }
+        let _ = writeln!(s, "\n{:.1} s", self.seconds);
+        s
+    }
+}
+
+/// Per-query retrieval for the evaluation: matches from the configured search, plus the
+/// exact and HNSW id lists when the index has a graph.
+struct QueryResult {
+    matches: Vec<Match>,
+    ann: Option<(Vec<usize>, Vec<usize>)>,
+}
+
+/// Localize every image of `queries` with both estimators and compare with the ground truth.
+pub fn evaluate(loc: &Localizer, index_name: &str, queries: &PosedImageSet, batch: usize, progress: bool) -> Result<LocalizationReport, LocalizeError> {
+    if batch == 0 {
+        return Err(LocalizeError::Param { name: "batch".into(), value: "0".into(), expected: "at least 1".into() });
+    }
+    let t0 = std::time::Instant::now();
+    let pb = crate::util::progress(queries.entries.len() as u64, "localizing");
+    if !progress {
+        pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    let ann_ef = loc.index.meta.hnsw.as_ref().map(|h| h.params.ef_search);
+    let mut results: Vec<Result<QueryResult, String>> = Vec::with_capacity(queries.entries.len());
+    for chunk in queries.entries.chunks(batch) {
+        let decoded: Vec<Result<image::RgbImage, String>> =
+            chunk.par_iter().map(|e| load_rgb(&queries.image_path(e)).map_err(|e| e.to_string())).collect();
+        let ok: Vec<image::RgbImage> = decoded.iter().filter_map(|r| r.as_ref().ok().cloned()).collect();
+        // One failing image must not sink the batch: fall back to one-by-one embedding.
+        let descs: Vec<Result<Vec<f32>, String>> = match loc.embed(&ok) {
+            Ok(d) => d.into_iter().map(Ok).collect(),
+            Err(_) => ok.iter().map(|im| loc.embed(std::slice::from_ref(im)).map(|mut d| d.remove(0)).map_err(|e| e.to_string())).collect(),
+        };
+        let mut descs = descs.into_iter();
+        for d in decoded {
+            let r = d.and_then(|_| descs.next().expect("one descriptor per decoded image")).and_then(|desc| {
+                let matches = loc.matches(&desc, loc.k, loc.mode).map_err(|e| e.to_string())?;
+                let ann = match ann_ef {
+                    Some(ef) => {
+                        let ex = loc.matches(&desc, loc.k, SearchMode::Exact).map_err(|e| e.to_string())?;
+                        let hn = loc.matches(&desc, loc.k, SearchMode::Hnsw { ef }).map_err(|e| e.to_string())?;
+                        Some((ex.iter().map(|m| m.id).collect(), hn.iter().map(|m| m.id).collect()))
+                    }
+                    None => None,
+                };
+                Ok(QueryResult { matches, ann })
+            });
+            results.push(r);
+        }
+        pb.inc(chunk.len() as u64);
+    }
+    pb.finish_and_clear();
+
+    let truth: Vec<Pose> = queries.entries.iter().map(|e| e.pose).collect();
+    let accuracy = Estimator::ALL
+        .iter()
+        .map(|&est| {
+            let errors: Vec<Option<(f64, f64)>> = results
+                .iter()
+                .zip(&truth)
+                .map(|(r, t)| {
+                    let r = r.as_ref().ok()?;
+                    let (p, _, _) = estimate(&r.matches, est, &loc.consensus)?;
+                    Some((p.distance(t), p.yaw_error(t)))
+                })
+                .collect();
+            accuracy(est.as_str(), &errors)
+        })
+        .collect();
+    let retrieved: Vec<Option<Vec<Pose>>> =
+        results.iter().map(|r| r.as_ref().ok().map(|r| r.matches.iter().map(|m| m.pose).collect())).collect();
+    let ann = ann_ef.map(|ef| {
+        let pairs: Vec<&(Vec<usize>, Vec<usize>)> = results.iter().filter_map(|r| r.as_ref().ok()?.ann.as_ref()).collect();
+        ann_recall(&pairs, loc.k, ef)
+    });
+    let failed = queries
+        .entries
+        .iter()
+        .zip(&results)
+        .filter_map(|(e, r)| r.as_ref().err().map(|m| (e.image.clone(), m.clone())))
+        .collect();
+    Ok(LocalizationReport {
+        index: index_name.into(),
+        queries_dir: queries.root.display().to_string(),
+        model: loc.index.meta.model.name.clone(),
+        database_images: loc.index.len(),
+        queries: queries.entries.len(),
+        k: loc.k,
+        search: format!("{:?}", loc.mode).to_lowercase(),
+        consensus_radius_m: loc.consensus.radius_m,
+        accuracy,
+        retrieval: retrieval_recall(&truth, &retrieved),
+        ann,
+        failed,
+        seconds: t0.elapsed().as_secs_f64(),
+    })
+}
+
+/// recall@1 and recall@k of approximate id lists against exact ones.
+pub fn ann_recall(pairs: &[&(Vec<usize>, Vec<usize>)], k: usize, ef: usize) -> AnnRecall {
+    let n = pairs.len().max(1) as f64;
+    let r1 = pairs.iter().filter(|(e, a)| e.first().is_some() && e.first() == a.first()).count() as f64 / n;
+    let rk = pairs
+        .iter()
+        .map(|(e, a)| {
+            let kk = e.len().max(1);
+            e.iter().filter(|id| a.contains(id)).count() as f64 / kk as f64
+        })
+        .sum::<f64>()
+        / n;
+    AnnRecall { k, ef, recall_at_1: r1, recall_at_k: rk }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn median_handles_infinity_and_even_counts() {
+        assert_eq!(median(&[3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(&[4.0, 1.0, 2.0, 3.0]), 2.5);
+        assert_eq!(median(&[1.0, f64::INFINITY, f64::INFINITY]), f64::INFINITY);
+        assert_eq!(median(&[1.0, 2.0, f64::INFINITY]), 2.0);
+        assert_eq!(median(&[]), f64::INFINITY);
+    }
+
+    #[test]
+    fn accuracy_bands_count_failures_as_misses() {
+        let e = [
+            Some((0.1, 1f64.to_radians())),  // inside every band
+            Some((0.4, 4f64.to_radians())),  // from 0.5 m / 5 deg
+            Some((0.4, 20f64.to_radians())), // only 5 m / 45 deg
+            None,                            // failure: nowhere
+        ];
+        let a = accuracy("x", &e);
+        assert_eq!(a.failures, 1);
+        let p: Vec<f64> = a.within.iter().map(|b| b.percent).collect();
+        assert_eq!(p, vec![25.0, 50.0, 50.0, 75.0]);
+        assert!((a.median_translation_m - 0.4).abs() < 1e-12);
+        assert!((a.median_yaw_deg - 12.0).abs() < 1e-9, "{}", a.median_yaw_deg);
+        assert!(a.mean_translation_m.is_infinite());
+    }
+
+    #[test]
+    fn retrieval_recall_top_n_and_radius() {
+        let t = [Pose::new(0.0, 0.0, 0.0, 0.0), Pose::new(10.0, 0.0, 0.0, 0.0), Pose::new(0.0, 0.0, 0.0, 0.0)];
+        let far = Pose::new(40.0, 0.0, 0.0, 0.0);
+        let r = [
+            Some(vec![Pose::new(0.5, 0.0, 0.0, 0.0)]),                   // R@1 1 m
+            Some(vec![far, far, Pose::new(10.0, 3.0, 0.0, 0.0), far]), // R@5 25 m only
+            None,
+        ];
+        let rec: Vec<f64> = retrieval_recall(&t, &r).iter().map(|x| x.percent).collect();
+        let third = 100.0 / 3.0;
+        assert_eq!(rec, vec![third, third, third, 2.0 * third]);
+    }
+
+    #[test]
+    fn ann_recall_counts_overlap() {
+        let a = (vec![1, 2, 3], vec![1, 3, 9]);
+        let b = (vec![4, 5, 6], vec![5, 4, 6]);
+        let r = ann_recall(&[&a, &b], 3, 64);
+        assert_eq!(r.recall_at_1, 0.5);
+        assert!((r.recall_at_k - (2.0 / 3.0 + 1.0) / 2.0).abs() < 1e-12);
+    }
+}

@@ -1,0 +1,277 @@
+//! Localization by retrieval: query image -> top-k database matches -> pose estimate.
+//!
+//! Two estimators:
+//! - `top1`: the pose of the most similar database image (Rosano et al.'s localization baseline);
+//! - `consensus` (default): the top-k positions are grouped by proximity, the group with the
+//!   largest similarity mass wins, and its similarity-weighted mean position and circular-mean
+//!   yaw are the estimate. One wrong but very similar image (perceptual aliasing: two identical
+//!   corridors) then loses against several agreeing ones.
+//!
+//! Confidence score (both estimators, in [0, 1]): the best similarity inside the chosen group
+//! times the share of the top-k similarity mass that supports it. A clear, unambiguous match
+//! scores near its similarity; aliased or diffuse retrievals score low.
+
+pub mod eval;
+
+use crate::features::{FeatureError, FeatureExtractor};
+use crate::geometry::{circular_mean, Pose};
+use crate::index::{IndexError, PlaceIndex, SearchMode};
+use image::RgbImage;
+use serde::Serialize;
+use std::str::FromStr;
+
+#[derive(Debug, thiserror::Error)]
+pub enum LocalizeError {
+    #[error(transparent)]
+    Index(#[from] IndexError),
+    #[error(transparent)]
+    Feature(#[from] FeatureError),
+    #[error("invalid parameter {name} = {value}: expected {expected}")]
+    Param { name: String, value: String, expected: String },
+    #[error("{extractor} returned {actual} descriptors for {expected} images")]
+    BatchSize { extractor: String, expected: usize, actual: usize },
+}
+
+/// How a pose is derived from the ranked matches.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Estimator {
+    /// Pose of the nearest image (Rosano et al.).
+    Top1,
+    /// Largest similarity-mass cluster of the top-k, weighted mean.
+    Consensus,
+}
+
+impl Estimator {
+    pub const ALL: [Estimator; 2] = [Estimator::Top1, Estimator::Consensus];
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Estimator::Top1 => "top1",
+            Estimator::Consensus => "consensus",
+        }
+    }
+}
+
+impl std::fmt::Display for Estimator {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl FromStr for Estimator {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "top1" => Ok(Estimator::Top1),
+            "consensus" => Ok(Estimator::Consensus),
+            _ => Err(format!("unknown estimator '{s}': expected top1 or consensus")),
+        }
+    }
+}
+
+/// One retrieved database image.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Match {
+    /// Row in the index.
+    pub id: usize,
+    pub image: String,
+    pub similarity: f32,
+    pub pose: Pose,
+}
+
+/// The estimate for one query.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PoseEstimate {
+    pub pose: Pose,
+    /// Confidence in [0, 1] (see the module docs).
+    pub score: f64,
+    pub estimator: Estimator,
+    /// Matches supporting the estimate (the chosen cluster; 1 for top1).
+    pub support: usize,
+    /// All top-k matches, best first.
+    pub matches: Vec<Match>,
+}
+
+/// Tuning of the consensus estimator.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct ConsensusParams {
+    /// Matches within this planar distance (m) of a cluster's seed belong to it. About the
+    /// spacing at which two views still see the same scene; Freedoom grid cells are 1 m.
+    pub radius_m: f64,
+}
+
+impl Default for ConsensusParams {
+    fn default() -> Self {
+        Self { radius_m: 1.5 }
+    }
+}
+
+/// Weight of a match in the similarity mass: similarities below zero carry no evidence.
+fn weight(s: f32) -> f64 {
+    (s as f64).max(0.0)
+}
+
+/// Pose from ranked `matches` (best first). `None` only when there are no matches.
+///
+/// Consensus clustering: every match seeds a candidate cluster of the matches within
+/// `radius_m` (planar) of it; the cluster with the largest similarity mass wins (ties: the
+/// earlier, i.e. more similar, seed). This is O(k^2), trivial for k <= 100.
+pub fn estimate(matches: &[Match], estimator: Estimator, params: &ConsensusParams) -> Option<(Pose, f64, usize)> {
+    let best = matches.first()?;
+    let total: f64 = matches.iter().map(|m| weight(m.similarity)).sum();
+    let share = |mass: f64| if total > 0.0 { (mass / total).clamp(0.0, 1.0) } else { 0.0 };
+    let members = |seed: &Pose| -> Vec<&Match> {
+        matches.iter().filter(|m| m.pose.planar_distance(seed) <= params.radius_m).collect()
+    };
+    match estimator {
+        Estimator::Top1 => {
+            let support: f64 = members(&best.pose).iter().map(|m| weight(m.similarity)).sum();
+            Some((best.pose, weight(best.similarity).min(1.0) * share(support), 1))
+        }
+        Estimator::Consensus => {
+            let mut chosen: Vec<&Match> = Vec::new();
+            let mut chosen_mass = f64::NEG_INFINITY;
+            for seed in matches {
+                let c = members(&seed.pose);
+                let mass: f64 = c.iter().map(|m| weight(m.similarity)).sum();
+                if mass > chosen_mass + 1e-12 {
+                    chosen_mass = mass;
+                    chosen = c;
+                }
+            }
+            let w: Vec<f64> = chosen.iter().map(|m| weight(m.similarity)).collect();
+            let wsum: f64 = w.iter().sum();
+            // All weights zero (every similarity <= 0): fall back to an unweighted mean.
+            let w: Vec<f64> = if wsum > 0.0 { w } else { vec![1.0; chosen.len()] };
+            let wsum: f64 = w.iter().sum();
+            let mean = |f: fn(&Pose) -> f64| chosen.iter().zip(&w).map(|(m, wi)| wi * f(&m.pose)).sum::<f64>() / wsum;
+            let yaws: Vec<f64> = chosen.iter().map(|m| m.pose.yaw).collect();
+            // Opposite headings of equal weight have no mean: keep the best member's yaw.
+            let yaw = circular_mean(&yaws, &w).unwrap_or(chosen[0].pose.yaw);
+            let pose = Pose::new(mean(|p| p.x), mean(|p| p.y), mean(|p| p.z), yaw);
+            let top = chosen.iter().map(|m| weight(m.similarity)).fold(0.0, f64::max).min(1.0);
+            Some((pose, top * share(chosen_mass.max(0.0)), chosen.len()))
+        }
+    }
+}
+
+/// A place index plus the extractor that made it.
+pub struct Localizer {
+    pub index: PlaceIndex,
+    extractor: Box<dyn FeatureExtractor>,
+    pub k: usize,
+    pub estimator: Estimator,
+    pub consensus: ConsensusParams,
+    pub mode: SearchMode,
+}
+
+impl Localizer {
+    /// Pair an index with an extractor, refusing a model mismatch.
+    pub fn new(index: PlaceIndex, extractor: Box<dyn FeatureExtractor>) -> Result<Self, LocalizeError> {
+        index.check_model(extractor.as_ref())?;
+        Ok(Self { index, extractor, k: 10, estimator: Estimator::Consensus, consensus: ConsensusParams::default(), mode: SearchMode::Auto })
+    }
+
+    pub fn with_k(mut self, k: usize) -> Result<Self, LocalizeError> {
+        if k == 0 {
+            return Err(LocalizeError::Param { name: "k".into(), value: "0".into(), expected: "at least 1".into() });
+        }
+        self.k = k;
+        Ok(self)
+    }
+
+    pub fn extractor(&self) -> &dyn FeatureExtractor {
+        self.extractor.as_ref()
+    }
+
+    /// Embed a batch of images (one descriptor each).
+    pub fn embed(&self, images: &[RgbImage]) -> Result<Vec<Vec<f32>>, LocalizeError> {
+        let d = self.extractor.embed(images)?;
+        if d.len() != images.len() {
+            return Err(LocalizeError::BatchSize { extractor: self.extractor.name().into(), expected: images.len(), actual: d.len() });
+        }
+        Ok(d)
+    }
+
+    /// Ranked matches for a descriptor with an explicit search mode.
+    pub fn matches(&self, descriptor: &[f32], k: usize, mode: SearchMode) -> Result<Vec<Match>, LocalizeError> {
+        let hits = self.index.search(descriptor, k, mode)?;
+        let entries = self.index.entries();
+        Ok(hits
+            .into_iter()
+            .map(|h| Match { id: h.id, image: entries[h.id].image.clone(), similarity: h.similarity, pose: entries[h.id].pose })
+            .collect())
+    }
+
+    /// Estimate from a descriptor with the configured k, estimator and search mode.
+    pub fn localize_descriptor(&self, descriptor: &[f32]) -> Result<PoseEstimate, LocalizeError> {
+        let matches = self.matches(descriptor, self.k, self.mode)?;
+        let (pose, score, support) =
+            estimate(&matches, self.estimator, &self.consensus).ok_or(LocalizeError::Index(IndexError::Empty))?;
+        Ok(PoseEstimate { pose, score, estimator: self.estimator, support, matches })
+    }
+
+    /// Embed and localize a batch of images.
+    pub fn localize_images(&self, images: &[RgbImage]) -> Result<Vec<PoseEstimate>, LocalizeError> {
+        self.embed(images)?.iter().map(|d| self.localize_descriptor(d)).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn m(id: usize, s: f32, x: f64, y: f64, yaw_deg: f64) -> Match {
+        Match { id, image: format!("{id}.png"), similarity: s, pose: Pose::from_degrees(x, y, 0.0, yaw_deg) }
+    }
+
+    #[test]
+    fn top1_is_the_best_match() {
+        let ms = [m(0, 0.9, 10.0, 0.0, 90.0), m(1, 0.8, 0.0, 0.0, 0.0), m(2, 0.8, 0.5, 0.0, 0.0)];
+        let (p, score, support) = estimate(&ms, Estimator::Top1, &ConsensusParams::default()).unwrap();
+        assert_eq!((p.x, p.y), (10.0, 0.0));
+        assert_eq!(support, 1);
+        // Only its own mass supports it: 0.9 * 0.9 / 2.5.
+        assert!((score - 0.9 * 0.9 / 2.5).abs() < 1e-6, "{score}");
+    }
+
+    #[test]
+    fn consensus_prefers_agreeing_matches_and_weights_the_mean() {
+        let ms = [m(0, 0.9, 10.0, 0.0, 90.0), m(1, 0.8, 0.0, 0.0, 0.0), m(2, 0.4, 1.0, 0.0, 0.0)];
+        let (p, score, support) = estimate(&ms, Estimator::Consensus, &ConsensusParams { radius_m: 1.5 }).unwrap();
+        assert_eq!(support, 2);
+        assert!((p.x - 0.4 / 1.2).abs() < 1e-12, "{}", p.x);
+        assert!(p.y.abs() < 1e-12 && p.yaw.abs() < 1e-12);
+        assert!((score - 0.8 * 1.2 / 2.1).abs() < 1e-6, "{score}");
+    }
+
+    #[test]
+    fn consensus_yaw_averages_across_the_wrap() {
+        // 170 and -170 deg: the mean is 180, not 0.
+        let ms = [m(0, 0.5, 0.0, 0.0, 170.0), m(1, 0.5, 0.2, 0.0, -170.0)];
+        let (p, _, _) = estimate(&ms, Estimator::Consensus, &ConsensusParams::default()).unwrap();
+        assert!((p.yaw_deg().abs() - 180.0).abs() < 1e-9, "{}", p.yaw_deg());
+        // Weighted: 3:1 towards 170 -> between 170 and 180.
+        let ms = [m(0, 0.75, 0.0, 0.0, 170.0), m(1, 0.25, 0.2, 0.0, -170.0)];
+        let (p, _, _) = estimate(&ms, Estimator::Consensus, &ConsensusParams::default()).unwrap();
+        assert!(p.yaw_deg() > 170.0 && p.yaw_deg() < 176.0, "{}", p.yaw_deg());
+    }
+
+    #[test]
+    fn consensus_opposite_yaws_fall_back_to_the_best_member() {
+        let ms = [m(0, 0.5, 0.0, 0.0, 90.0), m(1, 0.5, 0.0, 0.0, -90.0)];
+        let (p, _, _) = estimate(&ms, Estimator::Consensus, &ConsensusParams::default()).unwrap();
+        assert!((p.yaw_deg() - 90.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn no_matches_no_estimate() {
+        assert!(estimate(&[], Estimator::Consensus, &ConsensusParams::default()).is_none());
+    }
+
+    #[test]
+    fn estimator_parses() {
+        assert_eq!("top1".parse::<Estimator>().unwrap(), Estimator::Top1);
+        assert!("mean".parse::<Estimator>().is_err());
+    }
+}
