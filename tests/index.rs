@@ -1,0 +1,328 @@
+//! Place index and localization: persistence, corruption handling, HNSW vs exact, and the
+//! localizer end to end on a small synthetic posed-image set.
+
+use image::{Rgb, RgbImage};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::path::Path;
+use vloc::dataset::{PosedImage, PosedImageSet};
+use vloc::features::{FeatureError, FeatureExtractor};
+use vloc::geometry::Pose;
+use vloc::index::{self, BuildOptions, HnswParams, IndexError, ModelInfo, PlaceIndex, SearchMode};
+use vloc::localize::{eval, Estimator, LocalizeError, Localizer};
+
+/// Deterministic test extractor: the image downsampled to 8x8 RGB, centred on mid-grey
+/// (so cosine similarity is not dominated by the all-positive mean), 192-d.
+struct PixelExtractor {
+    name: String,
+    sha: String,
+}
+
+impl PixelExtractor {
+    fn new() -> Self {
+        Self { name: "test-pixels".into(), sha: "0".repeat(64) }
+    }
+}
+
+impl FeatureExtractor for PixelExtractor {
+    fn name(&self) -> &str {
+        &self.name
+    }
+    fn dim(&self) -> usize {
+        192
+    }
+    fn preprocessing(&self) -> String {
+        "resize 8x8 triangle, (x - 128) / 128".into()
+    }
+    fn weights_sha256(&self) -> &str {
+        &self.sha
+    }
+    fn embed(&self, images: &[RgbImage]) -> Result<Vec<Vec<f32>>, FeatureError> {
+        Ok(images
+            .iter()
+            .map(|im| {
+                let s = image::imageops::resize(im, 8, 8, image::imageops::FilterType::Triangle);
+                s.pixels().flat_map(|p| p.0).map(|v| (v as f32 - 128.0) / 128.0).collect()
+            })
+            .collect())
+    }
+}
+
+/// A view that changes smoothly with the pose: nearby poses give similar images.
+fn render(p: &Pose) -> RgbImage {
+    let (c, s) = (p.yaw.cos(), p.yaw.sin());
+    RgbImage::from_fn(32, 32, |u, v| {
+        let (u, v) = (u as f64 / 32.0 - 0.5, v as f64 / 32.0 - 0.5);
+        let a = (0.9 * p.x + 2.0 * (c * u - s * v)).sin();
+        let b = (0.7 * p.y + 2.0 * (s * u + c * v) + p.yaw).cos();
+        let d = (0.5 * (p.x - p.y) + 3.0 * u * v + 2.0 * p.yaw.sin()).sin();
+        let q = |t: f64| (128.0 + 110.0 * t).round().clamp(0.0, 255.0) as u8;
+        Rgb([q(a), q(b), q(d)])
+    })
+}
+
+fn write_set(dir: &Path, poses: &[Pose]) -> PosedImageSet {
+    std::fs::create_dir_all(dir.join("img")).unwrap();
+    let entries: Vec<PosedImage> = poses
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let name = format!("img/{i:04}.png");
+            render(p).save(dir.join(&name)).unwrap();
+            PosedImage { image: name, pose: *p, line: 0 }
+        })
+        .collect();
+    PosedImageSet::write_poses(dir, &entries).unwrap();
+    PosedImageSet::load(dir).unwrap()
+}
+
+/// Database: a 6 x 6 m grid at 0.5 m, four headings (including 180 deg, on the wrap).
+fn database_poses() -> Vec<Pose> {
+    let mut v = Vec::new();
+    for i in 0..12 {
+        for j in 0..12 {
+            for k in 0..4 {
+                v.push(Pose::from_degrees(i as f64 * 0.5, j as f64 * 0.5, 0.0, 90.0 * k as f64));
+            }
+        }
+    }
+    v
+}
+
+fn quick_opts() -> BuildOptions {
+    BuildOptions { batch: 32, hnsw: Some(HnswParams { max_nb_connection: 16, ef_construction: 100, ef_search: 64 }), progress: false }
+}
+
+fn build_small(dir: &Path) -> (PosedImageSet, PlaceIndex) {
+    let set = write_set(&dir.join("db"), &database_poses());
+    let idx = index::build_from_set(&set, &PixelExtractor::new(), &quick_opts()).unwrap();
+    (set, idx)
+}
+
+#[test]
+fn persistence_round_trip_keeps_everything() {
+    let d = tempfile::tempdir().unwrap();
+    let (set, mut idx) = build_small(d.path());
+    let out = d.path().join("index/small");
+    idx.save(&out, false).unwrap();
+    // Nothing but the index is left in index/ (the temp dir was renamed, not copied).
+    assert_eq!(std::fs::read_dir(d.path().join("index")).unwrap().count(), 1);
+    let back = PlaceIndex::load(&out).unwrap();
+    assert_eq!(back.meta, idx.meta);
+    assert_eq!(back.descriptors(), idx.descriptors());
+    assert_eq!(back.len(), set.entries.len());
+    for (a, b) in back.entries().iter().zip(&set.entries) {
+        assert_eq!(a.image, b.image);
+        assert!(a.pose.distance(&b.pose) < 1e-12 && a.pose.yaw_error(&b.pose) < 1e-12);
+    }
+    assert!(back.has_hnsw());
+    let m = &back.meta;
+    assert_eq!((m.model.name.as_str(), m.dim, m.count), ("test-pixels", 192, 576));
+    assert_eq!(m.hnsw.as_ref().unwrap().basename, "hnsw");
+    assert!(m.dataset.as_ref().unwrap().poses_sha256.len() == 64);
+    // The reloaded graph answers exactly like the one that was dumped.
+    for q in [0usize, 17, 300, 575] {
+        let a = idx.search(idx.descriptor(q), 5, SearchMode::Hnsw { ef: 64 }).unwrap();
+        let b = back.search(back.descriptor(q), 5, SearchMode::Hnsw { ef: 64 }).unwrap();
+        assert_eq!(a, b);
+        assert_eq!(b[0].id, q, "a database image finds itself");
+        assert!((b[0].similarity - 1.0).abs() < 1e-5);
+    }
+    // Refuses to overwrite unless asked; with overwrite the old index is replaced whole.
+    assert!(matches!(idx.save(&out, false), Err(IndexError::Exists { .. })));
+    idx.save(&out, true).unwrap();
+    PlaceIndex::load(&out).unwrap();
+    assert_eq!(std::fs::read_dir(d.path().join("index")).unwrap().count(), 1);
+}
+
+fn saved_index(d: &Path) -> std::path::PathBuf {
+    let (_, mut idx) = build_small(d);
+    let out = d.join("index/x");
+    idx.save(&out, false).unwrap();
+    out
+}
+
+#[test]
+fn corruption_truncation_and_format_errors_are_typed() {
+    let d = tempfile::tempdir().unwrap();
+    let out = saved_index(d.path());
+    let desc = out.join(index::DESCRIPTORS_FILE);
+    let orig = std::fs::read(&desc).unwrap();
+
+    // One flipped bit -> checksum mismatch naming the file.
+    let mut bad = orig.clone();
+    bad[1000] ^= 0x10;
+    std::fs::write(&desc, &bad).unwrap();
+    match PlaceIndex::load(&out) {
+        Err(IndexError::ChecksumMismatch { path, .. }) => assert!(path.ends_with("descriptors.f32"), "{path}"),
+        other => panic!("expected checksum mismatch, got {other:?}"),
+    }
+    // Truncated.
+    std::fs::write(&desc, &orig[..orig.len() - 7]).unwrap();
+    match PlaceIndex::load(&out) {
+        Err(IndexError::Truncated { expected, actual, .. }) => assert_eq!(expected - actual, 7),
+        other => panic!("expected truncation, got {other:?}"),
+    }
+    std::fs::write(&desc, &orig).unwrap();
+    PlaceIndex::load(&out).unwrap();
+
+    // The HNSW dump is verified before hnsw_rs (which asserts on bad input) reads it.
+    let graph = out.join("hnsw.hnsw.graph");
+    let g = std::fs::read(&graph).unwrap();
+    let mut bad = g.clone();
+    let mid = bad.len() / 2;
+    bad[mid] = bad[mid].wrapping_add(1);
+    std::fs::write(&graph, &bad).unwrap();
+    assert!(matches!(PlaceIndex::load(&out), Err(IndexError::ChecksumMismatch { .. })));
+    std::fs::write(&graph, &g[..g.len() / 3]).unwrap();
+    assert!(matches!(PlaceIndex::load(&out), Err(IndexError::Truncated { .. })));
+    std::fs::write(&graph, &g).unwrap();
+
+    // Poses edited after the build.
+    let poses = out.join("poses.csv");
+    let p = std::fs::read_to_string(&poses).unwrap();
+    std::fs::write(&poses, p.replacen("0,0,0", "0,9,0", 1)).unwrap();
+    assert!(matches!(PlaceIndex::load(&out), Err(IndexError::ChecksumMismatch { .. })));
+    std::fs::write(&poses, &p).unwrap();
+
+    // meta.json: garbage, truncated, other format, count inconsistent with the file size.
+    let meta = out.join(index::META_FILE);
+    let m = std::fs::read_to_string(&meta).unwrap();
+    std::fs::write(&meta, &m[..m.len() / 2]).unwrap();
+    assert!(matches!(PlaceIndex::load(&out), Err(IndexError::Corrupt { .. })));
+    std::fs::write(&meta, m.replace("vloc-index/1", "vloc-index/9")).unwrap();
+    assert!(matches!(PlaceIndex::load(&out), Err(IndexError::UnsupportedFormat { .. })));
+    std::fs::write(&meta, m.replace("\"count\": 576", "\"count\": 575")).unwrap();
+    assert!(matches!(PlaceIndex::load(&out), Err(IndexError::Corrupt { .. })));
+    std::fs::write(&meta, m.replace("\"name\": \"descriptors.f32\"", "\"name\": \"../descriptors.f32\"")).unwrap();
+    assert!(matches!(PlaceIndex::load(&out), Err(IndexError::Corrupt { .. })));
+    std::fs::write(&meta, &m).unwrap();
+    PlaceIndex::load(&out).unwrap();
+
+    // Missing files.
+    std::fs::remove_file(&graph).unwrap();
+    assert!(matches!(PlaceIndex::load(&out), Err(IndexError::Io { .. })));
+    assert!(matches!(PlaceIndex::load(d.path()), Err(IndexError::NotAnIndex { .. })));
+}
+
+#[test]
+fn model_mismatch_is_refused() {
+    let d = tempfile::tempdir().unwrap();
+    let out = saved_index(d.path());
+    let idx = PlaceIndex::load(&out).unwrap();
+    let mut other = PixelExtractor::new();
+    other.sha = "f".repeat(64);
+    match Localizer::new(idx, Box::new(other)) {
+        Err(LocalizeError::Index(IndexError::ModelMismatch { field, .. })) => assert_eq!(field, "weights sha256"),
+        Err(e) => panic!("expected a model mismatch, got {e}"),
+        Ok(_) => panic!("expected a model mismatch"),
+    }
+    let idx = PlaceIndex::load(&out).unwrap();
+    let mut other = PixelExtractor::new();
+    other.name = "vgg16".into();
+    assert!(matches!(idx.check_model(&other), Err(IndexError::ModelMismatch { .. })));
+    // Wrong query dimension and non-finite queries are errors, not panics.
+    assert!(matches!(idx.search(&[0.5; 10], 3, SearchMode::Auto), Err(IndexError::Dimension { .. })));
+    let mut q = vec![0.1f32; 192];
+    q[3] = f32::NAN;
+    assert!(matches!(idx.search(&q, 3, SearchMode::Hnsw { ef: 32 }), Err(IndexError::BadVector { .. })));
+    assert!(matches!(idx.search(&[0.0; 192], 3, SearchMode::Exact), Err(IndexError::BadVector { .. })));
+}
+
+/// Vectors near one fixed 2-D manifold (a smooth map of positions), as place descriptors
+/// are; queries come from the same manifold, as query images come from the same place.
+fn clustered(n: usize, dim: usize, rng: &mut ChaCha8Rng) -> Vec<f32> {
+    let mut frng = ChaCha8Rng::seed_from_u64(99);
+    let freqs: Vec<(f64, f64, f64)> = (0..dim).map(|_| (frng.random_range(-3.0..3.0), frng.random_range(-3.0..3.0), frng.random_range(0.0..6.3))).collect();
+    let mut v = Vec::with_capacity(n * dim);
+    for _ in 0..n {
+        let (a, b): (f64, f64) = (rng.random_range(0.0..4.0), rng.random_range(0.0..4.0));
+        for &(fa, fb, ph) in &freqs {
+            v.push(((fa * a + fb * b + ph).sin() + 0.05 * rng.random_range(-1.0..1.0)) as f32);
+        }
+    }
+    v
+}
+
+#[test]
+fn hnsw_agrees_with_exact_on_a_seeded_set() {
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let (n, dim) = (3000, 64);
+    let data = clustered(n, dim, &mut rng);
+    let entries: Vec<PosedImage> = (0..n).map(|i| PosedImage { image: format!("{i}"), pose: Pose::new(i as f64, 0.0, 0.0, 0.0), line: 0 }).collect();
+    let model = ModelInfo { name: "synthetic".into(), weights_sha256: String::new(), preprocessing: String::new() };
+    let mut idx = PlaceIndex::from_parts(model, dim, data, entries, None).unwrap();
+    idx.build_hnsw(HnswParams { max_nb_connection: 16, ef_construction: 100, ef_search: 64 }, &|_| {}).unwrap();
+    let queries = clustered(200, dim, &mut rng);
+    let (mut r1, mut r10) = (0usize, 0usize);
+    for q in queries.chunks_exact(dim) {
+        let ex = idx.search(q, 10, SearchMode::Exact).unwrap();
+        let hn = idx.search(q, 10, SearchMode::Hnsw { ef: 64 }).unwrap();
+        // Exact results are sorted and their similarities are true dot products.
+        assert!(ex.windows(2).all(|w| w[0].similarity >= w[1].similarity));
+        r1 += (ex[0].id == hn[0].id) as usize;
+        r10 += ex.iter().filter(|h| hn.iter().any(|a| a.id == h.id)).count();
+    }
+    let (r1, r10) = (r1 as f64 / 200.0, r10 as f64 / 2000.0);
+    assert!(r1 >= 0.98, "recall@1 {r1}");
+    assert!(r10 >= 0.95, "recall@10 {r10}");
+    // Auto picks exact for a database this small.
+    let q = &queries[..dim];
+    assert_eq!(idx.search(q, 10, SearchMode::Auto).unwrap(), idx.search(q, 10, SearchMode::Exact).unwrap());
+}
+
+#[test]
+fn localizer_and_eval_on_synthetic_views() {
+    let d = tempfile::tempdir().unwrap();
+    let (_, mut idx) = build_small(d.path());
+    let out = d.path().join("index/loc");
+    idx.save(&out, false).unwrap();
+    let loc = Localizer::new(PlaceIndex::load(&out).unwrap(), Box::new(PixelExtractor::new())).unwrap().with_k(5).unwrap();
+
+    // Queries between database poses (off-grid positions, on-grid headings incl. 180 deg).
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let qposes: Vec<Pose> = (0..24)
+        .map(|i| Pose::from_degrees(rng.random_range(0.5..5.0), rng.random_range(0.5..5.0), 0.0, 90.0 * (i % 4) as f64))
+        .collect();
+    let qset = write_set(&d.path().join("queries"), &qposes);
+    let ests = loc.localize_images(&qposes.iter().map(render).collect::<Vec<_>>()).unwrap();
+    for e in &ests {
+        assert_eq!(e.matches.len(), 5);
+        assert!(e.score > 0.0 && e.score <= 1.0, "{}", e.score);
+        assert!(e.matches.windows(2).all(|w| w[0].similarity >= w[1].similarity));
+    }
+
+    let rep = eval::evaluate(&loc, "loc", &qset, 8, false).unwrap();
+    assert_eq!(rep.queries, 24);
+    assert!(rep.failed.is_empty());
+    let by = |e: Estimator| rep.accuracy.iter().find(|a| a.estimator == e.as_str()).unwrap();
+    for e in Estimator::ALL {
+        let a = by(e);
+        // Database spacing is 0.5 m: a working retrieval lands within about a cell.
+        assert!(a.median_translation_m < 0.6, "{e}: median {} m", a.median_translation_m);
+        assert!(a.median_yaw_deg < 10.0, "{e}: median {} deg", a.median_yaw_deg);
+    }
+    let ann = rep.ann.as_ref().unwrap();
+    assert!(ann.recall_at_1 >= 0.9, "{ann:?}");
+    let md = rep.to_markdown();
+    assert!(md.contains("| consensus |") && md.contains("| top1 |"), "{md}");
+    let json = serde_json::to_value(&rep).unwrap();
+    assert_eq!(json["accuracy"].as_array().unwrap().len(), 2);
+
+    // A query image that cannot be decoded is a failure with infinite error, not an abort.
+    std::fs::write(qset.root.join("img/0000.png"), b"not a png").unwrap();
+    let rep = eval::evaluate(&loc, "loc", &qset, 8, false).unwrap();
+    assert_eq!(rep.failed.len(), 1);
+    assert!(rep.accuracy.iter().all(|a| a.failures == 1));
+}
+
+#[test]
+fn building_from_a_set_with_a_broken_image_names_it() {
+    let d = tempfile::tempdir().unwrap();
+    let set = write_set(&d.path().join("db"), &database_poses()[..10]);
+    std::fs::write(set.root.join("img/0003.png"), b"garbage").unwrap();
+    match index::build_from_set(&set, &PixelExtractor::new(), &quick_opts()) {
+        Err(IndexError::Image { path, .. }) => assert!(path.ends_with("0003.png"), "{path}"),
+        other => panic!("expected an image error, got {other:?}"),
+    }
+}
