@@ -4,7 +4,9 @@
 
 use clap::{Parser, Subcommand};
 
+mod bench_index;
 mod dataset;
+mod index;
 
 pub const EXIT_OK: i32 = 0;
 pub const EXIT_FAILURE: i32 = 1;
@@ -25,6 +27,29 @@ pub enum Command {
     /// Posed-image sets: validate, import from COLMAP.
     #[command(subcommand)]
     Dataset(dataset::DatasetCmd),
+    /// Place index: build from a posed-image set, inspect.
+    #[command(subcommand)]
+    Index(index::IndexCmd),
+    /// Localize query images against a place index.
+    Localize(index::LocalizeArgs),
+    /// Evaluations against ground truth.
+    #[command(subcommand)]
+    Eval(EvalCmd),
+    /// Benchmarks printing measured figures.
+    #[command(subcommand)]
+    Bench(BenchCmd),
+}
+
+#[derive(Debug, Subcommand)]
+pub enum EvalCmd {
+    /// Localization accuracy of an index on a posed query set (both estimators, HNSW vs exact).
+    Localization(index::EvalLocalizationArgs),
+}
+
+#[derive(Debug, Subcommand)]
+pub enum BenchCmd {
+    /// HNSW vs exact search latency/recall, exact scan vs memory bandwidth, build cost.
+    Index(bench_index::BenchIndexArgs),
 }
 
 /// Parse the command line, run, and return the process exit code.
@@ -39,6 +64,10 @@ pub fn main() -> i32 {
     init_tracing(&cli.log);
     let result = match cli.command {
         Command::Dataset(c) => dataset::run(c),
+        Command::Index(c) => index::run(c),
+        Command::Localize(a) => index::run_localize(a),
+        Command::Eval(EvalCmd::Localization(a)) => index::run_eval(a),
+        Command::Bench(BenchCmd::Index(a)) => bench_index::run(a),
     };
     match result {
         Ok(()) => EXIT_OK,
@@ -66,6 +95,12 @@ fn exit_code(e: &anyhow::Error) -> i32 {
     for cause in e.chain() {
         if cause.is::<BadInput>() || cause.is::<crate::dataset::DatasetError>() {
             return EXIT_BAD_INPUT;
+        }
+        if let Some(e) = cause.downcast_ref::<crate::index::IndexError>() {
+            return if e.is_bad_input() { EXIT_BAD_INPUT } else { EXIT_FAILURE };
+        }
+        if let Some(e) = cause.downcast_ref::<crate::localize::LocalizeError>() {
+            return if e.is_bad_input() { EXIT_BAD_INPUT } else { EXIT_FAILURE };
         }
     }
     EXIT_FAILURE

@@ -32,6 +32,18 @@ pub enum LocalizeError {
     BatchSize { extractor: String, expected: usize, actual: usize },
 }
 
+impl LocalizeError {
+    /// Input problems (files, parameters, model choice) rather than machine failures; the CLI
+    /// maps them to exit code 2.
+    pub fn is_bad_input(&self) -> bool {
+        match self {
+            LocalizeError::Index(e) => e.is_bad_input(),
+            LocalizeError::Feature(FeatureError::Candle(_)) | LocalizeError::BatchSize { .. } => false,
+            LocalizeError::Feature(_) | LocalizeError::Param { .. } => true,
+        }
+    }
+}
+
 /// How a pose is derived from the ranked matches.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
@@ -90,6 +102,27 @@ pub struct PoseEstimate {
     pub support: usize,
     /// All top-k matches, best first.
     pub matches: Vec<Match>,
+}
+
+impl PoseEstimate {
+    /// The wire form used by `vloc localize --json` (and the service): positions in metres,
+    /// yaw in degrees.
+    pub fn to_json(&self, image: &str) -> serde_json::Value {
+        let matches: Vec<serde_json::Value> = self
+            .matches
+            .iter()
+            .map(|m| {
+                serde_json::json!({
+                    "image": m.image, "similarity": m.similarity,
+                    "x": m.pose.x, "y": m.pose.y, "z": m.pose.z, "yaw_deg": m.pose.yaw_deg(),
+                })
+            })
+            .collect();
+        serde_json::json!({
+            "image": image, "x": self.pose.x, "y": self.pose.y, "z": self.pose.z,
+            "yaw_deg": self.pose.yaw_deg(), "score": self.score, "matches": matches,
+        })
+    }
 }
 
 /// Tuning of the consensus estimator.

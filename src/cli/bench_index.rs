@@ -1,0 +1,72 @@
+//! `vloc bench index`: HNSW vs exact search figures (see `crate::index::bench`).
+
+use crate::index::bench::{self, BenchConfig, DataKind};
+use crate::index::HnswParams;
+use clap::Args;
+
+#[derive(Debug, Args)]
+pub struct BenchIndexArgs {
+    /// Descriptor dimensions.
+    #[arg(long, value_delimiter = ',', default_value = "1280,4096")]
+    dims: Vec<usize>,
+    /// Database sizes (each with every dimension).
+    #[arg(long, value_delimiter = ',', default_value = "10000,100000")]
+    sizes: Vec<usize>,
+    /// Also run N = 1M at dim 512 (HNSW build takes several minutes).
+    #[arg(long)]
+    million: bool,
+    #[arg(long, value_delimiter = ',', value_enum, default_value = "clustered,iid")]
+    data: Vec<DataKind>,
+    /// HNSW ef values searched.
+    #[arg(long, value_delimiter = ',', default_value = "16,32,64,128,256")]
+    ef: Vec<usize>,
+    /// Queries per case (HNSW latency and recall).
+    #[arg(long, default_value_t = 200)]
+    queries: usize,
+    /// Queries timed for the exact scan.
+    #[arg(long, default_value_t = 30)]
+    exact_queries: usize,
+    #[arg(long, default_value_t = HnswParams::default().max_nb_connection)]
+    m: usize,
+    #[arg(long, default_value_t = HnswParams::default().ef_construction)]
+    ef_construction: usize,
+    /// Skip HNSW for cases with more than this many f32 elements (N x dim); the exact scan
+    /// still runs. The default keeps the full run under ~15 minutes on 2 cores.
+    #[arg(long, default_value_t = 200_000_000)]
+    hnsw_max_elements: usize,
+    #[arg(long, default_value_t = 42)]
+    seed: u64,
+    /// Print JSON instead of Markdown.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(a: BenchIndexArgs) -> anyhow::Result<()> {
+    let mut cases: Vec<(usize, usize)> = a.dims.iter().flat_map(|&d| a.sizes.iter().map(move |&n| (d, n))).collect();
+    if a.million {
+        cases.push((512, 1_000_000));
+    }
+    if cases.iter().any(|&(d, n)| d == 0 || n == 0) || a.ef.contains(&0) {
+        return Err(super::BadInput("--dims, --sizes and --ef must be positive".into()).into());
+    }
+    let params = HnswParams { max_nb_connection: a.m, ef_construction: a.ef_construction, ef_search: 64 };
+    params.validate().map_err(super::BadInput)?;
+    let cfg = BenchConfig {
+        cases,
+        data: a.data,
+        efs: a.ef,
+        queries: a.queries,
+        exact_queries: a.exact_queries,
+        params,
+        hnsw_max_elements: a.hnsw_max_elements,
+        seed: a.seed,
+        progress: true,
+    };
+    let rep = bench::run(&cfg);
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&rep)?);
+    } else {
+        print!("{}", rep.to_markdown());
+    }
+    Ok(())
+}
