@@ -11,6 +11,8 @@ pub mod eval;
 pub mod features;
 pub mod geometry;
 pub mod ignet;
+pub mod index;
+pub mod localize;
 pub mod util;
 
 pub use geometry::{Action, Pose};

@@ -1,3 +1,4 @@
 //! One integration-test binary; each topic is a module (ripgrep's layout).
 mod cli;
 mod features;
+mod index;

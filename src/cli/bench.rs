@@ -5,6 +5,8 @@ use clap::Subcommand;
 
 #[derive(Debug, Subcommand)]
 pub enum BenchCmd {
+    /// HNSW vs exact search latency/recall, exact scan vs memory bandwidth, build cost.
+    Index(super::bench_index::BenchIndexArgs),
     /// Feature extractors at 224x224: images/s, ms/image, GFLOP/s at each batch size, next to
     /// onnxruntime (the venv's python) on the same machine in the same run.
     Features {
@@ -27,6 +29,7 @@ pub enum BenchCmd {
 
 pub fn run(c: BenchCmd) -> anyhow::Result<()> {
     match c {
+        BenchCmd::Index(a) => super::bench_index::run(a),
         BenchCmd::Features { models, batch, iters, no_reference, json } => {
             let mut cfg = BenchConfig::default();
             if let Some(m) = models {

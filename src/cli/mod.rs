@@ -5,8 +5,10 @@
 use clap::{Parser, Subcommand};
 
 mod bench;
+mod bench_index;
 mod dataset;
 mod features;
+mod index;
 
 pub const EXIT_OK: i32 = 0;
 pub const EXIT_FAILURE: i32 = 1;
@@ -33,9 +35,23 @@ pub enum Command {
     /// The model manifest: list models and their weights.
     #[command(subcommand)]
     Models(features::ModelsCmd),
-    /// Speed benchmarks.
+    /// Place index: build from a posed-image set, inspect.
+    #[command(subcommand)]
+    Index(index::IndexCmd),
+    /// Localize query images against a place index.
+    Localize(index::LocalizeArgs),
+    /// Evaluations against ground truth.
+    #[command(subcommand)]
+    Eval(EvalCmd),
+    /// Benchmarks printing measured figures.
     #[command(subcommand)]
     Bench(bench::BenchCmd),
+}
+
+#[derive(Debug, Subcommand)]
+pub enum EvalCmd {
+    /// Localization accuracy of an index on a posed query set (both estimators, HNSW vs exact).
+    Localization(index::EvalLocalizationArgs),
 }
 
 /// Parse the command line, run, and return the process exit code.
@@ -52,6 +68,9 @@ pub fn main() -> i32 {
         Command::Dataset(c) => dataset::run(c),
         Command::Features(c) => features::run(c),
         Command::Models(c) => features::run_models(c),
+        Command::Index(c) => index::run(c),
+        Command::Localize(a) => index::run_localize(a),
+        Command::Eval(EvalCmd::Localization(a)) => index::run_eval(a),
         Command::Bench(c) => bench::run(c),
     };
     match result {
@@ -80,6 +99,12 @@ fn exit_code(e: &anyhow::Error) -> i32 {
     for cause in e.chain() {
         if cause.is::<BadInput>() || cause.is::<crate::dataset::DatasetError>() || is_bad_feature_input(cause) {
             return EXIT_BAD_INPUT;
+        }
+        if let Some(e) = cause.downcast_ref::<crate::index::IndexError>() {
+            return if e.is_bad_input() { EXIT_BAD_INPUT } else { EXIT_FAILURE };
+        }
+        if let Some(e) = cause.downcast_ref::<crate::localize::LocalizeError>() {
+            return if e.is_bad_input() { EXIT_BAD_INPUT } else { EXIT_FAILURE };
         }
     }
     EXIT_FAILURE
