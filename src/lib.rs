@@ -4,11 +4,14 @@
 //! `image -> features -> index -> pose (localize) -> graph state (map) -> plan -> action`.
 //! The CLI (`cli`) and the HTTP service (`server`) are thin callers of these modules.
 
+pub mod agents;
 pub mod cli;
 pub mod dataset;
 pub mod env;
 pub mod features;
 pub mod geometry;
+pub mod map;
+pub mod plan;
 pub mod util;
 
 pub use geometry::{Action, Pose};

@@ -1,0 +1,322 @@
+//! Navigation agents: the localization baseline (LB), the oracle (OR) and the random walker (RW)
+//! of Rosano et al.'s Table 3, behind one `Agent` trait that the evaluation drives.
+
+use crate::geometry::{Action, Pose};
+use crate::map::{NavGraph, StateId};
+use crate::plan::{PlanError, Planner, ReplanConfig, ReplanEvent, ReplanReason, Replanner};
+use image::RgbImage;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+use std::collections::VecDeque;
+use std::sync::Arc;
+
+/// What the agent sees at a step (and what the goal is given as). `pose` is the true pose: the
+/// environment fills it for everyone, only the oracle reads it (LB and the random walker never do).
+#[derive(Debug, Clone, Copy)]
+pub struct Observation<'a> {
+    pub image: &'a RgbImage,
+    pub pose: Option<Pose>,
+}
+
+/// An image -> pose localizer. The index/localize module implements it for its `Localizer`.
+pub trait PoseSource {
+    fn localize(&self, image: &RgbImage) -> anyhow::Result<Pose>;
+}
+
+impl<T: PoseSource + ?Sized> PoseSource for &T {
+    fn localize(&self, image: &RgbImage) -> anyhow::Result<Pose> {
+        (**self).localize(image)
+    }
+}
+impl<T: PoseSource + ?Sized> PoseSource for Box<T> {
+    fn localize(&self, image: &RgbImage) -> anyhow::Result<Pose> {
+        (**self).localize(image)
+    }
+}
+impl<T: PoseSource + ?Sized> PoseSource for Arc<T> {
+    fn localize(&self, image: &RgbImage) -> anyhow::Result<Pose> {
+        (**self).localize(image)
+    }
+}
+
+pub trait Agent {
+    fn name(&self) -> &str;
+    /// Start an episode toward the goal shown by `goal` (its image; its pose for the oracle).
+    fn reset(&mut self, goal: &Observation<'_>) -> anyhow::Result<()>;
+    /// The next action given the current observation and whether the previous action moved the
+    /// agent (ignored on the first call after `reset`).
+    fn act(&mut self, obs: &Observation<'_>, last_action_ok: bool) -> anyhow::Result<Action>;
+    /// True when the agent believes it has reached the goal (the "stop" decision).
+    fn declares_arrival(&self) -> bool {
+        false
+    }
+    /// The re-plans of the current episode (empty for agents that do not re-plan).
+    fn replans(&self) -> &[ReplanEvent] {
+        &[]
+    }
+}
+
+/// A fast 64-bit fingerprint of an image (size + pixels): equal renders give equal keys.
+pub fn image_fingerprint(img: &RgbImage) -> u64 {
+    const K: u64 = 0x9E37_79B9_7F4A_7C15;
+    let mut h = (img.width() as u64) << 32 | img.height() as u64;
+    let raw = img.as_raw();
+    let mut chunks = raw.chunks_exact(8);
+    for c in &mut chunks {
+        let w = u64::from_le_bytes(c.try_into().expect("8 bytes"));
+        h = (h ^ w).wrapping_mul(K).rotate_left(29);
+    }
+    for &b in chunks.remainder() {
+        h = (h ^ b as u64).wrapping_mul(K).rotate_left(29);
+    }
+    h ^ (h >> 31)
+}
+
+/// One LB re-plan with what the localizer said.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct LbReplan {
+    pub step: usize,
+    pub reason: ReplanReason,
+    /// The localizer's pose estimate.
+    pub estimate: Pose,
+    /// The graph state it was snapped to.
+    pub state: StateId,
+    /// Actions in the new plan (0 when no path was found or the goal is reached).
+    pub plan_len: usize,
+}
+
+#[derive(Debug, Clone)]
+pub struct LbConfig {
+    pub replan: ReplanConfig,
+    /// The actions the agent may take (for escapes when no plan exists).
+    pub actions: Vec<Action>,
+    /// Seed of the escape moves.
+    pub seed: u64,
+}
+
+impl Default for LbConfig {
+    fn default() -> Self {
+        LbConfig { replan: ReplanConfig::default(), actions: Action::ALL.to_vec(), seed: 0 }
+    }
+}
+
+/// The localization baseline: localize the goal image once; at each re-plan localize the current
+/// observation, snap it to the graph and take the cheapest path from the goal tree; execute the
+/// planned actions between re-plans.
+pub struct LbAgent<P: PoseSource> {
+    planner: Planner,
+    source: P,
+    cfg: LbConfig,
+    replanner: Replanner,
+    rng: ChaCha8Rng,
+    goal: Option<StateId>,
+    goal_estimate: Option<Pose>,
+    plan: VecDeque<Action>,
+    /// The believed state at the last re-plan and the plan's first action then.
+    belief: Option<StateId>,
+    last_action: Option<Action>,
+    /// The (state, action) that was last found blocked, to escape a wrong belief.
+    blocked: Option<(StateId, Action)>,
+    arrived: bool,
+    log: Vec<LbReplan>,
+    episode: u64,
+}
+
+impl<P: PoseSource> LbAgent<P> {
+    pub fn new(graph: Arc<NavGraph>, source: P, cfg: LbConfig) -> Self {
+        let replanner = Replanner::new(cfg.replan);
+        LbAgent {
+            planner: Planner::new(graph),
+            source,
+            rng: ChaCha8Rng::seed_from_u64(cfg.seed),
+            cfg,
+            replanner,
+            goal: None,
+            goal_estimate: None,
+            plan: VecDeque::new(),
+            belief: None,
+            last_action: None,
+            blocked: None,
+            arrived: false,
+            log: Vec::new(),
+            episode: 0,
+        }
+    }
+
+    /// The localized goal state of the episode.
+    pub fn goal_state(&self) -> Option<StateId> {
+        self.goal
+    }
+    pub fn goal_estimate(&self) -> Option<Pose> {
+        self.goal_estimate
+    }
+    /// The re-plans of the episode with their localizations.
+    pub fn replan_log(&self) -> &[LbReplan] {
+        &self.log
+    }
+
+    fn replan(&mut self, reason: ReplanReason, image: &RgbImage) -> anyhow::Result<()> {
+        let goal = self.goal.ok_or_else(|| anyhow::anyhow!("LbAgent::act before reset"))?;
+        let estimate = self.source.localize(image)?;
+        let graph = self.planner.graph().clone();
+        let state = graph.snap(&estimate)?;
+        self.plan.clear();
+        match self.planner.plan(state, goal) {
+            Ok(p) => self.plan.extend(p.actions),
+            // The estimate sits where the goal cannot be reached from: move and look again.
+            Err(PlanError::NoPath { .. }) => {}
+            Err(e) => return Err(e.into()),
+        }
+        if reason == ReplanReason::Invalid {
+            if let (Some(last), Some(&first)) = (self.last_action, self.plan.front()) {
+                // The same belief and the same blocked action again: the localization is
+                // wrong here, so try another action instead of bumping into the wall forever.
+                if self.blocked == Some((state, last)) && first == last {
+                    self.plan.clear();
+                }
+                self.blocked = Some((state, last));
+            }
+        }
+        self.arrived = state == goal;
+        self.belief = Some(state);
+        self.log.push(LbReplan { step: self.replanner.events().last().map_or(0, |e| e.step), reason, estimate, state, plan_len: self.plan.len() });
+        Ok(())
+    }
+
+    fn escape(&mut self, avoid: Option<Action>) -> Action {
+        let choices: Vec<Action> = self.cfg.actions.iter().copied().filter(|&a| Some(a) != avoid).collect();
+        let pool = if choices.is_empty() { &self.cfg.actions } else { &choices };
+        pool[self.rng.random_range(0..pool.len())]
+    }
+}
+
+impl<P: PoseSource> Agent for LbAgent<P> {
+    fn name(&self) -> &str {
+        "lb"
+    }
+
+    fn reset(&mut self, goal: &Observation<'_>) -> anyhow::Result<()> {
+        let estimate = self.source.localize(goal.image)?;
+        self.goal = Some(self.planner.graph().snap(&estimate)?);
+        self.goal_estimate = Some(estimate);
+        self.replanner.reset();
+        self.plan.clear();
+        self.belief = None;
+        self.last_action = None;
+        self.blocked = None;
+        self.arrived = false;
+        self.log.clear();
+        self.episode += 1;
+        self.rng = ChaCha8Rng::seed_from_u64(self.cfg.seed ^ self.episode.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        Ok(())
+    }
+
+    fn act(&mut self, obs: &Observation<'_>, last_action_ok: bool) -> anyhow::Result<Action> {
+        let key = image_fingerprint(obs.image);
+        let last = self.last_action.map(|a| (a, last_action_ok));
+        if let Some(reason) = self.replanner.check(key, last, self.plan.is_empty()) {
+            self.replan(reason, obs.image)?;
+        }
+        let action = match self.plan.pop_front() {
+            Some(a) => {
+                // Executing the last planned action: the agent believes it then stands at the goal.
+                self.arrived = self.plan.is_empty();
+                a
+            }
+            // At the believed goal: turning in place keeps the position (the eval stops on
+            // `declares_arrival`); with no plan at all, an escape move.
+            None if self.arrived => Action::TurnLeft,
+            None => {
+                let avoid = self.blocked.map(|(_, a)| a);
+                self.escape(avoid)
+            }
+        };
+        self.last_action = Some(action);
+        Ok(action)
+    }
+
+    fn declares_arrival(&self) -> bool {
+        self.arrived && self.plan.is_empty()
+    }
+
+    fn replans(&self) -> &[ReplanEvent] {
+        self.replanner.events()
+    }
+}
+
+/// The oracle: plans from the true state at every step (the OR row).
+pub struct OracleAgent {
+    planner: Planner,
+    goal: Option<StateId>,
+    arrived: bool,
+}
+
+impl OracleAgent {
+    pub fn new(graph: Arc<NavGraph>) -> Self {
+        OracleAgent { planner: Planner::new(graph), goal: None, arrived: false }
+    }
+}
+
+impl Agent for OracleAgent {
+    fn name(&self) -> &str {
+        "oracle"
+    }
+    fn reset(&mut self, goal: &Observation<'_>) -> anyhow::Result<()> {
+        let pose = goal.pose.ok_or_else(|| anyhow::anyhow!("the oracle needs the goal's true pose"))?;
+        self.goal = Some(self.planner.graph().snap(&pose)?);
+        self.arrived = false;
+        Ok(())
+    }
+    fn act(&mut self, obs: &Observation<'_>, _last_action_ok: bool) -> anyhow::Result<Action> {
+        let goal = self.goal.ok_or_else(|| anyhow::anyhow!("OracleAgent::act before reset"))?;
+        let pose = obs.pose.ok_or_else(|| anyhow::anyhow!("the oracle needs the true pose"))?;
+        let graph = self.planner.graph().clone();
+        let s = graph.snap(&pose)?;
+        let tree = self.planner.tree(goal)?;
+        match tree.next(&graph, s) {
+            Some((a, next)) => {
+                self.arrived = next == goal;
+                Ok(a)
+            }
+            None if s == goal => {
+                self.arrived = true;
+                Ok(Action::TurnLeft)
+            }
+            None => Err(PlanError::NoPath { from: s, to: goal, from_pose: graph.state(s).pose, to_pose: graph.state(goal).pose }.into()),
+        }
+    }
+    fn declares_arrival(&self) -> bool {
+        self.arrived
+    }
+}
+
+/// The random walker: uniform random actions from a set, seeded per episode (the RW row).
+pub struct RandomAgent {
+    actions: Vec<Action>,
+    seed: u64,
+    episode: u64,
+    rng: ChaCha8Rng,
+}
+
+impl RandomAgent {
+    pub fn new(actions: &[Action], seed: u64) -> Self {
+        assert!(!actions.is_empty(), "RandomAgent needs at least one action");
+        RandomAgent { actions: actions.to_vec(), seed, episode: 0, rng: ChaCha8Rng::seed_from_u64(seed) }
+    }
+}
+
+impl Agent for RandomAgent {
+    fn name(&self) -> &str {
+        "random"
+    }
+    fn reset(&mut self, _goal: &Observation<'_>) -> anyhow::Result<()> {
+        // Reseed per episode so the same episode order gives the same walks.
+        self.episode += 1;
+        self.rng = ChaCha8Rng::seed_from_u64(self.seed ^ self.episode.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        Ok(())
+    }
+    fn act(&mut self, _obs: &Observation<'_>, _ok: bool) -> anyhow::Result<Action> {
+        Ok(self.actions[self.rng.random_range(0..self.actions.len())])
+    }
+}
