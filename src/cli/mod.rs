@@ -4,7 +4,9 @@
 
 use clap::{Parser, Subcommand};
 
+mod bench_plan;
 mod dataset;
+mod plan;
 
 pub const EXIT_OK: i32 = 0;
 pub const EXIT_FAILURE: i32 = 1;
@@ -25,6 +27,17 @@ pub enum Command {
     /// Posed-image sets: validate, import from COLMAP.
     #[command(subcommand)]
     Dataset(dataset::DatasetCmd),
+    /// Plan the cheapest path between two poses on a ROS static map.
+    Plan(plan::PlanArgs),
+    /// Benchmarks printing their figures.
+    #[command(subcommand)]
+    Bench(BenchCmd),
+}
+
+#[derive(Debug, Subcommand)]
+pub enum BenchCmd {
+    /// Planner: cold Dijkstra at 10k/100k/1M states, goal trees, re-plans through a cached tree.
+    Plan(bench_plan::BenchPlanArgs),
 }
 
 /// Parse the command line, run, and return the process exit code.
@@ -39,6 +52,8 @@ pub fn main() -> i32 {
     init_tracing(&cli.log);
     let result = match cli.command {
         Command::Dataset(c) => dataset::run(c),
+        Command::Plan(a) => plan::run(a),
+        Command::Bench(BenchCmd::Plan(a)) => bench_plan::run(a),
     };
     match result {
         Ok(()) => EXIT_OK,
@@ -64,8 +79,15 @@ pub struct BadInput(pub String);
 
 fn exit_code(e: &anyhow::Error) -> i32 {
     for cause in e.chain() {
-        if cause.is::<BadInput>() || cause.is::<crate::dataset::DatasetError>() {
+        if cause.is::<BadInput>() || cause.is::<crate::dataset::DatasetError>() || cause.is::<crate::map::MapError>() {
             return EXIT_BAD_INPUT;
+        }
+        // No path is a failed task; off-map/occupied/unknown states are bad input.
+        if let Some(p) = cause.downcast_ref::<crate::plan::PlanError>() {
+            return match p {
+                crate::plan::PlanError::NoPath { .. } => EXIT_FAILURE,
+                _ => EXIT_BAD_INPUT,
+            };
         }
     }
     EXIT_FAILURE

@@ -6,6 +6,7 @@
 //! petgraph's `algo::dijkstra` returns costs only (and keeps them in a HashMap); here the
 //! search runs over the graph's CSR arrays with `Vec` distances and predecessor edges.
 
+pub mod bench;
 pub mod replan;
 
 pub use replan::{ReplanConfig, ReplanEvent, ReplanReason, Replanner};
@@ -330,6 +331,19 @@ pub fn plan_between(graph: &NavGraph, from: &Pose, to: &Pose) -> Result<(Plan, P
     let plan = shortest_path(graph, from_state, to_state)?;
     let report = PlanReport::new(graph, &plan);
     Ok((plan, report))
+}
+
+/// Load a static map, build its graph with `opts` and plan between two poses (`vloc plan`).
+pub fn plan_on_map(
+    yaml: &std::path::Path,
+    opts: &crate::map::MapGraphOptions,
+    from: &Pose,
+    to: &Pose,
+) -> Result<(NavGraph, PlanReport), PlanError> {
+    let map = crate::map::StaticMap::load(yaml)?;
+    let graph = crate::map::from_static_map(&map, opts)?;
+    let (_, report) = plan_between(&graph, from, to)?;
+    Ok((graph, report))
 }
 
 #[cfg(test)]

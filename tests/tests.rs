@@ -1,0 +1,2 @@
+//! One integration-test binary; each topic is a module (ripgrep's layout).
+mod plan;
