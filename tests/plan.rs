@@ -14,7 +14,7 @@ use vloc::map::{
     from_offline, from_static_map, from_transitions, load_zhu_json, ActionCosts, MapError, MapGraphOptions, NavGraph,
     NavGraphBuilder, OfflineStep, StateRecord, StaticMap,
 };
-use vloc::plan::{distances_from, plan_between, shortest_path, GoalTree, PlanError, ReplanConfig, ReplanReason, Replanner};
+use vloc::plan::{astar_path, dijkstra_path, distances_from, plan_between, shortest_path, GoalTree, PlanError, ReplanConfig, ReplanReason, Replanner};
 
 // ---------------------------------------------------------------- a hand-made grid world
 
@@ -175,6 +175,14 @@ proptest! {
                     Err(PlanError::NoPath { .. }) => prop_assert!(reference[t].is_infinite()),
                     Err(e) => prop_assert!(false, "unexpected {e}"),
                 }
+                match astar_path(&g, s as u32, t as u32) {
+                    Ok(p) => {
+                        prop_assert!((p.cost - reference[t]).abs() < 1e-9);
+                        assert_valid_plan(&g, &p);
+                    }
+                    Err(PlanError::NoPath { .. }) => prop_assert!(reference[t].is_infinite()),
+                    Err(e) => prop_assert!(false, "unexpected {e}"),
+                }
             }
         }
     }
@@ -241,6 +249,9 @@ fn goal_tree_matches_fresh_dijkstra() {
         for s in 0..g.state_count() as u32 {
             match (shortest_path(&g, s, goal), tree.path_from(&g, s)) {
                 (Ok(a), Ok(b)) => {
+                    let c = astar_path(&g, s, goal).unwrap();
+                    assert!((dijkstra_path(&g, s, goal).unwrap().cost - a.cost).abs() < 1e-9);
+                    assert!((a.cost - c.cost).abs() < 1e-9, "A* vs Dijkstra {s} -> {goal}");
                     assert!((a.cost - b.cost).abs() < 1e-9 && (a.length_m - b.length_m).abs() < 1e-9, "{s} -> {goal}");
                     assert_valid_plan(&g, &b);
                     assert_eq!(b.states.last(), Some(&goal));

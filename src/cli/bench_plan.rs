@@ -23,8 +23,8 @@ pub fn run(a: BenchPlanArgs) -> anyhow::Result<()> {
     let json = a.json;
     if !json {
         pb.suspend(|| println!(
-            "{:>9} {:>9} {:>9} | {:>12} {:>10} {:>13} | {:>10} {:>8} {:>9}",
-            "states", "edges", "build ms", "dijkstra ms", "tree ms", "petgraph ms", "replan ms", "path len", "snap ms"
+            "{:>9} {:>9} {:>9} | {:>12} {:>9} {:>10} {:>13} | {:>10} {:>8} {:>9}",
+            "states", "edges", "build ms", "dijkstra ms", "A* ms", "tree ms", "petgraph ms", "replan ms", "path len", "snap ms"
         ));
     }
     let rows = bench::run(&a.sizes, a.repeats, a.replans, |r| {
@@ -33,15 +33,16 @@ pub fn run(a: BenchPlanArgs) -> anyhow::Result<()> {
             pb.suspend(|| println!("{}", serde_json::to_string(r).expect("row serialises")));
         } else {
             pb.suspend(|| println!(
-                "{:>9} {:>9} {:>9.1} | {:>12.3} {:>10.3} {:>13.3} | {:>10.5} {:>8.1} {:>9.5}",
-                r.states, r.edges, r.build_ms, r.dijkstra_cold_ms, r.goal_tree_ms, r.petgraph_all_ms, r.replan_ms, r.replan_path_len, r.snap_ms
+                "{:>9} {:>9} {:>9.1} | {:>12.3} {:>9.3} {:>10.3} {:>13.3} | {:>10.5} {:>8.1} {:>9.5}",
+                r.states, r.edges, r.build_ms, r.dijkstra_cold_ms, r.astar_cold_ms, r.goal_tree_ms, r.petgraph_all_ms, r.replan_ms, r.replan_path_len, r.snap_ms
             ));
         }
     });
     pb.finish_and_clear();
     debug_assert_eq!(rows.len(), a.sizes.len());
     if !json {
-        println!("dijkstra = point-to-point corner to corner (cold, fresh buffers); tree = full reverse Dijkstra for a goal;");
+        println!("dijkstra = point-to-point corner to corner (cold, fresh buffers); A* = the same query by A*;");
+        println!("tree = full reverse Dijkstra building a goal tree;");
         println!("petgraph = petgraph::algo::dijkstra to all nodes (costs only); replan = a whole path walked down a cached tree.");
         println!("targets: dijkstra <= 10 ms at 100k states; replan <= 0.1 ms");
     }

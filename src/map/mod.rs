@@ -151,6 +151,11 @@ pub struct NavGraph {
     rev: Csr,
     /// Forward-CSR edge index -> action.
     actions: Vec<Action>,
+    /// State positions (x, y), for the A* heuristic.
+    xy: Vec<[f64; 2]>,
+    /// Largest factors with `cost >= f * distance` on every edge, Euclidean and Manhattan:
+    /// `max(fe * euclid, fm * manhattan)` is then a consistent A* heuristic on this graph.
+    h_scale: [f64; 2],
 }
 
 /// Collects states and edges, then freezes them into a `NavGraph`.
@@ -262,7 +267,25 @@ impl NavGraphBuilder {
             });
             positions[k].states.push(i as StateId);
         }
+        let xy: Vec<[f64; 2]> = self.graph.node_weights().map(|s| [s.pose.x, s.pose.y]).collect();
+        let (mut fe, mut fm) = (f64::INFINITY, f64::INFINITY);
+        for v in 0..n {
+            for k in fwd.range(v as u32) {
+                let [ax, ay] = xy[v];
+                let [bx, by] = xy[fwd.nodes[k] as usize];
+                let (dx, dy) = ((ax - bx).abs(), (ay - by).abs());
+                let c = fwd.costs[k];
+                if dx + dy > 0.0 {
+                    fe = fe.min(c / dx.hypot(dy));
+                    fm = fm.min(c / (dx + dy));
+                }
+            }
+        }
+        // No moving edge at all: the heuristic is 0 (plain Dijkstra).
+        let h_scale = [if fe.is_finite() { fe } else { 0.0 }, if fm.is_finite() { fm } else { 0.0 }];
         NavGraph {
+            xy,
+            h_scale,
             graph: self.graph,
             headings: self.headings,
             cell_m: self.cell_m,
@@ -311,6 +334,16 @@ impl NavGraph {
     pub fn reverse_csr(&self) -> &Csr {
         &self.rev
     }
+    /// A consistent lower bound on the cost from `s` to `t` (A* heuristic): the edge costs of
+    /// this graph are never below these multiples of the Euclidean and Manhattan distances.
+    #[inline]
+    pub fn cost_lower_bound(&self, s: StateId, t: StateId) -> f64 {
+        let [ax, ay] = self.xy[s as usize];
+        let [bx, by] = self.xy[t as usize];
+        let (dx, dy) = ((ax - bx).abs(), (ay - by).abs());
+        (self.h_scale[0] * dx.hypot(dy)).max(self.h_scale[1] * (dx + dy))
+    }
+
     /// The action of forward-CSR edge `e`.
     #[inline]
     pub fn edge_action(&self, e: u32) -> Action {

@@ -2,7 +2,7 @@
 //! and 1M states, goal-tree builds and re-plans through a cached tree, next to petgraph's
 //! `algo::dijkstra` (costs only) on the same graph for reference.
 
-use super::{shortest_path, GoalTree};
+use super::{astar_path, dijkstra_path, GoalTree};
 use crate::geometry::Pose;
 use crate::map::{from_static_map, MapGraphOptions, MapMeta, MapMode, NavGraph, StaticMap};
 use petgraph::graph::NodeIndex;
@@ -19,6 +19,8 @@ pub struct PlanBenchRow {
     pub build_ms: f64,
     /// Point-to-point Dijkstra between opposite corners (median).
     pub dijkstra_cold_ms: f64,
+    /// Point-to-point A* between the same corners (median).
+    pub astar_cold_ms: f64,
     /// Full reverse Dijkstra building the goal tree (median).
     pub goal_tree_ms: f64,
     /// petgraph `algo::dijkstra` from the same start to all nodes (median).
@@ -75,14 +77,18 @@ pub fn run(sizes: &[usize], repeats: usize, replans: usize, mut progress: impl F
         let start = g.snap(&Pose::new(0.5, 0.5, 0.0, 0.0)).expect("start");
         let goal = g.snap(&Pose::new(side - 0.5, side - 0.5, 0.0, 0.0)).expect("goal");
         let mut cold = Vec::new();
+        let mut astar = Vec::new();
         let mut tree_t = Vec::new();
         let mut pg = Vec::new();
         let mut tree = None;
         for _ in 0..repeats.max(1) {
             let t = Instant::now();
-            let p = shortest_path(&g, start, goal).expect("corners are connected");
+            let p = dijkstra_path(&g, start, goal).expect("corners are connected");
             cold.push(ms(t));
-            std::hint::black_box(p);
+            let t = Instant::now();
+            let q = astar_path(&g, start, goal).expect("corners are connected");
+            astar.push(ms(t));
+            assert!((p.cost - q.cost).abs() < 1e-9, "A* and Dijkstra disagree");
             let t = Instant::now();
             tree = Some(GoalTree::build(&g, goal).expect("tree"));
             tree_t.push(ms(t));
@@ -113,6 +119,7 @@ pub fn run(sizes: &[usize], repeats: usize, replans: usize, mut progress: impl F
             edges: g.edge_count(),
             build_ms,
             dijkstra_cold_ms: median(cold),
+            astar_cold_ms: median(astar),
             goal_tree_ms: median(tree_t),
             petgraph_all_ms: median(pg),
             replan_ms,

@@ -14,8 +14,6 @@ pub use replan::{ReplanConfig, ReplanEvent, ReplanReason, Replanner};
 use crate::geometry::{Action, Pose};
 use crate::map::{Csr, MapError, NavGraph, StateId};
 use serde::Serialize;
-use std::cmp::Ordering;
-use std::collections::BinaryHeap;
 use std::sync::Arc;
 
 #[derive(Debug, thiserror::Error)]
@@ -47,30 +45,63 @@ impl Plan {
 
 const NONE: u32 = u32::MAX;
 
-/// Heap entry ordered by smallest cost first (ties by node id, for determinism).
-#[derive(Copy, Clone, PartialEq)]
-struct MinCost(f64, u32);
-impl Eq for MinCost {}
-impl PartialOrd for MinCost {
-    fn partial_cmp(&self, other: &Self) -> Option<Ordering> {
-        Some(self.cmp(other))
-    }
+/// A radix heap over the bit patterns of non-negative f64 keys (which order like the values):
+/// a monotone priority queue, as Dijkstra needs (no key below the last popped one), with O(1)
+/// push and amortised O(log C) pop. About twice as fast as `BinaryHeap` here.
+struct RadixHeap {
+    last: u64,
+    len: usize,
+    buckets: [Vec<(u64, u32)>; 65],
 }
-impl Ord for MinCost {
-    fn cmp(&self, other: &Self) -> Ordering {
-        other.0.total_cmp(&self.0).then_with(|| other.1.cmp(&self.1))
+
+impl RadixHeap {
+    fn new() -> Self {
+        RadixHeap { last: 0, len: 0, buckets: std::array::from_fn(|_| Vec::new()) }
+    }
+    #[inline]
+    fn bucket(last: u64, k: u64) -> usize {
+        if k == last {
+            0
+        } else {
+            64 - (k ^ last).leading_zeros() as usize
+        }
+    }
+    #[inline]
+    fn push(&mut self, key: f64, v: u32) {
+        let k = key.to_bits();
+        debug_assert!(key >= 0.0 && k >= self.last, "radix heap keys must be monotone");
+        self.buckets[Self::bucket(self.last, k)].push((k, v));
+        self.len += 1;
+    }
+    fn pop(&mut self) -> Option<(f64, u32)> {
+        if self.len == 0 {
+            return None;
+        }
+        if self.buckets[0].is_empty() {
+            let i = (1..65).find(|&i| !self.buckets[i].is_empty()).expect("len > 0");
+            let moved = std::mem::take(&mut self.buckets[i]);
+            self.last = moved.iter().map(|e| e.0).min().expect("non-empty");
+            for &(k, v) in &moved {
+                self.buckets[Self::bucket(self.last, k)].push((k, v));
+            }
+            // Reuse the allocation of the emptied bucket.
+            let mut moved = moved;
+            moved.clear();
+            self.buckets[i] = moved;
+        }
+        self.len -= 1;
+        self.buckets[0].pop().map(|(k, v)| (f64::from_bits(k), v))
     }
 }
 
-/// Dijkstra over a CSR from `source`; stops when `target` is settled. Fills `dist` and the
-/// CSR slot of the edge that reached each node (`via`, NONE for the source / unreached).
+/// Dijkstra over a CSR from `source`; stops when `target` is settled. `dist` must come in as
+/// all-infinity and `via` as all-NONE; on return they hold the costs and the CSR slot of the
+/// edge that reached each node (NONE for the source / unreached).
 fn dijkstra_csr(csr: &Csr, source: u32, target: Option<u32>, dist: &mut [f64], via: &mut [u32]) {
-    dist.fill(f64::INFINITY);
-    via.fill(NONE);
-    let mut heap = BinaryHeap::with_capacity(1024);
+    let mut heap = RadixHeap::new();
     dist[source as usize] = 0.0;
-    heap.push(MinCost(0.0, source));
-    while let Some(MinCost(d, v)) = heap.pop() {
+    heap.push(0.0, source);
+    while let Some((d, v)) = heap.pop() {
         if d > dist[v as usize] {
             continue; // stale entry
         }
@@ -83,7 +114,7 @@ fn dijkstra_csr(csr: &Csr, source: u32, target: Option<u32>, dist: &mut [f64], v
             if nd < dist[u as usize] {
                 dist[u as usize] = nd;
                 via[u as usize] = k as u32;
-                heap.push(MinCost(nd, u));
+                heap.push(nd, u);
             }
         }
     }
@@ -101,18 +132,73 @@ fn no_path(graph: &NavGraph, from: StateId, to: StateId) -> PlanError {
     PlanError::NoPath { from, to, from_pose: graph.state(from).pose, to_pose: graph.state(to).pose }
 }
 
-/// Point-to-point Dijkstra: the cheapest path from `from` to `to` (start == goal gives a
-/// one-state path).
+/// A* over the forward CSR with the graph's consistent heuristic. With a consistent heuristic
+/// the popped f values never decrease, so the radix heap serves here too (keys are clamped to
+/// the last popped f against rounding).
+fn astar_csr(graph: &NavGraph, source: u32, target: u32, dist: &mut [f64], via: &mut [u32]) {
+    let csr = graph.forward_csr();
+    let mut closed = vec![false; dist.len()];
+    let mut heap = RadixHeap::new();
+    dist[source as usize] = 0.0;
+    heap.push(graph.cost_lower_bound(source, target), source);
+    while let Some((f, v)) = heap.pop() {
+        if closed[v as usize] {
+            continue;
+        }
+        if v == target {
+            break;
+        }
+        closed[v as usize] = true;
+        let g = dist[v as usize];
+        for k in csr.range(v) {
+            let u = csr.nodes[k];
+            let nd = g + csr.costs[k];
+            if nd < dist[u as usize] {
+                dist[u as usize] = nd;
+                via[u as usize] = k as u32;
+                heap.push((nd + graph.cost_lower_bound(u, target)).max(f), u);
+            }
+        }
+    }
+}
+
+/// The search behind a point-to-point query.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Search {
+    Dijkstra,
+    AStar,
+}
+
+/// The cheapest path from `from` to `to` (start == goal gives a one-state path): point-to-
+/// point Dijkstra with predecessors. (A* is available through `shortest_path_with`; on grid
+/// maps with turn costs its heuristic leaves most states on the f-plateau, see the bench.)
 pub fn shortest_path(graph: &NavGraph, from: StateId, to: StateId) -> Result<Plan, PlanError> {
+    shortest_path_with(graph, from, to, Search::Dijkstra)
+}
+
+/// Alias of `shortest_path` naming the algorithm.
+pub fn dijkstra_path(graph: &NavGraph, from: StateId, to: StateId) -> Result<Plan, PlanError> {
+    shortest_path_with(graph, from, to, Search::Dijkstra)
+}
+
+/// The same query by A* with the graph's consistent heuristic.
+pub fn astar_path(graph: &NavGraph, from: StateId, to: StateId) -> Result<Plan, PlanError> {
+    shortest_path_with(graph, from, to, Search::AStar)
+}
+
+pub fn shortest_path_with(graph: &NavGraph, from: StateId, to: StateId, algo: Search) -> Result<Plan, PlanError> {
     check(graph, from)?;
     check(graph, to)?;
     if from == to {
         return Ok(Plan::single(from));
     }
     let n = graph.state_count();
-    let (mut dist, mut via) = (vec![0.0; n], vec![0u32; n]);
+    let (mut dist, mut via) = (vec![f64::INFINITY; n], vec![NONE; n]);
     let csr = graph.forward_csr();
-    dijkstra_csr(csr, from, Some(to), &mut dist, &mut via);
+    match algo {
+        Search::Dijkstra => dijkstra_csr(csr, from, Some(to), &mut dist, &mut via),
+        Search::AStar => astar_csr(graph, from, to, &mut dist, &mut via),
+    }
     if !dist[to as usize].is_finite() {
         return Err(no_path(graph, from, to));
     }
@@ -155,7 +241,7 @@ fn plan_from_edges(graph: &NavGraph, from: StateId, edges: &[u32]) -> Plan {
 pub fn distances_from(graph: &NavGraph, from: StateId) -> Result<Vec<f64>, PlanError> {
     check(graph, from)?;
     let n = graph.state_count();
-    let (mut dist, mut via) = (vec![0.0; n], vec![0u32; n]);
+    let (mut dist, mut via) = (vec![f64::INFINITY; n], vec![NONE; n]);
     dijkstra_csr(graph.forward_csr(), from, None, &mut dist, &mut via);
     Ok(dist)
 }
@@ -174,7 +260,7 @@ impl GoalTree {
     pub fn build(graph: &NavGraph, goal: StateId) -> Result<GoalTree, PlanError> {
         check(graph, goal)?;
         let n = graph.state_count();
-        let (mut dist, mut via) = (vec![0.0; n], vec![0u32; n]);
+        let (mut dist, mut via) = (vec![f64::INFINITY; n], vec![NONE; n]);
         let rev = graph.reverse_csr();
         dijkstra_csr(rev, goal, None, &mut dist, &mut via);
         // `via[v]` is a reverse-CSR slot; its forward edge leaves v toward the goal.
