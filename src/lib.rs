@@ -4,6 +4,7 @@
 //! `image -> features -> index -> pose (localize) -> graph state (map) -> plan -> action`.
 //! The CLI (`cli`) and the HTTP service (`server`) are thin callers of these modules.
 
+pub mod agents;
 pub mod cli;
 pub mod dataset;
 pub mod env;
@@ -13,6 +14,8 @@ pub mod geometry;
 pub mod ignet;
 pub mod index;
 pub mod localize;
+pub mod map;
+pub mod plan;
 pub mod util;
 
 pub use geometry::{Action, Pose};

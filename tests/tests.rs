@@ -2,3 +2,4 @@
 mod cli;
 mod features;
 mod index;
+mod plan;

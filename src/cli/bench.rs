@@ -7,6 +7,8 @@ use clap::Subcommand;
 pub enum BenchCmd {
     /// HNSW vs exact search latency/recall, exact scan vs memory bandwidth, build cost.
     Index(super::bench_index::BenchIndexArgs),
+    /// Planner: cold Dijkstra at 10k/100k/1M states, goal trees, re-plans through a cached tree.
+    Plan(super::bench_plan::BenchPlanArgs),
     /// Feature extractors at 224x224: images/s, ms/image, GFLOP/s at each batch size, next to
     /// onnxruntime (the venv's python) on the same machine in the same run.
     Features {
@@ -30,6 +32,7 @@ pub enum BenchCmd {
 pub fn run(c: BenchCmd) -> anyhow::Result<()> {
     match c {
         BenchCmd::Index(a) => super::bench_index::run(a),
+        BenchCmd::Plan(a) => super::bench_plan::run(a),
         BenchCmd::Features { models, batch, iters, no_reference, json } => {
             let mut cfg = BenchConfig::default();
             if let Some(m) = models {

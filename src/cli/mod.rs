@@ -6,9 +6,11 @@ use clap::{Parser, Subcommand};
 
 mod bench;
 mod bench_index;
+mod bench_plan;
 mod dataset;
 mod features;
 mod index;
+mod plan;
 
 pub const EXIT_OK: i32 = 0;
 pub const EXIT_FAILURE: i32 = 1;
@@ -43,6 +45,8 @@ pub enum Command {
     /// Evaluations against ground truth.
     #[command(subcommand)]
     Eval(EvalCmd),
+    /// Plan the cheapest path between two poses on a ROS static map.
+    Plan(plan::PlanArgs),
     /// Benchmarks printing measured figures.
     #[command(subcommand)]
     Bench(bench::BenchCmd),
@@ -71,6 +75,7 @@ pub fn main() -> i32 {
         Command::Index(c) => index::run(c),
         Command::Localize(a) => index::run_localize(a),
         Command::Eval(EvalCmd::Localization(a)) => index::run_eval(a),
+        Command::Plan(a) => plan::run(a),
         Command::Bench(c) => bench::run(c),
     };
     match result {
@@ -97,7 +102,11 @@ pub struct BadInput(pub String);
 
 fn exit_code(e: &anyhow::Error) -> i32 {
     for cause in e.chain() {
-        if cause.is::<BadInput>() || cause.is::<crate::dataset::DatasetError>() || is_bad_feature_input(cause) {
+        if cause.is::<BadInput>()
+            || cause.is::<crate::dataset::DatasetError>()
+            || cause.is::<crate::map::MapError>()
+            || is_bad_feature_input(cause)
+        {
             return EXIT_BAD_INPUT;
         }
         if let Some(e) = cause.downcast_ref::<crate::index::IndexError>() {
@@ -105,6 +114,13 @@ fn exit_code(e: &anyhow::Error) -> i32 {
         }
         if let Some(e) = cause.downcast_ref::<crate::localize::LocalizeError>() {
             return if e.is_bad_input() { EXIT_BAD_INPUT } else { EXIT_FAILURE };
+        }
+        // No path is a failed task; off-map/occupied/unknown states are bad input.
+        if let Some(p) = cause.downcast_ref::<crate::plan::PlanError>() {
+            return match p {
+                crate::plan::PlanError::NoPath { .. } => EXIT_FAILURE,
+                _ => EXIT_BAD_INPUT,
+            };
         }
     }
     EXIT_FAILURE
