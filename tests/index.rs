@@ -326,3 +326,45 @@ fn building_from_a_set_with_a_broken_image_names_it() {
         other => panic!("expected an image error, got {other:?}"),
     }
 }
+
+fn vloc(args: &[&str]) -> (i32, String, String) {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_vloc")).args(args).output().unwrap();
+    (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stdout).into(), String::from_utf8_lossy(&out.stderr).into())
+}
+
+#[test]
+fn cli_index_info_verify_and_errors() {
+    let d = tempfile::tempdir().unwrap();
+    let out = saved_index(d.path());
+    let o = out.to_str().unwrap();
+    let (code, stdout, err) = vloc(&["index", "info", o, "--verify", "--json"]);
+    assert_eq!(code, 0, "{err}");
+    let meta: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(meta["count"], 576);
+    assert_eq!(meta["model"]["name"], "test-pixels");
+    let (code, stdout, _) = vloc(&["index", "info", o]);
+    assert_eq!(code, 0);
+    assert!(stdout.contains("entries: 576"), "{stdout}");
+
+    // A corrupted index is bad input (exit 2) with the file named.
+    let desc = out.join(index::DESCRIPTORS_FILE);
+    let mut b = std::fs::read(&desc).unwrap();
+    b[5] ^= 1;
+    std::fs::write(&desc, &b).unwrap();
+    let (code, _, err) = vloc(&["index", "info", o, "--verify"]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("checksum mismatch") && err.contains("descriptors.f32"), "{err}");
+    b[5] ^= 1;
+    std::fs::write(&desc, &b).unwrap();
+
+    // The index's model must be loadable: a test-only model name is refused cleanly.
+    let img = d.path().join("db/img/0000.png");
+    let (code, _, err) = vloc(&["localize", "--index", o, img.to_str().unwrap()]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("test-pixels"), "{err}");
+    let (code, _, err) = vloc(&["index", "build", "--images", d.path().join("nope").to_str().unwrap(), "--out", d.path().join("index/y").to_str().unwrap()]);
+    assert_eq!(code, 2, "{err}");
+    let (code, _, err) = vloc(&["index", "info", d.path().to_str().unwrap()]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("not a vloc index"), "{err}");
+}

@@ -32,8 +32,11 @@ pub struct BenchIndexArgs {
     ef_construction: usize,
     /// Skip HNSW for cases with more than this many f32 elements (N x dim); the exact scan
     /// still runs. The default keeps the full run under ~15 minutes on 2 cores.
-    #[arg(long, default_value_t = 200_000_000)]
+    #[arg(long, default_value_t = 130_000_000)]
     hnsw_max_elements: usize,
+    /// The same limit for iid data (its HNSW builds are ~5x slower).
+    #[arg(long, default_value_t = 41_000_000)]
+    iid_hnsw_max_elements: usize,
     #[arg(long, default_value_t = 42)]
     seed: u64,
     /// Print JSON instead of Markdown.
@@ -59,6 +62,7 @@ pub fn run(a: BenchIndexArgs) -> anyhow::Result<()> {
         exact_queries: a.exact_queries,
         params,
         hnsw_max_elements: a.hnsw_max_elements,
+        iid_hnsw_max_elements: a.iid_hnsw_max_elements,
         seed: a.seed,
         progress: true,
     };

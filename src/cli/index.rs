@@ -116,7 +116,7 @@ pub struct EvalLocalizationArgs {
 
 fn open_localizer(a: &SearchArgs) -> anyhow::Result<Localizer> {
     let idx = PlaceIndex::load(&a.index)?;
-    let extractor = crate::features::load(&idx.meta.model.name, a.weights.as_deref())?;
+    let extractor = crate::features::load(&idx.meta.model.name, a.weights.as_deref()).map_err(crate::localize::LocalizeError::Feature)?;
     let ef = a.ef.or(idx.meta.hnsw.as_ref().map(|h| h.params.ef_search)).unwrap_or(64);
     let mut loc = Localizer::new(idx, extractor)?.with_k(a.k)?;
     loc.mode = match a.search {
@@ -138,7 +138,7 @@ pub fn run(c: IndexCmd) -> anyhow::Result<()> {
                 return Err(index::IndexError::Exists { path: out.display().to_string() }.into());
             }
             let set = PosedImageSet::load(&images)?;
-            let extractor = crate::features::load(&model, weights.as_deref())?;
+            let extractor = crate::features::load(&model, weights.as_deref()).map_err(index::IndexError::Feature)?;
             let hnsw = (!no_hnsw).then_some(HnswParams { max_nb_connection: hnsw_m, ef_construction, ef_search });
             let opts = BuildOptions { batch, hnsw, progress: true };
             let t = std::time::Instant::now();

@@ -50,6 +50,8 @@ pub struct BenchConfig {
     pub params: HnswParams,
     /// Skip HNSW builds for cases with more than this many elements (N x dim), to bound run time.
     pub hnsw_max_elements: usize,
+    /// The same bound for iid data, whose builds are ~5x slower (no locality to exploit).
+    pub iid_hnsw_max_elements: usize,
     pub seed: u64,
     pub progress: bool,
 }
@@ -106,6 +108,9 @@ pub struct BuildRow {
 #[derive(Debug, Clone, Serialize)]
 pub struct BenchReport {
     pub cpu_features: String,
+    /// /proc/loadavg at start and end: the machine is shared, figures are only as quiet as it was.
+    pub loadavg_start: String,
+    pub loadavg_end: String,
     pub rayon_threads: usize,
     pub params: HnswParams,
     pub dram: Bandwidth,
@@ -218,6 +223,8 @@ pub fn run(cfg: &BenchConfig) -> BenchReport {
     log(format!("DRAM read bandwidth (1 thread, 2 GiB): {:.2} GB/s", dram.gb_per_s));
     let mut rep = BenchReport {
         cpu_features: cpu_features(),
+        loadavg_start: loadavg(),
+        loadavg_end: String::new(),
         rayon_threads: rayon::current_num_threads(),
         params: cfg.params,
         dram,
@@ -267,8 +274,12 @@ pub fn run(cfg: &BenchConfig) -> BenchReport {
             });
             log(format!("exact p50 {p50:.3} ms (read of the same bytes {read_ms:.3} ms)"));
 
-            if n * dim > cfg.hnsw_max_elements {
-                rep.skipped.push(format!("HNSW {} d={dim} N={n}: over --hnsw-max-elements", kind.as_str()));
+            let limit = if kind == DataKind::Iid { cfg.iid_hnsw_max_elements.min(cfg.hnsw_max_elements) } else { cfg.hnsw_max_elements };
+            if n * dim > limit {
+                rep.skipped.push(format!(
+                    "HNSW {} d={dim} N={n}: N x dim over the limit {limit} (--hnsw-max-elements / --iid-hnsw-max-elements)",
+                    kind.as_str()
+                ));
                 continue;
             }
             let tb = Instant::now();
@@ -313,7 +324,12 @@ pub fn run(cfg: &BenchConfig) -> BenchReport {
         }
     }
     rep.seconds = t0.elapsed().as_secs_f64();
+    rep.loadavg_end = loadavg();
     rep
+}
+
+fn loadavg() -> String {
+    std::fs::read_to_string("/proc/loadavg").map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" ")).unwrap_or_default()
 }
 
 /// On-disk size of the hnsw_rs dump (graph + data files), bytes.
@@ -387,7 +403,7 @@ impl BenchReport {
         for k in &self.skipped {
             let _ = writeln!(s, "\nskipped: {k}");
         }
-        let _ = writeln!(s, "\ntotal {:.0} s", self.seconds);
+        let _ = writeln!(s, "\ntotal {:.0} s; load average {} at start, {} at end (2 shared cores)", self.seconds, self.loadavg_start, self.loadavg_end);
         s
     }
 }

@@ -3,16 +3,17 @@
 //!
 //! The scan is memory-bound for any database that does not fit in cache (each descriptor is
 //! read once and used for 2 flops per element), so the kernel only has to keep up with DRAM:
-//! 16 independent f32 accumulators per row let LLVM emit packed multiply-adds without any
+//! 64 independent f32 accumulators per row let LLVM emit packed multiply-adds without any
 //! reassociation of a single serial sum (which it may not do for floats). The AVX2+FMA and
 //! AVX-512 copies are selected at run time because the crate is compiled for baseline x86-64
 //! (SSE2), whose 4-wide adds cannot saturate memory bandwidth from one core.
 
 use rayon::prelude::*;
 
-/// Accumulator lanes per row. 16 f32 = one AVX-512 register or two AVX2 registers: enough
-/// independent chains to hide the add latency.
-const LANES: usize = 16;
+/// Accumulator lanes per row. 64 f32 = four AVX-512 or eight AVX2 registers: independent
+/// FMA chains enough to cover the 4-cycle FMA latency at 2 issues per cycle. (With 16 lanes,
+/// one zmm register, every FMA waited for the previous one: 2.5x slower on L3-resident data.)
+const LANES: usize = 64;
 
 /// Rows per parallel task when scanning with rayon: large enough that task overhead is
 /// negligible (~1 MB of descriptors at d = 1280), small enough to balance two cores.

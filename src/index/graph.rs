@@ -31,8 +31,10 @@ pub struct HnswParams {
 
 impl Default for HnswParams {
     fn default() -> Self {
-        // M = 24 / ef_c = 200 is the usual recall-oriented setting for 1k-4k-d descriptors.
-        Self { max_nb_connection: 24, ef_construction: 200, ef_search: 64 }
+        // M = 16 / ef_c = 100: on trajectory-like (clustered) 1280-d data this already gives
+        // recall@1 >= 0.99 at ef 32-64 (`vloc bench index`), at a quarter of the build time of
+        // M = 24 / ef_c = 200. Databases up to 8192 images are searched exactly anyway.
+        Self { max_nb_connection: 16, ef_construction: 100, ef_search: 64 }
     }
 }
 

@@ -303,6 +303,14 @@ mod tests {
     }
 
     #[test]
+    fn localizer_can_be_shared_across_threads() {
+        // The service holds one Localizer behind an Arc and queries it from worker threads.
+        fn shareable<T: Send + Sync>() {}
+        shareable::<Localizer>();
+        shareable::<PlaceIndex>();
+    }
+
+    #[test]
     fn estimator_parses() {
         assert_eq!("top1".parse::<Estimator>().unwrap(), Estimator::Top1);
         assert!("mean".parse::<Estimator>().is_err());
