@@ -35,7 +35,7 @@ pub struct BenchIndexArgs {
     #[arg(long, default_value_t = 130_000_000)]
     hnsw_max_elements: usize,
     /// The same limit for iid data (its HNSW builds are ~5x slower).
-    #[arg(long, default_value_t = 41_000_000)]
+    #[arg(long, default_value_t = 12_800_000)]
     iid_hnsw_max_elements: usize,
     #[arg(long, default_value_t = 42)]
     seed: u64,

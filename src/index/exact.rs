@@ -117,6 +117,21 @@ pub fn top_k(scores: &[f32], k: usize) -> Vec<(usize, f32)> {
     if k == 0 {
         return Vec::new();
     }
+    if k <= SMALL_K {
+        // One pass keeping a sorted buffer of k: after the first few hundred rows almost every
+        // score fails the single comparison with the current k-th best, so this costs about a
+        // read of `scores` instead of materialising and partitioning N (index, score) pairs.
+        let mut best: Vec<(usize, f32)> = Vec::with_capacity(k + 1);
+        for (i, &s) in scores.iter().enumerate() {
+            if best.len() == k && s <= best[k - 1].1 {
+                continue; // equal scores keep the earlier (lower) index
+            }
+            let pos = best.partition_point(|e| e.1 >= s);
+            best.insert(pos, (i, s));
+            best.truncate(k);
+        }
+        return best;
+    }
     let better = |a: &(usize, f32), b: &(usize, f32)| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0));
     let mut idx: Vec<(usize, f32)> = scores.iter().copied().enumerate().collect();
     if k < idx.len() {
@@ -126,6 +141,9 @@ pub fn top_k(scores: &[f32], k: usize) -> Vec<(usize, f32)> {
     idx.sort_unstable_by(better);
     idx
 }
+
+/// Up to this k the insertion buffer beats select_nth on the whole score vector.
+const SMALL_K: usize = 128;
 
 #[cfg(test)]
 mod tests {
@@ -157,5 +175,15 @@ mod tests {
         assert_eq!(top_k(&s, 3), vec![(1, 0.9), (3, 0.9), (2, 0.5)]);
         assert_eq!(top_k(&s, 10).len(), 5);
         assert!(top_k(&s, 0).is_empty());
+    }
+
+    #[test]
+    fn small_and_large_k_paths_agree() {
+        let s: Vec<f32> = (0..5000).map(|i| ((i * 7919) % 613) as f32 / 613.0).collect();
+        let small = top_k(&s, SMALL_K);
+        // Same selection through the select_nth path: take the top SMALL_K of a larger k.
+        let large = top_k(&s, SMALL_K + 100);
+        assert_eq!(&large[..SMALL_K], &small[..]);
+        assert!(small.windows(2).all(|w| w[0].1 > w[1].1 || (w[0].1 == w[1].1 && w[0].0 < w[1].0)));
     }
 }

@@ -31,10 +31,10 @@ pub struct HnswParams {
 
 impl Default for HnswParams {
     fn default() -> Self {
-        // M = 16 / ef_c = 100: on trajectory-like (clustered) 1280-d data this already gives
-        // recall@1 >= 0.99 at ef 32-64 (`vloc bench index`), at a quarter of the build time of
-        // M = 24 / ef_c = 200. Databases up to 8192 images are searched exactly anyway.
-        Self { max_nb_connection: 16, ef_construction: 100, ef_search: 64 }
+        // Measured with `vloc bench index` on clustered 100k x 1280: M = 24 / ef_c = 200 gives
+        // recall@1 1.000 at ef 64 with p50 0.9 ms; M = 16 / ef_c = 100 builds 3.5x faster but
+        // needs ef 256 (1.4 ms) for 0.995. Databases up to 8192 images are searched exactly.
+        Self { max_nb_connection: 24, ef_construction: 200, ef_search: 64 }
     }
 }
 
