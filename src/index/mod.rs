@@ -88,7 +88,12 @@ impl IndexError {
     /// True for errors caused by the caller's input (files, parameters, model choice) rather
     /// than by the machine (I/O). The CLI maps these to exit code 2.
     pub fn is_bad_input(&self) -> bool {
-        !matches!(self, IndexError::Io { .. } | IndexError::Feature(FeatureError::Candle(_)))
+        match self {
+            // A file missing from an index or a dataset is the input's fault; other I/O is not.
+            IndexError::Io { source, .. } => source.kind() == std::io::ErrorKind::NotFound,
+            IndexError::Feature(FeatureError::Candle(_)) => false,
+            _ => true,
+        }
     }
 }
 
