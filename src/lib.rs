@@ -7,8 +7,10 @@
 pub mod cli;
 pub mod dataset;
 pub mod env;
+pub mod eval;
 pub mod features;
 pub mod geometry;
+pub mod ignet;
 pub mod index;
 pub mod localize;
 pub mod util;

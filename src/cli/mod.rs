@@ -4,8 +4,10 @@
 
 use clap::{Parser, Subcommand};
 
+mod bench;
 mod bench_index;
 mod dataset;
+mod features;
 mod index;
 
 pub const EXIT_OK: i32 = 0;
@@ -27,6 +29,12 @@ pub enum Command {
     /// Posed-image sets: validate, import from COLMAP.
     #[command(subcommand)]
     Dataset(dataset::DatasetCmd),
+    /// Image feature extractors: embed images.
+    #[command(subcommand)]
+    Features(features::FeaturesCmd),
+    /// The model manifest: list models and their weights.
+    #[command(subcommand)]
+    Models(features::ModelsCmd),
     /// Place index: build from a posed-image set, inspect.
     #[command(subcommand)]
     Index(index::IndexCmd),
@@ -37,19 +45,13 @@ pub enum Command {
     Eval(EvalCmd),
     /// Benchmarks printing measured figures.
     #[command(subcommand)]
-    Bench(BenchCmd),
+    Bench(bench::BenchCmd),
 }
 
 #[derive(Debug, Subcommand)]
 pub enum EvalCmd {
     /// Localization accuracy of an index on a posed query set (both estimators, HNSW vs exact).
     Localization(index::EvalLocalizationArgs),
-}
-
-#[derive(Debug, Subcommand)]
-pub enum BenchCmd {
-    /// HNSW vs exact search latency/recall, exact scan vs memory bandwidth, build cost.
-    Index(bench_index::BenchIndexArgs),
 }
 
 /// Parse the command line, run, and return the process exit code.
@@ -64,10 +66,12 @@ pub fn main() -> i32 {
     init_tracing(&cli.log);
     let result = match cli.command {
         Command::Dataset(c) => dataset::run(c),
+        Command::Features(c) => features::run(c),
+        Command::Models(c) => features::run_models(c),
         Command::Index(c) => index::run(c),
         Command::Localize(a) => index::run_localize(a),
         Command::Eval(EvalCmd::Localization(a)) => index::run_eval(a),
-        Command::Bench(BenchCmd::Index(a)) => bench_index::run(a),
+        Command::Bench(c) => bench::run(c),
     };
     match result {
         Ok(()) => EXIT_OK,
@@ -93,7 +97,7 @@ pub struct BadInput(pub String);
 
 fn exit_code(e: &anyhow::Error) -> i32 {
     for cause in e.chain() {
-        if cause.is::<BadInput>() || cause.is::<crate::dataset::DatasetError>() {
+        if cause.is::<BadInput>() || cause.is::<crate::dataset::DatasetError>() || is_bad_feature_input(cause) {
             return EXIT_BAD_INPUT;
         }
         if let Some(e) = cause.downcast_ref::<crate::index::IndexError>() {
@@ -104,4 +108,13 @@ fn exit_code(e: &anyhow::Error) -> i32 {
         }
     }
     EXIT_FAILURE
+}
+
+/// Feature errors caused by the input (unknown model, missing/bad weights file, bad image) -> exit 2.
+fn is_bad_feature_input(cause: &(dyn std::error::Error + 'static)) -> bool {
+    use crate::features::FeatureError as F;
+    matches!(
+        cause.downcast_ref::<F>(),
+        Some(F::UnknownModel(_) | F::MissingWeights { .. } | F::BadWeights { .. } | F::BadImage { .. })
+    )
 }
