@@ -81,6 +81,9 @@ pub struct SearchArgs {
     /// Consensus cluster radius in metres.
     #[arg(long, default_value_t = 1.5)]
     radius: f64,
+    /// Consensus cluster heading tolerance in degrees.
+    #[arg(long, default_value_t = 45.0)]
+    yaw_tolerance: f64,
 }
 
 #[derive(Debug, Args)]
@@ -127,7 +130,11 @@ fn open_localizer(a: &SearchArgs) -> anyhow::Result<Localizer> {
     if !(a.radius > 0.0 && a.radius.is_finite()) {
         return Err(super::BadInput(format!("--radius {}: expected a positive number of metres", a.radius)).into());
     }
+    if !(a.yaw_tolerance > 0.0 && a.yaw_tolerance <= 180.0) {
+        return Err(super::BadInput(format!("--yaw-tolerance {}: expected degrees in (0, 180]", a.yaw_tolerance)).into());
+    }
     loc.consensus.radius_m = a.radius;
+    loc.consensus.yaw_tolerance = a.yaw_tolerance.to_radians();
     Ok(loc)
 }
 

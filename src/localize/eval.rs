@@ -130,6 +130,7 @@ pub struct LocalizationReport {
     pub k: usize,
     pub search: String,
     pub consensus_radius_m: f64,
+    pub consensus_yaw_tolerance_deg: f64,
     pub accuracy: Vec<Accuracy>,
     pub retrieval: Vec<RetrievalRecall>,
     /// Absent when the index has no HNSW graph.
@@ -280,6 +281,7 @@ pub fn evaluate(loc: &Localizer, index_name: &str, queries: &PosedImageSet, batc
         k: loc.k,
         search: format!("{:?}", loc.mode).to_lowercase(),
         consensus_radius_m: loc.consensus.radius_m,
+        consensus_yaw_tolerance_deg: loc.consensus.yaw_tolerance.to_degrees(),
         accuracy,
         retrieval: retrieval_recall(&truth, &retrieved),
         ann,

@@ -2,7 +2,8 @@
 //!
 //! Two estimators:
 //! - `top1`: the pose of the most similar database image (Rosano et al.'s localization baseline);
-//! - `consensus` (default): the top-k positions are grouped by proximity, the group with the
+//! - `consensus` (default): the top-k poses are grouped by proximity (position and heading:
+//!   views of the same spot facing away from each other share nothing), the group with the
 //!   largest similarity mass wins, and its similarity-weighted mean position and circular-mean
 //!   yaw are the estimate. One wrong but very similar image (perceptual aliasing: two identical
 //!   corridors) then loses against several agreeing ones.
@@ -131,11 +132,14 @@ pub struct ConsensusParams {
     /// Matches within this planar distance (m) of a cluster's seed belong to it. About the
     /// spacing at which two views still see the same scene; Freedoom grid cells are 1 m.
     pub radius_m: f64,
+    /// ... and whose yaw differs from the seed's by at most this (radians). Without it a
+    /// cluster mixes headings and the circular mean lands between them.
+    pub yaw_tolerance: f64,
 }
 
 impl Default for ConsensusParams {
     fn default() -> Self {
-        Self { radius_m: 1.5 }
+        Self { radius_m: 1.5, yaw_tolerance: 45f64.to_radians() }
     }
 }
 
@@ -147,14 +151,17 @@ fn weight(s: f32) -> f64 {
 /// Pose from ranked `matches` (best first). `None` only when there are no matches.
 ///
 /// Consensus clustering: every match seeds a candidate cluster of the matches within
-/// `radius_m` (planar) of it; the cluster with the largest similarity mass wins (ties: the
+/// `radius_m` (planar) and `yaw_tolerance` of it; the cluster with the largest similarity mass wins (ties: the
 /// earlier, i.e. more similar, seed). This is O(k^2), trivial for k <= 100.
 pub fn estimate(matches: &[Match], estimator: Estimator, params: &ConsensusParams) -> Option<(Pose, f64, usize)> {
     let best = matches.first()?;
     let total: f64 = matches.iter().map(|m| weight(m.similarity)).sum();
     let share = |mass: f64| if total > 0.0 { (mass / total).clamp(0.0, 1.0) } else { 0.0 };
     let members = |seed: &Pose| -> Vec<&Match> {
-        matches.iter().filter(|m| m.pose.planar_distance(seed) <= params.radius_m).collect()
+        matches
+            .iter()
+            .filter(|m| m.pose.planar_distance(seed) <= params.radius_m && m.pose.yaw_error(seed) <= params.yaw_tolerance)
+            .collect()
     };
     match estimator {
         Estimator::Top1 => {
@@ -271,7 +278,7 @@ mod tests {
     #[test]
     fn consensus_prefers_agreeing_matches_and_weights_the_mean() {
         let ms = [m(0, 0.9, 10.0, 0.0, 90.0), m(1, 0.8, 0.0, 0.0, 0.0), m(2, 0.4, 1.0, 0.0, 0.0)];
-        let (p, score, support) = estimate(&ms, Estimator::Consensus, &ConsensusParams { radius_m: 1.5 }).unwrap();
+        let (p, score, support) = estimate(&ms, Estimator::Consensus, &ConsensusParams::default()).unwrap();
         assert_eq!(support, 2);
         assert!((p.x - 0.4 / 1.2).abs() < 1e-12, "{}", p.x);
         assert!(p.y.abs() < 1e-12 && p.yaw.abs() < 1e-12);
@@ -292,9 +299,22 @@ mod tests {
 
     #[test]
     fn consensus_opposite_yaws_fall_back_to_the_best_member() {
+        // With the yaw gate off, two opposite headings have no circular mean.
+        let p_all = ConsensusParams { yaw_tolerance: std::f64::consts::PI, ..Default::default() };
         let ms = [m(0, 0.5, 0.0, 0.0, 90.0), m(1, 0.5, 0.0, 0.0, -90.0)];
-        let (p, _, _) = estimate(&ms, Estimator::Consensus, &ConsensusParams::default()).unwrap();
+        let (p, _, support) = estimate(&ms, Estimator::Consensus, &p_all).unwrap();
         assert!((p.yaw_deg() - 90.0).abs() < 1e-9);
+        assert_eq!(support, 2);
+    }
+
+    #[test]
+    fn consensus_does_not_mix_headings() {
+        // Same spot, two views facing away: the heavier heading wins alone.
+        let ms = [m(0, 0.6, 0.0, 0.0, 0.0), m(1, 0.5, 0.2, 0.0, 180.0), m(2, 0.5, 0.0, 0.2, 170.0)];
+        let (p, _, support) = estimate(&ms, Estimator::Consensus, &ConsensusParams::default()).unwrap();
+        assert_eq!(support, 2);
+        assert!((p.yaw_deg().abs() - 175.0).abs() < 1e-6, "{}", p.yaw_deg());
+        assert!((p.x - 0.1).abs() < 1e-12 && (p.y - 0.1).abs() < 1e-12);
     }
 
     #[test]
