@@ -81,6 +81,9 @@ pub struct SearchArgs {
     /// Consensus cluster radius in metres.
     #[arg(long, default_value_t = 1.5)]
     radius: f64,
+    /// Consensus cluster heading tolerance in degrees.
+    #[arg(long, default_value_t = 45.0)]
+    yaw_tolerance: f64,
 }
 
 #[derive(Debug, Args)]
@@ -116,7 +119,7 @@ pub struct EvalLocalizationArgs {
 
 fn open_localizer(a: &SearchArgs) -> anyhow::Result<Localizer> {
     let idx = PlaceIndex::load(&a.index)?;
-    let extractor = crate::features::load(&idx.meta.model.name, a.weights.as_deref())?;
+    let extractor = crate::features::load(&idx.meta.model.name, a.weights.as_deref()).map_err(crate::localize::LocalizeError::Feature)?;
     let ef = a.ef.or(idx.meta.hnsw.as_ref().map(|h| h.params.ef_search)).unwrap_or(64);
     let mut loc = Localizer::new(idx, extractor)?.with_k(a.k)?;
     loc.mode = match a.search {
@@ -127,7 +130,11 @@ fn open_localizer(a: &SearchArgs) -> anyhow::Result<Localizer> {
     if !(a.radius > 0.0 && a.radius.is_finite()) {
         return Err(super::BadInput(format!("--radius {}: expected a positive number of metres", a.radius)).into());
     }
+    if !(a.yaw_tolerance > 0.0 && a.yaw_tolerance <= 180.0) {
+        return Err(super::BadInput(format!("--yaw-tolerance {}: expected degrees in (0, 180]", a.yaw_tolerance)).into());
+    }
     loc.consensus.radius_m = a.radius;
+    loc.consensus.yaw_tolerance = a.yaw_tolerance.to_radians();
     Ok(loc)
 }
 
@@ -138,7 +145,7 @@ pub fn run(c: IndexCmd) -> anyhow::Result<()> {
                 return Err(index::IndexError::Exists { path: out.display().to_string() }.into());
             }
             let set = PosedImageSet::load(&images)?;
-            let extractor = crate::features::load(&model, weights.as_deref())?;
+            let extractor = crate::features::load(&model, weights.as_deref()).map_err(index::IndexError::Feature)?;
             let hnsw = (!no_hnsw).then_some(HnswParams { max_nb_connection: hnsw_m, ef_construction, ef_search });
             let opts = BuildOptions { batch, hnsw, progress: true };
             let t = std::time::Instant::now();

@@ -3,16 +3,17 @@
 //!
 //! The scan is memory-bound for any database that does not fit in cache (each descriptor is
 //! read once and used for 2 flops per element), so the kernel only has to keep up with DRAM:
-//! 16 independent f32 accumulators per row let LLVM emit packed multiply-adds without any
+//! 64 independent f32 accumulators per row let LLVM emit packed multiply-adds without any
 //! reassociation of a single serial sum (which it may not do for floats). The AVX2+FMA and
 //! AVX-512 copies are selected at run time because the crate is compiled for baseline x86-64
 //! (SSE2), whose 4-wide adds cannot saturate memory bandwidth from one core.
 
 use rayon::prelude::*;
 
-/// Accumulator lanes per row. 16 f32 = one AVX-512 register or two AVX2 registers: enough
-/// independent chains to hide the add latency.
-const LANES: usize = 16;
+/// Accumulator lanes per row. 64 f32 = four AVX-512 or eight AVX2 registers: independent
+/// FMA chains enough to cover the 4-cycle FMA latency at 2 issues per cycle. (With 16 lanes,
+/// one zmm register, every FMA waited for the previous one: 2.5x slower on L3-resident data.)
+const LANES: usize = 64;
 
 /// Rows per parallel task when scanning with rayon: large enough that task overhead is
 /// negligible (~1 MB of descriptors at d = 1280), small enough to balance two cores.
@@ -116,6 +117,21 @@ pub fn top_k(scores: &[f32], k: usize) -> Vec<(usize, f32)> {
     if k == 0 {
         return Vec::new();
     }
+    if k <= SMALL_K {
+        // One pass keeping a sorted buffer of k: after the first few hundred rows almost every
+        // score fails the single comparison with the current k-th best, so this costs about a
+        // read of `scores` instead of materialising and partitioning N (index, score) pairs.
+        let mut best: Vec<(usize, f32)> = Vec::with_capacity(k + 1);
+        for (i, &s) in scores.iter().enumerate() {
+            if best.len() == k && s <= best[k - 1].1 {
+                continue; // equal scores keep the earlier (lower) index
+            }
+            let pos = best.partition_point(|e| e.1 >= s);
+            best.insert(pos, (i, s));
+            best.truncate(k);
+        }
+        return best;
+    }
     let better = |a: &(usize, f32), b: &(usize, f32)| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0));
     let mut idx: Vec<(usize, f32)> = scores.iter().copied().enumerate().collect();
     if k < idx.len() {
@@ -125,6 +141,9 @@ pub fn top_k(scores: &[f32], k: usize) -> Vec<(usize, f32)> {
     idx.sort_unstable_by(better);
     idx
 }
+
+/// Up to this k the insertion buffer beats select_nth on the whole score vector.
+const SMALL_K: usize = 128;
 
 #[cfg(test)]
 mod tests {
@@ -156,5 +175,15 @@ mod tests {
         assert_eq!(top_k(&s, 3), vec![(1, 0.9), (3, 0.9), (2, 0.5)]);
         assert_eq!(top_k(&s, 10).len(), 5);
         assert!(top_k(&s, 0).is_empty());
+    }
+
+    #[test]
+    fn small_and_large_k_paths_agree() {
+        let s: Vec<f32> = (0..5000).map(|i| ((i * 7919) % 613) as f32 / 613.0).collect();
+        let small = top_k(&s, SMALL_K);
+        // Same selection through the select_nth path: take the top SMALL_K of a larger k.
+        let large = top_k(&s, SMALL_K + 100);
+        assert_eq!(&large[..SMALL_K], &small[..]);
+        assert!(small.windows(2).all(|w| w[0].1 > w[1].1 || (w[0].1 == w[1].1 && w[0].0 < w[1].0)));
     }
 }
