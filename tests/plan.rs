@@ -413,6 +413,22 @@ fn snapping_position_first_then_heading() {
 }
 
 #[test]
+fn snapping_equals_brute_force_nearest() {
+    let d = tempfile::tempdir().unwrap();
+    let map = StaticMap::load(&write_world_map(d.path(), 0.5)).unwrap();
+    let g = from_static_map(&map, &MapGraphOptions::default()).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    for _ in 0..2000 {
+        let p = Pose::new(rng.random_range(-3.0..8.0), rng.random_range(-3.0..6.0), 0.0, rng.random_range(-4.0..4.0));
+        let s = g.snap(&p).unwrap();
+        let best = (0..g.state_count() as u32).map(|t| g.state(t).pose.planar_distance(&p)).fold(f64::INFINITY, f64::min);
+        assert!((g.state(s).pose.planar_distance(&p) - best).abs() < 1e-12, "{p}");
+        let yaw_err = vloc::geometry::angle_diff(g.state(s).pose.yaw, p.yaw).abs();
+        assert!(yaw_err <= std::f64::consts::FRAC_PI_4 + 1e-9, "{p}");
+    }
+}
+
+#[test]
 fn zhu_layout_json() {
     let d = tempfile::tempdir().unwrap();
     let p = d.path().join("scene.json");

@@ -141,6 +141,9 @@ pub fn from_static_map(map: &StaticMap, opts: &MapGraphOptions) -> Result<NavGra
     let cell = grid.frame.resolution;
     let n = opts.headings;
     let turn = opts.turn_cost.unwrap_or(ActionCosts::for_cell(cell).turn);
+    if !(turn >= 0.0 && turn.is_finite()) {
+        return Err(MapError::BadOptions(format!("turn cost {turn}: expected >= 0 (Dijkstra needs non-negative costs)")));
+    }
     let mut b = NavGraphBuilder::new(n, cell);
     // States in row-major cell order, headings innermost: state = 4 * free-cell rank + heading.
     for row in 0..grid.rows as i64 {
@@ -209,6 +212,9 @@ pub fn from_transitions(
     source_name: &str,
 ) -> Result<NavGraph, MapError> {
     let bad = |message: String| MapError::BadTable { source_name: source_name.to_string(), message };
+    if !(costs.turn >= 0.0 && costs.turn.is_finite()) {
+        return Err(MapError::BadOptions(format!("turn cost {}: expected >= 0", costs.turn)));
+    }
     if states.len() != transitions.len() {
         return Err(bad(format!("{} states but {} transition rows", states.len(), transitions.len())));
     }
@@ -329,6 +335,9 @@ pub fn from_offline(
     headings: u32,
     costs: ActionCosts,
 ) -> Result<NavGraph, MapError> {
+    if !(costs.turn >= 0.0 && costs.turn.is_finite()) {
+        return Err(MapError::BadOptions(format!("turn cost {}: expected >= 0", costs.turn)));
+    }
     let mut b = NavGraphBuilder::new(headings, frame.resolution);
     let key = |p: &Pose| (frame.world_to_cell(p.x, p.y), yaw_to_heading(p.yaw, headings));
     let mut cells: Vec<Cell> = Vec::new();

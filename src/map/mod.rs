@@ -211,7 +211,9 @@ impl NavGraphBuilder {
     /// Add an edge; the first edge for a (state, action) pair wins (a deterministic model),
     /// self-loops are dropped (an action that leaves the agent in place is a blocked one).
     /// Returns whether it was added.
+    /// Costs must be finite and non-negative (Dijkstra's precondition; the builders check theirs).
     pub fn edge(&mut self, from: StateId, to: StateId, action: Action, cost: f64) -> bool {
+        assert!(cost >= 0.0 && cost.is_finite(), "edge cost {cost}: expected finite and >= 0");
         if from == to || !self.seen_edges.insert((from, action)) {
             return false;
         }
@@ -418,6 +420,31 @@ impl NavGraph {
                 if let Some(&k) = self.cell_pos.get(&c) {
                     let p = &self.positions[k];
                     return Some((k, (p.x - pose.x).hypot(p.y - pose.y)));
+                }
+                // Search square rings of cells outward; a cell on ring r has its centre at least
+                // (r - 0.5) cells from the point, so stop once that exceeds the best distance.
+                // Far from every state (rings > 64) the linear scan below is cheaper.
+                let mut best: Option<(usize, f64)> = None;
+                for r in 1..=64i64 {
+                    if let Some((_, d)) = best {
+                        if (r as f64 - 0.5) * f.resolution > d {
+                            return best;
+                        }
+                    }
+                    for dy in -r..=r {
+                        let step = if dy == -r || dy == r { 1 } else { 2 * r };
+                        let mut dx = -r;
+                        while dx <= r {
+                            if let Some(&k) = self.cell_pos.get(&Cell { col: c.col + dx, row: c.row + dy }) {
+                                let p = &self.positions[k];
+                                let d = (p.x - pose.x).hypot(p.y - pose.y);
+                                if best.is_none_or(|(bk, bd)| d < bd || (d == bd && k < bk)) {
+                                    best = Some((k, d));
+                                }
+                            }
+                            dx += step;
+                        }
+                    }
                 }
             }
         }
