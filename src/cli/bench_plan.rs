@@ -18,32 +18,50 @@ pub struct BenchPlanArgs {
     pub json: bool,
 }
 
+fn cell(t: bench::Timing, prec: usize) -> String {
+    format!("{:.p$}/{:.p$}", t.wall_ms, t.cpu_ms, p = prec)
+}
+
 pub fn run(a: BenchPlanArgs) -> anyhow::Result<()> {
     let pb = crate::util::progress(a.sizes.len() as u64, "bench plan");
     let json = a.json;
     if !json {
-        pb.suspend(|| println!(
-            "{:>9} {:>9} {:>9} | {:>12} {:>9} {:>10} {:>13} | {:>10} {:>8} {:>9}",
-            "states", "edges", "build ms", "dijkstra ms", "A* ms", "tree ms", "petgraph ms", "replan ms", "path len", "snap ms"
-        ));
+        pb.suspend(|| {
+            println!("times in ms as wall/cpu (cpu = this thread's CPU time, stable when other jobs share the cores)");
+            println!(
+                "{:>9} {:>9} {:>13} | {:>15} {:>15} {:>15} {:>17} | {:>15} {:>8} {:>15}",
+                "states", "edges", "build", "dijkstra", "A*", "goal tree", "petgraph (all)", "replan", "path len", "snap"
+            )
+        });
     }
     let rows = bench::run(&a.sizes, a.repeats, a.replans, |r| {
         pb.inc(1);
         if json {
             pb.suspend(|| println!("{}", serde_json::to_string(r).expect("row serialises")));
         } else {
-            pb.suspend(|| println!(
-                "{:>9} {:>9} {:>9.1} | {:>12.3} {:>9.3} {:>10.3} {:>13.3} | {:>10.5} {:>8.1} {:>9.5}",
-                r.states, r.edges, r.build_ms, r.dijkstra_cold_ms, r.astar_cold_ms, r.goal_tree_ms, r.petgraph_all_ms, r.replan_ms, r.replan_path_len, r.snap_ms
-            ));
+            pb.suspend(|| {
+                println!(
+                    "{:>9} {:>9} {:>13} | {:>15} {:>15} {:>15} {:>17} | {:>15} {:>8.1} {:>15}",
+                    r.states,
+                    r.edges,
+                    cell(r.build, 0),
+                    cell(r.dijkstra_cold, 3),
+                    cell(r.astar_cold, 3),
+                    cell(r.goal_tree, 3),
+                    cell(r.petgraph_all, 2),
+                    cell(r.replan, 5),
+                    r.replan_path_len,
+                    cell(r.snap, 5)
+                )
+            });
         }
     });
     pb.finish_and_clear();
     debug_assert_eq!(rows.len(), a.sizes.len());
     if !json {
         println!("dijkstra = point-to-point corner to corner (cold, fresh buffers); A* = the same query by A*;");
-        println!("tree = full reverse Dijkstra building a goal tree;");
-        println!("petgraph = petgraph::algo::dijkstra to all nodes (costs only); replan = a whole path walked down a cached tree.");
+        println!("goal tree = full reverse Dijkstra for a goal; petgraph = petgraph::algo::dijkstra to all nodes (costs only);");
+        println!("replan = a whole path walked down a cached goal tree; snap = nearest state to a random pose.");
         println!("targets: dijkstra <= 10 ms at 100k states; replan <= 0.1 ms");
     }
     Ok(())

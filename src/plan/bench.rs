@@ -11,26 +11,66 @@ use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use std::time::Instant;
 
-/// Figures for one graph size (times in milliseconds).
+/// A measured time: wall clock and this thread's CPU time (the latter excludes the time the
+/// thread was descheduled, which on shared cores is the stable figure), in milliseconds.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Timing {
+    pub wall_ms: f64,
+    pub cpu_ms: f64,
+}
+
+/// Figures for one graph size. Cold figures are medians over the repeats; re-plan and snap
+/// figures are means per call.
 #[derive(Debug, Clone, Serialize)]
 pub struct PlanBenchRow {
     pub states: usize,
     pub edges: usize,
-    pub build_ms: f64,
-    /// Point-to-point Dijkstra between opposite corners (median).
-    pub dijkstra_cold_ms: f64,
-    /// Point-to-point A* between the same corners (median).
-    pub astar_cold_ms: f64,
-    /// Full reverse Dijkstra building the goal tree (median).
-    pub goal_tree_ms: f64,
-    /// petgraph `algo::dijkstra` from the same start to all nodes (median).
-    pub petgraph_all_ms: f64,
-    /// A whole re-plan through the cached tree from a random state (mean).
-    pub replan_ms: f64,
+    pub build: Timing,
+    /// Point-to-point Dijkstra between opposite corners.
+    pub dijkstra_cold: Timing,
+    /// Point-to-point A* between the same corners.
+    pub astar_cold: Timing,
+    /// Full reverse Dijkstra building the goal tree.
+    pub goal_tree: Timing,
+    /// petgraph `algo::dijkstra` from the same start to all nodes.
+    pub petgraph_all: Timing,
+    /// A whole re-plan through the cached tree from a random state.
+    pub replan: Timing,
     /// Mean actions in those re-planned paths.
     pub replan_path_len: f64,
-    /// Snapping a random pose to the graph (mean).
-    pub snap_ms: f64,
+    /// Snapping a random pose to the graph.
+    pub snap: Timing,
+}
+
+/// This thread's CPU time in milliseconds.
+fn thread_cpu_ms() -> f64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime writes one timespec through a valid pointer.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    if rc != 0 {
+        return f64::NAN;
+    }
+    ts.tv_sec as f64 * 1e3 + ts.tv_nsec as f64 * 1e-6
+}
+
+/// Time `f` once.
+fn time<T>(f: impl FnOnce() -> T) -> (T, Timing) {
+    let (w, c) = (Instant::now(), thread_cpu_ms());
+    let out = f();
+    let t = Timing { wall_ms: w.elapsed().as_secs_f64() * 1e3, cpu_ms: thread_cpu_ms() - c };
+    (out, t)
+}
+
+fn median_t(v: &[Timing]) -> Timing {
+    let mut w: Vec<f64> = v.iter().map(|t| t.wall_ms).collect();
+    let mut c: Vec<f64> = v.iter().map(|t| t.cpu_ms).collect();
+    w.sort_by(f64::total_cmp);
+    c.sort_by(f64::total_cmp);
+    Timing { wall_ms: w[w.len() / 2], cpu_ms: c[c.len() / 2] }
+}
+
+fn per_call(t: Timing, n: usize) -> Timing {
+    Timing { wall_ms: t.wall_ms / n as f64, cpu_ms: t.cpu_ms / n as f64 }
 }
 
 /// A square map with about `states / 4` free cells: random 3x3 obstacle blocks on ~10 % of it,
@@ -57,74 +97,53 @@ pub fn synthetic_graph(states: usize, seed: u64) -> NavGraph {
     from_static_map(&map, &MapGraphOptions::default()).expect("synthetic map builds")
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
-
-fn ms(t: Instant) -> f64 {
-    t.elapsed().as_secs_f64() * 1e3
-}
-
 /// Run the benchmark for each size; `repeats` cold runs per figure, `replans` re-plans.
 pub fn run(sizes: &[usize], repeats: usize, replans: usize, mut progress: impl FnMut(&PlanBenchRow)) -> Vec<PlanBenchRow> {
     let mut rows = Vec::new();
     for &n in sizes {
-        let t = Instant::now();
-        let g = synthetic_graph(n, 7);
-        let build_ms = ms(t);
+        let (g, build) = time(|| synthetic_graph(n, 7));
         let side = g.planning_grid().expect("map graph").cols as f64;
         let start = g.snap(&Pose::new(0.5, 0.5, 0.0, 0.0)).expect("start");
         let goal = g.snap(&Pose::new(side - 0.5, side - 0.5, 0.0, 0.0)).expect("goal");
-        let mut cold = Vec::new();
-        let mut astar = Vec::new();
-        let mut tree_t = Vec::new();
-        let mut pg = Vec::new();
+        let (mut cold, mut astar, mut tree_t, mut pg) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         let mut tree = None;
         for _ in 0..repeats.max(1) {
-            let t = Instant::now();
-            let p = dijkstra_path(&g, start, goal).expect("corners are connected");
-            cold.push(ms(t));
-            let t = Instant::now();
-            let q = astar_path(&g, start, goal).expect("corners are connected");
-            astar.push(ms(t));
+            let (p, t) = time(|| dijkstra_path(&g, start, goal).expect("corners are connected"));
+            cold.push(t);
+            let (q, t) = time(|| astar_path(&g, start, goal).expect("corners are connected"));
+            astar.push(t);
             assert!((p.cost - q.cost).abs() < 1e-9, "A* and Dijkstra disagree");
-            let t = Instant::now();
-            tree = Some(GoalTree::build(&g, goal).expect("tree"));
-            tree_t.push(ms(t));
-            let t = Instant::now();
-            let d = petgraph::algo::dijkstra(g.graph(), NodeIndex::new(start as usize), None, |e| e.weight().cost);
-            pg.push(ms(t));
+            let (tr, t) = time(|| GoalTree::build(&g, goal).expect("tree"));
+            tree_t.push(t);
+            tree = Some(tr);
+            let (d, t) = time(|| petgraph::algo::dijkstra(g.graph(), NodeIndex::new(start as usize), None, |e| e.weight().cost));
+            pg.push(t);
             std::hint::black_box(d);
         }
         let tree = tree.expect("built");
         let mut rng = ChaCha8Rng::seed_from_u64(11);
         let froms: Vec<u32> = (0..replans.max(1)).map(|_| rng.random_range(0..g.state_count() as u32)).collect();
-        let t = Instant::now();
-        let mut len = 0usize;
-        for &s in &froms {
-            if let Ok(p) = tree.path_from(&g, s) {
-                len += p.actions.len();
+        let (len, t) = time(|| froms.iter().filter_map(|&s| tree.path_from(&g, s).ok()).map(|p| p.actions.len()).sum::<usize>());
+        let replan = per_call(t, froms.len());
+        let poses: Vec<Pose> = (0..1000)
+            .map(|_| Pose::new(rng.random_range(0.0..side), rng.random_range(0.0..side), 0.0, rng.random_range(-3.1..3.1)))
+            .collect();
+        let (_, t) = time(|| {
+            for p in &poses {
+                std::hint::black_box(g.snap(p).expect("snap"));
             }
-        }
-        let replan_ms = ms(t) / froms.len() as f64;
-        let poses: Vec<Pose> = (0..1000).map(|_| Pose::new(rng.random_range(0.0..side), rng.random_range(0.0..side), 0.0, rng.random_range(-3.1..3.1))).collect();
-        let t = Instant::now();
-        for p in &poses {
-            std::hint::black_box(g.snap(p).expect("snap"));
-        }
-        let snap_ms = ms(t) / poses.len() as f64;
+        });
         let row = PlanBenchRow {
             states: g.state_count(),
             edges: g.edge_count(),
-            build_ms,
-            dijkstra_cold_ms: median(cold),
-            astar_cold_ms: median(astar),
-            goal_tree_ms: median(tree_t),
-            petgraph_all_ms: median(pg),
-            replan_ms,
+            build,
+            dijkstra_cold: median_t(&cold),
+            astar_cold: median_t(&astar),
+            goal_tree: median_t(&tree_t),
+            petgraph_all: median_t(&pg),
+            replan,
             replan_path_len: len as f64 / froms.len() as f64,
-            snap_ms,
+            snap: per_call(t, poses.len()),
         };
         progress(&row);
         rows.push(row);
