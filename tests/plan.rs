@@ -211,17 +211,17 @@ fn transitions_unit_distances_equal_floyd_warshall() {
             }
         }
     }
-    for i in 0..n {
-        assert_eq!(distances_from(&g, i as u32).unwrap(), d[i], "from state {i}");
+    for (i, row) in d.iter().enumerate() {
+        assert_eq!(&distances_from(&g, i as u32).unwrap(), row, "from state {i}");
     }
     // Without backward (the IG-Net action set) no distance gets shorter and some get longer.
     let (_, _, g3) = world_graph(&Action::IGNET);
     let mut longer = 0;
-    for i in 0..n {
+    for (i, row) in d.iter().enumerate() {
         let d3 = distances_from(&g3, i as u32).unwrap();
-        for j in 0..n {
-            assert!(d3[j] >= d[i][j]);
-            longer += (d3[j] > d[i][j]) as usize;
+        for (a, b) in d3.iter().zip(row) {
+            assert!(a >= b);
+            longer += (a > b) as usize;
         }
     }
     assert!(longer > 0);

@@ -228,7 +228,8 @@ pub fn from_transitions(
             let mut d: Vec<f64> = transitions
                 .iter()
                 .enumerate()
-                .filter_map(|(i, t)| (t[0] >= 0 && (t[0] as usize) < states.len()).then(|| states[i].pose.planar_distance(&states[t[0] as usize].pose)))
+                .filter(|(_, t)| t[0] >= 0 && (t[0] as usize) < states.len())
+                .map(|(i, t)| states[i].pose.planar_distance(&states[t[0] as usize].pose))
                 .filter(|&d| d > 1e-9)
                 .collect();
             d.sort_by(f64::total_cmp);

@@ -138,17 +138,14 @@ impl Replanner {
         } else {
             None
         };
-        match reason {
-            Some(r) => {
-                self.steps_since = 0;
-                self.keys_since.clear();
-                if r == ReplanReason::Loop {
-                    // The cycle is dealt with; do not fire again on the same actions.
-                    self.recent.clear();
-                }
-                self.events.push(ReplanEvent { step: self.step, reason: r });
+        if let Some(r) = reason {
+            self.steps_since = 0;
+            self.keys_since.clear();
+            if r == ReplanReason::Loop {
+                // The cycle is dealt with; do not fire again on the same actions.
+                self.recent.clear();
             }
-            None => {}
+            self.events.push(ReplanEvent { step: self.step, reason: r });
         }
         self.keys_since.push(key);
         reason
