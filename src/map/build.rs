@@ -145,17 +145,23 @@ pub fn from_static_map(map: &StaticMap, opts: &MapGraphOptions) -> Result<NavGra
         return Err(MapError::BadOptions(format!("turn cost {turn}: expected >= 0 (Dijkstra needs non-negative costs)")));
     }
     let mut b = NavGraphBuilder::new(n, cell);
-    // States in row-major cell order, headings innermost: state = 4 * free-cell rank + heading.
+    // States in row-major cell order, headings innermost: state = n * rank(cell) + heading,
+    // with `rank` the index of the cell among the free ones (a dense table, no hashing).
+    let mut rank = vec![u32::MAX; grid.cols * grid.rows];
+    let mut next = 0u32;
     for row in 0..grid.rows as i64 {
         for col in 0..grid.cols as i64 {
             let c = Cell { col, row };
             if grid.is_free(c) {
+                rank[row as usize * grid.cols + col as usize] = next;
+                next += 1;
                 for k in 0..n {
                     b.grid_state(&grid.frame, c, k);
                 }
             }
         }
     }
+    let state = |c: Cell, k: u32| -> StateId { rank[c.row as usize * grid.cols + c.col as usize] * n + k };
     let can_move = |c: Cell, (dx, dy): (i64, i64)| -> bool {
         let t = Cell { col: c.col + dx, row: c.row + dy };
         grid.is_free(t)
@@ -168,19 +174,17 @@ pub fn from_static_map(map: &StaticMap, opts: &MapGraphOptions) -> Result<NavGra
                 continue;
             }
             for k in 0..n {
-                let s = b.find(c, k).expect("state of a free cell");
+                let s = state(c, k);
                 let (dx, dy) = heading_step(k, n);
                 let len = cell * ((dx * dx + dy * dy) as f64).sqrt();
                 if can_move(c, (dx, dy)) {
-                    let t = b.find(Cell { col: col + dx, row: row + dy }, k).expect("free neighbour");
-                    b.edge(s, t, Action::Forward, len);
+                    b.edge(s, state(Cell { col: col + dx, row: row + dy }, k), Action::Forward, len);
                 }
                 if opts.backward && can_move(c, (-dx, -dy)) {
-                    let t = b.find(Cell { col: col - dx, row: row - dy }, k).expect("free neighbour");
-                    b.edge(s, t, Action::Backward, len);
+                    b.edge(s, state(Cell { col: col - dx, row: row - dy }, k), Action::Backward, len);
                 }
-                b.edge(s, b.find(c, (k + 1) % n).expect("heading"), Action::TurnLeft, turn);
-                b.edge(s, b.find(c, (k + n - 1) % n).expect("heading"), Action::TurnRight, turn);
+                b.edge(s, state(c, (k + 1) % n), Action::TurnLeft, turn);
+                b.edge(s, state(c, (k + n - 1) % n), Action::TurnRight, turn);
             }
         }
     }

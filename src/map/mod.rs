@@ -163,7 +163,8 @@ pub struct NavGraph {
 pub struct NavGraphBuilder {
     graph: DiGraph<NavState, NavEdge, u32>,
     lookup: HashMap<(Cell, u32), StateId>,
-    seen_edges: std::collections::HashSet<(StateId, Action)>,
+    /// Per state, a bit per action already given an edge.
+    seen_edges: Vec<u8>,
     headings: u32,
     cell_m: f64,
 }
@@ -174,7 +175,7 @@ impl NavGraphBuilder {
         NavGraphBuilder {
             graph: DiGraph::default(),
             lookup: HashMap::new(),
-            seen_edges: Default::default(),
+            seen_edges: Vec::new(),
             headings,
             cell_m,
         }
@@ -214,9 +215,17 @@ impl NavGraphBuilder {
     /// Costs must be finite and non-negative (Dijkstra's precondition; the builders check theirs).
     pub fn edge(&mut self, from: StateId, to: StateId, action: Action, cost: f64) -> bool {
         assert!(cost >= 0.0 && cost.is_finite(), "edge cost {cost}: expected finite and >= 0");
-        if from == to || !self.seen_edges.insert((from, action)) {
+        if from == to {
             return false;
         }
+        if self.seen_edges.len() <= from as usize {
+            self.seen_edges.resize(self.graph.node_count().max(from as usize + 1), 0);
+        }
+        let bit = 1u8 << action.index();
+        if self.seen_edges[from as usize] & bit != 0 {
+            return false;
+        }
+        self.seen_edges[from as usize] |= bit;
         self.graph.add_edge(NodeIndex::new(from as usize), NodeIndex::new(to as usize), NavEdge { action, cost });
         true
     }
