@@ -407,6 +407,7 @@ fn snapping_position_first_then_heading() {
     assert_eq!((g.state(s).cell, g.state(s).heading), (Cell { col: 1, row: 1 }, 1));
     let s = g.snap(&Pose::from_degrees(1.5, 1.5, 0.0, -80.0)).unwrap();
     assert_eq!(g.state(s).heading, 3);
+    assert!(matches!(g.snap(&Pose::new(f64::NAN, 1.0, 0.0, 0.0)), Err(MapError::NonFinite { .. })));
     // Far off the map it still snaps (the localizer's best belief), to the nearest state.
     let s = g.snap(&Pose::from_degrees(100.0, 1.0, 0.0, 0.0)).unwrap();
     assert_eq!(g.state(s).cell.col, 7);

@@ -45,6 +45,8 @@ pub enum MapError {
     NotNearGraph { what: String, x: f64, y: f64, distance: f64, max: f64 },
     #[error("the graph has no states")]
     EmptyGraph,
+    #[error("{what} pose {pose} is not finite")]
+    NonFinite { what: String, pose: Pose },
     #[error("{source_name}: {message}")]
     BadTable { source_name: String, message: String },
     #[error("bad graph options: {0}")]
@@ -373,10 +375,13 @@ impl NavGraph {
     /// must be on the map (`OffMap`) and in a free cell (`Occupied`); on other graphs it must
     /// be within one cell of a state (`NotNearGraph`). The heading is the nearest one there.
     pub fn state_at(&self, pose: &Pose, what: &str) -> Result<StateId, MapError> {
+        if !(pose.x.is_finite() && pose.y.is_finite() && pose.yaw.is_finite()) {
+            return Err(MapError::NonFinite { what: what.into(), pose: *pose });
+        }
         if let Some(g) = &self.grid {
             let c = g.frame.world_to_cell(pose.x, pose.y);
             let [min_x, min_y, max_x, max_y] = g.bounds();
-            if !g.in_bounds(c) || !pose.x.is_finite() || !pose.y.is_finite() {
+            if !g.in_bounds(c) {
                 return Err(MapError::OffMap { what: what.into(), x: pose.x, y: pose.y, min_x, min_y, max_x, max_y });
             }
             if !g.is_free(c) || !self.cell_pos.contains_key(&c) {
@@ -395,6 +400,9 @@ impl NavGraph {
     /// nearest heading there. Never fails on a non-empty graph (a localizer's estimate may fall
     /// in a wall or off the map; the nearest free state is the best belief).
     pub fn snap(&self, pose: &Pose) -> Result<StateId, MapError> {
+        if !(pose.x.is_finite() && pose.y.is_finite() && pose.yaw.is_finite()) {
+            return Err(MapError::NonFinite { what: "snapped".into(), pose: *pose });
+        }
         let (k, _) = self.nearest_position(pose).ok_or(MapError::EmptyGraph)?;
         Ok(self.heading_at(k, pose.yaw))
     }
