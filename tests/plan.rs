@@ -347,6 +347,25 @@ fn static_map_file_errors_name_the_file_or_key() {
 }
 
 #[test]
+fn png_map_averages_the_channels() {
+    let d = tempfile::tempdir().unwrap();
+    // (254, 254, 254) free; (0, 0, 0) occupied; (250, 200, 165) averages to 205: unknown.
+    let img = RgbImage::from_fn(3, 1, |x, _| match x {
+        0 => Rgb([254, 254, 254]),
+        1 => Rgb([0, 0, 0]),
+        _ => Rgb([250, 200, 165]),
+    });
+    img.save(d.path().join("m.png")).unwrap();
+    let yaml = d.path().join("m.yaml");
+    std::fs::write(&yaml, "image: m.png\nresolution: 0.1\norigin: [1.0, 2.0, 0.0]\nnegate: false\noccupied_thresh: 0.65\nfree_thresh: 0.196\nmode: trinary\n").unwrap();
+    let m = StaticMap::load(&yaml).unwrap();
+    assert_eq!(m.data, vec![0, 100, -1]);
+    std::fs::write(d.path().join("m.png"), b"not an image").unwrap();
+    let e = StaticMap::load(&yaml).unwrap_err().to_string();
+    assert!(e.contains("m.png: bad map image: not a PGM (P5/P2) and not a readable PNG/JPEG"), "{e}");
+}
+
+#[test]
 fn cell_size_inflation_and_eight_headings() {
     // An open 8x8 m room at 0.5 m resolution with one occupied pixel in the middle.
     let n = 16;
