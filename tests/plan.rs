@@ -211,17 +211,17 @@ fn transitions_unit_distances_equal_floyd_warshall() {
             }
         }
     }
-    for i in 0..n {
-        assert_eq!(distances_from(&g, i as u32).unwrap(), d[i], "from state {i}");
+    for (i, row) in d.iter().enumerate() {
+        assert_eq!(&distances_from(&g, i as u32).unwrap(), row, "from state {i}");
     }
     // Without backward (the IG-Net action set) no distance gets shorter and some get longer.
     let (_, _, g3) = world_graph(&Action::IGNET);
     let mut longer = 0;
-    for i in 0..n {
+    for (i, row) in d.iter().enumerate() {
         let d3 = distances_from(&g3, i as u32).unwrap();
-        for j in 0..n {
-            assert!(d3[j] >= d[i][j]);
-            longer += (d3[j] > d[i][j]) as usize;
+        for (a, b) in d3.iter().zip(row) {
+            assert!(a >= b);
+            longer += (a > b) as usize;
         }
     }
     assert!(longer > 0);
@@ -347,6 +347,25 @@ fn static_map_file_errors_name_the_file_or_key() {
 }
 
 #[test]
+fn png_map_averages_the_channels() {
+    let d = tempfile::tempdir().unwrap();
+    // (254, 254, 254) free; (0, 0, 0) occupied; (250, 200, 165) averages to 205: unknown.
+    let img = RgbImage::from_fn(3, 1, |x, _| match x {
+        0 => Rgb([254, 254, 254]),
+        1 => Rgb([0, 0, 0]),
+        _ => Rgb([250, 200, 165]),
+    });
+    img.save(d.path().join("m.png")).unwrap();
+    let yaml = d.path().join("m.yaml");
+    std::fs::write(&yaml, "image: m.png\nresolution: 0.1\norigin: [1.0, 2.0, 0.0]\nnegate: false\noccupied_thresh: 0.65\nfree_thresh: 0.196\nmode: trinary\n").unwrap();
+    let m = StaticMap::load(&yaml).unwrap();
+    assert_eq!(m.data, vec![0, 100, -1]);
+    std::fs::write(d.path().join("m.png"), b"not an image").unwrap();
+    let e = StaticMap::load(&yaml).unwrap_err().to_string();
+    assert!(e.contains("m.png: bad map image: not a PGM (P5/P2) and not a readable PNG/JPEG"), "{e}");
+}
+
+#[test]
 fn cell_size_inflation_and_eight_headings() {
     // An open 8x8 m room at 0.5 m resolution with one occupied pixel in the middle.
     let n = 16;
@@ -407,9 +426,26 @@ fn snapping_position_first_then_heading() {
     assert_eq!((g.state(s).cell, g.state(s).heading), (Cell { col: 1, row: 1 }, 1));
     let s = g.snap(&Pose::from_degrees(1.5, 1.5, 0.0, -80.0)).unwrap();
     assert_eq!(g.state(s).heading, 3);
+    assert!(matches!(g.snap(&Pose::new(f64::NAN, 1.0, 0.0, 0.0)), Err(MapError::NonFinite { .. })));
     // Far off the map it still snaps (the localizer's best belief), to the nearest state.
     let s = g.snap(&Pose::from_degrees(100.0, 1.0, 0.0, 0.0)).unwrap();
     assert_eq!(g.state(s).cell.col, 7);
+}
+
+#[test]
+fn snapping_equals_brute_force_nearest() {
+    let d = tempfile::tempdir().unwrap();
+    let map = StaticMap::load(&write_world_map(d.path(), 0.5)).unwrap();
+    let g = from_static_map(&map, &MapGraphOptions::default()).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    for _ in 0..2000 {
+        let p = Pose::new(rng.random_range(-3.0..8.0), rng.random_range(-3.0..6.0), 0.0, rng.random_range(-4.0..4.0));
+        let s = g.snap(&p).unwrap();
+        let best = (0..g.state_count() as u32).map(|t| g.state(t).pose.planar_distance(&p)).fold(f64::INFINITY, f64::min);
+        assert!((g.state(s).pose.planar_distance(&p) - best).abs() < 1e-12, "{p}");
+        let yaw_err = vloc::geometry::angle_diff(g.state(s).pose.yaw, p.yaw).abs();
+        assert!(yaw_err <= std::f64::consts::FRAC_PI_4 + 1e-9, "{p}");
+    }
 }
 
 #[test]

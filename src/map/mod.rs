@@ -45,6 +45,8 @@ pub enum MapError {
     NotNearGraph { what: String, x: f64, y: f64, distance: f64, max: f64 },
     #[error("the graph has no states")]
     EmptyGraph,
+    #[error("{what} pose {pose} is not finite")]
+    NonFinite { what: String, pose: Pose },
     #[error("{source_name}: {message}")]
     BadTable { source_name: String, message: String },
     #[error("bad graph options: {0}")]
@@ -163,7 +165,8 @@ pub struct NavGraph {
 pub struct NavGraphBuilder {
     graph: DiGraph<NavState, NavEdge, u32>,
     lookup: HashMap<(Cell, u32), StateId>,
-    seen_edges: std::collections::HashSet<(StateId, Action)>,
+    /// Per state, a bit per action already given an edge.
+    seen_edges: Vec<u8>,
     headings: u32,
     cell_m: f64,
 }
@@ -174,7 +177,7 @@ impl NavGraphBuilder {
         NavGraphBuilder {
             graph: DiGraph::default(),
             lookup: HashMap::new(),
-            seen_edges: Default::default(),
+            seen_edges: Vec::new(),
             headings,
             cell_m,
         }
@@ -211,10 +214,20 @@ impl NavGraphBuilder {
     /// Add an edge; the first edge for a (state, action) pair wins (a deterministic model),
     /// self-loops are dropped (an action that leaves the agent in place is a blocked one).
     /// Returns whether it was added.
+    /// Costs must be finite and non-negative (Dijkstra's precondition; the builders check theirs).
     pub fn edge(&mut self, from: StateId, to: StateId, action: Action, cost: f64) -> bool {
-        if from == to || !self.seen_edges.insert((from, action)) {
+        assert!(cost >= 0.0 && cost.is_finite(), "edge cost {cost}: expected finite and >= 0");
+        if from == to {
             return false;
         }
+        if self.seen_edges.len() <= from as usize {
+            self.seen_edges.resize(self.graph.node_count().max(from as usize + 1), 0);
+        }
+        let bit = 1u8 << action.index();
+        if self.seen_edges[from as usize] & bit != 0 {
+            return false;
+        }
+        self.seen_edges[from as usize] |= bit;
         self.graph.add_edge(NodeIndex::new(from as usize), NodeIndex::new(to as usize), NavEdge { action, cost });
         true
     }
@@ -362,10 +375,13 @@ impl NavGraph {
     /// must be on the map (`OffMap`) and in a free cell (`Occupied`); on other graphs it must
     /// be within one cell of a state (`NotNearGraph`). The heading is the nearest one there.
     pub fn state_at(&self, pose: &Pose, what: &str) -> Result<StateId, MapError> {
+        if !(pose.x.is_finite() && pose.y.is_finite() && pose.yaw.is_finite()) {
+            return Err(MapError::NonFinite { what: what.into(), pose: *pose });
+        }
         if let Some(g) = &self.grid {
             let c = g.frame.world_to_cell(pose.x, pose.y);
             let [min_x, min_y, max_x, max_y] = g.bounds();
-            if !g.in_bounds(c) || !pose.x.is_finite() || !pose.y.is_finite() {
+            if !g.in_bounds(c) {
                 return Err(MapError::OffMap { what: what.into(), x: pose.x, y: pose.y, min_x, min_y, max_x, max_y });
             }
             if !g.is_free(c) || !self.cell_pos.contains_key(&c) {
@@ -384,6 +400,9 @@ impl NavGraph {
     /// nearest heading there. Never fails on a non-empty graph (a localizer's estimate may fall
     /// in a wall or off the map; the nearest free state is the best belief).
     pub fn snap(&self, pose: &Pose) -> Result<StateId, MapError> {
+        if !(pose.x.is_finite() && pose.y.is_finite() && pose.yaw.is_finite()) {
+            return Err(MapError::NonFinite { what: "snapped".into(), pose: *pose });
+        }
         let (k, _) = self.nearest_position(pose).ok_or(MapError::EmptyGraph)?;
         Ok(self.heading_at(k, pose.yaw))
     }
@@ -418,6 +437,31 @@ impl NavGraph {
                 if let Some(&k) = self.cell_pos.get(&c) {
                     let p = &self.positions[k];
                     return Some((k, (p.x - pose.x).hypot(p.y - pose.y)));
+                }
+                // Search square rings of cells outward; a cell on ring r has its centre at least
+                // (r - 0.5) cells from the point, so stop once that exceeds the best distance.
+                // Far from every state (rings > 64) the linear scan below is cheaper.
+                let mut best: Option<(usize, f64)> = None;
+                for r in 1..=64i64 {
+                    if let Some((_, d)) = best {
+                        if (r as f64 - 0.5) * f.resolution > d {
+                            return best;
+                        }
+                    }
+                    for dy in -r..=r {
+                        let step = if dy == -r || dy == r { 1 } else { 2 * r };
+                        let mut dx = -r;
+                        while dx <= r {
+                            if let Some(&k) = self.cell_pos.get(&Cell { col: c.col + dx, row: c.row + dy }) {
+                                let p = &self.positions[k];
+                                let d = (p.x - pose.x).hypot(p.y - pose.y);
+                                if best.is_none_or(|(bk, bd)| d < bd || (d == bd && k < bk)) {
+                                    best = Some((k, d));
+                                }
+                            }
+                            dx += step;
+                        }
+                    }
                 }
             }
         }
