@@ -229,3 +229,35 @@ fn cli_embed_json_and_models_list() {
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v.as_array().unwrap().len(), 3);
 }
+
+/// The real Lite0 weights with the documented preprocessing ((x - 127) / 128) classify real photos:
+/// chelsea (a tabby cat) into the ImageNet cat classes 281-285, coffee (a cup of espresso) as 967.
+/// Also prints the ImageNet-mean/std alternative's confidence, which the checkpoint was not trained for.
+#[test]
+fn lite0_classifies_real_photos_with_its_preprocessing() {
+    let (Some(py), Some(w)) = (python(), lite0_weights()) else { return };
+    let dir = reference(&py, "photos", &[]);
+    let m = efficientnet_lite0::EfficientNetLite::new(vb(&w), efficientnet_lite0::Config::lite0()).unwrap();
+    let imagenet = features::Preprocess {
+        mean: features::preprocess::IMAGENET_MEAN.map(|v| v * 255.0),
+        std: features::preprocess::IMAGENET_STD.map(|v| v * 255.0),
+        description: "ImageNet mean/std (not what Lite0 was trained with)",
+        ..features::Preprocess::efficientnet_lite0()
+    };
+    let top = |p: &features::Preprocess, img: &image::RgbImage| -> (usize, f32) {
+        let x = p.tensor(std::slice::from_ref(img), &Device::Cpu).unwrap();
+        let logits = m.logits(&m.pooled(&x).unwrap()).unwrap();
+        let probs: Vec<f32> = candle_nn::ops::softmax_last_dim(&logits).unwrap().squeeze(0).unwrap().to_vec1().unwrap();
+        let (i, p) = probs.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).unwrap();
+        (i, *p)
+    };
+    for (file, classes) in [("chelsea.png", 281..=285usize), ("coffee.png", 967..=967)] {
+        let img = features::read_image(&dir.path().join(file)).unwrap();
+        let (cls, p) = top(&features::preprocess_for("efficientnet-lite0").unwrap(), &img);
+        let (alt_cls, alt_p) = top(&imagenet, &img);
+        eprintln!("{file}: top-1 class {cls} p={p:.3} with (x-127)/128; ImageNet mean/std would give {alt_cls} p={alt_p:.3}");
+        assert!(classes.contains(&cls), "{file}: top-1 class {cls} (p={p:.3}), expected {classes:?}");
+        // The checkpoint's own normalisation is the more confident one on both photos.
+        assert!(p > alt_p, "{file}: (x-127)/128 p={p:.3} <= ImageNet mean/std p={alt_p:.3}");
+    }
+}

@@ -29,7 +29,8 @@ pub struct Preprocess {
     pub mean: [f32; 3],
     /// In 0..255 pixel units.
     pub std: [f32; 3],
-    description: &'static str,
+    /// What `describe()` returns (recorded in index metadata).
+    pub description: &'static str,
 }
 
 impl Preprocess {

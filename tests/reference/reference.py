@@ -11,6 +11,7 @@ plus, for the random-weight models, the weight files in the checkpoint key layou
   reference.py lite0 --weights models/efficientnet-lite0.safetensors --out DIR
   reference.py vgg16 --out DIR        (random weights: torchvision .safetensors + zip .pth, timm .safetensors)
   reference.py mae --out DIR          (random weights, small ViT: depth 2, hidden 64, 224 px, HF keys)
+  reference.py photos --out DIR       (real photos shipped by scikit-image: chelsea.png, coffee.png)
 """
 import argparse
 import math
@@ -333,10 +334,21 @@ def cmd_mae(args):
     save_file({"input": x, "cls": c(cls), "mean": c(mean)}, os.path.join(args.out, "mae.safetensors"))
 
 
+def cmd_photos(args):
+    """Copy real photos shipped inside scikit-image (no download) for the ImageNet sanity check."""
+    import shutil
+
+    from skimage import data
+
+    src = os.path.dirname(data.__file__)
+    for name in ("chelsea.png", "coffee.png"):
+        shutil.copy(os.path.join(src, name), os.path.join(args.out, name))
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
-    for name in ("lite0", "vgg16", "mae"):
+    for name in ("lite0", "vgg16", "mae", "photos"):
         s = sub.add_parser(name)
         s.add_argument("--out", required=True)
         s.add_argument("--seed", type=int, default=7)
@@ -344,7 +356,7 @@ def main():
             s.add_argument("--weights", required=True)
     args = ap.parse_args()
     os.makedirs(args.out, exist_ok=True)
-    {"lite0": cmd_lite0, "vgg16": cmd_vgg16, "mae": cmd_mae}[args.cmd](args)
+    {"lite0": cmd_lite0, "vgg16": cmd_vgg16, "mae": cmd_mae, "photos": cmd_photos}[args.cmd](args)
 
 
 if __name__ == "__main__":
