@@ -48,14 +48,6 @@ impl Act {
             Act::Relu6 => v.clamp(0.0, 6.0),
         }
     }
-
-    pub fn tensor(self, x: &Tensor) -> Result<Tensor> {
-        match self {
-            Act::None => Ok(x.clone()),
-            Act::Relu => x.relu(),
-            Act::Relu6 => x.clamp(0f32, 6f32),
-        }
-    }
 }
 
 /// Depthwise k x k convolution with TF "SAME" padding, a per-channel bias and a fused activation,
@@ -170,14 +162,63 @@ impl Module for DepthwiseConv {
     }
 }
 
+/// `act(x + bias[c])` over `(n, c, ...)` in one pass: candle's broadcast add plus clamp would be
+/// three passes through strided (slow) broadcasting paths on the largest tensors of the network.
+#[derive(Debug, Clone)]
+pub struct BiasAct {
+    bias: Vec<f32>,
+    act: Act,
+}
+
+impl BiasAct {
+    pub fn new(bias: &Tensor, act: Act) -> Result<Self> {
+        Ok(Self { bias: bias.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?, act })
+    }
+}
+
+impl CustomOp1 for BiasAct {
+    fn name(&self) -> &'static str {
+        "bias-act"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let dims = layout.shape().dims();
+        if dims.len() < 2 || dims[1] != self.bias.len() {
+            candle_core::bail!("bias-act: input {dims:?}, bias of {}", self.bias.len());
+        }
+        let src = match storage {
+            CpuStorage::F32(v) => v.as_slice(),
+            _ => candle_core::bail!("bias-act: f32 input expected"),
+        };
+        let (start, end) = layout
+            .contiguous_offsets()
+            .ok_or_else(|| candle_core::Error::Msg("bias-act: contiguous input expected".into()))?;
+        let src = &src[start..end];
+        let c = self.bias.len();
+        let plane = dims[2..].iter().product::<usize>().max(1);
+        let mut dst = vec![0f32; src.len()];
+        dst.par_chunks_mut(plane).zip(src.par_chunks(plane)).enumerate().for_each(|(p, (o, i))| {
+            let b = self.bias[p % c];
+            for (o, i) in o.iter_mut().zip(i) {
+                *o = self.act.apply(i + b);
+            }
+        });
+        Ok((CpuStorage::F32(dst), layout.shape().clone()))
+    }
+}
+
+impl Module for BiasAct {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        x.contiguous()?.apply_op1_no_bwd(self)
+    }
+}
+
 /// 1x1 convolution as one matmul per batch, `(cout, cin) x (cin, h*w)`, plus bias and activation.
 #[derive(Debug, Clone)]
 pub struct PointwiseConv {
     /// `(cout, cin)`
     weight: Tensor,
-    /// `(cout, 1)` for broadcasting over pixels
-    bias: Tensor,
-    act: Act,
+    bias_act: BiasAct,
 }
 
 impl PointwiseConv {
@@ -185,7 +226,7 @@ impl PointwiseConv {
     pub fn new(weight: &Tensor, bias: &Tensor, act: Act) -> Result<Self> {
         let cout = weight.dim(0)?;
         let weight = weight.reshape((cout, ()))?.contiguous()?;
-        Ok(Self { weight, bias: bias.reshape((cout, 1))?, act })
+        Ok(Self { weight, bias_act: BiasAct::new(bias, act)? })
     }
 }
 
@@ -194,8 +235,8 @@ impl Module for PointwiseConv {
         let (n, c, h, w) = x.dims4()?;
         let cout = self.weight.dim(0)?;
         let x = x.reshape((n, c, h * w))?;
-        let y = self.weight.broadcast_left(n)?.matmul(&x)?.broadcast_add(&self.bias)?;
-        self.act.tensor(&y)?.reshape((n, cout, h, w))
+        let y = self.weight.broadcast_left(n)?.matmul(&x)?;
+        self.bias_act.forward(&y)?.reshape((n, cout, h, w))
     }
 }
 
@@ -203,15 +244,13 @@ impl Module for PointwiseConv {
 #[derive(Debug, Clone)]
 pub struct SameConv {
     weight: Tensor,
-    bias: Tensor,
+    bias_act: BiasAct,
     stride: usize,
-    act: Act,
 }
 
 impl SameConv {
     pub fn new(weight: Tensor, bias: &Tensor, stride: usize, act: Act) -> Result<Self> {
-        let cout = weight.dim(0)?;
-        Ok(Self { weight, bias: bias.reshape((1, cout, 1, 1))?, stride, act })
+        Ok(Self { weight, bias_act: BiasAct::new(bias, act)?, stride })
     }
 }
 
@@ -222,8 +261,7 @@ impl Module for SameConv {
         let (pt, pb) = same_padding(h, k, self.stride);
         let (pl, pr) = same_padding(w, k, self.stride);
         let x = x.pad_with_zeros(2, pt, pb)?.pad_with_zeros(3, pl, pr)?;
-        let y = x.conv2d(&self.weight, 0, self.stride, 1, 1)?.broadcast_add(&self.bias)?;
-        self.act.tensor(&y)
+        self.bias_act.forward(&x.conv2d(&self.weight, 0, self.stride, 1, 1)?)
     }
 }
 

@@ -8,6 +8,7 @@
 //!   i.e. classifier.0 reshaped in the same C,H,W order as torchvision's flatten), `pre_logits.fc2`
 //!   (1x1 conv), `head.fc` (unused).
 
+use super::layers::{Act, BiasAct};
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
 
@@ -69,7 +70,7 @@ impl Config {
 #[derive(Debug, Clone)]
 enum Layer {
     /// 3x3 conv, padding 1, then ReLU.
-    Conv { weight: Tensor, bias: Tensor },
+    Conv { weight: Tensor, bias: BiasAct },
     MaxPool,
 }
 
@@ -91,7 +92,7 @@ impl Vgg16 {
                 Some(cout) => {
                     let v = vb.pp("features").pp(idx);
                     let weight = v.get((*cout, cin, 3, 3), "weight")?;
-                    let bias = v.get(*cout, "bias")?.reshape((1, *cout, 1, 1))?;
+                    let bias = BiasAct::new(&v.get(*cout, "bias")?, Act::Relu)?;
                     layers.push(Layer::Conv { weight, bias });
                     cin = *cout;
                     idx += 2; // conv, ReLU
@@ -138,7 +139,7 @@ impl Vgg16 {
         let mut h = x.clone();
         for l in &self.layers {
             h = match l {
-                Layer::Conv { weight, bias } => h.conv2d(weight, 1, 1, 1, 1)?.broadcast_add(bias)?.relu()?,
+                Layer::Conv { weight, bias } => bias.forward(&h.conv2d(weight, 1, 1, 1, 1)?)?,
                 Layer::MaxPool => h.max_pool2d(2)?,
             };
         }
