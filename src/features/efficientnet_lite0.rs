@@ -149,7 +149,20 @@ impl EfficientNetLite {
     }
 
     /// `(n, 3, h, w)` normalised input -> `(n, 1280)` pooled head features (the descriptor, before L2).
+    ///
+    /// Images go through the network one at a time: nothing couples them at inference, and one
+    /// image's activations (<= 5 MB) stay in cache where a batch of 8 (~40 MB per layer) does not,
+    /// which measured 1.7x slower per image.
     pub fn pooled(&self, x: &Tensor) -> Result<Tensor> {
+        let n = x.dim(0)?;
+        if n > 1 {
+            let per: Vec<Tensor> = (0..n).map(|i| self.pooled_one(&x.narrow(0, i, 1)?)).collect::<Result<_>>()?;
+            return Tensor::cat(&per, 0);
+        }
+        self.pooled_one(x)
+    }
+
+    fn pooled_one(&self, x: &Tensor) -> Result<Tensor> {
         let mut h = self.stem.forward(x)?;
         for b in &self.blocks {
             h = b.forward(&h)?;

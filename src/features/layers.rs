@@ -40,12 +40,13 @@ pub enum Act {
 }
 
 impl Act {
+    /// In place over a slice; the match is outside the loop so each arm vectorises (max/min).
     #[inline]
-    fn apply(self, v: f32) -> f32 {
+    fn apply_slice(self, d: &mut [f32]) {
         match self {
-            Act::None => v,
-            Act::Relu => v.max(0.0),
-            Act::Relu6 => v.clamp(0.0, 6.0),
+            Act::None => {}
+            Act::Relu => d.iter_mut().for_each(|v| *v = v.max(0.0)),
+            Act::Relu6 => d.iter_mut().for_each(|v| *v = v.max(0.0).min(6.0)),
         }
     }
 }
@@ -120,11 +121,7 @@ impl DepthwiseConv {
                 }
             }
         }
-        if self.act != Act::None {
-            for v in dst.iter_mut() {
-                *v = self.act.apply(*v);
-            }
-        }
+        self.act.apply_slice(dst);
     }
 }
 
@@ -199,9 +196,8 @@ impl CustomOp1 for BiasAct {
         let mut dst = vec![0f32; src.len()];
         dst.par_chunks_mut(plane).zip(src.par_chunks(plane)).enumerate().for_each(|(p, (o, i))| {
             let b = self.bias[p % c];
-            for (o, i) in o.iter_mut().zip(i) {
-                *o = self.act.apply(i + b);
-            }
+            o.iter_mut().zip(i).for_each(|(o, i)| *o = i + b);
+            self.act.apply_slice(o);
         });
         Ok((CpuStorage::F32(dst), layout.shape().clone()))
     }
@@ -213,30 +209,82 @@ impl Module for BiasAct {
     }
 }
 
-/// 1x1 convolution as one matmul per batch, `(cout, cin) x (cin, h*w)`, plus bias and activation.
+/// 1x1 convolution: per image one gemm `(cout, cin) x (cin, h*w)` accumulating into an output
+/// pre-filled with the bias, then the activation in place. (candle's batched matmul with a
+/// broadcast weight plus a broadcast bias add cost several times the gemm itself here.)
 #[derive(Debug, Clone)]
 pub struct PointwiseConv {
-    /// `(cout, cin)`
-    weight: Tensor,
-    bias_act: BiasAct,
+    /// `(cout, cin)` row-major
+    weight: Vec<f32>,
+    bias: Vec<f32>,
+    cin: usize,
+    cout: usize,
+    act: Act,
 }
 
 impl PointwiseConv {
     /// `weight` of shape `(cout, cin, 1, 1)` or `(cout, cin)`; `bias` `(cout,)`.
     pub fn new(weight: &Tensor, bias: &Tensor, act: Act) -> Result<Self> {
-        let cout = weight.dim(0)?;
-        let weight = weight.reshape((cout, ()))?.contiguous()?;
-        Ok(Self { weight, bias_act: BiasAct::new(bias, act)? })
+        let (cout, cin) = (weight.dim(0)?, weight.elem_count() / weight.dim(0)?);
+        Ok(Self {
+            weight: weight.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?,
+            bias: bias.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?,
+            cin,
+            cout,
+            act,
+        })
+    }
+}
+
+impl CustomOp1 for PointwiseConv {
+    fn name(&self) -> &'static str {
+        "pointwise-conv"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (n, c, h, w) = layout.shape().dims4()?;
+        if c != self.cin {
+            candle_core::bail!("pointwise conv: input has {c} channels, weights {}", self.cin);
+        }
+        let src = match storage {
+            CpuStorage::F32(v) => v.as_slice(),
+            _ => candle_core::bail!("pointwise conv: f32 input expected"),
+        };
+        let (start, end) = layout
+            .contiguous_offsets()
+            .ok_or_else(|| candle_core::Error::Msg("pointwise conv: contiguous input expected".into()))?;
+        let src = &src[start..end];
+        let hw = h * w;
+        let mut dst = vec![0f32; n * self.cout * hw];
+        let threads = rayon::current_num_threads();
+        let par = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
+        for (i, out) in dst.chunks_mut(self.cout * hw).enumerate() {
+            for (row, b) in out.chunks_mut(hw).zip(&self.bias) {
+                row.fill(*b);
+            }
+            let x = &src[i * c * hw..(i + 1) * c * hw];
+            // SAFETY: `out` is cout x hw row-major (row stride hw), `weight` cout x cin (row
+            // stride cin), `x` cin x hw (row stride hw); all three slices have exactly these sizes.
+            unsafe {
+                gemm::gemm(
+                    self.cout, hw, self.cin,
+                    out.as_mut_ptr(), 1, hw as isize, true,
+                    self.weight.as_ptr(), 1, self.cin as isize,
+                    x.as_ptr(), 1, hw as isize,
+                    1.0f32, 1.0f32, false, false, false, par,
+                );
+            }
+        }
+        if self.act != Act::None {
+            dst.par_chunks_mut(hw.max(1)).for_each(|p| self.act.apply_slice(p));
+        }
+        Ok((CpuStorage::F32(dst), Shape::from((n, self.cout, h, w))))
     }
 }
 
 impl Module for PointwiseConv {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (n, c, h, w) = x.dims4()?;
-        let cout = self.weight.dim(0)?;
-        let x = x.reshape((n, c, h * w))?;
-        let y = self.weight.broadcast_left(n)?.matmul(&x)?;
-        self.bias_act.forward(&y)?.reshape((n, cout, h, w))
+        x.contiguous()?.apply_op1_no_bwd(self)
     }
 }
 
