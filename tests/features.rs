@@ -129,6 +129,11 @@ fn mae_encoder_matches_numpy_reference() {
             compare(&format!("mae {key} ({f})"), &m.forward(&r["input"]).unwrap(), &r[key]);
         }
     }
+    // The fixed sin-cos position embeddings computed in Rust equal the checkpoint's (numpy MAE formula).
+    let ck = load_st(&d.join("mae_small.safetensors"));
+    let pos = mae::sincos_position_embeddings(64, 14, &Device::Cpu).unwrap();
+    let diff = (pos - &ck["vit.embeddings.position_embeddings"]).unwrap().abs().unwrap().max_all().unwrap();
+    assert!(diff.to_scalar::<f32>().unwrap() < 1e-6, "sin-cos position embeddings differ by {diff}");
     // Batched and single-image forward passes agree.
     let m = mae::MaeEncoder::new(vb(&d.join("mae_small.safetensors")), mae_small(), mae::Pool::Cls).unwrap();
     let both = m.forward(&r["input"]).unwrap();

@@ -6,7 +6,7 @@
 //!
 //! At inference there is no random masking: every patch is kept (the order of kept patches does not
 //! matter for either pooling). The fixed sin-cos `position_embeddings` (1, 1 + patches, hidden) are
-//! read from the checkpoint. Pre-LN blocks, exact (erf) GELU, LayerNorm eps 1e-12 as in the HF config.
+//! read from the checkpoint, or computed as MAE defines them when a checkpoint leaves them out. Pre-LN blocks, exact (erf) GELU, LayerNorm eps 1e-12 as in the HF config.
 
 use candle_core::{Module, Result, Tensor, D};
 use candle_nn::{layer_norm, linear, LayerNorm, LayerNormConfig, Linear, VarBuilder};
@@ -62,6 +62,25 @@ impl Config {
         let per_layer = 4 * t * d * d + 2 * t * t * d + 2 * t * d * self.mlp as u64;
         n * 3 * (self.patch * self.patch) as u64 * d + self.layers as u64 * per_layer
     }
+}
+
+/// MAE's fixed 2-D sin-cos position embeddings (`get_2d_sincos_pos_embed` with a CLS row of zeros):
+/// `(1, 1 + grid^2, hidden)`; for patch (row i, column j) the first half of the vector encodes j and
+/// the second half i, each half `[sin(pos * w_k)..., cos(pos * w_k)...]` with `w_k = 10000^(-k / (hidden/4))`.
+pub fn sincos_position_embeddings(hidden: usize, grid: usize, device: &candle_core::Device) -> Result<Tensor> {
+    if hidden % 4 != 0 {
+        candle_core::bail!("sin-cos position embeddings need hidden % 4 == 0, got {hidden}");
+    }
+    let quarter = hidden / 4;
+    let omega: Vec<f64> = (0..quarter).map(|k| 1.0 / 10000f64.powf(k as f64 / quarter as f64)).collect();
+    let mut data = vec![0f32; hidden]; // CLS
+    for m in 0..grid * grid {
+        for pos in [m % grid, m / grid] {
+            data.extend(omega.iter().map(|w| (pos as f64 * w).sin() as f32));
+            data.extend(omega.iter().map(|w| (pos as f64 * w).cos() as f32));
+        }
+    }
+    Tensor::from_vec(data, (1, grid * grid + 1, hidden), device)
 }
 
 #[derive(Debug, Clone)]
@@ -152,7 +171,11 @@ impl MaeEncoder {
         let patch_weight = proj.get((c.hidden, 3, c.patch, c.patch), "weight")?;
         let patch_bias = proj.get(c.hidden, "bias")?.reshape((1, c.hidden, 1, 1))?;
         let cls = e.get((1, 1, c.hidden), "cls_token")?;
-        let pos = e.get((1, c.patches() + 1, c.hidden), "position_embeddings")?;
+        let pos = if e.contains_tensor("position_embeddings") {
+            e.get((1, c.patches() + 1, c.hidden), "position_embeddings")?
+        } else {
+            sincos_position_embeddings(c.hidden, c.image_size / c.patch, e.device())?
+        };
         let blocks = (0..c.layers)
             .map(|i| Block::new(vb.pp("encoder").pp("layer").pp(i), c))
             .collect::<Result<Vec<_>>>()?;

@@ -238,14 +238,16 @@ def cmd_vgg16(args):
 
 def sincos_2d(dim, grid, cls=True):
     """MAE's fixed 2-D sin-cos position embeddings (get_2d_sincos_pos_embed), CLS row zero."""
-    gh, gw = np.meshgrid(np.arange(grid, dtype=np.float64), np.arange(grid, dtype=np.float64), indexing="xy")
+    # As MAE/HF write it: grid = meshgrid(grid_w, grid_h) ("xy": grid[0] varies along a row, i.e.
+    # is the column index), emb = concat(1d(grid[0]), 1d(grid[1])).
+    g0, g1 = np.meshgrid(np.arange(grid, dtype=np.float64), np.arange(grid, dtype=np.float64))
 
     def one(d, pos):
         omega = 1.0 / 10000 ** (np.arange(d // 2, dtype=np.float64) / (d / 2.0))
         out = np.einsum("m,d->md", pos.reshape(-1), omega)
         return np.concatenate([np.sin(out), np.cos(out)], axis=1)
 
-    emb = np.concatenate([one(dim // 2, gw), one(dim // 2, gh)], axis=1)
+    emb = np.concatenate([one(dim // 2, g0), one(dim // 2, g1)], axis=1)
     if cls:
         emb = np.concatenate([np.zeros((1, dim)), emb], axis=0)
     return emb
