@@ -94,7 +94,10 @@ pub fn macs(model: &str) -> Result<u64, FeatureError> {
     })
 }
 
-fn build(model: &str) -> Result<(Box<dyn Module>, String, Option<PathBuf>), FeatureError> {
+/// A benchmark model, its weights label ("real"/"random") and the real weights' path if used.
+type Built = (Box<dyn Module>, String, Option<PathBuf>);
+
+fn build(model: &str) -> Result<Built, FeatureError> {
     Ok(match model {
         "efficientnet-lite0" => {
             let path = super::default_weights_path(model)?;

@@ -46,6 +46,8 @@ impl Act {
         match self {
             Act::None => {}
             Act::Relu => d.iter_mut().for_each(|v| *v = v.max(0.0)),
+            // max/min rather than clamp: same result on finite values, and it vectorises.
+            #[allow(clippy::manual_clamp)]
             Act::Relu6 => d.iter_mut().for_each(|v| *v = v.max(0.0).min(6.0)),
         }
     }
@@ -84,7 +86,8 @@ impl DepthwiseConv {
         })
     }
 
-    fn plane(&self, c: usize, src: &[f32], h: usize, w: usize, dst: &mut [f32], oh: usize, ow: usize) {
+    /// One channel plane: `src` is `h x w`, `dst` is `oh x ow`.
+    fn plane(&self, c: usize, src: &[f32], (h, w): (usize, usize), dst: &mut [f32], (oh, ow): (usize, usize)) {
         let (k, s) = (self.k, self.stride);
         let (pt, _) = same_padding(h, k, s);
         let (pl, _) = same_padding(w, k, s);
@@ -147,7 +150,7 @@ impl CustomOp1 for DepthwiseConv {
         let mut dst = vec![0f32; n * c * oh * ow];
         dst.par_chunks_mut(oh * ow).enumerate().for_each(|(p, out)| {
             let plane = &src[p * h * w..(p + 1) * h * w];
-            self.plane(p % c, plane, h, w, out, oh, ow);
+            self.plane(p % c, plane, (h, w), out, (oh, ow));
         });
         Ok((CpuStorage::F32(dst), Shape::from((n, c, oh, ow))))
     }
