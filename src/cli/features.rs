@@ -66,8 +66,16 @@ pub fn run(c: FeaturesCmd) -> anyhow::Result<()> {
 fn print_descriptors(ex: &dyn FeatureExtractor, images: &[PathBuf], descs: &[Vec<f32>], json: bool) -> anyhow::Result<()> {
     for (img, d) in images.iter().zip(descs) {
         if json {
-            let o = serde_json::json!({"image": img.display().to_string(), "model": ex.name(), "dim": ex.dim(), "descriptor": d});
-            println!("{o}");
+            // A struct (not json!) keeps the documented key order: image, model, dim, descriptor.
+            #[derive(serde::Serialize)]
+            struct Line<'a> {
+                image: String,
+                model: &'a str,
+                dim: usize,
+                descriptor: &'a [f32],
+            }
+            let line = Line { image: img.display().to_string(), model: ex.name(), dim: ex.dim(), descriptor: d };
+            println!("{}", serde_json::to_string(&line)?);
         } else {
             let head: Vec<String> = d.iter().take(6).map(|v| format!("{v:+.4}")).collect();
             println!("{}\t{}\t{}-d\t[{} ...]", img.display(), ex.name(), ex.dim(), head.join(", "));
