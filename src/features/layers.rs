@@ -40,20 +40,15 @@ pub enum Act {
 }
 
 impl Act {
+    /// In place over a slice; the match is outside the loop so each arm vectorises (max/min).
     #[inline]
-    fn apply(self, v: f32) -> f32 {
+    fn apply_slice(self, d: &mut [f32]) {
         match self {
-            Act::None => v,
-            Act::Relu => v.max(0.0),
-            Act::Relu6 => v.clamp(0.0, 6.0),
-        }
-    }
-
-    pub fn tensor(self, x: &Tensor) -> Result<Tensor> {
-        match self {
-            Act::None => Ok(x.clone()),
-            Act::Relu => x.relu(),
-            Act::Relu6 => x.clamp(0f32, 6f32),
+            Act::None => {}
+            Act::Relu => d.iter_mut().for_each(|v| *v = v.max(0.0)),
+            // max/min rather than clamp: same result on finite values, and it vectorises.
+            #[allow(clippy::manual_clamp)]
+            Act::Relu6 => d.iter_mut().for_each(|v| *v = v.max(0.0).min(6.0)),
         }
     }
 }
@@ -91,7 +86,8 @@ impl DepthwiseConv {
         })
     }
 
-    fn plane(&self, c: usize, src: &[f32], h: usize, w: usize, dst: &mut [f32], oh: usize, ow: usize) {
+    /// One channel plane: `src` is `h x w`, `dst` is `oh x ow`.
+    fn plane(&self, c: usize, src: &[f32], (h, w): (usize, usize), dst: &mut [f32], (oh, ow): (usize, usize)) {
         let (k, s) = (self.k, self.stride);
         let (pt, _) = same_padding(h, k, s);
         let (pl, _) = same_padding(w, k, s);
@@ -128,11 +124,7 @@ impl DepthwiseConv {
                 }
             }
         }
-        if self.act != Act::None {
-            for v in dst.iter_mut() {
-                *v = self.act.apply(*v);
-            }
-        }
+        self.act.apply_slice(dst);
     }
 }
 
@@ -158,7 +150,7 @@ impl CustomOp1 for DepthwiseConv {
         let mut dst = vec![0f32; n * c * oh * ow];
         dst.par_chunks_mut(oh * ow).enumerate().for_each(|(p, out)| {
             let plane = &src[p * h * w..(p + 1) * h * w];
-            self.plane(p % c, plane, h, w, out, oh, ow);
+            self.plane(p % c, plane, (h, w), out, (oh, ow));
         });
         Ok((CpuStorage::F32(dst), Shape::from((n, c, oh, ow))))
     }
@@ -170,32 +162,132 @@ impl Module for DepthwiseConv {
     }
 }
 
-/// 1x1 convolution as one matmul per batch, `(cout, cin) x (cin, h*w)`, plus bias and activation.
+/// `act(x + bias[c])` over `(n, c, ...)` in one pass: candle's broadcast add plus clamp would be
+/// three passes through strided (slow) broadcasting paths on the largest tensors of the network.
+#[derive(Debug, Clone)]
+pub struct BiasAct {
+    bias: Vec<f32>,
+    act: Act,
+}
+
+impl BiasAct {
+    pub fn new(bias: &Tensor, act: Act) -> Result<Self> {
+        Ok(Self { bias: bias.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?, act })
+    }
+}
+
+impl CustomOp1 for BiasAct {
+    fn name(&self) -> &'static str {
+        "bias-act"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let dims = layout.shape().dims();
+        if dims.len() < 2 || dims[1] != self.bias.len() {
+            candle_core::bail!("bias-act: input {dims:?}, bias of {}", self.bias.len());
+        }
+        let src = match storage {
+            CpuStorage::F32(v) => v.as_slice(),
+            _ => candle_core::bail!("bias-act: f32 input expected"),
+        };
+        let (start, end) = layout
+            .contiguous_offsets()
+            .ok_or_else(|| candle_core::Error::Msg("bias-act: contiguous input expected".into()))?;
+        let src = &src[start..end];
+        let c = self.bias.len();
+        let plane = dims[2..].iter().product::<usize>().max(1);
+        let mut dst = vec![0f32; src.len()];
+        dst.par_chunks_mut(plane).zip(src.par_chunks(plane)).enumerate().for_each(|(p, (o, i))| {
+            let b = self.bias[p % c];
+            o.iter_mut().zip(i).for_each(|(o, i)| *o = i + b);
+            self.act.apply_slice(o);
+        });
+        Ok((CpuStorage::F32(dst), layout.shape().clone()))
+    }
+}
+
+impl Module for BiasAct {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        x.contiguous()?.apply_op1_no_bwd(self)
+    }
+}
+
+/// 1x1 convolution: per image one gemm `(cout, cin) x (cin, h*w)` accumulating into an output
+/// pre-filled with the bias, then the activation in place. (candle's batched matmul with a
+/// broadcast weight plus a broadcast bias add cost several times the gemm itself here.)
 #[derive(Debug, Clone)]
 pub struct PointwiseConv {
-    /// `(cout, cin)`
-    weight: Tensor,
-    /// `(cout, 1)` for broadcasting over pixels
-    bias: Tensor,
+    /// `(cout, cin)` row-major
+    weight: Vec<f32>,
+    bias: Vec<f32>,
+    cin: usize,
+    cout: usize,
     act: Act,
 }
 
 impl PointwiseConv {
     /// `weight` of shape `(cout, cin, 1, 1)` or `(cout, cin)`; `bias` `(cout,)`.
     pub fn new(weight: &Tensor, bias: &Tensor, act: Act) -> Result<Self> {
-        let cout = weight.dim(0)?;
-        let weight = weight.reshape((cout, ()))?.contiguous()?;
-        Ok(Self { weight, bias: bias.reshape((cout, 1))?, act })
+        let (cout, cin) = (weight.dim(0)?, weight.elem_count() / weight.dim(0)?);
+        Ok(Self {
+            weight: weight.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?,
+            bias: bias.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?,
+            cin,
+            cout,
+            act,
+        })
+    }
+}
+
+impl CustomOp1 for PointwiseConv {
+    fn name(&self) -> &'static str {
+        "pointwise-conv"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (n, c, h, w) = layout.shape().dims4()?;
+        if c != self.cin {
+            candle_core::bail!("pointwise conv: input has {c} channels, weights {}", self.cin);
+        }
+        let src = match storage {
+            CpuStorage::F32(v) => v.as_slice(),
+            _ => candle_core::bail!("pointwise conv: f32 input expected"),
+        };
+        let (start, end) = layout
+            .contiguous_offsets()
+            .ok_or_else(|| candle_core::Error::Msg("pointwise conv: contiguous input expected".into()))?;
+        let src = &src[start..end];
+        let hw = h * w;
+        let mut dst = vec![0f32; n * self.cout * hw];
+        let threads = rayon::current_num_threads();
+        let par = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
+        for (i, out) in dst.chunks_mut(self.cout * hw).enumerate() {
+            for (row, b) in out.chunks_mut(hw).zip(&self.bias) {
+                row.fill(*b);
+            }
+            let x = &src[i * c * hw..(i + 1) * c * hw];
+            // SAFETY: `out` is cout x hw row-major (row stride hw), `weight` cout x cin (row
+            // stride cin), `x` cin x hw (row stride hw); all three slices have exactly these sizes.
+            unsafe {
+                gemm::gemm(
+                    self.cout, hw, self.cin,
+                    out.as_mut_ptr(), 1, hw as isize, true,
+                    self.weight.as_ptr(), 1, self.cin as isize,
+                    x.as_ptr(), 1, hw as isize,
+                    1.0f32, 1.0f32, false, false, false, par,
+                );
+            }
+        }
+        if self.act != Act::None {
+            dst.par_chunks_mut(hw.max(1)).for_each(|p| self.act.apply_slice(p));
+        }
+        Ok((CpuStorage::F32(dst), Shape::from((n, self.cout, h, w))))
     }
 }
 
 impl Module for PointwiseConv {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (n, c, h, w) = x.dims4()?;
-        let cout = self.weight.dim(0)?;
-        let x = x.reshape((n, c, h * w))?;
-        let y = self.weight.broadcast_left(n)?.matmul(&x)?.broadcast_add(&self.bias)?;
-        self.act.tensor(&y)?.reshape((n, cout, h, w))
+        x.contiguous()?.apply_op1_no_bwd(self)
     }
 }
 
@@ -203,15 +295,13 @@ impl Module for PointwiseConv {
 #[derive(Debug, Clone)]
 pub struct SameConv {
     weight: Tensor,
-    bias: Tensor,
+    bias_act: BiasAct,
     stride: usize,
-    act: Act,
 }
 
 impl SameConv {
     pub fn new(weight: Tensor, bias: &Tensor, stride: usize, act: Act) -> Result<Self> {
-        let cout = weight.dim(0)?;
-        Ok(Self { weight, bias: bias.reshape((1, cout, 1, 1))?, stride, act })
+        Ok(Self { weight, bias_act: BiasAct::new(bias, act)?, stride })
     }
 }
 
@@ -222,8 +312,7 @@ impl Module for SameConv {
         let (pt, pb) = same_padding(h, k, self.stride);
         let (pl, pr) = same_padding(w, k, self.stride);
         let x = x.pad_with_zeros(2, pt, pb)?.pad_with_zeros(3, pl, pr)?;
-        let y = x.conv2d(&self.weight, 0, self.stride, 1, 1)?.broadcast_add(&self.bias)?;
-        self.act.tensor(&y)
+        self.bias_act.forward(&x.conv2d(&self.weight, 0, self.stride, 1, 1)?)
     }
 }
 
