@@ -16,6 +16,7 @@ pub mod index;
 pub mod localize;
 pub mod map;
 pub mod plan;
+pub mod server;
 pub mod util;
 
 pub use geometry::{Action, Pose};

@@ -24,6 +24,14 @@ pub trait PoseSource {
     fn localize(&self, image: &RgbImage) -> anyhow::Result<Pose>;
 }
 
+/// The real localizer: embed, retrieve, estimate (the configured k and estimator).
+impl PoseSource for crate::localize::Localizer {
+    fn localize(&self, image: &RgbImage) -> anyhow::Result<Pose> {
+        let mut e = self.localize_images(std::slice::from_ref(image))?;
+        Ok(e.remove(0).pose)
+    }
+}
+
 impl<T: PoseSource + ?Sized> PoseSource for &T {
     fn localize(&self, image: &RgbImage) -> anyhow::Result<Pose> {
         (**self).localize(image)
@@ -191,15 +199,21 @@ impl<P: PoseSource> LbAgent<P> {
     }
 }
 
-impl<P: PoseSource> Agent for LbAgent<P> {
-    fn name(&self) -> &str {
-        "lb"
+impl<P: PoseSource> LbAgent<P> {
+    /// Start an episode toward a known goal state (a goal given as a pose or a state id, e.g.
+    /// over HTTP) instead of a goal image to localize.
+    pub fn reset_to_state(&mut self, goal: StateId) {
+        self.goal = Some(goal);
+        self.goal_estimate = Some(self.planner.graph().state(goal).pose);
+        self.start_episode();
     }
 
-    fn reset(&mut self, goal: &Observation<'_>) -> anyhow::Result<()> {
-        let estimate = self.source.localize(goal.image)?;
-        self.goal = Some(self.planner.graph().snap(&estimate)?);
-        self.goal_estimate = Some(estimate);
+    /// Planned actions not executed yet.
+    pub fn remaining_actions(&self) -> usize {
+        self.plan.len()
+    }
+
+    fn start_episode(&mut self) {
         self.replanner.reset();
         self.plan.clear();
         self.belief = None;
@@ -209,6 +223,19 @@ impl<P: PoseSource> Agent for LbAgent<P> {
         self.log.clear();
         self.episode += 1;
         self.rng = ChaCha8Rng::seed_from_u64(self.cfg.seed ^ self.episode.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    }
+}
+
+impl<P: PoseSource> Agent for LbAgent<P> {
+    fn name(&self) -> &str {
+        "lb"
+    }
+
+    fn reset(&mut self, goal: &Observation<'_>) -> anyhow::Result<()> {
+        let estimate = self.source.localize(goal.image)?;
+        self.goal = Some(self.planner.graph().snap(&estimate)?);
+        self.goal_estimate = Some(estimate);
+        self.start_episode();
         Ok(())
     }
 

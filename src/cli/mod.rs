@@ -11,6 +11,7 @@ mod dataset;
 mod features;
 mod index;
 mod plan;
+mod serve;
 
 pub const EXIT_OK: i32 = 0;
 pub const EXIT_FAILURE: i32 = 1;
@@ -47,6 +48,8 @@ pub enum Command {
     Eval(EvalCmd),
     /// Plan the cheapest path between two poses on a ROS static map.
     Plan(plan::PlanArgs),
+    /// The HTTP service: /localize, /plan, /episodes, /healthz, /readyz, /metrics, /openapi.json.
+    Serve(serve::ServeArgs),
     /// Benchmarks printing measured figures.
     #[command(subcommand)]
     Bench(bench::BenchCmd),
@@ -76,6 +79,7 @@ pub fn main() -> i32 {
         Command::Localize(a) => index::run_localize(a),
         Command::Eval(EvalCmd::Localization(a)) => index::run_eval(a),
         Command::Plan(a) => plan::run(a),
+        Command::Serve(a) => serve::run(a),
         Command::Bench(c) => bench::run(c),
     };
     match result {

@@ -2,7 +2,6 @@
 
 use crate::geometry::Pose;
 use crate::map::MapGraphOptions;
-use crate::plan::plan_on_map;
 use std::path::PathBuf;
 
 #[derive(Debug, clap::Args)]
@@ -11,11 +10,23 @@ pub struct PlanArgs {
     #[arg(long)]
     pub map: PathBuf,
     /// Start pose X,Y,YAW (metres, metres, degrees CCW from +x).
-    #[arg(long, value_parser = parse_pose, allow_hyphen_values = true)]
-    pub from: Pose,
+    #[arg(long, value_parser = parse_pose, allow_hyphen_values = true, required_unless_present = "from_image", conflicts_with = "from_image")]
+    pub from: Option<Pose>,
     /// Goal pose X,Y,YAW (metres, metres, degrees CCW from +x).
-    #[arg(long, value_parser = parse_pose, allow_hyphen_values = true)]
-    pub to: Pose,
+    #[arg(long, value_parser = parse_pose, allow_hyphen_values = true, required_unless_present = "to_image", conflicts_with = "to_image")]
+    pub to: Option<Pose>,
+    /// Start given as an image, localized against --index.
+    #[arg(long, requires = "index")]
+    pub from_image: Option<PathBuf>,
+    /// Goal given as an image, localized against --index.
+    #[arg(long, requires = "index")]
+    pub to_image: Option<PathBuf>,
+    /// Place index for --from-image / --to-image.
+    #[arg(long)]
+    pub index: Option<PathBuf>,
+    /// Extractor weights for the index's model (default: the manifest's file).
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
     /// Print {"from_state","to_state","actions","path","length_m"} as JSON.
     #[arg(long)]
     pub json: bool,
@@ -56,7 +67,33 @@ pub fn run(a: PlanArgs) -> anyhow::Result<()> {
         backward: !a.no_backward,
         turn_cost: a.turn_cost,
     };
-    let (_, report) = plan_on_map(&a.map, &opts, &a.from, &a.to)?;
+    // Image places are localized first (same extractor, index and estimator as `vloc localize`).
+    let localizer = match &a.index {
+        Some(dir) if a.from_image.is_some() || a.to_image.is_some() => {
+            let index = crate::index::PlaceIndex::load(dir)?;
+            let extractor = crate::features::load(&index.meta.model.name, a.weights.as_deref())?;
+            Some(crate::localize::Localizer::new(index, extractor)?)
+        }
+        _ => None,
+    };
+    let place = |pose: Option<Pose>, image: &Option<PathBuf>| -> anyhow::Result<Pose> {
+        match (pose, image, &localizer) {
+            (Some(p), _, _) => Ok(p),
+            (None, Some(img), Some(l)) => {
+                let e = l.localize_images(&[crate::util::load_image(img)?])?.remove(0);
+                eprintln!("{}: localized at {} (score {:.3})", img.display(), e.pose, e.score);
+                Ok(e.pose)
+            }
+            _ => Err(super::BadInput("give --from/--to poses, or images with --index".into()).into()),
+        }
+    };
+    let from = place(a.from, &a.from_image)?;
+    let to = place(a.to, &a.to_image)?;
+    let map = crate::map::StaticMap::load(&a.map)?;
+    let graph = crate::map::from_static_map(&map, &opts)?;
+    // A localized goal is an estimate, not a chosen cell: snap it like the LB agent does.
+    let to = if a.to.is_none() { graph.state(graph.snap(&to)?).pose } else { to };
+    let (_, report) = crate::plan::plan_between(&graph, &from, &to)?;
     if a.json {
         println!("{}", serde_json::to_string(&report)?);
         return Ok(());

@@ -367,7 +367,7 @@ impl Planner {
 }
 
 /// One path point of a report (degrees at the edge).
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct PathPoint {
     pub state: StateId,
     pub x: f64,
@@ -376,7 +376,7 @@ pub struct PathPoint {
 }
 
 /// The result of planning between two poses: the `vloc plan --json` and `POST /plan` body.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct PlanReport {
     pub from_state: StateId,
     pub to_state: StateId,
@@ -417,19 +417,6 @@ pub fn plan_between(graph: &NavGraph, from: &Pose, to: &Pose) -> Result<(Plan, P
     let plan = shortest_path(graph, from_state, to_state)?;
     let report = PlanReport::new(graph, &plan);
     Ok((plan, report))
-}
-
-/// Load a static map, build its graph with `opts` and plan between two poses (`vloc plan`).
-pub fn plan_on_map(
-    yaml: &std::path::Path,
-    opts: &crate::map::MapGraphOptions,
-    from: &Pose,
-    to: &Pose,
-) -> Result<(NavGraph, PlanReport), PlanError> {
-    let map = crate::map::StaticMap::load(yaml)?;
-    let graph = crate::map::from_static_map(&map, opts)?;
-    let (_, report) = plan_between(&graph, from, to)?;
-    Ok((graph, report))
 }
 
 #[cfg(test)]

@@ -1,0 +1,73 @@
+//! `vloc serve`: the HTTP service.
+
+use crate::localize::Estimator;
+use crate::server::{AppState, ServeConfig, DEFAULT_INDEX, DEFAULT_MAP};
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+#[derive(Debug, clap::Args)]
+pub struct ServeArgs {
+    /// Place index directory.
+    #[arg(long, default_value = DEFAULT_INDEX)]
+    pub index: PathBuf,
+    /// ROS static map for /plan and episodes (`none` to serve localization only).
+    #[arg(long, default_value = DEFAULT_MAP)]
+    pub map: String,
+    /// Address to bind (loopback by default).
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    pub addr: SocketAddr,
+    /// Extractor weights (default: the manifest's file for the index's model).
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// Matches retrieved per query (default of /localize's `k`).
+    #[arg(long, default_value_t = 10)]
+    pub k: usize,
+    #[arg(long, value_enum, default_value = "consensus")]
+    pub estimator: Estimator,
+    /// Maximum request body in MiB.
+    #[arg(long, default_value_t = 16)]
+    pub body_limit_mib: usize,
+    /// Maximum image size in megapixels (checked before decoding).
+    #[arg(long, default_value_t = 40.0)]
+    pub max_megapixels: f64,
+    /// Micro-batching: images per forward pass at most.
+    #[arg(long, default_value_t = 8)]
+    pub batch: usize,
+    /// Micro-batching: how long to wait for a batch to fill, in milliseconds.
+    #[arg(long, default_value_t = 2)]
+    pub batch_wait_ms: u64,
+    /// Images that may wait for extraction before requests get 503.
+    #[arg(long, default_value_t = 64)]
+    pub queue: usize,
+    /// Open episodes at most (429 beyond).
+    #[arg(long, default_value_t = 256)]
+    pub max_episodes: usize,
+    /// Seconds after which an untouched episode is dropped.
+    #[arg(long, default_value_t = 600)]
+    pub episode_idle_s: u64,
+}
+
+pub fn run(a: ServeArgs) -> anyhow::Result<()> {
+    if !(a.max_megapixels > 0.0) {
+        return Err(super::BadInput(format!("--max-megapixels {}: expected a positive number", a.max_megapixels)).into());
+    }
+    let cfg = ServeConfig {
+        addr: a.addr,
+        index: a.index,
+        map: (a.map != "none").then(|| PathBuf::from(&a.map)),
+        weights: a.weights,
+        body_limit: a.body_limit_mib << 20,
+        max_pixels: (a.max_megapixels * 1e6) as u64,
+        batch_max: a.batch,
+        batch_wait: Duration::from_millis(a.batch_wait_ms),
+        queue: a.queue,
+        max_episodes: a.max_episodes,
+        episode_idle: Duration::from_secs(a.episode_idle_s),
+        k: a.k,
+        estimator: a.estimator,
+    };
+    let state = AppState::load(cfg)?;
+    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    rt.block_on(crate::server::serve(state))
+}

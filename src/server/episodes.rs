@@ -1,0 +1,231 @@
+//! Navigation episodes on the server: the LB re-planning policy driven step by step by a
+//! client that owns the environment (e.g. IG-Net's evaluation code driving a game).
+
+use super::service::{self, Place, Role};
+use super::{ApiError, AppState};
+use crate::agents::{Agent, LbAgent, LbConfig, Observation, PoseSource};
+use crate::geometry::Pose;
+use crate::map::StateId;
+use crate::plan::ReplanConfig;
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use utoipa::ToSchema;
+
+/// The agent's localizer on the server: the shared batcher and index.
+pub struct ServerPoseSource {
+    state: Arc<AppState>,
+}
+
+impl PoseSource for ServerPoseSource {
+    fn localize(&self, image: &image::RgbImage) -> anyhow::Result<Pose> {
+        let emb = self.state.batcher.embed_blocking(image.clone())?;
+        Ok(self.state.localizer.localize_descriptor(&emb.descriptor)?.pose)
+    }
+}
+
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CreateEpisode {
+    pub goal: Place,
+    /// Re-plan every N steps (Rosano et al.: 5).
+    #[serde(default = "default_replan_every")]
+    pub replan_every: usize,
+}
+
+fn default_replan_every() -> usize {
+    5
+}
+
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct EpisodeCreated {
+    pub id: String,
+    pub goal_state: StateId,
+}
+
+#[derive(Debug, Clone, Copy, Serialize, ToSchema)]
+pub struct EstimateOut {
+    pub x: f64,
+    pub y: f64,
+    pub yaw_deg: f64,
+    pub state: StateId,
+}
+
+/// One step's answer (also one row of the episode's history).
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct StepOut {
+    pub step: usize,
+    pub action: String,
+    pub replanned: bool,
+    /// `initial`, `periodic`, `invalid` or `loop` when `replanned`.
+    pub reason: Option<String>,
+    /// The localization of this step's re-plan.
+    pub estimate: Option<EstimateOut>,
+    pub remaining_actions: usize,
+    /// The agent believes it stands at the goal.
+    pub arrived: bool,
+}
+
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct EpisodeInfo {
+    pub id: String,
+    pub goal_state: StateId,
+    pub replan_every: usize,
+    pub steps: usize,
+    pub arrived: bool,
+    pub history: Vec<StepOut>,
+}
+
+struct Episode {
+    agent: LbAgent<ServerPoseSource>,
+    goal_state: StateId,
+    replan_every: usize,
+    history: Vec<StepOut>,
+    last_used: Instant,
+}
+
+/// Open episodes with a count cap and idle expiry.
+pub struct EpisodeStore {
+    max: usize,
+    idle: Duration,
+    next: AtomicU64,
+    salt: u64,
+    map: Mutex<HashMap<String, Arc<Mutex<Episode>>>>,
+}
+
+impl EpisodeStore {
+    pub fn new(max: usize, idle: Duration) -> Self {
+        let salt = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0);
+        Self { max, idle, next: AtomicU64::new(1), salt, map: Mutex::new(HashMap::new()) }
+    }
+
+    pub fn len(&self) -> usize {
+        self.map.lock().expect("episode map").len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Drop episodes idle longer than the limit; returns how many.
+    pub fn sweep(&self) -> usize {
+        let mut m = self.map.lock().expect("episode map");
+        let before = m.len();
+        let idle = self.idle;
+        m.retain(|_, e| e.lock().map(|e| e.last_used.elapsed() < idle).unwrap_or(false));
+        let n = before - m.len();
+        metrics::gauge!("vloc_episodes_open").set(m.len() as f64);
+        n
+    }
+
+    fn get(&self, id: &str) -> Result<Arc<Mutex<Episode>>, ApiError> {
+        self.sweep();
+        self.map.lock().expect("episode map").get(id).cloned().ok_or_else(|| ApiError::NotFound(format!("no episode '{id}' (finished, deleted or expired)")))
+    }
+
+    fn insert(&self, ep: Episode) -> Result<String, ApiError> {
+        self.sweep();
+        let mut m = self.map.lock().expect("episode map");
+        if m.len() >= self.max {
+            return Err(ApiError::TooManyRequests(format!("{} episodes are open (the maximum): delete one or wait for idle ones to expire", self.max)));
+        }
+        let n = self.next.fetch_add(1, Ordering::Relaxed);
+        let id = format!("ep-{n}-{:08x}", (self.salt ^ n.wrapping_mul(0x9E37_79B9_7F4A_7C15)) as u32);
+        m.insert(id.clone(), Arc::new(Mutex::new(ep)));
+        metrics::gauge!("vloc_episodes_open").set(m.len() as f64);
+        Ok(id)
+    }
+
+    pub fn remove(&self, id: &str) -> Result<(), ApiError> {
+        let mut m = self.map.lock().expect("episode map");
+        let r = m.remove(id).map(|_| ()).ok_or_else(|| ApiError::NotFound(format!("no episode '{id}'")));
+        metrics::gauge!("vloc_episodes_open").set(m.len() as f64);
+        r
+    }
+}
+
+/// Expire idle episodes in the background every few seconds.
+pub fn spawn_sweeper(state: Arc<AppState>) -> tokio::task::JoinHandle<()> {
+    tokio::spawn(async move {
+        let mut tick = tokio::time::interval(Duration::from_secs(5));
+        loop {
+            tick.tick().await;
+            state.episodes.sweep();
+        }
+    })
+}
+
+/// `POST /episodes`.
+pub async fn create(state: &Arc<AppState>, req: CreateEpisode) -> Result<EpisodeCreated, ApiError> {
+    if req.replan_every == 0 || req.replan_every > 10_000 {
+        return Err(ApiError::BadRequest(format!("replan_every = {}: expected 1..=10000", req.replan_every)));
+    }
+    let graph = service::graph(state)?.clone();
+    let (goal_state, _) = service::resolve_place(state, &req.goal, Role::Goal).await?;
+    let cfg = LbConfig { replan: ReplanConfig { every: req.replan_every, ..ReplanConfig::default() }, ..LbConfig::default() };
+    let mut agent = LbAgent::new(graph, ServerPoseSource { state: state.clone() }, cfg);
+    agent.reset_to_state(goal_state);
+    let id = state.episodes.insert(Episode { agent, goal_state, replan_every: req.replan_every, history: Vec::new(), last_used: Instant::now() })?;
+    Ok(EpisodeCreated { id, goal_state })
+}
+
+/// `POST /episodes/{id}/step`: one observation in, one action out.
+pub async fn step(state: &Arc<AppState>, id: &str, image: axum::body::Bytes, last_action_ok: bool) -> Result<StepOut, ApiError> {
+    let ep = state.episodes.get(id)?;
+    let max_pixels = state.cfg.max_pixels;
+    let image = tokio::task::spawn_blocking(move || crate::util::decode_image(&image, max_pixels))
+        .await
+        .map_err(|e| ApiError::Internal(e.to_string()))??;
+    // The agent localizes synchronously through the batcher: run it on the blocking pool.
+    tokio::task::spawn_blocking(move || -> Result<StepOut, ApiError> {
+        let mut ep = ep.lock().map_err(|_| ApiError::Internal("episode state poisoned by an earlier failure".into()))?;
+        ep.last_used = Instant::now();
+        let before = ep.agent.replan_log().len();
+        let action = ep
+            .agent
+            .act(&Observation { image: &image, pose: None }, last_action_ok)
+            .map_err(|e| match e.downcast::<crate::server::batcher::BatchError>() {
+                Ok(b) => ApiError::Unavailable(b.to_string()),
+                Err(e) => ApiError::Internal(format!("{e:#}")),
+            })?;
+        let log = ep.agent.replan_log();
+        let replan = (log.len() > before).then(|| log[log.len() - 1]);
+        let out = StepOut {
+            step: ep.history.len(),
+            action: action.as_str().into(),
+            replanned: replan.is_some(),
+            reason: replan.map(|r| r.reason.as_str().to_string()),
+            estimate: replan.map(|r| EstimateOut { x: r.estimate.x, y: r.estimate.y, yaw_deg: r.estimate.yaw_deg(), state: r.state }),
+            remaining_actions: ep.agent.remaining_actions(),
+            arrived: ep.agent.declares_arrival(),
+        };
+        ep.history.push(out.clone());
+        Ok(out)
+    })
+    .await
+    .map_err(|e| ApiError::Internal(e.to_string()))?
+}
+
+/// `GET /episodes/{id}`.
+pub fn info(state: &AppState, id: &str) -> Result<EpisodeInfo, ApiError> {
+    let ep = state.episodes.get(id)?;
+    let ep = ep.lock().map_err(|_| ApiError::Internal("episode state poisoned".into()))?;
+    Ok(EpisodeInfo {
+        id: id.to_string(),
+        goal_state: ep.goal_state,
+        replan_every: ep.replan_every,
+        steps: ep.history.len(),
+        arrived: ep.agent.declares_arrival(),
+        history: ep.history.clone(),
+    })
+}
+
+/// Only for documentation: `last_action_ok` as a query parameter of the step route.
+#[derive(Debug, Clone, Default, Deserialize, utoipa::IntoParams)]
+pub struct StepParams {
+    /// Whether the previous action moved the agent (false = blocked). Default true.
+    pub last_action_ok: Option<bool>,
+}
+

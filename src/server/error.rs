@@ -1,0 +1,133 @@
+//! The one error type of the HTTP layer, its one exhaustive status mapping and the one envelope:
+//! `{"error": {"code", "message"}}`. Module errors convert into it here and nowhere else.
+
+use crate::localize::LocalizeError;
+use crate::map::MapError;
+use crate::plan::PlanError;
+use crate::util::ImageDecodeError;
+use axum::http::StatusCode;
+use axum::response::{IntoResponse, Response};
+use serde::Serialize;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ApiError {
+    /// Malformed request: bad JSON, missing field, bad parameter, non-finite number.
+    #[error("{0}")]
+    BadRequest(String),
+    /// Unknown route, episode or state.
+    #[error("{0}")]
+    NotFound(String),
+    #[error("{0}")]
+    MethodNotAllowed(String),
+    /// Body over the byte limit or image over the pixel limit.
+    #[error("{0}")]
+    PayloadTooLarge(String),
+    /// Wrong content type, or an image that is not a decodable PNG/JPEG.
+    #[error("{0}")]
+    UnsupportedMedia(String),
+    /// Well-formed but impossible: off the map, in an occupied cell, unreachable.
+    #[error("{0}")]
+    Unprocessable(String),
+    /// Too many open episodes.
+    #[error("{0}")]
+    TooManyRequests(String),
+    /// The extraction queue is full, or the service is not ready.
+    #[error("{0}")]
+    Unavailable(String),
+    /// A failure of the server itself (never a client mistake).
+    #[error("{0}")]
+    Internal(String),
+}
+
+#[derive(Serialize, utoipa::ToSchema)]
+pub struct ErrorBody {
+    /// Stable machine-readable code, e.g. `bad_request`, `unprocessable`.
+    pub code: &'static str,
+    pub message: String,
+}
+
+#[derive(Serialize, utoipa::ToSchema)]
+pub struct ErrorEnvelope {
+    pub error: ErrorBody,
+}
+
+impl ApiError {
+    /// The one status mapping.
+    pub fn status_and_code(&self) -> (StatusCode, &'static str) {
+        match self {
+            ApiError::BadRequest(_) => (StatusCode::BAD_REQUEST, "bad_request"),
+            ApiError::NotFound(_) => (StatusCode::NOT_FOUND, "not_found"),
+            ApiError::MethodNotAllowed(_) => (StatusCode::METHOD_NOT_ALLOWED, "method_not_allowed"),
+            ApiError::PayloadTooLarge(_) => (StatusCode::PAYLOAD_TOO_LARGE, "payload_too_large"),
+            ApiError::UnsupportedMedia(_) => (StatusCode::UNSUPPORTED_MEDIA_TYPE, "unsupported_media_type"),
+            ApiError::Unprocessable(_) => (StatusCode::UNPROCESSABLE_ENTITY, "unprocessable"),
+            ApiError::TooManyRequests(_) => (StatusCode::TOO_MANY_REQUESTS, "too_many_requests"),
+            ApiError::Unavailable(_) => (StatusCode::SERVICE_UNAVAILABLE, "unavailable"),
+            ApiError::Internal(_) => (StatusCode::INTERNAL_SERVER_ERROR, "internal"),
+        }
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        let (status, code) = self.status_and_code();
+        if status.is_server_error() {
+            tracing::error!(%status, error = %self, "request failed");
+        }
+        let body = ErrorEnvelope { error: ErrorBody { code, message: self.to_string() } };
+        (status, axum::Json(body)).into_response()
+    }
+}
+
+impl From<ImageDecodeError> for ApiError {
+    fn from(e: ImageDecodeError) -> Self {
+        match e {
+            ImageDecodeError::TooLarge { .. } => ApiError::PayloadTooLarge(e.to_string()),
+            ImageDecodeError::Empty | ImageDecodeError::UnsupportedFormat(_) | ImageDecodeError::Undecodable(_) => {
+                ApiError::UnsupportedMedia(e.to_string())
+            }
+        }
+    }
+}
+
+impl From<MapError> for ApiError {
+    fn from(e: MapError) -> Self {
+        match e {
+            MapError::OffMap { .. } | MapError::Occupied { .. } | MapError::NotNearGraph { .. } => {
+                ApiError::Unprocessable(e.to_string())
+            }
+            MapError::NonFinite { .. } => ApiError::BadRequest(e.to_string()),
+            // The map and graph are the server's own configuration.
+            MapError::Io { .. }
+            | MapError::Yaml { .. }
+            | MapError::Image { .. }
+            | MapError::EmptyGraph
+            | MapError::BadTable { .. }
+            | MapError::BadOptions(_) => ApiError::Internal(e.to_string()),
+        }
+    }
+}
+
+impl From<PlanError> for ApiError {
+    fn from(e: PlanError) -> Self {
+        match e {
+            PlanError::NoPath { .. } => ApiError::Unprocessable(e.to_string()),
+            PlanError::UnknownState { .. } => ApiError::NotFound(e.to_string()),
+            PlanError::Map(m) => m.into(),
+        }
+    }
+}
+
+impl From<LocalizeError> for ApiError {
+    fn from(e: LocalizeError) -> Self {
+        use crate::features::FeatureError as F;
+        match e {
+            LocalizeError::Param { .. } => ApiError::BadRequest(e.to_string()),
+            LocalizeError::Feature(F::BadImage { .. }) => ApiError::UnsupportedMedia(e.to_string()),
+            // The index, the extractor and its weights are the server's own.
+            LocalizeError::Feature(_) | LocalizeError::Index(_) | LocalizeError::BatchSize { .. } => {
+                ApiError::Internal(e.to_string())
+            }
+        }
+    }
+}

@@ -1,0 +1,171 @@
+//! `vloc serve`: the localization baseline behind HTTP (axum).
+//!
+//! Handlers (`routes`) only parse requests and call the operations of `service`, which call the
+//! library (`localize`, `map`, `plan`, `agents`). Feature extraction runs on a dedicated thread
+//! with micro-batching (`batcher`); searches and planning run on tokio's blocking pool, so the
+//! async runtime (and `/healthz`) never waits for the CPU-heavy work.
+
+pub mod batcher;
+pub mod episodes;
+pub mod error;
+pub mod routes;
+pub mod service;
+
+pub use error::ApiError;
+
+use crate::localize::{Estimator, Localizer};
+use crate::map::NavGraph;
+use anyhow::Context;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+/// Everything `vloc serve` can be told.
+#[derive(Debug, Clone)]
+pub struct ServeConfig {
+    pub addr: SocketAddr,
+    /// Place index directory (`index/NAME`).
+    pub index: PathBuf,
+    /// ROS static map (`static-maps/NAME/map.yaml`) for `/plan`, states and episodes.
+    pub map: Option<PathBuf>,
+    /// Explicit extractor weights (default: the manifest's file for the index's model).
+    pub weights: Option<PathBuf>,
+    /// Maximum request body in bytes (images, JSON with base64 images).
+    pub body_limit: usize,
+    /// Maximum decoded image size in pixels, checked from the header before decoding.
+    pub max_pixels: u64,
+    /// Micro-batching: at most this many images per forward pass...
+    pub batch_max: usize,
+    /// ...waiting at most this long for the batch to fill.
+    pub batch_wait: Duration,
+    /// Images that may wait for extraction before requests get 503.
+    pub queue: usize,
+    /// Open episodes at most (429 beyond).
+    pub max_episodes: usize,
+    /// Episodes untouched this long are dropped.
+    pub episode_idle: Duration,
+    /// Default retrieval depth and estimator of `/localize`.
+    pub k: usize,
+    pub estimator: Estimator,
+}
+
+impl Default for ServeConfig {
+    fn default() -> Self {
+        Self {
+            addr: "127.0.0.1:8080".parse().expect("static address"),
+            index: PathBuf::from(DEFAULT_INDEX),
+            map: Some(PathBuf::from(DEFAULT_MAP)),
+            weights: None,
+            body_limit: 16 << 20,
+            max_pixels: 40_000_000,
+            batch_max: 8,
+            batch_wait: Duration::from_millis(2),
+            queue: 64,
+            max_episodes: 256,
+            episode_idle: Duration::from_secs(600),
+            k: 10,
+            estimator: Estimator::Consensus,
+        }
+    }
+}
+
+/// What the README's first command builds for the embedded default map (freedoom2 MAP01).
+pub const DEFAULT_INDEX: &str = "index/freedoom2-map01";
+pub const DEFAULT_MAP: &str = "static-maps/freedoom2-map01/map.yaml";
+
+/// Shared state of all handlers.
+pub struct AppState {
+    pub cfg: ServeConfig,
+    pub localizer: Arc<Localizer>,
+    pub batcher: batcher::Batcher,
+    pub graph: Option<Arc<NavGraph>>,
+    pub episodes: episodes::EpisodeStore,
+    pub metrics: metrics_exporter_prometheus::PrometheusHandle,
+}
+
+/// The process-wide Prometheus recorder (metrics macros report to one global recorder, so it is
+/// installed once even when several servers run in one process, as in the tests).
+pub fn metrics_handle() -> metrics_exporter_prometheus::PrometheusHandle {
+    static HANDLE: std::sync::OnceLock<metrics_exporter_prometheus::PrometheusHandle> = std::sync::OnceLock::new();
+    HANDLE
+        .get_or_init(|| {
+            let buckets = [0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0];
+            metrics_exporter_prometheus::PrometheusBuilder::new()
+                .set_buckets(&buckets)
+                .expect("non-empty buckets")
+                .install_recorder()
+                .expect("no other metrics recorder is installed")
+        })
+        .clone()
+}
+
+impl AppState {
+    /// Load the index, its extractor and the map's graph (the slow part of start-up).
+    pub fn load(cfg: ServeConfig) -> anyhow::Result<Arc<Self>> {
+        let index = crate::index::PlaceIndex::load(&cfg.index)
+            .with_context(|| format!("loading the place index {} (build it with `vloc index build`, or run the README's first command)", cfg.index.display()))?;
+        let extractor = crate::features::load(&index.meta.model.name, cfg.weights.as_deref())?;
+        let mut localizer = Localizer::new(index, extractor)?.with_k(cfg.k)?;
+        localizer.estimator = cfg.estimator;
+        let graph = match &cfg.map {
+            Some(yaml) => {
+                let map = crate::map::StaticMap::load(yaml)
+                    .with_context(|| format!("loading the static map {}", yaml.display()))?;
+                Some(crate::map::from_static_map(&map, &crate::map::MapGraphOptions::default())?)
+            }
+            None => None,
+        };
+        Ok(Self::from_parts(cfg, localizer, graph))
+    }
+
+    /// Assemble from already-loaded parts (tests, embedding in other programs).
+    pub fn from_parts(cfg: ServeConfig, localizer: Localizer, graph: Option<NavGraph>) -> Arc<Self> {
+        let localizer = Arc::new(localizer);
+        let batcher = batcher::Batcher::start(localizer.clone(), cfg.batch_max, cfg.batch_wait, cfg.queue);
+        let episodes = episodes::EpisodeStore::new(cfg.max_episodes, cfg.episode_idle);
+        Arc::new(Self { localizer, batcher, graph: graph.map(Arc::new), episodes, metrics: metrics_handle(), cfg })
+    }
+}
+
+/// Bind and serve until SIGINT/SIGTERM (graceful: in-flight requests finish).
+pub async fn serve(state: Arc<AppState>) -> anyhow::Result<()> {
+    let listener = tokio::net::TcpListener::bind(state.cfg.addr)
+        .await
+        .with_context(|| format!("cannot bind {}", state.cfg.addr))?;
+    tracing::info!(addr = %listener.local_addr()?, "vloc serving");
+    eprintln!("vloc: serving on http://{}", listener.local_addr()?);
+    serve_on(listener, state, shutdown_signal()).await
+}
+
+/// Serve on an already-bound listener until `shutdown` resolves.
+pub async fn serve_on(
+    listener: tokio::net::TcpListener,
+    state: Arc<AppState>,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    let sweeper = episodes::spawn_sweeper(state.clone());
+    let app = routes::router(state);
+    let r = axum::serve(listener, app).with_graceful_shutdown(shutdown).await;
+    sweeper.abort();
+    r.context("server error")
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        if let Ok(mut s) = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            s.recv().await;
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {},
+        _ = term => {},
+    }
+    tracing::info!("shutting down");
+}

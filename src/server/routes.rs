@@ -1,0 +1,219 @@
+//! Routes: parse the request, call `service` / `episodes`, serialise. No logic beyond parsing.
+
+use super::episodes::{self, CreateEpisode, EpisodeCreated, EpisodeInfo, StepOut, StepParams};
+use super::error::ErrorEnvelope;
+use super::service::{self, LocalizeParams, LocalizeResponse, PlanRequest};
+use super::{ApiError, AppState};
+use crate::plan::PlanReport;
+use axum::body::Bytes;
+use axum::extract::{DefaultBodyLimit, FromRequest, MatchedPath, Multipart, Path, Query, Request, State};
+use axum::http::{header, HeaderMap, StatusCode};
+use axum::middleware::{self, Next};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use serde::de::DeserializeOwned;
+use std::collections::HashMap;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use utoipa::OpenApi;
+
+type St = State<Arc<AppState>>;
+
+#[derive(OpenApi)]
+#[openapi(
+    info(title = "vloc", description = "Visual localization by image retrieval and map-based navigation (the localization baseline of Rosano et al.)"),
+    paths(healthz, readyz, metrics_route, openapi_json, localize, plan, create_episode, step_episode, get_episode, delete_episode),
+    components(schemas(ErrorEnvelope, LocalizeResponse, PlanReport, PlanRequest, CreateEpisode, EpisodeCreated, StepOut, EpisodeInfo))
+)]
+pub struct ApiDoc;
+
+pub fn router(state: Arc<AppState>) -> Router {
+    let limit = state.cfg.body_limit;
+    Router::new()
+        .route("/healthz", get(healthz))
+        .route("/readyz", get(readyz))
+        .route("/metrics", get(metrics_route))
+        .route("/openapi.json", get(openapi_json))
+        .route("/localize", post(localize))
+        .route("/plan", post(plan))
+        .route("/episodes", post(create_episode))
+        .route("/episodes/{id}", get(get_episode).delete(delete_episode))
+        .route("/episodes/{id}/step", post(step_episode))
+        .route_layer(middleware::from_fn(track))
+        .fallback(|| async { ApiError::NotFound("no such route: see GET /openapi.json".into()) })
+        .method_not_allowed_fallback(|| async { ApiError::MethodNotAllowed("method not allowed on this route".into()) })
+        .layer(DefaultBodyLimit::max(limit))
+        .layer(tower_http::catch_panic::CatchPanicLayer::custom(|_| {
+            ApiError::Internal("the request handler panicked (a bug: please report it)".into()).into_response()
+        }))
+        .layer(tower_http::timeout::TimeoutLayer::with_status_code(StatusCode::SERVICE_UNAVAILABLE, Duration::from_secs(120)))
+        .with_state(state)
+}
+
+/// Request counts and latency histograms per route.
+async fn track(req: Request, next: Next) -> Response {
+    let route = req.extensions().get::<MatchedPath>().map(|m| m.as_str().to_owned()).unwrap_or_else(|| "unmatched".into());
+    let method = req.method().to_string();
+    let t = Instant::now();
+    let resp = next.run(req).await;
+    let status = resp.status().as_u16().to_string();
+    metrics::counter!("vloc_http_requests_total", "route" => route.clone(), "method" => method, "status" => status).increment(1);
+    metrics::histogram!("vloc_http_request_duration_seconds", "route" => route).record(t.elapsed().as_secs_f64());
+    resp
+}
+
+fn content_type(headers: &HeaderMap) -> String {
+    headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .map(|s| s.split(';').next().unwrap_or("").trim().to_ascii_lowercase())
+        .unwrap_or_default()
+}
+
+fn bytes_rejection(e: axum::extract::rejection::BytesRejection) -> ApiError {
+    if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+        ApiError::PayloadTooLarge(format!("request body over the limit: {}", e.body_text()))
+    } else {
+        ApiError::BadRequest(format!("cannot read the request body: {}", e.body_text()))
+    }
+}
+
+/// An image body: `image/png` or `image/jpeg` bytes, or `multipart/form-data` with a field
+/// `image` (other text fields are returned, e.g. `last_action_ok`).
+async fn image_body(state: &Arc<AppState>, req: Request) -> Result<(Bytes, HashMap<String, String>), ApiError> {
+    let ct = content_type(req.headers());
+    match ct.as_str() {
+        "image/png" | "image/jpeg" | "image/jpg" => {
+            let b = Bytes::from_request(req, state).await.map_err(bytes_rejection)?;
+            Ok((b, HashMap::new()))
+        }
+        "multipart/form-data" => {
+            let mut mp = Multipart::from_request(req, state).await.map_err(|e| ApiError::BadRequest(e.body_text()))?;
+            let mut image = None;
+            let mut fields = HashMap::new();
+            loop {
+                let field = match mp.next_field().await {
+                    Ok(Some(f)) => f,
+                    Ok(None) => break,
+                    Err(e) if e.status() == StatusCode::PAYLOAD_TOO_LARGE => return Err(ApiError::PayloadTooLarge(e.body_text())),
+                    Err(e) => return Err(ApiError::BadRequest(format!("malformed multipart body: {}", e.body_text()))),
+                };
+                let name = field.name().unwrap_or_default().to_string();
+                let data = field.bytes().await.map_err(|e| {
+                    if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+                        ApiError::PayloadTooLarge(e.body_text())
+                    } else {
+                        ApiError::BadRequest(format!("malformed multipart field '{name}': {}", e.body_text()))
+                    }
+                })?;
+                if name == "image" {
+                    image = Some(data);
+                } else {
+                    fields.insert(name, String::from_utf8_lossy(&data).into_owned());
+                }
+            }
+            let image = image.ok_or_else(|| ApiError::BadRequest("multipart body has no field 'image'".into()))?;
+            Ok((image, fields))
+        }
+        "" => Err(ApiError::UnsupportedMedia("missing Content-Type: send image/png, image/jpeg or multipart/form-data".into())),
+        other => Err(ApiError::UnsupportedMedia(format!("Content-Type '{other}': expected image/png, image/jpeg or multipart/form-data"))),
+    }
+}
+
+/// A JSON body, with serde's message (line, column, field) in the 400.
+async fn json_body<T: DeserializeOwned>(state: &Arc<AppState>, req: Request) -> Result<T, ApiError> {
+    let ct = content_type(req.headers());
+    if !ct.is_empty() && ct != "application/json" {
+        return Err(ApiError::UnsupportedMedia(format!("Content-Type '{ct}': expected application/json")));
+    }
+    let b = Bytes::from_request(req, state).await.map_err(bytes_rejection)?;
+    serde_json::from_slice(&b).map_err(|e| ApiError::BadRequest(format!("malformed JSON body: {e}")))
+}
+
+fn query<T: DeserializeOwned>(uri: &axum::http::Uri) -> Result<T, ApiError> {
+    Query::<T>::try_from_uri(uri).map(|q| q.0).map_err(|e| ApiError::BadRequest(format!("bad query string: {}", e.body_text())))
+}
+
+#[utoipa::path(get, path = "/healthz", responses((status = 200, description = "The process is up")))]
+async fn healthz() -> Json<serde_json::Value> {
+    Json(serde_json::json!({ "status": "ok" }))
+}
+
+#[utoipa::path(get, path = "/readyz", responses((status = 200, description = "Index (and map) loaded")))]
+async fn readyz(State(s): St) -> Json<serde_json::Value> {
+    let l = &s.localizer;
+    Json(serde_json::json!({
+        "ready": true,
+        "index": { "images": l.index.len(), "model": l.index.meta.model.name, "dim": l.index.dim() },
+        "map": s.graph.as_ref().map(|g| serde_json::json!({ "states": g.state_count(), "edges": g.edge_count() })),
+        "episodes_open": s.episodes.len(),
+    }))
+}
+
+#[utoipa::path(get, path = "/metrics", responses((status = 200, description = "Prometheus text format")))]
+async fn metrics_route(State(s): St) -> impl IntoResponse {
+    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], s.metrics.render())
+}
+
+#[utoipa::path(get, path = "/openapi.json", responses((status = 200, description = "This document")))]
+async fn openapi_json() -> Json<utoipa::openapi::OpenApi> {
+    Json(ApiDoc::openapi())
+}
+
+#[utoipa::path(post, path = "/localize", params(LocalizeParams),
+    request_body(content = Vec<u8>, description = "image/png, image/jpeg, or multipart/form-data with field `image`", content_type = "image/jpeg"),
+    responses((status = 200, body = LocalizeResponse), (status = 400, body = ErrorEnvelope), (status = 413, body = ErrorEnvelope),
+              (status = 415, body = ErrorEnvelope), (status = 503, body = ErrorEnvelope)))]
+async fn localize(State(s): St, req: Request) -> Result<Json<LocalizeResponse>, ApiError> {
+    let params: LocalizeParams = query(req.uri())?;
+    let (bytes, _) = image_body(&s, req).await?;
+    let (_, resp) = service::localize_bytes(&s, bytes, &params).await?;
+    Ok(Json(resp))
+}
+
+#[utoipa::path(post, path = "/plan", request_body = PlanRequest,
+    responses((status = 200, body = PlanReport), (status = 400, body = ErrorEnvelope), (status = 404, body = ErrorEnvelope),
+              (status = 422, body = ErrorEnvelope)))]
+async fn plan(State(s): St, req: Request) -> Result<Json<PlanReport>, ApiError> {
+    let body: PlanRequest = json_body(&s, req).await?;
+    Ok(Json(service::plan(&s, &body).await?))
+}
+
+#[utoipa::path(post, path = "/episodes", request_body = CreateEpisode,
+    responses((status = 201, body = EpisodeCreated), (status = 400, body = ErrorEnvelope), (status = 422, body = ErrorEnvelope),
+              (status = 429, body = ErrorEnvelope)))]
+async fn create_episode(State(s): St, req: Request) -> Result<(StatusCode, Json<EpisodeCreated>), ApiError> {
+    let body: CreateEpisode = json_body(&s, req).await?;
+    Ok((StatusCode::CREATED, Json(episodes::create(&s, body).await?)))
+}
+
+#[utoipa::path(post, path = "/episodes/{id}/step", params(("id" = String, Path), StepParams),
+    request_body(content = Vec<u8>, description = "the current observation: image/png, image/jpeg, or multipart/form-data with `image` (and optionally `last_action_ok`)", content_type = "image/jpeg"),
+    responses((status = 200, body = StepOut), (status = 404, body = ErrorEnvelope), (status = 415, body = ErrorEnvelope)))]
+async fn step_episode(State(s): St, Path(id): Path<String>, req: Request) -> Result<Json<StepOut>, ApiError> {
+    let params: StepParams = query(req.uri())?;
+    let (bytes, fields) = image_body(&s, req).await?;
+    let ok = match (params.last_action_ok, fields.get("last_action_ok")) {
+        (Some(v), _) => v,
+        (None, Some(f)) => f
+            .trim()
+            .parse::<bool>()
+            .map_err(|_| ApiError::BadRequest(format!("last_action_ok = '{f}': expected true or false")))?,
+        (None, None) => true,
+    };
+    Ok(Json(episodes::step(&s, &id, bytes, ok).await?))
+}
+
+#[utoipa::path(get, path = "/episodes/{id}", params(("id" = String, Path)),
+    responses((status = 200, body = EpisodeInfo), (status = 404, body = ErrorEnvelope)))]
+async fn get_episode(State(s): St, Path(id): Path<String>) -> Result<Json<EpisodeInfo>, ApiError> {
+    Ok(Json(episodes::info(&s, &id)?))
+}
+
+#[utoipa::path(delete, path = "/episodes/{id}", params(("id" = String, Path)),
+    responses((status = 204), (status = 404, body = ErrorEnvelope)))]
+async fn delete_episode(State(s): St, Path(id): Path<String>) -> Result<StatusCode, ApiError> {
+    s.episodes.remove(&id)?;
+    Ok(StatusCode::NO_CONTENT)
+}

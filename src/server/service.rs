@@ -1,0 +1,247 @@
+//! The operations behind the routes: decode -> embed (batched) -> search -> estimate -> snap,
+//! place resolution and planning. Handlers call these and nothing else.
+
+use super::{ApiError, AppState};
+use crate::geometry::Pose;
+use crate::localize::{Estimator, PoseEstimate};
+use crate::map::{MapError, NavGraph, StateId};
+use crate::plan::PlanReport;
+use base64::Engine;
+use serde::{Deserialize, Serialize};
+use std::sync::Arc;
+use std::time::Instant;
+use utoipa::ToSchema;
+
+/// Query parameters of `/localize`.
+#[derive(Debug, Clone, Default, Deserialize, utoipa::IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct LocalizeParams {
+    /// Matches retrieved (default: the server's `--k`).
+    pub k: Option<usize>,
+    /// `top1` or `consensus` (default: the server's `--estimator`).
+    pub estimator: Option<String>,
+}
+
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct MatchOut {
+    pub image: String,
+    pub similarity: f32,
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+    pub yaw_deg: f64,
+}
+
+/// Per-stage timings of one localization, in milliseconds.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct Timing {
+    pub decode: f64,
+    /// Waiting for the extraction worker.
+    pub queue: f64,
+    /// The forward pass of the batch this image was in.
+    pub forward: f64,
+    pub batch_size: usize,
+    pub search: f64,
+    pub total: f64,
+}
+
+/// The `POST /localize` response: the `vloc localize --json` object plus `state` and timings.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct LocalizeResponse {
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+    pub yaw_deg: f64,
+    /// Confidence in [0, 1].
+    pub score: f64,
+    pub estimator: String,
+    /// The graph state the estimate snaps to (absent without a map).
+    pub state: Option<StateId>,
+    pub matches: Vec<MatchOut>,
+    pub timing_ms: Timing,
+}
+
+impl LocalizeResponse {
+    fn new(e: &PoseEstimate, state: Option<StateId>, timing_ms: Timing) -> Self {
+        Self {
+            x: e.pose.x,
+            y: e.pose.y,
+            z: e.pose.z,
+            yaw_deg: e.pose.yaw_deg(),
+            score: e.score,
+            estimator: e.estimator.as_str().into(),
+            state,
+            matches: e
+                .matches
+                .iter()
+                .map(|m| MatchOut {
+                    image: m.image.clone(),
+                    similarity: m.similarity,
+                    x: m.pose.x,
+                    y: m.pose.y,
+                    z: m.pose.z,
+                    yaw_deg: m.pose.yaw_deg(),
+                })
+                .collect(),
+            timing_ms,
+        }
+    }
+}
+
+fn parse_params(state: &AppState, p: &LocalizeParams) -> Result<(usize, Estimator), ApiError> {
+    let k = p.k.unwrap_or(state.localizer.k);
+    if k == 0 || k > 1000 {
+        return Err(ApiError::BadRequest(format!("k = {k}: expected 1..=1000")));
+    }
+    let est = match &p.estimator {
+        None => state.localizer.estimator,
+        Some(s) => s.parse::<Estimator>().map_err(ApiError::BadRequest)?,
+    };
+    Ok((k, est))
+}
+
+async fn blocking<T: Send + 'static>(f: impl FnOnce() -> T + Send + 'static) -> Result<T, ApiError> {
+    tokio::task::spawn_blocking(f).await.map_err(|e| ApiError::Internal(format!("worker task failed: {e}")))
+}
+
+/// Decode, embed (through the batcher), search, estimate, snap.
+pub async fn localize_bytes(state: &Arc<AppState>, bytes: axum::body::Bytes, params: &LocalizeParams) -> Result<(PoseEstimate, LocalizeResponse), ApiError> {
+    let t0 = Instant::now();
+    let (k, estimator) = parse_params(state, params)?;
+    let max_pixels = state.cfg.max_pixels;
+    let image = blocking(move || crate::util::decode_image(&bytes, max_pixels)).await??;
+    let decode = t0.elapsed().as_secs_f64() * 1e3;
+    let emb = state.batcher.embed(image).await.map_err(|e| match e {
+        super::batcher::BatchError::Full(_) | super::batcher::BatchError::Stopped => ApiError::Unavailable(e.to_string()),
+        super::batcher::BatchError::Failed(m) => ApiError::Internal(m),
+    })?;
+    let t_search = Instant::now();
+    let st = state.clone();
+    let (estimate, snapped) = blocking(move || -> Result<_, ApiError> {
+        let l = &st.localizer;
+        let matches = l.matches(&emb.descriptor, k, l.mode)?;
+        let (pose, score, support) = crate::localize::estimate(&matches, estimator, &l.consensus)
+            .ok_or_else(|| ApiError::Internal("the index returned no matches".into()))?;
+        let snapped = match &st.graph {
+            Some(g) => Some(g.snap(&pose)?),
+            None => None,
+        };
+        Ok((PoseEstimate { pose, score, estimator, support, matches }, snapped))
+    })
+    .await??;
+    let search = t_search.elapsed().as_secs_f64() * 1e3;
+    let total = t0.elapsed().as_secs_f64() * 1e3;
+    for (stage, ms) in [("decode", decode), ("queue", emb.queue_ms), ("forward", emb.forward_ms), ("search", search), ("total", total)] {
+        metrics::histogram!("vloc_localize_stage_seconds", "stage" => stage).record(ms / 1e3);
+    }
+    let timing = Timing { decode, queue: emb.queue_ms, forward: emb.forward_ms, batch_size: emb.batch_size, search, total };
+    let resp = LocalizeResponse::new(&estimate, snapped, timing);
+    Ok((estimate, resp))
+}
+
+/// A pose in a request (degrees at the edge).
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PoseIn {
+    pub x: f64,
+    pub y: f64,
+    #[serde(default)]
+    pub z: f64,
+    pub yaw_deg: f64,
+}
+
+/// A place: exactly one of a pose, a graph state id, or an image (base64 PNG/JPEG).
+#[derive(Debug, Clone, Default, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Place {
+    pub pose: Option<PoseIn>,
+    pub state: Option<StateId>,
+    pub image: Option<String>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Role {
+    Start,
+    Goal,
+}
+
+impl Role {
+    fn as_str(self) -> &'static str {
+        match self {
+            Role::Start => "start",
+            Role::Goal => "goal",
+        }
+    }
+}
+
+pub fn graph(state: &AppState) -> Result<&Arc<NavGraph>, ApiError> {
+    state
+        .graph
+        .as_ref()
+        .ok_or_else(|| ApiError::Unavailable("no map is loaded: start the server with --map static-maps/NAME/map.yaml".into()))
+}
+
+/// Decode a base64 image field (a `data:image/...;base64,` prefix is accepted).
+pub fn decode_base64_image(field: &str, s: &str) -> Result<axum::body::Bytes, ApiError> {
+    let payload = match s.find(";base64,") {
+        Some(i) if s.starts_with("data:") => &s[i + 8..],
+        _ => s,
+    };
+    base64::engine::general_purpose::STANDARD
+        .decode(payload.trim())
+        .map(axum::body::Bytes::from)
+        .map_err(|e| ApiError::BadRequest(format!("{field}: not valid base64: {e}")))
+}
+
+/// Resolve a place to a graph state. A pose goal must be a free state (typed 422 otherwise); a
+/// pose start in an occupied cell is snapped (an estimate can graze a wall); image places are
+/// localized and snapped.
+pub async fn resolve_place(state: &Arc<AppState>, place: &Place, role: Role) -> Result<(StateId, Option<LocalizeResponse>), ApiError> {
+    let g = graph(state)?.clone();
+    let what = role.as_str();
+    let given = [place.pose.is_some(), place.state.is_some(), place.image.is_some()].iter().filter(|b| **b).count();
+    if given != 1 {
+        return Err(ApiError::BadRequest(format!("{what}: give exactly one of \"pose\", \"state\" or \"image\" (got {given})")));
+    }
+    if let Some(id) = place.state {
+        if (id as usize) >= g.state_count() {
+            return Err(ApiError::NotFound(format!("{what}: state {id} does not exist (the graph has {} states)", g.state_count())));
+        }
+        return Ok((id, None));
+    }
+    if let Some(p) = place.pose {
+        if ![p.x, p.y, p.z, p.yaw_deg].iter().all(|v| v.is_finite()) {
+            return Err(ApiError::BadRequest(format!("{what}: pose components must be finite numbers")));
+        }
+        let pose = Pose::from_degrees(p.x, p.y, p.z, p.yaw_deg);
+        let s = match (g.state_at(&pose, what), role) {
+            (Ok(s), _) => s,
+            (Err(MapError::Occupied { .. }), Role::Start) => g.snap(&pose)?,
+            (Err(e), _) => return Err(e.into()),
+        };
+        return Ok((s, None));
+    }
+    let bytes = decode_base64_image(&format!("{what}.image"), place.image.as_deref().unwrap_or_default())?;
+    let (_, resp) = localize_bytes(state, bytes, &LocalizeParams::default()).await?;
+    let s = resp.state.ok_or_else(|| ApiError::Internal("localized without a graph".into()))?;
+    Ok((s, Some(resp)))
+}
+
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PlanRequest {
+    pub from: Place,
+    pub to: Place,
+}
+
+/// `POST /plan`: the same object as `vloc plan --json`.
+pub async fn plan(state: &Arc<AppState>, req: &PlanRequest) -> Result<PlanReport, ApiError> {
+    let (from, _) = resolve_place(state, &req.from, Role::Start).await?;
+    let (to, _) = resolve_place(state, &req.to, Role::Goal).await?;
+    let g = graph(state)?.clone();
+    blocking(move || -> Result<PlanReport, ApiError> {
+        let p = crate::plan::shortest_path(&g, from, to)?;
+        Ok(PlanReport::new(&g, &p))
+    })
+    .await?
+}
