@@ -1,0 +1,1010 @@
+#!/usr/bin/env python3
+"""vloc Freedoom/ViZDoom sidecar.
+
+Two roles (see envs/doom/README.md for the exact formats):
+  export  WAD + map + cell size + seed -> an export directory (format vloc-doom-export/1)
+  serve   a live bridge over stdin/stdout, one JSON object per line
+
+Conventions: 1 m = 32 map units; x, y = map x, y / 32; z = floor under the feet / 32;
+yaw = Doom ANGLE in degrees (CCW from +x, 0 = east, 90 = north), the same as ROS yaw.
+The Rust side (src/env/doom.rs) embeds this file and runs it with the repo's .venv python.
+"""
+
+import argparse
+import base64
+import collections
+import io
+import json
+import math
+import os
+import shutil
+import struct
+import sys
+import tempfile
+import time
+
+import numpy as np
+from PIL import Image
+
+try:
+    import vizdoom as vzd
+except ImportError as e:  # the Rust side turns this line into a set-up hint
+    sys.stderr.write(f"vloc_doom: cannot import vizdoom ({e}); run ./setup.sh\n")
+    sys.exit(3)
+
+FORMAT = "vloc-doom-export/1"
+SERVE_PROTOCOL = "vloc-doom-serve/1"
+UNITS_PER_M = 32.0
+PLAYER_RADIUS = 16.0
+PLAYER_HEIGHT = 56.0
+MAX_STEP_UP = 24.0
+VIEW_HEIGHT = 41.0
+# Grid centres are offset from Doom's 16/32/64-unit lattice so they never sit exactly on a wall.
+LATTICE_OFFSET_UNITS = 5
+IMAGE_SIZE = 224
+JPEG_QUALITY = 90
+MAP_LUMPS = ["THINGS", "LINEDEFS", "SIDEDEFS", "VERTEXES", "SEGS", "SSECTORS", "NODES", "SECTORS",
+             "REJECT", "BLOCKMAP"]
+# Doom door specials: manual ones act on the line's back sector, the others on tagged sectors.
+DOOR_MANUAL = {1, 26, 27, 28, 31, 32, 33, 34, 117, 118}
+DOOR_TAGGED = {2, 3, 4, 16, 29, 42, 46, 50, 61, 63, 75, 76, 86, 90, 99, 103, 105, 106, 107, 108,
+               109, 110, 111, 112, 113, 114, 115, 116, 133, 134, 135, 136, 137}
+ML_BLOCKING = 0x0001
+NO_SIDE = 0xFFFF
+# heading k -> unit direction (k * 90 deg)
+HEADING_DIRS = [(1, 0), (0, 1), (-1, 0), (0, -1)]
+
+
+class SidecarError(Exception):
+    pass
+
+
+def log(msg):
+    sys.stderr.write(f"vloc_doom: {msg}\n")
+    sys.stderr.flush()
+
+
+class Progress:
+    """Machine-readable progress lines on stderr: `progress STAGE DONE TOTAL` (throttled)."""
+
+    def __init__(self, stage, total):
+        self.stage, self.total, self.last = stage, total, 0.0
+        self.update(0, force=True)
+
+    def update(self, done, force=False, total=None):
+        if total is not None:
+            self.total = total
+        now = time.monotonic()
+        if force or now - self.last >= 0.5:
+            self.last = now
+            sys.stderr.write(f"progress {self.stage} {done} {self.total}\n")
+            sys.stderr.flush()
+
+    def finish(self, done):
+        self.update(done, force=True, total=done if self.total < done else None)
+
+
+# ----------------------------------------------------------------------------------------------
+# WAD reading, map geometry and the static (doors open, specials cleared) copy
+# ----------------------------------------------------------------------------------------------
+
+def resolve_wad(wad):
+    if os.path.isfile(wad):
+        return os.path.abspath(wad)
+    bundled = os.path.join(os.path.dirname(vzd.__file__), wad if wad.endswith(".wad") else wad + ".wad")
+    if os.path.isfile(bundled):
+        return bundled
+    raise SidecarError(f"WAD '{wad}' not found: expected a file path or a WAD bundled with vizdoom "
+                       f"(freedoom1, freedoom2)")
+
+
+def read_map_lumps(wad_path, map_name):
+    data = open(wad_path, "rb").read()
+    ident, n, off = struct.unpack("<4sii", data[:12])
+    if ident not in (b"IWAD", b"PWAD"):
+        raise SidecarError(f"{wad_path}: not a WAD file (magic {ident!r})")
+    entries = []
+    for i in range(n):
+        lo, ls, nm = struct.unpack("<ii8s", data[off + 16 * i: off + 16 * i + 16])
+        entries.append((nm.rstrip(b"\0").decode("ascii", "replace").upper(), data[lo:lo + ls]))
+    want = map_name.upper()
+    for i, (nm, _) in enumerate(entries):
+        if nm == want:
+            lumps = {}
+            for nm2, payload in entries[i + 1:]:
+                if nm2 in MAP_LUMPS or nm2 == "BEHAVIOR":
+                    lumps[nm2] = payload
+                else:
+                    break
+            if "BEHAVIOR" in lumps:
+                raise SidecarError(f"{wad_path} {want}: Hexen-format maps are not supported")
+            missing = [k for k in ("THINGS", "LINEDEFS", "SIDEDEFS", "VERTEXES", "SECTORS") if k not in lumps]
+            if missing:
+                raise SidecarError(f"{wad_path} {want}: map lumps missing: {missing}")
+            return lumps
+    maps = [nm for nm, _ in entries if len(nm) == 5 and nm.startswith("MAP") or
+            (len(nm) == 4 and nm[0] == "E" and nm[2] == "M")]
+    raise SidecarError(f"{wad_path}: no map '{want}' (maps: {', '.join(maps[:40])})")
+
+
+LINEDEF_T = np.dtype([("v1", "<u2"), ("v2", "<u2"), ("flags", "<u2"), ("special", "<u2"),
+                      ("tag", "<u2"), ("right", "<u2"), ("left", "<u2")])
+SIDEDEF_T = np.dtype([("xoff", "<i2"), ("yoff", "<i2"), ("upper", "S8"), ("lower", "S8"),
+                      ("mid", "S8"), ("sector", "<u2")])
+SECTOR_T = np.dtype([("floor", "<i2"), ("ceil", "<i2"), ("ftex", "S8"), ("ctex", "S8"),
+                     ("light", "<i2"), ("special", "<u2"), ("tag", "<u2")])
+THING_T = np.dtype([("x", "<i2"), ("y", "<i2"), ("angle", "<i2"), ("type", "<u2"), ("flags", "<u2")])
+
+
+def static_copy(lumps):
+    """Doors opened (ceiling raised to the lowest neighbouring ceiling - 4, as an opened Doom door),
+    every line and sector special and tag cleared (no triggers, lifts, teleports, flicker, scrolls).
+    Returns new lumps and the number of doors opened."""
+    lines = np.frombuffer(lumps["LINEDEFS"], LINEDEF_T).copy()
+    sides = np.frombuffer(lumps["SIDEDEFS"], SIDEDEF_T)
+    sectors = np.frombuffer(lumps["SECTORS"], SECTOR_T).copy()
+    doors = set()
+    for ln in lines:
+        sp = int(ln["special"])
+        if sp in DOOR_MANUAL and ln["left"] != NO_SIDE:
+            doors.add(int(sides[ln["left"]]["sector"]))
+        elif sp in DOOR_TAGGED and ln["tag"] != 0:
+            doors.update(np.nonzero(sectors["tag"] == ln["tag"])[0].tolist())
+    neighbours = collections.defaultdict(set)
+    for ln in lines:
+        if ln["right"] != NO_SIDE and ln["left"] != NO_SIDE:
+            a, b = int(sides[ln["right"]]["sector"]), int(sides[ln["left"]]["sector"])
+            if a != b:
+                neighbours[a].add(b)
+                neighbours[b].add(a)
+    opened = 0
+    for s in sorted(doors):
+        if not neighbours[s]:
+            continue
+        target = min(int(sectors[n]["ceil"]) for n in neighbours[s]) - 4
+        if target > sectors[s]["ceil"]:
+            sectors[s]["ceil"] = target
+            opened += 1
+    lines["special"] = 0
+    lines["tag"] = 0
+    sectors["special"] = 0
+    sectors["tag"] = 0
+    out = dict(lumps)
+    out["LINEDEFS"] = lines.tobytes()
+    out["SECTORS"] = sectors.tobytes()
+    return out, opened
+
+
+def write_pwad(path, map_name, lumps):
+    order = [(map_name.upper(), b"")] + [(k, lumps[k]) for k in MAP_LUMPS if k in lumps]
+    body = bytearray()
+    directory = bytearray()
+    pos = 12
+    for name, payload in order:
+        directory += struct.pack("<ii8s", pos, len(payload), name.encode("ascii"))
+        body += payload
+        pos += len(payload)
+    with open(path, "wb") as f:
+        f.write(struct.pack("<4sii", b"PWAD", len(order), 12 + len(body)))
+        f.write(body)
+        f.write(directory)
+
+
+class MapGeom:
+    """Map geometry in map units, for point-in-sector and player-box clearance tests."""
+
+    def __init__(self, lumps):
+        v = np.frombuffer(lumps["VERTEXES"], "<i2").reshape(-1, 2).astype(np.float64)
+        lines = np.frombuffer(lumps["LINEDEFS"], LINEDEF_T)
+        sides = np.frombuffer(lumps["SIDEDEFS"], SIDEDEF_T)
+        sec = np.frombuffer(lumps["SECTORS"], SECTOR_T)
+        things = np.frombuffer(lumps["THINGS"], THING_T)
+        self.floor = sec["floor"].astype(np.float64)
+        self.ceil = sec["ceil"].astype(np.float64)
+        self.a = v[lines["v1"]]
+        self.b = v[lines["v2"]]
+        side_sector = sides["sector"].astype(np.int64)
+        self.front = np.where(lines["right"] != NO_SIDE, side_sector[np.minimum(lines["right"], len(sides) - 1)], -1)
+        self.back = np.where(lines["left"] != NO_SIDE, side_sector[np.minimum(lines["left"], len(sides) - 1)], -1)
+        self.bounds = (v[:, 0].min(), v[:, 1].min(), v[:, 0].max(), v[:, 1].max())
+        two = self.back >= 0
+        fs, bs = np.maximum(self.front, 0), np.maximum(self.back, 0)
+        hi_floor = np.maximum(self.floor[fs], self.floor[bs])
+        lo_ceil = np.minimum(self.ceil[fs], self.ceil[bs])
+        # Lines the player's box may not straddle at rest (a drop-off edge may be straddled; the
+        # engine decides whether it can be crossed).
+        self.blocking = (~two) | ((lines["flags"] & ML_BLOCKING) != 0) | (lo_ceil - hi_floor < PLAYER_HEIGHT)
+        self.ba = self.a[self.blocking]
+        self.bb = self.b[self.blocking]
+        starts = things[things["type"] == 1]
+        if len(starts) == 0:
+            raise SidecarError("the map has no player 1 start")
+        self.start = (float(starts[0]["x"]), float(starts[0]["y"]), float(starts[0]["angle"]))
+
+    def sector_at(self, px, py):
+        """Sector index of each point (-1 = void): the nearest line hit by a ray towards +x, and
+        the side of it facing the point. BSP leaves tile the void too, so this is not BSP-based."""
+        px, py = np.asarray(px, np.float64), np.asarray(py, np.float64)
+        out = np.full(px.shape, -1, np.int64)
+        ax, ay, bx, by = self.a[:, 0], self.a[:, 1], self.b[:, 0], self.b[:, 1]
+        for s in range(0, len(px), 256):
+            x = px[s:s + 256, None]
+            y = py[s:s + 256, None]
+            spans = (ay <= y) != (by <= y)
+            dy = np.where(by - ay == 0, 1.0, by - ay)
+            xi = ax + (y - ay) * (bx - ax) / dy
+            hit = spans & (xi > x)
+            dist = np.where(hit, xi - x, np.inf)
+            k = np.argmin(dist, axis=1)
+            ok = np.isfinite(dist[np.arange(len(k)), k])
+            cross = (bx[k] - ax[k]) * (y[:, 0] - ay[k]) - (by[k] - ay[k]) * (x[:, 0] - ax[k])
+            sect = np.where(cross < 0, self.front[k], self.back[k])
+            out[s:s + 256] = np.where(ok, sect, -1)
+        return out
+
+    def box_clear(self, px, py, half=PLAYER_RADIUS + 0.5):
+        """True where the player's square box at (px, py) touches no blocking line (separating axes)."""
+        px, py = np.asarray(px, np.float64), np.asarray(py, np.float64)
+        out = np.ones(px.shape, bool)
+        ax, ay, bx, by = self.ba[:, 0], self.ba[:, 1], self.bb[:, 0], self.bb[:, 1]
+        nx, ny = -(by - ay), bx - ax
+        lo_x, hi_x = np.minimum(ax, bx), np.maximum(ax, bx)
+        lo_y, hi_y = np.minimum(ay, by), np.maximum(ay, by)
+        for s in range(0, len(px), 256):
+            x = px[s:s + 256, None]
+            y = py[s:s + 256, None]
+            overlap = (lo_x <= x + half) & (hi_x >= x - half) & (lo_y <= y + half) & (hi_y >= y - half)
+            sep = np.abs(nx * (x - ax) + ny * (y - ay)) > half * (np.abs(nx) + np.abs(ny))
+            out[s:s + 256] = ~np.any(overlap & ~sep, axis=1)
+        return out
+
+    def standable(self, px, py):
+        """Points where the player can stand: inside a sector with headroom and a clear box."""
+        px, py = np.atleast_1d(np.asarray(px, np.float64)), np.atleast_1d(np.asarray(py, np.float64))
+        sect = self.sector_at(px, py)
+        ok = sect >= 0
+        s = np.maximum(sect, 0)
+        ok &= (self.ceil[s] - self.floor[s]) >= PLAYER_HEIGHT
+        idx = np.nonzero(ok)[0]
+        if len(idx):
+            ok[idx] = self.box_clear(px[idx], py[idx])
+        return ok
+
+
+# ----------------------------------------------------------------------------------------------
+# The engine
+# ----------------------------------------------------------------------------------------------
+
+GV = vzd.GameVariable
+
+
+def wrap_deg(a):
+    a = math.fmod(a, 360.0)
+    if a <= -180.0:
+        a += 360.0
+    elif a > 180.0:
+        a -= 360.0
+    return a
+
+
+def landing_steps(mx, my, dx, dy, step_u, tol, dropped):
+    """How many cells along (dx, dy) a move of (mx, my) units landed: 1 when the rest point lies
+    within tol (Chebyshev) of the neighbour centre; 2 when the floor dropped and the airborne,
+    frictionless slide carried the player on to within tol of the next centre (stairs down);
+    None otherwise (blocked, slid sideways, overshot)."""
+    along = mx * dx + my * dy
+    lateral = abs(-mx * dy + my * dx)
+    if lateral > tol:
+        return None
+    for m in ((1, 2) if dropped else (1,)):
+        if abs(along - m * step_u) <= tol:
+            return m
+    return None
+
+
+def tics_for(units):
+    """Tics of MOVE_FORWARD whose rest displacement (8.33 k - 0.55 units, measured) is nearest."""
+    return max(1, int(round((units + 0.55) / 8.33)))
+
+
+class Engine:
+    """One ViZDoom game: pose setting, one-step probes, settled renders."""
+
+    def __init__(self, iwad, pwad, map_name, monsters, seed):
+        g = vzd.DoomGame()
+        g.set_doom_game_path(iwad)
+        if pwad:
+            g.set_doom_scenario_path(pwad)
+        g.set_doom_map(map_name)
+        g.set_screen_resolution(vzd.ScreenResolution.RES_320X240)
+        g.set_screen_format(vzd.ScreenFormat.RGB24)
+        for setter in ("set_render_hud", "set_render_minimal_hud", "set_render_weapon",
+                       "set_render_crosshair", "set_render_messages", "set_render_screen_flashes",
+                       "set_render_particles", "set_render_effects_sprites", "set_render_decals",
+                       "set_render_corpses"):
+            getattr(g, setter)(False)
+        g.set_available_buttons([vzd.Button.MOVE_FORWARD, vzd.Button.MOVE_BACKWARD,
+                                 vzd.Button.TURN_LEFT_RIGHT_DELTA])
+        g.set_available_game_variables([GV.POSITION_X, GV.POSITION_Y, GV.POSITION_Z, GV.ANGLE,
+                                        GV.VELOCITY_X, GV.VELOCITY_Y, GV.VELOCITY_Z, GV.VIEW_HEIGHT])
+        args = "+sv_cheats 1 +movebob 0 +freelook 0"
+        if not monsters:
+            args += " -nomonsters"
+        g.add_game_args(args)
+        g.set_window_visible(False)
+        g.set_sound_enabled(False)
+        g.set_mode(vzd.Mode.PLAYER)
+        g.set_episode_timeout(0)
+        g.set_seed(seed)
+        g.init()
+        self.g = g
+        self.new_episode()
+
+    def new_episode(self):
+        self.g.new_episode()
+        self.g.send_game_command("god")
+        # Turn input is ignored for the first ~7 tics of an episode.
+        self.g.set_action([0, 0, 0])
+        self.g.advance_action(10, True)
+
+    def _check(self):
+        if self.g.is_episode_finished():
+            self.new_episode()
+
+    def var(self, v):
+        return self.g.get_game_variable(v)
+
+    def pose_units(self):
+        g = self.g
+        return (g.get_game_variable(GV.POSITION_X), g.get_game_variable(GV.POSITION_Y),
+                g.get_game_variable(GV.POSITION_Z), g.get_game_variable(GV.ANGLE))
+
+    def at_rest(self):
+        g = self.g
+        return (g.get_game_variable(GV.VELOCITY_X) == 0 and g.get_game_variable(GV.VELOCITY_Y) == 0
+                and g.get_game_variable(GV.VELOCITY_Z) == 0)
+
+    def settle(self, first=30, limit=240):
+        """Idle until the player is at rest (friction takes 26-46 tics) and the view height is back.
+        Tics without a state update cost ~0.01 ms, with one ~0.35 ms: check every 4 tics only."""
+        g = self.g
+        g.set_action([0, 0, 0])
+        n = 0
+        step = first
+        while n < limit:
+            if step:
+                g.advance_action(step, True)
+                n += step
+            self._check()
+            if self.at_rest() and abs(g.get_game_variable(GV.VIEW_HEIGHT) - VIEW_HEIGHT) < 0.01:
+                return True
+            step = 4
+        return False
+
+    def teleport(self, xu, yu, yaw_deg, wait_view=True):
+        """Warp to integer map units (the player must be at rest: warp keeps momentum) and set the
+        yaw exactly with a turn delta in the same tic."""
+        self._check()
+        g = self.g
+        if not self.at_rest():
+            self.settle(first=0)
+        g.send_game_command(f"warp {int(xu)} {int(yu)}")
+        delta = wrap_deg(g.get_game_variable(GV.ANGLE) - yaw_deg)
+        g.set_action([0, 0, delta])
+        g.advance_action(1, True)
+        g.set_action([0, 0, 0])
+        if wait_view:
+            # After a warp onto a lower floor the view height dips for ~2 tics.
+            for _ in range(30):
+                if abs(g.get_game_variable(GV.VIEW_HEIGHT) - VIEW_HEIGHT) < 0.01 and self.at_rest():
+                    break
+                g.advance_action(1, True)
+        return self.pose_units()
+
+    def turn_to(self, yaw_deg):
+        g = self.g
+        delta = wrap_deg(g.get_game_variable(GV.ANGLE) - yaw_deg)
+        g.set_action([0, 0, delta])
+        g.advance_action(1, True)
+        g.set_action([0, 0, 0])
+
+    def press(self, backward, tics):
+        g = self.g
+        g.set_action([0, 1, 0] if backward else [1, 0, 0])
+        g.advance_action(tics, False)
+        g.set_action([0, 0, 0])
+        self.settle()
+        return self.pose_units()
+
+    def image(self):
+        st = self.g.get_state()
+        if st is None:
+            self.new_episode()
+            st = self.g.get_state()
+        buf = st.screen_buffer  # H x W x 3
+        h, w = buf.shape[:2]
+        s = min(h, w)
+        y0, x0 = (h - s) // 2, (w - s) // 2
+        img = Image.fromarray(np.ascontiguousarray(buf[y0:y0 + s, x0:x0 + s]))
+        return img.resize((IMAGE_SIZE, IMAGE_SIZE), Image.Resampling.BILINEAR)
+
+    def close(self):
+        self.g.close()
+
+
+def setup_map(wad, map_name, original, workdir):
+    """Return (iwad path, pwad path or None, geometry, doors opened)."""
+    iwad = resolve_wad(wad)
+    lumps = read_map_lumps(iwad, map_name)
+    if original:
+        return iwad, None, MapGeom(lumps), 0
+    patched, opened = static_copy(lumps)
+    pwad = os.path.join(workdir, f"static-{map_name.lower()}.wad")
+    write_pwad(pwad, map_name, patched)
+    return iwad, pwad, MapGeom(patched), opened
+
+
+# ----------------------------------------------------------------------------------------------
+# export
+# ----------------------------------------------------------------------------------------------
+
+def fmt(v):
+    """Shortest round-trip text, with integers as '1' not '1.0' (stable bytes across runs)."""
+    v = float(v)
+    if v == 0:
+        return "0"
+    if v.is_integer() and abs(v) < 1e15:
+        return str(int(v))
+    return repr(v)
+
+
+def write_csv(path, header, rows):
+    with open(path, "w", newline="") as f:
+        f.write(",".join(header) + "\n")
+        for r in rows:
+            f.write(",".join(x if isinstance(x, str) else fmt(x) if isinstance(x, float) else str(x) for x in r) + "\n")
+
+
+def save_jpeg(img, path):
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    img.save(path, "JPEG", quality=JPEG_QUALITY)
+
+
+class Exporter:
+    def __init__(self, a):
+        self.a = a
+        self.cu = a.cell * UNITS_PER_M
+        if abs(self.cu - round(self.cu)) > 1e-9 or int(round(self.cu)) % 2 != 0 or self.cu < 8:
+            raise SidecarError(f"--cell {a.cell}: the cell must be an even number of map units "
+                               f"(>= 8) at 32 units per metre, e.g. 1.0, 0.5, 0.25")
+        self.cu = int(round(self.cu))
+        self.rng = np.random.Generator(np.random.PCG64(a.seed))
+        self.seconds = {}
+
+    # -- cells and transitions --------------------------------------------------------------
+    def grid(self, geom):
+        cu = self.cu
+        minx, miny, maxx, maxy = geom.bounds
+        self.ox = int(math.floor(minx / cu)) * cu - cu + LATTICE_OFFSET_UNITS
+        self.oy = int(math.floor(miny / cu)) * cu - cu + LATTICE_OFFSET_UNITS
+        self.cols = int(math.ceil((maxx - self.ox) / cu)) + 1
+        self.rows = int(math.ceil((maxy - self.oy) / cu)) + 1
+        cc, rr = np.meshgrid(np.arange(self.cols), np.arange(self.rows))
+        cx = self.ox + cc.ravel() * cu + cu // 2
+        cy = self.oy + rr.ravel() * cu + cu // 2
+        ok = geom.standable(cx, cy)
+        self.candidate = ok.reshape(self.rows, self.cols)
+        self.inside = (geom.sector_at(cx, cy) >= 0).reshape(self.rows, self.cols)
+
+    def centre(self, c, r):
+        return self.ox + c * self.cu + self.cu // 2, self.oy + r * self.cu + self.cu // 2
+
+    def cell_of(self, xu, yu):
+        return int(math.floor((xu - self.ox) / self.cu)), int(math.floor((yu - self.oy) / self.cu))
+
+    def start_cell(self, geom):
+        sx, sy, _ = geom.start
+        c0, r0 = self.cell_of(sx, sy)
+        best = None
+        for dr in range(-2, 3):
+            for dc in range(-2, 3):
+                c, r = c0 + dc, r0 + dr
+                if 0 <= c < self.cols and 0 <= r < self.rows and self.candidate[r, c]:
+                    x, y = self.centre(c, r)
+                    d = (x - sx) ** 2 + (y - sy) ** 2
+                    if best is None or d < best[0]:
+                        best = (d, c, r)
+        if best is None:
+            raise SidecarError(f"no standable cell near the player start ({sx / 32:.2f}, {sy / 32:.2f}) m")
+        return best[1], best[2]
+
+    def explore(self, eng, geom):
+        """BFS over cells from the start; every (cell, heading, forward/backward) probed in the engine.
+        Returns cells (list of (c, r) in BFS order), z per cell, and raw moves {(cell_idx, h, act): (c, r)}."""
+        tol = self.a.tol * self.cu
+        k = tics_for(self.cu)
+        bad = set()
+
+        def valid(c, r):
+            # Solid things (columns, lamps, barrels) are not in the line geometry: a warp into one
+            # leaves z at -32768 or on the thing's top. Validate every new cell in the engine.
+            if not (0 <= c < self.cols and 0 <= r < self.rows and self.candidate[r, c]) or (c, r) in bad:
+                return False
+            x, y = self.centre(c, r)
+            eng.teleport(x, y, 0.0, wait_view=False)
+            zz = eng.var(GV.POSITION_Z)
+            floor = geom.floor[geom.sector_at([x], [y])[0]]
+            if zz < -30000 or abs(zz - floor) > MAX_STEP_UP:
+                bad.add((c, r))
+                return False
+            return True
+
+        start = self.start_cell(geom)
+        if not valid(*start):
+            raise SidecarError(f"the start cell {start} is not a valid standing position in the engine")
+        order, index, z = [start], {start: 0}, {}
+        moves = {}
+        max_cells = self.a.max_cells or 10 ** 9
+        q = collections.deque([start])
+        prog = Progress("transitions", self.candidate.sum() * 8)
+        probes = 0
+        while q:
+            c, r = q.popleft()
+            x, y = self.centre(c, r)
+            for h in range(4):
+                for backward in (False, True):
+                    yaw = 90.0 * h
+                    eng.teleport(x, y, yaw, wait_view=False)
+                    z0 = eng.var(GV.POSITION_Z)
+                    if h == 0 and not backward:
+                        z[(c, r)] = z0
+                    px, py, pz, _ = eng.press(backward, k)
+                    probes += 1
+                    dx, dy = HEADING_DIRS[h]
+                    if backward:
+                        dx, dy = -dx, -dy
+                    m = landing_steps(px - x, py - y, dx, dy, self.cu, tol, pz < z0 - 0.5)
+                    if m is None:
+                        continue  # blocked, slid sideways, or overshot
+                    nc, nr = c + m * dx, r + m * dy
+                    if (nc, nr) not in index:
+                        if not valid(nc, nr):
+                            continue
+                        if len(order) >= max_cells:
+                            continue  # outside the exported region: stays -1
+                        index[(nc, nr)] = len(order)
+                        order.append((nc, nr))
+                        q.append((nc, nr))
+                    moves[(index[(c, r)], h, 1 if backward else 0)] = index[(nc, nr)]
+            prog.update(probes, total=max(probes + len(q) * 8, probes))
+        prog.finish(probes)
+        self.probes = probes
+        return order, z, moves
+
+    # -- rendering ------------------------------------------------------------------------------
+    def random_standable(self, geom, cells, n, cell_choice=None):
+        """n uniformly random standable positions (units) within the exported cells."""
+        out = []
+        while len(out) < n:
+            m = max(16, 2 * (n - len(out)))
+            idx = self.rng.integers(0, len(cells), m) if cell_choice is None else cell_choice(m)
+            off = self.rng.uniform(-0.5, 0.5, (m, 2)) * self.cu
+            cx = np.array([self.centre(*cells[i])[0] for i in idx], np.float64) + off[:, 0]
+            cy = np.array([self.centre(*cells[i])[1] for i in idx], np.float64) + off[:, 1]
+            cx, cy = np.round(cx), np.round(cy)  # warp takes integer units
+            ok = geom.standable(cx, cy)
+            for i in np.nonzero(ok)[0]:
+                if self.cell_of(cx[i], cy[i]) in self.cellset:
+                    out.append((cx[i], cy[i]))
+        return out[:n]
+
+    def render_at(self, eng, xu, yu, yaw):
+        eng.teleport(xu, yu, yaw)
+        px, py, pz, pa = eng.pose_units()
+        return eng.image(), (px / UNITS_PER_M, py / UNITS_PER_M, pz / UNITS_PER_M, wrap_deg(pa))
+
+    def run(self):
+        a = self.a
+        t_all = time.monotonic()
+        final = os.path.abspath(a.out)
+        if os.path.exists(final):
+            if not a.force:
+                raise SidecarError(f"--out {a.out}: already exists (use --force to replace it)")
+        parent = os.path.dirname(final) or "."
+        os.makedirs(parent, exist_ok=True)
+        work = tempfile.mkdtemp(prefix=".vloc-export-", dir=parent)
+        try:
+            summary = self._run(work, final)
+            if os.path.exists(final):
+                shutil.rmtree(final)
+            os.rename(work, final)
+        except BaseException:
+            shutil.rmtree(work, ignore_errors=True)
+            raise
+        summary["seconds"]["total"] = round(time.monotonic() - t_all, 3)
+        meta_path = os.path.join(final, "meta.json")
+        meta = json.load(open(meta_path))
+        meta["seconds"] = summary["seconds"]
+        with open(meta_path, "w") as f:
+            json.dump(meta, f, indent=2)
+            f.write("\n")
+        return summary
+
+    def _run(self, work, final):
+        a = self.a
+        t0 = time.monotonic()
+        iwad, pwad, geom, opened = setup_map(a.wad, a.map, a.original, work)
+        self.grid(geom)
+        eng = Engine(iwad, pwad, a.map, False, a.seed)
+        self.seconds["setup"] = round(time.monotonic() - t0, 3)
+
+        t0 = time.monotonic()
+        cells, zc, moves = self.explore(eng, geom)
+        self.cellset = set(cells)
+        self.seconds["transitions"] = round(time.monotonic() - t0, 3)
+        n_cells = len(cells)
+        states = []  # (col, row, h, x, y, z, yaw)
+        for i, (c, r) in enumerate(cells):
+            x, y = self.centre(c, r)
+            for h in range(4):
+                states.append((c, r, h, x / UNITS_PER_M, y / UNITS_PER_M, zc[(c, r)] / UNITS_PER_M, 90.0 * h))
+        trans = []
+        for i in range(n_cells):
+            for h in range(4):
+                f = moves.get((i, h, 0))
+                b = moves.get((i, h, 1))
+                trans.append([4 * f + h if f is not None else -1, 4 * b + h if b is not None else -1,
+                              4 * i + (h + 1) % 4, 4 * i + (h + 3) % 4])
+        edges = sum(1 for t in trans for v in t[:2] if v >= 0)
+        write_csv(os.path.join(work, "states.csv"), ["state", "col", "row", "heading", "x", "y", "z", "yaw_deg"],
+                  [[s, st[0], st[1], st[2], float(st[3]), float(st[4]), float(st[5]), float(st[6])]
+                   for s, st in enumerate(states)])
+        write_csv(os.path.join(work, "transitions.csv"), ["state", "forward", "backward", "turn_left", "turn_right"],
+                  [[s] + t for s, t in enumerate(trans)])
+        cell_m = self.cu / UNITS_PER_M
+        area = n_cells * cell_m * cell_m
+
+        # static map (ROS map_server, trinary)
+        t0 = time.monotonic()
+        name = a.name or f"{os.path.splitext(os.path.basename(iwad))[0]}-{a.map.lower()}" + ("-original" if a.original else "")
+        img = np.full((self.rows, self.cols), 205, np.uint8)
+        img[self.inside] = 0
+        for c, r in cells:
+            img[r, c] = 254
+        pgm = f"P5\n{self.cols} {self.rows}\n255\n".encode() + np.flipud(img).tobytes()
+        ox_m, oy_m = self.ox / UNITS_PER_M, self.oy / UNITS_PER_M
+        yaml = (f"image: map.pgm\nresolution: {fmt(cell_m)}\norigin: [{fmt(ox_m)}, {fmt(oy_m)}, 0]\n"
+                f"negate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\nmode: trinary\n")
+        sm = os.path.join(work, "static-map")
+        os.makedirs(sm)
+        open(os.path.join(sm, "map.pgm"), "wb").write(pgm)
+        open(os.path.join(sm, "map.yaml"), "w").write(yaml)
+        self.seconds["static_map"] = round(time.monotonic() - t0, 3)
+
+        # Rendering: a fresh episode (probing walked over pickups), monsters only if asked.
+        if a.monsters:
+            eng.close()
+            eng = Engine(iwad, pwad, a.map, True, a.seed)
+        else:
+            eng.new_episode()
+
+        # grid-state images
+        n_grid = 0
+        if not a.no_grid_images:
+            t0 = time.monotonic()
+            rows = []
+            prog = Progress("grid_images", len(states))
+            for s, st in enumerate(states):
+                im, _ = self.render_at(eng, self.centre(st[0], st[1])[0], self.centre(st[0], st[1])[1], st[6])
+                rel = f"{s // 1000:03d}/{s:06d}.jpg"
+                save_jpeg(im, os.path.join(work, "grid", rel))
+                rows.append([rel, st[3], st[4], st[5], st[6], s])
+                prog.update(s + 1)
+            prog.finish(len(states))
+            write_csv(os.path.join(work, "grid", "poses.csv"), ["image", "x", "y", "z", "yaw_deg", "state"], rows)
+            n_grid = len(rows)
+            self.seconds["grid_images"] = round(time.monotonic() - t0, 3)
+
+        # localization database: random straight walks, least-covered cells first
+        t0 = time.monotonic()
+        n_loc = max(1, int(round(a.loc_density * area)))
+        cover = np.zeros(n_cells, np.int64)
+        cidx = {c: i for i, c in enumerate(cells)}
+        loc_rows = []
+        prog = Progress("loc_images", n_loc)
+        k_gap = max(1, tics_for(a.loc_spacing * UNITS_PER_M))
+
+        def least_covered(m):
+            low = np.nonzero(cover == cover.min())[0]
+            return low[self.rng.integers(0, len(low), m)]
+
+        while len(loc_rows) < n_loc:
+            (sx, sy), = self.random_standable(geom, cells, 1, least_covered)
+            yaw = float(self.rng.uniform(0.0, 360.0))
+            eng.teleport(sx, sy, yaw)
+            walk_len = int(self.rng.integers(4, a.walk_max + 1))
+            last = None
+            for j in range(walk_len):
+                if j > 0:
+                    eng.g.set_action([1, 0, 0])
+                    eng.g.advance_action(k_gap, True)
+                px, py, pz, pa = eng.pose_units()
+                if last is not None and math.hypot(px - last[0], py - last[1]) < 0.25 * k_gap * 8.33:
+                    break  # blocked: the walk ends at the wall
+                cell = self.cell_of(px, py)
+                if cell not in cidx:
+                    break  # left the exported region
+                last = (px, py)
+                im = eng.image()
+                n = len(loc_rows)
+                rel = f"{n // 1000:03d}/{n:06d}.jpg"
+                save_jpeg(im, os.path.join(work, "loc", rel))
+                loc_rows.append([rel, px / UNITS_PER_M, py / UNITS_PER_M, pz / UNITS_PER_M, wrap_deg(pa)])
+                cover[cidx[cell]] += 1
+                if len(loc_rows) >= n_loc:
+                    break
+            eng.g.set_action([0, 0, 0])
+            eng.settle(first=0)
+            prog.update(len(loc_rows))
+        prog.finish(len(loc_rows))
+        write_csv(os.path.join(work, "loc", "poses.csv"), ["image", "x", "y", "z", "yaw_deg"], loc_rows)
+        self.seconds["loc_images"] = round(time.monotonic() - t0, 3)
+
+        # offline IG-Net data: expert trajectories (shortest paths, forward/turn_left/turn_right)
+        t0 = time.monotonic()
+        traj_rows = []
+        n_traj = 0
+        prog = Progress("trajectories", a.trajectories)
+        ig = [("forward", 0), ("turn_left", 2), ("turn_right", 3)]
+        attempts = 0
+        while n_traj < a.trajectories and n_cells > 1:
+            attempts += 1
+            if attempts > 50 * a.trajectories + 100:
+                raise SidecarError(f"only {n_traj} of {a.trajectories} start/goal pairs were connected")
+            s0 = int(self.rng.integers(0, len(states)))
+            gcell = int(self.rng.integers(0, n_cells))
+            if gcell == s0 // 4:
+                continue
+            path = self.shortest(trans, s0, gcell, ig)
+            if path is None:
+                continue
+            for step, (s, act) in enumerate(path):
+                st = states[s]
+                x, y = self.centre(st[0], st[1])
+                im, _ = self.render_at(eng, x, y, st[6])
+                rel = f"traj/{n_traj:04d}/{step:04d}.jpg"
+                save_jpeg(im, os.path.join(work, "offline", rel))
+                traj_rows.append([n_traj, step, rel, st[3], st[4], st[5], st[6], s, act or ""])
+            n_traj += 1
+            prog.update(n_traj)
+        prog.finish(n_traj)
+        os.makedirs(os.path.join(work, "offline"), exist_ok=True)
+        write_csv(os.path.join(work, "offline", "trajectories.csv"),
+                  ["trajectory", "step", "image", "x", "y", "z", "yaw_deg", "state", "action"], traj_rows)
+        self.seconds["trajectories"] = round(time.monotonic() - t0, 3)
+
+        # uniformly sampled posed images
+        t0 = time.monotonic()
+        pos_rows = []
+        prog = Progress("positions", a.positions)
+        pts = self.random_standable(geom, cells, a.positions)
+        for i, (x, y) in enumerate(pts):
+            yaw = float(self.rng.uniform(0.0, 360.0))
+            im, (px, py, pz, pa) = self.render_at(eng, x, y, yaw)
+            rel = f"{i // 1000:03d}/{i:06d}.jpg"
+            save_jpeg(im, os.path.join(work, "offline", "positions", rel))
+            pos_rows.append([rel, px, py, pz, pa])
+            prog.update(i + 1)
+        prog.finish(len(pos_rows))
+        os.makedirs(os.path.join(work, "offline", "positions"), exist_ok=True)
+        write_csv(os.path.join(work, "offline", "positions", "poses.csv"), ["image", "x", "y", "z", "yaw_deg"], pos_rows)
+        self.seconds["positions"] = round(time.monotonic() - t0, 3)
+        eng.close()
+
+        # the static map also goes to static-maps/<name>/ (written atomically per file)
+        smdir = os.path.join(a.static_maps, name)
+        os.makedirs(smdir, exist_ok=True)
+        for fn in ("map.pgm", "map.yaml"):
+            tmp = os.path.join(smdir, f".{fn}.tmp{os.getpid()}")
+            shutil.copyfile(os.path.join(sm, fn), tmp)
+            os.replace(tmp, os.path.join(smdir, fn))
+
+        counts = {"cells": n_cells, "states": len(states), "edges": edges, "loc_images": len(loc_rows),
+                  "grid_images": n_grid, "trajectories": n_traj, "trajectory_images": len(traj_rows),
+                  "positions": len(pos_rows), "probes": self.probes, "doors_opened": opened}
+        meta = {
+            "format": FORMAT, "wad": os.path.splitext(os.path.basename(iwad))[0], "map": a.map.upper(),
+            "cell_m": cell_m, "seed": a.seed, "static_map": name, "units": "1 m = 32 map units",
+            "grid": {"origin_x": ox_m, "origin_y": oy_m, "resolution": cell_m, "cols": self.cols, "rows": self.rows},
+            "headings": 4, "counts": counts, "walkable_area_m2": area,
+            "image": {"width": IMAGE_SIZE, "height": IMAGE_SIZE, "render": "320x240 -> centre crop 240x240 -> bilinear 224x224",
+                      "format": f"jpeg q{JPEG_QUALITY}", "hfov_deg": 73.74},
+            "seconds": self.seconds,
+            "options": {"monsters": a.monsters, "original": a.original, "max_cells": a.max_cells,
+                        "grid_images": not a.no_grid_images, "loc_density": a.loc_density,
+                        "loc_spacing_m": a.loc_spacing, "walk_max": a.walk_max, "tolerance_cells": a.tol,
+                        "tics_per_cell": tics_for(self.cu)},
+            "start": {"x": geom.start[0] / UNITS_PER_M, "y": geom.start[1] / UNITS_PER_M, "yaw_deg": geom.start[2]},
+            "vizdoom_version": vzd.__version__,
+        }
+        with open(os.path.join(work, "meta.json"), "w") as f:
+            json.dump(meta, f, indent=2)
+            f.write("\n")
+        return {"out": final, "static_map": os.path.join(os.path.abspath(a.static_maps), name),
+                "counts": counts, "walkable_area_m2": area, "seconds": self.seconds}
+
+    @staticmethod
+    def shortest(trans, s0, gcell, actions):
+        """BFS on the directed state graph from s0 to any state of cell gcell; [(state, action|None)]."""
+        parent = {s0: None}
+        q = collections.deque([s0])
+        hit = None
+        while q:
+            s = q.popleft()
+            if s // 4 == gcell:
+                hit = s
+                break
+            for name, col in actions:
+                t = trans[s][col]
+                if t >= 0 and t not in parent:
+                    parent[t] = (s, name)
+                    q.append(t)
+        if hit is None:
+            return None
+        path = [(hit, None)]
+        while parent[path[-1][0]] is not None:
+            prev, name = parent[path[-1][0]]
+            path.append((prev, name))
+        path.reverse()
+        # path[i] = (state, action taken at it); the last (goal) row has no action.
+        return path
+
+
+# ----------------------------------------------------------------------------------------------
+# serve
+# ----------------------------------------------------------------------------------------------
+
+def png_b64(img):
+    buf = io.BytesIO()
+    img.save(buf, "PNG", compress_level=1)
+    return base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def serve(a):
+    work = tempfile.mkdtemp(prefix="vloc-serve-")
+    try:
+        iwad, pwad, geom, _ = setup_map(a.wad, a.map, a.original, work)
+        eng = Engine(iwad, pwad, a.map, a.monsters, a.seed)
+        step_u = a.step_m * UNITS_PER_M
+        k = tics_for(step_u)
+        if a.tol_m is None:
+            a.tol_m = a.step_m / 2
+        tol = a.tol_m * UNITS_PER_M
+        out = sys.stdout
+
+        def send(obj):
+            out.write(json.dumps(obj) + "\n")
+            out.flush()
+
+        send({"hello": SERVE_PROTOCOL, "vizdoom": vzd.__version__, "python": sys.version.split()[0],
+              "numpy": np.__version__, "wad": os.path.basename(iwad), "map": a.map.upper(),
+              "static": not a.original, "monsters": a.monsters, "step_m": a.step_m, "turn_deg": a.turn_deg,
+              "tics_per_step": k, "tolerance_m": a.tol_m, "width": IMAGE_SIZE, "height": IMAGE_SIZE,
+              "image": "png-base64"})
+
+        def result(blocked, render=True):
+            px, py, pz, pa = eng.pose_units()
+            r = {"ok": True, "x": px / UNITS_PER_M, "y": py / UNITS_PER_M, "z": pz / UNITS_PER_M,
+                 "yaw_deg": wrap_deg(pa), "blocked": blocked}
+            if render:
+                r["image"] = png_b64(eng.image())
+            return r
+
+        for line in sys.stdin:
+            line = line.strip()
+            if not line:
+                continue
+            try:
+                req = json.loads(line)
+                cmd = req.get("cmd")
+                render = bool(req.get("image", True))
+                if cmd == "reset":
+                    x, y, yaw = (float(req[k_]) for k_ in ("x", "y", "yaw_deg"))
+                    if not all(math.isfinite(v) for v in (x, y, yaw)):
+                        raise SidecarError("reset: x, y, yaw_deg must be finite numbers")
+                    xu, yu = round(x * UNITS_PER_M), round(y * UNITS_PER_M)
+                    if not geom.standable([xu], [yu])[0]:
+                        raise SidecarError(f"reset: ({x:.3f}, {y:.3f}) m is not a standing position on {a.map.upper()}")
+                    eng.teleport(xu, yu, yaw)
+                    send(result(False, render))
+                elif cmd == "step":
+                    act = req.get("action")
+                    px, py, _, pa = eng.pose_units()
+                    if act in ("turn_left", "turn_right"):
+                        eng.turn_to(pa + (a.turn_deg if act == "turn_left" else -a.turn_deg))
+                        send(result(False, render))
+                    elif act in ("forward", "backward"):
+                        sign = 1.0 if act == "forward" else -1.0
+                        _, _, z0, _ = eng.pose_units()
+                        qx, qy, qz, _ = eng.press(act == "backward", k)
+                        ca, sa = math.cos(math.radians(pa)), math.sin(math.radians(pa))
+                        # The export's edge rule in the agent's frame (see landing_steps).
+                        m = landing_steps(qx - px, qy - py, sign * ca, sign * sa, step_u, tol, qz < z0 - 0.5)
+                        send(result(m is None, render))
+                    else:
+                        raise SidecarError(f"step: unknown action {act!r} (forward, backward, turn_left, turn_right)")
+                elif cmd == "observe":
+                    send(result(False, True))
+                elif cmd == "close":
+                    send({"ok": True, "closed": True})
+                    break
+                else:
+                    raise SidecarError(f"unknown cmd {cmd!r} (reset, step, observe, close)")
+            except (SidecarError, KeyError, ValueError, TypeError) as e:
+                send({"ok": False, "error": str(e) if not isinstance(e, KeyError) else f"missing field {e}"})
+        eng.close()
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="vloc_doom.py", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="role", required=True)
+    e = sub.add_parser("export", help="export a map to a vloc-doom-export/1 directory")
+    e.add_argument("--wad", default="freedoom2")
+    e.add_argument("--map", default="MAP01")
+    e.add_argument("--out", required=True)
+    e.add_argument("--cell", type=float, default=1.0, help="cell size in metres (even number of map units)")
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--max-cells", type=int, default=0, help="export only the N cells nearest (BFS) to the start")
+    e.add_argument("--monsters", action="store_true")
+    e.add_argument("--original", action="store_true", help="the untouched map (closed doors, specials)")
+    e.add_argument("--no-grid-images", action="store_true")
+    e.add_argument("--loc-density", type=float, default=1.0, help="localization images per m2")
+    e.add_argument("--loc-spacing", type=float, default=0.5, help="metres between images along a walk")
+    e.add_argument("--walk-max", type=int, default=12, help="max images per straight walk")
+    e.add_argument("--trajectories", type=int, default=200)
+    e.add_argument("--positions", type=int, default=2000)
+    e.add_argument("--tol", type=float, default=0.5,
+                   help="edge tolerance (Chebyshev distance of the rest point to the neighbour centre) in cells")
+    e.add_argument("--name", default=None, help="static map name (default WAD-map, e.g. freedoom2-map01)")
+    e.add_argument("--static-maps", default="static-maps")
+    e.add_argument("--force", action="store_true", help="replace --out if it exists")
+    s = sub.add_parser("serve", help="live bridge over stdin/stdout (JSON lines)")
+    s.add_argument("--wad", default="freedoom2")
+    s.add_argument("--map", default="MAP01")
+    s.add_argument("--original", action="store_true")
+    s.add_argument("--monsters", action="store_true")
+    s.add_argument("--step-m", type=float, default=1.0)
+    s.add_argument("--turn-deg", type=float, default=90.0)
+    s.add_argument("--tol-m", type=float, default=None,
+                   help="blocked unless the rest point is within this of the nominal target (default step/2)")
+    s.add_argument("--seed", type=int, default=0)
+    a = p.parse_args(argv)
+    try:
+        if a.role == "export":
+            for name in ("trajectories", "positions", "max_cells"):
+                if getattr(a, name) < 0:
+                    raise SidecarError(f"--{name.replace('_', '-')} must be >= 0")
+            if not (a.loc_density > 0 and a.loc_spacing > 0 and a.walk_max >= 4 and 0 < a.tol <= 0.5):
+                raise SidecarError("--loc-density, --loc-spacing > 0, --walk-max >= 4, 0 < --tol <= 0.5 expected")
+            summary = Exporter(a).run()
+            c = summary["counts"]
+            log(f"exported {a.map.upper()}: {c['cells']} cells, {c['states']} states, {c['edges']} edges, "
+                f"{c['loc_images']} loc + {c['grid_images']} grid + {c['trajectory_images']} trajectory + "
+                f"{c['positions']} position images, {summary['walkable_area_m2']:.0f} m2, "
+                f"{summary['seconds']['total']:.1f} s -> {summary['out']}")
+            sys.stdout.write(json.dumps(summary) + "\n")
+        else:
+            if not (a.step_m > 0 and (a.tol_m is None or a.tol_m > 0)):
+                raise SidecarError("--step-m and --tol-m must be > 0")
+            serve(a)
+    except SidecarError as e:
+        sys.stderr.write(f"error: {e}\n")
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
