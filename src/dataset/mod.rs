@@ -6,6 +6,7 @@
 //! PNG or JPEG of any size.
 
 pub mod colmap;
+pub mod export;
 
 use crate::geometry::Pose;
 use serde::Serialize;
