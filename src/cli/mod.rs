@@ -5,6 +5,7 @@
 use clap::{Parser, Subcommand};
 
 mod dataset;
+mod doom;
 
 pub const EXIT_OK: i32 = 0;
 pub const EXIT_FAILURE: i32 = 1;
@@ -25,6 +26,9 @@ pub enum Command {
     /// Posed-image sets: validate, import from COLMAP.
     #[command(subcommand)]
     Dataset(dataset::DatasetCmd),
+    /// Freedoom maps through the ViZDoom sidecar: export.
+    #[command(subcommand)]
+    Doom(doom::DoomCmd),
 }
 
 /// Parse the command line, run, and return the process exit code.
@@ -39,6 +43,7 @@ pub fn main() -> i32 {
     init_tracing(&cli.log);
     let result = match cli.command {
         Command::Dataset(c) => dataset::run(c),
+        Command::Doom(c) => doom::run(c),
     };
     match result {
         Ok(()) => EXIT_OK,
@@ -65,6 +70,9 @@ pub struct BadInput(pub String);
 fn exit_code(e: &anyhow::Error) -> i32 {
     for cause in e.chain() {
         if cause.is::<BadInput>() || cause.is::<crate::dataset::DatasetError>() {
+            return EXIT_BAD_INPUT;
+        }
+        if let Some(crate::env::EnvError::BadInput(_) | crate::env::EnvError::Export(_)) = cause.downcast_ref::<crate::env::EnvError>() {
             return EXIT_BAD_INPUT;
         }
     }

@@ -1,16 +1,32 @@
-//! Environments the agents act in: the live Freedoom/ViZDoom bridge and the pre-rendered grid.
+//! Environments the agents act in: the live Freedoom/ViZDoom bridge (`DoomEnv`, a Python
+//! sidecar) and the pre-rendered grid over an export directory (`GridEnv`, no Python).
 //!
 //! Owned by the environment work (issue #2).
+
+pub mod doom;
+pub mod grid;
+
+pub use doom::{DoomEnv, DoomOptions, ExportOptions, ExportSummary};
+pub use grid::GridEnv;
 
 use crate::geometry::{Action, Pose};
 use image::RgbImage;
 
 #[derive(Debug, thiserror::Error)]
 pub enum EnvError {
+    /// Python or vizdoom is missing: the message names the set-up command.
+    #[error("{0}")]
+    SetUp(String),
+    /// The sidecar failed or answered something unexpected.
     #[error("{0}")]
     Sidecar(String),
+    /// The sidecar refused its input (bad WAD/map/option, invalid pose): exit code 2.
+    #[error("{0}")]
+    BadInput(String),
     #[error("dataset {path}: {message}")]
     Dataset { path: String, message: String },
+    #[error(transparent)]
+    Export(#[from] crate::dataset::export::ExportError),
     #[error("io: {0}")]
     Io(#[from] std::io::Error),
 }
@@ -20,7 +36,7 @@ pub enum EnvError {
 pub struct Step {
     pub observation: RgbImage,
     pub pose: Pose,
-    /// The action did not move/turn the agent (collision, closed transition).
+    /// The action did not produce its one-step move (collision, closed transition).
     pub blocked: bool,
 }
 
