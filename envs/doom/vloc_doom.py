@@ -930,7 +930,11 @@ def serve(a):
                         ca, sa = math.cos(math.radians(pa)), math.sin(math.radians(pa))
                         # The export's edge rule in the agent's frame (see landing_steps).
                         m = landing_steps(qx - px, qy - py, sign * ca, sign * sa, step_u, tol, qz < z0 - 0.5)
-                        send(result(m is None, render))
+                        # As in the export, the nominal target itself must be a standing position
+                        # (a stop short at a wall within tol of an unstandable target is blocked).
+                        blocked = m is None or not geom.standable(
+                            [round(px + m * step_u * sign * ca)], [round(py + m * step_u * sign * sa)])[0]
+                        send(result(bool(blocked), render))
                     else:
                         raise SidecarError(f"step: unknown action {act!r} (forward, backward, turn_left, turn_right)")
                 elif cmd == "observe":

@@ -1,0 +1,209 @@
+//! Freedoom environment: the export against the live engine (issue #2, item 6).
+//!
+//! Needs the repo's `.venv` with vizdoom (`./setup.sh`). Without it these tests fail under CI
+//! (the `CI` variable is set) and are skipped with a note otherwise.
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+use vloc::dataset::export::ExportDir;
+use vloc::dataset::PosedImageSet;
+use vloc::env::{DoomEnv, DoomOptions, Env, EnvError, ExportOptions, GridEnv};
+use vloc::geometry::Action;
+
+fn have_venv() -> bool {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
+    if p.exists() || std::env::var_os("VLOC_PYTHON").is_some() {
+        return true;
+    }
+    if std::env::var_os("CI").is_some() {
+        panic!("{} is missing under CI: python3 -m venv .venv && .venv/bin/pip install -r envs/doom/requirements.txt", p.display());
+    }
+    eprintln!("note: skipping a Freedoom test: {} is missing (run ./setup.sh)", p.display());
+    false
+}
+
+fn small_export(dir: &Path, seed: u64, max_cells: usize, grid: bool) -> ExportOptions {
+    ExportOptions {
+        out: dir.join("export"),
+        seed,
+        max_cells,
+        no_grid_images: !grid,
+        loc_density: 0.5,
+        trajectories: 4,
+        positions: 10,
+        static_maps: dir.join("static-maps"),
+        progress: false,
+        ..ExportOptions::default()
+    }
+}
+
+/// One small export of freedoom2 MAP01 (the 60 cells nearest the start), shared by the tests.
+fn shared() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let d = tempfile::tempdir().unwrap().keep();
+        let o = small_export(&d, 11, 60, true);
+        let s = vloc::env::doom::export(&o).expect("small export");
+        assert_eq!(s.counts["cells"].as_u64(), Some(60), "{s:?}");
+        o.out
+    })
+}
+
+fn live() -> DoomEnv {
+    DoomEnv::spawn(&DoomOptions::default()).expect("sidecar")
+}
+
+#[test]
+fn small_export_is_complete_and_valid() {
+    if !have_venv() {
+        return;
+    }
+    let e = ExportDir::open(shared()).unwrap();
+    assert_eq!(e.states.len(), 240);
+    assert_eq!(e.meta.counts.states, 240);
+    assert_eq!(e.meta.format, "vloc-doom-export/1");
+    // Turns are always valid; forward/backward edges exist but not everywhere.
+    let fwd = e.transitions.iter().filter(|t| t[0] >= 0).count();
+    assert!(fwd > 100 && fwd < 240, "forward edges {fwd}");
+    for (s, t) in e.transitions.iter().enumerate() {
+        assert!(t[2] >= 0 && t[3] >= 0, "state {s}: turns must be valid");
+    }
+    let tr = e.trajectories().unwrap();
+    assert_eq!(tr.len(), 4);
+    for t in &tr {
+        // Each expert step follows the transition table and reaches the goal cell.
+        for w in t.steps.windows(2) {
+            assert_eq!(e.next(w[0].state, w[0].action.unwrap()), Some(w[1].state));
+        }
+        assert!(t.goal().action.is_none());
+        assert!(e.root.join("offline").join(&t.goal().image).is_file());
+    }
+    for dir in ["grid", "loc", "offline/positions"] {
+        let (set, rep) = PosedImageSet::check(&e.root.join(dir)).unwrap();
+        assert!(!set.entries.is_empty());
+        assert_eq!((rep.min_width, rep.max_width, rep.min_height), (224, 224, 224), "{dir}");
+    }
+    assert_eq!(e.loc_set().unwrap().entries.len(), 30);
+    let sm = std::fs::read_to_string(e.root.join("static-map/map.yaml")).unwrap();
+    assert!(sm.contains("mode: trinary") && sm.contains("resolution: 1"), "{sm}");
+    let pgm = std::fs::read(e.root.join("static-map/map.pgm")).unwrap();
+    let free = pgm.iter().rev().take((e.meta.grid.cols * e.meta.grid.rows) as usize).filter(|&&v| v == 254).count();
+    assert_eq!(free, 60);
+}
+
+#[test]
+fn exported_transitions_replay_in_the_live_engine() {
+    if !have_venv() {
+        return;
+    }
+    let e = ExportDir::open(shared()).unwrap();
+    let mut env = live();
+    let (mut agree, mut total) = (0, 0);
+    for s in e.states.iter() {
+        for a in [Action::Forward, Action::Backward] {
+            env.reset_pose_only(s.pose).unwrap();
+            let st = env.step_pose_only(a).unwrap();
+            // A move out of the exported region is -1 in the table (the region is the map).
+            let live = if st.blocked { None } else { e.state_of_pose(&st.pose) };
+            total += 1;
+            if live == e.next(s.id, a) {
+                agree += 1;
+            } else {
+                eprintln!("state {} {a}: table {:?}, live {:?} at {}", s.id, e.next(s.id, a), live, st.pose);
+            }
+        }
+    }
+    let rate = agree as f64 / total as f64;
+    eprintln!("replay agreement {agree}/{total} = {rate:.3}");
+    assert!(rate >= 0.98, "replay agreement {agree}/{total}");
+    env.close().unwrap();
+}
+
+#[test]
+fn grid_and_live_env_agree_on_blocked_moves() {
+    if !have_venv() {
+        return;
+    }
+    let mut grid = GridEnv::open(shared()).unwrap();
+    let mut doom = live();
+    let start = grid.export().states[0].pose;
+    grid.reset(start).unwrap();
+    let s = doom.reset(start).unwrap();
+    assert_eq!((s.observation.width(), s.observation.height()), (224, 224));
+    use Action::*;
+    // Runs into walls in every direction, with turns in between.
+    let mut script = Vec::new();
+    for turn in [TurnLeft, TurnLeft, TurnRight, TurnLeft, TurnRight, TurnRight, TurnLeft, TurnLeft] {
+        script.push(turn);
+        script.extend([Forward; 10]);
+        script.push(Backward);
+    }
+    let (mut compared, mut agree, mut blocked) = (0, 0, 0);
+    for a in script {
+        let g = grid.step(a).unwrap();
+        let d = doom.step(a).unwrap();
+        // Moves that leave the exported region have no grid counterpart: not compared.
+        let left_region = !d.blocked && grid.export().state_of_pose(&d.pose).is_none();
+        if !left_region {
+            compared += 1;
+            agree += usize::from(g.blocked == d.blocked);
+            blocked += usize::from(g.blocked);
+            if g.blocked != d.blocked {
+                eprintln!("{a}: grid blocked {} live blocked {} at {}", g.blocked, d.blocked, d.pose);
+            }
+        }
+        // The live agent drifts ~2.4 cm per step (the engine's rest point): re-sync when apart.
+        if left_region || d.pose.planar_distance(&g.pose) > 0.1 || d.pose.yaw_error(&g.pose) > 1e-3 {
+            doom.reset(g.pose).unwrap();
+        }
+    }
+    eprintln!("blocked agreement {agree}/{compared} ({blocked} blocked in the grid)");
+    assert!(compared >= 30 && blocked >= 3, "the script must exercise blocked moves: {compared} compared, {blocked} blocked");
+    assert_eq!(agree, compared, "grid and live disagree on blocked moves");
+    // Observations are real renders: a turn changes the picture.
+    let before = doom.observation().clone();
+    doom.step(TurnLeft).unwrap();
+    assert_ne!(before.as_raw(), doom.observation().as_raw());
+}
+
+#[test]
+fn export_is_deterministic_under_a_fixed_seed() {
+    if !have_venv() {
+        return;
+    }
+    let d = tempfile::tempdir().unwrap();
+    let run = |sub: &str, seed| {
+        let o = small_export(&d.path().join(sub), seed, 20, false);
+        vloc::env::doom::export(&o).unwrap();
+        o.out
+    };
+    let (a, b, c) = (run("a", 5), run("b", 5), run("c", 6));
+    let files = ["states.csv", "transitions.csv", "loc/poses.csv", "offline/trajectories.csv", "offline/positions/poses.csv"];
+    for f in files {
+        assert_eq!(std::fs::read(a.join(f)).unwrap(), std::fs::read(b.join(f)).unwrap(), "{f} differs under one seed");
+    }
+    // The seed matters (so the comparison above can fail).
+    assert_ne!(std::fs::read(a.join("loc/poses.csv")).unwrap(), std::fs::read(c.join("loc/poses.csv")).unwrap());
+    assert!(!a.join("grid").exists(), "--no-grid-images");
+}
+
+#[test]
+fn bad_export_input_is_a_clear_error() {
+    if !have_venv() {
+        return;
+    }
+    let d = tempfile::tempdir().unwrap();
+    let mut o = small_export(d.path(), 0, 5, false);
+    o.map = "MAP99".into();
+    let e = vloc::env::doom::export(&o).unwrap_err();
+    assert!(matches!(e, EnvError::BadInput(_)) && e.to_string().contains("no map 'MAP99'"), "{e}");
+    assert!(!o.out.exists(), "nothing half-written");
+    let mut o = small_export(d.path(), 0, 5, false);
+    o.cell_m = 0.3;
+    let e = vloc::env::doom::export(&o).unwrap_err();
+    assert!(e.to_string().contains("--cell 0.3"), "{e}");
+    // The live bridge refuses a pose in the void.
+    let mut env = live();
+    let e = env.reset(vloc::Pose::from_degrees(-500.0, -500.0, 0.0, 0.0)).unwrap_err();
+    assert!(e.to_string().contains("not a standing position"), "{e}");
+}
