@@ -42,6 +42,8 @@ VIEW_HEIGHT = 41.0
 # Grid centres are offset from Doom's 16/32/64-unit lattice so they never sit exactly on a wall.
 LATTICE_OFFSET_UNITS = 5
 IMAGE_SIZE = 224
+# After a drop the frictionless airborne slide may carry the player this many cells at most.
+MAX_DROP_CELLS = 4
 JPEG_QUALITY = 90
 MAP_LUMPS = ["THINGS", "LINEDEFS", "SIDEDEFS", "VERTEXES", "SEGS", "SSECTORS", "NODES", "SECTORS",
              "REJECT", "BLOCKMAP"]
@@ -258,6 +260,14 @@ class MapGeom:
             out[s:s + 256] = ~np.any(overlap & ~sep, axis=1)
         return out
 
+    def stand_z(self, x, y):
+        """Floor height the player stands on at (x, y): the highest floor under its box (Doom)."""
+        r = PLAYER_RADIUS - 0.1
+        xs = np.array([x - r, x, x + r] * 3, np.float64)
+        ys = np.repeat(np.array([y - r, y, y + r], np.float64), 3)
+        sect = self.sector_at(xs, ys)
+        return float(self.floor[sect[sect >= 0]].max())
+
     def standable(self, px, py):
         """Points where the player can stand: inside a sector with headroom and a clear box."""
         px, py = np.atleast_1d(np.asarray(px, np.float64)), np.atleast_1d(np.asarray(py, np.float64))
@@ -289,14 +299,14 @@ def wrap_deg(a):
 
 def landing_steps(mx, my, dx, dy, step_u, tol, dropped):
     """How many cells along (dx, dy) a move of (mx, my) units landed: 1 when the rest point lies
-    within tol (Chebyshev) of the neighbour centre; 2 when the floor dropped and the airborne,
-    frictionless slide carried the player on to within tol of the next centre (stairs down);
-    None otherwise (blocked, slid sideways, overshot)."""
+    within tol (Chebyshev) of the neighbour centre; m <= MAX_DROP_CELLS when the floor dropped and
+    the airborne, frictionless slide carried the player on to within tol of the m-th centre along
+    the heading (stairs down, ledges); None otherwise (blocked, slid sideways, between centres)."""
     along = mx * dx + my * dy
     lateral = abs(-mx * dy + my * dx)
     if lateral > tol:
         return None
-    for m in ((1, 2) if dropped else (1,)):
+    for m in (range(1, MAX_DROP_CELLS + 1) if dropped else (1,)):
         if abs(along - m * step_u) <= tol:
             return m
     return None
@@ -533,8 +543,7 @@ class Exporter:
             x, y = self.centre(c, r)
             eng.teleport(x, y, 0.0, wait_view=False)
             zz = eng.var(GV.POSITION_Z)
-            floor = geom.floor[geom.sector_at([x], [y])[0]]
-            if zz < -30000 or abs(zz - floor) > MAX_STEP_UP:
+            if zz < -30000 or abs(zz - geom.stand_z(x, y)) > 0.5:
                 bad.add((c, r))
                 return False
             return True
