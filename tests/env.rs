@@ -97,26 +97,14 @@ fn exported_transitions_replay_in_the_live_engine() {
         return;
     }
     let e = ExportDir::open(shared()).unwrap();
-    let mut env = live();
-    let (mut agree, mut total) = (0, 0);
-    for s in e.states.iter() {
-        for a in [Action::Forward, Action::Backward] {
-            env.reset_pose_only(s.pose).unwrap();
-            let st = env.step_pose_only(a).unwrap();
-            // A move out of the exported region is -1 in the table (the region is the map).
-            let live = if st.blocked { None } else { e.state_of_pose(&st.pose) };
-            total += 1;
-            if live == e.next(s.id, a) {
-                agree += 1;
-            } else {
-                eprintln!("state {} {a}: table {:?}, live {:?} at {}", s.id, e.next(s.id, a), live, st.pose);
-            }
-        }
+    // Every state, forward and backward.
+    let rep = vloc::env::doom::replay_check(&e, 0, 0).unwrap();
+    for m in &rep.mismatches {
+        eprintln!("mismatch (state, action, table, live): {m:?}");
     }
-    let rate = agree as f64 / total as f64;
-    eprintln!("replay agreement {agree}/{total} = {rate:.3}");
-    assert!(rate >= 0.98, "replay agreement {agree}/{total}");
-    env.close().unwrap();
+    eprintln!("replay agreement {}/{} = {:.3}", rep.agree, rep.total, rep.rate());
+    assert_eq!(rep.total, 480);
+    assert!(rep.rate() >= 0.98, "replay agreement {}/{}", rep.agree, rep.total);
 }
 
 #[test]

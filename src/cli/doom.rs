@@ -1,6 +1,7 @@
 //! `vloc doom ...`: export a Freedoom map through the ViZDoom sidecar.
 
-use crate::env::doom::{export, ExportOptions};
+use crate::dataset::export::ExportDir;
+use crate::env::doom::{export, replay_check, ExportOptions};
 use clap::Subcommand;
 use std::path::PathBuf;
 
@@ -56,6 +57,16 @@ pub enum DoomCmd {
         #[arg(long)]
         json: bool,
     },
+    /// Replay an export's transitions in the live engine and print the agreement.
+    ReplayCheck {
+        /// The export directory.
+        dir: PathBuf,
+        /// Random (state, forward/backward) pairs to replay (0 = every state, both actions).
+        #[arg(long, default_value_t = 1000)]
+        samples: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
 }
 
 pub fn run(c: DoomCmd) -> anyhow::Result<()> {
@@ -89,6 +100,18 @@ pub fn run(c: DoomCmd) -> anyhow::Result<()> {
                 );
                 println!("  static map {}/map.yaml", s.static_map);
             }
+            Ok(())
+        }
+        DoomCmd::ReplayCheck { dir, samples, seed } => {
+            let e = ExportDir::open(&dir)?;
+            let r = replay_check(&e, samples, seed)?;
+            for m in r.mismatches.iter().take(20) {
+                println!("  mismatch: state {} {}: table {:?}, live {:?}", m.0, m.1, m.2, m.3);
+            }
+            println!(
+                "replayed {} transitions of {} in the live engine: {} agree ({:.2} %), {:.1} s",
+                r.total, dir.display(), r.agree, 100.0 * r.rate(), r.seconds
+            );
             Ok(())
         }
     }

@@ -444,3 +444,68 @@ mod tests {
         assert!(SIDECAR_SOURCE.contains(SERVE_PROTOCOL));
     }
 }
+
+/// The outcome of [`replay_check`].
+#[derive(Debug, Clone, Serialize)]
+pub struct ReplayReport {
+    pub total: usize,
+    pub agree: usize,
+    /// (state, action, table's next state, live next state) of each disagreement.
+    pub mismatches: Vec<(usize, String, Option<usize>, Option<usize>)>,
+    pub seconds: f64,
+}
+
+impl ReplayReport {
+    pub fn rate(&self) -> f64 {
+        if self.total == 0 { 1.0 } else { self.agree as f64 / self.total as f64 }
+    }
+}
+
+/// Replay `samples` random (state, forward/backward) pairs of an export in the live engine
+/// (warp to the state, one step, map the rest pose back to a state; `blocked` or a cell outside
+/// the export = -1) and count how many land where the transitions table says. `samples = 0`
+/// replays every state with both actions.
+pub fn replay_check(
+    export: &crate::dataset::export::ExportDir,
+    samples: usize,
+    seed: u64,
+) -> Result<ReplayReport, EnvError> {
+    use rand::{Rng, SeedableRng};
+    let t0 = std::time::Instant::now();
+    let o = DoomOptions {
+        wad: export.meta.wad.clone(),
+        map: export.meta.map.clone(),
+        original: export.meta.options.get("original").and_then(|v| v.as_bool()).unwrap_or(false),
+        step_m: export.meta.cell_m,
+        tol_m: export.meta.options.get("tolerance_cells").and_then(|v| v.as_f64()).map(|t| t * export.meta.cell_m),
+        ..DoomOptions::default()
+    };
+    let mut env = DoomEnv::spawn(&o)?;
+    let pairs: Vec<(usize, Action)> = if samples == 0 {
+        (0..export.states.len()).flat_map(|s| [(s, Action::Forward), (s, Action::Backward)]).collect()
+    } else {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        (0..samples)
+            .map(|_| (rng.random_range(0..export.states.len()), if rng.random_bool(0.5) { Action::Forward } else { Action::Backward }))
+            .collect()
+    };
+    let pb = crate::util::progress(pairs.len() as u64, "replay");
+    let mut rep = ReplayReport { total: 0, agree: 0, mismatches: Vec::new(), seconds: 0.0 };
+    for (s, a) in pairs {
+        env.reset_pose_only(export.states[s].pose)?;
+        let st = env.step_pose_only(a)?;
+        let live = if st.blocked { None } else { export.state_of_pose(&st.pose) };
+        let table = export.next(s, a);
+        rep.total += 1;
+        if live == table {
+            rep.agree += 1;
+        } else {
+            rep.mismatches.push((s, a.as_str().to_string(), table, live));
+        }
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    env.close()?;
+    rep.seconds = t0.elapsed().as_secs_f64();
+    Ok(rep)
+}
