@@ -41,8 +41,10 @@ fn small_export(dir: &Path, seed: u64, max_cells: usize, grid: bool) -> ExportOp
 fn shared() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
     DIR.get_or_init(|| {
-        let d = tempfile::tempdir().unwrap().keep();
-        let o = small_export(&d, 11, 60, true);
+        // Under target/ (cargo's scratch dir for integration tests), replaced on every run.
+        let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join("env-shared-export");
+        let mut o = small_export(&d, 11, 60, true);
+        o.force = true;
         let s = vloc::env::doom::export(&o).expect("small export");
         assert_eq!(s.counts["cells"].as_u64(), Some(60), "{s:?}");
         o.out

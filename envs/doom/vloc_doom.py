@@ -346,6 +346,9 @@ class Engine:
         g.set_mode(vzd.Mode.PLAYER)
         g.set_episode_timeout(0)
         g.set_seed(seed)
+        # ViZDoom writes its config (_vizdoom.ini) to the working directory unless told otherwise.
+        self.cfgdir = tempfile.mkdtemp(prefix="vloc-vizdoom-")
+        g.set_doom_config_path(os.path.join(self.cfgdir, "_vizdoom.ini"))
         g.init()
         self.g = g
         self.new_episode()
@@ -440,6 +443,7 @@ class Engine:
 
     def close(self):
         self.g.close()
+        shutil.rmtree(self.cfgdir, ignore_errors=True)
 
 
 def setup_map(wad, map_name, original, workdir):
