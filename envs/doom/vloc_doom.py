@@ -725,7 +725,6 @@ class Exporter:
         cidx = {c: i for i, c in enumerate(cells)}
         loc_rows = []
         prog = Progress("loc_images", n_loc)
-        k_gap = max(1, tics_for(a.loc_spacing * UNITS_PER_M))
 
         def least_covered(m):
             low = np.nonzero(cover == cover.min())[0]
@@ -736,26 +735,39 @@ class Exporter:
             yaw = float(self.rng.uniform(0.0, 360.0))
             eng.teleport(sx, sy, yaw)
             walk_len = int(self.rng.integers(4, a.walk_max + 1))
-            last = None
-            for j in range(walk_len):
-                if j > 0:
-                    eng.g.set_action([1, 0, 0])
-                    eng.g.advance_action(k_gap, True)
+            spacing_u = a.loc_spacing * UNITS_PER_M
+
+            def capture():
                 px, py, pz, pa = eng.pose_units()
-                if last is not None and math.hypot(px - last[0], py - last[1]) < 0.25 * k_gap * 8.33:
-                    break  # blocked: the walk ends at the wall
                 cell = self.cell_of(px, py)
                 if cell not in cidx:
-                    break  # left the exported region
-                last = (px, py)
-                im = eng.image()
+                    return None  # left the exported region
                 n = len(loc_rows)
                 rel = f"{n // 1000:03d}/{n:06d}.jpg"
-                save_jpeg(im, os.path.join(work, "loc", rel))
+                save_jpeg(eng.image(), os.path.join(work, "loc", rel))
                 loc_rows.append([rel, px / UNITS_PER_M, py / UNITS_PER_M, pz / UNITS_PER_M, wrap_deg(pa)])
                 cover[cidx[cell]] += 1
-                if len(loc_rows) >= n_loc:
+                return (px, py)
+
+            # The first image at the (standable, in-region) start, at rest; then walk with
+            # MOVE_FORWARD held, an image every loc_spacing metres; a tic with almost no progress
+            # means a wall and ends the walk.
+            last = capture()
+            taken = 1
+            eng.g.set_action([1, 0, 0])
+            prev = last
+            for tic in range(walk_len * int(spacing_u) + 12):
+                if taken >= walk_len or len(loc_rows) >= n_loc or last is None:
                     break
+                eng.g.advance_action(1, True)
+                px, py, _, _ = eng.pose_units()
+                # (the first tics from rest are slow: acceleration, not a wall)
+                if tic > 6 and math.hypot(px - prev[0], py - prev[1]) < 0.5:
+                    break  # blocked
+                prev = (px, py)
+                if math.hypot(px - last[0], py - last[1]) >= spacing_u:
+                    last = capture()
+                    taken += 1
             eng.g.set_action([0, 0, 0])
             eng.settle(first=0)
             prog.update(len(loc_rows))
