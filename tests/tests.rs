@@ -3,3 +3,4 @@ mod cli;
 mod features;
 mod index;
 mod plan;
+mod env;

@@ -8,6 +8,7 @@ mod bench;
 mod bench_index;
 mod bench_plan;
 mod dataset;
+mod doom;
 mod features;
 mod index;
 mod plan;
@@ -32,6 +33,9 @@ pub enum Command {
     /// Posed-image sets: validate, import from COLMAP.
     #[command(subcommand)]
     Dataset(dataset::DatasetCmd),
+    /// Freedoom maps through the ViZDoom sidecar: export.
+    #[command(subcommand)]
+    Doom(doom::DoomCmd),
     /// Image feature extractors: embed images.
     #[command(subcommand)]
     Features(features::FeaturesCmd),
@@ -73,6 +77,7 @@ pub fn main() -> i32 {
     init_tracing(&cli.log);
     let result = match cli.command {
         Command::Dataset(c) => dataset::run(c),
+        Command::Doom(c) => doom::run(c),
         Command::Features(c) => features::run(c),
         Command::Models(c) => features::run_models(c),
         Command::Index(c) => index::run(c),
@@ -125,6 +130,9 @@ fn exit_code(e: &anyhow::Error) -> i32 {
                 crate::plan::PlanError::NoPath { .. } => EXIT_FAILURE,
                 _ => EXIT_BAD_INPUT,
             };
+        }
+        if let Some(crate::env::EnvError::BadInput(_) | crate::env::EnvError::Export(_)) = cause.downcast_ref::<crate::env::EnvError>() {
+            return EXIT_BAD_INPUT;
         }
     }
     EXIT_FAILURE
