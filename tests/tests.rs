@@ -4,3 +4,4 @@ mod features;
 mod index;
 mod plan;
 mod env;
+mod server;
