@@ -83,22 +83,7 @@ pub fn run(c: DoomCmd) -> anyhow::Result<()> {
             if json {
                 println!("{}", serde_json::to_string_pretty(&s)?);
             } else {
-                let c = |k: &str| s.counts.get(k).and_then(|v| v.as_u64()).unwrap_or(0);
-                let secs = |k: &str| s.seconds.get(k).and_then(|v| v.as_f64()).unwrap_or(0.0);
-                println!("exported {} {} -> {}", o.wad, o.map, s.out);
-                println!(
-                    "  cells {}  states {}  edges {}  walkable area {:.0} m2",
-                    c("cells"), c("states"), c("edges"), s.walkable_area_m2
-                );
-                println!(
-                    "  images {} (loc {}, grid {}, trajectories {} in {} images, positions {})",
-                    s.images(), c("loc_images"), c("grid_images"), c("trajectories"), c("trajectory_images"), c("positions")
-                );
-                println!(
-                    "  seconds {:.1} (transitions {:.1}, grid {:.1}, loc {:.1}, trajectories {:.1}, positions {:.1})",
-                    secs("total"), secs("transitions"), secs("grid_images"), secs("loc_images"), secs("trajectories"), secs("positions")
-                );
-                println!("  static map {}/map.yaml", s.static_map);
+                print_export_summary(&o, &s);
             }
             Ok(())
         }
@@ -115,4 +100,24 @@ pub fn run(c: DoomCmd) -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+/// The human summary of an export (also printed by `vloc demo`).
+pub(crate) fn print_export_summary(o: &ExportOptions, s: &crate::env::doom::ExportSummary) {
+    let c = |k: &str| s.counts.get(k).and_then(|v| v.as_u64()).unwrap_or(0);
+    let secs = |k: &str| s.seconds.get(k).and_then(|v| v.as_f64()).unwrap_or(0.0);
+    println!("exported {} {} -> {}", o.wad, o.map, s.out);
+    println!(
+        "  cells {}  states {}  edges {}  walkable area {:.0} m2",
+        c("cells"), c("states"), c("edges"), s.walkable_area_m2
+    );
+    println!(
+        "  images {} (loc {}, grid {}, trajectories {} in {} images, positions {})",
+        s.images(), c("loc_images"), c("grid_images"), c("trajectories"), c("trajectory_images"), c("positions")
+    );
+    println!(
+        "  seconds {:.1} (transitions {:.1}, grid {:.1}, loc {:.1}, trajectories {:.1}, positions {:.1})",
+        secs("total"), secs("transitions"), secs("grid_images"), secs("loc_images"), secs("trajectories"), secs("positions")
+    );
+    println!("  static map {}/map.yaml", s.static_map);
 }

@@ -8,6 +8,7 @@ mod bench;
 mod bench_index;
 mod bench_plan;
 mod dataset;
+mod demo;
 mod doom;
 mod features;
 mod index;
@@ -33,6 +34,8 @@ pub enum Command {
     /// Posed-image sets: validate, import from COLMAP.
     #[command(subcommand)]
     Dataset(dataset::DatasetCmd),
+    /// The README's main job: export a Freedoom map, index it, evaluate localization on it.
+    Demo(demo::DemoArgs),
     /// Freedoom maps through the ViZDoom sidecar: export.
     #[command(subcommand)]
     Doom(doom::DoomCmd),
@@ -77,6 +80,7 @@ pub fn main() -> i32 {
     init_tracing(&cli.log);
     let result = match cli.command {
         Command::Dataset(c) => dataset::run(c),
+        Command::Demo(a) => demo::run(a),
         Command::Doom(c) => doom::run(c),
         Command::Features(c) => features::run(c),
         Command::Models(c) => features::run_models(c),

@@ -1,0 +1,93 @@
+//! `vloc demo`: the README's main job on a Freedoom map, as a chain of the stage commands
+//! (hloc style: each stage is also its own subcommand, and its artifact is reused when present).
+//!
+//! 1. `vloc doom export` of the map into `data/<wad>-<map>` (+ `static-maps/<wad>-<map>`);
+//! 2. `vloc index build` of its localization images (`loc/`) into `index/<wad>-<map>`;
+//! 3. `vloc eval localization` of a seeded sample of grid-state views against that index.
+//!
+//! After it, `vloc serve` (no arguments) serves that index and map.
+
+use crate::dataset::export::ExportDir;
+use crate::dataset::PosedImageSet;
+use crate::env::doom::ExportOptions;
+use crate::index::{BuildOptions, PlaceIndex};
+use crate::localize::Localizer;
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use std::path::PathBuf;
+
+#[derive(Debug, clap::Args)]
+pub struct DemoArgs {
+    #[arg(long, default_value = "freedoom2")]
+    pub wad: String,
+    #[arg(long, default_value = "MAP01")]
+    pub map: String,
+    /// Where exports go (`DATA/<wad>-<map>`).
+    #[arg(long, default_value = "data")]
+    pub data: PathBuf,
+    /// Where indexes go (`INDEX/<wad>-<map>`).
+    #[arg(long, default_value = "index")]
+    pub index_dir: PathBuf,
+    /// Feature extractor for the index.
+    #[arg(long, default_value = crate::features::DEFAULT_MODEL)]
+    pub model: String,
+    /// Grid-state views localized in the evaluation (a seeded sample; 0 = all).
+    #[arg(long, default_value_t = 500)]
+    pub queries: usize,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Redo every stage even when its artifact exists.
+    #[arg(long)]
+    pub force: bool,
+}
+
+pub fn run(a: DemoArgs) -> anyhow::Result<()> {
+    let name = format!("{}-{}", a.wad, a.map).to_lowercase();
+    let out = a.data.join(&name);
+    eprintln!("[1/3] export {} {} -> {}", a.wad, a.map, out.display());
+    let export = match ExportDir::open(&out) {
+        Ok(e) if !a.force => {
+            println!("reusing the export {} ({} states; --force to redo)", out.display(), e.states.len());
+            e
+        }
+        _ => {
+            let o = ExportOptions { wad: a.wad.clone(), map: a.map.clone(), out: out.clone(), seed: a.seed, force: true, progress: true, ..ExportOptions::default() };
+            let s = crate::env::doom::export(&o)?;
+            super::doom::print_export_summary(&o, &s);
+            ExportDir::open(&out)?
+        }
+    };
+
+    let index_path = a.index_dir.join(&name);
+    eprintln!("[2/3] index {} -> {}", out.join("loc").display(), index_path.display());
+    let extractor = crate::features::load(&a.model, None)?;
+    let index = match PlaceIndex::load(&index_path) {
+        Ok(idx) if !a.force && idx.check_model(extractor.as_ref()).is_ok() => {
+            println!("reusing the index {} ({} images; --force to redo)", index_path.display(), idx.len());
+            idx
+        }
+        _ => {
+            let t = std::time::Instant::now();
+            let set = export.loc_set()?;
+            let mut idx = crate::index::build_from_set(&set, extractor.as_ref(), &BuildOptions { progress: true, ..BuildOptions::default() })?;
+            idx.save(&index_path, true)?;
+            let s = t.elapsed().as_secs_f64();
+            println!("indexed {} images ({}-d {}) into {} in {:.1} s ({:.1} images/s)", idx.len(), idx.dim(), idx.meta.model.name, index_path.display(), s, idx.len() as f64 / s);
+            idx
+        }
+    };
+
+    eprintln!("[3/3] localization of grid-state views against the index");
+    let mut queries: PosedImageSet = export.grid_set()?;
+    if a.queries > 0 && a.queries < queries.entries.len() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(a.seed);
+        queries.entries.shuffle(&mut rng);
+        queries.entries.truncate(a.queries);
+    }
+    let loc = Localizer::new(index, extractor)?;
+    let rep = crate::localize::eval::evaluate(&loc, &index_path.display().to_string(), &queries, 16, true)?;
+    print!("{}", rep.to_markdown());
+    println!();
+    println!("Serve it: cargo run --release -- serve   (index {}, map static-maps/{name}/map.yaml)", index_path.display());
+    Ok(())
+}
