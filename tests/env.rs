@@ -3,53 +3,11 @@
 //! Needs the repo's `.venv` with vizdoom (`./setup.sh`). Without it these tests fail under CI
 //! (the `CI` variable is set) and are skipped with a note otherwise.
 
-use std::path::{Path, PathBuf};
-use std::sync::OnceLock;
+use crate::fixtures::{have_venv, shared, small_export};
 use vloc::dataset::export::ExportDir;
 use vloc::dataset::PosedImageSet;
-use vloc::env::{DoomEnv, DoomOptions, Env, EnvError, ExportOptions, GridEnv};
+use vloc::env::{DoomEnv, DoomOptions, Env, EnvError, GridEnv};
 use vloc::geometry::Action;
-
-fn have_venv() -> bool {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
-    if p.exists() || std::env::var_os("VLOC_PYTHON").is_some() {
-        return true;
-    }
-    if std::env::var_os("CI").is_some() {
-        panic!("{} is missing under CI: python3 -m venv .venv && .venv/bin/pip install -r envs/doom/requirements.txt", p.display());
-    }
-    eprintln!("note: skipping a Freedoom test: {} is missing (run ./setup.sh)", p.display());
-    false
-}
-
-fn small_export(dir: &Path, seed: u64, max_cells: usize, grid: bool) -> ExportOptions {
-    ExportOptions {
-        out: dir.join("export"),
-        seed,
-        max_cells,
-        no_grid_images: !grid,
-        loc_density: 0.5,
-        trajectories: 4,
-        positions: 10,
-        static_maps: dir.join("static-maps"),
-        progress: false,
-        ..ExportOptions::default()
-    }
-}
-
-/// One small export of freedoom2 MAP01 (the 60 cells nearest the start), shared by the tests.
-fn shared() -> &'static Path {
-    static DIR: OnceLock<PathBuf> = OnceLock::new();
-    DIR.get_or_init(|| {
-        // Under target/ (cargo's scratch dir for integration tests), replaced on every run.
-        let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join("env-shared-export");
-        let mut o = small_export(&d, 11, 60, true);
-        o.force = true;
-        let s = vloc::env::doom::export(&o).expect("small export");
-        assert_eq!(s.counts["cells"].as_u64(), Some(60), "{s:?}");
-        o.out
-    })
-}
 
 fn live() -> DoomEnv {
     DoomEnv::spawn(&DoomOptions::default()).expect("sidecar")

@@ -2,5 +2,7 @@
 mod cli;
 mod features;
 mod index;
+mod nav;
 mod plan;
 mod env;
+mod fixtures;

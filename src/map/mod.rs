@@ -9,12 +9,14 @@
 //! `Vec`-indexed Dijkstra is several times faster than petgraph's HashMap-based one).
 
 pub mod build;
+pub mod export;
 pub mod ros;
 
 pub use build::{
     from_offline, from_static_map, from_transitions, load_zhu_json, ActionCosts, MapGraphOptions, OfflineStep,
     StateRecord,
 };
+pub use export::{from_export, from_export_offline, from_export_with};
 pub use ros::{MapMeta, MapMode, StaticMap};
 
 use crate::geometry::{angle_diff, heading_to_yaw, yaw_to_heading, Action, Cell, GridFrame, Pose};

@@ -1,0 +1,170 @@
+//! Navigation on a real Freedoom export: the graphs built from the export (transition table and
+//! offline-only), and the closed loop of the LB agent with the real localizer in `GridEnv`.
+//!
+//! Needs `.venv` (the export) and the EfficientNet-Lite0 weights (`./setup.sh`).
+
+use crate::fixtures::{have_venv, nav_export, shared};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::collections::HashSet;
+use std::sync::Arc;
+use vloc::agents::{Agent, LbAgent, LbConfig, Observation, OracleAgent};
+use vloc::dataset::export::ExportDir;
+use vloc::env::{Env, GridEnv};
+use vloc::geometry::Action;
+use vloc::index::{build_from_set, BuildOptions};
+use vloc::localize::Localizer;
+use vloc::map::{from_export, from_export_offline, NavGraph};
+use vloc::plan::shortest_path;
+
+fn have_weights() -> bool {
+    let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/efficientnet-lite0.safetensors");
+    if p.exists() {
+        return true;
+    }
+    if std::env::var_os("CI").is_some() {
+        panic!("{} is missing under CI: run ./setup.sh", p.display());
+    }
+    eprintln!("note: skipping: {} missing (run ./setup.sh)", p.display());
+    false
+}
+
+#[test]
+fn export_graph_follows_the_transition_table() {
+    if !have_venv() {
+        return;
+    }
+    let e = ExportDir::open(shared()).unwrap();
+    for (actions, name) in [(&Action::ALL[..], "all"), (&Action::IGNET[..], "ignet")] {
+        let g = from_export(&e, actions).unwrap();
+        assert_eq!(g.state_count(), e.states.len(), "{name}");
+        let mut edges = 0;
+        for (s, st) in e.states.iter().enumerate() {
+            let ns = g.state(s as u32);
+            assert_eq!((ns.cell, ns.heading), (st.cell, st.heading), "state ids are the export's");
+            for a in Action::ALL {
+                let want = if actions.contains(&a) { e.next(s, a) } else { None };
+                assert_eq!(g.next_state(s as u32, a).map(|t| t as usize), want, "{name}: state {s} {a}");
+                edges += usize::from(want.is_some());
+            }
+        }
+        assert_eq!(g.edge_count(), edges, "{name}");
+        // Snapping a state's own pose gives the state back (the frame is meta.grid).
+        for st in e.states.iter().step_by(7) {
+            assert_eq!(g.snap(&st.pose).unwrap() as usize, st.id);
+        }
+    }
+}
+
+#[test]
+fn offline_graph_holds_only_observed_moves() {
+    if !have_venv() {
+        return;
+    }
+    let e = ExportDir::open(shared()).unwrap();
+    let g = from_export_offline(&e).unwrap();
+    let full = from_export(&e, &Action::IGNET).unwrap();
+    let tr = e.trajectories().unwrap();
+    let pos = e.positions_set().unwrap();
+    // Nodes: every heading of every observed cell, nothing else.
+    let frame = e.meta.frame();
+    let mut cells: HashSet<_> = tr.iter().flat_map(|t| t.steps.iter().map(|s| e.states[s.state].cell)).collect();
+    cells.extend(pos.entries.iter().map(|p| frame.world_to_cell(p.pose.x, p.pose.y)));
+    assert_eq!(g.state_count(), cells.len() * 4);
+    assert!(g.state_count() < e.states.len(), "4 trajectories and 10 positions do not cover 60 cells");
+    // Every observed expert move is an edge of the offline graph.
+    let id = |s: usize| g.find(e.states[s].cell, e.states[s].heading).unwrap();
+    let mut observed = HashSet::new();
+    for t in &tr {
+        for w in t.steps.windows(2) {
+            let a = w[0].action.unwrap();
+            assert_eq!(g.next_state(id(w[0].state), a), Some(id(w[1].state)));
+            if a == Action::Forward {
+                observed.insert(id(w[0].state));
+            }
+        }
+    }
+    // Every forward edge of the offline graph was observed, and is a move of the export's table.
+    let g2e = |s: u32| e.state_at(g.state(s).cell, g.state(s).heading).unwrap();
+    let mut forward = 0;
+    for s in 0..g.state_count() as u32 {
+        assert!(g.next_state(s, Action::Backward).is_none(), "no backward in the offline data");
+        if let Some(t) = g.next_state(s, Action::Forward) {
+            forward += 1;
+            assert!(observed.contains(&s), "state {s}: forward edge not observed");
+            assert_eq!(full.next_state(g2e(s) as u32, Action::Forward), Some(g2e(t) as u32));
+        }
+        assert!(g.next_state(s, Action::TurnLeft).is_some() && g.next_state(s, Action::TurnRight).is_some());
+    }
+    assert_eq!(forward, observed.len());
+}
+
+/// One episode in `GridEnv`; returns (reached the goal cell, steps). The LB agent never sees a
+/// true pose: it is given `None`.
+fn episode(env: &mut GridEnv, agent: &mut dyn Agent, start: usize, goal: usize, max_steps: usize, show_pose: bool) -> (bool, usize) {
+    let goal_cell = env.export().states[goal].cell;
+    let goal_img = env.reset_state(goal).unwrap().observation;
+    let goal_pose = env.export().states[goal].pose;
+    agent.reset(&Observation { image: &goal_img, pose: show_pose.then_some(goal_pose) }).unwrap();
+    let mut step = env.reset_state(start).unwrap();
+    let mut ok = true;
+    for t in 0..max_steps {
+        if env.export().states[env.state()].cell == goal_cell {
+            return (true, t);
+        }
+        let a = agent.act(&Observation { image: &step.observation, pose: show_pose.then_some(step.pose) }, ok).unwrap();
+        step = env.step(a).unwrap();
+        ok = !step.blocked;
+    }
+    (env.export().states[env.state()].cell == goal_cell, max_steps)
+}
+
+#[test]
+fn closed_loop_lb_agent_with_the_real_localizer_reaches_its_goals() {
+    if !have_venv() || !have_weights() {
+        return;
+    }
+    let mut env = GridEnv::open(nav_export()).unwrap();
+    let e = env.export().clone();
+    let graph: Arc<NavGraph> = Arc::new(from_export(&e, &Action::IGNET).unwrap());
+    // The real localizer: EfficientNet-Lite0 (ImageNet weights) over the export's loc/ walk
+    // images (off-grid poses); the queries are GridEnv's grid-state renders.
+    let extractor = vloc::features::load("efficientnet-lite0", None).unwrap();
+    let index = build_from_set(&e.loc_set().unwrap(), extractor.as_ref(), &BuildOptions { progress: false, ..Default::default() }).unwrap();
+    let loc = Localizer::new(index, extractor).unwrap();
+    let mut lb = LbAgent::new(graph.clone(), &loc, LbConfig { actions: Action::IGNET.to_vec(), seed: 3, ..Default::default() });
+    let mut oracle = OracleAgent::new(graph.clone());
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    let (episodes, mut reached, mut lb_steps, mut or_steps) = (EPISODES, 0, 0, 0);
+    for _ in 0..episodes {
+        let (start, goal, optimal) = loop {
+            let (a, b) = (rng.random_range(0..e.states.len()), rng.random_range(0..e.states.len()));
+            if e.states[a].cell == e.states[b].cell {
+                continue;
+            }
+            if let Ok(p) = shortest_path(&graph, a as u32, b as u32) {
+                break (a, b, p.actions.len());
+            }
+        };
+        let (ok, steps) = episode(&mut env, &mut lb, start, goal, MAX_STEPS, false);
+        eprintln!("LB {start} -> {goal}: reached {ok} in {steps} steps (optimal {optimal}), {} re-plans", lb.replans().len());
+        reached += usize::from(ok);
+        lb_steps += steps;
+        let (ok, steps) = episode(&mut env, &mut oracle, start, goal, MAX_STEPS, true);
+        assert!(ok, "the oracle must reach {goal} from {start}");
+        assert!(steps <= optimal, "the oracle reaches the goal cell no later than the goal state");
+        or_steps += steps;
+    }
+    let rate = reached as f64 / episodes as f64;
+    eprintln!("closed loop on the export: LB reached {reached}/{episodes} ({rate:.2}), {lb_steps} steps; oracle {or_steps} steps");
+    assert!(rate >= MIN_LB_SUCCESS, "LB success rate {rate:.2} < {MIN_LB_SUCCESS}");
+}
+
+/// Seeded start/goal pairs of the closed loop.
+const EPISODES: usize = 10;
+/// Step budget of an episode (optimal paths here are 5..16 actions).
+const MAX_STEPS: usize = 100;
+/// Measured 0.40 (4/10, 45 s in the dev profile: the failures are perceptual aliasing between
+/// look-alike corridors of the 60-cell region; 0.10 with the 0.5 images/m2 database); asserted
+/// with margin. The oracle reaches all.
+const MIN_LB_SUCCESS: f64 = 0.2;
