@@ -164,7 +164,8 @@ fn closed_loop_lb_agent_with_the_real_localizer_reaches_its_goals() {
 const EPISODES: usize = 10;
 /// Step budget of an episode (optimal paths here are 5..16 actions).
 const MAX_STEPS: usize = 100;
-/// Measured 0.40 (4/10, 45 s in the dev profile: the failures are perceptual aliasing between
-/// look-alike corridors of the 60-cell region; 0.10 with the 0.5 images/m2 database); asserted
-/// with margin. The oracle reaches all.
+/// Measured 0.40 (4/10, 45 s in the dev profile; 0.10 with the shared 0.5 images/m2 database):
+/// the failed episodes run out of steps while re-planning from wrong pose estimates (the median
+/// localization error on MAP01 is 1.8..3.7 m, docs/localization.md). Asserted with margin; the
+/// oracle reaches all.
 const MIN_LB_SUCCESS: f64 = 0.2;
