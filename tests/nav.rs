@@ -166,6 +166,6 @@ const EPISODES: usize = 10;
 const MAX_STEPS: usize = 100;
 /// Measured 0.40 (4/10, 45 s in the dev profile; 0.10 with the shared 0.5 images/m2 database):
 /// the failed episodes run out of steps while re-planning from wrong pose estimates (the median
-/// localization error on MAP01 is 1.8..3.7 m, docs/localization.md). Asserted with margin; the
+/// localization error on MAP01 is 2.0..3.7 m, docs/localization.md). Asserted with margin; the
 /// oracle reaches all.
 const MIN_LB_SUCCESS: f64 = 0.2;
