@@ -1,7 +1,9 @@
 //! One integration-test binary; each topic is a module (ripgrep's layout).
 mod cli;
-mod features;
-mod index;
-mod plan;
 mod env;
+mod features;
+mod fixtures;
+mod index;
+mod nav;
+mod plan;
 mod server;
