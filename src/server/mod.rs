@@ -6,6 +6,7 @@
 //! async runtime (and `/healthz`) never waits for the CPU-heavy work.
 
 pub mod batcher;
+pub mod bench;
 pub mod episodes;
 pub mod error;
 pub mod routes;
