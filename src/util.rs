@@ -115,13 +115,6 @@ pub fn decode_image(bytes: &[u8], max_pixels: u64) -> Result<image::RgbImage, Im
     Ok(img.to_rgb8())
 }
 
-/// Read and decode an image file (PNG or JPEG), naming the file in the error.
-pub fn load_image(path: &Path) -> anyhow::Result<image::RgbImage> {
-    use anyhow::Context;
-    let bytes = std::fs::read(path).with_context(|| format!("cannot read image {}", path.display()))?;
-    decode_image(&bytes, u64::MAX).with_context(|| format!("image {}", path.display()))
-}
-
 #[cfg(test)]
 mod decode_tests {
     use super::*;

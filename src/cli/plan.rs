@@ -80,7 +80,7 @@ pub fn run(a: PlanArgs) -> anyhow::Result<()> {
         match (pose, image, &localizer) {
             (Some(p), _, _) => Ok(p),
             (None, Some(img), Some(l)) => {
-                let e = l.localize_images(&[crate::util::load_image(img)?])?.remove(0);
+                let e = l.localize_images(&[crate::index::load_rgb(img)?])?.remove(0);
                 eprintln!("{}: localized at {} (score {:.3})", img.display(), e.pose, e.score);
                 Ok(e.pose)
             }
