@@ -404,16 +404,21 @@ impl PlanReport {
     }
 }
 
+/// The graph state of a start pose: strict like a goal (off the map is an error), except that a
+/// start in an occupied cell is snapped to the nearest free state (an estimate can graze a wall).
+pub fn start_state(graph: &NavGraph, from: &Pose) -> Result<StateId, MapError> {
+    match graph.state_at(from, "start") {
+        Err(MapError::Occupied { .. }) => graph.snap(from),
+        r => r,
+    }
+}
+
 /// Plan between two world poses. The goal must be a free graph state (`OffMap`, `Occupied`,
 /// `NotNearGraph` otherwise); the start must be on the map, and a start in an occupied cell is
 /// snapped to the nearest free state (a robot's pose estimate can graze a wall).
 pub fn plan_between(graph: &NavGraph, from: &Pose, to: &Pose) -> Result<(Plan, PlanReport), PlanError> {
     let to_state = graph.state_at(to, "goal")?;
-    let from_state = match graph.state_at(from, "start") {
-        Ok(s) => s,
-        Err(MapError::Occupied { .. }) => graph.snap(from)?,
-        Err(e) => return Err(e.into()),
-    };
+    let from_state = start_state(graph, from)?;
     let plan = shortest_path(graph, from_state, to_state)?;
     let report = PlanReport::new(graph, &plan);
     Ok((plan, report))

@@ -4,7 +4,7 @@
 use super::{ApiError, AppState};
 use crate::geometry::Pose;
 use crate::localize::{Estimator, PoseEstimate};
-use crate::map::{MapError, NavGraph, StateId};
+use crate::map::{NavGraph, StateId};
 use crate::plan::PlanReport;
 use base64::Engine;
 use serde::{Deserialize, Serialize};
@@ -214,10 +214,9 @@ pub async fn resolve_place(state: &Arc<AppState>, place: &Place, role: Role) -> 
             return Err(ApiError::BadRequest(format!("{what}: pose components must be finite numbers")));
         }
         let pose = Pose::from_degrees(p.x, p.y, p.z, p.yaw_deg);
-        let s = match (g.state_at(&pose, what), role) {
-            (Ok(s), _) => s,
-            (Err(MapError::Occupied { .. }), Role::Start) => g.snap(&pose)?,
-            (Err(e), _) => return Err(e.into()),
+        let s = match role {
+            Role::Start => crate::plan::start_state(&g, &pose)?,
+            Role::Goal => g.state_at(&pose, what)?,
         };
         return Ok((s, None));
     }
