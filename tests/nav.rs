@@ -8,7 +8,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::collections::HashSet;
 use std::sync::Arc;
-use vloc::agents::{Agent, LbAgent, LbConfig, Observation, OracleAgent};
+use vloc::agents::{Agent, Hypothesis, LbAgent, LbConfig, Observation, OracleAgent, PoseSource};
 use vloc::dataset::export::ExportDir;
 use vloc::env::{Env, GridEnv};
 use vloc::geometry::Action;
@@ -105,7 +105,9 @@ fn episode(env: &mut GridEnv, agent: &mut dyn Agent, start: usize, goal: usize, 
     let goal_cell = env.export().states[goal].cell;
     let goal_img = env.reset_state(goal).unwrap().observation;
     let goal_pose = env.export().states[goal].pose;
-    agent.reset(&Observation { image: &goal_img, pose: show_pose.then_some(goal_pose) }).unwrap();
+    // The goal's pose is given to every agent (Rosano et al.'s protocol: target states); only
+    // the oracle is shown the current pose.
+    agent.reset(&Observation { image: &goal_img, pose: Some(goal_pose) }).unwrap();
     let mut step = env.reset_state(start).unwrap();
     let mut ok = true;
     for t in 0..max_steps {
@@ -131,8 +133,10 @@ fn closed_loop_lb_agent_with_the_real_localizer_reaches_its_goals() {
     // images (off-grid poses); the queries are GridEnv's grid-state renders.
     let extractor = vloc::features::load("efficientnet-lite0", None).unwrap();
     let index = build_from_set(&e.loc_set().unwrap(), extractor.as_ref(), &BuildOptions { progress: false, ..Default::default() }).unwrap();
-    let loc = Localizer::new(index, extractor).unwrap();
-    let mut lb = LbAgent::new(graph.clone(), &loc, LbConfig { actions: Action::IGNET.to_vec(), seed: 3, ..Default::default() });
+    let loc = Memo { inner: Localizer::new(index, extractor).unwrap(), cache: Default::default() };
+    let mut lb = LbAgent::new(graph.clone(), &loc, LbConfig { actions: Action::IGNET.to_vec(), seed: 3, goal_from_pose: true, ..Default::default() });
+    let mut printed = LbAgent::new(graph.clone(), &loc, LbConfig { actions: Action::IGNET.to_vec(), seed: 3, goal_from_pose: true, ..LbConfig::rosano() });
+    let mut printed_reached = 0;
     let mut oracle = OracleAgent::new(graph.clone());
     let mut rng = ChaCha8Rng::seed_from_u64(21);
     let (episodes, mut reached, mut lb_steps, mut or_steps) = (EPISODES, 0, 0, 0);
@@ -150,22 +154,48 @@ fn closed_loop_lb_agent_with_the_real_localizer_reaches_its_goals() {
         eprintln!("LB {start} -> {goal}: reached {ok} in {steps} steps (optimal {optimal}), {} re-plans", lb.replans().len());
         reached += usize::from(ok);
         lb_steps += steps;
+        let (ok, steps) = episode(&mut env, &mut printed, start, goal, MAX_STEPS, false);
+        eprintln!("printed LB {start} -> {goal}: reached {ok} in {steps} steps");
+        printed_reached += usize::from(ok);
         let (ok, steps) = episode(&mut env, &mut oracle, start, goal, MAX_STEPS, true);
         assert!(ok, "the oracle must reach {goal} from {start}");
         assert!(steps <= optimal, "the oracle reaches the goal cell no later than the goal state");
         or_steps += steps;
     }
     let rate = reached as f64 / episodes as f64;
-    eprintln!("closed loop on the export: LB reached {reached}/{episodes} ({rate:.2}), {lb_steps} steps; oracle {or_steps} steps");
+    eprintln!("closed loop on the export: LB (Markov belief) reached {reached}/{episodes} ({rate:.2}), {lb_steps} steps; printed LB {printed_reached}/{episodes}; oracle {or_steps} steps");
     assert!(rate >= MIN_LB_SUCCESS, "LB success rate {rate:.2} < {MIN_LB_SUCCESS}");
+}
+
+/// The localizer with a memo: GridEnv shows one image per state, so a revisit (or the second
+/// agent on the same episodes) costs no forward pass. Same answers as the localizer.
+struct Memo {
+    inner: Localizer,
+    cache: std::sync::Mutex<std::collections::HashMap<u64, Vec<Hypothesis>>>,
+}
+
+impl PoseSource for Memo {
+    fn localize(&self, image: &image::RgbImage) -> anyhow::Result<vloc::geometry::Pose> {
+        Ok(self.hypotheses(image)?[0].pose)
+    }
+    fn hypotheses(&self, image: &image::RgbImage) -> anyhow::Result<Vec<Hypothesis>> {
+        let key = vloc::agents::image_fingerprint(image);
+        if let Some(h) = self.cache.lock().unwrap().get(&key) {
+            return Ok(h.clone());
+        }
+        let h = self.inner.hypotheses(image)?;
+        self.cache.lock().unwrap().insert(key, h.clone());
+        Ok(h)
+    }
 }
 
 /// Seeded start/goal pairs of the closed loop.
 const EPISODES: usize = 10;
 /// Step budget of an episode (optimal paths here are 5..16 actions).
 const MAX_STEPS: usize = 100;
-/// Measured 0.40 (4/10, 45 s in the dev profile; 0.10 with the shared 0.5 images/m2 database):
-/// the failed episodes run out of steps while re-planning from wrong pose estimates (the median
-/// localization error on MAP01 is 2.0..3.7 m, docs/localization.md). Asserted with margin; the
-/// oracle reaches all.
-const MIN_LB_SUCCESS: f64 = 0.2;
+/// Measured (goal given as its state, Rosano et al.'s protocol): the LB with its Markov belief
+/// 1.00 (10/10, 172 steps against the oracle's 86); the LB as printed (nearest neighbour at
+/// each re-plan) 0.50: its failures run out of steps in cycles of wrong re-localizations (the
+/// median localization error on MAP01 is 2.0..3.7 m, docs/localization.md). Asserted with a
+/// margin of one episode.
+const MIN_LB_SUCCESS: f64 = 0.9;

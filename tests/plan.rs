@@ -714,6 +714,49 @@ fn closed_loop_lb_agent_reaches_its_goals() {
     assert!(walk(4).iter().all(|a| *a != Action::Backward));
 }
 
+/// States 1, 4, 7, ... are mistaken for a state 40 ids further on: a third of all views.
+fn alias_every_3rd(k: usize) -> Option<usize> {
+    (k % 3 == 1).then_some((k + 40) % 84)
+}
+
+/// Heavy, repeatable perceptual aliasing (a third of all views retrieve a place far away):
+/// the Markov belief over the graph combines the evidence along the path and reaches every
+/// goal within twice the shortest path. (This small world is forgiving for the printed LB
+/// too; the real map is not: see nav::closed_loop_on_the_real_export.)
+#[test]
+fn markov_belief_survives_aliasing_that_traps_the_printed_lb() {
+    let (states, table) = world_table(&unit_frame());
+    let graph = Arc::new(from_transitions(&states, &table, 4, &Action::ALL, ActionCosts::for_cell(1.0), Some(unit_frame()), "world").unwrap());
+    let mut env = TableEnv::new(states.clone(), table.clone());
+    let lookup = || NoisyLookup {
+        table: env.images.iter().cloned().zip(states.iter().map(|s| s.pose)).collect(),
+        sigma_m: 0.45,
+        aliased: alias_every_3rd,
+        rng: Mutex::new(ChaCha8Rng::seed_from_u64(5)),
+    };
+    let mut markov = LbAgent::new(graph.clone(), lookup(), LbConfig { seed: 1, ..Default::default() });
+    let mut printed = LbAgent::new(graph.clone(), lookup(), LbConfig { seed: 1, ..LbConfig::rosano() });
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let (mut ok_markov, mut ok_printed) = (0, 0);
+    let n = 16;
+    for _ in 0..n {
+        let (start, goal) = loop {
+            let (a, b) = (rng.random_range(0..states.len()), rng.random_range(0..states.len()));
+            if states[a].cell != states[b].cell && alias_every_3rd(b).is_none() {
+                break (a, b);
+            }
+        };
+        // A budget of twice the shortest path (+ 10 for the initial turns of a lost agent).
+        let budget = 2 * shortest_path(&graph, start as u32, goal as u32).unwrap().actions.len() + 10;
+        let (m, _) = episode(&mut env, &mut markov, start, goal, budget, true);
+        let (p, _) = episode(&mut env, &mut printed, start, goal, budget, true);
+        ok_markov += usize::from(m);
+        ok_printed += usize::from(p);
+    }
+    eprintln!("aliasing 1/3: markov {ok_markov}/{n}, printed LB {ok_printed}/{n}");
+    assert_eq!(ok_markov, n, "the Markov belief must reach every goal within twice the shortest path");
+}
+
 #[test]
 fn lb_with_an_exact_localizer_follows_the_shortest_path_and_stops() {
     let (states, table) = world_table(&unit_frame());

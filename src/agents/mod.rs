@@ -1,6 +1,10 @@
 //! Navigation agents: the localization baseline (LB), the oracle (OR) and the random walker (RW)
 //! of Rosano et al.'s Table 3, behind one `Agent` trait that the evaluation drives.
 
+pub mod belief;
+
+pub use belief::{MarkovBelief, MarkovParams};
+
 use crate::geometry::{Action, Pose};
 use crate::map::{NavGraph, StateId};
 use crate::plan::{PlanError, Planner, ReplanConfig, ReplanEvent, ReplanReason, Replanner};
@@ -8,7 +12,7 @@ use image::RgbImage;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
-use std::collections::VecDeque;
+use std::collections::{HashMap, VecDeque};
 use std::sync::Arc;
 
 /// What the agent sees at a step (and what the goal is given as). `pose` is the true pose: the
@@ -21,14 +25,40 @@ pub struct Observation<'a> {
 
 /// An image -> pose localizer. The index/localize module implements it for its `Localizer`.
 pub trait PoseSource {
+    /// The single best pose estimate.
     fn localize(&self, image: &RgbImage) -> anyhow::Result<Pose>;
+    /// Ranked pose hypotheses, best first: the estimate, then the poses of the other retrieved
+    /// places. The LB falls back on them when the best one contradicts its odometry or led it
+    /// round a loop. The default is the estimate alone.
+    fn hypotheses(&self, image: &RgbImage) -> anyhow::Result<Vec<Hypothesis>> {
+        Ok(vec![Hypothesis { pose: self.localize(image)?, weight: 1.0 }])
+    }
 }
 
-/// The real localizer: embed, retrieve, estimate (the configured k and estimator).
+/// One ranked localization hypothesis: a pose and a non-negative weight (higher = likelier).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Hypothesis {
+    pub pose: Pose,
+    pub weight: f64,
+}
+
+/// The real localizer: embed, retrieve, estimate (the configured k and estimator); the
+/// hypotheses are the estimate followed by the top-k matches' poses.
 impl PoseSource for crate::localize::Localizer {
     fn localize(&self, image: &RgbImage) -> anyhow::Result<Pose> {
         let mut e = self.localize_images(std::slice::from_ref(image))?;
         Ok(e.remove(0).pose)
+    }
+    fn hypotheses(&self, image: &RgbImage) -> anyhow::Result<Vec<Hypothesis>> {
+        let e = self.localize_images(std::slice::from_ref(image))?.remove(0);
+        // Weights: the similarity margin to the best match on a 0.05 scale (cosine
+        // similarities of neighbouring places differ by a few hundredths); the estimate
+        // itself weighs as much as the best match.
+        let best = e.matches.first().map_or(1.0, |m| m.similarity as f64);
+        let w = |sim: f64| ((sim - best) / 0.05).exp();
+        Ok(std::iter::once(Hypothesis { pose: e.pose, weight: 1.0 })
+            .chain(e.matches.iter().map(|m| Hypothesis { pose: m.pose, weight: w(m.similarity as f64) }))
+            .collect())
     }
 }
 
@@ -36,15 +66,24 @@ impl<T: PoseSource + ?Sized> PoseSource for &T {
     fn localize(&self, image: &RgbImage) -> anyhow::Result<Pose> {
         (**self).localize(image)
     }
+    fn hypotheses(&self, image: &RgbImage) -> anyhow::Result<Vec<Hypothesis>> {
+        (**self).hypotheses(image)
+    }
 }
 impl<T: PoseSource + ?Sized> PoseSource for Box<T> {
     fn localize(&self, image: &RgbImage) -> anyhow::Result<Pose> {
         (**self).localize(image)
     }
+    fn hypotheses(&self, image: &RgbImage) -> anyhow::Result<Vec<Hypothesis>> {
+        (**self).hypotheses(image)
+    }
 }
 impl<T: PoseSource + ?Sized> PoseSource for Arc<T> {
     fn localize(&self, image: &RgbImage) -> anyhow::Result<Pose> {
         (**self).localize(image)
+    }
+    fn hypotheses(&self, image: &RgbImage) -> anyhow::Result<Vec<Hypothesis>> {
+        (**self).hypotheses(image)
     }
 }
 
@@ -101,11 +140,51 @@ pub struct LbConfig {
     pub actions: Vec<Action>,
     /// Seed of the escape moves.
     pub seed: u64,
+    /// How the agent decides where it is at a re-plan.
+    pub belief: BeliefMode,
+    /// Break limit cycles (`Nearest`): a re-plan from an observation the agent
+    /// already re-planned from in this episode means the last plans led round a loop, so it
+    /// takes the next-ranked hypothesis (the n-th revisit takes the n-th). Without it one
+    /// wrong, repeatable localization can trap the agent in a cycle spanning several
+    /// re-plans for ever.
+    pub break_cycles: bool,
+    /// Take the goal from its pose instead of localizing its image: Rosano et al.'s protocol
+    /// samples target *states* of the grid, so their LB plans to a known state; IG-Net's
+    /// protocol gives the goal as an image only.
+    pub goal_from_pose: bool,
 }
 
 impl Default for LbConfig {
     fn default() -> Self {
-        LbConfig { replan: ReplanConfig::default(), actions: Action::ALL.to_vec(), seed: 0 }
+        LbConfig { replan: ReplanConfig::default(), actions: Action::ALL.to_vec(), seed: 0, belief: BeliefMode::Markov(MarkovParams::default()), break_cycles: true, goal_from_pose: false }
+    }
+}
+
+impl LbConfig {
+    /// Rosano et al.'s LB as printed: the nearest neighbour's pose at every re-plan, no
+    /// odometry, no cycle breaking (re-plan every 5 steps, after an invalid action, on a loop).
+    pub fn rosano() -> Self {
+        LbConfig { belief: BeliefMode::Nearest, break_cycles: false, ..LbConfig::default() }
+    }
+}
+
+/// Where the LB believes it is when it re-plans.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum BeliefMode {
+    /// The localizer's estimate alone (Rosano et al.'s LB).
+    Nearest,
+    /// Markov localization over the graph states (`belief::MarkovBelief`): every action and
+    /// its outcome moves the belief, every localization weighs it; plans start from the most
+    /// probable state.
+    Markov(MarkovParams),
+}
+
+impl BeliefMode {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            BeliefMode::Nearest => "nearest",
+            BeliefMode::Markov(_) => "markov",
+        }
     }
 }
 
@@ -129,6 +208,10 @@ pub struct LbAgent<P: PoseSource> {
     arrived: bool,
     log: Vec<LbReplan>,
     episode: u64,
+    /// The histogram belief (`BeliefMode::Markov`), made at the episode's first re-plan.
+    markov: Option<MarkovBelief>,
+    /// Re-plans so far at each observation fingerprint (see `LbConfig::break_cycles`).
+    replan_visits: HashMap<u64, usize>,
 }
 
 impl<P: PoseSource> LbAgent<P> {
@@ -149,6 +232,8 @@ impl<P: PoseSource> LbAgent<P> {
             arrived: false,
             log: Vec::new(),
             episode: 0,
+            markov: None,
+            replan_visits: HashMap::new(),
         }
     }
 
@@ -164,11 +249,27 @@ impl<P: PoseSource> LbAgent<P> {
         &self.log
     }
 
-    fn replan(&mut self, reason: ReplanReason, image: &RgbImage) -> anyhow::Result<()> {
+    fn replan(&mut self, reason: ReplanReason, image: &RgbImage, key: u64) -> anyhow::Result<()> {
         let goal = self.goal.ok_or_else(|| anyhow::anyhow!("LbAgent::act before reset"))?;
-        let estimate = self.source.localize(image)?;
         let graph = self.planner.graph().clone();
-        let state = graph.snap(&estimate)?;
+        let hyps = self.source.hypotheses(image)?;
+        if hyps.is_empty() {
+            anyhow::bail!("the localizer returned no pose hypothesis");
+        }
+        let (state, estimate) = match self.cfg.belief {
+            BeliefMode::Markov(params) => {
+                for h in &hyps {
+                    if !(h.pose.x.is_finite() && h.pose.y.is_finite() && h.pose.yaw.is_finite()) {
+                        anyhow::bail!("the localizer returned a non-finite pose {}", h.pose);
+                    }
+                }
+                let b = self.markov.get_or_insert_with(|| MarkovBelief::uniform(&graph, params));
+                b.observe(&graph, &hyps);
+                let (s, _) = b.best();
+                (s, hyps[0].pose)
+            }
+            _ => self.pick_hypothesis(&graph, &hyps, key)?,
+        };
         self.plan.clear();
         match self.planner.plan(state, goal) {
             Ok(p) => self.plan.extend(p.actions),
@@ -190,6 +291,30 @@ impl<P: PoseSource> LbAgent<P> {
         self.belief = Some(state);
         self.log.push(LbReplan { step: self.replanner.events().last().map_or(0, |e| e.step), reason, estimate, state, plan_len: self.plan.len() });
         Ok(())
+    }
+
+    /// `Nearest`: the graph state of the best hypothesis, or of the n-th best at the n-th
+    /// re-plan from the same observation (`break_cycles`).
+    fn pick_hypothesis(&mut self, graph: &NavGraph, hyps: &[Hypothesis], key: u64) -> anyhow::Result<(StateId, Pose)> {
+        if !self.cfg.break_cycles {
+            return Ok((graph.snap(&hyps[0].pose)?, hyps[0].pose));
+        }
+        // Ranked distinct graph states of the hypotheses (several matches snap to one state).
+        let mut ranked: Vec<(StateId, Pose)> = Vec::with_capacity(hyps.len());
+        for (i, h) in hyps.iter().enumerate() {
+            let st = match graph.snap(&h.pose) {
+                Ok(st) => st,
+                Err(e) if i == 0 => return Err(e.into()),
+                Err(_) => continue,
+            };
+            if !ranked.iter().any(|&(r, _)| r == st) {
+                ranked.push((st, h.pose));
+            }
+        }
+        let visits = self.replan_visits.entry(key).or_insert(0);
+        let pick = *visits % ranked.len();
+        *visits += 1;
+        Ok(ranked[pick])
     }
 
     fn escape(&mut self, avoid: Option<Action>) -> Action {
@@ -221,6 +346,8 @@ impl<P: PoseSource> LbAgent<P> {
         self.blocked = None;
         self.arrived = false;
         self.log.clear();
+        self.markov = None;
+        self.replan_visits.clear();
         self.episode += 1;
         self.rng = ChaCha8Rng::seed_from_u64(self.cfg.seed ^ self.episode.wrapping_mul(0x9E37_79B9_7F4A_7C15));
     }
@@ -232,6 +359,12 @@ impl<P: PoseSource> Agent for LbAgent<P> {
     }
 
     fn reset(&mut self, goal: &Observation<'_>) -> anyhow::Result<()> {
+        if self.cfg.goal_from_pose {
+            let pose = goal.pose.ok_or_else(|| anyhow::anyhow!("the LB was configured to take the goal's pose, but none was given"))?;
+            let g = self.planner.graph().snap(&pose)?;
+            self.reset_to_state(g);
+            return Ok(());
+        }
         let estimate = self.source.localize(goal.image)?;
         self.goal = Some(self.planner.graph().snap(&estimate)?);
         self.goal_estimate = Some(estimate);
@@ -241,9 +374,21 @@ impl<P: PoseSource> Agent for LbAgent<P> {
 
     fn act(&mut self, obs: &Observation<'_>, last_action_ok: bool) -> anyhow::Result<Action> {
         let key = image_fingerprint(obs.image);
+        if let (Some(b), Some(a)) = (self.markov.as_mut(), self.last_action) {
+            b.predict(self.planner.graph(), a, last_action_ok);
+            // Asked to act again after declaring arrival: the episode went on, so the agent
+            // is not at the goal (episodes end on arrival). Without this negative evidence a
+            // confident but wrong belief keeps it turning on the spot.
+            if self.arrived && self.plan.is_empty() {
+                if let Some(g) = self.goal {
+                    let graph = self.planner.graph().clone();
+                    b.refute_cell(&graph, graph.state(g).cell);
+                }
+            }
+        }
         let last = self.last_action.map(|a| (a, last_action_ok));
         if let Some(reason) = self.replanner.check(key, last, self.plan.is_empty()) {
-            self.replan(reason, obs.image)?;
+            self.replan(reason, obs.image, key)?;
         }
         let action = match self.plan.pop_front() {
             Some(a) => {
