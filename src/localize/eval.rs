@@ -137,6 +137,10 @@ pub struct LocalizationReport {
     pub ann: Option<AnnRecall>,
     /// Query images that failed (decode or extractor errors), with the reason.
     pub failed: Vec<(String, String)>,
+    /// Per band, the % of queries with at least one database image inside it: the ceiling of
+    /// any estimator that answers with a database pose (top1 can do no better, whatever the
+    /// descriptor), so it separates what the database allows from what retrieval achieves.
+    pub database_ceiling: Vec<Band>,
     pub seconds: f64,
 }
 
@@ -173,6 +177,11 @@ impl LocalizationReport {
             }
             let _ = writeln!(s);
         }
+        let _ = write!(s, "| database ceiling | | | | |");
+        for b in &self.database_ceiling {
+            let _ = write!(s, " {:.1}% |", b.percent);
+        }
+        let _ = writeln!(s);
         let _ = writeln!(s, "\n| retrieval | {} |", self.retrieval.iter().map(|r| format!("R@{} <= {} m", r.top_n, r.within_m)).collect::<Vec<_>>().join(" | "));
         let _ = writeln!(s, "|---|{}", "---|".repeat(self.retrieval.len()));
         let _ = writeln!(s, "| % queries | {} |", self.retrieval.iter().map(|r| format!("{:.1}%", r.percent)).collect::<Vec<_>>().join(" | "));
@@ -286,8 +295,33 @@ pub fn evaluate(loc: &Localizer, index_name: &str, queries: &PosedImageSet, batc
         retrieval: retrieval_recall(&truth, &retrieved),
         ann,
         failed,
+        database_ceiling: database_ceiling(&loc.index.entries().iter().map(|e| e.pose).collect::<Vec<_>>(), &truth),
         seconds: t0.elapsed().as_secs_f64(),
     })
+}
+
+/// For each of `BANDS`, the % of queries with some database pose within it (translation by
+/// `Pose::distance`, yaw by `Pose::yaw_error`, as the errors above).
+pub fn database_ceiling(database: &[Pose], queries: &[Pose]) -> Vec<Band> {
+    let hits: Vec<[bool; BANDS.len()]> = queries
+        .par_iter()
+        .map(|q| {
+            let mut hit = [false; BANDS.len()];
+            for d in database {
+                let (t, y) = (d.distance(q), d.yaw_error(q).to_degrees());
+                for (h, b) in hit.iter_mut().zip(BANDS) {
+                    *h |= t <= b.0 && y <= b.1;
+                }
+            }
+            hit
+        })
+        .collect();
+    let n = queries.len().max(1) as f64;
+    BANDS
+        .iter()
+        .enumerate()
+        .map(|(i, b)| Band { translation_m: b.0, yaw_deg: b.1, percent: 100.0 * hits.iter().filter(|h| h[i]).count() as f64 / n })
+        .collect()
 }
 
 /// recall@1 and recall@k of approximate id lists against exact ones.
@@ -316,6 +350,20 @@ mod tests {
         assert_eq!(median(&[1.0, f64::INFINITY, f64::INFINITY]), f64::INFINITY);
         assert_eq!(median(&[1.0, 2.0, f64::INFINITY]), 2.0);
         assert_eq!(median(&[]), f64::INFINITY);
+    }
+
+    #[test]
+    fn database_ceiling_counts_queries_with_a_close_enough_image() {
+        let db = [Pose::from_degrees(0.0, 0.0, 0.0, 0.0), Pose::from_degrees(10.0, 0.0, 0.0, 90.0)];
+        let q = [
+            Pose::from_degrees(0.2, 0.0, 0.0, 1.0),   // every band (0.2 m, 1 deg)
+            Pose::from_degrees(10.0, 0.9, 0.0, 99.0), // 1 m / 10 deg and up
+            Pose::from_degrees(0.0, 0.0, 0.0, 180.0), // in place but facing away: none
+            Pose::from_degrees(5.0, 0.0, 0.0, 0.0),   // 5 m away: only 5 m / 45 deg
+        ];
+        let c = database_ceiling(&db, &q);
+        assert_eq!(c.iter().map(|b| b.percent).collect::<Vec<_>>(), vec![25.0, 25.0, 50.0, 75.0]);
+        assert!(database_ceiling(&db, &[]).iter().all(|b| b.percent == 0.0));
     }
 
     #[test]
