@@ -70,6 +70,8 @@ pub struct ExactRow {
     pub bytes: u64,
     pub queries: usize,
     pub p50_ms: f64,
+    /// p50 of this thread's CPU time per query (robust to other jobs on the machine).
+    pub cpu_p50_ms: f64,
     /// N x dim x 4 / DRAM read bandwidth (the 2 GiB measurement).
     pub dram_bound_ms: f64,
     /// Time of a trivial reduction over the same bytes (best of 3): the achievable floor here.
@@ -86,6 +88,8 @@ pub struct HnswRow {
     pub ef: usize,
     pub p50_ms: f64,
     pub p90_ms: f64,
+    /// p50 of this thread's CPU time per query.
+    pub cpu_p50_ms: f64,
     /// Share of queries whose HNSW top-1 is the exact top-1.
     pub recall_at_1: f64,
     /// Mean overlap of HNSW top-10 with exact top-10.
@@ -248,16 +252,16 @@ pub fn run(cfg: &BenchConfig) -> BenchReport {
                 .collect();
             let neq = cfg.exact_queries.clamp(1, nq);
             let mut scores = vec![0f32; n];
-            let mut lat: Vec<f64> = queries
+            let (mut lat, mut cpu): (Vec<f64>, Vec<f64>) = queries
                 .chunks_exact(dim)
                 .take(neq)
                 .map(|q| {
-                    let t = Instant::now();
+                    let (t, c) = (Instant::now(), crate::util::thread_cpu_ms());
                     exact::scan_into(&data, dim, q, &mut scores);
                     std::hint::black_box(exact::top_k(&scores, 10));
-                    t.elapsed().as_secs_f64() * 1e3
+                    (t.elapsed().as_secs_f64() * 1e3, crate::util::thread_cpu_ms() - c)
                 })
-                .collect();
+                .unzip();
             let bytes = (n * dim * 4) as u64;
             let read_ms = time_read(as_bytes(&data), 3) * 1e3;
             let p50 = percentile(&mut lat, 0.5);
@@ -268,6 +272,7 @@ pub fn run(cfg: &BenchConfig) -> BenchReport {
                 bytes,
                 queries: neq,
                 p50_ms: p50,
+                cpu_p50_ms: percentile(&mut cpu, 0.5),
                 dram_bound_ms: bytes as f64 / (rep.dram.gb_per_s * 1e9) * 1e3,
                 read_same_bytes_ms: read_ms,
                 ratio: p50 / read_ms,
@@ -299,11 +304,13 @@ pub fn run(cfg: &BenchConfig) -> BenchReport {
             log(format!("hnsw build {secs:.1} s"));
             for &ef in &cfg.efs {
                 let mut lat = Vec::with_capacity(nq);
+                let mut cpu = Vec::with_capacity(nq);
                 let (mut r1, mut r10) = (0usize, 0usize);
                 for (q, t) in queries.chunks_exact(dim).zip(&truth) {
-                    let st = Instant::now();
+                    let (st, c) = (Instant::now(), crate::util::thread_cpu_ms());
                     let res = g.search(q, 10, ef);
                     lat.push(st.elapsed().as_secs_f64() * 1e3);
+                    cpu.push(crate::util::thread_cpu_ms() - c);
                     r1 += (res.first().map(|r| r.0) == t.first().copied()) as usize;
                     r10 += t.iter().filter(|id| res.iter().any(|r| r.0 == **id)).count();
                 }
@@ -316,6 +323,7 @@ pub fn run(cfg: &BenchConfig) -> BenchReport {
                     ef,
                     p50_ms: p50,
                     p90_ms: p90,
+                    cpu_p50_ms: percentile(&mut cpu, 0.5),
                     recall_at_1: r1 as f64 / nq as f64,
                     recall_at_10: r10 as f64 / (10 * nq) as f64,
                 });
@@ -371,23 +379,23 @@ impl BenchReport {
             self.cpu_features, self.rayon_threads, self.params.max_nb_connection, self.params.ef_construction, self.dram.gb_per_s
         );
         let _ = writeln!(s, "Exact scan (1 thread, top-10):\n");
-        let _ = writeln!(s, "| data | dim | N | MB | p50 ms | read same bytes ms | DRAM bound ms | p50 / read |");
-        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|");
+        let _ = writeln!(s, "| data | dim | N | MB | p50 ms | CPU p50 ms | read same bytes ms | DRAM bound ms | p50 / read |");
+        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
         for r in &self.exact {
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {:.0} | {:.3} | {:.3} | {:.3} | {:.2} |",
-                r.data, r.dim, r.n, r.bytes as f64 / 1e6, r.p50_ms, r.read_same_bytes_ms, r.dram_bound_ms, r.ratio
+                "| {} | {} | {} | {:.0} | {:.3} | {:.3} | {:.3} | {:.3} | {:.2} |",
+                r.data, r.dim, r.n, r.bytes as f64 / 1e6, r.p50_ms, r.cpu_p50_ms, r.read_same_bytes_ms, r.dram_bound_ms, r.ratio
             );
         }
         let _ = writeln!(s, "\nHNSW search (1 thread, k = 10; recall vs exact):\n");
-        let _ = writeln!(s, "| data | dim | N | ef | p50 ms | p90 ms | recall@1 | recall@10 |");
-        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|");
+        let _ = writeln!(s, "| data | dim | N | ef | p50 ms | p90 ms | CPU p50 ms | recall@1 | recall@10 |");
+        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
         for r in &self.hnsw {
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} |",
-                r.data, r.dim, r.n, r.ef, r.p50_ms, r.p90_ms, r.recall_at_1, r.recall_at_10
+                "| {} | {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} |",
+                r.data, r.dim, r.n, r.ef, r.p50_ms, r.p90_ms, r.cpu_p50_ms, r.recall_at_1, r.recall_at_10
             );
         }
         let _ = writeln!(s, "\nHNSW build:\n");

@@ -42,16 +42,7 @@ pub struct PlanBenchRow {
     pub snap: Timing,
 }
 
-/// This thread's CPU time in milliseconds.
-fn thread_cpu_ms() -> f64 {
-    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
-    // SAFETY: clock_gettime writes one timespec through a valid pointer.
-    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
-    if rc != 0 {
-        return f64::NAN;
-    }
-    ts.tv_sec as f64 * 1e3 + ts.tv_nsec as f64 * 1e-6
-}
+use crate::util::thread_cpu_ms;
 
 /// Time `f` once.
 fn time<T>(f: impl FnOnce() -> T) -> (T, Timing) {
