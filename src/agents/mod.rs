@@ -50,16 +50,19 @@ impl PoseSource for crate::localize::Localizer {
         Ok(e.remove(0).pose)
     }
     fn hypotheses(&self, image: &RgbImage) -> anyhow::Result<Vec<Hypothesis>> {
-        let e = self.localize_images(std::slice::from_ref(image))?.remove(0);
-        // Weights: the similarity margin to the best match on a 0.05 scale (cosine
-        // similarities of neighbouring places differ by a few hundredths); the estimate
-        // itself weighs as much as the best match.
-        let best = e.matches.first().map_or(1.0, |m| m.similarity as f64);
-        let w = |sim: f64| ((sim - best) / 0.05).exp();
-        Ok(std::iter::once(Hypothesis { pose: e.pose, weight: 1.0 })
-            .chain(e.matches.iter().map(|m| Hypothesis { pose: m.pose, weight: w(m.similarity as f64) }))
-            .collect())
+        Ok(hypotheses_of(&self.localize_images(std::slice::from_ref(image))?.remove(0)))
     }
+}
+
+/// The ranked hypotheses of a localization: the estimate, then every top-k match. Weights: the
+/// similarity margin to the best match on a 0.05 scale (cosine similarities of neighbouring
+/// places differ by a few hundredths); the estimate weighs as much as the best match.
+pub fn hypotheses_of(e: &crate::localize::PoseEstimate) -> Vec<Hypothesis> {
+    let best = e.matches.first().map_or(1.0, |m| m.similarity as f64);
+    let w = |sim: f64| ((sim - best) / 0.05).exp();
+    std::iter::once(Hypothesis { pose: e.pose, weight: 1.0 })
+        .chain(e.matches.iter().map(|m| Hypothesis { pose: m.pose, weight: w(m.similarity as f64) }))
+        .collect()
 }
 
 impl<T: PoseSource + ?Sized> PoseSource for &T {

@@ -24,6 +24,10 @@ impl PoseSource for ServerPoseSource {
         let emb = self.state.batcher.embed_blocking(image.clone())?;
         Ok(self.state.localizer.localize_descriptor(&emb.descriptor)?.pose)
     }
+    fn hypotheses(&self, image: &image::RgbImage) -> anyhow::Result<Vec<crate::agents::Hypothesis>> {
+        let emb = self.state.batcher.embed_blocking(image.clone())?;
+        Ok(crate::agents::hypotheses_of(&self.state.localizer.localize_descriptor(&emb.descriptor)?))
+    }
 }
 
 #[derive(Debug, Clone, Deserialize, ToSchema)]
@@ -33,6 +37,11 @@ pub struct CreateEpisode {
     /// Re-plan every N steps (Rosano et al.: 5).
     #[serde(default = "default_replan_every")]
     pub replan_every: usize,
+    /// Where the agent believes it is at a re-plan: `markov` (default: a belief over the graph
+    /// states moved by the actions and weighed by the localizations) or `nearest` (the
+    /// nearest neighbour's pose alone: Rosano et al.'s LB as printed).
+    #[serde(default)]
+    pub belief: Option<String>,
 }
 
 fn default_replan_every() -> usize {
@@ -164,7 +173,12 @@ pub async fn create(state: &Arc<AppState>, req: CreateEpisode) -> Result<Episode
     }
     let graph = service::graph(state)?.clone();
     let (goal_state, _) = service::resolve_place(state, &req.goal, Role::Goal).await?;
-    let cfg = LbConfig { replan: ReplanConfig { every: req.replan_every, ..ReplanConfig::default() }, ..LbConfig::default() };
+    let base = match req.belief.as_deref() {
+        None | Some("markov") => LbConfig::default(),
+        Some("nearest") => LbConfig::rosano(),
+        Some(other) => return Err(ApiError::BadRequest(format!("belief = {other:?}: expected \"markov\" or \"nearest\""))),
+    };
+    let cfg = LbConfig { replan: ReplanConfig { every: req.replan_every, ..ReplanConfig::default() }, ..base };
     let mut agent = LbAgent::new(graph, ServerPoseSource { state: state.clone() }, cfg);
     agent.reset_to_state(goal_state);
     let id = state.episodes.insert(Episode { agent, goal_state, replan_every: req.replan_every, history: Vec::new(), last_used: Instant::now() })?;
