@@ -55,6 +55,11 @@ pub struct BenchRow {
     pub ref_gflop_per_s: Option<f64>,
     /// vloc images/s divided by the reference's (> 1: vloc is faster).
     pub speed_ratio: Option<f64>,
+    /// vloc GFLOP/s over the fp32 FMA peak measured in the same run (`fp32_peak_gflops`).
+    pub peak_fraction: Option<f64>,
+    /// Per-layer spans of one extra pass (only with `profile`).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub profile: Vec<super::profile::Entry>,
 }
 
 pub struct BenchConfig {
@@ -65,6 +70,11 @@ pub struct BenchConfig {
     pub python: Option<PathBuf>,
     /// Directory of `onnx_models.py`.
     pub reference_dir: PathBuf,
+    /// One extra profiled pass per model and batch, its per-layer table printed to stderr
+    /// (default: env `VLOC_PROFILE` set).
+    pub profile: bool,
+    /// Measure the fp32 FMA peak of the pool's threads first (for `peak_fraction`).
+    pub peak: bool,
 }
 
 impl Default for BenchConfig {
@@ -80,6 +90,8 @@ impl Default for BenchConfig {
             iters: 3,
             python,
             reference_dir: if rd.join("onnx_models.py").is_file() { rd.to_path_buf() } else { root.join("tests/reference") },
+            profile: std::env::var_os("VLOC_PROFILE").is_some_and(|v| !v.is_empty() && v != "0"),
+            peak: true,
         }
     }
 }
@@ -146,8 +158,75 @@ fn run_reference(cfg: &BenchConfig, model: &str, weights: Option<&Path>) -> Resu
         .collect()
 }
 
+/// The fp32 FMA throughput of the rayon pool: every thread runs 12 independent chains of 16-lane
+/// (AVX-512) fused multiply-adds; the best of 5 short runs. On shared cores this is what the
+/// machine gives *now*, the honest denominator for "% of peak".
+pub fn fp32_peak_gflops() -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if !is_x86_feature_detected!("avx512f") {
+            return f64::NAN;
+        }
+        const ITERS: u64 = 4_000_000;
+        let mut best = 0f64;
+        for _ in 0..5 {
+            let t0 = Instant::now();
+            let sinks = rayon::broadcast(|_| {
+                // SAFETY: avx512f was detected above.
+                unsafe { fma_chains(ITERS) }
+            });
+            let dt = t0.elapsed().as_secs_f64();
+            std::hint::black_box(sinks.iter().sum::<f32>());
+            let flop = (sinks.len() as u64 * ITERS * 12 * 16 * 2) as f64;
+            best = best.max(flop / dt / 1e9);
+        }
+        best
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        f64::NAN
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn fma_chains(iters: u64) -> f32 {
+    use std::arch::x86_64::*;
+    let a = _mm512_set1_ps(0.999_999);
+    let b = _mm512_set1_ps(1e-7);
+    let mut acc = [_mm512_set1_ps(1.0); 12];
+    for _ in 0..iters {
+        for v in acc.iter_mut() {
+            *v = _mm512_fmadd_ps(*v, a, b);
+        }
+    }
+    let mut s = _mm512_setzero_ps();
+    for v in acc {
+        s = _mm512_add_ps(s, v);
+    }
+    _mm512_reduce_add_ps(s)
+}
+
+/// Print one profiled pass: per layer (ms/img, share), then per kind.
+fn print_profile(model: &str, batch: usize, entries: &[super::profile::Entry]) {
+    let total: f64 = entries.iter().map(|e| e.seconds).sum();
+    eprintln!("profile {model} batch {batch}: {:.1} ms/img in spans", 1e3 * total / batch as f64);
+    for e in entries {
+        eprintln!("  {:<14} {:<34} {:>8.2} ms/img {:>5.1} %", e.kind, e.layer, 1e3 * e.seconds / batch as f64, 100.0 * e.seconds / total);
+    }
+    let kinds: Vec<String> = super::profile::by_kind(entries)
+        .into_iter()
+        .map(|(k, s)| format!("{k} {:.1} ms ({:.0} %)", 1e3 * s / batch as f64, 100.0 * s / total))
+        .collect();
+    eprintln!("  by kind: {}", kinds.join(", "));
+}
+
 /// Run the benchmark; one row per model and batch size.
 pub fn run(cfg: &BenchConfig) -> Result<Vec<BenchRow>, FeatureError> {
+    let peak = if cfg.peak { Some(fp32_peak_gflops()).filter(|p| p.is_finite()) } else { None };
+    if let Some(p) = peak {
+        eprintln!("fp32 FMA peak measured now on {} threads: {p:.0} GFLOP/s", rayon::current_num_threads());
+    }
     let pb = crate::util::progress((cfg.models.len() * (cfg.batches.len() + 1)) as u64, "bench");
     let mut rows = Vec::new();
     for model in &cfg.models {
@@ -164,13 +243,22 @@ pub fn run(cfg: &BenchConfig) -> Result<Vec<BenchRow>, FeatureError> {
                 t.push(t0.elapsed().as_secs_f64());
             }
             t.sort_by(|a, b| a.total_cmp(b));
-            ours.push((b, t[t.len() / 2]));
+            let mut prof = Vec::new();
+            if cfg.profile {
+                super::profile::set_enabled(true);
+                let r = m.forward(&x);
+                super::profile::set_enabled(false);
+                r?;
+                prof = super::profile::take();
+                pb.suspend(|| print_profile(model, b, &prof));
+            }
+            ours.push((b, t[t.len() / 2], prof));
             pb.inc(1);
         }
         drop(m);
         let reference = run_reference(cfg, model, wpath.as_deref());
         pb.inc(1);
-        for (b, secs) in ours {
+        for (b, secs, profile) in ours {
             let ref_ms = reference.as_ref().ok().and_then(|r| r.iter().find(|l| l.batch == b)).map(|l| l.ms_per_image);
             let ms = 1e3 * secs / b as f64;
             rows.push(BenchRow {
@@ -187,6 +275,8 @@ pub fn run(cfg: &BenchConfig) -> Result<Vec<BenchRow>, FeatureError> {
                 ref_ms_per_image: ref_ms,
                 ref_gflop_per_s: ref_ms.map(|r| flop / (r * 1e-3) / 1e9),
                 speed_ratio: ref_ms.map(|r| r / ms),
+                peak_fraction: peak.map(|p| flop / (ms * 1e-3) / 1e9 / p),
+                profile,
             });
         }
     }

@@ -8,6 +8,7 @@
 //! global-average-pooled 1280-d output of the head; `_fc` gives the 1000 ImageNet logits.
 
 use super::layers::{fold_bn, global_avg_pool, Act, DepthwiseConv, PointwiseConv, SameConv};
+use super::profile;
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
 
@@ -104,12 +105,24 @@ impl MbConv {
 
 impl Module for MbConv {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (_, c, hh, ww) = x.dims4()?;
         let h = match &self.expand {
-            Some(e) => e.forward(x)?,
+            Some(e) => {
+                let _s = profile::span("pointwise", || format!("expand {hh}x{ww} {c}"));
+                e.forward(x)?
+            }
             None => x.clone(),
         };
-        let h = self.project.forward(&self.depthwise.forward(&h)?)?;
+        let h = {
+            let _s = profile::span("depthwise", || format!("dw k{} s{} {hh}x{ww} {}", self.depthwise.k(), self.depthwise.stride(), h.dim(1).unwrap_or(0)));
+            self.depthwise.forward(&h)?
+        };
+        let h = {
+            let _s = profile::span("pointwise", || format!("project {}", h.dim(1).unwrap_or(0)));
+            self.project.forward(&h)?
+        };
         if self.skip {
+            let _s = profile::span("residual", || "skip add".into());
             h + x
         } else {
             Ok(h)
@@ -163,11 +176,19 @@ impl EfficientNetLite {
     }
 
     fn pooled_one(&self, x: &Tensor) -> Result<Tensor> {
-        let mut h = self.stem.forward(x)?;
+        let mut h = {
+            let _s = profile::span("stem", || "stem conv 3x3 s2".into());
+            self.stem.forward(x)?
+        };
         for b in &self.blocks {
             h = b.forward(&h)?;
         }
-        global_avg_pool(&self.head.forward(&h)?)
+        let h = {
+            let _s = profile::span("pointwise", || "head 1x1 320->1280".into());
+            self.head.forward(&h)?
+        };
+        let _s = profile::span("pool", || "global avg pool".into());
+        global_avg_pool(&h)
     }
 
     /// `(n, 1280)` pooled features -> `(n, 1000)` ImageNet logits (dropout is identity at inference).

@@ -8,6 +8,7 @@
 //! matter for either pooling). The fixed sin-cos `position_embeddings` (1, 1 + patches, hidden) are
 //! read from the checkpoint, or computed as MAE defines them when a checkpoint leaves them out. Pre-LN blocks, exact (erf) GELU, LayerNorm eps 1e-12 as in the HF config.
 
+use super::profile;
 use candle_core::{Module, Result, Tensor, D};
 use candle_nn::{layer_norm, linear, LayerNorm, LayerNormConfig, Linear, VarBuilder};
 
@@ -109,13 +110,33 @@ impl Module for Attention {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (n, t, d) = x.dims3()?;
         let hd = d / self.heads;
+        let sp = |kind: &'static str, what: &'static str| profile::span(kind, || what.to_string());
         let split = |y: Tensor| y.reshape((n, t, self.heads, hd))?.transpose(1, 2)?.contiguous();
-        let q = split(self.query.forward(x)?)?;
-        let k = split(self.key.forward(x)?)?;
-        let v = split(self.value.forward(x)?)?;
-        let scores = (q.matmul(&k.t()?)? / (hd as f64).sqrt())?;
-        let probs = candle_nn::ops::softmax_last_dim(&scores)?;
-        let ctx = probs.matmul(&v)?.transpose(1, 2)?.reshape((n, t, d))?;
+        let (q, k, v) = {
+            let _s = sp("gemm", "qkv");
+            (self.query.forward(x)?, self.key.forward(x)?, self.value.forward(x)?)
+        };
+        let (q, k, v) = {
+            let _s = sp("layout", "qkv split heads");
+            (split(q)?, split(k)?, split(v)?)
+        };
+        let scores = {
+            let _s = sp("gemm", "scores q k^T");
+            (q.matmul(&k.t()?)? / (hd as f64).sqrt())?
+        };
+        let probs = {
+            let _s = sp("softmax", "softmax");
+            candle_nn::ops::softmax_last_dim(&scores)?
+        };
+        let ctx = {
+            let _s = sp("gemm", "probs v");
+            probs.matmul(&v)?
+        };
+        let ctx = {
+            let _s = sp("layout", "merge heads");
+            ctx.transpose(1, 2)?.reshape((n, t, d))?
+        };
+        let _s = sp("gemm", "attn out proj");
         self.out.forward(&ctx)
     }
 }
@@ -144,9 +165,34 @@ impl Block {
 
 impl Module for Block {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let x = (x + self.attn.forward(&self.ln1.forward(x)?)?)?;
-        let h = self.fc1.forward(&self.ln2.forward(&x)?)?.gelu_erf()?;
-        x + self.fc2.forward(&h)?
+        let sp = |kind: &'static str, what: &'static str| profile::span(kind, || what.to_string());
+        let y = {
+            let _s = sp("layernorm", "ln1");
+            self.ln1.forward(x)?
+        };
+        let a = self.attn.forward(&y)?;
+        let x = {
+            let _s = sp("residual", "residual add");
+            (x + a)?
+        };
+        let y = {
+            let _s = sp("layernorm", "ln2");
+            self.ln2.forward(&x)?
+        };
+        let h = {
+            let _s = sp("gemm", "fc1");
+            self.fc1.forward(&y)?
+        };
+        let h = {
+            let _s = sp("gelu", "gelu");
+            h.gelu_erf()?
+        };
+        let f = {
+            let _s = sp("gemm", "fc2");
+            self.fc2.forward(&h)?
+        };
+        let _s = sp("residual", "residual add");
+        x + f
     }
 }
 
@@ -193,6 +239,7 @@ impl MaeEncoder {
             );
         }
         let p = self.config.patch;
+        let _s = profile::span("patch-embed", || "patch embed + pos".into());
         let patches = x
             .conv2d(&self.patch_weight, 0, p, 1, 1)?
             .broadcast_add(&self.patch_bias)?
@@ -202,9 +249,11 @@ impl MaeEncoder {
         let patches = patches.broadcast_add(&self.pos.narrow(1, 1, np)?)?;
         let cls = (&self.cls + self.pos.narrow(1, 0, 1)?)?.broadcast_as((n, 1, self.config.hidden))?;
         let mut t = Tensor::cat(&[&cls, &patches], 1)?.contiguous()?;
+        drop(_s);
         for b in &self.blocks {
             t = b.forward(&t)?;
         }
+        let _s = profile::span("layernorm", || "final ln".into());
         self.norm.forward(&t)
     }
 }

@@ -18,7 +18,9 @@ pub mod efficientnet_lite0;
 pub mod layers;
 pub mod mae;
 pub mod preprocess;
+pub mod profile;
 pub mod vgg16;
+pub mod winograd;
 
 pub use preprocess::{for_model as preprocess_for, Preprocess};
 

@@ -8,9 +8,11 @@
 //!   i.e. classifier.0 reshaped in the same C,H,W order as torchvision's flatten), `pre_logits.fc2`
 //!   (1x1 conv), `head.fc` (unused).
 
-use super::layers::{Act, BiasAct};
-use candle_core::{Module, Result, Tensor};
-use candle_nn::{Linear, VarBuilder};
+use super::layers::{Act, Dense};
+use super::profile;
+use super::winograd::{self, Conv3x3};
+use candle_core::{DType, Module, Result, Tensor};
+use candle_nn::VarBuilder;
 
 /// What the extractor outputs.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -69,16 +71,16 @@ impl Config {
 
 #[derive(Debug, Clone)]
 enum Layer {
-    /// 3x3 conv, padding 1, then ReLU.
-    Conv { weight: Tensor, bias: BiasAct },
+    /// 3x3 conv, padding 1, then ReLU (Winograd F(4,3) on NHWC, weights transformed at load).
+    Conv(Box<Conv3x3>),
     MaxPool,
 }
 
 #[derive(Debug, Clone)]
 pub struct Vgg16 {
     layers: Vec<Layer>,
-    fc6: Linear,
-    fc7: Linear,
+    fc6: Dense,
+    fc7: Dense,
     output: Output,
     last_channels: usize,
 }
@@ -91,9 +93,9 @@ impl Vgg16 {
             match l {
                 Some(cout) => {
                     let v = vb.pp("features").pp(idx);
-                    let weight = v.get((*cout, cin, 3, 3), "weight")?;
-                    let bias = BiasAct::new(&v.get(*cout, "bias")?, Act::Relu)?;
-                    layers.push(Layer::Conv { weight, bias });
+                    let weight: Vec<f32> = v.get((*cout, cin, 3, 3), "weight")?.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?;
+                    let bias: Vec<f32> = v.get(*cout, "bias")?.to_dtype(DType::F32)?.to_vec1()?;
+                    layers.push(Layer::Conv(Box::new(Conv3x3::new(&weight, &bias, cin, *cout, Act::Relu))));
                     cin = *cout;
                     idx += 2; // conv, ReLU
                 }
@@ -111,14 +113,14 @@ impl Vgg16 {
             let b6 = c.pp(0).get(fc, "bias")?;
             let w7 = c.pp(3).get((fc, fc), "weight")?;
             let b7 = c.pp(3).get(fc, "bias")?;
-            (Linear::new(w6, Some(b6)), Linear::new(w7, Some(b7)))
+            (Dense::new(&w6, &b6, Act::Relu)?, Dense::new(&w7, &b7, Act::Relu)?)
         } else if vb.contains_tensor("pre_logits.fc1.weight") {
             let p = vb.pp("pre_logits");
             let w6 = p.pp("fc1").get((fc, cin, 7, 7), "weight")?.reshape((fc, flat))?;
             let b6 = p.pp("fc1").get(fc, "bias")?;
             let w7 = p.pp("fc2").get((fc, fc, 1, 1), "weight")?.reshape((fc, fc))?;
             let b7 = p.pp("fc2").get(fc, "bias")?;
-            (Linear::new(w6, Some(b6)), Linear::new(w7, Some(b7)))
+            (Dense::new(&w6, &b6, Act::Relu)?, Dense::new(&w7, &b7, Act::Relu)?)
         } else {
             candle_core::bail!(
                 "no VGG16 classifier weights: expected classifier.0.weight (torchvision) or pre_logits.fc1.weight (timm)"
@@ -129,21 +131,54 @@ impl Vgg16 {
 
     pub fn dim(&self) -> usize {
         match self.output {
-            Output::Fc7 => self.fc7.weight().dim(0).unwrap_or(4096),
+            Output::Fc7 => self.fc7.dout(),
             Output::Pool5Gem { .. } => self.last_channels,
         }
     }
 
     /// `(n, 3, h, w)` -> pool5 `(n, 512, h/32, w/32)`.
+    ///
+    /// The convolutions run on NHWC buffers (one layout change in, one out, both tiny next to the
+    /// convolutions); a max pool right after a convolution is fused into its output transform.
     pub fn pool5(&self, x: &Tensor) -> Result<Tensor> {
-        let mut h = x.clone();
-        for l in &self.layers {
-            h = match l {
-                Layer::Conv { weight, bias } => bias.forward(&h.conv2d(weight, 1, 1, 1, 1)?)?,
-                Layer::MaxPool => h.max_pool2d(2)?,
-            };
+        let (n, c, h, w) = x.dims4()?;
+        if c != 3 {
+            candle_core::bail!("VGG16 expects (n, 3, h, w) input, got {:?}", x.dims());
         }
-        Ok(h)
+        let device = x.device().clone();
+        let mut buf = {
+            let _s = profile::span("layout", || "input NCHW->NHWC".into());
+            let v: Vec<f32> = x.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
+            winograd::nchw_to_nhwc(&v, (n, c, h, w))
+        };
+        let (mut hh, mut ww, mut ch) = (h, w, c);
+        let mut i = 0;
+        let mut block = (1, 1);
+        while i < self.layers.len() {
+            match &self.layers[i] {
+                Layer::Conv(conv) => {
+                    let pool = matches!(self.layers.get(i + 1), Some(Layer::MaxPool));
+                    let name = format!("conv{}_{} {hh}x{ww} {}->{}{}", block.0, block.1, conv.cin(), conv.cout(), if pool { " +pool" } else { "" });
+                    buf = conv.forward(&buf, (n, hh, ww), pool, &name);
+                    ch = conv.cout();
+                    block.1 += 1;
+                    if pool {
+                        (hh, ww) = (hh / 2, ww / 2);
+                        block = (block.0 + 1, 1);
+                        i += 1;
+                    }
+                }
+                Layer::MaxPool => {
+                    let _s = profile::span("pool", || format!("pool {hh}x{ww}"));
+                    buf = winograd::max_pool2_nhwc(&buf, (n, hh, ww), ch);
+                    (hh, ww) = (hh / 2, ww / 2);
+                    block = (block.0 + 1, 1);
+                }
+            }
+            i += 1;
+        }
+        let _s = profile::span("layout", || "pool5 NHWC->NCHW".into());
+        Tensor::from_vec(winograd::nhwc_to_nchw(&buf, (n, hh, ww, ch)), (n, ch, hh, ww), &device)
     }
 
     /// pool5 -> fc7 after ReLU `(n, 4096)`; needs the 7x7 pool5 of a 224x224 input.
@@ -152,8 +187,15 @@ impl Vgg16 {
         if (h, w) != (7, 7) {
             candle_core::bail!("VGG16 fc7 needs a 224x224 input (pool5 7x7), got pool5 {h}x{w}");
         }
-        let x = self.fc6.forward(&pool5.flatten_from(1)?)?.relu()?;
-        self.fc7.forward(&x)?.relu()
+        let n = pool5.dim(0)?;
+        let x: Vec<f32> = pool5.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
+        let x = {
+            let _s = profile::span("dense", || "fc6".into());
+            self.fc6.forward_rows(&x, n)
+        };
+        let _s = profile::span("dense", || "fc7".into());
+        let y = self.fc7.forward_rows(&x, n);
+        Tensor::from_vec(y, (n, self.fc7.dout()), pool5.device())
     }
 }
 
