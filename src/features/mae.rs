@@ -7,10 +7,13 @@
 //! At inference there is no random masking: every patch is kept (the order of kept patches does not
 //! matter for either pooling). The fixed sin-cos `position_embeddings` (1, 1 + patches, hidden) are
 //! read from the checkpoint, or computed as MAE defines them when a checkpoint leaves them out. Pre-LN blocks, exact (erf) GELU, LayerNorm eps 1e-12 as in the HF config.
+//! The encoder layers run on the fused kernels of [`super::fused`] (one qkv gemm, strided
+//! attention without head copies, bias/GELU/residual fused into the gemms).
 
 use super::profile;
 use candle_core::{Module, Result, Tensor, D};
-use candle_nn::{layer_norm, linear, LayerNorm, LayerNormConfig, Linear, VarBuilder};
+use super::fused::{LayerNorm, Linear, VitBlock};
+use candle_nn::{layer_norm, LayerNormConfig, VarBuilder};
 
 /// Which token(s) make the descriptor.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -84,116 +87,31 @@ pub fn sincos_position_embeddings(hidden: usize, grid: usize, device: &candle_co
     Tensor::from_vec(data, (1, grid * grid + 1, hidden), device)
 }
 
-#[derive(Debug, Clone)]
-struct Attention {
-    query: Linear,
-    key: Linear,
-    value: Linear,
-    out: Linear,
-    heads: usize,
-}
-
-impl Attention {
-    fn new(vb: VarBuilder, c: &Config) -> Result<Self> {
-        let a = vb.pp("attention");
-        Ok(Self {
-            query: linear(c.hidden, c.hidden, a.pp("query"))?,
-            key: linear(c.hidden, c.hidden, a.pp("key"))?,
-            value: linear(c.hidden, c.hidden, a.pp("value"))?,
-            out: linear(c.hidden, c.hidden, vb.pp("output").pp("dense"))?,
-            heads: c.heads,
-        })
-    }
-}
-
-impl Module for Attention {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (n, t, d) = x.dims3()?;
-        let hd = d / self.heads;
-        let sp = |kind: &'static str, what: &'static str| profile::span(kind, || what.to_string());
-        let split = |y: Tensor| y.reshape((n, t, self.heads, hd))?.transpose(1, 2)?.contiguous();
-        let (q, k, v) = {
-            let _s = sp("gemm", "qkv");
-            (self.query.forward(x)?, self.key.forward(x)?, self.value.forward(x)?)
-        };
-        let (q, k, v) = {
-            let _s = sp("layout", "qkv split heads");
-            (split(q)?, split(k)?, split(v)?)
-        };
-        let scores = {
-            let _s = sp("gemm", "scores q k^T");
-            (q.matmul(&k.t()?)? / (hd as f64).sqrt())?
-        };
-        let probs = {
-            let _s = sp("softmax", "softmax");
-            candle_nn::ops::softmax_last_dim(&scores)?
-        };
-        let ctx = {
-            let _s = sp("gemm", "probs v");
-            probs.matmul(&v)?
-        };
-        let ctx = {
-            let _s = sp("layout", "merge heads");
-            ctx.transpose(1, 2)?.reshape((n, t, d))?
-        };
-        let _s = sp("gemm", "attn out proj");
-        self.out.forward(&ctx)
-    }
-}
-
-#[derive(Debug, Clone)]
-struct Block {
-    ln1: LayerNorm,
-    attn: Attention,
-    ln2: LayerNorm,
-    fc1: Linear,
-    fc2: Linear,
-}
-
-impl Block {
-    fn new(vb: VarBuilder, c: &Config) -> Result<Self> {
-        let ln = LayerNormConfig { eps: c.ln_eps, ..Default::default() };
-        Ok(Self {
-            ln1: layer_norm(c.hidden, ln, vb.pp("layernorm_before"))?,
-            attn: Attention::new(vb.pp("attention"), c)?,
-            ln2: layer_norm(c.hidden, ln, vb.pp("layernorm_after"))?,
-            fc1: linear(c.hidden, c.mlp, vb.pp("intermediate").pp("dense"))?,
-            fc2: linear(c.mlp, c.hidden, vb.pp("output").pp("dense"))?,
-        })
-    }
-}
-
-impl Module for Block {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let sp = |kind: &'static str, what: &'static str| profile::span(kind, || what.to_string());
-        let y = {
-            let _s = sp("layernorm", "ln1");
-            self.ln1.forward(x)?
-        };
-        let a = self.attn.forward(&y)?;
-        let x = {
-            let _s = sp("residual", "residual add");
-            (x + a)?
-        };
-        let y = {
-            let _s = sp("layernorm", "ln2");
-            self.ln2.forward(&x)?
-        };
-        let h = {
-            let _s = sp("gemm", "fc1");
-            self.fc1.forward(&y)?
-        };
-        let h = {
-            let _s = sp("gelu", "gelu");
-            h.gelu_erf()?
-        };
-        let f = {
-            let _s = sp("gemm", "fc2");
-            self.fc2.forward(&h)?
-        };
-        let _s = sp("residual", "residual add");
-        x + f
-    }
+/// One pre-LN encoder layer, loaded into the fused kernels (q, k, v stacked into one projection).
+fn load_block(vb: VarBuilder, c: &Config) -> Result<VitBlock> {
+    let (d, m) = (c.hidden, c.mlp);
+    let wb = |vb: VarBuilder, dout: usize, din: usize| -> Result<(Vec<f32>, Vec<f32>)> {
+        Ok((vb.get((dout, din), "weight")?.flatten_all()?.to_vec1()?, vb.get(dout, "bias")?.to_vec1()?))
+    };
+    let ln = |vb: VarBuilder| -> Result<LayerNorm> {
+        Ok(LayerNorm::new(vb.get(d, "weight")?.to_vec1()?, vb.get(d, "bias")?.to_vec1()?, c.ln_eps))
+    };
+    let a = vb.pp("attention").pp("attention");
+    let (wq, bq) = wb(a.pp("query"), d, d)?;
+    let (wk, bk) = wb(a.pp("key"), d, d)?;
+    let (wv, bv) = wb(a.pp("value"), d, d)?;
+    let (wo, bo) = wb(vb.pp("attention").pp("output").pp("dense"), d, d)?;
+    let (w1, b1) = wb(vb.pp("intermediate").pp("dense"), m, d)?;
+    let (w2, b2) = wb(vb.pp("output").pp("dense"), d, m)?;
+    Ok(VitBlock {
+        ln1: ln(vb.pp("layernorm_before"))?,
+        qkv: Linear::stacked(&[wq, wk, wv], &[bq, bk, bv], d),
+        proj: Linear::stacked(&[wo], &[bo], d),
+        ln2: ln(vb.pp("layernorm_after"))?,
+        fc1: Linear::stacked(&[w1], &[b1], d),
+        fc2: Linear::stacked(&[w2], &[b2], m),
+        heads: c.heads,
+    })
 }
 
 #[derive(Debug, Clone)]
@@ -202,8 +120,8 @@ pub struct MaeEncoder {
     patch_bias: Tensor,
     cls: Tensor,
     pos: Tensor,
-    blocks: Vec<Block>,
-    norm: LayerNorm,
+    blocks: Vec<VitBlock>,
+    norm: candle_nn::LayerNorm,
     pool: Pool,
     pub config: Config,
 }
@@ -223,7 +141,7 @@ impl MaeEncoder {
             sincos_position_embeddings(c.hidden, c.image_size / c.patch, e.device())?
         };
         let blocks = (0..c.layers)
-            .map(|i| Block::new(vb.pp("encoder").pp("layer").pp(i), c))
+            .map(|i| load_block(vb.pp("encoder").pp("layer").pp(i), c))
             .collect::<Result<Vec<_>>>()?;
         let norm = layer_norm(c.hidden, LayerNormConfig { eps: c.ln_eps, ..Default::default() }, vb.pp("layernorm"))?;
         Ok(Self { patch_weight, patch_bias, cls, pos, blocks, norm, pool, config })
@@ -248,13 +166,15 @@ impl MaeEncoder {
         let np = patches.dim(1)?;
         let patches = patches.broadcast_add(&self.pos.narrow(1, 1, np)?)?;
         let cls = (&self.cls + self.pos.narrow(1, 0, 1)?)?.broadcast_as((n, 1, self.config.hidden))?;
-        let mut t = Tensor::cat(&[&cls, &patches], 1)?.contiguous()?;
+        let t = Tensor::cat(&[&cls, &patches], 1)?;
+        let (nt, d) = (t.dim(1)?, self.config.hidden);
+        let mut buf: Vec<f32> = t.flatten_all()?.to_vec1()?;
         drop(_s);
         for b in &self.blocks {
-            t = b.forward(&t)?;
+            b.forward(&mut buf, n, nt);
         }
         let _s = profile::span("layernorm", || "final ln".into());
-        self.norm.forward(&t)
+        self.norm.forward(&Tensor::from_vec(buf, (n, nt, d), x.device())?)
     }
 }
 

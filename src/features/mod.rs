@@ -15,6 +15,7 @@ use std::path::{Path, PathBuf};
 
 pub mod bench;
 pub mod efficientnet_lite0;
+pub mod fused;
 pub mod layers;
 pub mod mae;
 pub mod preprocess;

@@ -1,0 +1,388 @@
+//! Fused f32 kernels for the ViT encoder on plain row-major buffers: a linear layer as one gemm
+//! over all `batch * tokens` rows with bias, residual and exact-erf GELU fused into it, a
+//! LayerNorm, and multi-head attention reading q/k/v in place from the fused qkv projection
+//! (strided gemms per (image, head), no transposed copies, softmax on a cache-resident score
+//! block).
+//!
+//! Why: through candle each linear was a gemm plus a broadcast bias add, GELU a scalar erf per
+//! element, the heads split/merge two copies, and softmax and the residual adds one pass each;
+//! together 19 % of the ViT-B/16 forward pass (profile in models/README.md).
+
+use rayon::prelude::*;
+
+use super::profile;
+
+#[derive(Clone, Copy)]
+struct SendPtr(*mut f32);
+// SAFETY: only used to give rayon workers disjoint regions of one buffer.
+unsafe impl Send for SendPtr {}
+unsafe impl Sync for SendPtr {}
+
+fn avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512vl") && is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+fn par() -> gemm::Parallelism {
+    match rayon::current_num_threads() {
+        0 | 1 => gemm::Parallelism::None,
+        t => gemm::Parallelism::Rayon(t),
+    }
+}
+
+/// `e^x` in f32, branch-free so loops over it vectorise: `x = k ln2 + r`, `|r| <= ln2/2`, a
+/// degree-7 Taylor polynomial for `e^r` (relative error < 2e-8 before rounding) and `2^k` built
+/// from the exponent bits. Inputs are clamped to [-87, 88] (no denormals, no overflow).
+#[inline(always)]
+pub fn exp_f32(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23: adding it rounds to an integer
+    let x = x.max(-87.0).min(88.0);
+    let k = (x * LOG2E + ROUND) - ROUND;
+    let r = (x - k * LN2_HI) - k * LN2_LO;
+    let p = 1.0 / 5040.0;
+    let p = p * r + 1.0 / 720.0;
+    let p = p * r + 1.0 / 120.0;
+    let p = p * r + 1.0 / 24.0;
+    let p = p * r + 1.0 / 6.0;
+    let p = p * r + 0.5;
+    let p = p * r + 1.0;
+    let p = p * r + 1.0;
+    f32::from_bits((((k as i32) + 127) << 23) as u32) * p
+}
+
+/// Exact-erf GELU `0.5 x (1 + erf(x / sqrt 2))`, erf by Abramowitz & Stegun 7.1.26 (absolute
+/// error <= 1.5e-7), so |error| <= ~1e-7 |x| next to the float64 reference.
+#[inline(always)]
+pub fn gelu_erf(x: f32) -> f32 {
+    let z = (x * std::f32::consts::FRAC_1_SQRT_2).abs();
+    let t = 1.0 / (1.0 + 0.327_591_1 * z);
+    let poly = t * (0.254_829_6 + t * (-0.284_496_74 + t * (1.421_413_8 + t * (-1.453_152_1 + t * 1.061_405_4))));
+    let erf_abs = 1.0 - poly * exp_f32(-z * z);
+    let erf = erf_abs.copysign(x);
+    0.5 * x * (1.0 + erf)
+}
+
+/// Activation fused into [`Linear`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LinAct {
+    None,
+    Gelu,
+}
+
+/// `y = act(x W^T + b)` (or `x + b + x W^T` into a residual) over all rows at once.
+#[derive(Debug, Clone)]
+pub struct Linear {
+    /// `(din, dout)` row-major, i.e. W^T, so the gemm's right-hand side is read row by row.
+    wt: Vec<f32>,
+    bias: Vec<f32>,
+    din: usize,
+    dout: usize,
+}
+
+impl Linear {
+    /// `weights`: `(dout_i, din)` row-major blocks stacked along the output (several PyTorch
+    /// linears with the same input fused into one, e.g. q, k, v), `biases` likewise.
+    pub fn stacked(weights: &[Vec<f32>], biases: &[Vec<f32>], din: usize) -> Self {
+        let dout: usize = biases.iter().map(|b| b.len()).sum();
+        let mut wt = vec![0f32; din * dout];
+        let mut col = 0;
+        for (w, b) in weights.iter().zip(biases) {
+            let d = b.len();
+            assert_eq!(w.len(), d * din, "linear weight size");
+            for o in 0..d {
+                for i in 0..din {
+                    wt[i * dout + col + o] = w[o * din + i];
+                }
+            }
+            col += d;
+        }
+        Self { wt, bias: biases.concat(), din, dout }
+    }
+
+    pub fn dout(&self) -> usize {
+        self.dout
+    }
+
+    /// `act(x W^T + b)` for `rows` rows of `x`.
+    pub fn forward(&self, x: &[f32], rows: usize, act: LinAct) -> Vec<f32> {
+        assert_eq!(x.len(), rows * self.din, "linear input size");
+        let mut y = vec![0f32; rows * self.dout];
+        // SAFETY: y is rows x dout, x rows x din, wt din x dout, all row-major and dense.
+        unsafe { self.gemm(x, rows, &mut y, false) };
+        let fast = avx512();
+        let dout = self.dout;
+        let per = (4096 / dout).max(1) * dout;
+        y.par_chunks_mut(per).for_each(|c| {
+            if fast {
+                // SAFETY: features detected.
+                unsafe { bias_act_avx512(c, &self.bias, act) }
+            } else {
+                bias_act(c, &self.bias, act)
+            }
+        });
+        y
+    }
+
+    /// `acc += x W^T + b` (the residual connection fused into the projection).
+    pub fn forward_add(&self, x: &[f32], rows: usize, acc: &mut [f32]) {
+        assert_eq!(x.len(), rows * self.din, "linear input size");
+        assert_eq!(acc.len(), rows * self.dout, "residual size");
+        let dout = self.dout;
+        acc.par_chunks_mut(dout * 16).for_each(|c| {
+            for r in c.chunks_exact_mut(dout) {
+                r.iter_mut().zip(&self.bias).for_each(|(v, b)| *v += b);
+            }
+        });
+        // SAFETY: as in `forward`; read_dst accumulates into acc.
+        unsafe { self.gemm(x, rows, acc, true) };
+    }
+
+    unsafe fn gemm(&self, x: &[f32], rows: usize, dst: &mut [f32], read_dst: bool) {
+        gemm::gemm(
+            rows, self.dout, self.din,
+            dst.as_mut_ptr(), 1, self.dout as isize, read_dst,
+            x.as_ptr(), 1, self.din as isize,
+            self.wt.as_ptr(), 1, self.dout as isize,
+            1.0f32, 1.0f32, false, false, false, par(),
+        );
+    }
+}
+
+#[inline(always)]
+fn bias_act(c: &mut [f32], bias: &[f32], act: LinAct) {
+    for r in c.chunks_exact_mut(bias.len()) {
+        match act {
+            LinAct::None => r.iter_mut().zip(bias).for_each(|(v, b)| *v += b),
+            LinAct::Gelu => r.iter_mut().zip(bias).for_each(|(v, b)| *v = gelu_erf(*v + b)),
+        }
+    }
+}
+
+#[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
+unsafe fn bias_act_avx512(c: &mut [f32], bias: &[f32], act: LinAct) {
+    bias_act(c, bias, act)
+}
+
+/// LayerNorm over rows of `d` (biased variance, as PyTorch), in f32 with a two-pass variance.
+#[derive(Debug, Clone)]
+pub struct LayerNorm {
+    gamma: Vec<f32>,
+    beta: Vec<f32>,
+    eps: f32,
+}
+
+impl LayerNorm {
+    pub fn new(gamma: Vec<f32>, beta: Vec<f32>, eps: f64) -> Self {
+        Self { gamma, beta, eps: eps as f32 }
+    }
+
+    pub fn forward(&self, x: &[f32]) -> Vec<f32> {
+        let d = self.gamma.len();
+        let mut y = vec![0f32; x.len()];
+        y.par_chunks_mut(d * 8).zip(x.par_chunks(d * 8)).for_each(|(yo, xi)| {
+            for (yr, xr) in yo.chunks_exact_mut(d).zip(xi.chunks_exact(d)) {
+                let mean = sum16(xr) / d as f32;
+                let mut sq = [0f32; 16];
+                let mut tail = 0f32;
+                let main = d / 16 * 16;
+                for c in xr[..main].chunks_exact(16) {
+                    for l in 0..16 {
+                        let v = c[l] - mean;
+                        sq[l] += v * v;
+                    }
+                }
+                for v in &xr[main..] {
+                    tail += (v - mean) * (v - mean);
+                }
+                let var = (sq.iter().sum::<f32>() + tail) / d as f32;
+                let inv = 1.0 / (var + self.eps).sqrt();
+                for (((o, v), g), b) in yr.iter_mut().zip(xr).zip(&self.gamma).zip(&self.beta) {
+                    *o = (v - mean) * inv * g + b;
+                }
+            }
+        });
+        y
+    }
+}
+
+/// Sum with 16 partial sums (vectorises; rounding like a blocked reduction).
+#[inline(always)]
+fn sum16(x: &[f32]) -> f32 {
+    let mut acc = [0f32; 16];
+    let main = x.len() / 16 * 16;
+    for c in x[..main].chunks_exact(16) {
+        for l in 0..16 {
+            acc[l] += c[l];
+        }
+    }
+    acc.iter().sum::<f32>() + x[main..].iter().sum::<f32>()
+}
+
+/// Multi-head self-attention core: `qkv` is `(n * t, 3 d)` (q | k | v, heads contiguous inside
+/// each), the result `(n * t, d)` with heads merged. One task per (image, head): scores = q k^T
+/// scaled (strided gemm straight on qkv), row softmax in place, context = P v written into its
+/// head's columns of the output.
+pub fn attention(qkv: &[f32], n: usize, t: usize, d: usize, heads: usize) -> Vec<f32> {
+    assert_eq!(qkv.len(), n * t * 3 * d, "qkv size");
+    let hd = d / heads;
+    let scale = 1.0 / (hd as f32).sqrt();
+    let mut ctx = vec![0f32; n * t * d];
+    let out = SendPtr(ctx.as_mut_ptr());
+    let fast = avx512();
+    (0..n * heads).into_par_iter().for_each_init(
+        || vec![0f32; t * t],
+        |scores, task| {
+            let (b, h) = (task / heads, task % heads);
+            let base = b * t * 3 * d + h * hd;
+            let out = out;
+            // SAFETY: q/k/v of (b, h) are read with row stride 3d inside qkv; the output block
+            // (rows of image b, columns of head h) is written by this task only.
+            unsafe {
+                let q = qkv.as_ptr().add(base);
+                let k = q.add(d);
+                let v = q.add(2 * d);
+                gemm::gemm(
+                    t, t, hd,
+                    scores.as_mut_ptr(), 1, t as isize, false,
+                    q, 1, (3 * d) as isize,
+                    k, (3 * d) as isize, 1,
+                    0.0f32, scale, false, false, false, gemm::Parallelism::None,
+                );
+                if fast {
+                    softmax_rows_avx512(scores, t)
+                } else {
+                    softmax_rows(scores, t)
+                }
+                gemm::gemm(
+                    t, hd, t,
+                    out.0.add(b * t * d + h * hd), 1, d as isize, false,
+                    scores.as_ptr(), 1, t as isize,
+                    v, 1, (3 * d) as isize,
+                    0.0f32, 1.0f32, false, false, false, gemm::Parallelism::None,
+                );
+            }
+        },
+    );
+    ctx
+}
+
+#[inline(always)]
+fn softmax_rows(s: &mut [f32], t: usize) {
+    for r in s.chunks_exact_mut(t) {
+        let m = r.iter().fold(f32::NEG_INFINITY, |a, &v| a.max(v));
+        r.iter_mut().for_each(|v| *v = exp_f32(*v - m));
+        let inv = 1.0 / sum16(r);
+        r.iter_mut().for_each(|v| *v *= inv);
+    }
+}
+
+#[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
+unsafe fn softmax_rows_avx512(s: &mut [f32], t: usize) {
+    softmax_rows(s, t)
+}
+
+/// A pre-LN ViT block on `(n * t, d)` rows, in place.
+#[derive(Debug, Clone)]
+pub struct VitBlock {
+    pub ln1: LayerNorm,
+    pub qkv: Linear,
+    pub proj: Linear,
+    pub ln2: LayerNorm,
+    pub fc1: Linear,
+    pub fc2: Linear,
+    pub heads: usize,
+}
+
+impl VitBlock {
+    pub fn forward(&self, x: &mut [f32], n: usize, t: usize) {
+        let rows = n * t;
+        let d = self.proj.dout();
+        let sp = |kind: &'static str, what: &'static str| profile::span(kind, || what.to_string());
+        let y = {
+            let _s = sp("layernorm", "ln1");
+            self.ln1.forward(x)
+        };
+        let qkv = {
+            let _s = sp("gemm", "qkv (fused, +bias)");
+            self.qkv.forward(&y, rows, LinAct::None)
+        };
+        let ctx = {
+            let _s = sp("attention", "scores+softmax+context");
+            attention(&qkv, n, t, d, self.heads)
+        };
+        {
+            let _s = sp("gemm", "attn out proj (+bias+residual)");
+            self.proj.forward_add(&ctx, rows, x);
+        }
+        let y = {
+            let _s = sp("layernorm", "ln2");
+            self.ln2.forward(x)
+        };
+        let h = {
+            let _s = sp("gemm", "fc1 (+bias+gelu)");
+            self.fc1.forward(&y, rows, LinAct::Gelu)
+        };
+        let _s = sp("gemm", "fc2 (+bias+residual)");
+        self.fc2.forward_add(&h, rows, x);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_and_gelu_match_libm() {
+        let mut worst_exp = 0f64;
+        let mut worst_gelu = 0f64;
+        for i in -4000..=4000 {
+            let x = i as f32 * 0.01;
+            let e = exp_f32(x) as f64;
+            let want = (x as f64).exp();
+            worst_exp = worst_exp.max((e - want).abs() / want);
+            let g = gelu_erf(x) as f64;
+            let xd = x as f64;
+            // erf via libm-free high-precision series is overkill: compare to candle's f64 gelu.
+            let want = 0.5 * xd * (1.0 + candle_core::cpu::erf::erf_f64(xd / std::f64::consts::SQRT_2));
+            worst_gelu = worst_gelu.max((g - want).abs() / xd.abs().max(1.0));
+        }
+        assert!(worst_exp < 3e-7, "exp relative error {worst_exp}");
+        assert!(worst_gelu < 3e-7, "gelu error {worst_gelu}");
+        assert!(exp_f32(-200.0) < 1e-37);
+    }
+
+    #[test]
+    fn attention_matches_naive() {
+        let (n, t, d, heads) = (2usize, 5usize, 8usize, 2usize);
+        let qkv: Vec<f32> = (0..n * t * 3 * d).map(|i| ((i * 37 % 101) as f32 / 50.0) - 1.0).collect();
+        let got = attention(&qkv, n, t, d, heads);
+        let hd = d / heads;
+        for b in 0..n {
+            for h in 0..heads {
+                for i in 0..t {
+                    let q = |k: usize| qkv[(b * t + i) * 3 * d + h * hd + k] as f64;
+                    let s: Vec<f64> = (0..t)
+                        .map(|j| (0..hd).map(|k| q(k) * qkv[(b * t + j) * 3 * d + d + h * hd + k] as f64).sum::<f64>() / (hd as f64).sqrt())
+                        .collect();
+                    let m = s.iter().cloned().fold(f64::MIN, f64::max);
+                    let e: Vec<f64> = s.iter().map(|v| (v - m).exp()).collect();
+                    let z: f64 = e.iter().sum();
+                    for k in 0..hd {
+                        let want: f64 = (0..t).map(|j| e[j] / z * qkv[(b * t + j) * 3 * d + 2 * d + h * hd + k] as f64).sum();
+                        let g = got[(b * t + i) * d + h * hd + k] as f64;
+                        assert!((g - want).abs() < 1e-5, "b{b} h{h} i{i} k{k}: {g} vs {want}");
+                    }
+                }
+            }
+        }
+    }
+}
