@@ -75,6 +75,8 @@ pub struct BenchConfig {
     pub profile: bool,
     /// Measure the fp32 FMA peak of the pool's threads first (for `peak_fraction`).
     pub peak: bool,
+    /// Back-to-back (vloc, onnxruntime) rounds per model (default: env `VLOC_BENCH_REPEAT`, else 1).
+    pub repeats: usize,
 }
 
 impl Default for BenchConfig {
@@ -92,6 +94,7 @@ impl Default for BenchConfig {
             reference_dir: if rd.join("onnx_models.py").is_file() { rd.to_path_buf() } else { root.join("tests/reference") },
             profile: std::env::var_os("VLOC_PROFILE").is_some_and(|v| !v.is_empty() && v != "0"),
             peak: true,
+            repeats: std::env::var("VLOC_BENCH_REPEAT").ok().and_then(|v| v.parse().ok()).unwrap_or(1),
         }
     }
 }
@@ -227,40 +230,65 @@ pub fn run(cfg: &BenchConfig) -> Result<Vec<BenchRow>, FeatureError> {
     if let Some(p) = peak {
         eprintln!("fp32 FMA peak measured now on {} threads: {p:.0} GFLOP/s", rayon::current_num_threads());
     }
-    let pb = crate::util::progress((cfg.models.len() * (cfg.batches.len() + 1)) as u64, "bench");
+    let reps = cfg.repeats.max(1);
+    let pb = crate::util::progress((cfg.models.len() * reps * (cfg.batches.len() + 1)) as u64, "bench");
     let mut rows = Vec::new();
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(|a, b| a.total_cmp(b));
+        v[v.len() / 2]
+    };
     for model in &cfg.models {
         let flop = 2.0 * macs(model)? as f64;
         let (m, weights, wpath) = build(model)?;
-        let mut ours = Vec::new();
-        for &b in &cfg.batches {
-            let x = Tensor::randn(0f32, 1., (b, 3, 224, 224), &Device::Cpu)?;
-            m.forward(&x)?; // warm-up
-            let mut t = Vec::with_capacity(cfg.iters);
-            for _ in 0..cfg.iters.max(1) {
-                let t0 = Instant::now();
-                m.forward(&x)?;
-                t.push(t0.elapsed().as_secs_f64());
+        // Per batch size: vloc seconds per pass (all repeats), onnxruntime ms/img, ratios of each
+        // back-to-back (vloc, onnxruntime) pair, the profile.
+        let nb = cfg.batches.len();
+        let mut ours: Vec<Vec<f64>> = vec![Vec::new(); nb];
+        let mut theirs: Vec<Vec<f64>> = vec![Vec::new(); nb];
+        let mut ratios: Vec<Vec<f64>> = vec![Vec::new(); nb];
+        let mut profiles: Vec<Vec<super::profile::Entry>> = vec![Vec::new(); nb];
+        let mut ref_err = None;
+        for rep in 0..reps {
+            let mut this = Vec::with_capacity(nb);
+            for (bi, &b) in cfg.batches.iter().enumerate() {
+                let x = Tensor::randn(0f32, 1., (b, 3, 224, 224), &Device::Cpu)?;
+                m.forward(&x)?; // warm-up
+                let mut t = Vec::with_capacity(cfg.iters);
+                for _ in 0..cfg.iters.max(1) {
+                    let t0 = Instant::now();
+                    m.forward(&x)?;
+                    t.push(t0.elapsed().as_secs_f64());
+                }
+                ours[bi].extend(&t);
+                this.push(1e3 * median(&mut t) / b as f64);
+                if cfg.profile && rep == 0 {
+                    super::profile::set_enabled(true);
+                    let r = m.forward(&x);
+                    super::profile::set_enabled(false);
+                    r?;
+                    profiles[bi] = super::profile::take();
+                    pb.suspend(|| print_profile(model, b, &profiles[bi]));
+                }
+                pb.inc(1);
             }
-            t.sort_by(|a, b| a.total_cmp(b));
-            let mut prof = Vec::new();
-            if cfg.profile {
-                super::profile::set_enabled(true);
-                let r = m.forward(&x);
-                super::profile::set_enabled(false);
-                r?;
-                prof = super::profile::take();
-                pb.suspend(|| print_profile(model, b, &prof));
+            match run_reference(cfg, model, wpath.as_deref()) {
+                Ok(lines) => {
+                    for (bi, &b) in cfg.batches.iter().enumerate() {
+                        if let Some(l) = lines.iter().find(|l| l.batch == b) {
+                            theirs[bi].push(l.ms_per_image);
+                            ratios[bi].push(l.ms_per_image / this[bi]);
+                        }
+                    }
+                }
+                Err(e) => ref_err = Some(e),
             }
-            ours.push((b, t[t.len() / 2], prof));
             pb.inc(1);
         }
         drop(m);
-        let reference = run_reference(cfg, model, wpath.as_deref());
-        pb.inc(1);
-        for (b, secs, profile) in ours {
-            let ref_ms = reference.as_ref().ok().and_then(|r| r.iter().find(|l| l.batch == b)).map(|l| l.ms_per_image);
-            let ms = 1e3 * secs / b as f64;
+        for (bi, &b) in cfg.batches.iter().enumerate() {
+            let ms = 1e3 * median(&mut ours[bi]) / b as f64;
+            let ref_ms = (!theirs[bi].is_empty()).then(|| median(&mut theirs[bi]));
+            let ratio = (!ratios[bi].is_empty()).then(|| median(&mut ratios[bi]));
             rows.push(BenchRow {
                 model: model.clone(),
                 batch: b,
@@ -268,17 +296,33 @@ pub fn run(cfg: &BenchConfig) -> Result<Vec<BenchRow>, FeatureError> {
                 ms_per_image: ms,
                 images_per_s: 1e3 / ms,
                 gflop_per_s: flop / (ms * 1e-3) / 1e9,
-                reference: match &reference {
-                    Ok(_) => "onnxruntime".into(),
-                    Err(e) => format!("n/a: {e}"),
+                reference: match (&ref_err, ref_ms) {
+                    (_, Some(_)) => "onnxruntime".into(),
+                    (Some(e), None) => format!("n/a: {e}"),
+                    (None, None) => "n/a: no line for this batch size".into(),
                 },
                 ref_ms_per_image: ref_ms,
                 ref_gflop_per_s: ref_ms.map(|r| flop / (r * 1e-3) / 1e9),
-                speed_ratio: ref_ms.map(|r| r / ms),
+                speed_ratio: ratio,
                 peak_fraction: peak.map(|p| flop / (ms * 1e-3) / 1e9 / p),
-                profile,
+                profile: std::mem::take(&mut profiles[bi]),
             });
         }
+    }
+    pb.finish_and_clear();
+    if let Some(p) = peak {
+        for r in &rows {
+            eprintln!(
+                "{} batch {}: {:.1} GFLOP/s = {:.0} % of the {p:.0} GFLOP/s fp32 peak measured in this run",
+                r.model,
+                r.batch,
+                r.gflop_per_s,
+                100.0 * r.peak_fraction.unwrap_or(0.0)
+            );
+        }
+    }
+    if reps > 1 {
+        eprintln!("{reps} repeats of (vloc, onnxruntime) back to back; ms = medians, ratio = median of the per-repeat ratios");
     }
     pb.finish_and_clear();
     Ok(rows)
