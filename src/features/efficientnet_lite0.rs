@@ -7,7 +7,8 @@
 //! BatchNorm (eps 1e-3), which is folded into the convolution at load. The descriptor is the
 //! global-average-pooled 1280-d output of the head; `_fc` gives the 1000 ImageNet logits.
 
-use super::layers::{fold_bn, global_avg_pool, Act, DepthwiseConv, PointwiseConv, SameConv};
+use super::layers::{fold_bn, global_avg_pool, one_thread_per_image, Act, DepthwiseConv, PointwiseConv, SameConv};
+use super::profile;
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
 
@@ -104,15 +105,23 @@ impl MbConv {
 
 impl Module for MbConv {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (_, c, hh, ww) = x.dims4()?;
         let h = match &self.expand {
-            Some(e) => e.forward(x)?,
+            Some(e) => {
+                let _s = profile::span("pointwise", || format!("expand {hh}x{ww} {c}"));
+                e.forward(x)?
+            }
             None => x.clone(),
         };
-        let h = self.project.forward(&self.depthwise.forward(&h)?)?;
+        let h = {
+            let _s = profile::span("depthwise", || format!("dw k{} s{} {hh}x{ww} {}", self.depthwise.k(), self.depthwise.stride(), h.dim(1).unwrap_or(0)));
+            self.depthwise.forward(&h)?
+        };
+        let _s = profile::span("pointwise", || format!("project {}{}", h.dim(1).unwrap_or(0), if self.skip { " +skip" } else { "" }));
         if self.skip {
-            h + x
+            self.project.forward_add(&h, x)
         } else {
-            Ok(h)
+            self.project.forward(&h)
         }
     }
 }
@@ -152,22 +161,35 @@ impl EfficientNetLite {
     ///
     /// Images go through the network one at a time: nothing couples them at inference, and one
     /// image's activations (<= 5 MB) stay in cache where a batch of 8 (~40 MB per layer) does not,
-    /// which measured 1.7x slower per image.
+    /// which measured 1.7x slower per image. With several images they run in parallel, one per
+    /// pool thread, so the small per-layer ops of this network do not pay a fork-join each.
     pub fn pooled(&self, x: &Tensor) -> Result<Tensor> {
         let n = x.dim(0)?;
         if n > 1 {
-            let per: Vec<Tensor> = (0..n).map(|i| self.pooled_one(&x.narrow(0, i, 1)?)).collect::<Result<_>>()?;
+            use rayon::prelude::*;
+            let per: Vec<Tensor> = (0..n)
+                .into_par_iter()
+                .map(|i| one_thread_per_image(|| self.pooled_one(&x.narrow(0, i, 1)?)))
+                .collect::<Result<_>>()?;
             return Tensor::cat(&per, 0);
         }
         self.pooled_one(x)
     }
 
     fn pooled_one(&self, x: &Tensor) -> Result<Tensor> {
-        let mut h = self.stem.forward(x)?;
+        let mut h = {
+            let _s = profile::span("stem", || "stem conv 3x3 s2".into());
+            self.stem.forward(x)?
+        };
         for b in &self.blocks {
             h = b.forward(&h)?;
         }
-        global_avg_pool(&self.head.forward(&h)?)
+        let h = {
+            let _s = profile::span("pointwise", || "head 1x1 320->1280".into());
+            self.head.forward(&h)?
+        };
+        let _s = profile::span("pool", || "global avg pool".into());
+        global_avg_pool(&h)
     }
 
     /// `(n, 1280)` pooled features -> `(n, 1000)` ImageNet logits (dropout is identity at inference).

@@ -15,10 +15,13 @@ use std::path::{Path, PathBuf};
 
 pub mod bench;
 pub mod efficientnet_lite0;
+pub mod fused;
 pub mod layers;
 pub mod mae;
 pub mod preprocess;
+pub mod profile;
 pub mod vgg16;
+pub mod winograd;
 
 pub use preprocess::{for_model as preprocess_for, Preprocess};
 
