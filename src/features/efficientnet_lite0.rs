@@ -7,7 +7,7 @@
 //! BatchNorm (eps 1e-3), which is folded into the convolution at load. The descriptor is the
 //! global-average-pooled 1280-d output of the head; `_fc` gives the 1000 ImageNet logits.
 
-use super::layers::{fold_bn, global_avg_pool, one_thread_per_image, Act, DepthwiseConv, PointwiseConv, SameConv};
+use super::layers::{fold_bn, global_avg_pool, Act, DepthwiseConv, PointwiseConv, SameConv};
 use super::profile;
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
@@ -117,11 +117,15 @@ impl Module for MbConv {
             let _s = profile::span("depthwise", || format!("dw k{} s{} {hh}x{ww} {}", self.depthwise.k(), self.depthwise.stride(), h.dim(1).unwrap_or(0)));
             self.depthwise.forward(&h)?
         };
-        let _s = profile::span("pointwise", || format!("project {}{}", h.dim(1).unwrap_or(0), if self.skip { " +skip" } else { "" }));
+        let h = {
+            let _s = profile::span("pointwise", || format!("project {}", h.dim(1).unwrap_or(0)));
+            self.project.forward(&h)?
+        };
         if self.skip {
-            self.project.forward_add(&h, x)
+            let _s = profile::span("residual", || "skip add".into());
+            h + x
         } else {
-            self.project.forward(&h)
+            Ok(h)
         }
     }
 }
@@ -161,16 +165,11 @@ impl EfficientNetLite {
     ///
     /// Images go through the network one at a time: nothing couples them at inference, and one
     /// image's activations (<= 5 MB) stay in cache where a batch of 8 (~40 MB per layer) does not,
-    /// which measured 1.7x slower per image. With several images they run in parallel, one per
-    /// pool thread, so the small per-layer ops of this network do not pay a fork-join each.
+    /// which measured 1.7x slower per image.
     pub fn pooled(&self, x: &Tensor) -> Result<Tensor> {
         let n = x.dim(0)?;
         if n > 1 {
-            use rayon::prelude::*;
-            let per: Vec<Tensor> = (0..n)
-                .into_par_iter()
-                .map(|i| one_thread_per_image(|| self.pooled_one(&x.narrow(0, i, 1)?)))
-                .collect::<Result<_>>()?;
+            let per: Vec<Tensor> = (0..n).map(|i| self.pooled_one(&x.narrow(0, i, 1)?)).collect::<Result<_>>()?;
             return Tensor::cat(&per, 0);
         }
         self.pooled_one(x)

@@ -94,14 +94,7 @@ impl DepthwiseConv {
         self.stride
     }
 
-    /// [`Self::plane`] compiled for AVX-512 (the row axpys become 16-lane FMAs).
-    #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx512f,avx512vl,avx2,fma"))]
-    unsafe fn plane_avx512(&self, c: usize, src: &[f32], hw: (usize, usize), dst: &mut [f32], ohw: (usize, usize)) {
-        self.plane(c, src, hw, dst, ohw)
-    }
-
     /// One channel plane: `src` is `h x w`, `dst` is `oh x ow`.
-    #[inline(always)]
     fn plane(&self, c: usize, src: &[f32], (h, w): (usize, usize), dst: &mut [f32], (oh, ow): (usize, usize)) {
         let (k, s) = (self.k, self.stride);
         let (pt, _) = same_padding(h, k, s);
@@ -163,21 +156,10 @@ impl CustomOp1 for DepthwiseConv {
         let src = &src[start..end];
         let (oh, ow) = (h.div_ceil(self.stride), w.div_ceil(self.stride));
         let mut dst = vec![0f32; n * c * oh * ow];
-        let fast = avx512();
-        let one = |(p, out): (usize, &mut [f32])| {
+        dst.par_chunks_mut(oh * ow).enumerate().for_each(|(p, out)| {
             let plane = &src[p * h * w..(p + 1) * h * w];
-            if fast {
-                // SAFETY: the features were detected.
-                unsafe { self.plane_avx512(p % c, plane, (h, w), out, (oh, ow)) }
-            } else {
-                self.plane(p % c, plane, (h, w), out, (oh, ow));
-            }
-        };
-        if PER_IMAGE.with(|c| c.get()) {
-            dst.chunks_mut(oh * ow).enumerate().for_each(one);
-        } else {
-            dst.par_chunks_mut(oh * ow).enumerate().for_each(one);
-        }
+            self.plane(p % c, plane, (h, w), out, (oh, ow));
+        });
         Ok((CpuStorage::F32(dst), Shape::from((n, c, oh, ow))))
     }
 }
@@ -185,18 +167,6 @@ impl CustomOp1 for DepthwiseConv {
 impl Module for DepthwiseConv {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         x.contiguous()?.apply_op1_no_bwd(self)
-    }
-}
-
-/// AVX-512F + FMA available (the kernels' fast paths; the portable code is the same source).
-pub(crate) fn avx512() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512vl") && is_x86_feature_detected!("fma")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
     }
 }
 
@@ -277,64 +247,31 @@ impl PointwiseConv {
     }
 }
 
-thread_local! {
-    /// Set while this thread runs one image of a batch that is spread over the pool (see
-    /// [`one_thread_per_image`]): the kernels then stay on this thread instead of forking.
-    static PER_IMAGE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
-}
-
-/// Run `f` (one image's forward pass on a pool thread, the other threads busy with other images)
-/// with the kernels' own gemm threading off: no nested fork-join for small layers.
-pub fn one_thread_per_image<R>(f: impl FnOnce() -> R) -> R {
-    let prev = PER_IMAGE.with(|c| c.replace(true));
-    let r = f();
-    PER_IMAGE.with(|c| c.set(prev));
-    r
-}
-
-fn gemm_par() -> gemm::Parallelism {
-    let threads = if PER_IMAGE.with(|c| c.get()) { 1 } else { rayon::current_num_threads() };
-    if threads > 1 {
-        gemm::Parallelism::Rayon(threads)
-    } else {
-        gemm::Parallelism::None
+impl CustomOp1 for PointwiseConv {
+    fn name(&self) -> &'static str {
+        "pointwise-conv"
     }
-}
 
-fn f32_contiguous<'a>(what: &str, storage: &'a CpuStorage, layout: &Layout) -> Result<&'a [f32]> {
-    let src = match storage {
-        CpuStorage::F32(v) => v.as_slice(),
-        _ => candle_core::bail!("{what}: f32 input expected"),
-    };
-    let (start, end) = layout
-        .contiguous_offsets()
-        .ok_or_else(|| candle_core::Error::Msg(format!("{what}: contiguous input expected")))?;
-    Ok(&src[start..end])
-}
-
-impl PointwiseConv {
-    /// `act(W x + b [+ residual])` per image: the output is pre-filled with the bias (and the
-    /// residual, the skip connection of an inverted-residual block), then one gemm accumulates.
-    fn run(&self, src: &[f32], (n, c, h, w): (usize, usize, usize, usize), residual: Option<&[f32]>) -> Result<Vec<f32>> {
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (n, c, h, w) = layout.shape().dims4()?;
         if c != self.cin {
             candle_core::bail!("pointwise conv: input has {c} channels, weights {}", self.cin);
         }
+        let src = match storage {
+            CpuStorage::F32(v) => v.as_slice(),
+            _ => candle_core::bail!("pointwise conv: f32 input expected"),
+        };
+        let (start, end) = layout
+            .contiguous_offsets()
+            .ok_or_else(|| candle_core::Error::Msg("pointwise conv: contiguous input expected".into()))?;
+        let src = &src[start..end];
         let hw = h * w;
         let mut dst = vec![0f32; n * self.cout * hw];
-        let par = gemm_par();
+        let threads = rayon::current_num_threads();
+        let par = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
         for (i, out) in dst.chunks_mut(self.cout * hw).enumerate() {
-            match residual {
-                Some(r) => {
-                    let r = &r[i * self.cout * hw..][..self.cout * hw];
-                    for ((row, b), rr) in out.chunks_mut(hw).zip(&self.bias).zip(r.chunks(hw)) {
-                        row.iter_mut().zip(rr).for_each(|(o, v)| *o = v + b);
-                    }
-                }
-                None => {
-                    for (row, b) in out.chunks_mut(hw).zip(&self.bias) {
-                        row.fill(*b);
-                    }
-                }
+            for (row, b) in out.chunks_mut(hw).zip(&self.bias) {
+                row.fill(*b);
             }
             let x = &src[i * c * hw..(i + 1) * c * hw];
             // SAFETY: `out` is cout x hw row-major (row stride hw), `weight` cout x cin (row
@@ -350,49 +287,9 @@ impl PointwiseConv {
             }
         }
         if self.act != Act::None {
-            if PER_IMAGE.with(|c| c.get()) {
-                self.act.apply_slice(&mut dst);
-            } else {
-                dst.par_chunks_mut(hw.max(1)).for_each(|p| self.act.apply_slice(p));
-            }
+            dst.par_chunks_mut(hw.max(1)).for_each(|p| self.act.apply_slice(p));
         }
-        Ok(dst)
-    }
-
-    /// `self(x) + residual` with the addition fused into the gemm's output.
-    pub fn forward_add(&self, x: &Tensor, residual: &Tensor) -> Result<Tensor> {
-        x.contiguous()?.apply_op2_no_bwd(&residual.contiguous()?, self)
-    }
-}
-
-impl CustomOp1 for PointwiseConv {
-    fn name(&self) -> &'static str {
-        "pointwise-conv"
-    }
-
-    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (n, c, h, w) = layout.shape().dims4()?;
-        let src = f32_contiguous("pointwise conv", storage, layout)?;
-        let dst = self.run(src, (n, c, h, w), None)?;
         Ok((CpuStorage::F32(dst), Shape::from((n, self.cout, h, w))))
-    }
-}
-
-impl candle_core::CustomOp2 for PointwiseConv {
-    fn name(&self) -> &'static str {
-        "pointwise-conv-add"
-    }
-
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (n, c, h, w) = l1.shape().dims4()?;
-        let want = Shape::from((n, self.cout, h, w));
-        if l2.shape() != &want {
-            candle_core::bail!("pointwise conv + residual: residual {:?}, output {:?}", l2.shape(), want);
-        }
-        let src = f32_contiguous("pointwise conv", s1, l1)?;
-        let res = f32_contiguous("pointwise conv residual", s2, l2)?;
-        let dst = self.run(src, (n, c, h, w), Some(res))?;
-        Ok((CpuStorage::F32(dst), want))
     }
 }
 
@@ -501,100 +398,28 @@ fn dot_rows(w: &[f32], x: &[f32], din: usize, out: &mut [f32]) {
     }
 }
 
-/// A dense k x k convolution with TF "SAME" padding (asymmetric when needed), bias and activation
-/// (Lite0's stem). Per image: an im2col of the `cin * k * k` taps written straight from the
-/// unpadded NCHW input (zeros outside), then one gemm into an output pre-filled with the bias.
-/// (candle's path padded the input twice, converted layouts and ran a scalar im2col.)
+/// A dense k x k convolution with TF "SAME" padding (asymmetric when needed), bias and activation.
 #[derive(Debug, Clone)]
 pub struct SameConv {
-    /// `(cout, cin * k * k)` row-major.
-    weight: Vec<f32>,
-    bias: Vec<f32>,
-    cin: usize,
-    cout: usize,
-    k: usize,
+    weight: Tensor,
+    bias_act: BiasAct,
     stride: usize,
-    act: Act,
 }
 
 impl SameConv {
     pub fn new(weight: Tensor, bias: &Tensor, stride: usize, act: Act) -> Result<Self> {
-        let (cout, cin, k, k2) = weight.dims4()?;
-        if k != k2 {
-            candle_core::bail!("square kernel expected, got {:?}", weight.dims());
-        }
-        Ok(Self {
-            weight: weight.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?,
-            bias: bias.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?,
-            cin,
-            cout,
-            k,
-            stride,
-            act,
-        })
-    }
-}
-
-impl CustomOp1 for SameConv {
-    fn name(&self) -> &'static str {
-        "same-conv"
-    }
-
-    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (n, c, h, w) = layout.shape().dims4()?;
-        if c != self.cin {
-            candle_core::bail!("same conv: input has {c} channels, weights {}", self.cin);
-        }
-        let src = f32_contiguous("same conv", storage, layout)?;
-        let (k, s) = (self.k, self.stride);
-        let (oh, ow) = (h.div_ceil(s), w.div_ceil(s));
-        let (pt, _) = same_padding(h, k, s);
-        let (pl, _) = same_padding(w, k, s);
-        let (ohw, kk) = (oh * ow, c * k * k);
-        let mut cols = vec![0f32; kk * ohw];
-        let mut dst = vec![0f32; n * self.cout * ohw];
-        let par = gemm_par();
-        for (i, out) in dst.chunks_mut(self.cout * ohw).enumerate() {
-            let x = &src[i * c * h * w..][..c * h * w];
-            // Row (ci, ky, kx) of cols holds x[ci][oy*s + ky - pt][ox*s + kx - pl] (0 outside).
-            cols.par_chunks_mut(ohw).enumerate().for_each(|(r, row)| {
-                let (ci, ky, kx) = (r / (k * k), (r / k) % k, r % k);
-                for oy in 0..oh {
-                    let iy = (oy * s + ky) as isize - pt as isize;
-                    let o = &mut row[oy * ow..][..ow];
-                    if iy < 0 || iy >= h as isize {
-                        o.fill(0.0);
-                        continue;
-                    }
-                    let xr = &x[(ci * h + iy as usize) * w..][..w];
-                    for (ox, v) in o.iter_mut().enumerate() {
-                        let ix = (ox * s + kx) as isize - pl as isize;
-                        *v = if ix >= 0 && ix < w as isize { xr[ix as usize] } else { 0.0 };
-                    }
-                }
-            });
-            for (row, b) in out.chunks_mut(ohw).zip(&self.bias) {
-                row.fill(*b);
-            }
-            // SAFETY: out is cout x ohw, weight cout x kk, cols kk x ohw, all row-major and dense.
-            unsafe {
-                gemm::gemm(
-                    self.cout, ohw, kk,
-                    out.as_mut_ptr(), 1, ohw as isize, true,
-                    self.weight.as_ptr(), 1, kk as isize,
-                    cols.as_ptr(), 1, ohw as isize,
-                    1.0f32, 1.0f32, false, false, false, par,
-                );
-            }
-        }
-        dst.par_chunks_mut(ohw.max(1)).for_each(|p| self.act.apply_slice(p));
-        Ok((CpuStorage::F32(dst), Shape::from((n, self.cout, oh, ow))))
+        Ok(Self { weight, bias_act: BiasAct::new(bias, act)?, stride })
     }
 }
 
 impl Module for SameConv {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        x.contiguous()?.apply_op1_no_bwd(self)
+        let (_, _, h, w) = x.dims4()?;
+        let k = self.weight.dim(2)?;
+        let (pt, pb) = same_padding(h, k, self.stride);
+        let (pl, pr) = same_padding(w, k, self.stride);
+        let x = x.pad_with_zeros(2, pt, pb)?.pad_with_zeros(3, pl, pr)?;
+        self.bias_act.forward(&x.conv2d(&self.weight, 0, self.stride, 1, 1)?)
     }
 }
 
@@ -675,33 +500,6 @@ mod tests {
             .unwrap();
         let diff = (got - want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
         assert!(diff < 1e-5, "max diff {diff}");
-        // The fused skip connection equals conv + add, also on one thread per image.
-        let conv = PointwiseConv::new(&wt, &b, Act::None).unwrap();
-        let r = Tensor::randn(0f32, 1., (3, 7, 4, 6), &dev).unwrap();
-        let want = (conv.forward(&x).unwrap() + &r).unwrap();
-        for fused in [conv.forward_add(&x, &r).unwrap(), one_thread_per_image(|| conv.forward_add(&x, &r).unwrap())] {
-            let diff = (fused - &want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-            assert!(diff < 1e-5, "fused residual: max diff {diff}");
-        }
-        assert!(conv.forward_add(&x, &x).is_err(), "residual of the wrong shape must be refused");
-    }
-
-    #[test]
-    fn same_conv_matches_padded_conv2d() {
-        let dev = Device::Cpu;
-        for &(k, s, h, w) in &[(3, 2, 9, 8), (3, 1, 5, 7), (5, 2, 6, 6)] {
-            let x = Tensor::randn(0f32, 1., (2, 3, h, w), &dev).unwrap();
-            let wt = Tensor::randn(0f32, 1., (4, 3, k, k), &dev).unwrap();
-            let b = Tensor::randn(0f32, 1., 4, &dev).unwrap();
-            let got = SameConv::new(wt.clone(), &b, s, Act::Relu6).unwrap().forward(&x).unwrap();
-            let (pt, pb) = same_padding(h, k, s);
-            let (pl, pr) = same_padding(w, k, s);
-            let xp = x.pad_with_zeros(2, pt, pb).unwrap().pad_with_zeros(3, pl, pr).unwrap();
-            let want = xp.conv2d(&wt, 0, s, 1, 1).unwrap().broadcast_add(&b.reshape((1, 4, 1, 1)).unwrap()).unwrap().clamp(0f32, 6f32).unwrap();
-            assert_eq!(got.dims(), want.dims());
-            let diff = (got - want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-            assert!(diff < 1e-5, "k{k} s{s} {h}x{w}: max diff {diff}");
-        }
     }
 
     #[test]
