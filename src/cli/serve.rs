@@ -34,8 +34,9 @@ pub struct ServeArgs {
     /// Micro-batching: images per forward pass at most.
     #[arg(long, default_value_t = 8)]
     pub batch: usize,
-    /// Micro-batching: how long to wait for a batch to fill, in milliseconds.
-    #[arg(long, default_value_t = 2)]
+    /// Micro-batching: extra wait for a batch to fill, in milliseconds, applied only when two or
+    /// more images are already waiting (a lone image is dispatched at once).
+    #[arg(long, default_value_t = 0)]
     pub batch_wait_ms: u64,
     /// Images that may wait for extraction before requests get 503.
     #[arg(long, default_value_t = 64)]
@@ -68,6 +69,6 @@ pub fn run(a: ServeArgs) -> anyhow::Result<()> {
         estimator: a.estimator,
     };
     let state = AppState::load(cfg)?;
-    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    let rt = crate::server::runtime()?;
     rt.block_on(crate::server::serve(state))
 }

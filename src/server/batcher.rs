@@ -1,21 +1,40 @@
 //! Micro-batching of feature extraction, off the async runtime.
 //!
-//! One dedicated thread owns the forward passes: it takes the first queued image, then waits up
-//! to `max_wait` for more (up to `max_batch`), and embeds them in one call. candle already spreads
-//! one forward pass over the cores, so concurrent passes would only time-slice: a single worker
-//! with batching is what raises throughput with more clients. The queue is bounded; a full queue
-//! is reported to the caller (HTTP 503) instead of growing without limit.
+//! One dedicated thread owns the forward passes. candle already spreads one forward pass over the
+//! cores, so concurrent passes would only time-slice: a single worker with batching is what
+//! raises throughput with more clients.
+//!
+//! Dispatch rule (issue #6: a lone request must cost no more than the forward pass): when the
+//! worker is idle it dispatches the first image at once, together with whatever is already queued
+//! (up to `max_batch`). It never waits for a batch to fill while the queue is empty, so a single
+//! client never pays the window. Images that arrive while a batch runs queue up and form the next
+//! batch, which is where batching comes from under load. An optional window (`max_wait` > 0)
+//! extends only a batch that is already forming (two or more images), never a lone image. The
+//! queue is bounded; a full queue is reported to the caller (HTTP 503) instead of growing.
 
 use crate::localize::Localizer;
 use image::RgbImage;
-use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TrySendError};
+use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TryRecvError, TrySendError};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
+
+/// What the worker calls on each batch (the real one is the [`Localizer`]; tests use fakes).
+pub trait Embedder: Send + Sync + 'static {
+    /// One descriptor per image, in order.
+    fn embed_batch(&self, images: &[RgbImage]) -> Result<Vec<Vec<f32>>, String>;
+}
+
+impl Embedder for Localizer {
+    fn embed_batch(&self, images: &[RgbImage]) -> Result<Vec<Vec<f32>>, String> {
+        self.embed(images).map_err(|e| e.to_string())
+    }
+}
 
 /// An embedding with how long it waited in the queue and how long its batch's forward pass took.
 #[derive(Debug, Clone)]
 pub struct Embedded {
     pub descriptor: Vec<f32>,
+    /// From submission to the start of its batch's forward pass.
     pub queue_ms: f64,
     pub forward_ms: f64,
     pub batch_size: usize,
@@ -45,11 +64,11 @@ pub struct Batcher {
 
 impl Batcher {
     /// Start the worker thread. It ends when every `Batcher` clone is dropped.
-    pub fn start(localizer: Arc<Localizer>, max_batch: usize, max_wait: Duration, capacity: usize) -> Self {
+    pub fn start(embedder: Arc<dyn Embedder>, max_batch: usize, max_wait: Duration, capacity: usize) -> Self {
         let (tx, rx) = sync_channel::<Job>(capacity.max(1));
         std::thread::Builder::new()
             .name("vloc-embed".into())
-            .spawn(move || worker(localizer, rx, max_batch.max(1), max_wait))
+            .spawn(move || worker(embedder.as_ref(), rx, max_batch.max(1), max_wait))
             .expect("spawn the embedding thread");
         Self { tx, capacity: capacity.max(1) }
     }
@@ -76,36 +95,165 @@ impl Batcher {
     }
 }
 
-fn worker(localizer: Arc<Localizer>, rx: Receiver<Job>, max_batch: usize, max_wait: Duration) {
-    while let Ok(first) = rx.recv() {
-        let mut jobs = vec![first];
+/// The next batch after `first`: everything already queued (up to `max_batch`), then, only if
+/// that already makes a batch of two or more, whatever arrives within `max_wait`.
+fn next_batch<T>(rx: &Receiver<T>, first: T, max_batch: usize, max_wait: Duration) -> Vec<T> {
+    let mut batch = vec![first];
+    while batch.len() < max_batch {
+        match rx.try_recv() {
+            Ok(j) => batch.push(j),
+            Err(TryRecvError::Empty) | Err(TryRecvError::Disconnected) => break,
+        }
+    }
+    if batch.len() > 1 && !max_wait.is_zero() {
         let deadline = Instant::now() + max_wait;
-        while jobs.len() < max_batch {
-            let left = deadline.saturating_duration_since(Instant::now());
-            match rx.recv_timeout(left) {
-                Ok(j) => jobs.push(j),
+        while batch.len() < max_batch {
+            match rx.recv_timeout(deadline.saturating_duration_since(Instant::now())) {
+                Ok(j) => batch.push(j),
                 Err(RecvTimeoutError::Timeout) | Err(RecvTimeoutError::Disconnected) => break,
             }
         }
+    }
+    batch
+}
+
+fn worker(embedder: &dyn Embedder, rx: Receiver<Job>, max_batch: usize, max_wait: Duration) {
+    // Reused across batches: the image vector would otherwise be reallocated on every batch.
+    let mut images: Vec<RgbImage> = Vec::with_capacity(max_batch);
+    while let Ok(first) = rx.recv() {
+        let mut jobs = next_batch(&rx, first, max_batch, max_wait);
         let start = Instant::now();
-        let images: Vec<RgbImage> = jobs.iter_mut().map(|j| std::mem::take(&mut j.image)).collect();
-        let result = localizer.embed(&images);
+        images.clear();
+        images.extend(jobs.iter_mut().map(|j| std::mem::take(&mut j.image)));
+        let result = embedder.embed_batch(&images);
+        // Free the decoded pixels on this thread now rather than keeping the last batch alive.
+        images.clear();
         let forward_ms = start.elapsed().as_secs_f64() * 1e3;
         let n = jobs.len();
         metrics::histogram!("vloc_embed_batch_size").record(n as f64);
         match result {
-            Ok(descs) => {
+            Ok(descs) if descs.len() == n => {
                 for (job, descriptor) in jobs.into_iter().zip(descs) {
                     let queue_ms = start.duration_since(job.enqueued).as_secs_f64() * 1e3;
                     let _ = job.reply.send(Ok(Embedded { descriptor, queue_ms, forward_ms, batch_size: n }));
                 }
             }
-            Err(e) => {
-                let msg = e.to_string();
+            Ok(descs) => {
+                let msg = format!("the extractor returned {} descriptors for {n} images", descs.len());
+                for job in jobs {
+                    let _ = job.reply.send(Err(msg.clone()));
+                }
+            }
+            Err(msg) => {
                 for job in jobs {
                     let _ = job.reply.send(Err(msg.clone()));
                 }
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::mpsc::{channel, Sender};
+    use std::sync::Mutex;
+
+    /// Records each batch's size; optionally blocks each batch until released.
+    struct Fake {
+        sizes: Mutex<Vec<usize>>,
+        started: Mutex<Sender<usize>>,
+        gate: Option<Mutex<Receiver<()>>>,
+    }
+
+    impl Embedder for Fake {
+        fn embed_batch(&self, images: &[RgbImage]) -> Result<Vec<Vec<f32>>, String> {
+            self.sizes.lock().unwrap().push(images.len());
+            let _ = self.started.lock().unwrap().send(images.len());
+            if let Some(g) = &self.gate {
+                g.lock().unwrap().recv().map_err(|e| e.to_string())?;
+            }
+            Ok(images.iter().map(|i| vec![i.width() as f32]).collect())
+        }
+    }
+
+    fn fake(gated: bool) -> (Arc<Fake>, Receiver<usize>, Option<Sender<()>>) {
+        let (started_tx, started_rx) = channel();
+        let (gate_tx, gate_rx) = channel();
+        let f = Arc::new(Fake {
+            sizes: Mutex::new(Vec::new()),
+            started: Mutex::new(started_tx),
+            gate: gated.then(|| Mutex::new(gate_rx)),
+        });
+        (f, started_rx, gated.then_some(gate_tx))
+    }
+
+    // Regression (issue #6): a lone image is dispatched at once, not after the batch window.
+    // With a one-hour window, any wait for the window would stall this test (and report a queue
+    // time of an hour); the bound below is far from both.
+    #[test]
+    fn a_lone_image_does_not_wait_for_the_window() {
+        let (f, _started, _) = fake(false);
+        let b = Batcher::start(f.clone(), 8, Duration::from_secs(3600), 4);
+        for w in 1..=3u32 {
+            let e = b.embed_blocking(RgbImage::new(w, 1)).unwrap();
+            assert_eq!((e.batch_size, e.descriptor.clone()), (1, vec![w as f32]));
+            assert!(e.queue_ms < 60_000.0, "queued {} ms", e.queue_ms);
+        }
+        assert_eq!(*f.sizes.lock().unwrap(), vec![1, 1, 1]);
+    }
+
+    // Images that arrive while a batch runs form the next batch (up to max_batch), in order.
+    #[test]
+    fn images_queued_during_a_batch_are_coalesced() {
+        let (f, started, gate) = fake(true);
+        let gate = gate.unwrap();
+        let b = Batcher::start(f.clone(), 3, Duration::ZERO, 16);
+        let first = b.submit(RgbImage::new(1, 1)).unwrap();
+        assert_eq!(started.recv().unwrap(), 1, "the first image runs alone");
+        let rest: Vec<_> = (2..=5u32).map(|w| b.submit(RgbImage::new(w, 1)).unwrap()).collect();
+        for _ in 0..3 {
+            gate.send(()).unwrap();
+        }
+        let widths = |r: tokio::sync::oneshot::Receiver<Result<Embedded, String>>| {
+            let e = r.blocking_recv().unwrap().unwrap();
+            (e.descriptor[0] as u32, e.batch_size)
+        };
+        assert_eq!(widths(first), (1, 1));
+        let got: Vec<(u32, usize)> = rest.into_iter().map(widths).collect();
+        assert_eq!(got, vec![(2, 3), (3, 3), (4, 3), (5, 1)]);
+        assert_eq!(*f.sizes.lock().unwrap(), vec![1, 3, 1]);
+    }
+
+    // The window extends a batch that is already forming (two images waiting) but not a lone one.
+    #[test]
+    fn the_window_only_extends_a_forming_batch() {
+        let (tx, rx) = sync_channel::<u32>(8);
+        tx.send(2).unwrap();
+        // The late item comes after the batch of two has formed; the sender then hangs up, which
+        // ends the window (so the test never waits for the hour).
+        let t = std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(20));
+            tx.send(3).unwrap();
+        });
+        assert_eq!(next_batch(&rx, 1, 8, Duration::from_secs(3600)), vec![1, 2, 3]);
+        t.join().unwrap();
+        assert_eq!(next_batch(&rx, 7, 8, Duration::from_secs(3600)), vec![7]);
+        // Connected and empty: a lone item is returned at once, window or not.
+        let (_tx2, rx2) = sync_channel::<u32>(8);
+        assert_eq!(next_batch(&rx2, 9, 8, Duration::from_secs(3600)), vec![9]);
+    }
+
+    #[test]
+    fn a_failed_batch_fails_each_of_its_images() {
+        struct Bad;
+        impl Embedder for Bad {
+            fn embed_batch(&self, _: &[RgbImage]) -> Result<Vec<Vec<f32>>, String> {
+                Ok(vec![])
+            }
+        }
+        let b = Batcher::start(Arc::new(Bad), 4, Duration::ZERO, 4);
+        let e = b.embed_blocking(RgbImage::new(1, 1)).unwrap_err();
+        assert!(e.to_string().contains("0 descriptors for 1 images"), "{e}");
     }
 }

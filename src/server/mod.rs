@@ -36,9 +36,11 @@ pub struct ServeConfig {
     pub body_limit: usize,
     /// Maximum decoded image size in pixels, checked from the header before decoding.
     pub max_pixels: u64,
-    /// Micro-batching: at most this many images per forward pass...
+    /// Micro-batching: at most this many images per forward pass (the images queued while the
+    /// previous batch ran)...
     pub batch_max: usize,
-    /// ...waiting at most this long for the batch to fill.
+    /// ...and, when two or more are already waiting, this much longer for the batch to fill
+    /// (0 by default; a lone image is never held back, see `batcher`).
     pub batch_wait: Duration,
     /// Images that may wait for extraction before requests get 503.
     pub queue: usize,
@@ -61,7 +63,7 @@ impl Default for ServeConfig {
             body_limit: 16 << 20,
             max_pixels: 40_000_000,
             batch_max: 8,
-            batch_wait: Duration::from_millis(2),
+            batch_wait: Duration::ZERO,
             queue: 64,
             max_episodes: 256,
             episode_idle: Duration::from_secs(600),
@@ -123,10 +125,15 @@ impl AppState {
     /// Assemble from already-loaded parts (tests, embedding in other programs).
     pub fn from_parts(cfg: ServeConfig, localizer: Localizer, graph: Option<NavGraph>) -> Arc<Self> {
         let localizer = Arc::new(localizer);
-        let batcher = batcher::Batcher::start(localizer.clone(), cfg.batch_max, cfg.batch_wait, cfg.queue);
+        let batcher = batcher::Batcher::start(localizer.clone() as Arc<dyn batcher::Embedder>, cfg.batch_max, cfg.batch_wait, cfg.queue);
         let episodes = episodes::EpisodeStore::new(cfg.max_episodes, cfg.episode_idle);
         Arc::new(Self { localizer, batcher, graph: graph.map(Arc::new), episodes, metrics: metrics_handle(), cfg })
     }
+}
+
+/// The tokio runtime `vloc serve` (and `vloc bench serve`) runs on.
+pub fn runtime() -> std::io::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread().enable_all().build()
 }
 
 /// Bind and serve until SIGINT/SIGTERM (graceful: in-flight requests finish).
