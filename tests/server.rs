@@ -314,9 +314,18 @@ fn bad_input_corpus_gets_4xx_envelopes_and_the_server_keeps_answering() {
         if !ct.is_empty() {
             req = req.header("content-type", ct);
         }
-        let (status, _) = error_of(req.send().unwrap());
+        let (status, _) = error_of(req.send().unwrap_or_else(|e| panic!("{what}: {e:?}")));
         assert_eq!(status, want, "{what}");
     }
+    // Regression (issue #6, a reset seen under load): a response sent without reading the request
+    // body says `Connection: close`, so a keep-alive client does not reuse the closing connection;
+    // a request whose body was read keeps its connection.
+    let r = post_image(&c, &s.url("/localize"), good.clone(), "text/plain");
+    assert_eq!(r.headers().get("connection").map(|v| v.to_str().unwrap().to_string()), Some("close".into()));
+    assert_eq!(error_of(r).0, 415);
+    let r = post_image(&c, &s.url("/localize"), good.clone(), "image/png");
+    assert_eq!(r.status(), 200);
+    assert_eq!(r.headers().get("connection"), None);
     assert_eq!(error_of(c.post(s.url("/localize?k=0")).header("content-type", "image/png").body(good.clone()).send().unwrap()).0, 400);
     assert_eq!(error_of(c.post(s.url("/localize?estimator=median")).header("content-type", "image/png").body(good.clone()).send().unwrap()).0, 400);
 

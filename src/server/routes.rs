@@ -5,7 +5,7 @@ use super::error::ErrorEnvelope;
 use super::service::{self, LocalizeParams, LocalizeResponse, PlanRequest};
 use super::{ApiError, AppState};
 use crate::plan::PlanReport;
-use axum::body::Bytes;
+use axum::body::{Body, Bytes, HttpBody};
 use axum::extract::{DefaultBodyLimit, FromRequest, MatchedPath, Multipart, Path, Query, Request, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::middleware::{self, Next};
@@ -14,7 +14,10 @@ use axum::routing::{get, post};
 use axum::{Json, Router};
 use serde::de::DeserializeOwned;
 use std::collections::HashMap;
+use std::pin::Pin;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
+use std::task::{Context, Poll};
 use std::time::{Duration, Instant};
 use utoipa::OpenApi;
 
@@ -44,6 +47,7 @@ pub fn router(state: Arc<AppState>) -> Router {
         .fallback(|| async { ApiError::NotFound("no such route: see GET /openapi.json".into()) })
         .method_not_allowed_fallback(|| async { ApiError::MethodNotAllowed("method not allowed on this route".into()) })
         .layer(DefaultBodyLimit::max(limit))
+        .layer(middleware::from_fn(close_if_body_unread))
         .layer(tower_http::catch_panic::CatchPanicLayer::custom(|_| {
             ApiError::Internal("the request handler panicked (a bug: please report it)".into()).into_response()
         }))
@@ -60,6 +64,56 @@ async fn track(req: Request, next: Next) -> Response {
     let status = resp.status().as_u16().to_string();
     metrics::counter!("vloc_http_requests_total", "route" => route.clone(), "method" => method, "status" => status).increment(1);
     metrics::histogram!("vloc_http_request_duration_seconds", "route" => route).record(t.elapsed().as_secs_f64());
+    resp
+}
+
+/// A request body that records whether it was read to its end.
+struct EndTracked {
+    inner: Body,
+    done: Arc<AtomicBool>,
+}
+
+impl HttpBody for EndTracked {
+    type Data = Bytes;
+    type Error = axum::Error;
+
+    fn poll_frame(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<Option<Result<http_body::Frame<Bytes>, axum::Error>>> {
+        let r = Pin::new(&mut self.inner).poll_frame(cx);
+        if matches!(r, Poll::Ready(None)) {
+            self.done.store(true, Ordering::Relaxed);
+        }
+        r
+    }
+
+    fn is_end_stream(&self) -> bool {
+        let end = self.inner.is_end_stream();
+        if end {
+            self.done.store(true, Ordering::Relaxed);
+        }
+        end
+    }
+
+    fn size_hint(&self) -> http_body::SizeHint {
+        self.inner.size_hint()
+    }
+}
+
+/// A response sent before the request body was read (415 wrong type, 413 over the limit, 400 bad
+/// query) leaves the rest of that body on the connection, so hyper closes it after the response.
+/// Saying `Connection: close` tells the client so; otherwise a keep-alive client may send its next
+/// request on the closing connection and get a reset instead of an answer (seen in the bad-input
+/// test under load).
+async fn close_if_body_unread(req: Request, next: Next) -> Response {
+    let (parts, body) = req.into_parts();
+    if body.is_end_stream() {
+        return next.run(Request::from_parts(parts, body)).await;
+    }
+    let done = Arc::new(AtomicBool::new(false));
+    let req = Request::from_parts(parts, Body::new(EndTracked { inner: body, done: done.clone() }));
+    let mut resp = next.run(req).await;
+    if !done.load(Ordering::Relaxed) {
+        resp.headers_mut().insert(header::CONNECTION, header::HeaderValue::from_static("close"));
+    }
     resp
 }
 
