@@ -21,6 +21,9 @@ pub enum BenchCmd {
         /// Time limit per level, seconds.
         #[arg(long, default_value_t = 120)]
         seconds: u64,
+        /// Requests of a final soak at the highest client count, for the RSS check (0: none).
+        #[arg(long, default_value_t = 1000)]
+        soak_requests: usize,
         #[arg(long)]
         json: bool,
     },
@@ -50,7 +53,10 @@ pub enum BenchCmd {
 
 pub fn run(c: BenchCmd) -> anyhow::Result<()> {
     match c {
-        BenchCmd::Serve { index, queries, clients, requests, seconds, json } => bench_serve(index, queries, clients, requests, seconds, json),
+        BenchCmd::Serve { index, queries, clients, requests, seconds, soak_requests, json } => {
+            let cfg = crate::server::bench::LoadConfig { clients, requests, limit: std::time::Duration::from_secs(seconds), soak_requests };
+            bench_serve(index, queries, &cfg, json)
+        }
         BenchCmd::Index(a) => super::bench_index::run(a),
         BenchCmd::Plan(a) => super::bench_plan::run(a),
         BenchCmd::Features { models, batch, iters, no_reference, json } => {
@@ -97,7 +103,8 @@ pub fn run(c: BenchCmd) -> anyhow::Result<()> {
     }
 }
 
-fn bench_serve(index: std::path::PathBuf, queries: std::path::PathBuf, clients: Vec<usize>, requests: usize, seconds: u64, json: bool) -> anyhow::Result<()> {
+fn bench_serve(index: std::path::PathBuf, queries: std::path::PathBuf, load: &crate::server::bench::LoadConfig, json: bool) -> anyhow::Result<()> {
+    use crate::server::bench::{TARGET_P50_OVER_FORWARD, TARGET_RSS_GROWTH_MIB, TARGET_SCALING};
     let set = crate::dataset::PosedImageSet::load(&queries)?;
     let images: Vec<Vec<u8>> = set
         .entries
@@ -105,21 +112,43 @@ fn bench_serve(index: std::path::PathBuf, queries: std::path::PathBuf, clients: 
         .take(32)
         .map(|e| std::fs::read(set.image_path(e)).map_err(|err| anyhow::anyhow!("{}: {err}", set.image_path(e).display())))
         .collect::<Result<_, _>>()?;
+    let bytes = images.iter().map(Vec::len).sum::<usize>() / images.len().max(1);
     let cfg = crate::server::ServeConfig { index, map: None, ..Default::default() };
     let state = crate::server::AppState::load(cfg)?;
-    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
-    let rep = rt.block_on(crate::server::bench::run(state, images, &clients, requests, std::time::Duration::from_secs(seconds)))?;
+    let rt = crate::server::runtime()?;
+    let rep = rt.block_on(crate::server::bench::run(state, images, load))?;
     if json {
         println!("{}", serde_json::to_string_pretty(&rep)?);
         return Ok(());
     }
-    println!("bare forward pass (1 image): {:.1} ms", rep.forward_ms);
-    println!("{:>7} {:>8} {:>6} {:>9} {:>9} {:>9} {:>12} {:>11}", "clients", "requests", "errors", "p50 ms", "p99 ms", "req/s", "p50/forward", "RSS MiB");
-    for r in &rep.rows {
+    let f = &rep.forward;
+    println!("queries: {} ({} images, {bytes} bytes on average)", queries.display(), set.entries.len().min(32));
+    println!(
+        "bare forward pass, batch 1: {:.1} ms (before the load {:.1}, after {:.1}; {:.1} ms CPU); batch {}: {:.1} ms/image",
+        f.ms, f.ms_before, f.ms_after, f.cpu_ms, f.batch, f.batch_ms_per_image
+    );
+    println!(
+        "{:>7} {:>8} {:>6} {:>8} {:>8} {:>8} {:>7} {:>7} | {:>6} {:>6} {:>7} {:>6} {:>5} | {:>15}",
+        "clients", "requests", "errors", "p50 ms", "p99 ms", "req/s", "p50/fwd", "CPU ms", "decode", "queue", "forward", "search", "batch", "RSS start/mid/end"
+    );
+    for r in rep.rows.iter().chain(rep.soak.iter()) {
+        let s = &r.stages;
         println!(
-            "{:>7} {:>8} {:>6} {:>9.1} {:>9.1} {:>9.2} {:>12.2} {:>5.0}->{:<5.0}",
-            r.clients, r.requests, r.errors, r.p50_ms, r.p99_ms, r.throughput_rps, r.p50_ms / rep.forward_ms, r.rss_before_mib, r.rss_after_mib
+            "{:>7} {:>8} {:>6} {:>8.1} {:>8.1} {:>8.2} {:>7.2} {:>7.1} | {:>6.2} {:>6.2} {:>7.1} {:>6.2} {:>5.2} | {:>5.0} {:>4.0} {:>4.0}",
+            r.clients, r.requests, r.errors, r.p50_ms, r.p99_ms, r.throughput_rps, r.p50_ms / f.ms, r.cpu_ms_per_request,
+            s.decode, s.queue, s.forward, s.search, s.batch_size, r.rss_start(), r.rss_mid(), r.rss_end()
         );
     }
+    if rep.soak.is_some() {
+        println!("(last row: the soak, for the RSS check; stage columns are server-side medians in ms)");
+    }
+    let t = &rep.targets;
+    let ok = |b: bool| if b { "met" } else { "NOT met" };
+    println!("targets:");
+    println!("  p50 at 1 client / bare forward = {:.2} (target <= {TARGET_P50_OVER_FORWARD}): {}", t.p50_over_forward, ok(t.p50_ok));
+    println!("  throughput {} clients / 1 client = {:.2} (target >= {TARGET_SCALING}): {}", t.scaling_clients, t.scaling, ok(t.scaling_ok));
+    println!("  errors = {} (target 0): {}", t.errors, ok(t.errors_ok));
+    println!("  RSS growth over the soak's second half = {:.1} MiB (target <= {TARGET_RSS_GROWTH_MIB}): {}", t.rss_growth_mib, ok(t.rss_ok));
+    println!("load average (1 min): {:.2} at the start, {:.2} at the end; {} threads; {} cores", rep.loadavg_start, rep.loadavg_end, rep.threads, std::thread::available_parallelism().map_or(0, |n| n.get()));
     Ok(())
 }

@@ -2,16 +2,38 @@
 //!
 //! The real server is started in-process on 127.0.0.1 (an ephemeral port); `clients` concurrent
 //! keep-alive HTTP/1.1 connections send a fixed number of requests in total, each a real image.
-//! Beside it: the bare forward pass (the extractor on one image, no HTTP), and the process RSS
-//! before and after each level. Traffic never leaves the loopback interface, and every level stops
-//! after its request count or its time limit, whichever comes first.
+//! Beside it: the bare forward pass (the extractor on one image, no HTTP, measured before and
+//! after the load levels), the server's own per-stage timings (parsed from each response's
+//! `timing_ms`), the process CPU time per request (robust to other jobs on shared cores), and the
+//! process RSS sampled through every level and a final soak run. Traffic never leaves the loopback
+//! interface, and every level stops after its request count or its time limit, whichever comes
+//! first.
 
 use super::AppState;
 use serde::Serialize;
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::io::{AsyncBufReadExt, AsyncReadExt, AsyncWriteExt, BufReader};
+
+/// The targets of issue #6.
+pub const TARGET_P50_OVER_FORWARD: f64 = 1.15;
+pub const TARGET_SCALING: f64 = 1.5;
+/// RSS growth allowed over the second half of the soak (MiB): "flat".
+pub const TARGET_RSS_GROWTH_MIB: f64 = 2.0;
+
+/// Medians of the server-reported stage timings (ms) over one level.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Stages {
+    pub decode: f64,
+    pub queue: f64,
+    pub forward: f64,
+    pub search: f64,
+    /// Server-side total (decode to response object).
+    pub total: f64,
+    /// Mean batch size the requests were embedded in.
+    pub batch_size: f64,
+}
 
 #[derive(Debug, Clone, Serialize)]
 pub struct LoadRow {
@@ -21,23 +43,114 @@ pub struct LoadRow {
     pub p50_ms: f64,
     pub p99_ms: f64,
     pub throughput_rps: f64,
-    pub rss_before_mib: f64,
-    pub rss_after_mib: f64,
+    pub seconds: f64,
+    /// Process CPU time (all threads, the in-process client included) per answered request.
+    pub cpu_ms_per_request: f64,
+    pub stages: Stages,
+    /// RSS sampled every ~100 ms through the level (first sample at its start, last at its end).
+    pub rss_mib: Vec<f64>,
+}
+
+impl LoadRow {
+    pub fn rss_start(&self) -> f64 {
+        self.rss_mib.first().copied().unwrap_or(f64::NAN)
+    }
+    pub fn rss_mid(&self) -> f64 {
+        self.rss_mib.get(self.rss_mib.len() / 2).copied().unwrap_or(f64::NAN)
+    }
+    pub fn rss_end(&self) -> f64 {
+        self.rss_mib.last().copied().unwrap_or(f64::NAN)
+    }
+    pub fn rss_max(&self) -> f64 {
+        self.rss_mib.iter().copied().fold(f64::NAN, f64::max)
+    }
+}
+
+/// The bare extractor (no HTTP, no queue) on the bench's images.
+#[derive(Debug, Clone, Serialize)]
+pub struct Forward {
+    /// Median wall time of one image (batch 1), over the samples before and after the levels.
+    pub ms: f64,
+    /// The medians before and after the load levels (a drift shows other load on the machine).
+    pub ms_before: f64,
+    pub ms_after: f64,
+    /// Process CPU time of one batch-1 forward pass.
+    pub cpu_ms: f64,
+    /// Wall time per image of a batch of `batch` images (what batching can buy under load).
+    pub batch: usize,
+    pub batch_ms_per_image: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Targets {
+    pub p50_over_forward: f64,
+    pub p50_ok: bool,
+    pub scaling: f64,
+    pub scaling_clients: usize,
+    pub scaling_ok: bool,
+    pub errors: usize,
+    pub errors_ok: bool,
+    /// RSS growth over the second half of the soak (MiB).
+    pub rss_growth_mib: f64,
+    pub rss_ok: bool,
 }
 
 #[derive(Debug, Clone, Serialize)]
 pub struct LoadReport {
-    /// Median of the bare forward pass on one image (ms).
-    pub forward_ms: f64,
+    pub forward: Forward,
     pub rows: Vec<LoadRow>,
+    /// The long run at the highest client count for the RSS check (absent with `soak = 0`).
+    pub soak: Option<LoadRow>,
+    pub targets: Targets,
+    /// `/proc/loadavg` (1-minute) at the start and the end of the run.
+    pub loadavg_start: f64,
+    pub loadavg_end: f64,
+    /// Threads of the process while serving (tokio, blocking pool, embed worker, rayon, candle).
+    pub threads: usize,
+}
+
+/// What to run.
+#[derive(Debug, Clone)]
+pub struct LoadConfig {
+    pub clients: Vec<usize>,
+    /// Requests per level.
+    pub requests: usize,
+    /// Time limit per level.
+    pub limit: Duration,
+    /// Requests of the final soak at the highest client count (0: none).
+    pub soak_requests: usize,
 }
 
 /// Resident set size of this process in MiB (Linux `/proc/self/status`).
 pub fn rss_mib() -> f64 {
+    proc_status_field("VmRSS:").map_or(f64::NAN, |kib| kib / 1024.0)
+}
+
+fn proc_status_field(name: &str) -> Option<f64> {
     std::fs::read_to_string("/proc/self/status")
+        .ok()?
+        .lines()
+        .find(|l| l.starts_with(name))
+        .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+}
+
+/// One-minute load average of the machine.
+pub fn loadavg() -> f64 {
+    std::fs::read_to_string("/proc/loadavg")
         .ok()
-        .and_then(|s| s.lines().find(|l| l.starts_with("VmRSS:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok()))
-        .map_or(f64::NAN, |kib| kib / 1024.0)
+        .and_then(|s| s.split_whitespace().next()?.parse().ok())
+        .unwrap_or(f64::NAN)
+}
+
+/// CPU time of the whole process (all threads), in ms.
+fn process_cpu_ms() -> f64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime writes one timespec through a valid pointer.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) };
+    if rc != 0 {
+        return f64::NAN;
+    }
+    ts.tv_sec as f64 * 1e3 + ts.tv_nsec as f64 / 1e6
 }
 
 fn percentile(sorted: &[f64], q: f64) -> f64 {
@@ -48,12 +161,15 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
     sorted[i]
 }
 
-/// One keep-alive connection: send `POST /localize` with `body`, read the status and body.
-async fn one_request(stream: &mut BufReader<tokio::net::TcpStream>, body: &[u8]) -> std::io::Result<u16> {
-    let head = format!(
-        "POST /localize HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: image/jpeg\r\nContent-Length: {}\r\n\r\n",
-        body.len()
-    );
+fn median(mut v: Vec<f64>) -> f64 {
+    v.retain(|x| x.is_finite());
+    v.sort_by(f64::total_cmp);
+    percentile(&v, 0.5)
+}
+
+/// One keep-alive connection: send `POST /localize` with `body`; the status and the body.
+async fn one_request(stream: &mut BufReader<tokio::net::TcpStream>, body: &[u8], ct: &str, buf: &mut Vec<u8>) -> std::io::Result<u16> {
+    let head = format!("POST /localize HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: {ct}\r\nContent-Length: {}\r\n\r\n", body.len());
     stream.get_mut().write_all(head.as_bytes()).await?;
     stream.get_mut().write_all(body).await?;
     let mut line = String::new();
@@ -75,95 +191,216 @@ async fn one_request(stream: &mut BufReader<tokio::net::TcpStream>, body: &[u8])
             }
         }
     }
-    let mut buf = vec![0u8; len];
-    stream.read_exact(&mut buf).await?;
+    buf.resize(len, 0);
+    stream.read_exact(buf).await?;
     Ok(status)
 }
 
-/// Run the load levels against a server on `state`. `images` are encoded JPEG/PNG bodies.
-pub async fn run(state: Arc<AppState>, images: Vec<Vec<u8>>, clients: &[usize], requests: usize, limit: Duration) -> anyhow::Result<LoadReport> {
-    anyhow::ensure!(!images.is_empty(), "no query images");
-    // The bare forward pass on one decoded image, median of 7 (after one warm-up).
-    let img = crate::util::decode_image(&images[0], u64::MAX)?;
-    let loc = state.localizer.clone();
-    let forward_ms = tokio::task::spawn_blocking(move || -> anyhow::Result<f64> {
-        loc.embed(std::slice::from_ref(&img))?;
-        let mut t: Vec<f64> = (0..7)
-            .map(|_| {
+/// The `timing_ms` object of a `/localize` response.
+#[derive(serde::Deserialize)]
+struct TimingOnly {
+    timing_ms: TimingIn,
+}
+
+#[derive(serde::Deserialize)]
+struct TimingIn {
+    decode: f64,
+    queue: f64,
+    forward: f64,
+    search: f64,
+    total: f64,
+    batch_size: usize,
+}
+
+fn content_type(bytes: &[u8]) -> &'static str {
+    if bytes.starts_with(b"\x89PNG") {
+        "image/png"
+    } else {
+        "image/jpeg"
+    }
+}
+
+/// One load level: `clients` connections share `requests` requests (or stop at `limit`).
+async fn level(addr: std::net::SocketAddr, images: Arc<Vec<Vec<u8>>>, clients: usize, requests: usize, limit: Duration) -> anyhow::Result<LoadRow> {
+    let next = Arc::new(AtomicUsize::new(0));
+    let deadline = Instant::now() + limit;
+    // RSS sampler: every 100 ms until the level ends.
+    let running = Arc::new(AtomicBool::new(true));
+    let samples = Arc::new(Mutex::new(vec![rss_mib()]));
+    let sampler = {
+        let (running, samples) = (running.clone(), samples.clone());
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(Duration::from_millis(100));
+            tick.tick().await;
+            while running.load(Ordering::Relaxed) {
+                tick.tick().await;
+                samples.lock().expect("rss samples").push(rss_mib());
+            }
+        })
+    };
+    let cpu0 = process_cpu_ms();
+    let t0 = Instant::now();
+    let mut tasks = Vec::new();
+    for _ in 0..clients.max(1) {
+        let (next, images) = (next.clone(), images.clone());
+        tasks.push(tokio::spawn(async move {
+            let mut lat = Vec::new();
+            let mut timings = Vec::new();
+            let mut errors = 0usize;
+            let mut buf = Vec::new();
+            let mut conn = match tokio::net::TcpStream::connect(addr).await {
+                Ok(s) => BufReader::new(s),
+                Err(_) => return (lat, timings, 1),
+            };
+            loop {
+                let i = next.fetch_add(1, Ordering::Relaxed);
+                if i >= requests || Instant::now() > deadline {
+                    break;
+                }
+                let body = &images[i % images.len()];
                 let s = Instant::now();
-                loc.embed(std::slice::from_ref(&img)).map(|_| s.elapsed().as_secs_f64() * 1e3)
-            })
-            .collect::<Result<_, _>>()?;
-        t.sort_by(f64::total_cmp);
-        Ok(t[3])
+                match one_request(&mut conn, body, content_type(body), &mut buf).await {
+                    Ok(200) => {
+                        lat.push(s.elapsed().as_secs_f64() * 1e3);
+                        match serde_json::from_slice::<TimingOnly>(&buf) {
+                            Ok(t) => timings.push(t.timing_ms),
+                            Err(_) => errors += 1,
+                        }
+                    }
+                    Ok(_) => errors += 1,
+                    Err(_) => {
+                        errors += 1;
+                        match tokio::net::TcpStream::connect(addr).await {
+                            Ok(s) => conn = BufReader::new(s),
+                            Err(_) => break,
+                        }
+                    }
+                }
+            }
+            (lat, timings, errors)
+        }));
+    }
+    let mut lat = Vec::new();
+    let mut timings = Vec::new();
+    let mut errors = 0;
+    for t in tasks {
+        let (l, tm, e) = t.await?;
+        lat.extend(l);
+        timings.extend(tm);
+        errors += e;
+    }
+    let secs = t0.elapsed().as_secs_f64();
+    let cpu = process_cpu_ms() - cpu0;
+    running.store(false, Ordering::Relaxed);
+    sampler.await?;
+    let mut rss = std::mem::take(&mut *samples.lock().expect("rss samples"));
+    rss.push(rss_mib());
+    lat.sort_by(f64::total_cmp);
+    let col = |f: fn(&TimingIn) -> f64| median(timings.iter().map(f).collect());
+    let stages = Stages {
+        decode: col(|t| t.decode),
+        queue: col(|t| t.queue),
+        forward: col(|t| t.forward),
+        search: col(|t| t.search),
+        total: col(|t| t.total),
+        batch_size: timings.iter().map(|t| t.batch_size as f64).sum::<f64>() / timings.len().max(1) as f64,
+    };
+    Ok(LoadRow {
+        clients,
+        requests: lat.len() + errors,
+        errors,
+        p50_ms: percentile(&lat, 0.5),
+        p99_ms: percentile(&lat, 0.99),
+        throughput_rps: lat.len() as f64 / secs,
+        seconds: secs,
+        cpu_ms_per_request: cpu / lat.len().max(1) as f64,
+        stages,
+        rss_mib: rss,
+    })
+}
+
+/// Bare forward passes of one image: (wall ms of each, process CPU ms per pass).
+fn bare_forward(state: &AppState, img: &image::RgbImage, n: usize) -> anyhow::Result<(Vec<f64>, f64)> {
+    let loc = &state.localizer;
+    loc.embed(std::slice::from_ref(img))?;
+    let cpu0 = process_cpu_ms();
+    let t = (0..n)
+        .map(|_| {
+            let s = Instant::now();
+            loc.embed(std::slice::from_ref(img)).map(|_| s.elapsed().as_secs_f64() * 1e3)
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok((t, (process_cpu_ms() - cpu0) / n as f64))
+}
+
+/// Run the load levels against a server on `state`. `images` are encoded JPEG/PNG bodies.
+pub async fn run(state: Arc<AppState>, images: Vec<Vec<u8>>, cfg: &LoadConfig) -> anyhow::Result<LoadReport> {
+    anyhow::ensure!(!images.is_empty(), "no query images");
+    anyhow::ensure!(!cfg.clients.is_empty(), "no client counts");
+    let loadavg_start = loadavg();
+    let img = crate::util::decode_image(&images[0], u64::MAX)?;
+    const BARE: usize = 9;
+    const BATCH: usize = 8;
+    let (st, im) = (state.clone(), img.clone());
+    let (before, cpu_ms, batch_ms_per_image) = tokio::task::spawn_blocking(move || -> anyhow::Result<_> {
+        let (t, cpu) = bare_forward(&st, &im, BARE)?;
+        let batch: Vec<image::RgbImage> = vec![im; BATCH];
+        st.localizer.embed(&batch)?;
+        let s = Instant::now();
+        st.localizer.embed(&batch)?;
+        Ok((t, cpu, s.elapsed().as_secs_f64() * 1e3 / BATCH as f64))
     })
     .await??;
 
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
     let addr = listener.local_addr()?;
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(super::serve_on(listener, state, async move {
+    let server = tokio::spawn(super::serve_on(listener, state.clone(), async move {
         let _ = stop_rx.await;
     }));
     let images = Arc::new(images);
     let mut rows = Vec::new();
-    for &c in clients {
-        let rss_before_mib = rss_mib();
-        let next = Arc::new(AtomicUsize::new(0));
-        let deadline = Instant::now() + limit;
-        let t0 = Instant::now();
-        let mut tasks = Vec::new();
-        for _ in 0..c.max(1) {
-            let (next, images) = (next.clone(), images.clone());
-            tasks.push(tokio::spawn(async move {
-                let mut lat = Vec::new();
-                let mut errors = 0usize;
-                let mut conn = match tokio::net::TcpStream::connect(addr).await {
-                    Ok(s) => BufReader::new(s),
-                    Err(_) => return (lat, 1),
-                };
-                loop {
-                    let i = next.fetch_add(1, Ordering::Relaxed);
-                    if i >= requests || Instant::now() > deadline {
-                        break;
-                    }
-                    let s = Instant::now();
-                    match one_request(&mut conn, &images[i % images.len()]).await {
-                        Ok(200) => lat.push(s.elapsed().as_secs_f64() * 1e3),
-                        Ok(_) => errors += 1,
-                        Err(_) => {
-                            errors += 1;
-                            match tokio::net::TcpStream::connect(addr).await {
-                                Ok(s) => conn = BufReader::new(s),
-                                Err(_) => break,
-                            }
-                        }
-                    }
-                }
-                (lat, errors)
-            }));
-        }
-        let mut lat = Vec::new();
-        let mut errors = 0;
-        for t in tasks {
-            let (l, e) = t.await?;
-            lat.extend(l);
-            errors += e;
-        }
-        let secs = t0.elapsed().as_secs_f64();
-        lat.sort_by(f64::total_cmp);
-        rows.push(LoadRow {
-            clients: c,
-            requests: lat.len() + errors,
-            errors,
-            p50_ms: percentile(&lat, 0.5),
-            p99_ms: percentile(&lat, 0.99),
-            throughput_rps: lat.len() as f64 / secs,
-            rss_before_mib,
-            rss_after_mib: rss_mib(),
-        });
+    let mut threads = 0;
+    for &c in &cfg.clients {
+        rows.push(level(addr, images.clone(), c, cfg.requests, cfg.limit).await?);
+        threads = threads.max(proc_status_field("Threads:").unwrap_or(0.0) as usize);
     }
+    let max_clients = cfg.clients.iter().copied().max().unwrap_or(1);
+    let soak = if cfg.soak_requests > 0 {
+        Some(level(addr, images.clone(), max_clients, cfg.soak_requests, cfg.limit.max(Duration::from_secs(cfg.soak_requests as u64))).await?)
+    } else {
+        None
+    };
     let _ = stop_tx.send(());
     server.await??;
-    Ok(LoadReport { forward_ms, rows })
+    let (st, im) = (state.clone(), img);
+    let (after, _) = tokio::task::spawn_blocking(move || bare_forward(&st, &im, BARE)).await??;
+
+    let ms_before = median(before.clone());
+    let ms_after = median(after.clone());
+    let forward = Forward { ms: median([before, after].concat()), ms_before, ms_after, cpu_ms, batch: BATCH, batch_ms_per_image };
+    let one = rows.iter().find(|r| r.clients == 1);
+    let top = rows.iter().find(|r| r.clients == 16).or_else(|| rows.iter().max_by_key(|r| r.clients));
+    let p50_over_forward = one.map_or(f64::NAN, |r| r.p50_ms / forward.ms);
+    let scaling = match (one, top) {
+        (Some(a), Some(b)) => b.throughput_rps / a.throughput_rps,
+        _ => f64::NAN,
+    };
+    let errors = rows.iter().chain(soak.iter()).map(|r| r.errors).sum();
+    let rss_growth_mib = soak.as_ref().map_or(f64::NAN, |s| {
+        let half = &s.rss_mib[s.rss_mib.len() / 2..];
+        half.iter().copied().fold(f64::NAN, f64::max) - half[0]
+    });
+    let targets = Targets {
+        p50_over_forward,
+        p50_ok: p50_over_forward <= TARGET_P50_OVER_FORWARD,
+        scaling,
+        scaling_clients: top.map_or(0, |r| r.clients),
+        scaling_ok: scaling >= TARGET_SCALING,
+        errors,
+        errors_ok: errors == 0,
+        rss_growth_mib,
+        rss_ok: rss_growth_mib <= TARGET_RSS_GROWTH_MIB,
+    };
+    Ok(LoadReport { forward, rows, soak, targets, loadavg_start, loadavg_end: loadavg(), threads })
 }
