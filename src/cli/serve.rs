@@ -68,6 +68,7 @@ pub fn run(a: ServeArgs) -> anyhow::Result<()> {
         k: a.k,
         estimator: a.estimator,
     };
+    crate::server::tune_process();
     let state = AppState::load(cfg)?;
     let rt = crate::server::runtime()?;
     rt.block_on(crate::server::serve(state))

@@ -131,6 +131,21 @@ impl AppState {
     }
 }
 
+/// Process settings for a long-running server, applied before any thread starts.
+///
+/// glibc gives each thread that contends for the allocator its own arena (up to 8 per core), and
+/// every arena keeps the peak of the tensors and images that passed through it: the server's
+/// threads (tokio workers, blocking pool, embedding worker, rayon) made RSS climb with the load
+/// level and settle ~17 MiB higher than with two arenas (`vloc bench serve`: 106 vs 89 MiB after
+/// the 16-client soak), at no measurable CPU cost per request.
+pub fn tune_process() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets an allocator parameter; M_ARENA_MAX takes a positive count.
+    unsafe {
+        libc::mallopt(libc::M_ARENA_MAX, 2);
+    }
+}
+
 /// The tokio runtime `vloc serve` (and `vloc bench serve`) runs on.
 pub fn runtime() -> std::io::Result<tokio::runtime::Runtime> {
     tokio::runtime::Builder::new_multi_thread().enable_all().build()
@@ -152,8 +167,17 @@ pub async fn serve_on(
     state: Arc<AppState>,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
+    use axum::serve::ListenerExt;
     let sweeper = episodes::spawn_sweeper(state.clone());
     let app = routes::router(state);
+    // TCP_NODELAY: a response (or a client's request) written in more than one segment must not
+    // wait for the peer's delayed ACK (Nagle + delayed ACK = a ~40 ms stall per request; that was
+    // half of the single-client latency measured in issue #6).
+    let listener = listener.tap_io(|tcp| {
+        if let Err(e) = tcp.set_nodelay(true) {
+            tracing::debug!("cannot set TCP_NODELAY on an accepted connection: {e}");
+        }
+    });
     let r = axum::serve(listener, app).with_graceful_shutdown(shutdown).await;
     sweeper.abort();
     r.context("server error")
