@@ -104,12 +104,29 @@ async fn blocking<T: Send + 'static>(f: impl FnOnce() -> T + Send + 'static) -> 
     tokio::task::spawn_blocking(f).await.map_err(|e| ApiError::Internal(format!("worker task failed: {e}")))
 }
 
+/// Images up to this many pixels are decoded inline (512 x 512: a few ms at most).
+pub const INLINE_DECODE_MAX_PIXELS: u64 = 512 * 512;
+
+/// Width x height from the image header (PNG/JPEG), without decoding; `None` if unreadable.
+fn header_pixels(bytes: &[u8]) -> Option<u64> {
+    let r = image::ImageReader::new(std::io::Cursor::new(bytes)).with_guessed_format().ok()?;
+    let (w, h) = r.into_dimensions().ok()?;
+    Some(w as u64 * h as u64)
+}
+
 /// Decode, embed (through the batcher), search, estimate, snap.
 pub async fn localize_bytes(state: &Arc<AppState>, bytes: axum::body::Bytes, params: &LocalizeParams) -> Result<(PoseEstimate, LocalizeResponse), ApiError> {
     let t0 = Instant::now();
     let (k, estimator) = parse_params(state, params)?;
     let max_pixels = state.cfg.max_pixels;
-    let image = blocking(move || crate::util::decode_image(&bytes, max_pixels)).await??;
+    // A small image (the 224x224 JPEG of a game frame: ~0.4 ms) is decoded on the async worker:
+    // the round trip through the blocking pool costs two thread wake-ups, which on loaded cores
+    // cost more than the decode. Larger ones (up to `max_pixels`) go to the blocking pool.
+    let image = if header_pixels(&bytes).is_some_and(|p| p <= INLINE_DECODE_MAX_PIXELS) {
+        crate::util::decode_image(&bytes, max_pixels)?
+    } else {
+        blocking(move || crate::util::decode_image(&bytes, max_pixels)).await??
+    };
     let decode = t0.elapsed().as_secs_f64() * 1e3;
     let emb = state.batcher.embed(image).await.map_err(|e| match e {
         super::batcher::BatchError::Full(_) | super::batcher::BatchError::Stopped => ApiError::Unavailable(e.to_string()),
