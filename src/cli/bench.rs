@@ -24,6 +24,9 @@ pub enum BenchCmd {
         /// Requests of a final soak at the highest client count, for the RSS check (0: none).
         #[arg(long, default_value_t = 1000)]
         soak_requests: usize,
+        /// (bare forward, single request) pairs taken in turn for the single-client ratio (0: none).
+        #[arg(long, default_value_t = 60)]
+        pairs: usize,
         #[arg(long)]
         json: bool,
     },
@@ -53,8 +56,8 @@ pub enum BenchCmd {
 
 pub fn run(c: BenchCmd) -> anyhow::Result<()> {
     match c {
-        BenchCmd::Serve { index, queries, clients, requests, seconds, soak_requests, json } => {
-            let cfg = crate::server::bench::LoadConfig { clients, requests, limit: std::time::Duration::from_secs(seconds), soak_requests };
+        BenchCmd::Serve { index, queries, clients, requests, seconds, soak_requests, pairs, json } => {
+            let cfg = crate::server::bench::LoadConfig { clients, requests, limit: std::time::Duration::from_secs(seconds), soak_requests, pairs };
             bench_serve(index, queries, &cfg, json)
         }
         BenchCmd::Index(a) => super::bench_index::run(a),
@@ -114,6 +117,7 @@ fn bench_serve(index: std::path::PathBuf, queries: std::path::PathBuf, load: &cr
         .collect::<Result<_, _>>()?;
     let bytes = images.iter().map(Vec::len).sum::<usize>() / images.len().max(1);
     let cfg = crate::server::ServeConfig { index, map: None, ..Default::default() };
+    crate::server::tune_process();
     let state = crate::server::AppState::load(cfg)?;
     let rt = crate::server::runtime()?;
     let rep = rt.block_on(crate::server::bench::run(state, images, load))?;
@@ -124,28 +128,40 @@ fn bench_serve(index: std::path::PathBuf, queries: std::path::PathBuf, load: &cr
     let f = &rep.forward;
     println!("queries: {} ({} images, {bytes} bytes on average)", queries.display(), set.entries.len().min(32));
     println!(
-        "bare forward pass, batch 1: {:.1} ms (before the load {:.1}, after {:.1}; {:.1} ms CPU); batch {}: {:.1} ms/image",
-        f.ms, f.ms_before, f.ms_after, f.cpu_ms, f.batch, f.batch_ms_per_image
+        "bare forward pass, batch 1: {:.1} ms (before the load {:.1}, after {:.1}; {:.1} ms CPU, {:.0} page faults); batch {}: {:.1} ms/image",
+        f.ms, f.ms_before, f.ms_after, f.cpu_ms, f.faults, f.batch, f.batch_ms_per_image
     );
     println!(
-        "{:>7} {:>8} {:>6} {:>8} {:>8} {:>8} {:>7} {:>7} | {:>6} {:>6} {:>7} {:>6} {:>5} | {:>15}",
-        "clients", "requests", "errors", "p50 ms", "p99 ms", "req/s", "p50/fwd", "CPU ms", "decode", "queue", "forward", "search", "batch", "RSS start/mid/end"
+        "{:>7} {:>8} {:>6} {:>8} {:>8} {:>8} {:>7} {:>7} {:>6} | {:>6} {:>6} {:>7} {:>6} {:>5} | {:>15}",
+        "clients", "requests", "errors", "p50 ms", "p99 ms", "req/s", "p50/fwd", "CPU ms", "faults", "decode", "queue", "forward", "search", "batch", "RSS start/mid/end"
     );
     for r in rep.rows.iter().chain(rep.soak.iter()) {
         let s = &r.stages;
         println!(
-            "{:>7} {:>8} {:>6} {:>8.1} {:>8.1} {:>8.2} {:>7.2} {:>7.1} | {:>6.2} {:>6.2} {:>7.1} {:>6.2} {:>5.2} | {:>5.0} {:>4.0} {:>4.0}",
-            r.clients, r.requests, r.errors, r.p50_ms, r.p99_ms, r.throughput_rps, r.p50_ms / f.ms, r.cpu_ms_per_request,
+            "{:>7} {:>8} {:>6} {:>8.1} {:>8.1} {:>8.2} {:>7.2} {:>7.1} {:>6.0} | {:>6.2} {:>6.2} {:>7.1} {:>6.2} {:>5.2} | {:>5.0} {:>4.0} {:>4.0}",
+            r.clients, r.requests, r.errors, r.p50_ms, r.p99_ms, r.throughput_rps, r.p50_ms / f.ms, r.cpu_ms_per_request, r.faults_per_request,
             s.decode, s.queue, s.forward, s.search, s.batch_size, r.rss_start(), r.rss_mid(), r.rss_end()
         );
     }
     if rep.soak.is_some() {
         println!("(last row: the soak, for the RSS check; stage columns are server-side medians in ms)");
     }
+    if let Some(p) = &rep.paired {
+        println!(
+            "paired (bare forward, then one request; {} rounds): forward p50 {:.1} ms, request p50 {:.1} ms, request/forward p50 {:.2}",
+            p.pairs, p.forward_p50_ms, p.request_p50_ms, p.ratio_p50
+        );
+        let s = &p.stages;
+        println!(
+            "  server stages of those requests (p50 ms): decode {:.2}, queue {:.2}, forward {:.1}, search {:.2}, server total {:.1}",
+            s.decode, s.queue, s.forward, s.search, s.total
+        );
+    }
     let t = &rep.targets;
     let ok = |b: bool| if b { "met" } else { "NOT met" };
     println!("targets:");
-    println!("  p50 at 1 client / bare forward = {:.2} (target <= {TARGET_P50_OVER_FORWARD}): {}", t.p50_over_forward, ok(t.p50_ok));
+    let how = if rep.paired.is_some() { "paired" } else { "1-client level" };
+    println!("  p50 at 1 client / bare forward ({how}) = {:.2} (target <= {TARGET_P50_OVER_FORWARD}): {}", t.p50_over_forward, ok(t.p50_ok));
     println!("  throughput {} clients / 1 client = {:.2} (target >= {TARGET_SCALING}): {}", t.scaling_clients, t.scaling, ok(t.scaling_ok));
     println!("  errors = {} (target 0): {}", t.errors, ok(t.errors_ok));
     println!("  RSS growth over the soak's second half = {:.1} MiB (target <= {TARGET_RSS_GROWTH_MIB}): {}", t.rss_growth_mib, ok(t.rss_ok));

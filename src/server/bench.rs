@@ -46,6 +46,8 @@ pub struct LoadRow {
     pub seconds: f64,
     /// Process CPU time (all threads, the in-process client included) per answered request.
     pub cpu_ms_per_request: f64,
+    /// Minor page faults per answered request (memory the allocator returned and takes back).
+    pub faults_per_request: f64,
     pub stages: Stages,
     /// RSS sampled every ~100 ms through the level (first sample at its start, last at its end).
     pub rss_mib: Vec<f64>,
@@ -76,13 +78,29 @@ pub struct Forward {
     pub ms_after: f64,
     /// Process CPU time of one batch-1 forward pass.
     pub cpu_ms: f64,
+    /// Minor page faults per batch-1 forward pass.
+    pub faults: f64,
     /// Wall time per image of a batch of `batch` images (what batching can buy under load).
     pub batch: usize,
     pub batch_ms_per_image: f64,
 }
 
+/// Bare forward passes and single-client requests taken in turn (one, then the other), so both
+/// see the same load on a shared machine: the fair reference for the single-client ratio.
+#[derive(Debug, Clone, Serialize)]
+pub struct Paired {
+    pub pairs: usize,
+    pub forward_p50_ms: f64,
+    pub request_p50_ms: f64,
+    /// The server-reported stages of those requests (medians).
+    pub stages: Stages,
+    /// Median over the pairs of request / forward.
+    pub ratio_p50: f64,
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub struct Targets {
+    /// p50 at 1 client over the bare forward (the `paired` figures when measured).
     pub p50_over_forward: f64,
     pub p50_ok: bool,
     pub scaling: f64,
@@ -99,6 +117,7 @@ pub struct Targets {
 pub struct LoadReport {
     pub forward: Forward,
     pub rows: Vec<LoadRow>,
+    pub paired: Option<Paired>,
     /// The long run at the highest client count for the RSS check (absent with `soak = 0`).
     pub soak: Option<LoadRow>,
     pub targets: Targets,
@@ -119,6 +138,8 @@ pub struct LoadConfig {
     pub limit: Duration,
     /// Requests of the final soak at the highest client count (0: none).
     pub soak_requests: usize,
+    /// (bare forward, request) pairs for the single-client ratio (0: none).
+    pub pairs: usize,
 }
 
 /// Resident set size of this process in MiB (Linux `/proc/self/status`).
@@ -140,6 +161,18 @@ pub fn loadavg() -> f64 {
         .ok()
         .and_then(|s| s.split_whitespace().next()?.parse().ok())
         .unwrap_or(f64::NAN)
+}
+
+/// Minor page faults of the whole process so far (`getrusage`).
+fn minor_faults() -> f64 {
+    // SAFETY: getrusage fills one rusage struct through a valid pointer.
+    unsafe {
+        let mut u: libc::rusage = std::mem::zeroed();
+        if libc::getrusage(libc::RUSAGE_SELF, &mut u) != 0 {
+            return f64::NAN;
+        }
+        u.ru_minflt as f64
+    }
 }
 
 /// CPU time of the whole process (all threads), in ms.
@@ -167,11 +200,20 @@ fn median(mut v: Vec<f64>) -> f64 {
     percentile(&v, 0.5)
 }
 
+/// A keep-alive client connection (TCP_NODELAY, as HTTP clients set it).
+async fn connect(addr: std::net::SocketAddr) -> std::io::Result<BufReader<tokio::net::TcpStream>> {
+    let s = tokio::net::TcpStream::connect(addr).await?;
+    s.set_nodelay(true)?;
+    Ok(BufReader::new(s))
+}
+
 /// One keep-alive connection: send `POST /localize` with `body`; the status and the body.
 async fn one_request(stream: &mut BufReader<tokio::net::TcpStream>, body: &[u8], ct: &str, buf: &mut Vec<u8>) -> std::io::Result<u16> {
-    let head = format!("POST /localize HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: {ct}\r\nContent-Length: {}\r\n\r\n", body.len());
-    stream.get_mut().write_all(head.as_bytes()).await?;
-    stream.get_mut().write_all(body).await?;
+    // Head and body in one write, as HTTP clients do (Python's http.client joins them for this
+    // reason): two writes make the body wait for the server's delayed ACK of the head (Nagle).
+    let mut msg = format!("POST /localize HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: {ct}\r\nContent-Length: {}\r\n\r\n", body.len()).into_bytes();
+    msg.extend_from_slice(body);
+    stream.get_mut().write_all(&msg).await?;
     let mut line = String::new();
     stream.read_line(&mut line).await?;
     let status: u16 = line.split_whitespace().nth(1).and_then(|s| s.parse().ok()).unwrap_or(0);
@@ -220,6 +262,18 @@ fn content_type(bytes: &[u8]) -> &'static str {
     }
 }
 
+fn stages(timings: &[TimingIn]) -> Stages {
+    let col = |f: fn(&TimingIn) -> f64| median(timings.iter().map(f).collect());
+    Stages {
+        decode: col(|t| t.decode),
+        queue: col(|t| t.queue),
+        forward: col(|t| t.forward),
+        search: col(|t| t.search),
+        total: col(|t| t.total),
+        batch_size: timings.iter().map(|t| t.batch_size as f64).sum::<f64>() / timings.len().max(1) as f64,
+    }
+}
+
 /// One load level: `clients` connections share `requests` requests (or stop at `limit`).
 async fn level(addr: std::net::SocketAddr, images: Arc<Vec<Vec<u8>>>, clients: usize, requests: usize, limit: Duration) -> anyhow::Result<LoadRow> {
     let next = Arc::new(AtomicUsize::new(0));
@@ -239,6 +293,7 @@ async fn level(addr: std::net::SocketAddr, images: Arc<Vec<Vec<u8>>>, clients: u
         })
     };
     let cpu0 = process_cpu_ms();
+    let faults0 = minor_faults();
     let t0 = Instant::now();
     let mut tasks = Vec::new();
     for _ in 0..clients.max(1) {
@@ -248,8 +303,8 @@ async fn level(addr: std::net::SocketAddr, images: Arc<Vec<Vec<u8>>>, clients: u
             let mut timings = Vec::new();
             let mut errors = 0usize;
             let mut buf = Vec::new();
-            let mut conn = match tokio::net::TcpStream::connect(addr).await {
-                Ok(s) => BufReader::new(s),
+            let mut conn = match connect(addr).await {
+                Ok(s) => s,
                 Err(_) => return (lat, timings, 1),
             };
             loop {
@@ -270,8 +325,8 @@ async fn level(addr: std::net::SocketAddr, images: Arc<Vec<Vec<u8>>>, clients: u
                     Ok(_) => errors += 1,
                     Err(_) => {
                         errors += 1;
-                        match tokio::net::TcpStream::connect(addr).await {
-                            Ok(s) => conn = BufReader::new(s),
+                        match connect(addr).await {
+                            Ok(s) => conn = s,
                             Err(_) => break,
                         }
                     }
@@ -291,20 +346,13 @@ async fn level(addr: std::net::SocketAddr, images: Arc<Vec<Vec<u8>>>, clients: u
     }
     let secs = t0.elapsed().as_secs_f64();
     let cpu = process_cpu_ms() - cpu0;
+    let faults = minor_faults() - faults0;
     running.store(false, Ordering::Relaxed);
     sampler.await?;
     let mut rss = std::mem::take(&mut *samples.lock().expect("rss samples"));
     rss.push(rss_mib());
     lat.sort_by(f64::total_cmp);
-    let col = |f: fn(&TimingIn) -> f64| median(timings.iter().map(f).collect());
-    let stages = Stages {
-        decode: col(|t| t.decode),
-        queue: col(|t| t.queue),
-        forward: col(|t| t.forward),
-        search: col(|t| t.search),
-        total: col(|t| t.total),
-        batch_size: timings.iter().map(|t| t.batch_size as f64).sum::<f64>() / timings.len().max(1) as f64,
-    };
+    let stages = stages(&timings);
     Ok(LoadRow {
         clients,
         requests: lat.len() + errors,
@@ -314,23 +362,52 @@ async fn level(addr: std::net::SocketAddr, images: Arc<Vec<Vec<u8>>>, clients: u
         throughput_rps: lat.len() as f64 / secs,
         seconds: secs,
         cpu_ms_per_request: cpu / lat.len().max(1) as f64,
+        faults_per_request: faults / lat.len().max(1) as f64,
         stages,
         rss_mib: rss,
     })
 }
 
 /// Bare forward passes of one image: (wall ms of each, process CPU ms per pass).
-fn bare_forward(state: &AppState, img: &image::RgbImage, n: usize) -> anyhow::Result<(Vec<f64>, f64)> {
+fn bare_forward(state: &AppState, img: &image::RgbImage, n: usize) -> anyhow::Result<(Vec<f64>, f64, f64)> {
     let loc = &state.localizer;
     loc.embed(std::slice::from_ref(img))?;
     let cpu0 = process_cpu_ms();
+    let f0 = minor_faults();
     let t = (0..n)
         .map(|_| {
             let s = Instant::now();
             loc.embed(std::slice::from_ref(img)).map(|_| s.elapsed().as_secs_f64() * 1e3)
         })
         .collect::<Result<Vec<_>, _>>()?;
-    Ok((t, (process_cpu_ms() - cpu0) / n as f64))
+    Ok((t, (process_cpu_ms() - cpu0) / n as f64, (minor_faults() - f0) / n as f64))
+}
+
+/// `n` rounds of one bare forward pass then one request on a keep-alive connection.
+async fn paired(addr: std::net::SocketAddr, state: Arc<AppState>, images: Arc<Vec<Vec<u8>>>, n: usize) -> anyhow::Result<Paired> {
+    let mut conn = connect(addr).await?;
+    let mut buf = Vec::new();
+    let (mut fwd, mut req, mut ratio, mut timings) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for i in 0..n {
+        let body = &images[i % images.len()];
+        let img = crate::util::decode_image(body, u64::MAX)?;
+        let st = state.clone();
+        let f = tokio::task::spawn_blocking(move || -> anyhow::Result<f64> {
+            let s = Instant::now();
+            st.localizer.embed(std::slice::from_ref(&img))?;
+            Ok(s.elapsed().as_secs_f64() * 1e3)
+        })
+        .await??;
+        let s = Instant::now();
+        let status = one_request(&mut conn, body, content_type(body), &mut buf).await?;
+        anyhow::ensure!(status == 200, "paired request {i}: HTTP {status}");
+        let r = s.elapsed().as_secs_f64() * 1e3;
+        timings.push(serde_json::from_slice::<TimingOnly>(&buf)?.timing_ms);
+        fwd.push(f);
+        req.push(r);
+        ratio.push(r / f);
+    }
+    Ok(Paired { pairs: n, forward_p50_ms: median(fwd), request_p50_ms: median(req), stages: stages(&timings), ratio_p50: median(ratio) })
 }
 
 /// Run the load levels against a server on `state`. `images` are encoded JPEG/PNG bodies.
@@ -342,13 +419,13 @@ pub async fn run(state: Arc<AppState>, images: Vec<Vec<u8>>, cfg: &LoadConfig) -
     const BARE: usize = 9;
     const BATCH: usize = 8;
     let (st, im) = (state.clone(), img.clone());
-    let (before, cpu_ms, batch_ms_per_image) = tokio::task::spawn_blocking(move || -> anyhow::Result<_> {
-        let (t, cpu) = bare_forward(&st, &im, BARE)?;
+    let (before, cpu_ms, faults, batch_ms_per_image) = tokio::task::spawn_blocking(move || -> anyhow::Result<_> {
+        let (t, cpu, faults) = bare_forward(&st, &im, BARE)?;
         let batch: Vec<image::RgbImage> = vec![im; BATCH];
         st.localizer.embed(&batch)?;
         let s = Instant::now();
         st.localizer.embed(&batch)?;
-        Ok((t, cpu, s.elapsed().as_secs_f64() * 1e3 / BATCH as f64))
+        Ok((t, cpu, faults, s.elapsed().as_secs_f64() * 1e3 / BATCH as f64))
     })
     .await??;
 
@@ -365,6 +442,7 @@ pub async fn run(state: Arc<AppState>, images: Vec<Vec<u8>>, cfg: &LoadConfig) -
         rows.push(level(addr, images.clone(), c, cfg.requests, cfg.limit).await?);
         threads = threads.max(proc_status_field("Threads:").unwrap_or(0.0) as usize);
     }
+    let paired = if cfg.pairs > 0 { Some(paired(addr, state.clone(), images.clone(), cfg.pairs).await?) } else { None };
     let max_clients = cfg.clients.iter().copied().max().unwrap_or(1);
     let soak = if cfg.soak_requests > 0 {
         Some(level(addr, images.clone(), max_clients, cfg.soak_requests, cfg.limit.max(Duration::from_secs(cfg.soak_requests as u64))).await?)
@@ -374,14 +452,17 @@ pub async fn run(state: Arc<AppState>, images: Vec<Vec<u8>>, cfg: &LoadConfig) -
     let _ = stop_tx.send(());
     server.await??;
     let (st, im) = (state.clone(), img);
-    let (after, _) = tokio::task::spawn_blocking(move || bare_forward(&st, &im, BARE)).await??;
+    let (after, _, _) = tokio::task::spawn_blocking(move || bare_forward(&st, &im, BARE)).await??;
 
     let ms_before = median(before.clone());
     let ms_after = median(after.clone());
-    let forward = Forward { ms: median([before, after].concat()), ms_before, ms_after, cpu_ms, batch: BATCH, batch_ms_per_image };
+    let forward = Forward { ms: median([before, after].concat()), ms_before, ms_after, cpu_ms, faults, batch: BATCH, batch_ms_per_image };
     let one = rows.iter().find(|r| r.clients == 1);
     let top = rows.iter().find(|r| r.clients == 16).or_else(|| rows.iter().max_by_key(|r| r.clients));
-    let p50_over_forward = one.map_or(f64::NAN, |r| r.p50_ms / forward.ms);
+    let p50_over_forward = match &paired {
+        Some(p) => p.request_p50_ms / p.forward_p50_ms,
+        None => one.map_or(f64::NAN, |r| r.p50_ms / forward.ms),
+    };
     let scaling = match (one, top) {
         (Some(a), Some(b)) => b.throughput_rps / a.throughput_rps,
         _ => f64::NAN,
@@ -402,5 +483,5 @@ pub async fn run(state: Arc<AppState>, images: Vec<Vec<u8>>, cfg: &LoadConfig) -
         rss_growth_mib,
         rss_ok: rss_growth_mib <= TARGET_RSS_GROWTH_MIB,
     };
-    Ok(LoadReport { forward, rows, soak, targets, loadavg_start, loadavg_end: loadavg(), threads })
+    Ok(LoadReport { forward, rows, paired, soak, targets, loadavg_start, loadavg_end: loadavg(), threads })
 }
