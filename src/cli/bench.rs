@@ -24,6 +24,9 @@ pub enum BenchCmd {
         /// Requests of a final soak at the highest client count, for the RSS check (0: none).
         #[arg(long, default_value_t = 1000)]
         soak_requests: usize,
+        /// Extraction worker threads of the server under test.
+        #[arg(long, default_value_t = 2)]
+        embed_workers: usize,
         /// (bare forward, single request) pairs taken in turn for the single-client ratio (0: none).
         #[arg(long, default_value_t = 60)]
         pairs: usize,
@@ -56,9 +59,9 @@ pub enum BenchCmd {
 
 pub fn run(c: BenchCmd) -> anyhow::Result<()> {
     match c {
-        BenchCmd::Serve { index, queries, clients, requests, seconds, soak_requests, pairs, json } => {
+        BenchCmd::Serve { index, queries, clients, requests, seconds, soak_requests, pairs, embed_workers, json } => {
             let cfg = crate::server::bench::LoadConfig { clients, requests, limit: std::time::Duration::from_secs(seconds), soak_requests, pairs };
-            bench_serve(index, queries, &cfg, json)
+            bench_serve(index, queries, embed_workers, &cfg, json)
         }
         BenchCmd::Index(a) => super::bench_index::run(a),
         BenchCmd::Plan(a) => super::bench_plan::run(a),
@@ -106,7 +109,7 @@ pub fn run(c: BenchCmd) -> anyhow::Result<()> {
     }
 }
 
-fn bench_serve(index: std::path::PathBuf, queries: std::path::PathBuf, load: &crate::server::bench::LoadConfig, json: bool) -> anyhow::Result<()> {
+fn bench_serve(index: std::path::PathBuf, queries: std::path::PathBuf, embed_workers: usize, load: &crate::server::bench::LoadConfig, json: bool) -> anyhow::Result<()> {
     use crate::server::bench::{TARGET_P50_OVER_FORWARD, TARGET_RSS_GROWTH_MIB, TARGET_SCALING};
     let set = crate::dataset::PosedImageSet::load(&queries)?;
     let images: Vec<Vec<u8>> = set
@@ -116,7 +119,7 @@ fn bench_serve(index: std::path::PathBuf, queries: std::path::PathBuf, load: &cr
         .map(|e| std::fs::read(set.image_path(e)).map_err(|err| anyhow::anyhow!("{}: {err}", set.image_path(e).display())))
         .collect::<Result<_, _>>()?;
     let bytes = images.iter().map(Vec::len).sum::<usize>() / images.len().max(1);
-    let cfg = crate::server::ServeConfig { index, map: None, ..Default::default() };
+    let cfg = crate::server::ServeConfig { index, map: None, embed_workers, ..Default::default() };
     crate::server::tune_process();
     let state = crate::server::AppState::load(cfg)?;
     let rt = crate::server::runtime()?;
@@ -165,6 +168,6 @@ fn bench_serve(index: std::path::PathBuf, queries: std::path::PathBuf, load: &cr
     println!("  throughput {} clients / 1 client = {:.2} (target >= {TARGET_SCALING}): {}", t.scaling_clients, t.scaling, ok(t.scaling_ok));
     println!("  errors = {} (target 0): {}", t.errors, ok(t.errors_ok));
     println!("  RSS growth over the soak's second half = {:.1} MiB (target <= {TARGET_RSS_GROWTH_MIB}): {}", t.rss_growth_mib, ok(t.rss_ok));
-    println!("load average (1 min): {:.2} at the start, {:.2} at the end; {} threads; {} cores", rep.loadavg_start, rep.loadavg_end, rep.threads, std::thread::available_parallelism().map_or(0, |n| n.get()));
+    println!("load average (1 min): {:.2} at the start, {:.2} at the end; {} threads; {embed_workers} embedding worker(s); {} cores", rep.loadavg_start, rep.loadavg_end, rep.threads, std::thread::available_parallelism().map_or(0, |n| n.get()));
     Ok(())
 }

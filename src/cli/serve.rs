@@ -41,6 +41,9 @@ pub struct ServeArgs {
     /// Images that may wait for extraction before requests get 503.
     #[arg(long, default_value_t = 64)]
     pub queue: usize,
+    /// Extraction worker threads: batches in flight at once.
+    #[arg(long, default_value_t = 2)]
+    pub embed_workers: usize,
     /// Open episodes at most (429 beyond).
     #[arg(long, default_value_t = 256)]
     pub max_episodes: usize,
@@ -63,6 +66,7 @@ pub fn run(a: ServeArgs) -> anyhow::Result<()> {
         batch_max: a.batch,
         batch_wait: Duration::from_millis(a.batch_wait_ms),
         queue: a.queue,
+        embed_workers: a.embed_workers,
         max_episodes: a.max_episodes,
         episode_idle: Duration::from_secs(a.episode_idle_s),
         k: a.k,

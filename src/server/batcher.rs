@@ -15,7 +15,7 @@
 use crate::localize::Localizer;
 use image::RgbImage;
 use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TryRecvError, TrySendError};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 /// What the worker calls on each batch (the real one is the [`Localizer`]; tests use fakes).
@@ -63,13 +63,19 @@ pub struct Batcher {
 }
 
 impl Batcher {
-    /// Start the worker thread. It ends when every `Batcher` clone is dropped.
-    pub fn start(embedder: Arc<dyn Embedder>, max_batch: usize, max_wait: Duration, capacity: usize) -> Self {
+    /// Start `workers` worker threads (at least one). They end when every `Batcher` clone is
+    /// dropped. An idle worker takes the next batch from the shared queue; with more than one,
+    /// batches run concurrently (useful when one forward pass leaves cores idle).
+    pub fn start(embedder: Arc<dyn Embedder>, max_batch: usize, max_wait: Duration, capacity: usize, workers: usize) -> Self {
         let (tx, rx) = sync_channel::<Job>(capacity.max(1));
-        std::thread::Builder::new()
-            .name("vloc-embed".into())
-            .spawn(move || worker(embedder.as_ref(), rx, max_batch.max(1), max_wait))
-            .expect("spawn the embedding thread");
+        let rx = Arc::new(Mutex::new(rx));
+        for i in 0..workers.max(1) {
+            let (embedder, rx) = (embedder.clone(), rx.clone());
+            std::thread::Builder::new()
+                .name(format!("vloc-embed-{i}"))
+                .spawn(move || worker(embedder.as_ref(), &rx, max_batch.max(1), max_wait))
+                .expect("spawn an embedding thread");
+        }
         Self { tx, capacity: capacity.max(1) }
     }
 
@@ -117,11 +123,16 @@ fn next_batch<T>(rx: &Receiver<T>, first: T, max_batch: usize, max_wait: Duratio
     batch
 }
 
-fn worker(embedder: &dyn Embedder, rx: Receiver<Job>, max_batch: usize, max_wait: Duration) {
+fn worker(embedder: &dyn Embedder, rx: &Mutex<Receiver<Job>>, max_batch: usize, max_wait: Duration) {
     // Reused across batches: the image vector would otherwise be reallocated on every batch.
     let mut images: Vec<RgbImage> = Vec::with_capacity(max_batch);
-    while let Ok(first) = rx.recv() {
-        let mut jobs = next_batch(&rx, first, max_batch, max_wait);
+    loop {
+        // The queue is held only while taking a batch, not while running it.
+        let mut jobs = {
+            let Ok(rx) = rx.lock() else { return };
+            let Ok(first) = rx.recv() else { return };
+            next_batch(&rx, first, max_batch, max_wait)
+        };
         let start = Instant::now();
         images.clear();
         images.extend(jobs.iter_mut().map(|j| std::mem::take(&mut j.image)));
@@ -157,7 +168,6 @@ fn worker(embedder: &dyn Embedder, rx: Receiver<Job>, max_batch: usize, max_wait
 mod tests {
     use super::*;
     use std::sync::mpsc::{channel, Sender};
-    use std::sync::Mutex;
 
     /// Records each batch's size; optionally blocks each batch until released.
     struct Fake {
@@ -194,7 +204,7 @@ mod tests {
     #[test]
     fn a_lone_image_does_not_wait_for_the_window() {
         let (f, _started, _) = fake(false);
-        let b = Batcher::start(f.clone(), 8, Duration::from_secs(3600), 4);
+        let b = Batcher::start(f.clone(), 8, Duration::from_secs(3600), 4, 1);
         for w in 1..=3u32 {
             let e = b.embed_blocking(RgbImage::new(w, 1)).unwrap();
             assert_eq!((e.batch_size, e.descriptor.clone()), (1, vec![w as f32]));
@@ -208,7 +218,7 @@ mod tests {
     fn images_queued_during_a_batch_are_coalesced() {
         let (f, started, gate) = fake(true);
         let gate = gate.unwrap();
-        let b = Batcher::start(f.clone(), 3, Duration::ZERO, 16);
+        let b = Batcher::start(f.clone(), 3, Duration::ZERO, 16, 1);
         let first = b.submit(RgbImage::new(1, 1)).unwrap();
         assert_eq!(started.recv().unwrap(), 1, "the first image runs alone");
         let rest: Vec<_> = (2..=5u32).map(|w| b.submit(RgbImage::new(w, 1)).unwrap()).collect();
@@ -223,6 +233,23 @@ mod tests {
         let got: Vec<(u32, usize)> = rest.into_iter().map(widths).collect();
         assert_eq!(got, vec![(2, 3), (3, 3), (4, 3), (5, 1)]);
         assert_eq!(*f.sizes.lock().unwrap(), vec![1, 3, 1]);
+    }
+
+    // With two workers, a second image runs while the first batch is still running.
+    #[test]
+    fn two_workers_run_batches_concurrently() {
+        let (f, started, gate) = fake(true);
+        let gate = gate.unwrap();
+        let b = Batcher::start(f.clone(), 8, Duration::ZERO, 16, 2);
+        let first = b.submit(RgbImage::new(1, 1)).unwrap();
+        assert_eq!(started.recv().unwrap(), 1);
+        let second = b.submit(RgbImage::new(2, 1)).unwrap();
+        // Both batches have started before either is released.
+        assert_eq!(started.recv().unwrap(), 1);
+        gate.send(()).unwrap();
+        gate.send(()).unwrap();
+        assert_eq!(first.blocking_recv().unwrap().unwrap().descriptor, vec![1.0]);
+        assert_eq!(second.blocking_recv().unwrap().unwrap().descriptor, vec![2.0]);
     }
 
     // The window extends a batch that is already forming (two images waiting) but not a lone one.
@@ -252,7 +279,7 @@ mod tests {
                 Ok(vec![])
             }
         }
-        let b = Batcher::start(Arc::new(Bad), 4, Duration::ZERO, 4);
+        let b = Batcher::start(Arc::new(Bad), 4, Duration::ZERO, 4, 1);
         let e = b.embed_blocking(RgbImage::new(1, 1)).unwrap_err();
         assert!(e.to_string().contains("0 descriptors for 1 images"), "{e}");
     }

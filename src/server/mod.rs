@@ -44,6 +44,10 @@ pub struct ServeConfig {
     pub batch_wait: Duration,
     /// Images that may wait for extraction before requests get 503.
     pub queue: usize,
+    /// Extraction worker threads (batches in flight at once). Two by default: one batch-1
+    /// forward pass keeps ~1.1 of 2 cores busy (CPU 42 ms for 38 ms wall), so a second batch in
+    /// flight fills the gaps at no extra CPU per request (`vloc bench serve --embed-workers 1/2`).
+    pub embed_workers: usize,
     /// Open episodes at most (429 beyond).
     pub max_episodes: usize,
     /// Episodes untouched this long are dropped.
@@ -65,6 +69,7 @@ impl Default for ServeConfig {
             batch_max: 8,
             batch_wait: Duration::ZERO,
             queue: 64,
+            embed_workers: 2,
             max_episodes: 256,
             episode_idle: Duration::from_secs(600),
             k: 10,
@@ -125,7 +130,7 @@ impl AppState {
     /// Assemble from already-loaded parts (tests, embedding in other programs).
     pub fn from_parts(cfg: ServeConfig, localizer: Localizer, graph: Option<NavGraph>) -> Arc<Self> {
         let localizer = Arc::new(localizer);
-        let batcher = batcher::Batcher::start(localizer.clone() as Arc<dyn batcher::Embedder>, cfg.batch_max, cfg.batch_wait, cfg.queue);
+        let batcher = batcher::Batcher::start(localizer.clone() as Arc<dyn batcher::Embedder>, cfg.batch_max, cfg.batch_wait, cfg.queue, cfg.embed_workers);
         let episodes = episodes::EpisodeStore::new(cfg.max_episodes, cfg.episode_idle);
         Arc::new(Self { localizer, batcher, graph: graph.map(Arc::new), episodes, metrics: metrics_handle(), cfg })
     }
