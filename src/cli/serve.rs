@@ -34,12 +34,16 @@ pub struct ServeArgs {
     /// Micro-batching: images per forward pass at most.
     #[arg(long, default_value_t = 8)]
     pub batch: usize,
-    /// Micro-batching: how long to wait for a batch to fill, in milliseconds.
-    #[arg(long, default_value_t = 2)]
+    /// Micro-batching: extra wait for a batch to fill, in milliseconds, applied only when two or
+    /// more images are already waiting (a lone image is dispatched at once).
+    #[arg(long, default_value_t = 0)]
     pub batch_wait_ms: u64,
     /// Images that may wait for extraction before requests get 503.
     #[arg(long, default_value_t = 64)]
     pub queue: usize,
+    /// Extraction worker threads: batches in flight at once.
+    #[arg(long, default_value_t = 2)]
+    pub embed_workers: usize,
     /// Open episodes at most (429 beyond).
     #[arg(long, default_value_t = 256)]
     pub max_episodes: usize,
@@ -62,12 +66,14 @@ pub fn run(a: ServeArgs) -> anyhow::Result<()> {
         batch_max: a.batch,
         batch_wait: Duration::from_millis(a.batch_wait_ms),
         queue: a.queue,
+        embed_workers: a.embed_workers,
         max_episodes: a.max_episodes,
         episode_idle: Duration::from_secs(a.episode_idle_s),
         k: a.k,
         estimator: a.estimator,
     };
+    crate::server::tune_process();
     let state = AppState::load(cfg)?;
-    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    let rt = crate::server::runtime()?;
     rt.block_on(crate::server::serve(state))
 }

@@ -36,12 +36,18 @@ pub struct ServeConfig {
     pub body_limit: usize,
     /// Maximum decoded image size in pixels, checked from the header before decoding.
     pub max_pixels: u64,
-    /// Micro-batching: at most this many images per forward pass...
+    /// Micro-batching: at most this many images per forward pass (the images queued while the
+    /// previous batch ran)...
     pub batch_max: usize,
-    /// ...waiting at most this long for the batch to fill.
+    /// ...and, when two or more are already waiting, this much longer for the batch to fill
+    /// (0 by default; a lone image is never held back, see `batcher`).
     pub batch_wait: Duration,
     /// Images that may wait for extraction before requests get 503.
     pub queue: usize,
+    /// Extraction worker threads (batches in flight at once). Two by default: one batch-1
+    /// forward pass keeps ~1.1 of 2 cores busy (CPU 42 ms for 38 ms wall), so a second batch in
+    /// flight fills the gaps at no extra CPU per request (`vloc bench serve --embed-workers 1/2`).
+    pub embed_workers: usize,
     /// Open episodes at most (429 beyond).
     pub max_episodes: usize,
     /// Episodes untouched this long are dropped.
@@ -61,8 +67,9 @@ impl Default for ServeConfig {
             body_limit: 16 << 20,
             max_pixels: 40_000_000,
             batch_max: 8,
-            batch_wait: Duration::from_millis(2),
+            batch_wait: Duration::ZERO,
             queue: 64,
+            embed_workers: 2,
             max_episodes: 256,
             episode_idle: Duration::from_secs(600),
             k: 10,
@@ -123,10 +130,30 @@ impl AppState {
     /// Assemble from already-loaded parts (tests, embedding in other programs).
     pub fn from_parts(cfg: ServeConfig, localizer: Localizer, graph: Option<NavGraph>) -> Arc<Self> {
         let localizer = Arc::new(localizer);
-        let batcher = batcher::Batcher::start(localizer.clone(), cfg.batch_max, cfg.batch_wait, cfg.queue);
+        let batcher = batcher::Batcher::start(localizer.clone() as Arc<dyn batcher::Embedder>, cfg.batch_max, cfg.batch_wait, cfg.queue, cfg.embed_workers);
         let episodes = episodes::EpisodeStore::new(cfg.max_episodes, cfg.episode_idle);
         Arc::new(Self { localizer, batcher, graph: graph.map(Arc::new), episodes, metrics: metrics_handle(), cfg })
     }
+}
+
+/// Process settings for a long-running server, applied before any thread starts.
+///
+/// glibc gives each thread that contends for the allocator its own arena (up to 8 per core), and
+/// every arena keeps the peak of the tensors and images that passed through it: the server's
+/// threads (tokio workers, blocking pool, embedding worker, rayon) made RSS climb with the load
+/// level and settle ~17 MiB higher than with two arenas (`vloc bench serve`: 106 vs 89 MiB after
+/// the 16-client soak), at no measurable CPU cost per request.
+pub fn tune_process() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets an allocator parameter; M_ARENA_MAX takes a positive count.
+    unsafe {
+        libc::mallopt(libc::M_ARENA_MAX, 2);
+    }
+}
+
+/// The tokio runtime `vloc serve` (and `vloc bench serve`) runs on.
+pub fn runtime() -> std::io::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread().enable_all().build()
 }
 
 /// Bind and serve until SIGINT/SIGTERM (graceful: in-flight requests finish).
@@ -145,8 +172,17 @@ pub async fn serve_on(
     state: Arc<AppState>,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
+    use axum::serve::ListenerExt;
     let sweeper = episodes::spawn_sweeper(state.clone());
     let app = routes::router(state);
+    // TCP_NODELAY: a response (or a client's request) written in more than one segment must not
+    // wait for the peer's delayed ACK (Nagle + delayed ACK = a ~40 ms stall per request; that was
+    // half of the single-client latency measured in issue #6).
+    let listener = listener.tap_io(|tcp| {
+        if let Err(e) = tcp.set_nodelay(true) {
+            tracing::debug!("cannot set TCP_NODELAY on an accepted connection: {e}");
+        }
+    });
     let r = axum::serve(listener, app).with_graceful_shutdown(shutdown).await;
     sweeper.abort();
     r.context("server error")
