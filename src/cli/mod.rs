@@ -10,6 +10,7 @@ mod bench_plan;
 mod dataset;
 mod demo;
 mod doom;
+mod eval;
 mod features;
 mod index;
 mod plan;
@@ -66,6 +67,9 @@ pub enum Command {
 pub enum EvalCmd {
     /// Localization accuracy of an index on a posed query set (both estimators, HNSW vs exact).
     Localization(index::EvalLocalizationArgs),
+    /// Comparison run of navigation agents (lb, lb-offline, oracle, random) on the same saved
+    /// episodes under the IG-Net or Rosano protocol; paper-layout reports and plots.
+    Nav(eval::NavArgs),
 }
 
 /// Parse the command line, run, and return the process exit code.
@@ -87,6 +91,7 @@ pub fn main() -> i32 {
         Command::Index(c) => index::run(c),
         Command::Localize(a) => index::run_localize(a),
         Command::Eval(EvalCmd::Localization(a)) => index::run_eval(a),
+        Command::Eval(EvalCmd::Nav(a)) => eval::run_nav(a),
         Command::Plan(a) => plan::run(a),
         Command::Serve(a) => serve::run(a),
         Command::Bench(c) => bench::run(c),
@@ -121,6 +126,11 @@ fn exit_code(e: &anyhow::Error) -> i32 {
             || is_bad_feature_input(cause)
         {
             return EXIT_BAD_INPUT;
+        }
+        if let Some(e) = cause.downcast_ref::<crate::eval::EvalError>() {
+            if e.is_bad_input() {
+                return EXIT_BAD_INPUT;
+            }
         }
         if let Some(e) = cause.downcast_ref::<crate::index::IndexError>() {
             return if e.is_bad_input() { EXIT_BAD_INPUT } else { EXIT_FAILURE };

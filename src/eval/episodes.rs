@@ -25,20 +25,34 @@ pub enum Difficulty {
 impl Difficulty {
     pub const ALL: [Difficulty; 3] = [Difficulty::Easy, Difficulty::Medium, Difficulty::Hard];
 
+    /// The paper's bin edges in metres: easy (15, 40), medium (40, 80), hard (80, inf).
+    pub const PAPER_EDGES_M: [f64; 3] = [15.0, 40.0, 80.0];
+
     /// Open distance interval (metres) of the bin.
     pub fn range_m(self) -> (f64, f64) {
+        self.range_in(Self::PAPER_EDGES_M)
+    }
+
+    /// Open distance interval of the bin with other edges `[easy_lo, medium_lo, hard_lo]`
+    /// (small test maps cannot hold 80 m pairs; the paper's edges are the default).
+    pub fn range_in(self, edges: [f64; 3]) -> (f64, f64) {
         match self {
-            Difficulty::Easy => (15.0, 40.0),
-            Difficulty::Medium => (40.0, 80.0),
-            Difficulty::Hard => (80.0, f64::INFINITY),
+            Difficulty::Easy => (edges[0], edges[1]),
+            Difficulty::Medium => (edges[1], edges[2]),
+            Difficulty::Hard => (edges[2], f64::INFINITY),
         }
     }
 
     /// The bin of a start-goal Euclidean distance, `None` when it falls in no bin (<= 15 m or
     /// exactly on a boundary, as the paper's strict inequalities say).
     pub fn of_distance(d: f64) -> Option<Difficulty> {
+        Self::of_distance_in(d, Self::PAPER_EDGES_M)
+    }
+
+    /// `of_distance` with other bin edges.
+    pub fn of_distance_in(d: f64, edges: [f64; 3]) -> Option<Difficulty> {
         Difficulty::ALL.into_iter().find(|b| {
-            let (lo, hi) = b.range_m();
+            let (lo, hi) = b.range_in(edges);
             d > lo && d < hi
         })
     }
@@ -117,6 +131,12 @@ pub struct EpisodeSet {
     /// Per bin: candidate pairs in the bin that the oracle filter rejected.
     #[serde(default)]
     pub rejected_by_oracle: std::collections::BTreeMap<String, u64>,
+    /// IG-Net bin edges in metres when not the paper's (absent = the paper's 15/40/80 m).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bin_edges_m: Option<[f64; 3]>,
+    /// Bins the map cannot hold at all (no pair of states that far apart), with the reason.
+    #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub impossible_bins: std::collections::BTreeMap<String, String>,
 }
 
 impl EpisodeSet {
@@ -161,6 +181,8 @@ pub struct IgnetSampling {
     pub scene_id: String,
     /// Draws allowed per requested episode before the bin is declared impossible on this map.
     pub max_draws_per_episode: usize,
+    /// Bin edges `[easy_lo, medium_lo, hard_lo]` in metres (`Difficulty::PAPER_EDGES_M`).
+    pub bin_edges_m: [f64; 3],
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -185,7 +207,15 @@ pub fn sample_ignet(
     let mut rng = ChaCha8Rng::seed_from_u64(s.seed);
     let mut episodes = Vec::new();
     let mut rejected = std::collections::BTreeMap::new();
+    let mut impossible = std::collections::BTreeMap::new();
+    let dmax = max_planar_distance(candidates);
     for bin in Difficulty::ALL {
+        let (lo, _) = bin.range_in(s.bin_edges_m);
+        if dmax <= lo {
+            // Not rare but impossible: skipped (reported), unlike a bin that is merely sparse.
+            impossible.insert(bin.as_str().to_string(), format!("no two states are more than {lo} m apart (the largest distance is {dmax:.1} m)"));
+            continue;
+        }
         let mut found = 0usize;
         let mut rej = 0u64;
         let mut draws = 0usize;
@@ -198,7 +228,7 @@ pub fn sample_ignet(
             let a = &candidates[rng.random_range(0..candidates.len())];
             let b = &candidates[rng.random_range(0..candidates.len())];
             let d = a.pose.planar_distance(&b.pose);
-            if Difficulty::of_distance(d) != Some(bin) {
+            if Difficulty::of_distance_in(d, s.bin_edges_m) != Some(bin) {
                 continue;
             }
             match oracle(a, b) {
@@ -211,7 +241,89 @@ pub fn sample_ignet(
         }
         rejected.insert(bin.as_str().to_string(), rej);
     }
-    Ok(EpisodeSet { protocol: "ignet".into(), seed: s.seed, max_steps: s.max_steps, episodes, rejected_by_oracle: rejected })
+    if episodes.is_empty() {
+        return Err(BinTooSparse { bin: "all", found: 0, wanted: s.per_bin, draws: 0, rejected: 0 });
+    }
+    let bin_edges_m = (s.bin_edges_m != Difficulty::PAPER_EDGES_M).then_some(s.bin_edges_m);
+    Ok(EpisodeSet {
+        protocol: "ignet".into(),
+        seed: s.seed,
+        max_steps: s.max_steps,
+        episodes,
+        rejected_by_oracle: rejected,
+        bin_edges_m,
+        impossible_bins: impossible,
+    })
+}
+
+/// The largest planar distance between two candidates (over distinct positions).
+fn max_planar_distance(c: &[Candidate]) -> f64 {
+    let mut pts: Vec<(f64, f64)> = c.iter().map(|c| (c.pose.x, c.pose.y)).collect();
+    pts.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
+    pts.dedup();
+    let mut best = 0.0f64;
+    for (i, a) in pts.iter().enumerate() {
+        for b in &pts[i + 1..] {
+            best = best.max((a.0 - b.0).hypot(a.1 - b.1));
+        }
+    }
+    best
+}
+
+/// Settings of Rosano-protocol sampling.
+#[derive(Debug, Clone)]
+pub struct RosanoSampling {
+    pub episodes: usize,
+    pub seed: u64,
+    pub max_steps: u32,
+    pub scene_id: String,
+    /// Goal radius written to the episode file (the protocol itself needs the goal state).
+    pub goal_radius: f64,
+    /// Draws allowed per requested episode before the map is declared unusable.
+    pub max_draws_per_episode: usize,
+}
+
+/// Sample Rosano-protocol episodes: uniform start and goal grid states (distinct), kept when
+/// the goal state is reachable from the start (`geodesic` returns the shortest-path length in
+/// metres, `None` when unreachable). Unreachable draws are counted under "unreachable".
+pub fn sample_rosano(
+    candidates: &[Candidate],
+    s: &RosanoSampling,
+    geodesic: impl Fn(&Candidate, &Candidate) -> Option<f64>,
+) -> Result<EpisodeSet, BinTooSparse> {
+    let mut rng = ChaCha8Rng::seed_from_u64(s.seed);
+    let mut episodes = Vec::with_capacity(s.episodes);
+    let (mut draws, mut rej) = (0usize, 0u64);
+    let budget = s.max_draws_per_episode.max(1) * s.episodes.max(1);
+    let settings = IgnetSampling {
+        per_bin: s.episodes,
+        seed: s.seed,
+        max_steps: s.max_steps,
+        success_radius: s.goal_radius,
+        scene_id: s.scene_id.clone(),
+        max_draws_per_episode: s.max_draws_per_episode,
+        bin_edges_m: Difficulty::PAPER_EDGES_M,
+    };
+    while episodes.len() < s.episodes {
+        if draws >= budget || candidates.len() < 2 {
+            return Err(BinTooSparse { bin: "all", found: episodes.len(), wanted: s.episodes, draws, rejected: rej });
+        }
+        draws += 1;
+        let a = &candidates[rng.random_range(0..candidates.len())];
+        let b = &candidates[rng.random_range(0..candidates.len())];
+        if a.state == b.state {
+            continue;
+        }
+        match geodesic(a, b) {
+            Some(g) => {
+                let d = a.pose.planar_distance(&b.pose);
+                episodes.push(make_episode(format!("rosano-{:03}", episodes.len()), &settings, a, b, d, Some(g), None));
+            }
+            None => rej += 1,
+        }
+    }
+    let rejected = std::collections::BTreeMap::from([("unreachable".to_string(), rej)]);
+    Ok(EpisodeSet { protocol: "rosano".into(), seed: s.seed, max_steps: s.max_steps, episodes, rejected_by_oracle: rejected, bin_edges_m: None, impossible_bins: Default::default() })
 }
 
 fn make_episode(
@@ -253,6 +365,7 @@ mod tests {
             success_radius: 8.0,
             scene_id: "test".into(),
             max_draws_per_episode: 2000,
+            bin_edges_m: Difficulty::PAPER_EDGES_M,
         }
     }
 
@@ -300,10 +413,41 @@ mod tests {
     }
 
     #[test]
+    fn custom_bin_edges_and_rosano_sampling() {
+        assert_eq!(Difficulty::of_distance_in(3.0, [2.0, 4.0, 6.0]), Some(Difficulty::Easy));
+        assert_eq!(Difficulty::of_distance_in(7.0, [2.0, 4.0, 6.0]), Some(Difficulty::Hard));
+        let c = line_of_states(12);
+        let mut s = settings(3);
+        s.bin_edges_m = [2.0, 4.0, 6.0];
+        let set = sample_ignet(&c, &s, |a, b| Some((1, a.pose.planar_distance(&b.pose)))).unwrap();
+        assert_eq!(set.bin_edges_m, Some([2.0, 4.0, 6.0]));
+        assert!(set.episodes.iter().all(|e| e.info.euclidean_distance > 2.0));
+        let r = RosanoSampling { episodes: 20, seed: 1, max_steps: 5000, scene_id: "t".into(), goal_radius: 0.5, max_draws_per_episode: 100 };
+        // Only forward along the line is reachable: half of the distinct pairs are rejected.
+        let reach = |a: &Candidate, b: &Candidate| (b.state > a.state).then(|| (b.state - a.state) as f64);
+        let x = sample_rosano(&c, &r, reach).unwrap();
+        assert_eq!(x, sample_rosano(&c, &r, reach).unwrap(), "seeded");
+        assert_eq!(x.episodes.len(), 20);
+        assert!(x.episodes.iter().all(|e| e.goal_state > e.start_state && e.info.difficulty.is_none()));
+        assert!(x.rejected_by_oracle["unreachable"] > 0);
+    }
+
+    #[test]
     fn too_small_a_map_is_a_clear_error() {
-        let c = line_of_states(30); // no pair beyond 29 m: medium and hard are impossible
-        let e = sample_ignet(&c, &settings(1), |a, b| Some((1, a.pose.planar_distance(&b.pose)))).unwrap_err();
-        assert_eq!(e.bin, "medium");
+        // No pair beyond 29 m: medium and hard are impossible (skipped and reported).
+        let c = line_of_states(30);
+        let set = sample_ignet(&c, &settings(1), |a, b| Some((1, a.pose.planar_distance(&b.pose)))).unwrap();
+        assert_eq!(set.episodes.len(), 5);
+        assert!(set.impossible_bins["medium"].contains("29.0 m") && set.impossible_bins.contains_key("hard"));
+        // A bin that exists but that the oracle filter empties is an error, not a skip.
+        let e = sample_ignet(&c, &settings(1), |a, b| {
+            let d = a.pose.planar_distance(&b.pose);
+            (d <= 15.0).then_some((1, d))
+        })
+        .unwrap_err();
+        assert_eq!(e.bin, "easy");
         assert!(e.to_string().contains("too small"));
+        // Nothing in any bin.
+        assert!(sample_ignet(&line_of_states(10), &settings(1), |_, _| Some((1, 1.0))).is_err());
     }
 }

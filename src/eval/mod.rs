@@ -2,10 +2,17 @@
 //!
 //! `metrics`: per-episode SR / SPL / DDR (IG-Net sec. 5) and average steps / success (Rosano
 //! sec. 4), and their aggregation per agent and difficulty bin. `episodes`: habitat-style episode
-//! sets, saved once and replayed by every agent.
+//! sets, saved once and replayed by every agent. `prepare`: the `--env` artifacts (export,
+//! index), built on first use. `nav`: the comparison run (every agent on the same episodes in
+//! `GridEnv`). `report` / `plots`: results.md, episodes.jsonl, summary.json and PNG plots.
 
+pub mod cached_env;
 pub mod episodes;
 pub mod metrics;
+pub mod nav;
+pub mod plots;
+pub mod prepare;
+pub mod report;
 
 #[derive(Debug, thiserror::Error)]
 pub enum EvalError {
@@ -17,4 +24,53 @@ pub enum EvalError {
         #[source]
         source: std::io::Error,
     },
+    /// A bad `--env` (unknown kind, missing export, no grid images).
+    #[error("{0}")]
+    BadEnv(String),
+    /// A bad `--agents` entry.
+    #[error("agent spec '{spec}': {message}")]
+    BadAgent { spec: String, message: String },
+    /// Bad protocol settings (steps, radius, bins, episode counts).
+    #[error("{0}")]
+    BadSettings(String),
+    /// The map cannot hold the requested episodes.
+    #[error(transparent)]
+    Sampling(#[from] episodes::BinTooSparse),
+    #[error("plot {path}: {message}")]
+    Plot { path: String, message: String },
+    #[error(transparent)]
+    Env(crate::env::EnvError),
+    #[error(transparent)]
+    Map(#[from] crate::map::MapError),
+    #[error(transparent)]
+    Plan(#[from] crate::plan::PlanError),
+    #[error(transparent)]
+    Index(#[from] crate::index::IndexError),
+    #[error(transparent)]
+    Localize(#[from] crate::localize::LocalizeError),
+    #[error(transparent)]
+    Features(#[from] crate::features::FeatureError),
+}
+
+impl EvalError {
+    pub fn io(path: &std::path::Path, source: std::io::Error) -> Self {
+        EvalError::Io { path: path.display().to_string(), source }
+    }
+
+    /// Errors caused by the input (exit code 2) rather than by the task failing (1). Wrapped
+    /// errors of other modules follow the CLI's rules for them (`transparent` hides them from
+    /// the error chain, so they are classified here).
+    pub fn is_bad_input(&self) -> bool {
+        use crate::features::FeatureError as F;
+        match self {
+            EvalError::EpisodeFile { .. } | EvalError::BadEnv(_) | EvalError::BadAgent { .. } | EvalError::BadSettings(_) | EvalError::Sampling(_) => true,
+            EvalError::Io { .. } | EvalError::Plot { .. } => false,
+            EvalError::Env(e) => matches!(e, crate::env::EnvError::BadInput(_) | crate::env::EnvError::Export(_)),
+            EvalError::Map(_) => true,
+            EvalError::Plan(e) => !matches!(e, crate::plan::PlanError::NoPath { .. }),
+            EvalError::Index(e) => e.is_bad_input(),
+            EvalError::Localize(e) => e.is_bad_input(),
+            EvalError::Features(e) => matches!(e, F::UnknownModel(_) | F::MissingWeights { .. } | F::BadWeights { .. } | F::BadImage { .. }),
+        }
+    }
 }

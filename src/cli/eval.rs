@@ -1,0 +1,124 @@
+//! `vloc eval nav`: the comparison run of the agents under the IG-Net or Rosano protocol.
+
+use crate::eval::nav::{parse_agent_list, NavConfig, NavSettings, Protocol};
+use crate::eval::prepare::{prepare, EnvSpec, ExportSettings, PrepareOptions};
+use std::path::PathBuf;
+
+#[derive(Debug, clap::Args)]
+pub struct NavArgs {
+    /// doom:WAD:MAP (exported and indexed on first use, then reused) or grid:EXPORT_DIR.
+    #[arg(long)]
+    pub env: String,
+    /// ignet (sec. 5: forward/turns, success within 8 m, 200 steps, 3 bins) or rosano (sec. 4:
+    /// grid states, 4 actions, goal state within 100 steps, episodes up to 5000 steps).
+    #[arg(long)]
+    pub protocol: String,
+    /// Comma-separated agent specs: lb, lb-offline, oracle, random.
+    #[arg(long, default_value = "lb,lb-offline,oracle,random")]
+    pub agents: String,
+    /// Episodes per difficulty bin (ignet, default 50) or in total (rosano, default 100).
+    #[arg(long)]
+    pub episodes: Option<usize>,
+    /// Episode seed (default: ignet 0, rosano 1).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Replay a saved episode set (episodes.json of an earlier run) instead of sampling.
+    #[arg(long)]
+    pub episodes_file: Option<PathBuf>,
+    /// Step limit (default: ignet 200, rosano 5000).
+    #[arg(long)]
+    pub max_steps: Option<u32>,
+    /// IG-Net success radius in metres (default 8).
+    #[arg(long)]
+    pub success_radius: Option<f64>,
+    /// Rosano success threshold in steps (default 100).
+    #[arg(long)]
+    pub success_steps: Option<u32>,
+    /// IG-Net bin edges in metres, easy,medium,hard lower bounds (default the paper's 15,40,80).
+    #[arg(long, value_delimiter = ',', num_args = 3)]
+    pub bin_edges: Option<Vec<f64>>,
+    /// Report directory (replaced atomically).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Feature extractor of the LB localizer's index.
+    #[arg(long, default_value = crate::features::DEFAULT_MODEL)]
+    pub model: String,
+    /// Use this index of the export's loc/ instead of the cached one.
+    #[arg(long)]
+    pub index: Option<PathBuf>,
+    /// Root of exports for doom:... (the default settings use DATA/<wad>-<map>, the demo's).
+    #[arg(long, default_value = "data")]
+    pub data_dir: PathBuf,
+    /// Root of indexes for doom:... with the default settings.
+    #[arg(long, default_value = "index")]
+    pub index_dir: PathBuf,
+    /// doom:... export setting: cell size in metres.
+    #[arg(long, default_value_t = 1.0)]
+    pub cell: f64,
+    /// doom:... export setting: localization images per m2.
+    #[arg(long, default_value_t = 1.0)]
+    pub loc_density: f64,
+    /// doom:... export setting: export seed.
+    #[arg(long, default_value_t = 0)]
+    pub export_seed: u64,
+    /// doom:... export setting: only the N cells nearest the start (0 = the whole map).
+    #[arg(long, default_value_t = 0)]
+    pub max_cells: usize,
+}
+
+/// The library calls of `vloc eval nav` (also used by the demo's last stage); returns the tables.
+pub fn run_nav_quiet(a: &NavArgs, progress: bool) -> anyhow::Result<(crate::eval::nav::NavRun, String)> {
+    let spec: EnvSpec = a.env.parse()?;
+    let protocol: Protocol = a.protocol.parse()?;
+    let agents = parse_agent_list(&a.agents)?;
+    let mut settings = NavSettings::new(protocol);
+    if let Some(n) = a.episodes {
+        settings.episodes = n;
+    }
+    if let Some(s) = a.seed {
+        settings.seed = s;
+    }
+    if let Some(m) = a.max_steps {
+        settings.max_steps = m;
+    }
+    if let Some(r) = a.success_radius {
+        settings.success_radius = r;
+    }
+    if let Some(s) = a.success_steps {
+        settings.success_steps = s;
+    }
+    if let Some(e) = &a.bin_edges {
+        settings.bin_edges_m = [e[0], e[1], e[2]];
+    }
+    settings.validate()?;
+    let po = PrepareOptions {
+        data_dir: a.data_dir.clone(),
+        index_dir: a.index_dir.clone(),
+        export: ExportSettings { cell_m: a.cell, loc_density: a.loc_density, seed: a.export_seed, max_cells: a.max_cells },
+        model: a.model.clone(),
+        index: a.index.clone(),
+        progress,
+        ..PrepareOptions::default()
+    };
+    let env = prepare(&spec, &po)?;
+    for n in &env.notes {
+        eprintln!("{n}");
+    }
+    let cfg = NavConfig { settings, agents, episodes_file: a.episodes_file.clone(), model: a.model.clone(), progress };
+    let run = crate::eval::nav::run(&env, &cfg)?;
+    crate::eval::report::write(&run, &a.out)?;
+    let tables = crate::eval::report::tables_markdown(&run, &crate::eval::report::summarize(&run));
+    Ok((run, tables))
+}
+
+pub fn run_nav(a: NavArgs) -> anyhow::Result<()> {
+    let (run, tables) = run_nav_quiet(&a, true)?;
+    print!("{tables}");
+    println!();
+    for t in &run.timing {
+        let memo = t.memo.map_or(String::new(), |m| format!(", localizer memo {:.0} % hits ({} forward passes)", 100.0 * m.hit_rate, m.misses));
+        println!("{}: {} episodes in {:.1} s ({:.2} episodes/s, {} steps){memo}", t.agent, t.episodes, t.wall_s, t.episodes_per_s, t.steps);
+    }
+    println!("report: {} (results.md, episodes.jsonl, trajectories.jsonl, summary.json, episodes.json, PNG plots)", a.out.display());
+    Ok(())
+}

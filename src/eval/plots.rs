@@ -1,0 +1,197 @@
+//! PNG plots of a comparison run (plotters, bitmap backend, PNG encoded with the `image` crate):
+//! per agent its trajectories over the export's static map (start, goal, path, re-plan points),
+//! and a bar chart of SR and SPL per difficulty bin for every agent.
+//!
+//! Text needs a TrueType font: `VLOC_FONT`, else /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf
+//! (Debian's fonts-dejavu-core), loaded once at run time.
+
+use super::episodes::Difficulty;
+use super::nav::{NavRun, Protocol};
+use super::report::{file_stem, AgentSummary};
+use super::EvalError;
+use crate::map::StaticMap;
+use plotters::prelude::*;
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+pub const DEFAULT_FONT: &str = "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf";
+
+/// Register the plot font once (plotters' ab_glyph backend keeps `'static` font bytes).
+fn ensure_font() -> Result<(), EvalError> {
+    static FONT: OnceLock<Result<(), String>> = OnceLock::new();
+    FONT.get_or_init(|| {
+        let path = std::env::var_os("VLOC_FONT").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(DEFAULT_FONT));
+        let bytes = std::fs::read(&path).map_err(|e| {
+            format!("cannot read the plot font {}: {e} (install fonts-dejavu-core, or set VLOC_FONT to a .ttf file)", path.display())
+        })?;
+        let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+        plotters::style::register_font("sans-serif", FontStyle::Normal, bytes)
+            .map_err(|_| format!("{}: not a TrueType/OpenType font", path.display()))
+    })
+    .clone()
+    .map_err(|message| EvalError::Plot { path: "font".into(), message })
+}
+
+fn plot_err(path: &Path, e: impl std::fmt::Display) -> EvalError {
+    EvalError::Plot { path: path.display().to_string(), message: e.to_string() }
+}
+
+/// Draw into an RGB buffer with `f`, then encode it as PNG at `path`.
+fn render(path: &Path, (w, h): (u32, u32), f: impl FnOnce(DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>) -> Result<(), String>) -> Result<(), EvalError> {
+    let mut buf = vec![255u8; (w * h * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| plot_err(path, e))?;
+        f(root.clone()).map_err(|e| plot_err(path, e))?;
+        root.present().map_err(|e| plot_err(path, e))?;
+    }
+    let img = image::RgbImage::from_raw(w, h, buf).expect("buffer size matches");
+    img.save_with_format(path, image::ImageFormat::Png).map_err(|e| plot_err(path, e))
+}
+
+/// Every plot of the run into `dir`.
+pub fn write_all(run: &NavRun, sums: &[AgentSummary], dir: &Path) -> Result<(), EvalError> {
+    ensure_font()?;
+    let yaml = Path::new(&run.export_dir).join("static-map").join("map.yaml");
+    let map = StaticMap::load(&yaml)?;
+    for agent in &run.agents {
+        trajectories(run, agent, &map, &dir.join(format!("trajectories-{}.png", file_stem(agent))))?;
+    }
+    bars(run, sums, &dir.join("sr_spl.png"))
+}
+
+const PALETTE: [RGBColor; 8] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(23, 190, 207),
+];
+
+/// One agent's episodes over the static map: paths (solid = success, faint = failure), starts
+/// (green circles), goals (red crosses) and the true poses of its re-plans (small black dots).
+fn trajectories(run: &NavRun, agent: &str, map: &StaticMap, path: &Path) -> Result<(), EvalError> {
+    let [x0, y0, x1, y1] = map.bounds();
+    let (wm, hm) = (x1 - x0, y1 - y0);
+    // About 900 px on the long side, whatever the map size.
+    let scale = 900.0 / wm.max(hm).max(1.0);
+    let (w, h) = ((wm * scale) as u32 + 80, (hm * scale) as u32 + 110);
+    let rows: Vec<_> = run.results.iter().filter(|r| r.agent == agent).collect();
+    let ok = rows.iter().filter(|r| r.outcome.success).count();
+    let title = format!("{agent}: {} episodes, {ok} successful ({} protocol)", rows.len(), run.settings.protocol.as_str());
+    render(path, (w, h), |root| {
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 20))
+            .margin(10)
+            .margin_bottom(28)
+            .x_label_area_size(30)
+            .y_label_area_size(40)
+            .build_cartesian_2d(x0..x1, y0..y1)
+            .map_err(|e| e.to_string())?;
+        chart.configure_mesh().disable_mesh().x_desc("x (m)").y_desc("y (m)").label_style(("sans-serif", 12)).draw().map_err(|e| e.to_string())?;
+        let res = map.meta.resolution;
+        let cells = (0..map.height).flat_map(|r| (0..map.width).map(move |c| (c, r)));
+        chart
+            .draw_series(cells.filter_map(|(c, r)| {
+                let v = map.data[r * map.width + c];
+                let color = match v {
+                    0 => return None,
+                    v if v < 0 => RGBColor(215, 215, 215),
+                    _ => RGBColor(90, 90, 90),
+                };
+                let (cx, cy) = (x0 + c as f64 * res, y0 + r as f64 * res);
+                Some(Rectangle::new([(cx, cy), (cx + res, cy + res)], color.filled()))
+            }))
+            .map_err(|e| e.to_string())?;
+        for (i, r) in rows.iter().enumerate() {
+            let color = PALETTE[i % PALETTE.len()];
+            let style = if r.outcome.success { color.stroke_width(2) } else { color.mix(0.35).stroke_width(1) };
+            chart.draw_series(LineSeries::new(r.trajectory.iter().map(|p| (p[0], p[1])), style)).map_err(|e| e.to_string())?;
+            chart
+                .draw_series(r.replans.iter().map(|p| Circle::new((p.truth[0], p.truth[1]), 2, BLACK.filled())))
+                .map_err(|e| e.to_string())?;
+        }
+        for ep in &run.set.episodes {
+            let (sx, sy) = (ep.start_position[0], ep.start_position[1]);
+            let (gx, gy) = (ep.goals[0].position[0], ep.goals[0].position[1]);
+            chart.draw_series([Circle::new((sx, sy), 4, GREEN.filled())]).map_err(|e| e.to_string())?;
+            chart.draw_series([Cross::new((gx, gy), 5, RED.stroke_width(2))]).map_err(|e| e.to_string())?;
+        }
+        root.draw(&Text::new(
+            "green = start, red cross = goal, black dots = re-plans, faint path = failure",
+            (10, h as i32 - 16),
+            ("sans-serif", 13),
+        ))
+        .map_err(|e| e.to_string())?;
+        Ok(())
+    })
+}
+
+/// SR and SPL per bin (IG-Net) or overall (Rosano), grouped by agent.
+fn bars(run: &NavRun, sums: &[AgentSummary], path: &Path) -> Result<(), EvalError> {
+    let groups: Vec<(String, Vec<(f64, f64)>)> = match run.settings.protocol {
+        Protocol::Ignet => Difficulty::ALL
+            .iter()
+            .map(|b| (b.as_str().to_string(), sums.iter().map(|a| (a.bins[b.as_str()].sr, a.bins[b.as_str()].spl)).collect()))
+            .collect(),
+        Protocol::Rosano => vec![("all".into(), sums.iter().map(|a| (a.rosano_sr.unwrap_or(0.0), a.all.spl)).collect())],
+    };
+    let n_agents = sums.len().max(1);
+    let slot = 0.8 / n_agents as f64;
+    let names: Vec<String> = groups.iter().map(|g| g.0.clone()).collect();
+    render(path, (900, 520), |root| {
+        let mut chart = ChartBuilder::on(&root)
+            .caption(format!("SR (solid) and SPL (light) per bin, {} protocol", run.settings.protocol.as_str()), ("sans-serif", 20))
+            .margin(10)
+            .x_label_area_size(35)
+            .y_label_area_size(45)
+            .build_cartesian_2d(-0.5..(groups.len() as f64 - 0.5), 0.0..1.05)
+            .map_err(|e| e.to_string())?;
+        chart
+            .configure_mesh()
+            .disable_x_mesh()
+            .y_max_light_lines(1)
+            .x_labels(groups.len() * 2 + 1)
+            .x_label_formatter(&|x| {
+                let k = x.round();
+                if (x - k).abs() < 1e-6 && k >= 0.0 && (k as usize) < names.len() {
+                    names[k as usize].clone()
+                } else {
+                    String::new()
+                }
+            })
+            .y_desc("rate")
+            .label_style(("sans-serif", 13))
+            .draw()
+            .map_err(|e| e.to_string())?;
+        for (gi, (_, vals)) in groups.iter().enumerate() {
+            for (ai, &(sr, spl)) in vals.iter().enumerate() {
+                let color = PALETTE[ai % PALETTE.len()];
+                let left = gi as f64 - 0.4 + ai as f64 * slot;
+                let mid = left + slot / 2.0;
+                chart.draw_series([Rectangle::new([(left, 0.0), (mid, sr)], color.filled())]).map_err(|e| e.to_string())?;
+                chart.draw_series([Rectangle::new([(mid, 0.0), (left + slot * 0.95, spl)], color.mix(0.4).filled())]).map_err(|e| e.to_string())?;
+            }
+        }
+        for (ai, a) in sums.iter().enumerate() {
+            let color = PALETTE[ai % PALETTE.len()];
+            chart
+                .draw_series([Rectangle::new([(0.0, 0.0), (0.0, 0.0)], color.filled())])
+                .map_err(|e| e.to_string())?
+                .label(a.agent.clone())
+                .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], color.filled()));
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 13))
+            .draw()
+            .map_err(|e| e.to_string())?;
+        Ok(())
+    })
+}

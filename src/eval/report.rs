@@ -1,0 +1,383 @@
+//! The reports of a comparison run, in the layout of the two papers: `results.md` (IG-Net's
+//! Table 2: rows = agents, column groups = bins x SR/SPL/DDR; Rosano's Table 3: average steps
+//! (success rate) per agent), `episodes.jsonl` (one row per episode x agent, the issue's
+//! fields), `trajectories.jsonl` (poses, actions, re-plans with localization errors, errors),
+//! `summary.json`, `episodes.json` (the set used, replayable with `--episodes-file`) and PNG
+//! plots. Everything is written into a temp directory beside `--out`, then renamed into place.
+
+use super::episodes::Difficulty;
+use super::metrics::{aggregate, rosano_cell, Aggregate, EpisodeOutcome};
+use super::nav::{EpisodeResult, NavRun, Protocol};
+use super::EvalError;
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::Path;
+
+/// One agent's figures of a run.
+#[derive(Debug, Clone, Serialize)]
+pub struct AgentSummary {
+    pub agent: String,
+    /// Per IG-Net bin (empty under the Rosano protocol).
+    pub bins: BTreeMap<String, Aggregate>,
+    pub all: Aggregate,
+    /// Rosano's Table 3 cell: average steps (failures count the step limit) and success rate.
+    pub rosano_avg_steps: Option<f64>,
+    pub rosano_sr: Option<f64>,
+    /// Mean steps of the successful episodes.
+    pub mean_steps_success: Option<f64>,
+    pub errors: usize,
+    pub replans_per_episode: f64,
+    pub loops_per_episode: f64,
+    /// Mean over the episodes that localized of their mean re-plan localization error.
+    pub mean_loc_error_m: Option<f64>,
+    pub mean_goal_loc_error_m: Option<f64>,
+    pub wall_s: f64,
+    pub episodes_per_s: f64,
+    pub memo_hit_rate: Option<f64>,
+    pub localizer_runs: Option<u64>,
+}
+
+fn mean(v: impl Iterator<Item = f64>) -> Option<f64> {
+    let (s, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
+    (n > 0).then(|| s / n as f64)
+}
+
+/// Per-agent figures, in the run's agent order.
+pub fn summarize(run: &NavRun) -> Vec<AgentSummary> {
+    run.agents
+        .iter()
+        .map(|agent| {
+            let rows: Vec<&EpisodeResult> = run.results.iter().filter(|r| &r.agent == agent).collect();
+            let outcomes: Vec<&EpisodeOutcome> = rows.iter().map(|r| &r.outcome).collect();
+            let mut bins = BTreeMap::new();
+            if run.settings.protocol == Protocol::Ignet {
+                for b in Difficulty::ALL {
+                    let o: Vec<&EpisodeOutcome> = rows.iter().filter(|r| r.difficulty == Some(b)).map(|r| &r.outcome).collect();
+                    bins.insert(b.as_str().to_string(), aggregate(&o));
+                }
+            }
+            let (ra, rs) = match run.settings.protocol {
+                Protocol::Rosano => {
+                    let steps: Vec<Option<u32>> = rows.iter().map(|r| r.reached_step).collect();
+                    let (a, s) = rosano_cell(&steps, run.settings.max_steps, run.settings.success_steps);
+                    (Some(a), Some(s))
+                }
+                Protocol::Ignet => (None, None),
+            };
+            let t = run.timing.iter().find(|t| &t.agent == agent);
+            let n = rows.len().max(1) as f64;
+            AgentSummary {
+                agent: agent.clone(),
+                bins,
+                all: aggregate(&outcomes),
+                rosano_avg_steps: ra,
+                rosano_sr: rs,
+                mean_steps_success: mean(rows.iter().filter(|r| r.outcome.success).map(|r| r.outcome.steps as f64)),
+                errors: rows.iter().filter(|r| r.error.is_some()).count(),
+                replans_per_episode: rows.iter().map(|r| r.replan_count()).sum::<usize>() as f64 / n,
+                loops_per_episode: rows.iter().map(|r| r.loop_count()).sum::<usize>() as f64 / n,
+                mean_loc_error_m: mean(rows.iter().filter_map(|r| r.mean_loc_error_m())),
+                mean_goal_loc_error_m: mean(rows.iter().filter_map(|r| r.goal_loc_error_m)),
+                wall_s: t.map_or(0.0, |t| t.wall_s),
+                episodes_per_s: t.map_or(0.0, |t| t.episodes_per_s),
+                memo_hit_rate: t.and_then(|t| t.memo).map(|m| m.hit_rate),
+                localizer_runs: t.and_then(|t| t.memo).map(|m| m.misses),
+            }
+        })
+        .collect()
+}
+
+/// The row label: Rosano's OR / RW names beside the spec.
+fn label(agent: &str) -> String {
+    match agent {
+        "oracle" => "oracle (OR)".into(),
+        "random" => "random (RW)".into(),
+        a => a.into(),
+    }
+}
+
+fn opt(v: Option<f64>, prec: usize) -> String {
+    v.map_or("-".into(), |x| format!("{x:.prec$}"))
+}
+
+/// The paper-layout tables of the run (the demo prints them).
+pub fn tables_markdown(run: &NavRun, sums: &[AgentSummary]) -> String {
+    let mut s = String::new();
+    let edges = run.settings.bin_edges_m;
+    match run.settings.protocol {
+        Protocol::Ignet => {
+            let head = |b: Difficulty| {
+                let (lo, hi) = b.range_in(edges);
+                if hi.is_finite() {
+                    format!("{} {lo:.0} < D0 < {hi:.0} m", b.as_str())
+                } else {
+                    format!("{} D0 > {lo:.0} m", b.as_str())
+                }
+            };
+            let _ = writeln!(s, "IG-Net Table 2 layout: SR / SPL (Euclidean d, as the paper) / DDR per difficulty bin.\n");
+            let _ = write!(s, "| Agent |");
+            for b in Difficulty::ALL {
+                let _ = write!(s, " {} SR | SPL | DDR |", head(b));
+            }
+            let _ = writeln!(s, "\n|---|{}", "---:|".repeat(9));
+            for a in sums {
+                let _ = write!(s, "| {} |", label(&a.agent));
+                for b in Difficulty::ALL {
+                    let g = &a.bins[b.as_str()];
+                    if g.episodes == 0 {
+                        let _ = write!(s, " n/a | n/a | n/a |");
+                    } else {
+                        let _ = write!(s, " {:.2} | {:.2} | {:.2} |", g.sr, g.spl, g.ddr);
+                    }
+                }
+                let _ = writeln!(s);
+            }
+            for (b, why) in &run.set.impossible_bins {
+                let _ = writeln!(s, "\nn/a: the {b} bin is impossible on this map: {why}.");
+            }
+            let _ = writeln!(s, "\nSuccess with stop (the agent declared arrival within the radius) and SPL with the geodesic d.\n");
+            let _ = write!(s, "| Agent |");
+            for b in Difficulty::ALL {
+                let _ = write!(s, " {} SR-stop | SPL-geo |", b.as_str());
+            }
+            let _ = writeln!(s, " all SR | all SR-stop |\n|---|{}", "---:|".repeat(8));
+            for a in sums {
+                let _ = write!(s, "| {} |", label(&a.agent));
+                for b in Difficulty::ALL {
+                    let g = &a.bins[b.as_str()];
+                    if g.episodes == 0 {
+                        let _ = write!(s, " n/a | n/a |");
+                    } else {
+                        let _ = write!(s, " {:.2} | {} |", g.sr_stop, opt(g.spl_geodesic, 2));
+                    }
+                }
+                let _ = writeln!(s, " {:.2} | {:.2} |", a.all.sr, a.all.sr_stop);
+            }
+        }
+        Protocol::Rosano => {
+            let _ = writeln!(
+                s,
+                "Rosano Table 3 layout: average steps (success rate %, the goal state within {} steps); a failed episode counts {} steps.\n",
+                run.settings.success_steps, run.settings.max_steps
+            );
+            let _ = writeln!(s, "| Agent | avg steps (SR) | mean steps of successes | reached within {} steps |\n|---|---:|---:|---:|", run.settings.max_steps);
+            for a in sums {
+                let reached = run.results.iter().filter(|r| r.agent == a.agent && r.reached_step.is_some()).count() as f64
+                    / a.all.episodes.max(1) as f64;
+                let _ = writeln!(
+                    s,
+                    "| {} | {:.1} ({:.0}) | {} | {:.0} % |",
+                    label(&a.agent),
+                    a.rosano_avg_steps.unwrap_or(0.0),
+                    100.0 * a.rosano_sr.unwrap_or(0.0),
+                    opt(a.mean_steps_success, 1),
+                    100.0 * reached
+                );
+            }
+        }
+    }
+    s
+}
+
+fn results_markdown(run: &NavRun, sums: &[AgentSummary]) -> String {
+    let st = &run.settings;
+    let mut s = String::new();
+    let scene = run.set.episodes.first().map_or("-", |e| e.scene_id.as_str());
+    let _ = writeln!(s, "# Comparison run: {} protocol on {scene}\n", st.protocol.as_str());
+    let _ = writeln!(s, "- env: `{}` (export `{}`, index `{}`)", run.env_spec, run.export_dir, run.index_dir.as_deref().unwrap_or("-"));
+    let acts: Vec<&str> = st.protocol.actions().iter().map(|a| a.as_str()).collect();
+    let success = match st.protocol {
+        Protocol::Ignet => format!("within {} m of the goal regardless of heading", st.success_radius),
+        Protocol::Rosano => format!("the goal state within {} steps", st.success_steps),
+    };
+    let _ = writeln!(s, "- episodes: {} ({} episodes), at most {} steps, success = {success}, actions {}", run.episodes_source, run.set.episodes.len(), st.max_steps, acts.join(" / "));
+    let _ = writeln!(s, "- agents: {}\n", run.agents.join(", "));
+    s.push_str(&tables_markdown(run, sums));
+    let _ = writeln!(s, "\n## Run figures\n");
+    let _ = writeln!(s, "| Agent | episodes | errors | mean steps | re-plans / ep | loops / ep | mean loc. error (m) | goal loc. error (m) | wall (s) | episodes/s | memo hit rate | localizer runs |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+    for a in sums {
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {:.1} | {:.1} | {:.2} | {} | {} | {:.1} | {:.2} | {} | {} |",
+            label(&a.agent),
+            a.all.episodes,
+            a.errors,
+            a.all.mean_steps,
+            a.replans_per_episode,
+            a.loops_per_episode,
+            opt(a.mean_loc_error_m, 2),
+            opt(a.mean_goal_loc_error_m, 2),
+            a.wall_s,
+            a.episodes_per_s,
+            a.memo_hit_rate.map_or("-".into(), |h| format!("{:.0} %", 100.0 * h)),
+            a.localizer_runs.map_or("-".into(), |n| n.to_string()),
+        );
+    }
+    if let Some(m) = run.memo {
+        let _ = writeln!(
+            s,
+            "\nLocalizer memo (shared by the LB agents, keyed by image fingerprint; GridEnv shows one image per state): {} hits, {} forward passes ({:.0} % hits).",
+            m.hits,
+            m.misses,
+            100.0 * m.hit_rate
+        );
+    }
+    let _ = writeln!(s, "\n## Episode set\n");
+    let _ = writeln!(s, "| bin | episodes | mean D0 (m) | mean geodesic (m) | rejected |\n|---|---:|---:|---:|---:|");
+    let groups: Vec<(String, Option<Difficulty>)> = match st.protocol {
+        Protocol::Ignet => Difficulty::ALL.iter().map(|b| (b.as_str().to_string(), Some(*b))).collect(),
+        Protocol::Rosano => vec![("all".into(), None)],
+    };
+    for (name, b) in &groups {
+        let eps: Vec<_> = run.set.episodes.iter().filter(|e| b.is_none() || e.info.difficulty == *b).collect();
+        let rej = match st.protocol {
+            Protocol::Ignet => run.set.rejected_by_oracle.get(name).copied(),
+            Protocol::Rosano => run.set.rejected_by_oracle.get("unreachable").copied(),
+        };
+        let _ = writeln!(
+            s,
+            "| {name} | {} | {} | {} | {} |",
+            eps.len(),
+            opt(mean(eps.iter().map(|e| e.info.euclidean_distance)), 1),
+            opt(mean(eps.iter().filter_map(|e| e.info.geodesic_distance)), 1),
+            rej.map_or("-".into(), |r| r.to_string())
+        );
+    }
+    let _ = writeln!(
+        s,
+        "\n{}",
+        match st.protocol {
+            Protocol::Ignet => "Rejected: candidate pairs in the bin that the oracle cannot complete within the step limit (so the oracle row is the ceiling).",
+            Protocol::Rosano => "Rejected: start/goal draws whose goal state is unreachable from the start (one-way drop-offs).",
+        }
+    );
+    let errs: Vec<&EpisodeResult> = run.results.iter().filter(|r| r.error.is_some()).collect();
+    if !errs.is_empty() {
+        let _ = writeln!(s, "\n## Episode errors (counted as failures)\n");
+        for r in errs.iter().take(20) {
+            let _ = writeln!(s, "- {} / {}: {}", r.agent, r.episode_id, r.error.as_deref().unwrap_or(""));
+        }
+        if errs.len() > 20 {
+            let _ = writeln!(s, "- ... {} more in trajectories.jsonl", errs.len() - 20);
+        }
+    }
+    if !run.notes.is_empty() {
+        let _ = writeln!(s, "\n## Preparation\n");
+        for n in &run.notes {
+            let _ = writeln!(s, "- {n}");
+        }
+    }
+    let _ = writeln!(s, "\nFiles: episodes.jsonl (episode x agent), trajectories.jsonl (poses, actions, re-plans), summary.json, episodes.json (replay with --episodes-file), trajectories-<agent>.png, sr_spl.png.");
+    s
+}
+
+/// One `episodes.jsonl` row: exactly the fields.
+#[derive(Serialize)]
+struct EpisodeRow<'a> {
+    episode_id: &'a str,
+    agent: &'a str,
+    difficulty: Option<Difficulty>,
+    success: bool,
+    success_stop: bool,
+    spl: f64,
+    ddr: f64,
+    steps: u32,
+    path_length_m: f64,
+    euclidean_distance: f64,
+    geodesic_distance: Option<f64>,
+    replans: usize,
+    loops: usize,
+    mean_loc_error_m: Option<f64>,
+    wall_ms: f64,
+}
+
+fn jsonl<T: Serialize>(rows: impl Iterator<Item = T>) -> Vec<u8> {
+    let mut out = Vec::new();
+    for r in rows {
+        serde_json::to_writer(&mut out, &r).expect("rows serialise");
+        out.push(b'\n');
+    }
+    out
+}
+
+/// File-name-safe form of an agent spec.
+pub fn file_stem(agent: &str) -> String {
+    agent.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect()
+}
+
+/// Write every report file of `run` into `out` atomically; returns the results.md text.
+pub fn write(run: &NavRun, out: &Path) -> Result<String, EvalError> {
+    let sums = summarize(run);
+    let parent = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(parent).map_err(|e| EvalError::io(parent, e))?;
+    let name = out.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_else(|| "report".into());
+    let tmp = tempfile::Builder::new().prefix(&format!(".{name}.tmp-")).tempdir_in(parent).map_err(|e| EvalError::io(parent, e))?;
+    let put = |file: &str, bytes: &[u8]| -> Result<(), EvalError> {
+        let p = tmp.path().join(file);
+        std::fs::write(&p, bytes).map_err(|e| EvalError::io(&p, e))
+    };
+    let md = results_markdown(run, &sums);
+    put("results.md", md.as_bytes())?;
+    put(
+        "episodes.jsonl",
+        &jsonl(run.results.iter().map(|r| EpisodeRow {
+            episode_id: &r.episode_id,
+            agent: &r.agent,
+            difficulty: r.difficulty,
+            success: r.outcome.success,
+            success_stop: r.outcome.success_stop,
+            spl: r.outcome.spl(),
+            ddr: r.outcome.ddr(),
+            steps: r.outcome.steps,
+            path_length_m: r.outcome.path_length_m,
+            euclidean_distance: r.outcome.euclidean_distance,
+            geodesic_distance: r.outcome.geodesic_distance,
+            replans: r.replan_count(),
+            loops: r.loop_count(),
+            mean_loc_error_m: r.mean_loc_error_m(),
+            wall_ms: r.wall_ms,
+        })),
+    )?;
+    put("trajectories.jsonl", &jsonl(run.results.iter()))?;
+    let summary = serde_json::json!({
+        "format": "vloc-eval-nav/1",
+        "protocol": run.settings.protocol,
+        "settings": run.settings,
+        "env": run.env_spec,
+        "export": run.export_dir,
+        "index": run.index_dir,
+        "episodes": {
+            "source": run.episodes_source,
+            "count": run.set.episodes.len(),
+            "rejected": run.set.rejected_by_oracle,
+            "sampling_s": run.sampling_s,
+        },
+        "agents": sums,
+        "timing": run.timing,
+        "memo": run.memo,
+        "notes": run.notes,
+    });
+    put("summary.json", &serde_json::to_vec_pretty(&summary).expect("summary serialises"))?;
+    put("episodes.json", &serde_json::to_vec_pretty(&run.set).expect("episode set serialises"))?;
+    super::plots::write_all(run, &sums, tmp.path())?;
+    // Swap the finished directory in: the old report (if any) is moved aside first and removed
+    // only once the new one is in place.
+    let tmp_path = tmp.keep();
+    let backup = parent.join(format!(".{name}.old-{}", std::process::id()));
+    let had_old = out.exists();
+    if had_old {
+        std::fs::rename(out, &backup).map_err(|e| EvalError::io(out, e))?;
+    }
+    if let Err(e) = std::fs::rename(&tmp_path, out) {
+        if had_old {
+            let _ = std::fs::rename(&backup, out);
+        }
+        let _ = std::fs::remove_dir_all(&tmp_path);
+        return Err(EvalError::io(out, e));
+    }
+    if had_old {
+        std::fs::remove_dir_all(&backup).map_err(|e| EvalError::io(&backup, e))?;
+    }
+    Ok(md)
+}
