@@ -1,6 +1,7 @@
 //! One integration-test binary; each topic is a module (ripgrep's layout).
 mod cli;
 mod env;
+mod evalnav;
 mod features;
 mod fixtures;
 mod index;

@@ -3,7 +3,9 @@
 //!
 //! 1. `vloc doom export` of the map into `data/<wad>-<map>` (+ `static-maps/<wad>-<map>`);
 //! 2. `vloc index build` of its localization images (`loc/`) into `index/<wad>-<map>`;
-//! 3. `vloc eval localization` of a seeded sample of grid-state views against that index.
+//! 3. `vloc eval localization` of a seeded sample of grid-state views against that index;
+//! 4. a short `vloc eval nav --protocol ignet` comparison (lb, lb-offline, oracle, random) on
+//!    the same export and index, into `reports/demo`.
 //!
 //! After it, `vloc serve` (no arguments) serves that index and map.
 
@@ -36,6 +38,12 @@ pub struct DemoArgs {
     pub queries: usize,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Episodes per difficulty bin of the closing IG-Net-protocol comparison (0 = skip it).
+    #[arg(long, default_value_t = 5)]
+    pub compare_episodes: usize,
+    /// Report directory of the comparison.
+    #[arg(long, default_value = "reports/demo")]
+    pub compare_out: PathBuf,
     /// Redo every stage even when its artifact exists.
     #[arg(long)]
     pub force: bool,
@@ -44,7 +52,7 @@ pub struct DemoArgs {
 pub fn run(a: DemoArgs) -> anyhow::Result<()> {
     let name = format!("{}-{}", a.wad, a.map).to_lowercase();
     let out = a.data.join(&name);
-    eprintln!("[1/3] export {} {} -> {}", a.wad, a.map, out.display());
+    eprintln!("[1/4] export {} {} -> {}", a.wad, a.map, out.display());
     let export = match ExportDir::open(&out) {
         Ok(e) if !a.force => {
             println!("reusing the export {} ({} states; --force to redo)", out.display(), e.states.len());
@@ -59,7 +67,7 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
     };
 
     let index_path = a.index_dir.join(&name);
-    eprintln!("[2/3] index {} -> {}", out.join("loc").display(), index_path.display());
+    eprintln!("[2/4] index {} -> {}", out.join("loc").display(), index_path.display());
     let extractor = crate::features::load(&a.model, None)?;
     let index = match PlaceIndex::load(&index_path) {
         Ok(idx) if !a.force && idx.check_model(extractor.as_ref()).is_ok() => {
@@ -77,7 +85,7 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
         }
     };
 
-    eprintln!("[3/3] localization of grid-state views against the index");
+    eprintln!("[3/4] localization of grid-state views against the index");
     let mut queries: PosedImageSet = export.grid_set()?;
     if a.queries > 0 && a.queries < queries.entries.len() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(a.seed);
@@ -88,6 +96,37 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
     let rep = crate::localize::eval::evaluate(&loc, &index_path.display().to_string(), &queries, 16, true)?;
     print!("{}", rep.to_markdown());
     println!();
+    drop(loc);
+
+    if a.compare_episodes > 0 {
+        eprintln!("[4/4] IG-Net-protocol comparison, {} episodes per bin -> {}", a.compare_episodes, a.compare_out.display());
+        let nav = super::eval::NavArgs {
+            // The export and index of stages 1-2, whatever their settings.
+            env: format!("grid:{}", out.display()),
+            protocol: "ignet".into(),
+            agents: "lb,lb-offline,oracle,random".into(),
+            episodes: Some(a.compare_episodes),
+            seed: Some(a.seed),
+            episodes_file: None,
+            max_steps: None,
+            success_radius: None,
+            success_steps: None,
+            bin_edges: None,
+            out: a.compare_out.clone(),
+            model: a.model.clone(),
+            index: Some(index_path.clone()),
+            data_dir: a.data.clone(),
+            index_dir: a.index_dir.clone(),
+            cell: 1.0,
+            loc_density: 1.0,
+            export_seed: a.seed,
+            max_cells: 0,
+        };
+        let (run, tables) = super::eval::run_nav_quiet(&nav, true)?;
+        print!("{tables}");
+        let rate: Vec<String> = run.timing.iter().map(|t| format!("{} {:.2}", t.agent, t.episodes_per_s)).collect();
+        println!("\nepisodes/s: {}; full report in {} (IG-Net protocol: vloc eval nav --env doom:{}:{} --protocol ignet --out reports/NAME)", rate.join(", "), a.compare_out.display(), a.wad, a.map);
+    }
     println!("Serve it: cargo run --release -- serve   (index {}, map static-maps/{name}/map.yaml)", index_path.display());
     Ok(())
 }

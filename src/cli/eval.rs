@@ -35,7 +35,7 @@ pub struct NavArgs {
     #[arg(long)]
     pub success_steps: Option<u32>,
     /// IG-Net bin edges in metres, easy,medium,hard lower bounds (default the paper's 15,40,80).
-    #[arg(long, value_delimiter = ',', num_args = 3)]
+    #[arg(long, value_delimiter = ',')]
     pub bin_edges: Option<Vec<f64>>,
     /// Report directory (replaced atomically).
     #[arg(long)]
@@ -88,7 +88,10 @@ pub fn run_nav_quiet(a: &NavArgs, progress: bool) -> anyhow::Result<(crate::eval
         settings.success_steps = s;
     }
     if let Some(e) = &a.bin_edges {
-        settings.bin_edges_m = [e[0], e[1], e[2]];
+        let [lo, mid, hi] = e[..] else {
+            return Err(crate::eval::EvalError::BadSettings(format!("--bin-edges {e:?}: expected exactly three distances in metres")).into());
+        };
+        settings.bin_edges_m = [lo, mid, hi];
     }
     settings.validate()?;
     let po = PrepareOptions {

@@ -1,0 +1,238 @@
+//! `vloc eval nav` (issue #7): the comparison harness on the small shared Freedoom export (60
+//! cells of freedoom2 MAP01, about 10 m across, so the IG-Net bins are scaled with
+//! `bin_edges_m` and the success radius is 1 m).
+//!
+//! Needs `.venv` (the export) and, for the LB agents, the EfficientNet-Lite0 weights.
+
+use crate::fixtures::{have_venv, shared};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+use vloc::eval::nav::{run, EpisodeResult, NavConfig, NavSettings, Protocol};
+use vloc::eval::prepare::{ensure_index, prepare, EnvSpec, PrepareOptions, PreparedEnv};
+
+fn have_weights() -> bool {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/efficientnet-lite0.safetensors");
+    if p.exists() {
+        return true;
+    }
+    if std::env::var_os("CI").is_some() {
+        panic!("{} is missing under CI: run ./setup.sh", p.display());
+    }
+    eprintln!("note: skipping: {} missing (run ./setup.sh)", p.display());
+    false
+}
+
+/// The shared export prepared once (its index built beside it), so that parallel tests do not
+/// race to build the same cached index.
+fn env() -> &'static PreparedEnv {
+    static ENV: OnceLock<PreparedEnv> = OnceLock::new();
+    ENV.get_or_init(|| {
+        let spec = EnvSpec::Grid { dir: shared().to_path_buf() };
+        let e = prepare(&spec, &PrepareOptions { progress: false, ..PrepareOptions::default() }).unwrap();
+        if have_weights() {
+            let export = vloc::dataset::export::ExportDir::open(&e.export_dir).unwrap();
+            let (dir, user) = e.index.clone().unwrap();
+            ensure_index(&export, &dir, vloc::features::DEFAULT_MODEL, user, false, &mut Vec::new()).unwrap();
+        }
+        e
+    })
+}
+
+fn small_ignet() -> NavSettings {
+    NavSettings { episodes: 3, max_steps: 60, success_radius: 1.0, bin_edges_m: [2.0, 4.0, 6.0], ..NavSettings::new(Protocol::Ignet) }
+}
+
+fn config(settings: NavSettings, agents: &[&str]) -> NavConfig {
+    NavConfig {
+        settings,
+        agents: agents.iter().map(|s| s.to_string()).collect(),
+        episodes_file: None,
+        model: vloc::features::DEFAULT_MODEL.into(),
+        progress: false,
+    }
+}
+
+/// Results without the wall times (the only field that may differ between identical runs).
+fn timeless(r: &[EpisodeResult]) -> Vec<EpisodeResult> {
+    r.iter().cloned().map(|mut r| {
+        r.wall_ms = 0.0;
+        r
+    }).collect()
+}
+
+#[test]
+fn same_seed_same_episodes_and_results_and_the_oracle_always_succeeds() {
+    if !have_venv() || !have_weights() {
+        return;
+    }
+    let cfg = config(small_ignet(), &["lb", "oracle", "random"]);
+    let a = run(env(), &cfg).unwrap();
+    let b = run(env(), &cfg).unwrap();
+    assert_eq!(a.set, b.set, "same seed, same episode set");
+    assert_eq!(a.set.episodes.len(), 9);
+    assert_eq!(timeless(&a.results), timeless(&b.results), "same seed, same results for lb, oracle, random");
+    assert_eq!(a.results.len(), 27);
+    let oracle: Vec<_> = a.results.iter().filter(|r| r.agent == "oracle").collect();
+    assert!(oracle.iter().all(|r| r.outcome.success && r.outcome.success_stop && r.error.is_none()), "oracle SR = 1.0");
+    // The LB localized at every re-plan and its errors were measured against the true pose.
+    let lb: Vec<_> = a.results.iter().filter(|r| r.agent == "lb").collect();
+    assert!(lb.iter().all(|r| !r.replans.is_empty() && r.replans.iter().all(|p| p.error_m.is_some_and(|e| e.is_finite()))));
+    assert!(lb.iter().all(|r| r.goal_loc_error_m.is_some()));
+    assert!(a.timing.iter().find(|t| t.agent == "lb").unwrap().memo.is_some());
+    // Another seed gives other episodes.
+    let mut other = small_ignet();
+    other.seed = 5;
+    let c = run(env(), &config(other, &["oracle"])).unwrap();
+    assert_ne!(c.set.episodes, a.set.episodes);
+    // Every trajectory starts at its episode's start and moves by the protocol's actions only.
+    for r in &a.results {
+        let ep = a.set.episodes.iter().find(|e| e.episode_id == r.episode_id).unwrap();
+        assert!((r.trajectory[0][0] - ep.start_position[0]).abs() < 1e-9);
+        assert!(r.actions.iter().all(|x| Protocol::Ignet.actions().contains(x)));
+        assert_eq!(r.trajectory.len(), r.actions.len() + 1);
+    }
+}
+
+#[test]
+fn rosano_protocol_oracle_reaches_every_goal_state_and_the_walker_is_seeded() {
+    if !have_venv() {
+        return;
+    }
+    let s = NavSettings { episodes: 6, max_steps: 400, ..NavSettings::new(Protocol::Rosano) };
+    let a = run(env(), &config(s.clone(), &["oracle", "random"])).unwrap();
+    let b = run(env(), &config(s, &["oracle", "random"])).unwrap();
+    assert_eq!(timeless(&a.results), timeless(&b.results));
+    let export = vloc::dataset::export::ExportDir::open(Path::new(&a.export_dir)).unwrap();
+    for r in &a.results {
+        let ep = a.set.episodes.iter().find(|e| e.episode_id == r.episode_id).unwrap();
+        if r.agent == "oracle" {
+            assert!(r.outcome.success, "{r:?}");
+            // Ends exactly on the goal state (position and heading).
+            let last = r.trajectory.last().unwrap();
+            let s = export.state_of_pose(&vloc::Pose::from_degrees(last[0], last[1], 0.0, last[2])).unwrap();
+            assert_eq!(Some(s as u32), ep.goal_state);
+        }
+        assert!(r.actions.len() <= 400);
+    }
+    assert!(a.results.iter().any(|r| r.agent == "random" && r.actions.contains(&vloc::Action::Backward)), "Rosano's walker uses backward");
+}
+
+fn vloc_cmd(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_vloc")).args(args).output().expect("run vloc")
+}
+
+fn grid_arg() -> String {
+    format!("grid:{}", env().export_dir.display())
+}
+
+const SMALL: [&str; 10] = ["--episodes", "2", "--max-steps", "40", "--success-radius", "1", "--bin-edges", "2,4,6", "--protocol", "ignet"];
+
+#[test]
+fn cli_writes_every_report_file_and_replays_its_episode_file() {
+    if !have_venv() {
+        return;
+    }
+    let d = tempfile::tempdir().unwrap();
+    let out1 = d.path().join("r1");
+    let g = grid_arg();
+    let mut args = vec!["eval", "nav", "--env", &g, "--agents", "oracle,random", "--out", out1.to_str().unwrap()];
+    args.extend(SMALL);
+    let o = vloc_cmd(&args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(stdout.contains("| oracle (OR) | 1.00 |"), "{stdout}");
+    for f in ["results.md", "episodes.jsonl", "trajectories.jsonl", "summary.json", "episodes.json", "sr_spl.png", "trajectories-oracle.png", "trajectories-random.png"] {
+        let p = out1.join(f);
+        assert!(p.is_file() && std::fs::metadata(&p).unwrap().len() > 0, "{f} missing");
+    }
+    let rows: Vec<serde_json::Value> =
+        std::fs::read_to_string(out1.join("episodes.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(rows.len(), 12);
+    let keys: Vec<&str> = rows[0].as_object().unwrap().keys().map(|k| k.as_str()).collect();
+    let mut want = vec![
+        "episode_id", "agent", "difficulty", "success", "success_stop", "spl", "ddr", "steps", "path_length_m",
+        "euclidean_distance", "geodesic_distance", "replans", "loops", "mean_loc_error_m", "wall_ms",
+    ];
+    let mut got = keys.clone();
+    got.sort();
+    want.sort();
+    assert_eq!(got, want, "the issue's episodes.jsonl fields");
+    let png = image::open(out1.join("sr_spl.png")).unwrap();
+    assert!(png.width() > 100);
+    // Replay the saved set: same episodes, same results; the report directory is replaced whole.
+    let out2 = d.path().join("r2");
+    let ep_file = out1.join("episodes.json");
+    let mut args = vec!["eval", "nav", "--env", &g, "--agents", "oracle,random", "--protocol", "ignet", "--out", out2.to_str().unwrap()];
+    args.extend(["--episodes-file", ep_file.to_str().unwrap()]);
+    let o = vloc_cmd(&args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let strip = |p: PathBuf| -> Vec<serde_json::Value> {
+        std::fs::read_to_string(p)
+            .unwrap()
+            .lines()
+            .map(|l| {
+                let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+                v.as_object_mut().unwrap().remove("wall_ms");
+                v
+            })
+            .collect()
+    };
+    assert_eq!(strip(out1.join("episodes.jsonl")), strip(out2.join("episodes.jsonl")));
+    assert_eq!(std::fs::read(out1.join("episodes.json")).unwrap(), std::fs::read(out2.join("episodes.json")).unwrap());
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out2.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["episodes"]["source"], ep_file.display().to_string());
+    // No temp or backup directories left beside the reports.
+    let names: Vec<String> = std::fs::read_dir(d.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().to_string()).collect();
+    assert_eq!(names.len(), 2, "{names:?}");
+}
+
+#[test]
+fn cli_bad_env_agent_and_episode_file_exit_2_with_clear_errors() {
+    if !have_venv() {
+        return;
+    }
+    let d = tempfile::tempdir().unwrap();
+    let out = d.path().join("r");
+    let out_s = out.to_str().unwrap();
+    let g = grid_arg();
+    let check = |extra: &[&str], env: &str, needle: &str| {
+        let mut args = vec!["eval", "nav", "--env", env, "--out", out_s];
+        args.extend(SMALL);
+        args.extend(extra);
+        let o = vloc_cmd(&args);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
+        assert!(err.contains(needle), "{args:?}: expected '{needle}' in: {err}");
+    };
+    check(&["--agents", "oracle"], "foo:bar", "expected doom:WAD:MAP");
+    check(&["--agents", "oracle"], "grid:/nonexistent/export", "/nonexistent/export");
+    check(&["--agents", "oracle,bogus"], &g, "agent spec 'bogus': unknown agent kind");
+    check(&["--agents", "oracle:x"], &g, "takes no argument");
+    check(&["--agents", "oracle,oracle"], &g, "listed twice");
+    let bad = d.path().join("bad.json");
+    std::fs::write(&bad, b"{\"episodes\": 3}").unwrap();
+    check(&["--agents", "oracle", "--episodes-file", bad.to_str().unwrap()], &g, "not a vloc episode set");
+    // A set from another map: its start is on no exported state of this one.
+    let mut set: serde_json::Value = serde_json::json!({
+        "protocol": "ignet", "seed": 0, "max_steps": 40,
+        "episodes": [{
+            "episode_id": "far", "scene_id": "x", "start_position": [500.0, 500.0, 0.0], "start_rotation": [0.0, 0.0, 0.0, 1.0],
+            "goals": [{"position": [1.0, 1.0, 0.0], "radius": 1.0}],
+            "info": {"geodesic_distance": null, "euclidean_distance": 700.0, "difficulty": "easy"},
+            "goal_yaw_deg": 0.0, "goal_image": null, "start_state": null, "goal_state": null
+        }]
+    });
+    std::fs::write(&bad, serde_json::to_vec(&set).unwrap()).unwrap();
+    check(&["--agents", "oracle", "--episodes-file", bad.to_str().unwrap()], &g, "episode 'far': start");
+    set["protocol"] = "rosano".into();
+    std::fs::write(&bad, serde_json::to_vec(&set).unwrap()).unwrap();
+    check(&["--agents", "oracle", "--episodes-file", bad.to_str().unwrap()], &g, "protocol 'rosano', but --protocol ignet");
+    // Bad settings.
+    for (flag, value, needle) in [("--bin-edges", "5,4,6", "three increasing distances"), ("--success-radius", "0", "expected a positive number")] {
+        let o = vloc_cmd(&["eval", "nav", "--env", &g, "--protocol", "ignet", "--agents", "oracle", flag, value, "--out", out_s]);
+        assert_eq!(o.status.code(), Some(2));
+        assert!(String::from_utf8_lossy(&o.stderr).contains(needle), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    assert!(!out.exists(), "nothing written on bad input");
+}
