@@ -285,7 +285,11 @@ impl<'a> AgentContext<'a> {
     fn lb(&mut self, spec: &str, graph: NavGraph) -> Result<NavAgent, EvalError> {
         let probe = Arc::new(LocProbe::default());
         let source = ProbedSource { memo: self.localizer()?, probe: probe.clone() };
-        let cfg = LbConfig { actions: self.settings.protocol.actions().to_vec(), seed: self.settings.seed, ..LbConfig::default() };
+        // The LB's escape moves draw from their own stream: with the walker's seed an LB without
+        // a plan would replay the random walker's moves exactly (correlated rows).
+        let tag = u64::from_str_radix(&crate::util::sha256_bytes(spec.as_bytes())[..16], 16).expect("sha256 is hex");
+        let seed = self.settings.seed ^ tag;
+        let cfg = LbConfig { actions: self.settings.protocol.actions().to_vec(), seed, ..LbConfig::default() };
         Ok(NavAgent { spec: spec.to_string(), agent: Box::new(LbAgent::new(Arc::new(graph), source, cfg)), probe: Some(probe) })
     }
 }
