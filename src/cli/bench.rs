@@ -26,6 +26,8 @@ pub enum BenchCmd {
     },
     /// HNSW vs exact search latency/recall, exact scan vs memory bandwidth, build cost.
     Index(super::bench_index::BenchIndexArgs),
+    /// IG-Net training step: ms per phase (batch, forward, backward, optimizer) at batch 16.
+    Ignet(super::bench_ignet::BenchIgnetArgs),
     /// Planner: cold Dijkstra at 10k/100k/1M states, goal trees, re-plans through a cached tree.
     Plan(super::bench_plan::BenchPlanArgs),
     /// Feature extractors at 224x224: images/s, ms/image, GFLOP/s at each batch size, next to
@@ -53,6 +55,7 @@ pub fn run(c: BenchCmd) -> anyhow::Result<()> {
         BenchCmd::Serve { index, queries, clients, requests, seconds, json } => bench_serve(index, queries, clients, requests, seconds, json),
         BenchCmd::Index(a) => super::bench_index::run(a),
         BenchCmd::Plan(a) => super::bench_plan::run(a),
+        BenchCmd::Ignet(a) => super::bench_ignet::run(a),
         BenchCmd::Features { models, batch, iters, no_reference, json } => {
             let mut cfg = BenchConfig::default();
             if let Some(m) = models {

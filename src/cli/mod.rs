@@ -5,6 +5,7 @@
 use clap::{Parser, Subcommand};
 
 mod bench;
+mod bench_ignet;
 mod bench_index;
 mod bench_plan;
 mod dataset;

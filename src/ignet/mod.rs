@@ -4,14 +4,17 @@
 //! Choices the paper leaves open are written down where they are made: token layout and sizes in
 //! `model`, target normalisation in `targets`, sampling and the epoch size in `train`.
 
+pub mod agent;
+pub mod bench;
 pub mod losses;
 pub mod model;
 pub mod targets;
 pub mod train;
 
+pub use agent::{IgNetAgent, IgNetAgentOptions};
 pub use losses::Ablation;
 pub use model::{IgNet, IgNetConfig};
-pub use train::{train, IgNetPolicy, NavTrajectory, TrainConfig, TrainData, TrainedIgNet};
+pub use train::{train, IgNetPolicy, NavTrajectory, PolicyOutput, TrainConfig, TrainData, TrainedIgNet};
 
 #[derive(Debug, thiserror::Error)]
 pub enum IgNetError {

@@ -106,6 +106,11 @@ impl Normalizer {
         d / self.planar_scale
     }
 
+    /// Undo `distance` (a predicted path length back to metres).
+    pub fn distance_to_metres(&self, v: f64) -> f64 {
+        v * self.planar_scale
+    }
+
     /// Undo `absolute` on a predicted 5-vector (for reporting predicted positions).
     pub fn denormalize_absolute(&self, v: [f64; 5]) -> Pose {
         Pose::new(

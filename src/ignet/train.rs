@@ -132,12 +132,16 @@ pub struct TrainedIgNet {
     pub train: TrainConfig,
     /// Per epoch: mean (total, action, relative, absolute, distance, local_path, global_path).
     pub history: Vec<[f64; 7]>,
+    /// sha256 of the encoder weights the training embeddings came from (recorded in the
+    /// checkpoint so the agent can warn when it embeds with different weights).
+    pub encoder_sha256: Option<String>,
 }
 
-struct Sampler<'a> {
+pub(crate) struct Sampler<'a> {
     data: &'a TrainData,
-    norm: Normalizer,
+    pub(crate) norm: Normalizer,
     cfg: &'a TrainConfig,
+    dev: Device,
     /// Cumulative navigation step counts, for uniform sampling over steps.
     cum_steps: Vec<usize>,
     rng: ChaCha8Rng,
@@ -149,14 +153,21 @@ fn gauss(rng: &mut ChaCha8Rng) -> f64 {
 }
 
 impl<'a> Sampler<'a> {
-    fn new(data: &'a TrainData, cfg: &'a TrainConfig) -> Self {
+    pub(crate) fn new(data: &'a TrainData, cfg: &'a TrainConfig, dev: &Device) -> candle_core::Result<Self> {
         let mut cum = Vec::with_capacity(data.trajectories.len());
         let mut acc = 0;
         for t in &data.trajectories {
             acc += t.actions.len();
             cum.push(acc);
         }
-        Self { data, norm: Normalizer::fit(&data.all_poses()), cfg, cum_steps: cum, rng: ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x9e37_79b9) }
+        Ok(Self {
+            data,
+            norm: Normalizer::fit(&data.all_poses()),
+            cfg,
+            dev: dev.clone(),
+            cum_steps: cum,
+            rng: ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x9e37_79b9),
+        })
     }
 
     fn noisy(&mut self, mut v: [f64; 5]) -> [f64; 5] {
@@ -169,7 +180,8 @@ impl<'a> Sampler<'a> {
     }
 
     /// Build one batch: (current rows, goal rows, targets as flat vectors).
-    fn batch(&mut self, b: usize, dev: &Device) -> candle_core::Result<(Tensor, Tensor, Targets)> {
+    pub(crate) fn batch(&mut self, b: usize) -> candle_core::Result<(Tensor, Tensor, Targets)> {
+        let dev = &self.dev.clone();
         let d = self.data.dim;
         let (mut cur, mut goal) = (Vec::with_capacity(b * d), Vec::with_capacity(b * d));
         let (mut rel, mut abs, mut dist, mut lp, mut gp, mut act, mut mask) =
@@ -231,6 +243,63 @@ impl<'a> Sampler<'a> {
     }
 }
 
+/// Adam as in A.1 (candle's AdamW without weight decay, default betas and eps).
+pub(crate) struct Adam {
+    inner: candle_nn::AdamW,
+}
+
+impl Adam {
+    pub(crate) fn new(vars: Vec<candle_core::Var>, lr: f64) -> candle_core::Result<Self> {
+        let params = candle_nn::ParamsAdamW { lr, weight_decay: 0.0, ..Default::default() };
+        Ok(Self { inner: candle_nn::AdamW::new(vars, params)? })
+    }
+
+    pub(crate) fn step(&mut self, grads: &candle_core::backprop::GradStore) -> candle_core::Result<()> {
+        self.inner.step(grads)
+    }
+}
+
+/// Synthetic data for tests and benchmarks: embeddings are a fixed random projection of the
+/// pose (so that position is recoverable from the embedding); `n_traj` trajectories walk east,
+/// turn left once and walk on; `n_pos` posed images on a small grid.
+pub fn synthetic_data(dim: usize, n_traj: usize, n_pos: usize, seed: u64) -> TrainData {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let proj: Vec<f32> = (0..dim * 4).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let mut embeddings = Vec::new();
+    let mut push = |p: &Pose| {
+        let f = [p.x as f32 / 10.0, p.y as f32 / 10.0, p.yaw.cos() as f32, p.yaw.sin() as f32];
+        let row = embeddings.len() / dim;
+        for i in 0..dim {
+            embeddings.push((0..4).map(|k| proj[i * 4 + k] * f[k]).sum());
+        }
+        row
+    };
+    let mut positions = Vec::new();
+    for i in 0..n_pos {
+        let p = Pose::new((i % 8) as f64, (i / 8) as f64, 0.0, (i % 4) as f64 * std::f64::consts::FRAC_PI_2);
+        positions.push((push(&p), p));
+    }
+    let mut trajectories = Vec::new();
+    for s in 0..n_traj {
+        let mut poses = vec![Pose::new(0.0, s as f64, 0.0, 0.0)];
+        let mut actions = Vec::new();
+        for k in 0..(3 + s % 6) {
+            let last = *poses.last().expect("non-empty");
+            if k == 2 {
+                actions.push(Action::TurnLeft);
+                poses.push(Pose::new(last.x, last.y, 0.0, std::f64::consts::FRAC_PI_2));
+            } else {
+                actions.push(Action::Forward);
+                let (s, c) = last.yaw.sin_cos();
+                poses.push(Pose::new(last.x + c, last.y + s, 0.0, last.yaw));
+            }
+        }
+        let emb = poses.iter().map(&mut push).collect();
+        trajectories.push(NavTrajectory { emb, poses, actions });
+    }
+    TrainData { embeddings, dim, positions, trajectories }
+}
+
 /// Train from scratch. `on_epoch(epoch, means)` is called after each epoch (progress, logging).
 pub fn train(
     data: &TrainData,
@@ -250,19 +319,18 @@ pub fn train(
     let model = IgNet::new(VarBuilder::from_varmap(&varmap, DType::F32, &dev), model_cfg)?;
     seeded_init(&varmap, cfg.seed, &dev)?;
     // Adam as in A.1 = AdamW without weight decay.
-    let params = candle_nn::ParamsAdamW { lr: cfg.lr, weight_decay: 0.0, ..Default::default() };
-    let mut opt = candle_nn::AdamW::new(varmap.all_vars(), params)?;
-    let mut sampler = Sampler::new(data, cfg);
+    let mut opt = Adam::new(varmap.all_vars(), cfg.lr)?;
+    let mut sampler = Sampler::new(data, cfg, &dev)?;
     let samples_per_epoch = data.nav_steps() + data.positions.len();
     let batches = samples_per_epoch.div_ceil(cfg.batch_size);
     let mut history = Vec::with_capacity(cfg.epochs);
     for epoch in 0..cfg.epochs {
         let mut sums = [0.0; 7];
         for _ in 0..batches {
-            let (cur, goal, t) = sampler.batch(cfg.batch_size, &dev)?;
+            let (cur, goal, t) = sampler.batch(cfg.batch_size)?;
             let out = model.forward(&cur, &goal)?;
             let l = losses(&out, &t, cfg.ablation)?;
-            opt.backward_step(&l.total)?;
+            opt.step(&l.total.backward()?)?;
             for (s, v) in sums.iter_mut().zip(l.values()?) {
                 *s += v;
             }
@@ -274,12 +342,13 @@ pub fn train(
         on_epoch(epoch, &means);
         history.push(means);
     }
-    Ok(TrainedIgNet { varmap, model, normalizer: sampler.norm, train: cfg.clone(), history })
+    Ok(TrainedIgNet { varmap, model, normalizer: sampler.norm, train: cfg.clone(), history, encoder_sha256: None })
 }
 
 const META_CONFIG: &str = "vloc.ignet.config";
 const META_NORMALIZER: &str = "vloc.ignet.normalizer";
 const META_TRAIN: &str = "vloc.ignet.train";
+const META_ENCODER_SHA: &str = "vloc.ignet.encoder_sha256";
 
 impl TrainedIgNet {
     /// Save the weights as safetensors with the model config, normaliser and training settings
@@ -302,6 +371,9 @@ impl TrainedIgNet {
         meta.insert(META_CONFIG.to_string(), serde_json::to_string(&self.model.config).expect("json"));
         meta.insert(META_NORMALIZER.to_string(), serde_json::to_string(&self.normalizer).expect("json"));
         meta.insert(META_TRAIN.to_string(), serde_json::to_string(&self.train).expect("json"));
+        if let Some(sha) = &self.encoder_sha256 {
+            meta.insert(META_ENCODER_SHA.to_string(), sha.clone());
+        }
         let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| IgNetError::Checkpoint { path: path.display().to_string(), message: e.to_string() })?;
         crate::util::write_atomic(path, &bytes).map_err(|e| IgNetError::Checkpoint { path: path.display().to_string(), message: e.to_string() })
     }
@@ -312,6 +384,18 @@ pub struct IgNetPolicy {
     pub model: IgNet,
     pub normalizer: Normalizer,
     pub train: TrainConfig,
+    /// sha256 of the encoder weights used for the training embeddings, when recorded.
+    pub encoder_sha256: Option<String>,
+}
+
+/// What the policy reads from its heads for one (current, goal) pair.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PolicyOutput {
+    /// Softmax of the action head: forward, turn left, turn right.
+    pub probs: [f32; 3],
+    /// The navigation-distance head, denormalised to metres of path; `None` when the checkpoint
+    /// was trained on eq. (5) as printed (a sum of squared step lengths has no metre scale).
+    pub distance_m: Option<f64>,
 }
 
 impl IgNetPolicy {
@@ -328,11 +412,12 @@ impl IgNetPolicy {
         let tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)?;
         let vb = VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu);
         let model = IgNet::new(vb, &config).map_err(|e| bad(format!("weights do not match the config: {e}")))?;
-        Ok(Self { model, normalizer, train })
+        let encoder_sha256 = meta.get(META_ENCODER_SHA).cloned();
+        Ok(Self { model, normalizer, train, encoder_sha256 })
     }
 
-    /// Action probabilities (forward, turn left, turn right) for one (current, goal) pair.
-    pub fn action_probs(&self, current: &[f32], goal: &[f32]) -> Result<[f32; 3], IgNetError> {
+    /// Action probabilities and the predicted navigation distance for one (current, goal) pair.
+    pub fn predict(&self, current: &[f32], goal: &[f32]) -> Result<PolicyOutput, IgNetError> {
         let d = self.model.config.embed_dim;
         if current.len() != d || goal.len() != d {
             return Err(IgNetError::Data(format!("expected {d}-d embeddings, got {} and {}", current.len(), goal.len())));
@@ -341,7 +426,17 @@ impl IgNetPolicy {
         let g = Tensor::from_slice(goal, (1, d), &Device::Cpu)?;
         let out = self.model.forward(&c, &g)?;
         let p: Vec<f32> = candle_nn::ops::softmax_last_dim(&out.action)?.squeeze(0)?.to_vec1()?;
-        Ok([p[0], p[1], p[2]])
+        let dist = out.distance.squeeze(0)?.to_scalar::<f32>()? as f64;
+        let distance_m = match self.train.nav_distance {
+            NavDistance::PathLength => Some(self.normalizer.distance_to_metres(dist)),
+            NavDistance::AsPrinted => None,
+        };
+        Ok(PolicyOutput { probs: [p[0], p[1], p[2]], distance_m })
+    }
+
+    /// Action probabilities (forward, turn left, turn right) for one (current, goal) pair.
+    pub fn action_probs(&self, current: &[f32], goal: &[f32]) -> Result<[f32; 3], IgNetError> {
+        Ok(self.predict(current, goal)?.probs)
     }
 }
 
@@ -349,44 +444,8 @@ impl IgNetPolicy {
 mod tests {
     use super::*;
 
-    /// Synthetic data: embeddings are a fixed random projection of the pose (so that position is
-    /// recoverable from the embedding), trajectories walk east then turn left.
     fn synthetic(dim: usize) -> TrainData {
-        let mut rng = ChaCha8Rng::seed_from_u64(3);
-        let proj: Vec<f32> = (0..dim * 4).map(|_| rng.random_range(-1.0..1.0)).collect();
-        let mut embeddings = Vec::new();
-        let mut push = |p: &Pose| {
-            let f = [p.x as f32 / 10.0, p.y as f32 / 10.0, p.yaw.cos() as f32, p.yaw.sin() as f32];
-            let row = embeddings.len() / dim;
-            for i in 0..dim {
-                embeddings.push((0..4).map(|k| proj[i * 4 + k] * f[k]).sum());
-            }
-            row
-        };
-        let mut positions = Vec::new();
-        for i in 0..40 {
-            let p = Pose::new((i % 8) as f64, (i / 8) as f64, 0.0, (i % 4) as f64 * std::f64::consts::FRAC_PI_2);
-            positions.push((push(&p), p));
-        }
-        let mut trajectories = Vec::new();
-        for s in 0..6 {
-            let mut poses = vec![Pose::new(0.0, s as f64, 0.0, 0.0)];
-            let mut actions = Vec::new();
-            for k in 0..(3 + s) {
-                let last = *poses.last().unwrap();
-                if k == 2 {
-                    actions.push(Action::TurnLeft);
-                    poses.push(Pose::new(last.x, last.y, 0.0, std::f64::consts::FRAC_PI_2));
-                } else {
-                    actions.push(Action::Forward);
-                    let (s, c) = last.yaw.sin_cos();
-                    poses.push(Pose::new(last.x + c, last.y + s, 0.0, last.yaw));
-                }
-            }
-            let emb = poses.iter().map(&mut push).collect();
-            trajectories.push(NavTrajectory { emb, poses, actions });
-        }
-        TrainData { embeddings, dim, positions, trajectories }
+        synthetic_data(dim, 6, 40, 3)
     }
 
     #[test]

@@ -1,0 +1,40 @@
+//! `vloc bench ignet`: milliseconds per IG-Net training step by phase.
+
+use clap::Args;
+
+#[derive(Debug, Args)]
+pub struct BenchIgnetArgs {
+    #[arg(long, default_value_t = 16)]
+    batch: usize,
+    /// Timed steps (median reported).
+    #[arg(long, default_value_t = 100)]
+    steps: usize,
+    #[arg(long, default_value_t = 10)]
+    warmup: usize,
+    /// Embedding dimension (1280 = EfficientNet-Lite0, 768 = MAE ViT-B/16).
+    #[arg(long, default_value_t = 1280)]
+    embed_dim: usize,
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(a: BenchIgnetArgs) -> anyhow::Result<()> {
+    if a.batch == 0 || a.steps == 0 || a.embed_dim == 0 {
+        return Err(super::BadInput("--batch, --steps and --embed-dim must be positive".into()).into());
+    }
+    let t = crate::ignet::bench::bench_step(a.embed_dim, a.batch, a.steps, a.warmup)?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&t)?);
+    } else {
+        println!(
+            "IG-Net training step, batch {}, {} parameters, {} thread(s), median of {} steps:",
+            t.batch_size, t.parameters, t.threads, t.steps
+        );
+        println!("  batch      {:7.2} ms", t.batch_ms);
+        println!("  forward    {:7.2} ms (model + losses)", t.forward_ms);
+        println!("  backward   {:7.2} ms", t.backward_ms);
+        println!("  optimizer  {:7.2} ms", t.optimizer_ms);
+        println!("  total      {:7.2} ms/step", t.total_ms);
+    }
+    Ok(())
+}

@@ -1,0 +1,81 @@
+//! Training-step timing of IG-Net at the comparison configuration (`vloc bench ignet`): batch
+//! preparation, forward (model + losses), backward and optimizer step, each timed separately on
+//! synthetic data of the real shapes (1280-d embeddings, width 256, depth 4, 8 heads).
+
+use super::losses::losses;
+use super::model::{seeded_init, IgNet, IgNetConfig};
+use super::train::{synthetic_data, Adam, Sampler, TrainConfig};
+use super::IgNetError;
+use candle_core::{DType, Device};
+use candle_nn::{VarBuilder, VarMap};
+use serde::Serialize;
+use std::time::Instant;
+
+#[derive(Debug, Clone, Serialize)]
+pub struct StepTimes {
+    pub batch_size: usize,
+    pub steps: usize,
+    /// Median milliseconds per step of each phase.
+    pub batch_ms: f64,
+    pub forward_ms: f64,
+    pub backward_ms: f64,
+    pub optimizer_ms: f64,
+    pub total_ms: f64,
+    /// candle's matmul thread count during the run.
+    pub threads: usize,
+    pub parameters: usize,
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    if v.is_empty() {
+        f64::NAN
+    } else {
+        v[v.len() / 2]
+    }
+}
+
+/// Time `steps` training steps (after `warmup` untimed ones) at `batch_size`.
+pub fn bench_step(embed_dim: usize, batch_size: usize, steps: usize, warmup: usize) -> Result<StepTimes, IgNetError> {
+    let dev = Device::Cpu;
+    let data = synthetic_data(embed_dim, 200, 40, 7);
+    let cfg = TrainConfig { batch_size, ..TrainConfig::paper() };
+    let model_cfg = IgNetConfig::vloc_default("bench", embed_dim);
+    let varmap = VarMap::new();
+    let model = IgNet::new(VarBuilder::from_varmap(&varmap, DType::F32, &dev), &model_cfg)?;
+    seeded_init(&varmap, cfg.seed, &dev)?;
+    let parameters = varmap.all_vars().iter().map(|v| v.elem_count()).sum();
+    let mut opt = Adam::new(varmap.all_vars(), cfg.lr)?;
+    let mut sampler = Sampler::new(&data, &cfg, &dev)?;
+    let (mut tb, mut tf, mut tbw, mut to) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for i in 0..warmup + steps {
+        let t0 = Instant::now();
+        let (cur, goal, t) = sampler.batch(batch_size)?;
+        let t1 = Instant::now();
+        let out = model.forward(&cur, &goal)?;
+        let l = losses(&out, &t, cfg.ablation)?;
+        let t2 = Instant::now();
+        let grads = l.total.backward()?;
+        let t3 = Instant::now();
+        opt.step(&grads)?;
+        let t4 = Instant::now();
+        if i >= warmup {
+            tb.push((t1 - t0).as_secs_f64() * 1e3);
+            tf.push((t2 - t1).as_secs_f64() * 1e3);
+            tbw.push((t3 - t2).as_secs_f64() * 1e3);
+            to.push((t4 - t3).as_secs_f64() * 1e3);
+        }
+    }
+    let (batch_ms, forward_ms, backward_ms, optimizer_ms) = (median(&mut tb), median(&mut tf), median(&mut tbw), median(&mut to));
+    Ok(StepTimes {
+        batch_size,
+        steps,
+        batch_ms,
+        forward_ms,
+        backward_ms,
+        optimizer_ms,
+        total_ms: batch_ms + forward_ms + backward_ms + optimizer_ms,
+        threads: candle_core::utils::get_num_threads(),
+        parameters,
+    })
+}
