@@ -15,6 +15,7 @@ mod features;
 mod index;
 mod plan;
 mod serve;
+mod train;
 
 pub const EXIT_OK: i32 = 0;
 pub const EXIT_FAILURE: i32 = 1;
@@ -58,6 +59,9 @@ pub enum Command {
     Plan(plan::PlanArgs),
     /// The HTTP service: /localize, /plan, /episodes, /healthz, /readyz, /metrics, /openapi.json.
     Serve(serve::ServeArgs),
+    /// Train learned agents offline (IG-Net).
+    #[command(subcommand)]
+    Train(train::TrainCmd),
     /// Benchmarks printing measured figures.
     #[command(subcommand)]
     Bench(bench::BenchCmd),
@@ -90,6 +94,7 @@ pub fn main() -> i32 {
         Command::Eval(EvalCmd::Localization(a)) => index::run_eval(a),
         Command::Plan(a) => plan::run(a),
         Command::Serve(a) => serve::run(a),
+        Command::Train(c) => train::run(c),
         Command::Bench(c) => bench::run(c),
     };
     match result {
@@ -124,6 +129,9 @@ fn exit_code(e: &anyhow::Error) -> i32 {
             return EXIT_BAD_INPUT;
         }
         if let Some(e) = cause.downcast_ref::<crate::index::IndexError>() {
+            return if e.is_bad_input() { EXIT_BAD_INPUT } else { EXIT_FAILURE };
+        }
+        if let Some(e) = cause.downcast_ref::<crate::ignet::IgNetError>() {
             return if e.is_bad_input() { EXIT_BAD_INPUT } else { EXIT_FAILURE };
         }
         if let Some(e) = cause.downcast_ref::<crate::localize::LocalizeError>() {

@@ -6,8 +6,11 @@
 
 pub mod agent;
 pub mod bench;
+pub mod cache;
+pub mod data;
 pub mod losses;
 pub mod model;
+pub mod report;
 pub mod targets;
 pub mod train;
 
@@ -24,6 +27,24 @@ pub enum IgNetError {
     Checkpoint { path: String, message: String },
     #[error("training diverged (non-finite loss) in epoch {epoch}")]
     Diverged { epoch: usize },
+    #[error("dataset {path}: {message}")]
+    Dataset { path: String, message: String },
+    #[error(transparent)]
+    Export(#[from] crate::dataset::export::ExportError),
+    #[error(transparent)]
+    Features(#[from] crate::features::FeatureError),
     #[error("model: {0}")]
     Candle(#[from] candle_core::Error),
+}
+
+impl IgNetError {
+    /// Errors caused by the input (bad dataset, checkpoint, weights, images) rather than the task.
+    pub fn is_bad_input(&self) -> bool {
+        use crate::features::FeatureError as F;
+        match self {
+            IgNetError::Data(_) | IgNetError::Dataset { .. } | IgNetError::Checkpoint { .. } | IgNetError::Export(_) => true,
+            IgNetError::Features(f) => matches!(f, F::UnknownModel(_) | F::MissingWeights { .. } | F::BadWeights { .. } | F::BadImage { .. }),
+            IgNetError::Diverged { .. } | IgNetError::Candle(_) => false,
+        }
+    }
 }

@@ -15,7 +15,7 @@ use super::targets::{global_steps, local_steps, nav_distance, path_targets, NavD
 use super::IgNetError;
 use crate::geometry::{relative, Action, Pose};
 use candle_core::{DType, Device, Tensor};
-use candle_nn::{Optimizer, VarBuilder, VarMap};
+use candle_nn::{VarBuilder, VarMap};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -243,19 +243,118 @@ impl<'a> Sampler<'a> {
     }
 }
 
-/// Adam as in A.1 (candle's AdamW without weight decay, default betas and eps).
+/// Adam as in A.1: candle's `AdamW` update without weight decay (default betas 0.9 / 0.999,
+/// eps 1e-8), fused into one pass per parameter.
+///
+/// candle's `AdamW::step` runs ~12 tensor ops per parameter, each allocating and streaming the
+/// whole tensor (4M parameters: ~200 MB of memory traffic per step, the optimizer was a quarter
+/// of the step). This applies the same f32 operations in the same order to each element in
+/// place (so results are bit-identical to candle's; a test checks it), reading the parameter,
+/// gradient and moments once.
 pub(crate) struct Adam {
-    inner: candle_nn::AdamW,
+    vars: Vec<(candle_core::Var, AdamMoments)>,
+    lr: f64,
+    beta1: f64,
+    beta2: f64,
+    eps: f64,
+    step_t: i32,
+}
+
+struct AdamMoments {
+    m: std::sync::Mutex<Vec<f32>>,
+    v: std::sync::Mutex<Vec<f32>>,
+}
+
+/// One fused update; f32 constants as candle's `affine` casts them (`T::from_f64`).
+struct AdamUpdate<'a> {
+    mom: &'a AdamMoments,
+    beta1: f32,
+    one_minus_beta1: f32,
+    beta2: f32,
+    one_minus_beta2: f32,
+    scale_m: f32,
+    scale_v: f32,
+    eps: f32,
+    lr: f32,
+}
+
+impl candle_core::InplaceOp2 for AdamUpdate<'_> {
+    fn name(&self) -> &'static str {
+        "ignet-adam"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+    ) -> candle_core::Result<()> {
+        use candle_core::CpuStorage as S;
+        let (S::F32(theta), S::F32(g)) = (s1, s2) else { candle_core::bail!("ignet-adam: f32 parameters only") };
+        let (Some((t0, t1)), Some((g0, g1))) = (l1.contiguous_offsets(), l2.contiguous_offsets()) else {
+            candle_core::bail!("ignet-adam: contiguous parameter and gradient expected")
+        };
+        let (theta, g) = (&mut theta[t0..t1], &g[g0..g1]);
+        let mut m = self.mom.m.lock().expect("adam moments");
+        let mut v = self.mom.v.lock().expect("adam moments");
+        if theta.len() != g.len() || m.len() != g.len() {
+            candle_core::bail!("ignet-adam: {} parameters, {} gradients, {} moments", theta.len(), g.len(), m.len());
+        }
+        // Exactly candle's AdamW::step with weight_decay 0, element-wise: every `x * c` of a
+        // tensor by a scalar is candle's affine `x * c + 0`, `x + eps` is `x * 1 + eps`.
+        for i in 0..g.len() {
+            let gi = g[i];
+            let next_m = (m[i] * self.beta1 + 0.0) + (gi * self.one_minus_beta1 + 0.0);
+            let next_v = (v[i] * self.beta2 + 0.0) + ((gi * gi) * self.one_minus_beta2 + 0.0);
+            let m_hat = next_m * self.scale_m + 0.0;
+            let v_hat = next_v * self.scale_v + 0.0;
+            let next_theta = theta[i] * 1.0 + 0.0;
+            let adjusted = m_hat / (v_hat.sqrt() * 1.0 + self.eps);
+            theta[i] = next_theta - (adjusted * self.lr + 0.0);
+            m[i] = next_m;
+            v[i] = next_v;
+        }
+        Ok(())
+    }
 }
 
 impl Adam {
     pub(crate) fn new(vars: Vec<candle_core::Var>, lr: f64) -> candle_core::Result<Self> {
-        let params = candle_nn::ParamsAdamW { lr, weight_decay: 0.0, ..Default::default() };
-        Ok(Self { inner: candle_nn::AdamW::new(vars, params)? })
+        let d = candle_nn::ParamsAdamW::default();
+        let vars = vars
+            .into_iter()
+            .filter(|v| v.dtype() == DType::F32)
+            .map(|v| {
+                let n = v.elem_count();
+                (v, AdamMoments { m: std::sync::Mutex::new(vec![0.0; n]), v: std::sync::Mutex::new(vec![0.0; n]) })
+            })
+            .collect();
+        Ok(Self { vars, lr, beta1: d.beta1, beta2: d.beta2, eps: d.eps, step_t: 0 })
     }
 
     pub(crate) fn step(&mut self, grads: &candle_core::backprop::GradStore) -> candle_core::Result<()> {
-        self.inner.step(grads)
+        self.step_t += 1;
+        let scale_m = 1f64 / (1f64 - self.beta1.powi(self.step_t));
+        let scale_v = 1f64 / (1f64 - self.beta2.powi(self.step_t));
+        for (var, mom) in &self.vars {
+            if let Some(g) = grads.get(var.as_tensor()) {
+                let g = g.contiguous()?;
+                let op = AdamUpdate {
+                    mom,
+                    beta1: self.beta1 as f32,
+                    one_minus_beta1: (1.0 - self.beta1) as f32,
+                    beta2: self.beta2 as f32,
+                    one_minus_beta2: (1.0 - self.beta2) as f32,
+                    scale_m: scale_m as f32,
+                    scale_v: scale_v as f32,
+                    eps: self.eps as f32,
+                    lr: self.lr as f32,
+                };
+                var.as_tensor().inplace_op2(&g, &op)?;
+            }
+        }
+        Ok(())
     }
 }
 
@@ -305,7 +404,23 @@ pub fn train(
     data: &TrainData,
     model_cfg: &IgNetConfig,
     cfg: &TrainConfig,
+    on_epoch: impl FnMut(usize, &[f64; 7]),
+) -> Result<TrainedIgNet, IgNetError> {
+    train_with_progress(data, model_cfg, cfg, on_epoch, &indicatif::ProgressBar::hidden())
+}
+
+/// Optimizer steps per epoch: as many samples as the data holds (navigation steps + posed images).
+pub fn steps_per_epoch(data: &TrainData, batch_size: usize) -> usize {
+    (data.nav_steps() + data.positions.len()).div_ceil(batch_size.max(1))
+}
+
+/// [`train`], advancing `pb` by one per optimizer step (its length is set to the step count).
+pub fn train_with_progress(
+    data: &TrainData,
+    model_cfg: &IgNetConfig,
+    cfg: &TrainConfig,
     mut on_epoch: impl FnMut(usize, &[f64; 7]),
+    pb: &indicatif::ProgressBar,
 ) -> Result<TrainedIgNet, IgNetError> {
     data.validate()?;
     if model_cfg.embed_dim != data.dim {
@@ -321,8 +436,8 @@ pub fn train(
     // Adam as in A.1 = AdamW without weight decay.
     let mut opt = Adam::new(varmap.all_vars(), cfg.lr)?;
     let mut sampler = Sampler::new(data, cfg, &dev)?;
-    let samples_per_epoch = data.nav_steps() + data.positions.len();
-    let batches = samples_per_epoch.div_ceil(cfg.batch_size);
+    let batches = steps_per_epoch(data, cfg.batch_size);
+    pb.set_length((batches * cfg.epochs) as u64);
     let mut history = Vec::with_capacity(cfg.epochs);
     for epoch in 0..cfg.epochs {
         let mut sums = [0.0; 7];
@@ -334,6 +449,7 @@ pub fn train(
             for (s, v) in sums.iter_mut().zip(l.values()?) {
                 *s += v;
             }
+            pb.inc(1);
         }
         let means = sums.map(|s| s / batches as f64);
         if !means[0].is_finite() {
@@ -483,6 +599,46 @@ mod tests {
         assert_eq!(policy.train, cfg);
         std::fs::write(&p, b"garbage").unwrap();
         assert!(IgNetPolicy::load(&p).is_err());
+    }
+
+    /// The fused Adam gives bit-identical parameters to candle's AdamW (weight decay 0) over
+    /// several steps of real gradients.
+    #[test]
+    fn fused_adam_matches_candle_adamw_bit_for_bit() {
+        use candle_nn::Optimizer;
+        let data = synthetic(16);
+        let cfg = TrainConfig { lr: 1e-3, ..TrainConfig::paper() };
+        let dev = Device::Cpu;
+        let run = |fused: bool| -> Vec<Vec<f32>> {
+            let vm = VarMap::new();
+            let model = IgNet::new(VarBuilder::from_varmap(&vm, DType::F32, &dev), &IgNetConfig::tiny(16)).unwrap();
+            seeded_init(&vm, 1, &dev).unwrap();
+            let mut sampler = Sampler::new(&data, &cfg, &dev).unwrap();
+            let mut ours = Adam::new(vm.all_vars(), cfg.lr).unwrap();
+            let params = candle_nn::ParamsAdamW { lr: cfg.lr, weight_decay: 0.0, ..Default::default() };
+            let mut theirs = candle_nn::AdamW::new(vm.all_vars(), params).unwrap();
+            for _ in 0..5 {
+                let (c, g, t) = sampler.batch(8).unwrap();
+                let l = losses(&model.forward(&c, &g).unwrap(), &t, Ablation::None).unwrap();
+                let grads = l.total.backward().unwrap();
+                if fused {
+                    ours.step(&grads).unwrap();
+                } else {
+                    theirs.step(&grads).unwrap();
+                }
+            }
+            let data = vm.data().lock().unwrap();
+            let mut names: Vec<&String> = data.keys().collect();
+            names.sort();
+            names.iter().map(|n| data[*n].as_tensor().flatten_all().unwrap().to_vec1().unwrap()).collect()
+        };
+        let (a, b) = (run(true), run(false));
+        assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().zip(&b) {
+            let xb: Vec<u32> = x.iter().map(|v| v.to_bits()).collect();
+            let yb: Vec<u32> = y.iter().map(|v| v.to_bits()).collect();
+            assert_eq!(xb, yb);
+        }
     }
 
     #[test]

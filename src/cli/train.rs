@@ -1,0 +1,156 @@
+//! `vloc train ignet`: offline IG-Net training on a Freedoom export (embeddings cached beside
+//! the data), the checkpoint plus `losses.csv` / `losses.png` beside it.
+
+use crate::ignet::{self, targets::NavDistance, Ablation, IgNetConfig, TrainConfig};
+use clap::{Args, Subcommand, ValueEnum};
+use std::path::PathBuf;
+use std::time::Instant;
+
+#[derive(Debug, Subcommand)]
+pub enum TrainCmd {
+    /// Train IG-Net (paper A.1: Adam, lr 5e-5, batch 16, 100 epochs, p_pos 0.4, all weights 1).
+    Ignet(TrainIgnetArgs),
+}
+
+/// Eq. (5): path length (sum of step lengths, default) or the printed sum of squared lengths.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum Eq5 {
+    Length,
+    Printed,
+}
+
+#[derive(Debug, Args)]
+pub struct TrainIgnetArgs {
+    /// Freedoom export directory (vloc doom export) with offline/trajectories.csv and offline/positions/.
+    #[arg(long)]
+    data: PathBuf,
+    /// Checkpoint to write, e.g. models/ignet-freedoom2-map01.safetensors.
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 100)]
+    epochs: usize,
+    /// Table 4 row: none (IG-Net), aux (no auxiliary losses), position, path-dist.
+    #[arg(long, value_enum, default_value_t = Ablation::None)]
+    ablate: Ablation,
+    /// Table 3: std of Gaussian noise on the normalised position targets.
+    #[arg(long, default_value_t = 0.0)]
+    pos_noise: f64,
+    #[arg(long, value_enum, default_value_t = Eq5::Length)]
+    eq5: Eq5,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Frozen image encoder (efficientnet-lite0, mae-vit-b16, vgg16).
+    #[arg(long, default_value = crate::features::DEFAULT_MODEL)]
+    encoder: String,
+    /// Encoder weights (default: the manifest's file under models/).
+    #[arg(long)]
+    encoder_weights: Option<PathBuf>,
+    #[arg(long, default_value_t = 16)]
+    batch: usize,
+    #[arg(long, default_value_t = 5e-5)]
+    lr: f64,
+    /// Only embed the dataset into the cache (DIR/cache/) and stop.
+    #[arg(long)]
+    cache_only: bool,
+}
+
+pub fn run(c: TrainCmd) -> anyhow::Result<()> {
+    match c {
+        TrainCmd::Ignet(a) => run_ignet(a),
+    }
+}
+
+fn run_ignet(a: TrainIgnetArgs) -> anyhow::Result<()> {
+    let bad = |m: String| -> anyhow::Error { super::BadInput(m).into() };
+    if a.epochs == 0 || a.batch == 0 {
+        return Err(bad("--epochs and --batch must be positive".into()));
+    }
+    if !(a.lr > 0.0 && a.lr.is_finite()) || !(a.pos_noise >= 0.0 && a.pos_noise.is_finite()) {
+        return Err(bad(format!("--lr {} must be positive and --pos-noise {} non-negative", a.lr, a.pos_noise)));
+    }
+    if a.out.extension().and_then(|e| e.to_str()) != Some("safetensors") {
+        return Err(bad(format!("--out {}: expected a .safetensors path", a.out.display())));
+    }
+    let t0 = Instant::now();
+    let enc = crate::features::load(&a.encoder, a.encoder_weights.as_deref())?;
+    let (data, emb) = ignet::data::load_export(&a.data, enc.as_ref(), true)?;
+    eprintln!(
+        "{} images embedded by {} ({}-d) {} {} in {:.1} s; {} trajectories, {} posed images",
+        emb.key.images.len(),
+        enc.name(),
+        emb.dim(),
+        if emb.from_cache { "read from" } else { "and cached in" },
+        emb.path.display(),
+        t0.elapsed().as_secs_f64(),
+        data.trajectories.len(),
+        data.positions.len()
+    );
+    if a.cache_only {
+        return Ok(());
+    }
+    let cfg = TrainConfig {
+        epochs: a.epochs,
+        batch_size: a.batch,
+        lr: a.lr,
+        seed: a.seed,
+        ablation: a.ablate,
+        pos_noise: a.pos_noise,
+        nav_distance: match a.eq5 {
+            Eq5::Length => NavDistance::PathLength,
+            Eq5::Printed => NavDistance::AsPrinted,
+        },
+        ..TrainConfig::paper()
+    };
+    let model_cfg = IgNetConfig::vloc_default(enc.name(), emb.dim());
+    let steps = ignet::train::steps_per_epoch(&data, cfg.batch_size);
+    let pb = indicatif::ProgressBar::new((steps * cfg.epochs) as u64);
+    pb.set_style(
+        indicatif::ProgressStyle::with_template("{msg} [{bar:30}] step {pos}/{len} ({per_sec}, ETA {eta}) {elapsed_precise}")
+            .expect("static template")
+            .progress_chars("=> "),
+    );
+    pb.set_message(format!("epoch 1/{}", cfg.epochs));
+    let (csv_path, png_path) = ignet::report::loss_paths(&a.out);
+    let t1 = Instant::now();
+    let epochs = cfg.epochs;
+    let mut trained = ignet::train::train_with_progress(
+        &data,
+        &model_cfg,
+        &cfg,
+        |e, m| {
+            pb.set_message(format!("epoch {}/{epochs} loss {:.4} (action {:.4})", (e + 2).min(epochs), m[0], m[1]));
+            pb.println(format!(
+                "epoch {:3}: total {:.4} action {:.4} relative {:.4} absolute {:.4} distance {:.4} local {:.4} global {:.4}",
+                e + 1,
+                m[0],
+                m[1],
+                m[2],
+                m[3],
+                m[4],
+                m[5],
+                m[6]
+            ));
+        },
+        &pb,
+    )?;
+    pb.finish_and_clear();
+    let secs = t1.elapsed().as_secs_f64();
+    trained.encoder_sha256 = Some(enc.weights_sha256().to_string());
+    trained.save(&a.out)?;
+    ignet::report::write_losses_csv(&csv_path, &trained.history)?;
+    let title = format!("IG-Net losses: {} (ablate {:?})", a.data.display(), a.ablate);
+    ignet::report::plot_losses(&png_path, &trained.history, &title)?;
+    let last = trained.history.last().copied().unwrap_or([f64::NAN; 7]);
+    println!(
+        "trained {} epochs x {} steps (batch {}) in {:.1} s ({:.2} ms/step); final total {:.4} action {:.4}",
+        cfg.epochs,
+        steps,
+        cfg.batch_size,
+        secs,
+        secs * 1e3 / (steps * cfg.epochs) as f64,
+        last[0],
+        last[1]
+    );
+    println!("wrote {}, {}, {}", a.out.display(), csv_path.display(), png_path.display());
+    Ok(())
+}
