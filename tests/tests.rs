@@ -3,6 +3,7 @@ mod cli;
 mod env;
 mod features;
 mod fixtures;
+mod ignet;
 mod index;
 mod nav;
 mod plan;

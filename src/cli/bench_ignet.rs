@@ -34,7 +34,7 @@ pub fn run(a: BenchIgnetArgs) -> anyhow::Result<()> {
         println!("  forward    {:7.2} ms (model + losses)", t.forward_ms);
         println!("  backward   {:7.2} ms", t.backward_ms);
         println!("  optimizer  {:7.2} ms", t.optimizer_ms);
-        println!("  total      {:7.2} ms/step", t.total_ms);
+        println!("  total      {:7.2} ms/step (wall); {:.2} ms CPU/step (all threads)", t.total_ms, t.cpu_ms_per_step);
     }
     Ok(())
 }

@@ -6,6 +6,9 @@ use clap::{Args, Subcommand, ValueEnum};
 use std::path::PathBuf;
 use std::time::Instant;
 
+/// Epochs between the checkpoint snapshots of a running training.
+const SNAPSHOT_EVERY: usize = 5;
+
 #[derive(Debug, Subcommand)]
 pub enum TrainCmd {
     /// Train IG-Net (paper A.1: Adam, lr 5e-5, batch 16, 100 epochs, p_pos 0.4, all weights 1).
@@ -113,13 +116,14 @@ fn run_ignet(a: TrainIgnetArgs) -> anyhow::Result<()> {
     let (csv_path, png_path) = ignet::report::loss_paths(&a.out);
     let t1 = Instant::now();
     let epochs = cfg.epochs;
-    let mut trained = ignet::train::train_with_progress(
+    let sha = enc.weights_sha256().to_string();
+    let mut trained = ignet::train::train_with_snapshots(
         &data,
         &model_cfg,
         &cfg,
-        |e, m| {
+        |e, m, view| {
             pb.set_message(format!("epoch {}/{epochs} loss {:.4} (action {:.4})", (e + 2).min(epochs), m[0], m[1]));
-            pb.println(format!(
+            let line = format!(
                 "epoch {:3}: total {:.4} action {:.4} relative {:.4} absolute {:.4} distance {:.4} local {:.4} global {:.4}",
                 e + 1,
                 m[0],
@@ -129,7 +133,21 @@ fn run_ignet(a: TrainIgnetArgs) -> anyhow::Result<()> {
                 m[4],
                 m[5],
                 m[6]
-            ));
+            );
+            // Without a terminal (a background run) the bar is hidden: print the line instead.
+            if pb.is_hidden() {
+                eprintln!("{line}");
+            } else {
+                pb.println(line);
+            }
+            // A snapshot every SNAPSHOT_EVERY epochs (atomic; its config says how many epochs it
+            // holds), so a run stopped early leaves its last complete epochs usable.
+            if (e + 1) % SNAPSHOT_EVERY == 0 && e + 1 < epochs {
+                let done = TrainConfig { epochs: e + 1, ..view.train.clone() };
+                ignet::train::save_checkpoint(&a.out, view.varmap, view.config, view.normalizer, &done, Some(&sha))?;
+                ignet::report::write_losses_csv(&csv_path, view.history)?;
+            }
+            Ok(())
         },
         &pb,
     )?;

@@ -21,6 +21,8 @@ pub struct StepTimes {
     pub backward_ms: f64,
     pub optimizer_ms: f64,
     pub total_ms: f64,
+    /// Process CPU time (all threads) per step: stable on a shared machine where wall time is not.
+    pub cpu_ms_per_step: f64,
     /// candle's matmul thread count during the run.
     pub threads: usize,
     pub parameters: usize,
@@ -33,6 +35,15 @@ fn median(v: &mut [f64]) -> f64 {
     } else {
         v[v.len() / 2]
     }
+}
+
+/// User + system CPU time of this process, in ms.
+fn process_cpu_ms() -> f64 {
+    // SAFETY: getrusage only writes the struct it is given.
+    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
+    unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) };
+    let ms = |t: libc::timeval| t.tv_sec as f64 * 1e3 + t.tv_usec as f64 / 1e3;
+    ms(u.ru_utime) + ms(u.ru_stime)
 }
 
 /// Time `steps` training steps (after `warmup` untimed ones) at `batch_size`.
@@ -48,7 +59,11 @@ pub fn bench_step(embed_dim: usize, batch_size: usize, steps: usize, warmup: usi
     let mut opt = Adam::new(varmap.all_vars(), cfg.lr)?;
     let mut sampler = Sampler::new(&data, &cfg, &dev)?;
     let (mut tb, mut tf, mut tbw, mut to) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut cpu0 = 0.0;
     for i in 0..warmup + steps {
+        if i == warmup {
+            cpu0 = process_cpu_ms();
+        }
         let t0 = Instant::now();
         let (cur, goal, t) = sampler.batch(batch_size)?;
         let t1 = Instant::now();
@@ -66,6 +81,7 @@ pub fn bench_step(embed_dim: usize, batch_size: usize, steps: usize, warmup: usi
             to.push((t4 - t3).as_secs_f64() * 1e3);
         }
     }
+    let cpu_ms_per_step = (process_cpu_ms() - cpu0) / steps.max(1) as f64;
     let (batch_ms, forward_ms, backward_ms, optimizer_ms) = (median(&mut tb), median(&mut tf), median(&mut tbw), median(&mut to));
     Ok(StepTimes {
         batch_size,
@@ -75,6 +91,7 @@ pub fn bench_step(embed_dim: usize, batch_size: usize, steps: usize, warmup: usi
         backward_ms,
         optimizer_ms,
         total_ms: batch_ms + forward_ms + backward_ms + optimizer_ms,
+        cpu_ms_per_step,
         threads: candle_core::utils::get_num_threads(),
         parameters,
     })

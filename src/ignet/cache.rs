@@ -4,9 +4,14 @@
 //! `DIR/cache/ignet-embeddings-<model>-<sha256[..12]>.safetensors`, holding one `(n, dim)` f32
 //! tensor `embeddings` (row i = image i) and, in the header metadata, the encoder name, its
 //! weights' sha256, the dimension, and the image list (paths relative to `DIR`, with each file's
-//! byte size). Loading checks all of them against the request; any mismatch (another encoder,
-//! other weights, images added, removed, reordered or re-rendered to a different size) rebuilds
-//! the file. Written atomically (temp file + rename): a stopped run leaves no half cache.
+//! sha256). Loading checks all of them against the request; any mismatch (another encoder,
+//! other weights, images added, removed, reordered or re-rendered) rebuilds the file. Written
+//! atomically (temp file + rename): a stopped run leaves no half cache.
+//!
+//! Images with identical bytes are embedded once: an expert trajectory on the grid shows the
+//! same rendered state image as other trajectories through that state (on freedoom2 MAP01,
+//! 13942 offline images hold 5082 distinct files), and equal bytes decode to equal pixels, so
+//! this changes no value and cuts the CNN work 2.7x.
 
 use super::IgNetError;
 use crate::features::FeatureExtractor;
@@ -26,8 +31,8 @@ pub struct CacheKey {
     pub encoder: String,
     pub encoder_sha256: String,
     pub dim: usize,
-    /// (path relative to the dataset dir, file size in bytes), in row order.
-    pub images: Vec<(String, u64)>,
+    /// (path relative to the dataset dir, sha256 of the file), in row order.
+    pub images: Vec<(String, String)>,
 }
 
 /// Embeddings of a dataset's images, row-major `(images.len(), dim)`.
@@ -57,14 +62,18 @@ pub fn cache_path(dataset: &Path, encoder: &str, encoder_sha256: &str) -> PathBu
 }
 
 fn key_for(dataset: &Path, images: &[String], enc: &dyn FeatureExtractor) -> Result<CacheKey, IgNetError> {
-    let mut list = Vec::with_capacity(images.len());
-    for im in images {
-        let p = dataset.join(im);
-        let len = std::fs::metadata(&p)
-            .map_err(|e| IgNetError::Dataset { path: p.display().to_string(), message: format!("image listed by the dataset cannot be read: {e}") })?
-            .len();
-        list.push((im.clone(), len));
-    }
+    use rayon::prelude::*;
+    let list = images
+        .par_iter()
+        .map(|im| {
+            let p = dataset.join(im);
+            let sha = crate::util::sha256_file(&p).map_err(|e| IgNetError::Dataset {
+                path: p.display().to_string(),
+                message: format!("image listed by the dataset cannot be read: {e}"),
+            })?;
+            Ok((im.clone(), sha))
+        })
+        .collect::<Result<Vec<_>, IgNetError>>()?;
     Ok(CacheKey {
         format: FORMAT.into(),
         encoder: enc.name().to_string(),
@@ -124,9 +133,24 @@ pub fn embeddings(dataset: &Path, images: &[String], enc: &dyn FeatureExtractor,
     if let Some(data) = read(&path, &key)? {
         return Ok(Embeddings { key, data, path, from_cache: true });
     }
-    let pb = if progress { crate::util::progress(images.len() as u64, "embedding") } else { indicatif::ProgressBar::hidden() };
-    let mut data = Vec::with_capacity(images.len() * key.dim);
-    for chunk in images.chunks(CHUNK) {
+    // Distinct contents in first-seen order; `slot[i]` = the distinct image row i shows.
+    let mut first: HashMap<&str, usize> = HashMap::new();
+    let mut unique: Vec<&str> = Vec::new();
+    let slot: Vec<usize> = key
+        .images
+        .iter()
+        .enumerate()
+        .map(|(i, (_, sha))| {
+            *first.entry(sha.as_str()).or_insert_with(|| {
+                unique.push(images[i].as_str());
+                unique.len() - 1
+            })
+        })
+        .collect();
+    let pb = if progress { crate::util::progress(unique.len() as u64, "embedding") } else { indicatif::ProgressBar::hidden() };
+    let log_lines = progress && pb.is_hidden();
+    let mut distinct = Vec::with_capacity(unique.len() * key.dim);
+    for (c, chunk) in unique.chunks(CHUNK).enumerate() {
         let imgs = chunk
             .iter()
             .map(|im| crate::features::read_image(&dataset.join(im)))
@@ -135,9 +159,17 @@ pub fn embeddings(dataset: &Path, images: &[String], enc: &dyn FeatureExtractor,
             if e.len() != key.dim {
                 return Err(IgNetError::Data(format!("encoder {} returned a {}-d embedding, expected {}", enc.name(), e.len(), key.dim)));
             }
-            data.extend(e);
+            distinct.extend(e);
         }
         pb.inc(chunk.len() as u64);
+        // No terminal (a background run): a line every ~500 images instead of the bar.
+        if log_lines && (c + 1) % (500 / CHUNK) == 0 {
+            eprintln!("embedding: {}/{} distinct images", pb.position(), unique.len());
+        }
+    }
+    let mut data = Vec::with_capacity(images.len() * key.dim);
+    for &u in &slot {
+        data.extend_from_slice(&distinct[u * key.dim..(u + 1) * key.dim]);
     }
     pb.finish_and_clear();
     write(&path, &key, &data)?;

@@ -12,7 +12,7 @@
 
 use super::targets::N_PATH;
 use candle_core::{DType, Device, Module, Result, Tensor, D};
-use candle_nn::{layer_norm, linear, LayerNorm, Linear, VarBuilder};
+use candle_nn::{layer_norm, LayerNorm, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -37,6 +37,39 @@ impl IgNetConfig {
     /// A small configuration for tests.
     pub fn tiny(embed_dim: usize) -> Self {
         Self { encoder: "test".into(), embed_dim, width: 32, depth: 2, heads: 4, mlp_ratio: 2, n_actions: 3 }
+    }
+}
+
+/// A linear layer computed as `y = (W x^T)^T + b` instead of candle's `x W^T + b`.
+///
+/// Same weights (`weight` (out, in), `bias` (out)), same products, bit-identical outputs. Why:
+/// gemm makes a row-major destination column-major by swapping the operands, so `x W^T` becomes
+/// `W x^T` with `W` as its left operand in row-major order, which gemm re-packs (a strided
+/// copy of the whole weight matrix) on every call. With only B x 3 = 48 rows of activations,
+/// that packing cost more than the multiply. Written as `(W x^T)^T`, the swap hands gemm `x`
+/// as the operand to pack: 48 rows instead of 256-1280. Measured per 48x256 @ 256x768 product
+/// (1 thread, forward + backward): 3.0 -> 1.8 ms of CPU.
+struct Linear {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+fn linear(input: usize, out: usize, vb: VarBuilder) -> Result<Linear> {
+    let l = candle_nn::linear(input, out, vb)?;
+    let bias = l.bias().cloned().ok_or_else(|| candle_core::Error::Msg("linear without bias".into()))?;
+    Ok(Linear { weight: l.weight().clone(), bias })
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims().to_vec();
+        let k = *dims.last().expect("linear input has a feature dim");
+        let rows = x.elem_count() / k.max(1);
+        let x2 = if x.is_contiguous() { x.reshape((rows, k))? } else { x.contiguous()?.reshape((rows, k))? };
+        let y = self.weight.matmul(&x2.t()?)?.t()?.broadcast_add(&self.bias)?;
+        let mut out = dims;
+        *out.last_mut().expect("non-empty") = self.weight.dim(0)?;
+        y.reshape(out)
     }
 }
 

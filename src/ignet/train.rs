@@ -422,6 +422,31 @@ pub fn train_with_progress(
     mut on_epoch: impl FnMut(usize, &[f64; 7]),
     pb: &indicatif::ProgressBar,
 ) -> Result<TrainedIgNet, IgNetError> {
+    train_with_snapshots(data, model_cfg, cfg, |e, m, _| {
+        on_epoch(e, m);
+        Ok(())
+    }, pb)
+}
+
+/// What a snapshot callback sees after each epoch: the weights so far and what a checkpoint needs.
+pub struct EpochView<'a> {
+    pub varmap: &'a VarMap,
+    pub config: &'a IgNetConfig,
+    pub normalizer: &'a Normalizer,
+    pub train: &'a TrainConfig,
+    /// Epoch means so far, this epoch's last.
+    pub history: &'a [[f64; 7]],
+}
+
+/// [`train_with_progress`] whose per-epoch callback also sees the model (to save snapshots, so
+/// that a long run stopped early still leaves its last complete epochs on disk).
+pub fn train_with_snapshots(
+    data: &TrainData,
+    model_cfg: &IgNetConfig,
+    cfg: &TrainConfig,
+    mut on_epoch: impl FnMut(usize, &[f64; 7], &EpochView) -> Result<(), IgNetError>,
+    pb: &indicatif::ProgressBar,
+) -> Result<TrainedIgNet, IgNetError> {
     data.validate()?;
     if model_cfg.embed_dim != data.dim {
         return Err(IgNetError::Data(format!("model expects {}-d embeddings, data has {}", model_cfg.embed_dim, data.dim)));
@@ -455,8 +480,9 @@ pub fn train_with_progress(
         if !means[0].is_finite() {
             return Err(IgNetError::Diverged { epoch });
         }
-        on_epoch(epoch, &means);
         history.push(means);
+        let view = EpochView { varmap: &varmap, config: &model.config, normalizer: &sampler.norm, train: cfg, history: &history };
+        on_epoch(epoch, &means, &view)?;
     }
     Ok(TrainedIgNet { varmap, model, normalizer: sampler.norm, train: cfg.clone(), history, encoder_sha256: None })
 }
@@ -470,7 +496,21 @@ impl TrainedIgNet {
     /// Save the weights as safetensors with the model config, normaliser and training settings
     /// in the header metadata (written to a temp file, then renamed).
     pub fn save(&self, path: &Path) -> Result<(), IgNetError> {
-        let data = self.varmap.data().lock().expect("varmap lock");
+        save_checkpoint(path, &self.varmap, &self.model.config, &self.normalizer, &self.train, self.encoder_sha256.as_deref())
+    }
+}
+
+/// Write a checkpoint from its parts (also used for the snapshots taken during training).
+pub fn save_checkpoint(
+    path: &Path,
+    varmap: &VarMap,
+    config: &IgNetConfig,
+    normalizer: &Normalizer,
+    train: &TrainConfig,
+    encoder_sha256: Option<&str>,
+) -> Result<(), IgNetError> {
+    {
+        let data = varmap.data().lock().expect("varmap lock");
         let mut names: Vec<&String> = data.keys().collect();
         names.sort();
         let mut buffers: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
@@ -484,11 +524,11 @@ impl TrainedIgNet {
             .map(|(n, s, b)| (n.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).expect("consistent view")))
             .collect();
         let mut meta = HashMap::new();
-        meta.insert(META_CONFIG.to_string(), serde_json::to_string(&self.model.config).expect("json"));
-        meta.insert(META_NORMALIZER.to_string(), serde_json::to_string(&self.normalizer).expect("json"));
-        meta.insert(META_TRAIN.to_string(), serde_json::to_string(&self.train).expect("json"));
-        if let Some(sha) = &self.encoder_sha256 {
-            meta.insert(META_ENCODER_SHA.to_string(), sha.clone());
+        meta.insert(META_CONFIG.to_string(), serde_json::to_string(config).expect("json"));
+        meta.insert(META_NORMALIZER.to_string(), serde_json::to_string(normalizer).expect("json"));
+        meta.insert(META_TRAIN.to_string(), serde_json::to_string(train).expect("json"));
+        if let Some(sha) = encoder_sha256 {
+            meta.insert(META_ENCODER_SHA.to_string(), sha.to_string());
         }
         let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| IgNetError::Checkpoint { path: path.display().to_string(), message: e.to_string() })?;
         crate::util::write_atomic(path, &bytes).map_err(|e| IgNetError::Checkpoint { path: path.display().to_string(), message: e.to_string() })
