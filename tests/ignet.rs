@@ -136,7 +136,7 @@ fn vloc(args: &[&str]) -> std::process::Output {
 }
 
 /// `vloc train ignet` on the small shared export (4 trajectories, 10 posed images, the real
-/// EfficientNet-Lite0 encoder, 3 epochs): checkpoint, losses.csv and losses.png are written;
+/// EfficientNet-Lite0 encoder, 3 epochs): the checkpoint and its losses.csv / losses.png are written;
 /// the second run reads the embedding cache; the agent loads the checkpoint and acts by argmax,
 /// deterministically.
 #[test]
@@ -154,7 +154,7 @@ fn train_cli_writes_checkpoint_and_curves_and_the_agent_acts() {
     assert!(o.status.success(), "{err}");
     assert!(err.contains("and cached in"), "{err}");
     assert!(out.is_file());
-    let csv = std::fs::read_to_string(d.path().join("models/losses.csv")).unwrap();
+    let csv = std::fs::read_to_string(d.path().join("models/ignet-small.losses.csv")).unwrap();
     let lines: Vec<&str> = csv.lines().collect();
     assert_eq!(lines[0], "epoch,total,action,relative,absolute,distance,local_path,global_path");
     assert_eq!(lines.len(), 4, "{csv}");
@@ -163,7 +163,7 @@ fn train_cli_writes_checkpoint_and_curves_and_the_agent_acts() {
         assert_eq!(v.len(), 8);
         assert!(v[1..].iter().all(|x| x.is_finite() && *x >= 0.0), "{l}");
     }
-    let png = image::open(d.path().join("models/losses.png")).unwrap();
+    let png = image::open(d.path().join("models/ignet-small.losses.png")).unwrap();
     assert!(png.width() > 100);
 
     // Second run: the embeddings come from the cache.

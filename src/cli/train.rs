@@ -1,5 +1,5 @@
 //! `vloc train ignet`: offline IG-Net training on a Freedoom export (embeddings cached beside
-//! the data), the checkpoint plus `losses.csv` / `losses.png` beside it.
+//! the data), the checkpoint plus `<stem>.losses.csv` / `<stem>.losses.png` beside it.
 
 use crate::ignet::{self, targets::NavDistance, Ablation, IgNetConfig, TrainConfig};
 use clap::{Args, Subcommand, ValueEnum};
@@ -117,6 +117,7 @@ fn run_ignet(a: TrainIgnetArgs) -> anyhow::Result<()> {
     let t1 = Instant::now();
     let epochs = cfg.epochs;
     let sha = enc.weights_sha256().to_string();
+    let title = format!("IG-Net losses: {} (ablate {:?})", a.data.display(), a.ablate);
     let mut trained = ignet::train::train_with_snapshots(
         &data,
         &model_cfg,
@@ -146,6 +147,7 @@ fn run_ignet(a: TrainIgnetArgs) -> anyhow::Result<()> {
                 let done = TrainConfig { epochs: e + 1, ..view.train.clone() };
                 ignet::train::save_checkpoint(&a.out, view.varmap, view.config, view.normalizer, &done, Some(&sha))?;
                 ignet::report::write_losses_csv(&csv_path, view.history)?;
+                ignet::report::plot_losses(&png_path, view.history, &title)?;
             }
             Ok(())
         },
@@ -156,7 +158,6 @@ fn run_ignet(a: TrainIgnetArgs) -> anyhow::Result<()> {
     trained.encoder_sha256 = Some(enc.weights_sha256().to_string());
     trained.save(&a.out)?;
     ignet::report::write_losses_csv(&csv_path, &trained.history)?;
-    let title = format!("IG-Net losses: {} (ablate {:?})", a.data.display(), a.ablate);
     ignet::report::plot_losses(&png_path, &trained.history, &title)?;
     let last = trained.history.last().copied().unwrap_or([f64::NAN; 7]);
     println!(

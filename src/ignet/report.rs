@@ -1,5 +1,7 @@
-//! Loss curves beside a checkpoint: `losses.csv` (one row per epoch, the mean of each term over
-//! the epoch) and `losses.png` (one line per term, log-scale y), both written atomically.
+//! Loss curves beside a checkpoint: `<stem>.losses.csv` (one row per epoch, the mean of each
+//! term over the epoch) and `<stem>.losses.png` (one line per term, log-scale y), both written
+//! atomically. The checkpoint's stem prefixes them because several checkpoints share `models/`
+//! (IG-Net and its ablations): plain `losses.csv` files would overwrite each other.
 
 use super::IgNetError;
 use std::path::{Path, PathBuf};
@@ -9,10 +11,11 @@ const TERMS: [&str; 7] = ["total", "action", "relative", "absolute", "distance",
 /// The font the plot's text is drawn with (read at run time: Debian's `fonts-dejavu-core`).
 pub const FONT: &str = "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf";
 
-/// `losses.csv` and `losses.png` in the checkpoint's directory.
+/// `<stem>.losses.csv` and `<stem>.losses.png` beside the checkpoint `<dir>/<stem>.safetensors`.
 pub fn loss_paths(checkpoint: &Path) -> (PathBuf, PathBuf) {
     let dir = checkpoint.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    (dir.join("losses.csv"), dir.join("losses.png"))
+    let stem = checkpoint.file_stem().and_then(|s| s.to_str()).unwrap_or("ignet");
+    (dir.join(format!("{stem}.losses.csv")), dir.join(format!("{stem}.losses.png")))
 }
 
 /// The CSV text of a loss history (epochs numbered from 1).
@@ -106,6 +109,13 @@ pub fn plot_losses(path: &Path, history: &[[f64; 7]], title: &str) -> Result<(),
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn curves_are_named_after_the_checkpoint() {
+        let (c, p) = loss_paths(Path::new("models/ignet-x.safetensors"));
+        assert_eq!(c, Path::new("models/ignet-x.losses.csv"));
+        assert_eq!(p, Path::new("models/ignet-x.losses.png"));
+    }
 
     #[test]
     fn csv_layout() {
