@@ -14,6 +14,9 @@ pub struct BenchIgnetArgs {
     /// Embedding dimension (1280 = EfficientNet-Lite0, 768 = MAE ViT-B/16).
     #[arg(long, default_value_t = 1280)]
     embed_dim: usize,
+    /// Also compare one linear layer's product, candle's x W^T vs our (W x^T)^T.
+    #[arg(long)]
+    linear: bool,
     #[arg(long)]
     json: bool,
 }
@@ -23,8 +26,9 @@ pub fn run(a: BenchIgnetArgs) -> anyhow::Result<()> {
         return Err(super::BadInput("--batch, --steps and --embed-dim must be positive".into()).into());
     }
     let t = crate::ignet::bench::bench_step(a.embed_dim, a.batch, a.steps, a.warmup)?;
+    let lin = if a.linear { crate::ignet::bench::bench_linear(a.steps.max(10))? } else { Vec::new() };
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&t)?);
+        println!("{}", serde_json::to_string_pretty(&serde_json::json!({"step": t, "linear": lin}))?);
     } else {
         println!(
             "IG-Net training step, batch {}, {} parameters, {} thread(s), median of {} steps:",
@@ -35,6 +39,15 @@ pub fn run(a: BenchIgnetArgs) -> anyhow::Result<()> {
         println!("  backward   {:7.2} ms", t.backward_ms);
         println!("  optimizer  {:7.2} ms", t.optimizer_ms);
         println!("  total      {:7.2} ms/step (wall); {:.2} ms CPU/step (all threads)", t.total_ms, t.cpu_ms_per_step);
+        if !lin.is_empty() {
+            println!("one linear product, CPU ms per call (this thread): candle x W^T vs ours (W x^T)^T");
+            for l in &lin {
+                println!(
+                    "  ({}, {}) x ({}, {})^T: forward {:.3} vs {:.3}, forward+backward {:.3} vs {:.3}, max |diff| {}",
+                    l.rows, l.input, l.output, l.input, l.candle_forward_ms, l.ours_forward_ms, l.candle_fwd_bwd_ms, l.ours_fwd_bwd_ms, l.max_abs_diff
+                );
+            }
+        }
     }
     Ok(())
 }

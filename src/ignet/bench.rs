@@ -96,3 +96,59 @@ pub fn bench_step(embed_dim: usize, batch_size: usize, steps: usize, warmup: usi
         parameters,
     })
 }
+
+/// One linear layer's product at IG-Net's shapes, candle's `x W^T` vs `ignet::model::Linear`'s
+/// `(W x^T)^T`: CPU ms (this thread) per call, forward and forward + backward, and the largest
+/// output difference (0: the same products).
+#[derive(Debug, Clone, Serialize)]
+pub struct LinearTimes {
+    pub rows: usize,
+    pub input: usize,
+    pub output: usize,
+    pub candle_forward_ms: f64,
+    pub ours_forward_ms: f64,
+    pub candle_fwd_bwd_ms: f64,
+    pub ours_fwd_bwd_ms: f64,
+    pub max_abs_diff: f32,
+}
+
+fn thread_cpu_ms() -> f64 {
+    let mut t = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime only writes the struct it is given.
+    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut t) };
+    t.tv_sec as f64 * 1e3 + t.tv_nsec as f64 / 1e6
+}
+
+fn per_call(n: usize, mut f: impl FnMut() -> candle_core::Result<()>) -> candle_core::Result<f64> {
+    for _ in 0..3 {
+        f()?;
+    }
+    let t = thread_cpu_ms();
+    for _ in 0..n {
+        f()?;
+    }
+    Ok((thread_cpu_ms() - t) / n as f64)
+}
+
+pub fn bench_linear(iters: usize) -> Result<Vec<LinearTimes>, IgNetError> {
+    use candle_core::{Tensor, Var};
+    let d = Device::Cpu;
+    let mut out = Vec::new();
+    for (m, k, n) in [(48usize, 256usize, 768usize), (48, 256, 1024), (48, 1024, 256), (32, 1280, 256)] {
+        let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (m, k), &d)?)?;
+        let w = Var::from_tensor(&Tensor::randn(0f32, 1.0, (n, k), &d)?)?;
+        let a = x.matmul(&w.t()?)?;
+        let c = w.matmul(&x.t()?)?.t()?;
+        out.push(LinearTimes {
+            rows: m,
+            input: k,
+            output: n,
+            candle_forward_ms: per_call(iters, || x.matmul(&w.t()?).map(|_| ()))?,
+            ours_forward_ms: per_call(iters, || w.matmul(&x.t()?)?.t()?.contiguous().map(|_| ()))?,
+            candle_fwd_bwd_ms: per_call(iters, || x.matmul(&w.t()?)?.sum_all()?.backward().map(|_| ()))?,
+            ours_fwd_bwd_ms: per_call(iters, || w.matmul(&x.t()?)?.t()?.sum_all()?.backward().map(|_| ()))?,
+            max_abs_diff: (&a - &c)?.abs()?.max_all()?.to_scalar::<f32>()?,
+        });
+    }
+    Ok(out)
+}
