@@ -4,6 +4,7 @@ mod env;
 mod evalnav;
 mod features;
 mod fixtures;
+mod ignet;
 mod index;
 mod nav;
 mod plan;

@@ -4,14 +4,20 @@
 //! Choices the paper leaves open are written down where they are made: token layout and sizes in
 //! `model`, target normalisation in `targets`, sampling and the epoch size in `train`.
 
+pub mod agent;
+pub mod bench;
+pub mod cache;
+pub mod data;
 pub mod losses;
 pub mod model;
+pub mod report;
 pub mod targets;
 pub mod train;
 
+pub use agent::{IgNetAgent, IgNetAgentOptions};
 pub use losses::Ablation;
 pub use model::{IgNet, IgNetConfig};
-pub use train::{train, IgNetPolicy, NavTrajectory, TrainConfig, TrainData, TrainedIgNet};
+pub use train::{train, IgNetPolicy, NavTrajectory, PolicyOutput, TrainConfig, TrainData, TrainedIgNet};
 
 #[derive(Debug, thiserror::Error)]
 pub enum IgNetError {
@@ -21,6 +27,24 @@ pub enum IgNetError {
     Checkpoint { path: String, message: String },
     #[error("training diverged (non-finite loss) in epoch {epoch}")]
     Diverged { epoch: usize },
+    #[error("dataset {path}: {message}")]
+    Dataset { path: String, message: String },
+    #[error(transparent)]
+    Export(#[from] crate::dataset::export::ExportError),
+    #[error(transparent)]
+    Features(#[from] crate::features::FeatureError),
     #[error("model: {0}")]
     Candle(#[from] candle_core::Error),
+}
+
+impl IgNetError {
+    /// Errors caused by the input (bad dataset, checkpoint, weights, images) rather than the task.
+    pub fn is_bad_input(&self) -> bool {
+        use crate::features::FeatureError as F;
+        match self {
+            IgNetError::Data(_) | IgNetError::Dataset { .. } | IgNetError::Checkpoint { .. } | IgNetError::Export(_) => true,
+            IgNetError::Features(f) => matches!(f, F::UnknownModel(_) | F::MissingWeights { .. } | F::BadWeights { .. } | F::BadImage { .. }),
+            IgNetError::Diverged { .. } | IgNetError::Candle(_) => false,
+        }
+    }
 }

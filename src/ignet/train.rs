@@ -15,7 +15,7 @@ use super::targets::{global_steps, local_steps, nav_distance, path_targets, NavD
 use super::IgNetError;
 use crate::geometry::{relative, Action, Pose};
 use candle_core::{DType, Device, Tensor};
-use candle_nn::{Optimizer, VarBuilder, VarMap};
+use candle_nn::{VarBuilder, VarMap};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -132,12 +132,16 @@ pub struct TrainedIgNet {
     pub train: TrainConfig,
     /// Per epoch: mean (total, action, relative, absolute, distance, local_path, global_path).
     pub history: Vec<[f64; 7]>,
+    /// sha256 of the encoder weights the training embeddings came from (recorded in the
+    /// checkpoint so the agent can warn when it embeds with different weights).
+    pub encoder_sha256: Option<String>,
 }
 
-struct Sampler<'a> {
+pub(crate) struct Sampler<'a> {
     data: &'a TrainData,
-    norm: Normalizer,
+    pub(crate) norm: Normalizer,
     cfg: &'a TrainConfig,
+    dev: Device,
     /// Cumulative navigation step counts, for uniform sampling over steps.
     cum_steps: Vec<usize>,
     rng: ChaCha8Rng,
@@ -149,14 +153,21 @@ fn gauss(rng: &mut ChaCha8Rng) -> f64 {
 }
 
 impl<'a> Sampler<'a> {
-    fn new(data: &'a TrainData, cfg: &'a TrainConfig) -> Self {
+    pub(crate) fn new(data: &'a TrainData, cfg: &'a TrainConfig, dev: &Device) -> candle_core::Result<Self> {
         let mut cum = Vec::with_capacity(data.trajectories.len());
         let mut acc = 0;
         for t in &data.trajectories {
             acc += t.actions.len();
             cum.push(acc);
         }
-        Self { data, norm: Normalizer::fit(&data.all_poses()), cfg, cum_steps: cum, rng: ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x9e37_79b9) }
+        Ok(Self {
+            data,
+            norm: Normalizer::fit(&data.all_poses()),
+            cfg,
+            dev: dev.clone(),
+            cum_steps: cum,
+            rng: ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x9e37_79b9),
+        })
     }
 
     fn noisy(&mut self, mut v: [f64; 5]) -> [f64; 5] {
@@ -169,7 +180,8 @@ impl<'a> Sampler<'a> {
     }
 
     /// Build one batch: (current rows, goal rows, targets as flat vectors).
-    fn batch(&mut self, b: usize, dev: &Device) -> candle_core::Result<(Tensor, Tensor, Targets)> {
+    pub(crate) fn batch(&mut self, b: usize) -> candle_core::Result<(Tensor, Tensor, Targets)> {
+        let dev = &self.dev.clone();
         let d = self.data.dim;
         let (mut cur, mut goal) = (Vec::with_capacity(b * d), Vec::with_capacity(b * d));
         let (mut rel, mut abs, mut dist, mut lp, mut gp, mut act, mut mask) =
@@ -231,12 +243,209 @@ impl<'a> Sampler<'a> {
     }
 }
 
+/// Adam as in A.1: candle's `AdamW` update without weight decay (default betas 0.9 / 0.999,
+/// eps 1e-8), fused into one pass per parameter.
+///
+/// candle's `AdamW::step` runs ~12 tensor ops per parameter, each allocating and streaming the
+/// whole tensor (4M parameters: ~200 MB of memory traffic per step, the optimizer was a quarter
+/// of the step). This applies the same f32 operations in the same order to each element in
+/// place (so results are bit-identical to candle's; a test checks it), reading the parameter,
+/// gradient and moments once.
+pub(crate) struct Adam {
+    vars: Vec<(candle_core::Var, AdamMoments)>,
+    lr: f64,
+    beta1: f64,
+    beta2: f64,
+    eps: f64,
+    step_t: i32,
+}
+
+struct AdamMoments {
+    m: std::sync::Mutex<Vec<f32>>,
+    v: std::sync::Mutex<Vec<f32>>,
+}
+
+/// One fused update; f32 constants as candle's `affine` casts them (`T::from_f64`).
+struct AdamUpdate<'a> {
+    mom: &'a AdamMoments,
+    beta1: f32,
+    one_minus_beta1: f32,
+    beta2: f32,
+    one_minus_beta2: f32,
+    scale_m: f32,
+    scale_v: f32,
+    eps: f32,
+    lr: f32,
+}
+
+impl candle_core::InplaceOp2 for AdamUpdate<'_> {
+    fn name(&self) -> &'static str {
+        "ignet-adam"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+    ) -> candle_core::Result<()> {
+        use candle_core::CpuStorage as S;
+        let (S::F32(theta), S::F32(g)) = (s1, s2) else { candle_core::bail!("ignet-adam: f32 parameters only") };
+        let (Some((t0, t1)), Some((g0, g1))) = (l1.contiguous_offsets(), l2.contiguous_offsets()) else {
+            candle_core::bail!("ignet-adam: contiguous parameter and gradient expected")
+        };
+        let (theta, g) = (&mut theta[t0..t1], &g[g0..g1]);
+        let mut m = self.mom.m.lock().expect("adam moments");
+        let mut v = self.mom.v.lock().expect("adam moments");
+        if theta.len() != g.len() || m.len() != g.len() {
+            candle_core::bail!("ignet-adam: {} parameters, {} gradients, {} moments", theta.len(), g.len(), m.len());
+        }
+        // Exactly candle's AdamW::step with weight_decay 0, element-wise: every `x * c` of a
+        // tensor by a scalar is candle's affine `x * c + 0`, `x + eps` is `x * 1 + eps`.
+        for i in 0..g.len() {
+            let gi = g[i];
+            let next_m = (m[i] * self.beta1 + 0.0) + (gi * self.one_minus_beta1 + 0.0);
+            let next_v = (v[i] * self.beta2 + 0.0) + ((gi * gi) * self.one_minus_beta2 + 0.0);
+            let m_hat = next_m * self.scale_m + 0.0;
+            let v_hat = next_v * self.scale_v + 0.0;
+            let next_theta = theta[i] * 1.0 + 0.0;
+            let adjusted = m_hat / (v_hat.sqrt() * 1.0 + self.eps);
+            theta[i] = next_theta - (adjusted * self.lr + 0.0);
+            m[i] = next_m;
+            v[i] = next_v;
+        }
+        Ok(())
+    }
+}
+
+impl Adam {
+    pub(crate) fn new(vars: Vec<candle_core::Var>, lr: f64) -> candle_core::Result<Self> {
+        let d = candle_nn::ParamsAdamW::default();
+        let vars = vars
+            .into_iter()
+            .filter(|v| v.dtype() == DType::F32)
+            .map(|v| {
+                let n = v.elem_count();
+                (v, AdamMoments { m: std::sync::Mutex::new(vec![0.0; n]), v: std::sync::Mutex::new(vec![0.0; n]) })
+            })
+            .collect();
+        Ok(Self { vars, lr, beta1: d.beta1, beta2: d.beta2, eps: d.eps, step_t: 0 })
+    }
+
+    pub(crate) fn step(&mut self, grads: &candle_core::backprop::GradStore) -> candle_core::Result<()> {
+        self.step_t += 1;
+        let scale_m = 1f64 / (1f64 - self.beta1.powi(self.step_t));
+        let scale_v = 1f64 / (1f64 - self.beta2.powi(self.step_t));
+        for (var, mom) in &self.vars {
+            if let Some(g) = grads.get(var.as_tensor()) {
+                let g = g.contiguous()?;
+                let op = AdamUpdate {
+                    mom,
+                    beta1: self.beta1 as f32,
+                    one_minus_beta1: (1.0 - self.beta1) as f32,
+                    beta2: self.beta2 as f32,
+                    one_minus_beta2: (1.0 - self.beta2) as f32,
+                    scale_m: scale_m as f32,
+                    scale_v: scale_v as f32,
+                    eps: self.eps as f32,
+                    lr: self.lr as f32,
+                };
+                var.as_tensor().inplace_op2(&g, &op)?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Synthetic data for tests and benchmarks: embeddings are a fixed random projection of the
+/// pose (so that position is recoverable from the embedding); `n_traj` trajectories walk east,
+/// turn left once and walk on; `n_pos` posed images on a small grid.
+pub fn synthetic_data(dim: usize, n_traj: usize, n_pos: usize, seed: u64) -> TrainData {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let proj: Vec<f32> = (0..dim * 4).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let mut embeddings = Vec::new();
+    let mut push = |p: &Pose| {
+        let f = [p.x as f32 / 10.0, p.y as f32 / 10.0, p.yaw.cos() as f32, p.yaw.sin() as f32];
+        let row = embeddings.len() / dim;
+        for i in 0..dim {
+            embeddings.push((0..4).map(|k| proj[i * 4 + k] * f[k]).sum());
+        }
+        row
+    };
+    let mut positions = Vec::new();
+    for i in 0..n_pos {
+        let p = Pose::new((i % 8) as f64, (i / 8) as f64, 0.0, (i % 4) as f64 * std::f64::consts::FRAC_PI_2);
+        positions.push((push(&p), p));
+    }
+    let mut trajectories = Vec::new();
+    for s in 0..n_traj {
+        let mut poses = vec![Pose::new(0.0, s as f64, 0.0, 0.0)];
+        let mut actions = Vec::new();
+        for k in 0..(3 + s % 6) {
+            let last = *poses.last().expect("non-empty");
+            if k == 2 {
+                actions.push(Action::TurnLeft);
+                poses.push(Pose::new(last.x, last.y, 0.0, std::f64::consts::FRAC_PI_2));
+            } else {
+                actions.push(Action::Forward);
+                let (s, c) = last.yaw.sin_cos();
+                poses.push(Pose::new(last.x + c, last.y + s, 0.0, last.yaw));
+            }
+        }
+        let emb = poses.iter().map(&mut push).collect();
+        trajectories.push(NavTrajectory { emb, poses, actions });
+    }
+    TrainData { embeddings, dim, positions, trajectories }
+}
+
 /// Train from scratch. `on_epoch(epoch, means)` is called after each epoch (progress, logging).
 pub fn train(
     data: &TrainData,
     model_cfg: &IgNetConfig,
     cfg: &TrainConfig,
+    on_epoch: impl FnMut(usize, &[f64; 7]),
+) -> Result<TrainedIgNet, IgNetError> {
+    train_with_progress(data, model_cfg, cfg, on_epoch, &indicatif::ProgressBar::hidden())
+}
+
+/// Optimizer steps per epoch: as many samples as the data holds (navigation steps + posed images).
+pub fn steps_per_epoch(data: &TrainData, batch_size: usize) -> usize {
+    (data.nav_steps() + data.positions.len()).div_ceil(batch_size.max(1))
+}
+
+/// [`train`], advancing `pb` by one per optimizer step (its length is set to the step count).
+pub fn train_with_progress(
+    data: &TrainData,
+    model_cfg: &IgNetConfig,
+    cfg: &TrainConfig,
     mut on_epoch: impl FnMut(usize, &[f64; 7]),
+    pb: &indicatif::ProgressBar,
+) -> Result<TrainedIgNet, IgNetError> {
+    train_with_snapshots(data, model_cfg, cfg, |e, m, _| {
+        on_epoch(e, m);
+        Ok(())
+    }, pb)
+}
+
+/// What a snapshot callback sees after each epoch: the weights so far and what a checkpoint needs.
+pub struct EpochView<'a> {
+    pub varmap: &'a VarMap,
+    pub config: &'a IgNetConfig,
+    pub normalizer: &'a Normalizer,
+    pub train: &'a TrainConfig,
+    /// Epoch means so far, this epoch's last.
+    pub history: &'a [[f64; 7]],
+}
+
+/// [`train_with_progress`] whose per-epoch callback also sees the model (to save snapshots, so
+/// that a long run stopped early still leaves its last complete epochs on disk).
+pub fn train_with_snapshots(
+    data: &TrainData,
+    model_cfg: &IgNetConfig,
+    cfg: &TrainConfig,
+    mut on_epoch: impl FnMut(usize, &[f64; 7], &EpochView) -> Result<(), IgNetError>,
+    pb: &indicatif::ProgressBar,
 ) -> Result<TrainedIgNet, IgNetError> {
     data.validate()?;
     if model_cfg.embed_dim != data.dim {
@@ -250,42 +459,58 @@ pub fn train(
     let model = IgNet::new(VarBuilder::from_varmap(&varmap, DType::F32, &dev), model_cfg)?;
     seeded_init(&varmap, cfg.seed, &dev)?;
     // Adam as in A.1 = AdamW without weight decay.
-    let params = candle_nn::ParamsAdamW { lr: cfg.lr, weight_decay: 0.0, ..Default::default() };
-    let mut opt = candle_nn::AdamW::new(varmap.all_vars(), params)?;
-    let mut sampler = Sampler::new(data, cfg);
-    let samples_per_epoch = data.nav_steps() + data.positions.len();
-    let batches = samples_per_epoch.div_ceil(cfg.batch_size);
+    let mut opt = Adam::new(varmap.all_vars(), cfg.lr)?;
+    let mut sampler = Sampler::new(data, cfg, &dev)?;
+    let batches = steps_per_epoch(data, cfg.batch_size);
+    pb.set_length((batches * cfg.epochs) as u64);
     let mut history = Vec::with_capacity(cfg.epochs);
     for epoch in 0..cfg.epochs {
         let mut sums = [0.0; 7];
         for _ in 0..batches {
-            let (cur, goal, t) = sampler.batch(cfg.batch_size, &dev)?;
+            let (cur, goal, t) = sampler.batch(cfg.batch_size)?;
             let out = model.forward(&cur, &goal)?;
             let l = losses(&out, &t, cfg.ablation)?;
-            opt.backward_step(&l.total)?;
+            opt.step(&l.total.backward()?)?;
             for (s, v) in sums.iter_mut().zip(l.values()?) {
                 *s += v;
             }
+            pb.inc(1);
         }
         let means = sums.map(|s| s / batches as f64);
         if !means[0].is_finite() {
             return Err(IgNetError::Diverged { epoch });
         }
-        on_epoch(epoch, &means);
         history.push(means);
+        let view = EpochView { varmap: &varmap, config: &model.config, normalizer: &sampler.norm, train: cfg, history: &history };
+        on_epoch(epoch, &means, &view)?;
     }
-    Ok(TrainedIgNet { varmap, model, normalizer: sampler.norm, train: cfg.clone(), history })
+    Ok(TrainedIgNet { varmap, model, normalizer: sampler.norm, train: cfg.clone(), history, encoder_sha256: None })
 }
 
 const META_CONFIG: &str = "vloc.ignet.config";
 const META_NORMALIZER: &str = "vloc.ignet.normalizer";
 const META_TRAIN: &str = "vloc.ignet.train";
+const META_ENCODER_SHA: &str = "vloc.ignet.encoder_sha256";
 
 impl TrainedIgNet {
     /// Save the weights as safetensors with the model config, normaliser and training settings
     /// in the header metadata (written to a temp file, then renamed).
     pub fn save(&self, path: &Path) -> Result<(), IgNetError> {
-        let data = self.varmap.data().lock().expect("varmap lock");
+        save_checkpoint(path, &self.varmap, &self.model.config, &self.normalizer, &self.train, self.encoder_sha256.as_deref())
+    }
+}
+
+/// Write a checkpoint from its parts (also used for the snapshots taken during training).
+pub fn save_checkpoint(
+    path: &Path,
+    varmap: &VarMap,
+    config: &IgNetConfig,
+    normalizer: &Normalizer,
+    train: &TrainConfig,
+    encoder_sha256: Option<&str>,
+) -> Result<(), IgNetError> {
+    {
+        let data = varmap.data().lock().expect("varmap lock");
         let mut names: Vec<&String> = data.keys().collect();
         names.sort();
         let mut buffers: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
@@ -299,9 +524,12 @@ impl TrainedIgNet {
             .map(|(n, s, b)| (n.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).expect("consistent view")))
             .collect();
         let mut meta = HashMap::new();
-        meta.insert(META_CONFIG.to_string(), serde_json::to_string(&self.model.config).expect("json"));
-        meta.insert(META_NORMALIZER.to_string(), serde_json::to_string(&self.normalizer).expect("json"));
-        meta.insert(META_TRAIN.to_string(), serde_json::to_string(&self.train).expect("json"));
+        meta.insert(META_CONFIG.to_string(), serde_json::to_string(config).expect("json"));
+        meta.insert(META_NORMALIZER.to_string(), serde_json::to_string(normalizer).expect("json"));
+        meta.insert(META_TRAIN.to_string(), serde_json::to_string(train).expect("json"));
+        if let Some(sha) = encoder_sha256 {
+            meta.insert(META_ENCODER_SHA.to_string(), sha.to_string());
+        }
         let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| IgNetError::Checkpoint { path: path.display().to_string(), message: e.to_string() })?;
         crate::util::write_atomic(path, &bytes).map_err(|e| IgNetError::Checkpoint { path: path.display().to_string(), message: e.to_string() })
     }
@@ -312,6 +540,18 @@ pub struct IgNetPolicy {
     pub model: IgNet,
     pub normalizer: Normalizer,
     pub train: TrainConfig,
+    /// sha256 of the encoder weights used for the training embeddings, when recorded.
+    pub encoder_sha256: Option<String>,
+}
+
+/// What the policy reads from its heads for one (current, goal) pair.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PolicyOutput {
+    /// Softmax of the action head: forward, turn left, turn right.
+    pub probs: [f32; 3],
+    /// The navigation-distance head, denormalised to metres of path; `None` when the checkpoint
+    /// was trained on eq. (5) as printed (a sum of squared step lengths has no metre scale).
+    pub distance_m: Option<f64>,
 }
 
 impl IgNetPolicy {
@@ -328,11 +568,12 @@ impl IgNetPolicy {
         let tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)?;
         let vb = VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu);
         let model = IgNet::new(vb, &config).map_err(|e| bad(format!("weights do not match the config: {e}")))?;
-        Ok(Self { model, normalizer, train })
+        let encoder_sha256 = meta.get(META_ENCODER_SHA).cloned();
+        Ok(Self { model, normalizer, train, encoder_sha256 })
     }
 
-    /// Action probabilities (forward, turn left, turn right) for one (current, goal) pair.
-    pub fn action_probs(&self, current: &[f32], goal: &[f32]) -> Result<[f32; 3], IgNetError> {
+    /// Action probabilities and the predicted navigation distance for one (current, goal) pair.
+    pub fn predict(&self, current: &[f32], goal: &[f32]) -> Result<PolicyOutput, IgNetError> {
         let d = self.model.config.embed_dim;
         if current.len() != d || goal.len() != d {
             return Err(IgNetError::Data(format!("expected {d}-d embeddings, got {} and {}", current.len(), goal.len())));
@@ -341,7 +582,17 @@ impl IgNetPolicy {
         let g = Tensor::from_slice(goal, (1, d), &Device::Cpu)?;
         let out = self.model.forward(&c, &g)?;
         let p: Vec<f32> = candle_nn::ops::softmax_last_dim(&out.action)?.squeeze(0)?.to_vec1()?;
-        Ok([p[0], p[1], p[2]])
+        let dist = out.distance.squeeze(0)?.to_scalar::<f32>()? as f64;
+        let distance_m = match self.train.nav_distance {
+            NavDistance::PathLength => Some(self.normalizer.distance_to_metres(dist)),
+            NavDistance::AsPrinted => None,
+        };
+        Ok(PolicyOutput { probs: [p[0], p[1], p[2]], distance_m })
+    }
+
+    /// Action probabilities (forward, turn left, turn right) for one (current, goal) pair.
+    pub fn action_probs(&self, current: &[f32], goal: &[f32]) -> Result<[f32; 3], IgNetError> {
+        Ok(self.predict(current, goal)?.probs)
     }
 }
 
@@ -349,44 +600,8 @@ impl IgNetPolicy {
 mod tests {
     use super::*;
 
-    /// Synthetic data: embeddings are a fixed random projection of the pose (so that position is
-    /// recoverable from the embedding), trajectories walk east then turn left.
     fn synthetic(dim: usize) -> TrainData {
-        let mut rng = ChaCha8Rng::seed_from_u64(3);
-        let proj: Vec<f32> = (0..dim * 4).map(|_| rng.random_range(-1.0..1.0)).collect();
-        let mut embeddings = Vec::new();
-        let mut push = |p: &Pose| {
-            let f = [p.x as f32 / 10.0, p.y as f32 / 10.0, p.yaw.cos() as f32, p.yaw.sin() as f32];
-            let row = embeddings.len() / dim;
-            for i in 0..dim {
-                embeddings.push((0..4).map(|k| proj[i * 4 + k] * f[k]).sum());
-            }
-            row
-        };
-        let mut positions = Vec::new();
-        for i in 0..40 {
-            let p = Pose::new((i % 8) as f64, (i / 8) as f64, 0.0, (i % 4) as f64 * std::f64::consts::FRAC_PI_2);
-            positions.push((push(&p), p));
-        }
-        let mut trajectories = Vec::new();
-        for s in 0..6 {
-            let mut poses = vec![Pose::new(0.0, s as f64, 0.0, 0.0)];
-            let mut actions = Vec::new();
-            for k in 0..(3 + s) {
-                let last = *poses.last().unwrap();
-                if k == 2 {
-                    actions.push(Action::TurnLeft);
-                    poses.push(Pose::new(last.x, last.y, 0.0, std::f64::consts::FRAC_PI_2));
-                } else {
-                    actions.push(Action::Forward);
-                    let (s, c) = last.yaw.sin_cos();
-                    poses.push(Pose::new(last.x + c, last.y + s, 0.0, last.yaw));
-                }
-            }
-            let emb = poses.iter().map(&mut push).collect();
-            trajectories.push(NavTrajectory { emb, poses, actions });
-        }
-        TrainData { embeddings, dim, positions, trajectories }
+        synthetic_data(dim, 6, 40, 3)
     }
 
     #[test]
@@ -424,6 +639,46 @@ mod tests {
         assert_eq!(policy.train, cfg);
         std::fs::write(&p, b"garbage").unwrap();
         assert!(IgNetPolicy::load(&p).is_err());
+    }
+
+    /// The fused Adam gives bit-identical parameters to candle's AdamW (weight decay 0) over
+    /// several steps of real gradients.
+    #[test]
+    fn fused_adam_matches_candle_adamw_bit_for_bit() {
+        use candle_nn::Optimizer;
+        let data = synthetic(16);
+        let cfg = TrainConfig { lr: 1e-3, ..TrainConfig::paper() };
+        let dev = Device::Cpu;
+        let run = |fused: bool| -> Vec<Vec<f32>> {
+            let vm = VarMap::new();
+            let model = IgNet::new(VarBuilder::from_varmap(&vm, DType::F32, &dev), &IgNetConfig::tiny(16)).unwrap();
+            seeded_init(&vm, 1, &dev).unwrap();
+            let mut sampler = Sampler::new(&data, &cfg, &dev).unwrap();
+            let mut ours = Adam::new(vm.all_vars(), cfg.lr).unwrap();
+            let params = candle_nn::ParamsAdamW { lr: cfg.lr, weight_decay: 0.0, ..Default::default() };
+            let mut theirs = candle_nn::AdamW::new(vm.all_vars(), params).unwrap();
+            for _ in 0..5 {
+                let (c, g, t) = sampler.batch(8).unwrap();
+                let l = losses(&model.forward(&c, &g).unwrap(), &t, Ablation::None).unwrap();
+                let grads = l.total.backward().unwrap();
+                if fused {
+                    ours.step(&grads).unwrap();
+                } else {
+                    theirs.step(&grads).unwrap();
+                }
+            }
+            let data = vm.data().lock().unwrap();
+            let mut names: Vec<&String> = data.keys().collect();
+            names.sort();
+            names.iter().map(|n| data[*n].as_tensor().flatten_all().unwrap().to_vec1().unwrap()).collect()
+        };
+        let (a, b) = (run(true), run(false));
+        assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().zip(&b) {
+            let xb: Vec<u32> = x.iter().map(|v| v.to_bits()).collect();
+            let yb: Vec<u32> = y.iter().map(|v| v.to_bits()).collect();
+            assert_eq!(xb, yb);
+        }
     }
 
     #[test]

@@ -1,0 +1,53 @@
+//! `vloc bench ignet`: milliseconds per IG-Net training step by phase.
+
+use clap::Args;
+
+#[derive(Debug, Args)]
+pub struct BenchIgnetArgs {
+    #[arg(long, default_value_t = 16)]
+    batch: usize,
+    /// Timed steps (median reported).
+    #[arg(long, default_value_t = 100)]
+    steps: usize,
+    #[arg(long, default_value_t = 10)]
+    warmup: usize,
+    /// Embedding dimension (1280 = EfficientNet-Lite0, 768 = MAE ViT-B/16).
+    #[arg(long, default_value_t = 1280)]
+    embed_dim: usize,
+    /// Also compare one linear layer's product, candle's x W^T vs our (W x^T)^T.
+    #[arg(long)]
+    linear: bool,
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(a: BenchIgnetArgs) -> anyhow::Result<()> {
+    if a.batch == 0 || a.steps == 0 || a.embed_dim == 0 {
+        return Err(super::BadInput("--batch, --steps and --embed-dim must be positive".into()).into());
+    }
+    let t = crate::ignet::bench::bench_step(a.embed_dim, a.batch, a.steps, a.warmup)?;
+    let lin = if a.linear { crate::ignet::bench::bench_linear(a.steps.max(10))? } else { Vec::new() };
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&serde_json::json!({"step": t, "linear": lin}))?);
+    } else {
+        println!(
+            "IG-Net training step, batch {}, {} parameters, {} thread(s), median of {} steps:",
+            t.batch_size, t.parameters, t.threads, t.steps
+        );
+        println!("  batch      {:7.2} ms", t.batch_ms);
+        println!("  forward    {:7.2} ms (model + losses)", t.forward_ms);
+        println!("  backward   {:7.2} ms", t.backward_ms);
+        println!("  optimizer  {:7.2} ms", t.optimizer_ms);
+        println!("  total      {:7.2} ms/step (wall); {:.2} ms CPU/step (all threads)", t.total_ms, t.cpu_ms_per_step);
+        if !lin.is_empty() {
+            println!("one linear product, CPU ms per call (this thread): candle x W^T vs ours (W x^T)^T");
+            for l in &lin {
+                println!(
+                    "  ({}, {}) x ({}, {})^T: forward {:.3} vs {:.3}, forward+backward {:.3} vs {:.3}, max |diff| {}",
+                    l.rows, l.input, l.output, l.input, l.candle_forward_ms, l.ours_forward_ms, l.candle_fwd_bwd_ms, l.ours_fwd_bwd_ms, l.max_abs_diff
+                );
+            }
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,154 @@
+//! Training-step timing of IG-Net at the comparison configuration (`vloc bench ignet`): batch
+//! preparation, forward (model + losses), backward and optimizer step, each timed separately on
+//! synthetic data of the real shapes (1280-d embeddings, width 256, depth 4, 8 heads).
+
+use super::losses::losses;
+use super::model::{seeded_init, IgNet, IgNetConfig};
+use super::train::{synthetic_data, Adam, Sampler, TrainConfig};
+use super::IgNetError;
+use candle_core::{DType, Device};
+use candle_nn::{VarBuilder, VarMap};
+use serde::Serialize;
+use std::time::Instant;
+
+#[derive(Debug, Clone, Serialize)]
+pub struct StepTimes {
+    pub batch_size: usize,
+    pub steps: usize,
+    /// Median milliseconds per step of each phase.
+    pub batch_ms: f64,
+    pub forward_ms: f64,
+    pub backward_ms: f64,
+    pub optimizer_ms: f64,
+    pub total_ms: f64,
+    /// Process CPU time (all threads) per step: stable on a shared machine where wall time is not.
+    pub cpu_ms_per_step: f64,
+    /// candle's matmul thread count during the run.
+    pub threads: usize,
+    pub parameters: usize,
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    if v.is_empty() {
+        f64::NAN
+    } else {
+        v[v.len() / 2]
+    }
+}
+
+/// User + system CPU time of this process, in ms.
+fn process_cpu_ms() -> f64 {
+    // SAFETY: getrusage only writes the struct it is given.
+    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
+    unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) };
+    let ms = |t: libc::timeval| t.tv_sec as f64 * 1e3 + t.tv_usec as f64 / 1e3;
+    ms(u.ru_utime) + ms(u.ru_stime)
+}
+
+/// Time `steps` training steps (after `warmup` untimed ones) at `batch_size`.
+pub fn bench_step(embed_dim: usize, batch_size: usize, steps: usize, warmup: usize) -> Result<StepTimes, IgNetError> {
+    let dev = Device::Cpu;
+    let data = synthetic_data(embed_dim, 200, 40, 7);
+    let cfg = TrainConfig { batch_size, ..TrainConfig::paper() };
+    let model_cfg = IgNetConfig::vloc_default("bench", embed_dim);
+    let varmap = VarMap::new();
+    let model = IgNet::new(VarBuilder::from_varmap(&varmap, DType::F32, &dev), &model_cfg)?;
+    seeded_init(&varmap, cfg.seed, &dev)?;
+    let parameters = varmap.all_vars().iter().map(|v| v.elem_count()).sum();
+    let mut opt = Adam::new(varmap.all_vars(), cfg.lr)?;
+    let mut sampler = Sampler::new(&data, &cfg, &dev)?;
+    let (mut tb, mut tf, mut tbw, mut to) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut cpu0 = 0.0;
+    for i in 0..warmup + steps {
+        if i == warmup {
+            cpu0 = process_cpu_ms();
+        }
+        let t0 = Instant::now();
+        let (cur, goal, t) = sampler.batch(batch_size)?;
+        let t1 = Instant::now();
+        let out = model.forward(&cur, &goal)?;
+        let l = losses(&out, &t, cfg.ablation)?;
+        let t2 = Instant::now();
+        let grads = l.total.backward()?;
+        let t3 = Instant::now();
+        opt.step(&grads)?;
+        let t4 = Instant::now();
+        if i >= warmup {
+            tb.push((t1 - t0).as_secs_f64() * 1e3);
+            tf.push((t2 - t1).as_secs_f64() * 1e3);
+            tbw.push((t3 - t2).as_secs_f64() * 1e3);
+            to.push((t4 - t3).as_secs_f64() * 1e3);
+        }
+    }
+    let cpu_ms_per_step = (process_cpu_ms() - cpu0) / steps.max(1) as f64;
+    let (batch_ms, forward_ms, backward_ms, optimizer_ms) = (median(&mut tb), median(&mut tf), median(&mut tbw), median(&mut to));
+    Ok(StepTimes {
+        batch_size,
+        steps,
+        batch_ms,
+        forward_ms,
+        backward_ms,
+        optimizer_ms,
+        total_ms: batch_ms + forward_ms + backward_ms + optimizer_ms,
+        cpu_ms_per_step,
+        threads: candle_core::utils::get_num_threads(),
+        parameters,
+    })
+}
+
+/// One linear layer's product at IG-Net's shapes, candle's `x W^T` vs `ignet::model::Linear`'s
+/// `(W x^T)^T`: CPU ms (this thread) per call, forward and forward + backward, and the largest
+/// output difference (0: the same products).
+#[derive(Debug, Clone, Serialize)]
+pub struct LinearTimes {
+    pub rows: usize,
+    pub input: usize,
+    pub output: usize,
+    pub candle_forward_ms: f64,
+    pub ours_forward_ms: f64,
+    pub candle_fwd_bwd_ms: f64,
+    pub ours_fwd_bwd_ms: f64,
+    pub max_abs_diff: f32,
+}
+
+fn thread_cpu_ms() -> f64 {
+    let mut t = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime only writes the struct it is given.
+    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut t) };
+    t.tv_sec as f64 * 1e3 + t.tv_nsec as f64 / 1e6
+}
+
+fn per_call(n: usize, mut f: impl FnMut() -> candle_core::Result<()>) -> candle_core::Result<f64> {
+    for _ in 0..3 {
+        f()?;
+    }
+    let t = thread_cpu_ms();
+    for _ in 0..n {
+        f()?;
+    }
+    Ok((thread_cpu_ms() - t) / n as f64)
+}
+
+pub fn bench_linear(iters: usize) -> Result<Vec<LinearTimes>, IgNetError> {
+    use candle_core::{Tensor, Var};
+    let d = Device::Cpu;
+    let mut out = Vec::new();
+    for (m, k, n) in [(48usize, 256usize, 768usize), (48, 256, 1024), (48, 1024, 256), (32, 1280, 256)] {
+        let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (m, k), &d)?)?;
+        let w = Var::from_tensor(&Tensor::randn(0f32, 1.0, (n, k), &d)?)?;
+        let a = x.matmul(&w.t()?)?;
+        let c = w.matmul(&x.t()?)?.t()?;
+        out.push(LinearTimes {
+            rows: m,
+            input: k,
+            output: n,
+            candle_forward_ms: per_call(iters, || x.matmul(&w.t()?).map(|_| ()))?,
+            ours_forward_ms: per_call(iters, || w.matmul(&x.t()?)?.t()?.contiguous().map(|_| ()))?,
+            candle_fwd_bwd_ms: per_call(iters, || x.matmul(&w.t()?)?.sum_all()?.backward().map(|_| ()))?,
+            ours_fwd_bwd_ms: per_call(iters, || w.matmul(&x.t()?)?.t()?.sum_all()?.backward().map(|_| ()))?,
+            max_abs_diff: (&a - &c)?.abs()?.max_all()?.to_scalar::<f32>()?,
+        });
+    }
+    Ok(out)
+}
