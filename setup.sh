@@ -15,6 +15,17 @@ if ! command -v cargo >/dev/null; then
   exit 1
 fi
 
+# The PNG plots (reports, loss curves) draw their text with DejaVu Sans (Debian: fonts-dejavu-core).
+FONT=/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf
+if [ ! -f "$FONT" ] && [ -z "${VLOC_FONT:-}" ]; then
+  echo "setup.sh: installing fonts-dejavu-core (plot text)" >&2
+  SUDO=; [ "$(id -u)" -ne 0 ] && SUDO=sudo
+  if ! { $SUDO apt-get update -qq && $SUDO apt-get install -y -qq fonts-dejavu-core; } >&2; then
+    echo "setup.sh: could not install fonts-dejavu-core: install it, or set VLOC_FONT to a .ttf file" >&2
+    exit 1
+  fi
+fi
+
 if [ ! -x .venv/bin/python ]; then
   echo "setup.sh: creating .venv" >&2
   "$PY" -m venv .venv

@@ -282,14 +282,17 @@ impl<'a> AgentContext<'a> {
         Ok(from_static_map(&map, &opts)?)
     }
 
-    fn lb(&mut self, spec: &str, graph: NavGraph) -> Result<NavAgent, EvalError> {
+    fn lb(&mut self, spec: &str, graph: NavGraph, base: LbConfig) -> Result<NavAgent, EvalError> {
         let probe = Arc::new(LocProbe::default());
         let source = ProbedSource { memo: self.localizer()?, probe: probe.clone() };
         // The LB's escape moves draw from their own stream: with the walker's seed an LB without
         // a plan would replay the random walker's moves exactly (correlated rows).
         let tag = u64::from_str_radix(&crate::util::sha256_bytes(spec.as_bytes())[..16], 16).expect("sha256 is hex");
         let seed = self.settings.seed ^ tag;
-        let cfg = LbConfig { actions: self.settings.protocol.actions().to_vec(), seed, ..LbConfig::default() };
+        // Rosano et al.'s protocol samples target states, and their LB plans to the target
+        // state; IG-Net's gives the goal as an image only.
+        let goal_from_pose = self.settings.protocol == Protocol::Rosano;
+        let cfg = LbConfig { actions: self.settings.protocol.actions().to_vec(), seed, goal_from_pose, ..base };
         Ok(NavAgent { spec: spec.to_string(), agent: Box::new(LbAgent::new(Arc::new(graph), source, cfg)), probe: Some(probe) })
     }
 }
@@ -311,16 +314,46 @@ pub fn build_agent(spec: &str, cx: &mut AgentContext) -> Result<NavAgent, EvalEr
         "lb" => {
             no_argument(spec, arg)?;
             let g = cx.static_map_graph()?;
-            cx.lb(spec, g)
+            cx.lb(spec, g, LbConfig::default())
+        }
+        // The LB as printed: the nearest neighbour's pose at each re-plan, no belief.
+        "lb-rosano" => {
+            no_argument(spec, arg)?;
+            let g = cx.static_map_graph()?;
+            cx.lb(spec, g, LbConfig::rosano())
         }
         "lb-offline" => {
             no_argument(spec, arg)?;
             let g = from_export_offline(cx.export)?;
-            cx.lb(spec, g)
+            cx.lb(spec, g, LbConfig::default())
+        }
+        // IG-Net from a checkpoint (`vloc train ignet`): `ignet:PATH`, or `ignet` / `ignet-noaux`
+        // = models/ignet[-noaux]-<scene>.safetensors (the README's training commands).
+        "ignet" | "ignet-noaux" => {
+            let path = match arg {
+                Some(p) => std::path::PathBuf::from(p),
+                None => std::path::PathBuf::from(format!("models/{kind}-{}.safetensors", cx.env.scene_id)),
+            };
+            if !path.is_file() {
+                let ablate = if kind == "ignet-noaux" { " --ablate aux" } else { "" };
+                return Err(EvalError::BadAgent {
+                    spec: spec.into(),
+                    message: format!(
+                        "no IG-Net checkpoint at {}: train it with `vloc train ignet --data {}{ablate} --out {}`",
+                        path.display(),
+                        cx.export.root.display(),
+                        path.display()
+                    ),
+                });
+            }
+            let agent = crate::ignet::IgNetAgent::load(&path, crate::ignet::IgNetAgentOptions::default())
+                .map_err(|e| EvalError::BadAgent { spec: spec.into(), message: format!("{e:#}") })?
+                .with_name(spec);
+            Ok(NavAgent::plain(spec, agent))
         }
         "oracle" => no_argument(spec, arg).and_then(|_| Ok(NavAgent::plain(spec, OracleAgent::new(cx.true_graph()?)))),
         "random" => no_argument(spec, arg).map(|_| NavAgent::plain(spec, RandomAgent::new(cx.settings.protocol.actions(), cx.settings.seed))),
-        _ => Err(EvalError::BadAgent { spec: spec.into(), message: "unknown agent kind: expected lb, lb-offline, oracle or random".into() }),
+        _ => Err(EvalError::BadAgent { spec: spec.into(), message: "unknown agent kind: expected lb, lb-rosano, lb-offline, oracle, random, ignet[:PATH] or ignet-noaux[:PATH]".into() }),
     }
 }
 

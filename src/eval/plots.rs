@@ -16,8 +16,9 @@ use std::sync::OnceLock;
 
 pub const DEFAULT_FONT: &str = "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf";
 
-/// Register the plot font once (plotters' ab_glyph backend keeps `'static` font bytes).
-fn ensure_font() -> Result<(), EvalError> {
+/// Register the plot font once (plotters' ab_glyph backend keeps `'static` font bytes). Every
+/// PNG plot of vloc (evaluation reports, IG-Net loss curves) goes through this.
+pub fn ensure_font() -> Result<(), EvalError> {
     static FONT: OnceLock<Result<(), String>> = OnceLock::new();
     FONT.get_or_init(|| {
         let path = std::env::var_os("VLOC_FONT").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(DEFAULT_FONT));

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 pub const LOSSES_HEADER: &str = "epoch,total,action,relative,absolute,distance,local_path,global_path";
 const TERMS: [&str; 7] = ["total", "action", "relative", "absolute", "distance", "local_path", "global_path"];
 /// The font the plot's text is drawn with (read at run time: Debian's `fonts-dejavu-core`).
-pub const FONT: &str = "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf";
+pub use crate::eval::plots::DEFAULT_FONT as FONT;
 
 /// `<stem>.losses.csv` and `<stem>.losses.png` beside the checkpoint `<dir>/<stem>.safetensors`.
 pub fn loss_paths(checkpoint: &Path) -> (PathBuf, PathBuf) {
@@ -39,15 +39,7 @@ pub fn write_losses_csv(path: &Path, history: &[[f64; 7]]) -> Result<(), IgNetEr
 }
 
 fn register_font() -> Result<(), String> {
-    static DONE: std::sync::OnceLock<Result<(), String>> = std::sync::OnceLock::new();
-    DONE.get_or_init(|| {
-        let bytes = std::fs::read(FONT).map_err(|e| format!("font {FONT} is missing ({e}): install fonts-dejavu-core (apt-get install fonts-dejavu-core)"))?;
-        // plotters keeps fonts for the life of the process: leak the one copy.
-        let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
-        plotters::style::register_font("sans-serif", plotters::style::FontStyle::Normal, bytes)
-            .map_err(|_| format!("font {FONT} is not a valid TrueType font"))
-    })
-    .clone()
+    crate::eval::plots::ensure_font().map_err(|e| e.to_string())
 }
 
 /// Draw the loss curves (log y; non-positive values, e.g. terms an ablation does not train on
@@ -129,10 +121,6 @@ mod tests {
 
     #[test]
     fn png_is_written() {
-        if !Path::new(FONT).is_file() {
-            eprintln!("note: {FONT} missing, skipping the plot test");
-            return;
-        }
         let d = tempfile::tempdir().unwrap();
         let p = d.path().join("losses.png");
         let h: Vec<[f64; 7]> = (0..5).map(|e| [10.0 / (e + 1) as f64, 1.0, 0.5, 0.2, 0.0, 2.0, 3.0]).collect();
