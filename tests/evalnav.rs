@@ -4,24 +4,13 @@
 //!
 //! Needs `.venv` (the export) and, for the LB agents, the EfficientNet-Lite0 weights.
 
-use crate::fixtures::{have_venv, shared};
+use crate::fixtures::{have_venv, have_weights, shared};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
 use vloc::eval::nav::{run, EpisodeResult, NavConfig, NavSettings, Protocol};
 use vloc::eval::prepare::{ensure_index, prepare, EnvSpec, PrepareOptions, PreparedEnv};
 
-fn have_weights() -> bool {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/efficientnet-lite0.safetensors");
-    if p.exists() {
-        return true;
-    }
-    if std::env::var_os("CI").is_some() {
-        panic!("{} is missing under CI: run ./setup.sh", p.display());
-    }
-    eprintln!("note: skipping: {} missing (run ./setup.sh)", p.display());
-    false
-}
 
 /// The shared export prepared once (its index built beside it), so that parallel tests do not
 /// race to build the same cached index.

@@ -17,6 +17,19 @@ pub fn have_venv() -> bool {
     false
 }
 
+/// The EfficientNet-Lite0 weights of `./setup.sh` are present (a hard failure under CI).
+pub fn have_weights() -> bool {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/efficientnet-lite0.safetensors");
+    if p.exists() {
+        return true;
+    }
+    if std::env::var_os("CI").is_some() {
+        panic!("{} is missing under CI: run ./setup.sh", p.display());
+    }
+    eprintln!("note: skipping: {} missing (run ./setup.sh)", p.display());
+    false
+}
+
 pub fn small_export(dir: &Path, seed: u64, max_cells: usize, grid: bool) -> ExportOptions {
     ExportOptions {
         out: dir.join("export"),

@@ -3,7 +3,7 @@
 //!
 //! Needs `.venv` (the export) and the EfficientNet-Lite0 weights (`./setup.sh`).
 
-use crate::fixtures::{have_venv, nav_export, shared};
+use crate::fixtures::{have_venv, have_weights, nav_export, shared};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::collections::HashSet;
@@ -17,17 +17,6 @@ use vloc::localize::Localizer;
 use vloc::map::{from_export, from_export_offline, NavGraph};
 use vloc::plan::shortest_path;
 
-fn have_weights() -> bool {
-    let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/efficientnet-lite0.safetensors");
-    if p.exists() {
-        return true;
-    }
-    if std::env::var_os("CI").is_some() {
-        panic!("{} is missing under CI: run ./setup.sh", p.display());
-    }
-    eprintln!("note: skipping: {} missing (run ./setup.sh)", p.display());
-    false
-}
 
 #[test]
 fn export_graph_follows_the_transition_table() {
