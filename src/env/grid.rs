@@ -1,25 +1,56 @@
 //! `GridEnv`: the pre-rendered environment over an export directory: grid-state images and the
 //! engine-grounded transitions table. No Python needed.
+//!
+//! Decoded images are kept in a bounded cache: a comparison run revisits states constantly (a
+//! random walk of 5000 steps, the same episodes for every agent) and decoding a 224x224 JPEG
+//! costs about a millisecond, which made the Rosano random walker alone take minutes.
 
 use super::{Env, EnvError, Step};
 use crate::dataset::export::ExportDir;
 use crate::geometry::{Action, Pose};
 use image::RgbImage;
+use std::collections::{HashMap, VecDeque};
 use std::path::Path;
+use std::sync::Arc;
+
+/// Decoded images kept by `GridEnv::open` (about 150 KB each at 224x224).
+pub const DEFAULT_CACHE: usize = 2048;
 
 pub struct GridEnv {
     export: ExportDir,
     images: Vec<String>,
+    cache: HashMap<usize, Arc<RgbImage>>,
+    /// Insertion order for FIFO eviction (cheap, and revisits are mostly recent).
+    order: VecDeque<usize>,
+    capacity: usize,
     state: usize,
-    obs: RgbImage,
+    obs: Arc<RgbImage>,
+    pub hits: u64,
+    pub misses: u64,
 }
 
 impl GridEnv {
-    /// Open an export that has grid-state images (not `--no-grid-images`).
+    /// Open an export that has grid-state images (not `--no-grid-images`), caching up to
+    /// `DEFAULT_CACHE` decoded images.
     pub fn open(dir: &Path) -> Result<Self, EnvError> {
+        Self::with_cache(dir, DEFAULT_CACHE)
+    }
+
+    /// Open an export with grid images, caching up to `capacity` decoded images.
+    pub fn with_cache(dir: &Path, capacity: usize) -> Result<Self, EnvError> {
         let export = ExportDir::open(dir)?;
         let images = export.grid_images()?;
-        let mut env = Self { export, images, state: 0, obs: RgbImage::new(1, 1) };
+        let mut env = GridEnv {
+            export,
+            images,
+            cache: HashMap::new(),
+            order: VecDeque::new(),
+            capacity: capacity.max(1),
+            state: 0,
+            obs: Arc::new(RgbImage::new(1, 1)),
+            hits: 0,
+            misses: 0,
+        };
         env.load(0)?;
         Ok(env)
     }
@@ -34,16 +65,32 @@ impl GridEnv {
     }
 
     fn load(&mut self, s: usize) -> Result<(), EnvError> {
+        if let Some(img) = self.cache.get(&s) {
+            self.hits += 1;
+            self.obs = img.clone();
+            self.state = s;
+            return Ok(());
+        }
         let p = self.export.root.join("grid").join(&self.images[s]);
-        self.obs = image::open(&p)
+        let img = image::open(&p)
             .map_err(|e| EnvError::Dataset { path: p.display().to_string(), message: format!("cannot decode: {e}") })?
             .to_rgb8();
+        self.misses += 1;
+        let img = Arc::new(img);
+        if self.cache.len() >= self.capacity {
+            if let Some(old) = self.order.pop_front() {
+                self.cache.remove(&old);
+            }
+        }
+        self.cache.insert(s, img.clone());
+        self.order.push_back(s);
+        self.obs = img;
         self.state = s;
         Ok(())
     }
 
     fn here(&self, blocked: bool) -> Step {
-        Step { observation: self.obs.clone(), pose: self.true_pose(), blocked }
+        Step { observation: (*self.obs).clone(), pose: self.true_pose(), blocked }
     }
 
     /// Reset to a state by id.
@@ -54,10 +101,21 @@ impl GridEnv {
         self.load(s)?;
         Ok(self.here(false))
     }
+
+    /// Step without copying the observation out (read it with `observation()`): the pose and
+    /// whether the action was blocked.
+    pub fn step_state(&mut self, action: Action) -> Result<(Pose, bool), EnvError> {
+        match self.export.next(self.state, action) {
+            Some(t) => {
+                self.load(t)?;
+                Ok((self.true_pose(), false))
+            }
+            None => Ok((self.true_pose(), true)),
+        }
+    }
 }
 
 impl Env for GridEnv {
-    /// Snap to the state whose cell contains the pose and whose heading is nearest its yaw.
     fn reset(&mut self, pose: Pose) -> Result<Step, EnvError> {
         let s = self.export.state_of_pose(&pose).ok_or_else(|| {
             EnvError::BadInput(format!("reset: pose {pose} is not in an exported cell of {}", self.export.root.display()))
@@ -66,13 +124,8 @@ impl Env for GridEnv {
     }
 
     fn step(&mut self, action: Action) -> Result<Step, EnvError> {
-        match self.export.next(self.state, action) {
-            Some(t) => {
-                self.load(t)?;
-                Ok(self.here(false))
-            }
-            None => Ok(self.here(true)),
-        }
+        let (_, blocked) = self.step_state(action)?;
+        Ok(self.here(blocked))
     }
 
     fn observation(&self) -> &RgbImage {

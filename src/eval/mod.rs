@@ -6,7 +6,6 @@
 //! index), built on first use. `nav`: the comparison run (every agent on the same episodes in
 //! `GridEnv`). `report` / `plots`: results.md, episodes.jsonl, summary.json and PNG plots.
 
-pub mod cached_env;
 pub mod episodes;
 pub mod metrics;
 pub mod nav;

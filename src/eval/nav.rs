@@ -15,7 +15,7 @@ use super::prepare::{ensure_index, PreparedEnv};
 use super::EvalError;
 use crate::agents::{image_fingerprint, Agent, LbAgent, LbConfig, Observation, OracleAgent, PoseSource, RandomAgent};
 use crate::dataset::export::ExportDir;
-use super::cached_env::CachedGridEnv;
+use crate::env::GridEnv;
 use crate::env::Env;
 use crate::geometry::{Action, Pose};
 use crate::localize::Localizer;
@@ -505,7 +505,7 @@ struct Drive {
 }
 
 /// Run one agent on one episode (the loop of both protocols).
-fn drive(env: &mut CachedGridEnv, a: &mut NavAgent, ep: &Episode, start: usize, goal: usize, st: &NavSettings, r: &mut EpisodeResult, d: &mut Drive) -> anyhow::Result<()> {
+fn drive(env: &mut GridEnv, a: &mut NavAgent, ep: &Episode, start: usize, goal: usize, st: &NavSettings, r: &mut EpisodeResult, d: &mut Drive) -> anyhow::Result<()> {
     let goal_step = env.reset_state(goal)?;
     let goal_pose = goal_step.pose;
     let goal_xy = Pose::new(ep.goals[0].position[0], ep.goals[0].position[1], 0.0, 0.0);
@@ -520,7 +520,7 @@ fn drive(env: &mut CachedGridEnv, a: &mut NavAgent, ep: &Episode, start: usize, 
     env.reset_state(start)?;
     let mut pose = env.true_pose();
     r.trajectory.push(xyd(&pose));
-    let at_goal = |env: &CachedGridEnv, pose: &Pose| match st.protocol {
+    let at_goal = |env: &GridEnv, pose: &Pose| match st.protocol {
         Protocol::Ignet => pose.planar_distance(&goal_xy) <= radius,
         Protocol::Rosano => env.state() == goal,
     };
@@ -578,7 +578,7 @@ fn drive(env: &mut CachedGridEnv, a: &mut NavAgent, ep: &Episode, start: usize, 
 }
 
 /// Run one agent on one episode and score it.
-pub fn run_episode(env: &mut CachedGridEnv, a: &mut NavAgent, ep: &Episode, start: usize, goal: usize, st: &NavSettings) -> EpisodeResult {
+pub fn run_episode(env: &mut GridEnv, a: &mut NavAgent, ep: &Episode, start: usize, goal: usize, st: &NavSettings) -> EpisodeResult {
     let t0 = Instant::now();
     let mut r = EpisodeResult {
         episode_id: ep.episode_id.clone(),
@@ -628,9 +628,6 @@ pub fn run_episode(env: &mut CachedGridEnv, a: &mut NavAgent, ep: &Episode, star
     r
 }
 
-/// Decoded grid images kept by the run's environment (~150 KB each at 224x224).
-const IMAGE_CACHE: usize = 2048;
-
 /// What a run needs beyond the prepared environment.
 #[derive(Debug, Clone)]
 pub struct NavConfig {
@@ -678,7 +675,7 @@ pub struct NavRun {
 pub fn run(env: &PreparedEnv, cfg: &NavConfig) -> Result<NavRun, EvalError> {
     let mut settings = cfg.settings.clone();
     settings.validate()?;
-    let mut grid = CachedGridEnv::open(&env.export_dir, IMAGE_CACHE).map_err(|e| EvalError::BadEnv(format!("{}: {e}", env.spec)))?;
+    let mut grid = GridEnv::open(&env.export_dir).map_err(|e| EvalError::BadEnv(format!("{}: {e}", env.spec)))?;
     let export = grid.export().clone();
     // A replayed set brings its own protocol settings (the file is the protocol's record).
     let loaded = match &cfg.episodes_file {
