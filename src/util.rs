@@ -24,16 +24,26 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> io::Result<()> {
 }
 
 /// Hex sha256 of a file's contents, streamed.
-/// This thread's CPU time in milliseconds (NaN if the clock is unavailable). Benchmarks report
-/// it beside wall time: on a shared machine, wall time also counts the other jobs' slices.
-pub fn thread_cpu_ms() -> f64 {
+/// A CPU-time clock in milliseconds (NaN if unavailable).
+fn clock_ms(clock: libc::clockid_t) -> f64 {
     let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
     // SAFETY: clock_gettime writes one timespec through a valid pointer.
-    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    let rc = unsafe { libc::clock_gettime(clock, &mut ts) };
     if rc != 0 {
         return f64::NAN;
     }
     ts.tv_sec as f64 * 1e3 + ts.tv_nsec as f64 * 1e-6
+}
+
+/// This thread's CPU time in milliseconds (NaN if the clock is unavailable). Benchmarks report
+/// it beside wall time: on a shared machine, wall time also counts the other jobs' slices.
+pub fn thread_cpu_ms() -> f64 {
+    clock_ms(libc::CLOCK_THREAD_CPUTIME_ID)
+}
+
+/// CPU time of the whole process (all threads, user + system) in milliseconds.
+pub fn process_cpu_ms() -> f64 {
+    clock_ms(libc::CLOCK_PROCESS_CPUTIME_ID)
 }
 
 pub fn sha256_file(path: &Path) -> io::Result<String> {

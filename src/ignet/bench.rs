@@ -37,15 +37,6 @@ fn median(v: &mut [f64]) -> f64 {
     }
 }
 
-/// User + system CPU time of this process, in ms.
-fn process_cpu_ms() -> f64 {
-    // SAFETY: getrusage only writes the struct it is given.
-    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
-    unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) };
-    let ms = |t: libc::timeval| t.tv_sec as f64 * 1e3 + t.tv_usec as f64 / 1e3;
-    ms(u.ru_utime) + ms(u.ru_stime)
-}
-
 /// Time `steps` training steps (after `warmup` untimed ones) at `batch_size`.
 pub fn bench_step(embed_dim: usize, batch_size: usize, steps: usize, warmup: usize) -> Result<StepTimes, IgNetError> {
     let dev = Device::Cpu;
@@ -62,7 +53,7 @@ pub fn bench_step(embed_dim: usize, batch_size: usize, steps: usize, warmup: usi
     let mut cpu0 = 0.0;
     for i in 0..warmup + steps {
         if i == warmup {
-            cpu0 = process_cpu_ms();
+            cpu0 = crate::util::process_cpu_ms();
         }
         let t0 = Instant::now();
         let (cur, goal, t) = sampler.batch(batch_size)?;
@@ -81,7 +72,7 @@ pub fn bench_step(embed_dim: usize, batch_size: usize, steps: usize, warmup: usi
             to.push((t4 - t3).as_secs_f64() * 1e3);
         }
     }
-    let cpu_ms_per_step = (process_cpu_ms() - cpu0) / steps.max(1) as f64;
+    let cpu_ms_per_step = (crate::util::process_cpu_ms() - cpu0) / steps.max(1) as f64;
     let (batch_ms, forward_ms, backward_ms, optimizer_ms) = (median(&mut tb), median(&mut tf), median(&mut tbw), median(&mut to));
     Ok(StepTimes {
         batch_size,
@@ -112,22 +103,15 @@ pub struct LinearTimes {
     pub max_abs_diff: f32,
 }
 
-fn thread_cpu_ms() -> f64 {
-    let mut t = libc::timespec { tv_sec: 0, tv_nsec: 0 };
-    // SAFETY: clock_gettime only writes the struct it is given.
-    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut t) };
-    t.tv_sec as f64 * 1e3 + t.tv_nsec as f64 / 1e6
-}
-
 fn per_call(n: usize, mut f: impl FnMut() -> candle_core::Result<()>) -> candle_core::Result<f64> {
     for _ in 0..3 {
         f()?;
     }
-    let t = thread_cpu_ms();
+    let t = crate::util::thread_cpu_ms();
     for _ in 0..n {
         f()?;
     }
-    Ok((thread_cpu_ms() - t) / n as f64)
+    Ok((crate::util::thread_cpu_ms() - t) / n as f64)
 }
 
 pub fn bench_linear(iters: usize) -> Result<Vec<LinearTimes>, IgNetError> {

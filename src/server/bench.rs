@@ -175,17 +175,6 @@ fn minor_faults() -> f64 {
     }
 }
 
-/// CPU time of the whole process (all threads), in ms.
-fn process_cpu_ms() -> f64 {
-    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
-    // SAFETY: clock_gettime writes one timespec through a valid pointer.
-    let rc = unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) };
-    if rc != 0 {
-        return f64::NAN;
-    }
-    ts.tv_sec as f64 * 1e3 + ts.tv_nsec as f64 / 1e6
-}
-
 fn percentile(sorted: &[f64], q: f64) -> f64 {
     if sorted.is_empty() {
         return f64::NAN;
@@ -292,7 +281,7 @@ async fn level(addr: std::net::SocketAddr, images: Arc<Vec<Vec<u8>>>, clients: u
             }
         })
     };
-    let cpu0 = process_cpu_ms();
+    let cpu0 = crate::util::process_cpu_ms();
     let faults0 = minor_faults();
     let t0 = Instant::now();
     let mut tasks = Vec::new();
@@ -345,7 +334,7 @@ async fn level(addr: std::net::SocketAddr, images: Arc<Vec<Vec<u8>>>, clients: u
         errors += e;
     }
     let secs = t0.elapsed().as_secs_f64();
-    let cpu = process_cpu_ms() - cpu0;
+    let cpu = crate::util::process_cpu_ms() - cpu0;
     let faults = minor_faults() - faults0;
     running.store(false, Ordering::Relaxed);
     sampler.await?;
@@ -372,7 +361,7 @@ async fn level(addr: std::net::SocketAddr, images: Arc<Vec<Vec<u8>>>, clients: u
 fn bare_forward(state: &AppState, img: &image::RgbImage, n: usize) -> anyhow::Result<(Vec<f64>, f64, f64)> {
     let loc = &state.localizer;
     loc.embed(std::slice::from_ref(img))?;
-    let cpu0 = process_cpu_ms();
+    let cpu0 = crate::util::process_cpu_ms();
     let f0 = minor_faults();
     let t = (0..n)
         .map(|_| {
@@ -380,7 +369,7 @@ fn bare_forward(state: &AppState, img: &image::RgbImage, n: usize) -> anyhow::Re
             loc.embed(std::slice::from_ref(img)).map(|_| s.elapsed().as_secs_f64() * 1e3)
         })
         .collect::<Result<Vec<_>, _>>()?;
-    Ok((t, (process_cpu_ms() - cpu0) / n as f64, (minor_faults() - f0) / n as f64))
+    Ok((t, (crate::util::process_cpu_ms() - cpu0) / n as f64, (minor_faults() - f0) / n as f64))
 }
 
 /// `n` rounds of one bare forward pass then one request on a keep-alive connection.
