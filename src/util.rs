@@ -46,6 +46,26 @@ pub fn process_cpu_ms() -> f64 {
     clock_ms(libc::CLOCK_PROCESS_CPUTIME_ID)
 }
 
+/// The machine's 1-, 5- and 15-minute load averages (`/proc/loadavg`; NaN where unreadable).
+/// Benchmarks print them: on a shared machine they say how much of the cores a figure had.
+pub fn loadavg() -> [f64; 3] {
+    let mut out = [f64::NAN; 3];
+    if let Ok(s) = std::fs::read_to_string("/proc/loadavg") {
+        for (o, w) in out.iter_mut().zip(s.split_whitespace()) {
+            *o = w.parse().unwrap_or(f64::NAN);
+        }
+    }
+    out
+}
+
+/// The `q`-quantile (0..=1, nearest rank) of an ascending slice; NaN when empty.
+pub fn percentile_sorted(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    sorted[((sorted.len() - 1) as f64 * q.clamp(0.0, 1.0)).round() as usize]
+}
+
 pub fn sha256_file(path: &Path) -> io::Result<String> {
     let mut f = std::fs::File::open(path)?;
     let mut h = Sha256::new();
@@ -93,6 +113,16 @@ mod tests {
         assert_eq!(sha256_file(&p).unwrap(), sha256_bytes(b"second"));
         // Only the target remains: no stray temp files.
         assert_eq!(std::fs::read_dir(p.parent().unwrap()).unwrap().count(), 1);
+    }
+
+    #[test]
+    fn percentile_is_nearest_rank() {
+        let v = [1.0, 2.0, 3.0, 4.0, 10.0];
+        assert_eq!(percentile_sorted(&v, 0.0), 1.0);
+        assert_eq!(percentile_sorted(&v, 0.5), 3.0);
+        assert_eq!(percentile_sorted(&v, 0.99), 10.0);
+        assert_eq!(percentile_sorted(&v, 0.75), 4.0);
+        assert!(percentile_sorted(&[], 0.5).is_nan());
     }
 }
 

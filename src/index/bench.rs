@@ -208,12 +208,10 @@ pub fn dram_bandwidth() -> Bandwidth {
     Bandwidth { buffer_bytes: n as u64, gb_per_s: n as f64 / s / 1e9 }
 }
 
+/// Sorts `v` in place, then its `p`-quantile.
 fn percentile(v: &mut [f64], p: f64) -> f64 {
     v.sort_by(f64::total_cmp);
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    v[((v.len() - 1) as f64 * p).round() as usize]
+    crate::util::percentile_sorted(v, p)
 }
 
 pub fn run(cfg: &BenchConfig) -> BenchReport {
@@ -337,7 +335,7 @@ pub fn run(cfg: &BenchConfig) -> BenchReport {
 }
 
 fn loadavg() -> String {
-    std::fs::read_to_string("/proc/loadavg").map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" ")).unwrap_or_default()
+    crate::util::loadavg().map(|l| format!("{l:.2}")).join(" ")
 }
 
 /// On-disk size of the hnsw_rs dump (graph + data files), bytes.

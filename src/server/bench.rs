@@ -155,14 +155,6 @@ fn proc_status_field(name: &str) -> Option<f64> {
         .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
 }
 
-/// One-minute load average of the machine.
-pub fn loadavg() -> f64 {
-    std::fs::read_to_string("/proc/loadavg")
-        .ok()
-        .and_then(|s| s.split_whitespace().next()?.parse().ok())
-        .unwrap_or(f64::NAN)
-}
-
 /// Minor page faults of the whole process so far (`getrusage`).
 fn minor_faults() -> f64 {
     // SAFETY: getrusage fills one rusage struct through a valid pointer.
@@ -175,13 +167,7 @@ fn minor_faults() -> f64 {
     }
 }
 
-fn percentile(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    let i = ((sorted.len() - 1) as f64 * q).round() as usize;
-    sorted[i]
-}
+use crate::util::percentile_sorted as percentile;
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.retain(|x| x.is_finite());
@@ -403,7 +389,7 @@ async fn paired(addr: std::net::SocketAddr, state: Arc<AppState>, images: Arc<Ve
 pub async fn run(state: Arc<AppState>, images: Vec<Vec<u8>>, cfg: &LoadConfig) -> anyhow::Result<LoadReport> {
     anyhow::ensure!(!images.is_empty(), "no query images");
     anyhow::ensure!(!cfg.clients.is_empty(), "no client counts");
-    let loadavg_start = loadavg();
+    let loadavg_start = crate::util::loadavg()[0];
     let img = crate::util::decode_image(&images[0], u64::MAX)?;
     const BARE: usize = 9;
     const BATCH: usize = 8;
@@ -472,5 +458,5 @@ pub async fn run(state: Arc<AppState>, images: Vec<Vec<u8>>, cfg: &LoadConfig) -
         rss_growth_mib,
         rss_ok: rss_growth_mib <= TARGET_RSS_GROWTH_MIB,
     };
-    Ok(LoadReport { forward, rows, paired, soak, targets, loadavg_start, loadavg_end: loadavg(), threads })
+    Ok(LoadReport { forward, rows, paired, soak, targets, loadavg_start, loadavg_end: crate::util::loadavg()[0], threads })
 }
