@@ -821,3 +821,96 @@ fn cli_plan_json_and_exit_codes() {
     let out = vloc(&["plan", "--map", y, "--from", "1.5,1.5,0", "--to", "3.5,3.5,90", "--cell", "2"]);
     assert_eq!(out.status.code(), Some(2), "{}", String::from_utf8_lossy(&out.stderr));
 }
+
+/// A localizer that knows every view exactly (by its pixels), except that the goal view's
+/// ranked hypotheses put a wrong place first: the goal image looks more like `decoy`.
+struct DecoyGoal {
+    table: Vec<(RgbImage, Pose)>,
+    goal: usize,
+    decoy: usize,
+}
+
+impl PoseSource for DecoyGoal {
+    fn localize(&self, image: &RgbImage) -> anyhow::Result<Pose> {
+        Ok(self.hypotheses(image)?[0].pose)
+    }
+    fn hypotheses(&self, image: &RgbImage) -> anyhow::Result<Vec<vloc::agents::Hypothesis>> {
+        let k = self.table.iter().position(|(im, _)| im == image).ok_or_else(|| anyhow::anyhow!("unknown image"))?;
+        let h = |i: usize, weight: f64| vloc::agents::Hypothesis { pose: self.table[i].1, weight };
+        Ok(if k == self.goal { vec![h(self.decoy, 1.0), h(self.goal, 0.6)] } else { vec![h(k, 1.0)] })
+    }
+}
+
+/// Run until the environment is at `goal` (the harness decides arrival, as IG-Net's protocol
+/// does: an arrival the agent declares elsewhere does not end the episode).
+fn run_to(env: &mut TableEnv, agent: &mut dyn Agent, start: usize, goal: usize, max_steps: usize) -> Option<usize> {
+    let goal_img = env.images[goal].clone();
+    agent.reset(&Observation { image: &goal_img, pose: None }).unwrap();
+    let mut step = env.reset(env.states[start].pose).unwrap();
+    let mut ok = true;
+    for t in 0..max_steps {
+        if env.at == goal {
+            return Some(t);
+        }
+        let a = agent.act(&Observation { image: &step.observation, pose: None }, ok).unwrap();
+        step = env.step(a).unwrap();
+        ok = !step.blocked;
+    }
+    (env.at == goal).then_some(max_steps)
+}
+
+#[test]
+fn a_refuted_arrival_sends_the_lb_to_its_next_goal_hypothesis() {
+    let (states, table) = world_table(&unit_frame());
+    let graph = Arc::new(from_transitions(&states, &table, 4, &Action::ALL, ActionCosts::for_cell(1.0), Some(unit_frame()), "world").unwrap());
+    let mut env = TableEnv::new(states.clone(), table.clone());
+    let find = |c: i64, r: i64, k: u32| states.iter().position(|s| s.cell == Cell { col: c, row: r } && s.heading == k).unwrap();
+    // Start bottom-left, true goal top-right, the goal image's best match bottom-right.
+    let (start, goal, decoy) = (find(1, 1, 0), find(7, 4, 1), find(7, 1, 0));
+    let table_px: Vec<(RgbImage, Pose)> = env.images.iter().cloned().zip(states.iter().map(|s| s.pose)).collect();
+    let src = || DecoyGoal { table: table_px.clone(), goal, decoy };
+    let mut multi = LbAgent::new(graph.clone(), src(), LbConfig { seed: 1, arrival_radius_m: 0.5, ..Default::default() });
+    let steps = run_to(&mut env, &mut multi, start, goal, 200);
+    let cand: Vec<(u32, f64)> = multi.goal_candidates().to_vec();
+    assert!(steps.is_some(), "the LB with goal hypotheses must reach the true goal; candidates {cand:?}");
+    // It went to the decoy first, and the refuted arrival moved the weight off it.
+    assert_eq!(cand.len(), 2);
+    let w = |s: usize| cand.iter().find(|c| c.0 == s as u32).unwrap().1;
+    assert!(w(decoy as usize) < 0.2 * w(goal), "{cand:?}");
+    // With the estimate alone the goal stays the decoy: the true goal is never planned for.
+    let mut single = LbAgent::new(graph.clone(), src(), LbConfig { seed: 1, goal_hypotheses: 1, arrival_radius_m: 0.5, ..Default::default() });
+    run_to(&mut env, &mut single, start, goal, 60);
+    assert_eq!(single.goal_state(), Some(decoy as u32));
+}
+
+#[test]
+fn the_lb_removes_map_edges_the_world_blocks() {
+    let (states, table) = world_table(&unit_frame());
+    // The agent's map: the world as drawn. The world itself: cell (3, 1) cannot be entered
+    // from the west (a ledge the map shows as floor).
+    let graph = Arc::new(from_transitions(&states, &table, 4, &Action::ALL, ActionCosts::for_cell(1.0), Some(unit_frame()), "world").unwrap());
+    let find = |c: i64, r: i64, k: u32| states.iter().position(|s| s.cell == Cell { col: c, row: r } && s.heading == k).unwrap();
+    let ledge_from = find(2, 1, 0);
+    let mut world = table.clone();
+    world[ledge_from][Action::Forward.index()] = -1;
+    let world_graph = from_transitions(&states, &world, 4, &Action::ALL, ActionCosts::for_cell(1.0), Some(unit_frame()), "world").unwrap();
+    let (start, goal) = (find(1, 1, 0), find(3, 1, 0));
+    let map_len = shortest_path(&graph, start as u32, goal as u32).unwrap().actions.len();
+    let world_len = shortest_path(&world_graph, start as u32, goal as u32).unwrap().actions.len();
+    assert!(world_len > map_len + 2, "the ledge must force a detour ({map_len} vs {world_len})");
+    let mut env = TableEnv::new(states.clone(), world);
+    let exact = || NoisyLookup {
+        table: env.images.iter().cloned().zip(states.iter().map(|s| s.pose)).collect(),
+        sigma_m: 0.0,
+        aliased: no_alias,
+        rng: Mutex::new(ChaCha8Rng::seed_from_u64(5)),
+    };
+    let mut lb = LbAgent::new(graph.clone(), exact(), LbConfig { seed: 1, ..Default::default() });
+    let steps = run_to(&mut env, &mut lb, start, goal, 100).expect("the learning LB reaches the goal");
+    assert!(lb.learned_blocked().contains(&(ledge_from as u32, Action::Forward)), "{:?}", lb.learned_blocked());
+    // One bump, then the detour: at most the detour plus the re-plan's turn-around overhead.
+    assert!(steps <= world_len + 8, "{steps} steps vs the detour's {world_len}");
+    // A new episode starts from the map as given.
+    run_to(&mut env, &mut lb, goal, start, 100);
+    assert!(!lb.learned_blocked().contains(&(ledge_from as u32, Action::Forward)));
+}

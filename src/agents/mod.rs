@@ -12,7 +12,7 @@ use image::RgbImage;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
-use std::collections::{HashMap, VecDeque};
+use std::collections::{HashMap, HashSet, VecDeque};
 use std::sync::Arc;
 
 /// What the agent sees at a step (and what the goal is given as). `pose` is the true pose: the
@@ -155,11 +155,36 @@ pub struct LbConfig {
     /// samples target *states* of the grid, so their LB plans to a known state; IG-Net's
     /// protocol gives the goal as an image only.
     pub goal_from_pose: bool,
+    /// How many of the goal image's ranked hypotheses the agent keeps as candidate goals (1 =
+    /// the estimate alone, as printed). With more, an arrival that the episode refutes moves the
+    /// goal weight off the places the agent believes it stood at, and the agent heads for the
+    /// next candidate instead of returning to a wrongly localized goal for ever.
+    pub goal_hypotheses: usize,
+    /// What a refuted arrival tells (metres): the agent is not within this distance of the
+    /// goal. 0 = not in the goal's cell; an evaluation that ends an episode as soon as the agent
+    /// declares arrival within R of the goal sets R (IG-Net's protocol: 8 m).
+    pub arrival_radius_m: f64,
+    /// Correct the map where the world contradicts it: when a move the graph allows is
+    /// blocked and the belief puts at least this probability on the state it was tried from,
+    /// that edge is removed from the agent's graph for the rest of the episode (a static map
+    /// shows ledges and steps as free floor; without this the plan keeps running into them).
+    /// `None` = never (the LB as printed). Needs the Markov belief.
+    pub learn_blocked_p: Option<f64>,
 }
 
 impl Default for LbConfig {
     fn default() -> Self {
-        LbConfig { replan: ReplanConfig::default(), actions: Action::ALL.to_vec(), seed: 0, belief: BeliefMode::Markov(MarkovParams::default()), break_cycles: true, goal_from_pose: false }
+        LbConfig {
+            replan: ReplanConfig::default(),
+            actions: Action::ALL.to_vec(),
+            seed: 0,
+            belief: BeliefMode::Markov(MarkovParams::default()),
+            break_cycles: true,
+            goal_from_pose: false,
+            goal_hypotheses: 10,
+            arrival_radius_m: 0.0,
+            learn_blocked_p: Some(0.3),
+        }
     }
 }
 
@@ -167,7 +192,7 @@ impl LbConfig {
     /// Rosano et al.'s LB as printed: the nearest neighbour's pose at every re-plan, no
     /// odometry, no cycle breaking (re-plan every 5 steps, after an invalid action, on a loop).
     pub fn rosano() -> Self {
-        LbConfig { belief: BeliefMode::Nearest, break_cycles: false, ..LbConfig::default() }
+        LbConfig { belief: BeliefMode::Nearest, break_cycles: false, goal_hypotheses: 1, learn_blocked_p: None, ..LbConfig::default() }
     }
 }
 
@@ -196,12 +221,18 @@ impl BeliefMode {
 /// planned actions between re-plans.
 pub struct LbAgent<P: PoseSource> {
     planner: Planner,
+    /// The graph the agent was given (its planner's graph loses the edges learned blocked).
+    map_graph: Arc<NavGraph>,
+    /// Edges found blocked in this episode (`LbConfig::learn_blocked_p`).
+    learned_blocked: HashSet<(StateId, Action)>,
     source: P,
     cfg: LbConfig,
     replanner: Replanner,
     rng: ChaCha8Rng,
     goal: Option<StateId>,
     goal_estimate: Option<Pose>,
+    /// Candidate goal states with their weights (one, weight 1, for a goal given as a state).
+    goals: Vec<(StateId, f64)>,
     plan: VecDeque<Action>,
     /// The believed state at the last re-plan and the plan's first action then.
     belief: Option<StateId>,
@@ -221,6 +252,8 @@ impl<P: PoseSource> LbAgent<P> {
     pub fn new(graph: Arc<NavGraph>, source: P, cfg: LbConfig) -> Self {
         let replanner = Replanner::new(cfg.replan);
         LbAgent {
+            map_graph: graph.clone(),
+            learned_blocked: HashSet::new(),
             planner: Planner::new(graph),
             source,
             rng: ChaCha8Rng::seed_from_u64(cfg.seed),
@@ -228,6 +261,7 @@ impl<P: PoseSource> LbAgent<P> {
             replanner,
             goal: None,
             goal_estimate: None,
+            goals: Vec::new(),
             plan: VecDeque::new(),
             belief: None,
             last_action: None,
@@ -250,6 +284,75 @@ impl<P: PoseSource> LbAgent<P> {
     /// The re-plans of the episode with their localizations.
     pub fn replan_log(&self) -> &[LbReplan] {
         &self.log
+    }
+
+    /// The (state, action) edges this episode found blocked and removed from the agent's graph.
+    pub fn learned_blocked(&self) -> &HashSet<(StateId, Action)> {
+        &self.learned_blocked
+    }
+
+    /// The candidate goal states and their (unnormalised) weights.
+    pub fn goal_candidates(&self) -> &[(StateId, f64)] {
+        &self.goals
+    }
+
+    /// The candidate to head for: the one whose arrival would succeed for the most goal weight
+    /// (the weight of the candidates within `arrival_radius_m` of it), ties to the heavier one.
+    fn choose_goal(&self) -> Option<StateId> {
+        let graph = self.planner.graph();
+        let r = self.cfg.arrival_radius_m + 1e-9;
+        let cover = |g: StateId| {
+            let p = graph.state(g).pose;
+            self.goals.iter().filter(|&&(h, _)| graph.state(h).pose.planar_distance(&p) <= r).map(|&(_, w)| w).sum::<f64>()
+        };
+        let mut best: Option<(StateId, f64, f64)> = None;
+        for &(g, w) in &self.goals {
+            let c = cover(g);
+            if best.is_none_or(|(_, bc, bw)| c > bc || (c == bc && w > bw)) {
+                best = Some((g, c, w));
+            }
+        }
+        best.map(|(g, _, _)| g)
+    }
+
+    /// The episode went on after the agent declared arrival: it is not within
+    /// `arrival_radius_m` of the goal. With the belief `b` over where it stands and the goal
+    /// weights `w` over where the goal is (independent), that evidence multiplies each goal
+    /// candidate by the belief mass farther than R from it, and each state by the goal weight
+    /// farther than R from it (both floored at the model-mismatch probability: the graph or
+    /// the harness may disagree). Then the agent heads for the best remaining candidate.
+    fn refuted_arrival(&mut self) {
+        let graph = self.planner.graph().clone();
+        let r = self.cfg.arrival_radius_m;
+        let wsum: f64 = self.goals.iter().map(|g| g.1).sum();
+        let places: Vec<(Pose, f64)> = self.goals.iter().map(|&(g, w)| (graph.state(g).pose, w / wsum.max(f64::MIN_POSITIVE))).collect();
+        match self.markov.as_mut() {
+            Some(b) => {
+                let floor = b.params().mismatch;
+                for (g, w) in self.goals.iter_mut() {
+                    let m = b.mass_within(&graph, &graph.state(*g).pose, r);
+                    *w *= (1.0 - m).max(floor);
+                }
+                b.refute_near(&graph, &places, r);
+            }
+            None => {
+                // No belief: trust the state of the last re-plan.
+                if let Some(s) = self.belief {
+                    let here = graph.state(s).pose;
+                    for (g, w) in self.goals.iter_mut() {
+                        if graph.state(*g).pose.planar_distance(&here) <= r + 1e-9 {
+                            *w *= MarkovParams::default().mismatch;
+                        }
+                    }
+                }
+            }
+        }
+        let next = self.choose_goal();
+        if next != self.goal {
+            self.goal = next;
+            self.plan.clear();
+            self.arrived = false;
+        }
     }
 
     fn replan(&mut self, reason: ReplanReason, image: &RgbImage, key: u64) -> anyhow::Result<()> {
@@ -332,6 +435,7 @@ impl<P: PoseSource> LbAgent<P> {
     /// over HTTP) instead of a goal image to localize.
     pub fn reset_to_state(&mut self, goal: StateId) {
         self.goal = Some(goal);
+        self.goals = vec![(goal, 1.0)];
         self.goal_estimate = Some(self.planner.graph().state(goal).pose);
         self.start_episode();
     }
@@ -342,6 +446,11 @@ impl<P: PoseSource> LbAgent<P> {
     }
 
     fn start_episode(&mut self) {
+        if !self.learned_blocked.is_empty() {
+            // Episodes are independent: each starts from the map as given.
+            self.learned_blocked.clear();
+            self.planner = Planner::new(self.map_graph.clone());
+        }
         self.replanner.reset();
         self.plan.clear();
         self.belief = None;
@@ -368,26 +477,59 @@ impl<P: PoseSource> Agent for LbAgent<P> {
             self.reset_to_state(g);
             return Ok(());
         }
-        let estimate = self.source.localize(goal.image)?;
-        self.goal = Some(self.planner.graph().snap(&estimate)?);
-        self.goal_estimate = Some(estimate);
+        if self.cfg.goal_hypotheses <= 1 {
+            let estimate = self.source.localize(goal.image)?;
+            let g = self.planner.graph().snap(&estimate)?;
+            self.goal = Some(g);
+            self.goals = vec![(g, 1.0)];
+            self.goal_estimate = Some(estimate);
+            self.start_episode();
+            return Ok(());
+        }
+        let hyps = self.source.hypotheses(goal.image)?;
+        let first = hyps.first().ok_or_else(|| anyhow::anyhow!("the localizer returned no hypothesis for the goal image"))?;
+        let graph = self.planner.graph().clone();
+        // The estimate must lie on the map (as with one hypothesis); other candidates that do
+        // not are dropped. Several hypotheses snapping to one state add up.
+        let mut goals: Vec<(StateId, f64)> = vec![(graph.snap(&first.pose)?, first.weight.max(0.0))];
+        for h in hyps.iter().skip(1) {
+            if goals.len() >= self.cfg.goal_hypotheses {
+                break;
+            }
+            let Ok(g) = graph.snap(&h.pose) else { continue };
+            match goals.iter_mut().find(|(s, _)| *s == g) {
+                Some(e) => e.1 += h.weight.max(0.0),
+                None => goals.push((g, h.weight.max(0.0))),
+            }
+        }
+        self.goals = goals;
+        self.goal_estimate = Some(first.pose);
+        self.goal = self.choose_goal();
         self.start_episode();
         Ok(())
     }
 
     fn act(&mut self, obs: &Observation<'_>, last_action_ok: bool) -> anyhow::Result<Action> {
         let key = image_fingerprint(obs.image);
-        if let (Some(b), Some(a)) = (self.markov.as_mut(), self.last_action) {
-            b.predict(self.planner.graph(), a, last_action_ok);
-            // Asked to act again after declaring arrival: the episode went on, so the agent
-            // is not at the goal (episodes end on arrival). Without this negative evidence a
-            // confident but wrong belief keeps it turning on the spot.
-            if self.arrived && self.plan.is_empty() {
-                if let Some(g) = self.goal {
-                    let graph = self.planner.graph().clone();
-                    b.refute_cell(&graph, graph.state(g).cell);
+        if let (Some(b), Some(a)) = (self.markov.as_ref(), self.last_action) {
+            if let (false, Some(min_p)) = (last_action_ok, self.cfg.learn_blocked_p) {
+                let (s, p) = b.best();
+                if p >= min_p && self.planner.graph().next_state(s, a).is_some() && self.learned_blocked.insert((s, a)) {
+                    // The new planner starts with an empty goal-tree cache: the trees of the
+                    // old graph would route through the removed edge.
+                    self.planner = Planner::new(Arc::new(self.map_graph.without_edges(&self.learned_blocked)));
                 }
             }
+        }
+        if let (Some(b), Some(a)) = (self.markov.as_mut(), self.last_action) {
+            b.predict(self.planner.graph(), a, last_action_ok);
+        }
+        // Asked to act again after declaring arrival: the episode went on, so the agent is not
+        // at the goal (episodes end on arrival). Without this negative evidence a confident but
+        // wrong belief keeps it turning on the spot, and a wrongly localized goal keeps
+        // drawing it back.
+        if self.last_action.is_some() && self.arrived && self.plan.is_empty() {
+            self.refuted_arrival();
         }
         let last = self.last_action.map(|a| (a, last_action_ok));
         if let Some(reason) = self.replanner.check(key, last, self.plan.is_empty()) {

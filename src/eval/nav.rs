@@ -13,7 +13,7 @@ use super::episodes::{sample_ignet, sample_rosano, Candidate, Difficulty, Episod
 use super::metrics::EpisodeOutcome;
 use super::prepare::{ensure_index, PreparedEnv};
 use super::EvalError;
-use crate::agents::{image_fingerprint, Agent, LbAgent, LbConfig, Observation, OracleAgent, PoseSource, RandomAgent};
+use crate::agents::{image_fingerprint, Agent, Hypothesis, LbAgent, LbConfig, Observation, OracleAgent, PoseSource, RandomAgent};
 use crate::dataset::export::ExportDir;
 use crate::env::GridEnv;
 use crate::env::Env;
@@ -125,12 +125,14 @@ impl NavSettings {
     }
 }
 
-/// A pose source that remembers its answer per image fingerprint. `GridEnv` shows one image per
-/// state, so a revisited state (or the same state seen by another agent) costs no forward pass;
-/// the results are identical to calling the inner source every time.
+/// A pose source that remembers its answer (the ranked hypotheses, estimate first) per image
+/// fingerprint. `GridEnv` shows one image per state, so a revisited state (or the same state seen
+/// by another agent) costs no forward pass; the results are identical to calling the inner source
+/// every time. It keeps the hypotheses, not only the estimate: the LB's Markov belief weighs all
+/// of the top-k at each re-plan, and its goal is the set of the goal image's hypotheses.
 pub struct MemoSource<P> {
     inner: P,
-    cache: Mutex<HashMap<u64, Pose>>,
+    cache: Mutex<HashMap<u64, Arc<[Hypothesis]>>>,
     hits: AtomicU64,
     misses: AtomicU64,
 }
@@ -139,18 +141,26 @@ impl<P: PoseSource> MemoSource<P> {
     pub fn new(inner: P) -> Self {
         MemoSource { inner, cache: Mutex::new(HashMap::new()), hits: AtomicU64::new(0), misses: AtomicU64::new(0) }
     }
-    /// The estimate and whether it came from the memo.
-    pub fn localize_memo(&self, image: &RgbImage) -> anyhow::Result<(Pose, bool)> {
+    /// The hypotheses (estimate first) and whether they came from the memo.
+    pub fn hypotheses_memo(&self, image: &RgbImage) -> anyhow::Result<(Arc<[Hypothesis]>, bool)> {
         let key = image_fingerprint(image);
-        if let Some(p) = self.cache.lock().expect("memo").get(&key) {
+        if let Some(h) = self.cache.lock().expect("memo").get(&key) {
             self.hits.fetch_add(1, Ordering::Relaxed);
-            return Ok((*p, true));
+            return Ok((h.clone(), true));
         }
         // Errors are not memoized: the next call tries again.
-        let p = self.inner.localize(image)?;
-        self.cache.lock().expect("memo").insert(key, p);
+        let h: Arc<[Hypothesis]> = self.inner.hypotheses(image)?.into();
+        if h.is_empty() {
+            anyhow::bail!("the localizer returned no pose hypothesis");
+        }
+        self.cache.lock().expect("memo").insert(key, h.clone());
         self.misses.fetch_add(1, Ordering::Relaxed);
-        Ok((p, false))
+        Ok((h, false))
+    }
+    /// The estimate and whether it came from the memo.
+    pub fn localize_memo(&self, image: &RgbImage) -> anyhow::Result<(Pose, bool)> {
+        let (h, hit) = self.hypotheses_memo(image)?;
+        Ok((h[0].pose, hit))
     }
     pub fn stats(&self) -> MemoStats {
         MemoStats::new(self.hits.load(Ordering::Relaxed), self.misses.load(Ordering::Relaxed))
@@ -160,6 +170,9 @@ impl<P: PoseSource> MemoSource<P> {
 impl<P: PoseSource> PoseSource for MemoSource<P> {
     fn localize(&self, image: &RgbImage) -> anyhow::Result<Pose> {
         Ok(self.localize_memo(image)?.0)
+    }
+    fn hypotheses(&self, image: &RgbImage) -> anyhow::Result<Vec<Hypothesis>> {
+        Ok(self.hypotheses_memo(image)?.0.to_vec())
     }
 }
 
@@ -202,13 +215,24 @@ struct ProbedSource {
     probe: Arc<LocProbe>,
 }
 
-impl PoseSource for ProbedSource {
-    fn localize(&self, image: &RgbImage) -> anyhow::Result<Pose> {
-        let (p, hit) = self.memo.localize_memo(image)?;
+impl ProbedSource {
+    fn record(&self, h: Arc<[Hypothesis]>, hit: bool) -> Arc<[Hypothesis]> {
         let c = if hit { &self.probe.hits } else { &self.probe.misses };
         c.fetch_add(1, Ordering::Relaxed);
-        self.probe.log.lock().expect("probe").push(p);
-        Ok(p)
+        // The estimate (the first hypothesis) is what the report scores against the true pose.
+        self.probe.log.lock().expect("probe").push(h[0].pose);
+        h
+    }
+}
+
+impl PoseSource for ProbedSource {
+    fn localize(&self, image: &RgbImage) -> anyhow::Result<Pose> {
+        let (h, hit) = self.memo.hypotheses_memo(image)?;
+        Ok(self.record(h, hit)[0].pose)
+    }
+    fn hypotheses(&self, image: &RgbImage) -> anyhow::Result<Vec<Hypothesis>> {
+        let (h, hit) = self.memo.hypotheses_memo(image)?;
+        Ok(self.record(h, hit).to_vec())
     }
 }
 
@@ -292,7 +316,13 @@ impl<'a> AgentContext<'a> {
         // Rosano et al.'s protocol samples target states, and their LB plans to the target
         // state; IG-Net's gives the goal as an image only.
         let goal_from_pose = self.settings.protocol == Protocol::Rosano;
-        let cfg = LbConfig { actions: self.settings.protocol.actions().to_vec(), seed, goal_from_pose, ..base };
+        // IG-Net's episode ends when the agent declares arrival within the success radius, so
+        // an episode that goes on says "not within that radius"; Rosano's ends at the goal state.
+        let arrival_radius_m = match self.settings.protocol {
+            Protocol::Ignet => self.settings.success_radius,
+            Protocol::Rosano => 0.0,
+        };
+        let cfg = LbConfig { actions: self.settings.protocol.actions().to_vec(), seed, goal_from_pose, arrival_radius_m, ..base };
         Ok(NavAgent { spec: spec.to_string(), agent: Box::new(LbAgent::new(Arc::new(graph), source, cfg)), probe: Some(probe) })
     }
 }

@@ -317,6 +317,23 @@ impl NavGraphBuilder {
 }
 
 impl NavGraph {
+    /// This graph without the given (state, action) edges: the same states and ids, the same
+    /// grid and frame. An agent uses it to correct its map where the world blocked a move the
+    /// map allowed (a ledge the static map shows as free floor).
+    pub fn without_edges(&self, removed: &std::collections::HashSet<(StateId, Action)>) -> NavGraph {
+        let mut b = NavGraphBuilder::new(self.headings, self.cell_m);
+        for s in self.graph.node_weights() {
+            b.state(s.cell, s.heading, s.pose);
+        }
+        for e in self.graph.raw_edges() {
+            let from = e.source().index() as StateId;
+            if !removed.contains(&(from, e.weight.action)) {
+                b.edge(from, e.target().index() as StateId, e.weight.action, e.weight.cost);
+            }
+        }
+        b.finish(self.grid.clone(), self.frame)
+    }
+
     /// The petgraph graph (node index = state id), for petgraph's algorithms.
     pub fn graph(&self) -> &DiGraph<NavState, NavEdge, u32> {
         &self.graph
