@@ -48,6 +48,9 @@ pub struct BenchRow {
     pub batch: usize,
     pub weights: String,
     pub ms_per_image: f64,
+    /// Process CPU time (all threads) per image over the timed passes: on shared cores the wall
+    /// time includes waiting for other jobs, the CPU time does not.
+    pub cpu_ms_per_image: f64,
     pub images_per_s: f64,
     pub gflop_per_s: f64,
     pub reference: String,
@@ -244,6 +247,7 @@ pub fn run(cfg: &BenchConfig) -> Result<Vec<BenchRow>, FeatureError> {
         // back-to-back (vloc, onnxruntime) pair, the profile.
         let nb = cfg.batches.len();
         let mut ours: Vec<Vec<f64>> = vec![Vec::new(); nb];
+        let mut cpu_ms: Vec<(f64, usize)> = vec![(0.0, 0); nb];
         let mut theirs: Vec<Vec<f64>> = vec![Vec::new(); nb];
         let mut ratios: Vec<Vec<f64>> = vec![Vec::new(); nb];
         let mut profiles: Vec<Vec<super::profile::Entry>> = vec![Vec::new(); nb];
@@ -254,11 +258,14 @@ pub fn run(cfg: &BenchConfig) -> Result<Vec<BenchRow>, FeatureError> {
                 let x = Tensor::randn(0f32, 1., (b, 3, 224, 224), &Device::Cpu)?;
                 m.forward(&x)?; // warm-up
                 let mut t = Vec::with_capacity(cfg.iters);
+                let c0 = crate::util::process_cpu_ms();
                 for _ in 0..cfg.iters.max(1) {
                     let t0 = Instant::now();
                     m.forward(&x)?;
                     t.push(t0.elapsed().as_secs_f64());
                 }
+                cpu_ms[bi].0 += crate::util::process_cpu_ms() - c0;
+                cpu_ms[bi].1 += b * t.len();
                 ours[bi].extend(&t);
                 this.push(1e3 * median(&mut t) / b as f64);
                 if cfg.profile && rep == 0 {
@@ -294,6 +301,7 @@ pub fn run(cfg: &BenchConfig) -> Result<Vec<BenchRow>, FeatureError> {
                 batch: b,
                 weights: weights.clone(),
                 ms_per_image: ms,
+                cpu_ms_per_image: cpu_ms[bi].0 / cpu_ms[bi].1.max(1) as f64,
                 images_per_s: 1e3 / ms,
                 gflop_per_s: flop / (ms * 1e-3) / 1e9,
                 reference: match (&ref_err, ref_ms) {
@@ -313,11 +321,12 @@ pub fn run(cfg: &BenchConfig) -> Result<Vec<BenchRow>, FeatureError> {
     if let Some(p) = peak {
         for r in &rows {
             eprintln!(
-                "{} batch {}: {:.1} GFLOP/s = {:.0} % of the {p:.0} GFLOP/s fp32 peak measured in this run",
+                "{} batch {}: {:.1} GFLOP/s = {:.0} % of the {p:.0} GFLOP/s fp32 peak measured in this run; {:.1} CPU ms/img",
                 r.model,
                 r.batch,
                 r.gflop_per_s,
-                100.0 * r.peak_fraction.unwrap_or(0.0)
+                100.0 * r.peak_fraction.unwrap_or(0.0),
+                r.cpu_ms_per_image
             );
         }
     }

@@ -7,10 +7,14 @@
 //! BatchNorm (eps 1e-3), which is folded into the convolution at load. The descriptor is the
 //! global-average-pooled 1280-d output of the head; `_fc` gives the 1000 ImageNet logits.
 
-use super::layers::{fold_bn, global_avg_pool, Act, DepthwiseConv, PointwiseConv, SameConv};
+use super::layers::{fold_bn, Act};
+use super::nhwc::{for_items, mean_rows, Depthwise, Pointwise, SendPtr, Stem};
 use super::profile;
-use candle_core::{Module, Result, Tensor};
+use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
+use rayon::prelude::*;
+use std::cell::RefCell;
+use std::sync::Mutex;
 
 /// One stage of MBConv blocks.
 #[derive(Debug, Clone, PartialEq)]
@@ -74,12 +78,13 @@ impl Config {
     }
 }
 
-/// Inverted residual: 1x1 expand (+ReLU6) -> depthwise kxk (+ReLU6) -> 1x1 project, skip when shapes allow.
+/// Inverted residual: 1x1 expand (+ReLU6) -> depthwise kxk (+ReLU6) -> 1x1 project, skip when
+/// shapes allow (added in the project conv's epilogue).
 #[derive(Debug, Clone)]
 pub struct MbConv {
-    expand: Option<PointwiseConv>,
-    depthwise: DepthwiseConv,
-    project: PointwiseConv,
+    expand: Option<Pointwise>,
+    depthwise: Depthwise,
+    project: Pointwise,
     skip: bool,
 }
 
@@ -89,53 +94,183 @@ impl MbConv {
         let expand_conv = if expand != 1 {
             let w = vb.pp("_expand_conv").get((mid, cin, 1, 1), "weight")?;
             let (w, b) = fold_bn(&w, vb.pp("_bn0"), eps)?;
-            Some(PointwiseConv::new(&w, &b, Act::Relu6)?)
+            Some(Pointwise::new(&w, &b, Act::Relu6)?)
         } else {
             None
         };
         let w = vb.pp("_depthwise_conv").get((mid, 1, k, k), "weight")?;
         let (w, b) = fold_bn(&w, vb.pp("_bn1"), eps)?;
-        let depthwise = DepthwiseConv::new(&w, &b, stride, Act::Relu6)?;
+        let depthwise = Depthwise::new(&w, &b, stride, Act::Relu6)?;
         let w = vb.pp("_project_conv").get((cout, mid, 1, 1), "weight")?;
         let (w, b) = fold_bn(&w, vb.pp("_bn2"), eps)?;
-        let project = PointwiseConv::new(&w, &b, Act::None)?;
+        let project = Pointwise::new(&w, &b, Act::None)?;
         Ok(Self { expand: expand_conv, depthwise, project, skip: stride == 1 && cin == cout })
+    }
+
+    /// Output rows per band when the block runs fused in row bands (`>= oh`: layer by layer).
+    ///
+    /// A band holds at most [`BAND_FLOATS`] of expanded input rows, so the expanded map and the
+    /// depthwise output of a band stay in L2 between the three convolutions instead of
+    /// round-tripping through memory (the 112x112 and 56x56 blocks move 2-5 MB per map).
+    /// Neighbouring bands recompute the `k - stride` expanded rows they share. With `par` the band
+    /// count is a multiple of the pool size (bands are the parallel work items).
+    fn band_rows(&self, (h, w): (usize, usize), par: bool) -> usize {
+        let (oh, _) = self.depthwise.out_size(h, w);
+        let per_row = w * self.depthwise.channels();
+        if h * per_row <= BAND_FLOATS {
+            return oh;
+        }
+        let (k, s) = (self.depthwise.k(), self.depthwise.stride());
+        let in_rows = (BAND_FLOATS / per_row).max(k);
+        let r = ((in_rows - k) / s + 1).clamp(1, oh);
+        let mut nb = oh.div_ceil(r);
+        if par {
+            nb = nb.next_multiple_of(rayon::current_num_threads().max(1));
+        }
+        oh.div_ceil(nb)
+    }
+
+    /// `s.a` `[h, w, cin]` -> `s.a` `[oh, ow, cout]` (buffers rotate); returns `(oh, ow)`.
+    fn run(&self, s: &mut Scratch, (h, w): (usize, usize), par: bool) -> (usize, usize) {
+        let (oh, ow) = self.depthwise.out_size(h, w);
+        let rows = self.band_rows((h, w), par);
+        if rows < oh {
+            let _s = profile::span("fused block", || {
+                format!("k{} s{} {h}x{w} {}->{}->{} in bands of {rows}", self.depthwise.k(), self.depthwise.stride(), self.cin(), self.depthwise.channels(), self.project.cout())
+            });
+            self.run_banded(s, (h, w), rows, par);
+        } else {
+            self.run_layers(s, (h, w), par);
+        }
+        std::mem::swap(&mut s.a, &mut s.b);
+        (oh, ow)
+    }
+
+    fn cin(&self) -> usize {
+        self.expand.as_ref().map_or(self.depthwise.channels(), |e| e.cin())
+    }
+
+    /// Bands of `rows` output rows, each through expand -> depthwise -> project on this thread's
+    /// band buffers; `s.a` -> `s.b`.
+    fn run_banded(&self, s: &mut Scratch, (h, w): (usize, usize), rows: usize, par: bool) {
+        let (oh, ow) = self.depthwise.out_size(h, w);
+        let (cin, mid, cout) = (self.cin(), self.depthwise.channels(), self.project.cout());
+        grow(&mut s.b, oh * ow * cout);
+        let Scratch { a, b, .. } = s;
+        let a: &[f32] = a;
+        let out = SendPtr(b.as_mut_ptr());
+        for_items(oh.div_ceil(rows), par, |i| {
+            let _ = &out;
+            let oy = i * rows..((i + 1) * rows).min(oh);
+            let need = self.depthwise.input_rows(h, oy.clone());
+            let x = &a[need.start * w * cin..need.end * w * cin];
+            BAND.with(|cell| {
+                let mut g = cell.borrow_mut();
+                let (e, d) = &mut *g;
+                let src: &[f32] = match &self.expand {
+                    Some(ex) => {
+                        grow(e, need.len() * w * mid);
+                        ex.run(x, need.len() * w, e, None, false);
+                        e
+                    }
+                    None => x,
+                };
+                grow(d, oy.len() * ow * mid);
+                self.depthwise.run_rows(src, need.start, (h, w), oy.clone(), d, false);
+                // SAFETY: band i writes only output rows `oy` of `s.b` (grown to oh x ow x cout above).
+                let o = unsafe { std::slice::from_raw_parts_mut(out.0.add(oy.start * ow * cout), oy.len() * ow * cout) };
+                let res = self.skip.then(|| &a[oy.start * ow * cout..oy.end * ow * cout]);
+                self.project.run(d, oy.len() * ow, o, res, false);
+            });
+        });
+    }
+
+    /// Whole maps layer by layer, each layer spread over the pool when `par`; `s.a` -> `s.b`.
+    fn run_layers(&self, s: &mut Scratch, (h, w): (usize, usize), par: bool) {
+        let p = h * w;
+        let mid = self.depthwise.channels();
+        let dw_in: &[f32] = match &self.expand {
+            Some(e) => {
+                let _s = profile::span("pointwise", || format!("expand {h}x{w} {}->{mid}", e.cin()));
+                grow(&mut s.b, p * mid);
+                e.run(&s.a, p, &mut s.b, None, par);
+                &s.b
+            }
+            None => &s.a,
+        };
+        let (oh, ow) = self.depthwise.out_size(h, w);
+        grow(&mut s.c, oh * ow * mid);
+        {
+            let _s = profile::span("depthwise", || format!("dw k{} s{} {h}x{w} {mid}", self.depthwise.k(), self.depthwise.stride()));
+            self.depthwise.run(dw_in, h, w, &mut s.c, par);
+        }
+        let op = oh * ow;
+        let cout = self.project.cout();
+        grow(&mut s.b, op * cout);
+        {
+            let _s = profile::span("pointwise", || format!("project {mid}->{cout}{}", if self.skip { " +skip" } else { "" }));
+            self.project.run(&s.c, op, &mut s.b, self.skip.then_some(&s.a[..]), par);
+        }
     }
 }
 
-impl Module for MbConv {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (_, c, hh, ww) = x.dims4()?;
-        let h = match &self.expand {
-            Some(e) => {
-                let _s = profile::span("pointwise", || format!("expand {hh}x{ww} {c}"));
-                e.forward(x)?
-            }
-            None => x.clone(),
-        };
-        let h = {
-            let _s = profile::span("depthwise", || format!("dw k{} s{} {hh}x{ww} {}", self.depthwise.k(), self.depthwise.stride(), h.dim(1).unwrap_or(0)));
-            self.depthwise.forward(&h)?
-        };
-        let h = {
-            let _s = profile::span("pointwise", || format!("project {}", h.dim(1).unwrap_or(0)));
-            self.project.forward(&h)?
-        };
-        if self.skip {
-            let _s = profile::span("residual", || "skip add".into());
-            h + x
-        } else {
-            Ok(h)
-        }
+/// Expanded input rows of one band (floats): 1 MB, so a band's expanded rows plus its depthwise
+/// output fit the 2 MB L2 of a Sapphire Rapids core.
+const BAND_FLOATS: usize = 1 << 18;
+
+thread_local! {
+    /// This thread's band buffers (expanded rows, depthwise output); bands never nest.
+    static BAND: RefCell<(Vec<f32>, Vec<f32>)> = const { RefCell::new((Vec::new(), Vec::new())) };
+}
+
+fn grow(v: &mut Vec<f32>, n: usize) {
+    if v.len() < n {
+        v.resize(n, 0.0);
+    }
+}
+
+/// Activation buffers of one image in flight: `a` the block input/output, `b` the expanded map (and
+/// the next output), `c` the depthwise output. Reused across forward passes (a fresh 14 MB per
+/// pass cost page faults and zeroing comparable to a small layer).
+#[derive(Default)]
+struct Scratch {
+    a: Vec<f32>,
+    b: Vec<f32>,
+    c: Vec<f32>,
+}
+
+/// Scratch sets for concurrent forwards (one per image in flight; a clone starts empty).
+#[derive(Default)]
+struct ScratchPool(Mutex<Vec<Scratch>>);
+
+impl ScratchPool {
+    fn take(&self) -> Scratch {
+        self.0.lock().unwrap_or_else(|e| e.into_inner()).pop().unwrap_or_default()
+    }
+    fn put(&self, s: Scratch) {
+        self.0.lock().unwrap_or_else(|e| e.into_inner()).push(s);
+    }
+}
+
+impl Clone for ScratchPool {
+    fn clone(&self) -> Self {
+        Self::default()
+    }
+}
+
+impl std::fmt::Debug for ScratchPool {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("ScratchPool")
     }
 }
 
 #[derive(Debug, Clone)]
 pub struct EfficientNetLite {
-    stem: SameConv,
+    stem: Stem,
     blocks: Vec<MbConv>,
-    head: PointwiseConv,
+    head: Pointwise,
     fc: Linear,
+    scratch: ScratchPool,
     pub config: Config,
 }
 
@@ -144,7 +279,7 @@ impl EfficientNetLite {
         let eps = config.bn_eps;
         let w = vb.pp("_conv_stem").get((config.stem, 3, 3, 3), "weight")?;
         let (w, b) = fold_bn(&w, vb.pp("_bn0"), eps)?;
-        let stem = SameConv::new(w, &b, 2, Act::Relu6)?;
+        let stem = Stem::new(&w, &b, 2, Act::Relu6)?;
         let mut blocks = Vec::new();
         for s in &config.stages {
             for r in 0..s.repeats {
@@ -156,39 +291,60 @@ impl EfficientNetLite {
         let last = config.stages.last().map_or(config.stem, |s| s.out_ch);
         let w = vb.pp("_conv_head").get((config.head, last, 1, 1), "weight")?;
         let (w, b) = fold_bn(&w, vb.pp("_bn1"), eps)?;
-        let head = PointwiseConv::new(&w, &b, Act::Relu6)?;
+        let head = Pointwise::new(&w, &b, Act::Relu6)?;
         let fc = candle_nn::linear(config.head, config.num_classes, vb.pp("_fc"))?;
-        Ok(Self { stem, blocks, head, fc, config })
+        Ok(Self { stem, blocks, head, fc, scratch: ScratchPool::default(), config })
     }
 
     /// `(n, 3, h, w)` normalised input -> `(n, 1280)` pooled head features (the descriptor, before L2).
     ///
-    /// Images go through the network one at a time: nothing couples them at inference, and one
-    /// image's activations (<= 5 MB) stay in cache where a batch of 8 (~40 MB per layer) does not,
-    /// which measured 1.7x slower per image.
+    /// One image at a time through the whole network: one image's activations (<= 5 MB) stay in
+    /// cache where a batch of 8 (~40 MB per layer) does not. A single image spreads every layer over
+    /// the pool; several images run one per pool thread with single-threaded layers (no fork-join
+    /// per layer).
     pub fn pooled(&self, x: &Tensor) -> Result<Tensor> {
-        let n = x.dim(0)?;
-        if n > 1 {
-            let per: Vec<Tensor> = (0..n).map(|i| self.pooled_one(&x.narrow(0, i, 1)?)).collect::<Result<_>>()?;
-            return Tensor::cat(&per, 0);
+        let (n, c, h, w) = x.dims4()?;
+        if c != self.stem.cin() {
+            candle_core::bail!("efficientnet-lite0: input has {c} channels, expected {}", self.stem.cin());
         }
-        self.pooled_one(x)
+        let data: Vec<f32> = x.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
+        let d = self.config.head;
+        let mut out = vec![0f32; n * d];
+        let img = c * h * w;
+        let per_image = n > 1 && rayon::current_num_threads() > 1 && std::env::var_os("VLOC_LITE0_SEQ").is_none();
+        if per_image {
+            out.par_chunks_mut(d).zip(data.par_chunks(img)).for_each(|(o, x)| self.pooled_one(x, (h, w), o, false));
+        } else {
+            for (o, x) in out.chunks_mut(d).zip(data.chunks(img)) {
+                self.pooled_one(x, (h, w), o, true);
+            }
+        }
+        Tensor::from_vec(out, (n, d), x.device())
     }
 
-    fn pooled_one(&self, x: &Tensor) -> Result<Tensor> {
-        let mut h = {
+    /// One NCHW image `[3, h, w]` -> the pooled head features in `out`.
+    fn pooled_one(&self, x: &[f32], (h, w): (usize, usize), out: &mut [f32], par: bool) {
+        let mut s = self.scratch.take();
+        let (mut hh, mut ww) = self.stem.out_size(h, w);
+        grow(&mut s.a, hh * ww * self.stem.cout());
+        {
             let _s = profile::span("stem", || "stem conv 3x3 s2".into());
-            self.stem.forward(x)?
-        };
-        for b in &self.blocks {
-            h = b.forward(&h)?;
+            self.stem.run(x, h, w, &mut s.a, par);
         }
-        let h = {
-            let _s = profile::span("pointwise", || "head 1x1 320->1280".into());
-            self.head.forward(&h)?
-        };
-        let _s = profile::span("pool", || "global avg pool".into());
-        global_avg_pool(&h)
+        for b in &self.blocks {
+            (hh, ww) = b.run(&mut s, (hh, ww), par);
+        }
+        let p = hh * ww;
+        grow(&mut s.b, p * self.head.cout());
+        {
+            let _s = profile::span("pointwise", || format!("head 1x1 {}->{}", self.head.cin(), self.head.cout()));
+            self.head.run(&s.a, p, &mut s.b, None, par);
+        }
+        {
+            let _s = profile::span("pool", || "global avg pool".into());
+            mean_rows(&s.b, p, self.head.cout(), out);
+        }
+        self.scratch.put(s);
     }
 
     /// `(n, 1280)` pooled features -> `(n, 1000)` ImageNet logits (dropout is identity at inference).

@@ -18,6 +18,7 @@ pub mod efficientnet_lite0;
 pub mod fused;
 pub mod layers;
 pub mod mae;
+pub mod nhwc;
 pub mod preprocess;
 pub mod profile;
 pub mod vgg16;
