@@ -130,17 +130,17 @@ impl MbConv {
         oh.div_ceil(nb)
     }
 
-    /// `s.a` `[h, w, cin]` -> `s.a` `[oh, ow, cout]` (buffers rotate); returns `(oh, ow)`.
-    fn run(&self, s: &mut Scratch, (h, w): (usize, usize), par: bool) -> (usize, usize) {
+    /// `s.a` `[n, h, w, cin]` -> `s.a` `[n, oh, ow, cout]` (buffers rotate); returns `(oh, ow)`.
+    fn run(&self, s: &mut Scratch, n: usize, (h, w): (usize, usize), par: bool) -> (usize, usize) {
         let (oh, ow) = self.depthwise.out_size(h, w);
         let rows = self.band_rows((h, w), par);
-        if rows < oh {
+        if n == 1 && rows < oh {
             let _s = profile::span("fused block", || {
                 format!("k{} s{} {h}x{w} {}->{}->{} in bands of {rows}", self.depthwise.k(), self.depthwise.stride(), self.cin(), self.depthwise.channels(), self.project.cout())
             });
             self.run_banded(s, (h, w), rows, par);
         } else {
-            self.run_layers(s, (h, w), par);
+            self.run_layers(s, n, (h, w), par);
         }
         std::mem::swap(&mut s.a, &mut s.b);
         (oh, ow)
@@ -185,9 +185,10 @@ impl MbConv {
         });
     }
 
-    /// Whole maps layer by layer, each layer spread over the pool when `par`; `s.a` -> `s.b`.
-    fn run_layers(&self, s: &mut Scratch, (h, w): (usize, usize), par: bool) {
-        let p = h * w;
+    /// Whole maps of `n` images layer by layer, each layer spread over the pool when `par`;
+    /// `s.a` -> `s.b`.
+    fn run_layers(&self, s: &mut Scratch, n: usize, (h, w): (usize, usize), par: bool) {
+        let p = n * h * w;
         let mid = self.depthwise.channels();
         let dw_in: &[f32] = match &self.expand {
             Some(e) => {
@@ -199,12 +200,12 @@ impl MbConv {
             None => &s.a,
         };
         let (oh, ow) = self.depthwise.out_size(h, w);
-        grow(&mut s.c, oh * ow * mid);
+        grow(&mut s.c, n * oh * ow * mid);
         {
             let _s = profile::span("depthwise", || format!("dw k{} s{} {h}x{w} {mid}", self.depthwise.k(), self.depthwise.stride()));
-            self.depthwise.run(dw_in, h, w, &mut s.c, par);
+            self.depthwise.run_images(dw_in, n, (h, w), &mut s.c, par);
         }
-        let op = oh * ow;
+        let op = n * oh * ow;
         let cout = self.project.cout();
         grow(&mut s.b, op * cout);
         {
@@ -213,6 +214,9 @@ impl MbConv {
         }
     }
 }
+
+/// Maps of at most this many pixels run batched (see [`EfficientNetLite::pooled`]).
+const LATE_PX: usize = 64;
 
 /// Expanded input rows of one band (floats): 1 MB, so a band's expanded rows plus its depthwise
 /// output fit the 2 MB L2 of a Sapphire Rapids core.
@@ -298,10 +302,11 @@ impl EfficientNetLite {
 
     /// `(n, 3, h, w)` normalised input -> `(n, 1280)` pooled head features (the descriptor, before L2).
     ///
-    /// One image at a time through the whole network: one image's activations (<= 5 MB) stay in
-    /// cache where a batch of 8 (~40 MB per layer) does not. A single image spreads every layer over
-    /// the pool; several images run one per pool thread with single-threaded layers (no fork-join
-    /// per layer).
+    /// A single image spreads every layer (or every row band) over the pool. A batch runs the
+    /// blocks on maps larger than [`LATE_PX`] one image per pool thread with single-threaded
+    /// layers (one image's activations stay in cache, no fork-join per layer), then the 7x7 tail
+    /// (blocks 12-15 and the head: 9 MB of the 13 MB of convolution weights, tiny maps) over the
+    /// whole batch, so those weights are read once per batch rather than once per image.
     pub fn pooled(&self, x: &Tensor) -> Result<Tensor> {
         let (n, c, h, w) = x.dims4()?;
         if c != self.stem.cin() {
@@ -311,40 +316,73 @@ impl EfficientNetLite {
         let d = self.config.head;
         let mut out = vec![0f32; n * d];
         let img = c * h * w;
-        let per_image = n > 1 && rayon::current_num_threads() > 1 && std::env::var_os("VLOC_LITE0_SEQ").is_none();
-        if per_image {
-            out.par_chunks_mut(d).zip(data.par_chunks(img)).for_each(|(o, x)| self.pooled_one(x, (h, w), o, false));
-        } else {
+        let threads = rayon::current_num_threads();
+        if n == 1 || threads == 1 {
             for (o, x) in out.chunks_mut(d).zip(data.chunks(img)) {
-                self.pooled_one(x, (h, w), o, true);
+                let mut s = self.scratch.take();
+                let hw = self.early(&mut s, x, (h, w), self.blocks.len(), threads > 1);
+                self.tail(&mut s, 1, hw, self.blocks.len(), threads > 1, o);
+                self.scratch.put(s);
             }
+        } else {
+            // The first block whose input map is small: it and the rest run batched.
+            let mut hw = self.stem.out_size(h, w);
+            let mut split = self.blocks.len();
+            for (i, b) in self.blocks.iter().enumerate() {
+                if hw.0 * hw.1 <= LATE_PX {
+                    split = i;
+                    break;
+                }
+                hw = b.depthwise.out_size(hw.0, hw.1);
+            }
+            let ch = if split == 0 { self.stem.cout() } else { self.blocks[split - 1].project.cout() };
+            let per = hw.0 * hw.1 * ch;
+            let mut batch = self.scratch.take();
+            grow(&mut batch.a, n * per);
+            batch.a[..n * per].par_chunks_mut(per).zip(data.par_chunks(img)).for_each(|(o, x)| {
+                let mut s = self.scratch.take();
+                self.early(&mut s, x, (h, w), split, false);
+                o.copy_from_slice(&s.a[..per]);
+                self.scratch.put(s);
+            });
+            self.tail(&mut batch, n, hw, split, true, &mut out);
+            self.scratch.put(batch);
         }
         Tensor::from_vec(out, (n, d), x.device())
     }
 
-    /// One NCHW image `[3, h, w]` -> the pooled head features in `out`.
-    fn pooled_one(&self, x: &[f32], (h, w): (usize, usize), out: &mut [f32], par: bool) {
-        let mut s = self.scratch.take();
+    /// Stem and blocks `..upto` of one NCHW image `[3, h, w]` into `s.a`; returns the map size.
+    fn early(&self, s: &mut Scratch, x: &[f32], (h, w): (usize, usize), upto: usize, par: bool) -> (usize, usize) {
         let (mut hh, mut ww) = self.stem.out_size(h, w);
         grow(&mut s.a, hh * ww * self.stem.cout());
         {
             let _s = profile::span("stem", || "stem conv 3x3 s2".into());
             self.stem.run(x, h, w, &mut s.a, par);
         }
-        for b in &self.blocks {
-            (hh, ww) = b.run(&mut s, (hh, ww), par);
+        for b in &self.blocks[..upto] {
+            (hh, ww) = b.run(s, 1, (hh, ww), par);
+        }
+        (hh, ww)
+    }
+
+    /// Blocks `from..`, the head and the pool over `n` images `[n, h, w, c]` in `s.a`; the pooled
+    /// features into `out` (`n x 1280`).
+    fn tail(&self, s: &mut Scratch, n: usize, (h, w): (usize, usize), from: usize, par: bool, out: &mut [f32]) {
+        let (mut hh, mut ww) = (h, w);
+        for b in &self.blocks[from..] {
+            (hh, ww) = b.run(s, n, (hh, ww), par);
         }
         let p = hh * ww;
-        grow(&mut s.b, p * self.head.cout());
+        let d = self.head.cout();
+        grow(&mut s.b, n * p * d);
         {
-            let _s = profile::span("pointwise", || format!("head 1x1 {}->{}", self.head.cin(), self.head.cout()));
-            self.head.run(&s.a, p, &mut s.b, None, par);
+            let _s = profile::span("pointwise", || format!("head 1x1 {}->{}", self.head.cin(), d));
+            self.head.run(&s.a, n * p, &mut s.b, None, par);
         }
-        {
-            let _s = profile::span("pool", || "global avg pool".into());
-            mean_rows(&s.b, p, self.head.cout(), out);
+        let _s = profile::span("pool", || "global avg pool".into());
+        for (i, o) in out.chunks_mut(d).enumerate().take(n) {
+            mean_rows(&s.b[i * p * d..(i + 1) * p * d], p, d, o);
         }
-        self.scratch.put(s);
     }
 
     /// `(n, 1280)` pooled features -> `(n, 1000)` ImageNet logits (dropout is identity at inference).

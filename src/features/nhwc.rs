@@ -408,20 +408,51 @@ impl Depthwise {
             let _ = (&xp, &op);
             // SAFETY: item (y, g) writes only output row y, channels v0*16..v1*16, and reads input
             // rows inside `need` (both checked above).
+            unsafe { self.row(r, y, v0, v1, op.0, fast) }
+        });
+    }
+
+    /// `n` whole images `[n, h, w, c]` -> `[n, oh, ow, c]`, all their rows as work items of one call.
+    pub fn run_images(&self, x: &[f32], n: usize, (h, w): (usize, usize), out: &mut [f32], par: bool) {
+        self.run_images_with(x, n, (h, w), out, par, avx512())
+    }
+
+    fn run_images_with(&self, x: &[f32], n: usize, (h, w): (usize, usize), out: &mut [f32], par: bool, fast: bool) {
+        let (oh, ow) = self.out_size(h, w);
+        let c = self.c;
+        assert!(x.len() >= n * h * w * c && out.len() >= n * oh * ow * c, "depthwise buffers too small");
+        let cv = c.div_ceil(LANES);
+        let groups = if !par || n * oh >= 16 { 1 } else { cv.min(16usize.div_ceil((n * oh).max(1))) };
+        let per = cv.div_ceil(groups);
+        let (xp, op) = (SendConst(x.as_ptr()), SendPtr(out.as_mut_ptr()));
+        let fast = fast && c % LANES == 0 && matches!((self.k, self.stride), (3, 1) | (3, 2) | (5, 1) | (5, 2));
+        for_items(n * oh * groups, par, |i| {
+            let (img, y, g) = (i / (oh * groups), (i / groups) % oh, i % groups);
+            let (v0, v1) = (g * per, ((g + 1) * per).min(cv));
+            let _ = (&xp, &op);
+            // SAFETY: item (img, y, g) reads image img and writes only its output row y, channels
+            // v0*16..v1*16 (sizes checked above).
             unsafe {
-                #[cfg(target_arch = "x86_64")]
-                if fast {
-                    match (self.k, self.stride) {
-                        (3, 1) => self.row_avx512::<3, 1>(r, y, v0, v1, op.0),
-                        (3, 2) => self.row_avx512::<3, 2>(r, y, v0, v1, op.0),
-                        (5, 1) => self.row_avx512::<5, 1>(r, y, v0, v1, op.0),
-                        _ => self.row_avx512::<5, 2>(r, y, v0, v1, op.0),
-                    }
-                    return;
-                }
-                self.row_portable(r, y, (v0 * LANES).min(c), (v1 * LANES).min(c), op.0);
+                let r = Rows { x: xp.0.add(img * h * w * c), row0: 0, h, w, oy0: 0, ow };
+                self.row(&r, y, v0, v1, op.0.add(img * oh * ow * c), fast)
             }
         });
+    }
+
+    /// Output row `y`, channel vectors `v0..v1`, on the AVX-512 path when `fast`.
+    unsafe fn row(&self, r: &Rows, y: usize, v0: usize, v1: usize, out: *mut f32, fast: bool) {
+        #[cfg(target_arch = "x86_64")]
+        if fast {
+            match (self.k, self.stride) {
+                (3, 1) => self.row_avx512::<3, 1>(r, y, v0, v1, out),
+                (3, 2) => self.row_avx512::<3, 2>(r, y, v0, v1, out),
+                (5, 1) => self.row_avx512::<5, 1>(r, y, v0, v1, out),
+                _ => self.row_avx512::<5, 2>(r, y, v0, v1, out),
+            }
+            return;
+        }
+        let _ = fast;
+        self.row_portable(r, y, (v0 * LANES).min(self.c), (v1 * LANES).min(self.c), out);
     }
 
     unsafe fn row_portable(&self, r: &Rows, oy: usize, c0: usize, c1: usize, out: *mut f32) {
@@ -808,6 +839,12 @@ mod tests {
                         let d = max_diff(&got, &want);
                         assert!(d < 1e-5, "k{k} s{s} {h}x{w}x{c} fast {fast} par {par} band {band}: max diff {d}");
                     }
+                    // Three copies of the image as one batch.
+                    let x3 = [&xin[..], &xin[..], &xin[..]].concat();
+                    let mut got = vec![f32::NAN; 3 * want.len()];
+                    op.run_images_with(&x3, 3, (h, w), &mut got, par, fast);
+                    let d = max_diff(&got, &[&want[..], &want[..], &want[..]].concat());
+                    assert!(d < 1e-5, "k{k} s{s} {h}x{w}x{c} fast {fast} par {par} batch of 3: max diff {d}");
                 }
             }
         }
