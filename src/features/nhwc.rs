@@ -93,8 +93,9 @@ pub struct Pointwise {
     panels: Vec<(usize, usize, usize)>,
     /// Per panel `[cin][vectors * 16]`, zero columns past `cout`.
     packed: Vec<f32>,
-    /// `[cin, cout]` row-major (the portable path).
-    wt: Vec<f32>,
+    /// `[cin, cout]` row-major for the portable path, made on first use (an AVX-512 machine never
+    /// needs this second copy of the weights).
+    wt: std::sync::OnceLock<Vec<f32>>,
     /// `cout` rounded up to 16, zero padded.
     bias: Vec<f32>,
     act: Act,
@@ -116,12 +117,6 @@ impl Pointwise {
         if b.len() != cout {
             candle_core::bail!("pointwise: bias of {} for {cout} outputs", b.len());
         }
-        let mut wt = vec![0f32; cin * cout];
-        for co in 0..cout {
-            for ci in 0..cin {
-                wt[ci * cout + co] = w[co * cin + ci];
-            }
-        }
         let mut panels = Vec::new();
         let mut packed = Vec::new();
         for c0 in (0..cout).step_by(PANEL_V * LANES) {
@@ -129,12 +124,27 @@ impl Pointwise {
             panels.push((c0, nv, packed.len()));
             for ci in 0..cin {
                 for j in 0..nv * LANES {
-                    packed.push(if c0 + j < cout { wt[ci * cout + c0 + j] } else { 0.0 });
+                    packed.push(if c0 + j < cout { w[(c0 + j) * cin + ci] } else { 0.0 });
                 }
             }
         }
         b.resize(cout.next_multiple_of(LANES), 0.0);
-        Ok(Self { cin, cout, panels, packed, wt, bias: b, act })
+        Ok(Self { cin, cout, panels, packed, wt: std::sync::OnceLock::new(), bias: b, act })
+    }
+
+    /// `[cin, cout]` row-major, from the panels.
+    fn wt(&self) -> &[f32] {
+        self.wt.get_or_init(|| {
+            let mut wt = vec![0f32; self.cin * self.cout];
+            for &(c0, nv, off) in &self.panels {
+                for ci in 0..self.cin {
+                    for j in 0..(nv * LANES).min(self.cout - c0) {
+                        wt[ci * self.cout + c0 + j] = self.packed[off + ci * nv * LANES + j];
+                    }
+                }
+            }
+            wt
+        })
     }
 
     pub fn cin(&self) -> usize {
@@ -192,7 +202,7 @@ impl Pointwise {
                 p, cout, cin,
                 out.as_mut_ptr(), 1, cout as isize, true,
                 x.as_ptr(), 1, cin as isize,
-                self.wt.as_ptr(), 1, cout as isize,
+                self.wt().as_ptr(), 1, cout as isize,
                 1.0f32, 1.0f32, false, false, false, parallelism,
             );
         }
