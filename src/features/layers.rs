@@ -1,8 +1,8 @@
-//! Building blocks shared by the extractors: BatchNorm folding, TF "SAME" padding, a direct
-//! depthwise convolution (candle 0.11 would split `groups = C` into C separate convs), pointwise
-//! convolutions as one matmul, and descriptor post-processing.
+//! Building blocks shared by the extractors: BatchNorm folding, TF "SAME" padding, activations,
+//! the streaming fully connected layer, and descriptor post-processing. (Lite0's convolutions
+//! are in `nhwc`.)
 
-use candle_core::{CpuStorage, CustomOp1, DType, Layout, Module, Result, Shape, Tensor, D};
+use candle_core::{DType, Result, Tensor, D};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
@@ -50,252 +50,6 @@ impl Act {
             #[allow(clippy::manual_clamp)]
             Act::Relu6 => d.iter_mut().for_each(|v| *v = v.max(0.0).min(6.0)),
         }
-    }
-}
-
-/// Depthwise k x k convolution with TF "SAME" padding, a per-channel bias and a fused activation,
-/// on NCHW f32. One output plane per (image, channel), planes in parallel; within a plane each
-/// kernel tap adds `w * input_row[shifted]` to a whole output row, so the inner loop is a
-/// contiguous axpy for stride 1. Summation order differs from a framework's, results agree to
-/// float rounding.
-#[derive(Debug, Clone)]
-pub struct DepthwiseConv {
-    /// `(c, k, k)` row-major, BatchNorm already folded in.
-    weight: Vec<f32>,
-    bias: Vec<f32>,
-    channels: usize,
-    k: usize,
-    stride: usize,
-    act: Act,
-}
-
-impl DepthwiseConv {
-    /// `weight` of shape `(c, 1, k, k)` (PyTorch depthwise layout), `bias` of shape `(c,)`.
-    pub fn new(weight: &Tensor, bias: &Tensor, stride: usize, act: Act) -> Result<Self> {
-        let (c, one, k, k2) = weight.dims4()?;
-        if one != 1 || k != k2 {
-            candle_core::bail!("depthwise weight must be (c, 1, k, k), got {:?}", weight.dims());
-        }
-        Ok(Self {
-            weight: weight.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?,
-            bias: bias.to_dtype(DType::F32)?.to_vec1()?,
-            channels: c,
-            k,
-            stride,
-            act,
-        })
-    }
-
-    pub fn k(&self) -> usize {
-        self.k
-    }
-
-    pub fn stride(&self) -> usize {
-        self.stride
-    }
-
-    /// One channel plane: `src` is `h x w`, `dst` is `oh x ow`.
-    fn plane(&self, c: usize, src: &[f32], (h, w): (usize, usize), dst: &mut [f32], (oh, ow): (usize, usize)) {
-        let (k, s) = (self.k, self.stride);
-        let (pt, _) = same_padding(h, k, s);
-        let (pl, _) = same_padding(w, k, s);
-        let wk = &self.weight[c * k * k..(c + 1) * k * k];
-        dst.fill(self.bias[c]);
-        for oy in 0..oh {
-            let out = &mut dst[oy * ow..(oy + 1) * ow];
-            for ky in 0..k {
-                let iy = (oy * s + ky) as isize - pt as isize;
-                if iy < 0 || iy >= h as isize {
-                    continue;
-                }
-                let row = &src[iy as usize * w..(iy as usize + 1) * w];
-                for kx in 0..k {
-                    let wv = wk[ky * k + kx];
-                    // Output columns whose input column ox*s + kx - pl lies inside the row.
-                    let lo = pl.saturating_sub(kx).div_ceil(s);
-                    let hi_excl = if w + pl > kx { (w + pl - kx - 1) / s + 1 } else { 0 };
-                    let hi_excl = hi_excl.min(ow);
-                    if lo >= hi_excl {
-                        continue;
-                    }
-                    let start = lo * s + kx - pl;
-                    if s == 1 {
-                        let n = hi_excl - lo;
-                        for (o, i) in out[lo..hi_excl].iter_mut().zip(&row[start..start + n]) {
-                            *o += wv * i;
-                        }
-                    } else {
-                        for (j, o) in out[lo..hi_excl].iter_mut().enumerate() {
-                            *o += wv * row[start + j * s];
-                        }
-                    }
-                }
-            }
-        }
-        self.act.apply_slice(dst);
-    }
-}
-
-impl CustomOp1 for DepthwiseConv {
-    fn name(&self) -> &'static str {
-        "depthwise-conv-same"
-    }
-
-    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (n, c, h, w) = layout.shape().dims4()?;
-        if c != self.channels {
-            candle_core::bail!("depthwise conv: input has {c} channels, weights {}", self.channels);
-        }
-        let src = match storage {
-            CpuStorage::F32(v) => v.as_slice(),
-            _ => candle_core::bail!("depthwise conv: f32 input expected"),
-        };
-        let (start, end) = layout
-            .contiguous_offsets()
-            .ok_or_else(|| candle_core::Error::Msg("depthwise conv: contiguous input expected".into()))?;
-        let src = &src[start..end];
-        let (oh, ow) = (h.div_ceil(self.stride), w.div_ceil(self.stride));
-        let mut dst = vec![0f32; n * c * oh * ow];
-        dst.par_chunks_mut(oh * ow).enumerate().for_each(|(p, out)| {
-            let plane = &src[p * h * w..(p + 1) * h * w];
-            self.plane(p % c, plane, (h, w), out, (oh, ow));
-        });
-        Ok((CpuStorage::F32(dst), Shape::from((n, c, oh, ow))))
-    }
-}
-
-impl Module for DepthwiseConv {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        x.contiguous()?.apply_op1_no_bwd(self)
-    }
-}
-
-/// `act(x + bias[c])` over `(n, c, ...)` in one pass: candle's broadcast add plus clamp would be
-/// three passes through strided (slow) broadcasting paths on the largest tensors of the network.
-#[derive(Debug, Clone)]
-pub struct BiasAct {
-    bias: Vec<f32>,
-    act: Act,
-}
-
-impl BiasAct {
-    pub fn new(bias: &Tensor, act: Act) -> Result<Self> {
-        Ok(Self { bias: bias.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?, act })
-    }
-}
-
-impl CustomOp1 for BiasAct {
-    fn name(&self) -> &'static str {
-        "bias-act"
-    }
-
-    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let dims = layout.shape().dims();
-        if dims.len() < 2 || dims[1] != self.bias.len() {
-            candle_core::bail!("bias-act: input {dims:?}, bias of {}", self.bias.len());
-        }
-        let src = match storage {
-            CpuStorage::F32(v) => v.as_slice(),
-            _ => candle_core::bail!("bias-act: f32 input expected"),
-        };
-        let (start, end) = layout
-            .contiguous_offsets()
-            .ok_or_else(|| candle_core::Error::Msg("bias-act: contiguous input expected".into()))?;
-        let src = &src[start..end];
-        let c = self.bias.len();
-        let plane = dims[2..].iter().product::<usize>().max(1);
-        let mut dst = vec![0f32; src.len()];
-        dst.par_chunks_mut(plane).zip(src.par_chunks(plane)).enumerate().for_each(|(p, (o, i))| {
-            let b = self.bias[p % c];
-            o.iter_mut().zip(i).for_each(|(o, i)| *o = i + b);
-            self.act.apply_slice(o);
-        });
-        Ok((CpuStorage::F32(dst), layout.shape().clone()))
-    }
-}
-
-impl Module for BiasAct {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        x.contiguous()?.apply_op1_no_bwd(self)
-    }
-}
-
-/// 1x1 convolution: per image one gemm `(cout, cin) x (cin, h*w)` accumulating into an output
-/// pre-filled with the bias, then the activation in place. (candle's batched matmul with a
-/// broadcast weight plus a broadcast bias add cost several times the gemm itself here.)
-#[derive(Debug, Clone)]
-pub struct PointwiseConv {
-    /// `(cout, cin)` row-major
-    weight: Vec<f32>,
-    bias: Vec<f32>,
-    cin: usize,
-    cout: usize,
-    act: Act,
-}
-
-impl PointwiseConv {
-    /// `weight` of shape `(cout, cin, 1, 1)` or `(cout, cin)`; `bias` `(cout,)`.
-    pub fn new(weight: &Tensor, bias: &Tensor, act: Act) -> Result<Self> {
-        let (cout, cin) = (weight.dim(0)?, weight.elem_count() / weight.dim(0)?);
-        Ok(Self {
-            weight: weight.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?,
-            bias: bias.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?,
-            cin,
-            cout,
-            act,
-        })
-    }
-}
-
-impl CustomOp1 for PointwiseConv {
-    fn name(&self) -> &'static str {
-        "pointwise-conv"
-    }
-
-    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (n, c, h, w) = layout.shape().dims4()?;
-        if c != self.cin {
-            candle_core::bail!("pointwise conv: input has {c} channels, weights {}", self.cin);
-        }
-        let src = match storage {
-            CpuStorage::F32(v) => v.as_slice(),
-            _ => candle_core::bail!("pointwise conv: f32 input expected"),
-        };
-        let (start, end) = layout
-            .contiguous_offsets()
-            .ok_or_else(|| candle_core::Error::Msg("pointwise conv: contiguous input expected".into()))?;
-        let src = &src[start..end];
-        let hw = h * w;
-        let mut dst = vec![0f32; n * self.cout * hw];
-        let threads = rayon::current_num_threads();
-        let par = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
-        for (i, out) in dst.chunks_mut(self.cout * hw).enumerate() {
-            for (row, b) in out.chunks_mut(hw).zip(&self.bias) {
-                row.fill(*b);
-            }
-            let x = &src[i * c * hw..(i + 1) * c * hw];
-            // SAFETY: `out` is cout x hw row-major (row stride hw), `weight` cout x cin (row
-            // stride cin), `x` cin x hw (row stride hw); all three slices have exactly these sizes.
-            unsafe {
-                gemm::gemm(
-                    self.cout, hw, self.cin,
-                    out.as_mut_ptr(), 1, hw as isize, true,
-                    self.weight.as_ptr(), 1, self.cin as isize,
-                    x.as_ptr(), 1, hw as isize,
-                    1.0f32, 1.0f32, false, false, false, par,
-                );
-            }
-        }
-        if self.act != Act::None {
-            dst.par_chunks_mut(hw.max(1)).for_each(|p| self.act.apply_slice(p));
-        }
-        Ok((CpuStorage::F32(dst), Shape::from((n, self.cout, h, w))))
-    }
-}
-
-impl Module for PointwiseConv {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        x.contiguous()?.apply_op1_no_bwd(self)
     }
 }
 
@@ -398,31 +152,6 @@ fn dot_rows(w: &[f32], x: &[f32], din: usize, out: &mut [f32]) {
     }
 }
 
-/// A dense k x k convolution with TF "SAME" padding (asymmetric when needed), bias and activation.
-#[derive(Debug, Clone)]
-pub struct SameConv {
-    weight: Tensor,
-    bias_act: BiasAct,
-    stride: usize,
-}
-
-impl SameConv {
-    pub fn new(weight: Tensor, bias: &Tensor, stride: usize, act: Act) -> Result<Self> {
-        Ok(Self { weight, bias_act: BiasAct::new(bias, act)?, stride })
-    }
-}
-
-impl Module for SameConv {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (_, _, h, w) = x.dims4()?;
-        let k = self.weight.dim(2)?;
-        let (pt, pb) = same_padding(h, k, self.stride);
-        let (pl, pr) = same_padding(w, k, self.stride);
-        let x = x.pad_with_zeros(2, pt, pb)?.pad_with_zeros(3, pl, pr)?;
-        self.bias_act.forward(&x.conv2d(&self.weight, 0, self.stride, 1, 1)?)
-    }
-}
-
 /// Rows of a `(n, d)` tensor as L2-normalised vectors (a zero row stays zero rather than NaN).
 pub fn l2_rows(x: &Tensor) -> Result<Vec<Vec<f32>>> {
     let rows: Vec<Vec<f32>> = x.to_dtype(DType::F32)?.to_vec2()?;
@@ -446,7 +175,7 @@ pub fn global_avg_pool(x: &Tensor) -> Result<Tensor> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::Device;
+    use candle_core::{Device, Module};
 
     #[test]
     fn same_padding_matches_tf() {
@@ -456,50 +185,6 @@ mod tests {
         assert_eq!(same_padding(28, 5, 2), (1, 2));
         assert_eq!(same_padding(7, 5, 1), (2, 2));
         assert_eq!(same_padding(1, 3, 2), (1, 1));
-    }
-
-    /// The direct depthwise kernel equals candle's grouped conv2d on the explicitly padded input,
-    /// for both strides and odd/even sizes.
-    #[test]
-    fn depthwise_matches_grouped_conv() {
-        let dev = Device::Cpu;
-        for &(k, s, h, w) in &[(3, 1, 7, 9), (3, 2, 8, 8), (5, 2, 9, 6), (5, 1, 4, 5), (3, 2, 1, 1)] {
-            let c = 4;
-            let x = Tensor::randn(0f32, 1., (2, c, h, w), &dev).unwrap();
-            let wt = Tensor::randn(0f32, 1., (c, 1, k, k), &dev).unwrap();
-            let b = Tensor::randn(0f32, 1., c, &dev).unwrap();
-            let op = DepthwiseConv::new(&wt, &b, s, Act::None).unwrap();
-            let got = op.forward(&x).unwrap();
-            let (pt, pb) = same_padding(h, k, s);
-            let (pl, pr) = same_padding(w, k, s);
-            let xp = x.pad_with_zeros(2, pt, pb).unwrap().pad_with_zeros(3, pl, pr).unwrap();
-            let want = xp
-                .conv2d(&wt, 0, s, 1, c)
-                .unwrap()
-                .broadcast_add(&b.reshape((1, c, 1, 1)).unwrap())
-                .unwrap();
-            assert_eq!(got.dims(), want.dims(), "k{k} s{s} {h}x{w}");
-            let diff = (got - want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-            assert!(diff < 1e-5, "k{k} s{s} {h}x{w}: max diff {diff}");
-        }
-    }
-
-    #[test]
-    fn pointwise_matches_conv2d() {
-        let dev = Device::Cpu;
-        let x = Tensor::randn(0f32, 1., (3, 5, 4, 6), &dev).unwrap();
-        let wt = Tensor::randn(0f32, 1., (7, 5, 1, 1), &dev).unwrap();
-        let b = Tensor::randn(0f32, 1., 7, &dev).unwrap();
-        let got = PointwiseConv::new(&wt, &b, Act::Relu6).unwrap().forward(&x).unwrap();
-        let want = x
-            .conv2d(&wt, 0, 1, 1, 1)
-            .unwrap()
-            .broadcast_add(&b.reshape((1, 7, 1, 1)).unwrap())
-            .unwrap()
-            .clamp(0f32, 6f32)
-            .unwrap();
-        let diff = (got - want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-        assert!(diff < 1e-5, "max diff {diff}");
     }
 
     #[test]
