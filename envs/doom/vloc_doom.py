@@ -45,6 +45,14 @@ IMAGE_SIZE = 224
 # After a drop the frictionless airborne slide may carry the player this many cells at most.
 MAX_DROP_CELLS = 4
 JPEG_QUALITY = 90
+# ViZDoom's depth buffer (1.3.2, software renderer) is 8-bit: planar depth along the optical axis
+# (a fronto-parallel wall reads the same in every column), linear in distance. Measured on MAP01
+# (a flat wall at 48..400 map units, 22 positions, max residual 0.41 levels):
+#   level = 0.14081 * z_units - 1.411, i.e. one level = 7.10 units = 0.222 m; 255 = saturated.
+# The export converts levels to millimetres (16-bit PNG) so readers need no engine constants.
+DEPTH_LEVEL_PER_UNIT = 0.14081
+DEPTH_LEVEL_OFFSET = -1.411
+DEPTH_SATURATED = 255
 MAP_LUMPS = ["THINGS", "LINEDEFS", "SIDEDEFS", "VERTEXES", "SEGS", "SSECTORS", "NODES", "SECTORS",
              "REJECT", "BLOCKMAP"]
 # Doom door specials: manual ones act on the line's back sector, the others on tagged sectors.
@@ -328,6 +336,8 @@ class Engine:
         g.set_doom_map(map_name)
         g.set_screen_resolution(vzd.ScreenResolution.RES_320X240)
         g.set_screen_format(vzd.ScreenFormat.RGB24)
+        # Depth for the localization database (pose refinement warps database images with it).
+        g.set_depth_buffer_enabled(True)
         for setter in ("set_render_hud", "set_render_minimal_hud", "set_render_weapon",
                        "set_render_crosshair", "set_render_messages", "set_render_screen_flashes",
                        "set_render_particles", "set_render_effects_sprites", "set_render_decals",
@@ -429,17 +439,34 @@ class Engine:
         self.settle()
         return self.pose_units()
 
-    def image(self):
+    def _state(self):
         st = self.g.get_state()
         if st is None:
             self.new_episode()
             st = self.g.get_state()
-        buf = st.screen_buffer  # H x W x 3
+        return st
+
+    def image(self):
+        buf = self._state().screen_buffer  # H x W x 3
         h, w = buf.shape[:2]
         s = min(h, w)
         y0, x0 = (h - s) // 2, (w - s) // 2
         img = Image.fromarray(np.ascontiguousarray(buf[y0:y0 + s, x0:x0 + s]))
         return img.resize((IMAGE_SIZE, IMAGE_SIZE), Image.Resampling.BILINEAR)
+
+    def depth_mm(self):
+        """The depth of the current view, cropped and resized as image() (nearest neighbour: no
+        blending across depth edges), in millimetres along the optical axis; 0 = unknown
+        (saturated level: farther than ~56 m, or sky)."""
+        d = self._state().depth_buffer  # H x W uint8
+        h, w = d.shape
+        s = min(h, w)
+        y0, x0 = (h - s) // 2, (w - s) // 2
+        idx = np.minimum(((np.arange(IMAGE_SIZE) + 0.5) * s / IMAGE_SIZE).astype(np.int64), s - 1)
+        lv = d[y0:y0 + s, x0:x0 + s][np.ix_(idx, idx)].astype(np.float64)
+        mm = (lv - DEPTH_LEVEL_OFFSET) / DEPTH_LEVEL_PER_UNIT / UNITS_PER_M * 1000.0
+        mm[lv >= DEPTH_SATURATED] = 0
+        return np.round(mm).astype(np.uint16)
 
     def close(self):
         self.g.close()
@@ -477,6 +504,11 @@ def write_csv(path, header, rows):
         f.write(",".join(header) + "\n")
         for r in rows:
             f.write(",".join(x if isinstance(x, str) else fmt(x) if isinstance(x, float) else str(x) for x in r) + "\n")
+
+
+def save_depth_png(mm, path):
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    Image.fromarray(np.ascontiguousarray(mm, dtype=np.uint16)).save(path, "PNG", compress_level=1)
 
 
 def save_jpeg(img, path):
@@ -745,7 +777,9 @@ class Exporter:
                 n = len(loc_rows)
                 rel = f"{n // 1000:03d}/{n:06d}.jpg"
                 save_jpeg(eng.image(), os.path.join(work, "loc", rel))
-                loc_rows.append([rel, px / UNITS_PER_M, py / UNITS_PER_M, pz / UNITS_PER_M, wrap_deg(pa)])
+                drel = f"depth/{n // 1000:03d}/{n:06d}.png"
+                save_depth_png(eng.depth_mm(), os.path.join(work, "loc", drel))
+                loc_rows.append([rel, px / UNITS_PER_M, py / UNITS_PER_M, pz / UNITS_PER_M, wrap_deg(pa), drel])
                 cover[cidx[cell]] += 1
                 return (px, py)
 
@@ -772,7 +806,7 @@ class Exporter:
             eng.settle(first=0)
             prog.update(len(loc_rows))
         prog.finish(len(loc_rows))
-        write_csv(os.path.join(work, "loc", "poses.csv"), ["image", "x", "y", "z", "yaw_deg"], loc_rows)
+        write_csv(os.path.join(work, "loc", "poses.csv"), ["image", "x", "y", "z", "yaw_deg", "depth"], loc_rows)
         self.seconds["loc_images"] = round(time.monotonic() - t0, 3)
 
         # offline IG-Net data: expert trajectories (shortest paths, forward/turn_left/turn_right)
@@ -843,7 +877,9 @@ class Exporter:
             "grid": {"origin_x": ox_m, "origin_y": oy_m, "resolution": cell_m, "cols": self.cols, "rows": self.rows},
             "headings": 4, "counts": counts, "walkable_area_m2": area,
             "image": {"width": IMAGE_SIZE, "height": IMAGE_SIZE, "render": "320x240 -> centre crop 240x240 -> bilinear 224x224",
-                      "format": f"jpeg q{JPEG_QUALITY}", "hfov_deg": 73.74},
+                      "format": f"jpeg q{JPEG_QUALITY}", "hfov_deg": 73.74,
+                      "depth": {"images": "loc/ (poses.csv column depth)", "format": "png 16-bit, millimetres along the optical axis, 0 = unknown",
+                                "source": "vizdoom depth buffer, 8-bit: one level = 0.222 m", "resize": "nearest"}},
             "seconds": self.seconds,
             "options": {"monsters": a.monsters, "original": a.original, "max_cells": a.max_cells,
                         "grid_images": not a.no_grid_images, "loc_density": a.loc_density,

@@ -84,6 +84,13 @@ pub struct SearchArgs {
     /// Consensus cluster heading tolerance in degrees.
     #[arg(long, default_value_t = 45.0)]
     yaw_tolerance: f64,
+    /// Refine estimator: the database posed-image set with depth (default: the directory the
+    /// index records it was built from).
+    #[arg(long)]
+    database: Option<PathBuf>,
+    /// Refine estimator: matches aligned per query (the first N of the top k).
+    #[arg(long, default_value_t = 10)]
+    refine_candidates: usize,
 }
 
 #[derive(Debug, Args)]
@@ -115,6 +122,14 @@ pub struct EvalLocalizationArgs {
     out_dir: Option<PathBuf>,
     #[arg(long, default_value_t = 16)]
     batch: usize,
+    /// Skip the refine estimator (by default it runs when the database has depth).
+    #[arg(long)]
+    no_refine: bool,
+    /// Evaluate a seeded random sample of this many queries (0 = all).
+    #[arg(long, default_value_t = 0)]
+    sample: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
 }
 
 fn open_localizer(a: &SearchArgs) -> anyhow::Result<Localizer> {
@@ -136,6 +151,10 @@ fn open_localizer(a: &SearchArgs) -> anyhow::Result<Localizer> {
     loc.consensus.radius_m = a.radius;
     loc.consensus.yaw_tolerance = a.yaw_tolerance.to_radians();
     Ok(loc)
+}
+
+fn refine_params(a: &SearchArgs) -> crate::localize::refine::RefineParams {
+    crate::localize::refine::RefineParams { candidates: a.refine_candidates, ..Default::default() }
 }
 
 pub fn run(c: IndexCmd) -> anyhow::Result<()> {
@@ -201,6 +220,9 @@ fn print_info(dir: &Path, m: &index::IndexMeta, verified: bool) {
 
 pub fn run_localize(a: LocalizeArgs) -> anyhow::Result<()> {
     let mut loc = open_localizer(&a.search)?;
+    if a.estimator == Estimator::Refine {
+        loc = loc.open_refiner(a.search.database.as_deref(), refine_params(&a.search))?;
+    }
     loc.estimator = a.estimator;
     for chunk in a.images.chunks(8) {
         let imgs: Vec<image::RgbImage> = chunk.par_iter().map(|p| index::load_rgb(p)).collect::<Result<_, _>>()?;
@@ -226,8 +248,23 @@ pub fn run_localize(a: LocalizeArgs) -> anyhow::Result<()> {
 }
 
 pub fn run_eval(a: EvalLocalizationArgs) -> anyhow::Result<()> {
-    let loc = open_localizer(&a.search)?;
-    let queries = PosedImageSet::load(&a.queries)?;
+    let mut loc = open_localizer(&a.search)?;
+    if !a.no_refine {
+        let params = refine_params(&a.search);
+        match crate::localize::refine::Refiner::open(&loc.index, a.search.database.as_deref(), params) {
+            Ok(r) => loc = loc.with_refiner(r),
+            // An export without depth is still evaluated with the retrieval estimators.
+            Err(e @ crate::localize::refine::RefineError::NoDepth { .. }) => eprintln!("note: refine estimator skipped: {e}"),
+            Err(e) => return Err(crate::localize::LocalizeError::Refine(e).into()),
+        }
+    }
+    let mut queries = PosedImageSet::load(&a.queries)?;
+    if a.sample > 0 && a.sample < queries.entries.len() {
+        use rand::seq::SliceRandom;
+        let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(a.seed);
+        queries.entries.shuffle(&mut rng);
+        queries.entries.truncate(a.sample);
+    }
     let name = a.search.index.display().to_string();
     let rep = eval::evaluate(&loc, &name, &queries, a.batch, true)?;
     let md = rep.to_markdown();

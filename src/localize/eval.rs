@@ -5,7 +5,7 @@
 //! failure) counts as infinitely wrong, so failures can only make the figures worse. Medians
 //! are then `inf` (JSON `null`) when at least half the queries failed.
 
-use super::{estimate, Estimator, LocalizeError, Localizer, Match};
+use super::{estimate, refine_or_prior, Estimator, LocalizeError, Localizer, Match};
 use crate::dataset::PosedImageSet;
 use crate::geometry::Pose;
 use crate::index::{load_rgb, SearchMode};
@@ -141,7 +141,23 @@ pub struct LocalizationReport {
     /// any estimator that answers with a database pose (top1 can do no better, whatever the
     /// descriptor), so it separates what the database allows from what retrieval achieves.
     pub database_ceiling: Vec<Band>,
+    /// Pose refinement (present when the localizer has a refiner: a database with depth).
+    pub refine: Option<RefineStats>,
     pub seconds: f64,
+}
+
+/// Cost and behaviour of the refine estimator over the query set.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RefineStats {
+    pub params: super::refine::RefineParams,
+    /// Per-query CPU time of the refinement on its thread (ms): median and 90th percentile
+    /// (includes decoding and preparing uncached database images).
+    pub cpu_ms_median: f64,
+    pub cpu_ms_p90: f64,
+    /// Queries where no candidate could be aligned (answered with the top1 pose).
+    pub fallbacks: usize,
+    /// Share of queries whose refined pose came from the rank-1 match.
+    pub from_rank1_percent: f64,
 }
 
 fn fmt_m(v: f64) -> String {
@@ -197,6 +213,13 @@ impl LocalizationReport {
                 let _ = writeln!(s, "\nHNSW vs exact: the index has no HNSW graph (exact search only).");
             }
         }
+        if let Some(r) = &self.refine {
+            let _ = writeln!(
+                s,
+                "\nrefine: {} candidates per query; per-query CPU time (one thread) median {:.1} ms, p90 {:.1} ms; {} fallbacks to top1; pose from the rank-1 match in {:.1}% of queries",
+                r.params.candidates, r.cpu_ms_median, r.cpu_ms_p90, r.fallbacks, r.from_rank1_percent
+            );
+        }
         if !self.failed.is_empty() {
             let _ = writeln!(s, "\n{} failed queries (counted as infinite error), first: {} ({})", self.failed.len(), self.failed[0].0, self.failed[0].1);
         }
@@ -210,6 +233,16 @@ impl LocalizationReport {
 struct QueryResult {
     matches: Vec<Match>,
     ann: Option<(Vec<usize>, Vec<usize>)>,
+    /// Refine estimator: Ok((pose, thread CPU ms, rank of the chosen candidate or None =
+    /// fallback to top1, oracle pose = the aligned candidate closest to the truth)).
+    refined: Option<Result<RefineOutcome, String>>,
+}
+
+struct RefineOutcome {
+    pose: Pose,
+    cpu_ms: f64,
+    rank: Option<usize>,
+    oracle: Option<Pose>,
 }
 
 /// Localize every image of `queries` with both estimators and compare with the ground truth.
@@ -234,21 +267,40 @@ pub fn evaluate(loc: &Localizer, index_name: &str, queries: &PosedImageSet, batc
             Err(_) => ok.iter().map(|im| loc.embed(std::slice::from_ref(im)).map(|mut d| d.remove(0)).map_err(|e| e.to_string())).collect(),
         };
         let mut descs = descs.into_iter();
-        for d in decoded {
-            let r = d.and_then(|_| descs.next().expect("one descriptor per decoded image")).and_then(|desc| {
-                let matches = loc.matches(&desc, loc.k, loc.mode).map_err(|e| e.to_string())?;
+        let items: Vec<(Result<image::RgbImage, String>, Option<Result<Vec<f32>, String>>)> =
+            decoded.into_iter().map(|d| { let e = d.as_ref().ok().map(|_| descs.next().expect("one descriptor per decoded image")); (d, e) }).collect();
+        let chunk_results: Vec<Result<QueryResult, String>> = items
+            .par_iter()
+            .zip(chunk.par_iter())
+            .map(|((img, desc), entry)| {
+                let img = img.as_ref().map_err(|e| e.clone())?;
+                let desc = desc.as_ref().expect("decoded images have a descriptor").as_ref().map_err(|e| e.clone())?;
+                let matches = loc.matches(desc, loc.k, loc.mode).map_err(|e| e.to_string())?;
                 let ann = match ann_ef {
                     Some(ef) => {
-                        let ex = loc.matches(&desc, loc.k, SearchMode::Exact).map_err(|e| e.to_string())?;
-                        let hn = loc.matches(&desc, loc.k, SearchMode::Hnsw { ef }).map_err(|e| e.to_string())?;
+                        let ex = loc.matches(desc, loc.k, SearchMode::Exact).map_err(|e| e.to_string())?;
+                        let hn = loc.matches(desc, loc.k, SearchMode::Hnsw { ef }).map_err(|e| e.to_string())?;
                         Some((ex.iter().map(|m| m.id).collect(), hn.iter().map(|m| m.id).collect()))
                     }
                     None => None,
                 };
-                Ok(QueryResult { matches, ann })
-            });
-            results.push(r);
-        }
+                let refined = loc.refiner.as_ref().map(|r| {
+                    let c0 = crate::util::thread_cpu_ms();
+                    let out = refine_or_prior(r, img, &matches).map_err(|e| e.to_string())?;
+                    let cpu_ms = crate::util::thread_cpu_ms() - c0;
+                    let (rank, oracle) = match &out.3 {
+                        Some(x) => (
+                            Some(x.candidate),
+                            x.alignments.iter().map(|a| a.1).min_by(|a, b| a.distance(&entry.pose).total_cmp(&b.distance(&entry.pose))),
+                        ),
+                        None => (None, None),
+                    };
+                    Ok(RefineOutcome { pose: out.0, cpu_ms, rank, oracle })
+                });
+                Ok(QueryResult { matches, ann, refined })
+            })
+            .collect();
+        results.extend(chunk_results);
         pb.inc(chunk.len() as u64);
     }
     pb.finish_and_clear();
@@ -268,7 +320,30 @@ pub fn evaluate(loc: &Localizer, index_name: &str, queries: &PosedImageSet, batc
                 .collect();
             accuracy(est.as_str(), &errors)
         })
-        .collect();
+        .collect::<Vec<_>>();
+    let mut accuracy = accuracy;
+    let mut refine_stats = None;
+    if let Some(r) = &loc.refiner {
+        let err = |p: Pose, t: &Pose| Some((p.distance(t), p.yaw_error(t)));
+        let errors: Vec<Option<(f64, f64)>> = results.iter().zip(&truth).map(|(q, t)| err(outcome(q)?.pose, t)).collect();
+        accuracy.push(self::accuracy(Estimator::Refine.as_str(), &errors));
+        // Diagnostic, not an estimator: the aligned candidate nearest the truth (what a perfect
+        // choice among the refined candidates would give; the gap to `refine` is the choice).
+        let oracle: Vec<Option<(f64, f64)>> =
+            results.iter().zip(&truth).map(|(q, t)| { let o = outcome(q)?; err(o.oracle.unwrap_or(o.pose), t) }).collect();
+        accuracy.push(self::accuracy("refine (oracle choice)", &oracle));
+        let outs: Vec<&RefineOutcome> = results.iter().filter_map(outcome).collect();
+        let mut ms: Vec<f64> = outs.iter().map(|o| o.cpu_ms).collect();
+        ms.sort_by(f64::total_cmp);
+        let n = outs.len().max(1) as f64;
+        refine_stats = Some(RefineStats {
+            params: r.params.clone(),
+            cpu_ms_median: median(&ms),
+            cpu_ms_p90: ms.get(((ms.len() as f64 * 0.9) as usize).min(ms.len().saturating_sub(1))).copied().unwrap_or(f64::INFINITY),
+            fallbacks: outs.iter().filter(|o| o.rank.is_none()).count(),
+            from_rank1_percent: 100.0 * outs.iter().filter(|o| o.rank == Some(0)).count() as f64 / n,
+        });
+    }
     let retrieved: Vec<Option<Vec<Pose>>> =
         results.iter().map(|r| r.as_ref().ok().map(|r| r.matches.iter().map(|m| m.pose).collect())).collect();
     let ann = ann_ef.map(|ef| {
@@ -296,6 +371,7 @@ pub fn evaluate(loc: &Localizer, index_name: &str, queries: &PosedImageSet, batc
         ann,
         failed,
         database_ceiling: database_ceiling(&loc.index.entries().iter().map(|e| e.pose).collect::<Vec<_>>(), &truth),
+        refine: refine_stats,
         seconds: t0.elapsed().as_secs_f64(),
     })
 }
@@ -322,6 +398,10 @@ pub fn database_ceiling(database: &[Pose], queries: &[Pose]) -> Vec<Band> {
         .enumerate()
         .map(|(i, b)| Band { translation_m: b.0, yaw_deg: b.1, percent: 100.0 * hits.iter().filter(|h| h[i]).count() as f64 / n })
         .collect()
+}
+
+fn outcome(q: &Result<QueryResult, String>) -> Option<&RefineOutcome> {
+    q.as_ref().ok()?.refined.as_ref()?.as_ref().ok()
 }
 
 /// recall@1 and recall@k of approximate id lists against exact ones.

@@ -1,18 +1,22 @@
 //! Localization by retrieval: query image -> top-k database matches -> pose estimate.
 //!
-//! Two estimators:
+//! Three estimators:
 //! - `top1`: the pose of the most similar database image (Rosano et al.'s localization baseline);
 //! - `consensus` (default): the top-k poses are grouped by proximity (position and heading:
 //!   views of the same spot facing away from each other share nothing), the group with the
 //!   largest similarity mass wins, and its similarity-weighted mean position and circular-mean
 //!   yaw are the estimate. One wrong but very similar image (perceptual aliasing: two identical
-//!   corridors) then loses against several agreeing ones.
+//!   corridors) then loses against several agreeing ones;
+//! - `refine`: direct 3-DOF alignment of the query with each of its top-k images using the
+//!   database depth (`refine.rs`): the answer is a pose computed from the images, not a
+//!   database pose. Needs the query image and a database exported with depth.
 //!
 //! Confidence score (both estimators, in [0, 1]): the best similarity inside the chosen group
 //! times the share of the top-k similarity mass that supports it. A clear, unambiguous match
 //! scores near its similarity; aliased or diffuse retrievals score low.
 
 pub mod eval;
+pub mod refine;
 
 use crate::features::{FeatureError, FeatureExtractor};
 use crate::geometry::{circular_mean, Pose};
@@ -29,6 +33,10 @@ pub enum LocalizeError {
     Feature(#[from] FeatureError),
     #[error("invalid parameter {name} = {value}: expected {expected}")]
     Param { name: String, value: String, expected: String },
+    #[error(transparent)]
+    Refine(#[from] refine::RefineError),
+    #[error("estimator refine needs the query image and a refiner (a database with depth); this call had {what}")]
+    NeedsImage { what: String },
     #[error("{extractor} returned {actual} descriptors for {expected} images")]
     BatchSize { extractor: String, expected: usize, actual: usize },
 }
@@ -40,7 +48,8 @@ impl LocalizeError {
         match self {
             LocalizeError::Index(e) => e.is_bad_input(),
             LocalizeError::Feature(FeatureError::Candle(_)) | LocalizeError::BatchSize { .. } => false,
-            LocalizeError::Feature(_) | LocalizeError::Param { .. } => true,
+            LocalizeError::Feature(_) | LocalizeError::Param { .. } | LocalizeError::NeedsImage { .. } => true,
+            LocalizeError::Refine(e) => e.is_bad_input(),
         }
     }
 }
@@ -53,14 +62,18 @@ pub enum Estimator {
     Top1,
     /// Largest similarity-mass cluster of the top-k, weighted mean.
     Consensus,
+    /// Direct alignment of the query with its top-k images using the database depth.
+    Refine,
 }
 
 impl Estimator {
+    /// The retrieval-only estimators (a pose from the matches alone, see [`estimate`]).
     pub const ALL: [Estimator; 2] = [Estimator::Top1, Estimator::Consensus];
     pub fn as_str(&self) -> &'static str {
         match self {
             Estimator::Top1 => "top1",
             Estimator::Consensus => "consensus",
+            Estimator::Refine => "refine",
         }
     }
 }
@@ -77,7 +90,8 @@ impl FromStr for Estimator {
         match s {
             "top1" => Ok(Estimator::Top1),
             "consensus" => Ok(Estimator::Consensus),
-            _ => Err(format!("unknown estimator '{s}': expected top1 or consensus")),
+            "refine" => Ok(Estimator::Refine),
+            _ => Err(format!("unknown estimator '{s}': expected top1, consensus or refine")),
         }
     }
 }
@@ -149,6 +163,8 @@ fn weight(s: f32) -> f64 {
 }
 
 /// Pose from ranked `matches` (best first). `None` only when there are no matches.
+/// `Refine` needs the query image: it is answered by [`Localizer::estimate_matches`]; here
+/// it gives its retrieval prior, the top1 pose (the pose refinement starts from).
 ///
 /// Consensus clustering: every match seeds a candidate cluster of the matches within
 /// `radius_m` (planar) and `yaw_tolerance` of it; the cluster with the largest similarity mass wins (ties: the
@@ -164,7 +180,7 @@ pub fn estimate(matches: &[Match], estimator: Estimator, params: &ConsensusParam
             .collect()
     };
     match estimator {
-        Estimator::Top1 => {
+        Estimator::Top1 | Estimator::Refine => {
             let support: f64 = members(&best.pose).iter().map(|m| weight(m.similarity)).sum();
             Some((best.pose, weight(best.similarity).min(1.0) * share(support), 1))
         }
@@ -195,6 +211,16 @@ pub fn estimate(matches: &[Match], estimator: Estimator, params: &ConsensusParam
     }
 }
 
+/// The refine estimator's answer: the refined pose, or (no candidate aligned) the top1 pose
+/// with score 0 and support 0; plus the refinement details when there are any.
+pub fn refine_or_prior(r: &refine::Refiner, image: &RgbImage, matches: &[Match]) -> Result<(Pose, f64, usize, Option<refine::Refined>), LocalizeError> {
+    let first = matches.first().ok_or(LocalizeError::Index(IndexError::Empty))?.pose;
+    Ok(match r.refine(image, matches)? {
+        Some(x) => (x.pose, x.score, x.support, Some(x)),
+        None => (first, 0.0, 0, None),
+    })
+}
+
 /// A place index plus the extractor that made it.
 pub struct Localizer {
     pub index: PlaceIndex,
@@ -203,13 +229,15 @@ pub struct Localizer {
     pub estimator: Estimator,
     pub consensus: ConsensusParams,
     pub mode: SearchMode,
+    /// Present when the database has depth (see [`Localizer::with_refiner`]).
+    pub refiner: Option<refine::Refiner>,
 }
 
 impl Localizer {
     /// Pair an index with an extractor, refusing a model mismatch.
     pub fn new(index: PlaceIndex, extractor: Box<dyn FeatureExtractor>) -> Result<Self, LocalizeError> {
         index.check_model(extractor.as_ref())?;
-        Ok(Self { index, extractor, k: 10, estimator: Estimator::Consensus, consensus: ConsensusParams::default(), mode: SearchMode::Auto })
+        Ok(Self { index, extractor, k: 10, estimator: Estimator::Consensus, consensus: ConsensusParams::default(), mode: SearchMode::Auto, refiner: None })
     }
 
     pub fn with_k(mut self, k: usize) -> Result<Self, LocalizeError> {
@@ -218,6 +246,19 @@ impl Localizer {
         }
         self.k = k;
         Ok(self)
+    }
+
+    /// Attach a refiner (enables `Estimator::Refine`).
+    pub fn with_refiner(mut self, r: refine::Refiner) -> Self {
+        self.refiner = Some(r);
+        self
+    }
+
+    /// Open the refiner for this index's database (`database` or the directory the index
+    /// records) and attach it; a database without depth is an error naming the fix.
+    pub fn open_refiner(self, database: Option<&std::path::Path>, params: refine::RefineParams) -> Result<Self, LocalizeError> {
+        let r = refine::Refiner::open(&self.index, database, params)?;
+        Ok(self.with_refiner(r))
     }
 
     pub fn extractor(&self) -> &dyn FeatureExtractor {
@@ -243,17 +284,43 @@ impl Localizer {
             .collect())
     }
 
-    /// Estimate from a descriptor with the configured k, estimator and search mode.
+    /// Estimate from a descriptor with the configured k, estimator and search mode. The
+    /// refine estimator needs the image: use [`Localizer::localize_images`] or
+    /// [`Localizer::estimate_matches`].
     pub fn localize_descriptor(&self, descriptor: &[f32]) -> Result<PoseEstimate, LocalizeError> {
+        if self.estimator == Estimator::Refine {
+            return Err(LocalizeError::NeedsImage { what: "a descriptor only".into() });
+        }
         let matches = self.matches(descriptor, self.k, self.mode)?;
-        let (pose, score, support) =
-            estimate(&matches, self.estimator, &self.consensus).ok_or(LocalizeError::Index(IndexError::Empty))?;
-        Ok(PoseEstimate { pose, score, estimator: self.estimator, support, matches })
+        self.estimate_matches(None, matches, self.estimator)
+    }
+
+    /// The one estimate function behind the CLI, the service and the evaluation: the pose of
+    /// `estimator` from ranked `matches` (and, for `refine`, the query image). A refinement
+    /// that aligns no candidate falls back to the top1 pose with score 0 and support 0.
+    pub fn estimate_matches(&self, image: Option<&RgbImage>, matches: Vec<Match>, estimator: Estimator) -> Result<PoseEstimate, LocalizeError> {
+        if estimator == Estimator::Refine {
+            let (Some(img), Some(r)) = (image, self.refiner.as_ref()) else {
+                let what = if image.is_none() { "no query image" } else { "no refiner: the localizer was opened without a database with depth" };
+                return Err(LocalizeError::NeedsImage { what: what.into() });
+            };
+            let (pose, score, support, _) = refine_or_prior(r, img, &matches)?;
+            return Ok(PoseEstimate { pose, score, estimator, support, matches });
+        }
+        let (pose, score, support) = estimate(&matches, estimator, &self.consensus).ok_or(LocalizeError::Index(IndexError::Empty))?;
+        Ok(PoseEstimate { pose, score, estimator, support, matches })
     }
 
     /// Embed and localize a batch of images.
     pub fn localize_images(&self, images: &[RgbImage]) -> Result<Vec<PoseEstimate>, LocalizeError> {
-        self.embed(images)?.iter().map(|d| self.localize_descriptor(d)).collect()
+        self.embed(images)?
+            .iter()
+            .zip(images)
+            .map(|(d, im)| {
+                let matches = self.matches(d, self.k, self.mode)?;
+                self.estimate_matches(Some(im), matches, self.estimator)
+            })
+            .collect()
     }
 }
 

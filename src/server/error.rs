@@ -123,6 +123,12 @@ impl From<LocalizeError> for ApiError {
         use crate::features::FeatureError as F;
         match e {
             LocalizeError::Param { .. } => ApiError::BadRequest(e.to_string()),
+            // estimator=refine on a server without a depth database, or a query of another size.
+            LocalizeError::NeedsImage { .. } | LocalizeError::Refine(crate::localize::refine::RefineError::QuerySize { .. }) => {
+                ApiError::BadRequest(e.to_string())
+            }
+            // The database files are the server's own.
+            LocalizeError::Refine(_) => ApiError::Internal(e.to_string()),
             LocalizeError::Feature(F::BadImage { .. }) => ApiError::UnsupportedMedia(e.to_string()),
             // The index, the extractor and its weights are the server's own.
             LocalizeError::Feature(_) | LocalizeError::Index(_) | LocalizeError::BatchSize { .. } => {

@@ -18,7 +18,7 @@ use utoipa::ToSchema;
 pub struct LocalizeParams {
     /// Matches retrieved (default: the server's `--k`).
     pub k: Option<usize>,
-    /// `top1` or `consensus` (default: the server's `--estimator`).
+    /// `top1`, `consensus` or `refine` (default: the server's `--estimator`).
     pub estimator: Option<String>,
 }
 
@@ -128,6 +128,8 @@ pub async fn localize_bytes(state: &Arc<AppState>, bytes: axum::body::Bytes, par
         blocking(move || crate::util::decode_image(&bytes, max_pixels)).await??
     };
     let decode = t0.elapsed().as_secs_f64() * 1e3;
+    // The refine estimator aligns the image itself: keep a copy (224x224 RGB: 150 KB).
+    let query = (estimator == Estimator::Refine).then(|| image.clone());
     let emb = state.batcher.embed(image).await.map_err(|e| match e {
         super::batcher::BatchError::Full(_) | super::batcher::BatchError::Stopped => ApiError::Unavailable(e.to_string()),
         super::batcher::BatchError::Failed(m) => ApiError::Internal(m),
@@ -137,13 +139,12 @@ pub async fn localize_bytes(state: &Arc<AppState>, bytes: axum::body::Bytes, par
     let (estimate, snapped) = blocking(move || -> Result<_, ApiError> {
         let l = &st.localizer;
         let matches = l.matches(&emb.descriptor, k, l.mode)?;
-        let (pose, score, support) = crate::localize::estimate(&matches, estimator, &l.consensus)
-            .ok_or_else(|| ApiError::Internal("the index returned no matches".into()))?;
+        let estimate = l.estimate_matches(query.as_ref(), matches, estimator)?;
         let snapped = match &st.graph {
-            Some(g) => Some(g.snap(&pose)?),
+            Some(g) => Some(g.snap(&estimate.pose)?),
             None => None,
         };
-        Ok((PoseEstimate { pose, score, estimator, support, matches }, snapped))
+        Ok((estimate, snapped))
     })
     .await??;
     let search = t_search.elapsed().as_secs_f64() * 1e3;
