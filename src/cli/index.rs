@@ -270,7 +270,12 @@ pub fn run_eval(a: EvalLocalizationArgs) -> anyhow::Result<()> {
     let md = rep.to_markdown();
     let json = serde_json::to_string_pretty(&rep)?;
     if let Some(dir) = &a.out_dir {
-        for (f, body) in [("localization.md", &md), ("localization.json", &json)] {
+        let csv = rep.refine_csv();
+        let mut files = vec![("localization.md", &md), ("localization.json", &json)];
+        if !rep.refine_rows.is_empty() {
+            files.push(("refine_queries.csv", &csv));
+        }
+        for (f, body) in files {
             let p = dir.join(f);
             crate::util::write_atomic(&p, body.as_bytes()).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
         }

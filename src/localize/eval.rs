@@ -143,7 +143,26 @@ pub struct LocalizationReport {
     pub database_ceiling: Vec<Band>,
     /// Pose refinement (present when the localizer has a refiner: a database with depth).
     pub refine: Option<RefineStats>,
+    /// Per-query refine details (CSV via [`LocalizationReport::refine_csv`]; not in the JSON).
+    #[serde(skip)]
+    pub refine_rows: Vec<RefineRow>,
     pub seconds: f64,
+}
+
+/// One query's refinement, for error analysis.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RefineRow {
+    pub image: String,
+    pub truth: Pose,
+    pub top1: Pose,
+    pub refined: Pose,
+    pub score: f64,
+    /// Rank of the match that gave the pose (None = fallback to top1).
+    pub rank: Option<usize>,
+    /// The top-k match nearest the truth (planar m) and its yaw difference (rad).
+    pub nearest_match_m: f64,
+    pub nearest_match_yaw: f64,
+    pub cpu_ms: f64,
 }
 
 /// Cost and behaviour of the refine estimator over the query set.
@@ -165,6 +184,21 @@ fn fmt_m(v: f64) -> String {
 }
 
 impl LocalizationReport {
+    /// Per-query refinement rows as CSV (degrees at the edge).
+    pub fn refine_csv(&self) -> String {
+        let mut s = String::from("image,x,y,yaw_deg,top1_x,top1_y,top1_yaw_deg,refined_x,refined_y,refined_yaw_deg,error_m,error_deg,score,rank,nearest_match_m,nearest_match_deg,cpu_ms\n");
+        for r in &self.refine_rows {
+            let _ = writeln!(
+                s,
+                "{},{:.4},{:.4},{:.2},{:.4},{:.4},{:.2},{:.4},{:.4},{:.2},{:.4},{:.2},{:.4},{},{:.3},{:.2},{:.2}",
+                r.image, r.truth.x, r.truth.y, r.truth.yaw_deg(), r.top1.x, r.top1.y, r.top1.yaw_deg(), r.refined.x, r.refined.y, r.refined.yaw_deg(),
+                r.refined.planar_distance(&r.truth), r.refined.yaw_error(&r.truth).to_degrees(), r.score,
+                r.rank.map_or(String::new(), |k| k.to_string()), r.nearest_match_m, r.nearest_match_yaw.to_degrees(), r.cpu_ms
+            );
+        }
+        s
+    }
+
     pub fn to_markdown(&self) -> String {
         let mut s = String::new();
         let _ = writeln!(
@@ -239,6 +273,7 @@ struct QueryResult {
 }
 
 struct RefineOutcome {
+    score: f64,
     pose: Pose,
     cpu_ms: f64,
     rank: Option<usize>,
@@ -295,7 +330,7 @@ pub fn evaluate(loc: &Localizer, index_name: &str, queries: &PosedImageSet, batc
                         ),
                         None => (None, None),
                     };
-                    Ok(RefineOutcome { pose: out.0, cpu_ms, rank, oracle })
+                    Ok(RefineOutcome { score: out.1, pose: out.0, cpu_ms, rank, oracle })
                 });
                 Ok(QueryResult { matches, ann, refined })
             })
@@ -372,6 +407,27 @@ pub fn evaluate(loc: &Localizer, index_name: &str, queries: &PosedImageSet, batc
         failed,
         database_ceiling: database_ceiling(&loc.index.entries().iter().map(|e| e.pose).collect::<Vec<_>>(), &truth),
         refine: refine_stats,
+        refine_rows: queries
+            .entries
+            .iter()
+            .zip(&results)
+            .filter_map(|(e, q)| {
+                let o = outcome(q)?;
+                let m = &q.as_ref().ok()?.matches;
+                let near = m.iter().min_by(|a, b| a.pose.planar_distance(&e.pose).total_cmp(&b.pose.planar_distance(&e.pose)))?;
+                Some(RefineRow {
+                    image: e.image.clone(),
+                    truth: e.pose,
+                    top1: m.first()?.pose,
+                    refined: o.pose,
+                    score: o.score,
+                    rank: o.rank,
+                    nearest_match_m: near.pose.planar_distance(&e.pose),
+                    nearest_match_yaw: near.pose.yaw_error(&e.pose),
+                    cpu_ms: o.cpu_ms,
+                })
+            })
+            .collect(),
         seconds: t0.elapsed().as_secs_f64(),
     })
 }

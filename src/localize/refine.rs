@@ -96,12 +96,25 @@ pub struct RefineParams {
     /// Coarse grid half-width in yaw (radians) and its step.
     pub grid_yaw: f64,
     pub grid_yaw_step: f64,
+    /// Coarse grid half-width and step of the eye-height difference (m): stairs and lifts put
+    /// the query on another floor height than its database image.
+    pub grid_dz_m: f64,
+    pub grid_dz_step_m: f64,
+    /// Best coarse cells re-scored at 1/4 resolution before choosing the seeds.
+    pub rescore: usize,
     /// Grid cells refined further per candidate.
     pub seeds: usize,
     /// Points kept per pyramid level (1/2, 1/4, 1/8 resolution).
     pub max_points: [usize; 3],
     /// A hypothesis needs at least this share of the points inside the query.
     pub min_overlap: f64,
+    /// Verification: the best `expand` distinct hypotheses are re-aligned (no grid) against
+    /// up to `expand_images` database images near them (within `expand_radius_m` and
+    /// `expand_yaw`) that retrieval did not return; the best score wins.
+    pub expand: usize,
+    pub expand_images: usize,
+    pub expand_radius_m: f64,
+    pub expand_yaw: f64,
 }
 
 impl Default for RefineParams {
@@ -112,9 +125,16 @@ impl Default for RefineParams {
             grid_step_m: 0.5,
             grid_yaw: 45f64.to_radians(),
             grid_yaw_step: 5f64.to_radians(),
+            grid_dz_m: 0.6,
+            grid_dz_step_m: 0.6,
+            rescore: 24,
             seeds: 3,
-            max_points: [2500, 1200, 400],
-            min_overlap: 0.3,
+            max_points: [2500, 1200, 300],
+            min_overlap: 0.15,
+            expand: 3,
+            expand_images: 3,
+            expand_radius_m: 2.5,
+            expand_yaw: 40f64.to_radians(),
         }
     }
 }
@@ -128,7 +148,10 @@ impl RefineParams {
         if !(self.grid_step_m > 0.0 && self.grid_m >= 0.0 && self.grid_yaw >= 0.0 && self.grid_yaw_step > 0.0) {
             return bad("grid", format!("{} m / {} m, {} / {} rad", self.grid_m, self.grid_step_m, self.grid_yaw, self.grid_yaw_step), "half-widths >= 0 and steps > 0");
         }
-        if self.seeds == 0 || self.max_points.contains(&0) {
+        if !(self.grid_dz_m >= 0.0 && self.grid_dz_step_m > 0.0) {
+            return bad("grid_dz", format!("{} / {} m", self.grid_dz_m, self.grid_dz_step_m), "half-width >= 0 and step > 0");
+        }
+        if self.seeds == 0 || self.rescore < self.seeds || self.max_points.contains(&0) {
             return bad("seeds/max_points", format!("{} / {:?}", self.seeds, self.max_points), "at least 1");
         }
         if !(0.0..1.0).contains(&self.min_overlap) {
@@ -360,12 +383,17 @@ impl Keyframe {
     }
 }
 
-/// Score of one hypothesis `(dx, dy, dyaw)` (the query in the database camera's frame) at
+/// A hypothesis: the query relative to the database camera, (dx ahead, dy left, dyaw, dz up).
+type Hyp = [f64; 4];
+
+/// Score of one hypothesis `(dx, dy, dyaw, dz)` (the query in the database camera's frame) at
 /// pyramid index `li`: NCC x sqrt(overlap), `None` below the minimum overlap.
-fn score(kf: &Keyframe, q: &QueryPyramid, k: &Intrinsics, li: usize, h: [f64; 3], min_overlap: f64) -> Option<f64> {
+fn score(kf: &Keyframe, q: &QueryPyramid, k: &Intrinsics, li: usize, h: Hyp, min_overlap: f64) -> Option<f64> {
     let pts = &kf.levels[li];
     let img = &q.levels[li];
     let (s, c) = h[2].sin_cos();
+    // A query eye higher by dz sees every point dz lower: v' = cy + (hz + f dz) / ahead'.
+    let fdz = k.f * h[3];
     let (mut n, mut sa, mut sb, mut sab, mut saa, mut sbb) = (0usize, 0f64, 0f64, 0f64, 0f64, 0f64);
     for p in pts {
         let (ox, oy) = (p.ahead as f64 - h[0], p.left as f64 - h[1]);
@@ -375,7 +403,7 @@ fn score(kf: &Keyframe, q: &QueryPyramid, k: &Intrinsics, li: usize, h: [f64; 3]
         }
         let left = -s * ox + c * oy;
         let inv = 1.0 / ahead;
-        let Some(b) = img.sample(k.cx - k.f * left * inv, k.cy + p.hz as f64 * inv) else { continue };
+        let Some(b) = img.sample(k.cx - k.f * left * inv, k.cy + (p.hz as f64 + fdz) * inv) else { continue };
         let (a, b) = (p.val as f64, b as f64);
         n += 1;
         sa += a;
@@ -397,10 +425,64 @@ fn score(kf: &Keyframe, q: &QueryPyramid, k: &Intrinsics, li: usize, h: [f64; 3]
     Some(cov / (va * vb).sqrt() * (nf / pts.len() as f64).sqrt())
 }
 
+/// Pattern search from `start` over the pyramid indices `levels` (coarse first): coordinate
+/// steps of half the grid step (scaled with the level), halved when no step improves, down to
+/// a quarter of the level's first step. Returns (hypothesis, score at the last level, evaluations).
+fn local_search(kf: &Keyframe, q: &QueryPyramid, ks: &[Intrinsics], p: &RefineParams, start: Hyp, levels: &[usize]) -> (Hyp, f64, usize) {
+    let mut h = start;
+    let mut cur = f64::NEG_INFINITY;
+    let mut evals = 0;
+    for &li in levels {
+        let scale = 0.5f64.powi((COARSE - li) as i32);
+        let mut step = [0.5 * p.grid_step_m * scale, 0.5 * p.grid_step_m * scale, 0.5 * p.grid_yaw_step * scale, 0.5 * p.grid_dz_step_m * scale];
+        let min_step = step[0] / 4.0;
+        evals += 1;
+        cur = score(kf, q, &ks[li], li, h, p.min_overlap).unwrap_or(f64::NEG_INFINITY);
+        let mut iters = 0;
+        while step[0] >= min_step && iters < 60 {
+            iters += 1;
+            let mut best_move = (cur, h);
+            for d in 0..4 {
+                for sign in [-1.0, 1.0] {
+                    let mut t = h;
+                    t[d] += sign * step[d];
+                    evals += 1;
+                    if let Some(s) = score(kf, q, &ks[li], li, t, p.min_overlap) {
+                        if s > best_move.0 + 1e-9 {
+                            best_move = (s, t);
+                        }
+                    }
+                }
+            }
+            if best_move.1 != h {
+                (cur, h) = best_move;
+            } else {
+                for s in step.iter_mut() {
+                    *s *= 0.5;
+                }
+            }
+        }
+    }
+    (h, cur, evals)
+}
+
+/// Re-align from `start` (a hypothesis relative to this keyframe) without the grid: the
+/// pattern search at 1/4 and 1/2 resolution. Used to check a hypothesis against database
+/// images near it that retrieval did not return.
+pub fn align_from(kf: &Keyframe, q: &QueryPyramid, intr: &Intrinsics, p: &RefineParams, start: RelativePose) -> Option<Alignment> {
+    let ks: Vec<Intrinsics> = LEVELS.iter().map(|&l| intr.level(l)).collect();
+    let (h, s, evals) = local_search(kf, q, &ks, p, [start.dx, start.dy, start.dyaw, start.dz], &[1, 0]);
+    s.is_finite().then(|| Alignment { rel: rel_of_hyp(h), score: s, evaluations: evals })
+}
+
+fn rel_of_hyp(h: Hyp) -> RelativePose {
+    RelativePose { dx: h[0], dy: h[1], dz: h[3], dyaw: crate::geometry::wrap_angle(h[2]) }
+}
+
 /// Result of aligning the query with one database image.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Alignment {
-    /// The query relative to the database image (`relative(query, db)`, dz = 0).
+    /// The query relative to the database image (`relative(query, db)`; dz = eye-height difference).
     pub rel: RelativePose,
     /// Final score at 1/2 resolution (NCC x sqrt(overlap)), in [-1, 1].
     pub score: f64,
@@ -416,14 +498,17 @@ pub fn align(kf: &Keyframe, q: &QueryPyramid, intr: &Intrinsics, p: &RefineParam
     // Coarse grid at 1/8.
     let nt = (p.grid_m / p.grid_step_m).round() as i64;
     let ny = (p.grid_yaw / p.grid_yaw_step).round() as i64;
-    let mut grid: Vec<(f64, [f64; 3])> = Vec::new();
-    for ix in -nt..=nt {
-        for iy in -nt..=nt {
-            for iw in -ny..=ny {
-                let h = [ix as f64 * p.grid_step_m, iy as f64 * p.grid_step_m, iw as f64 * p.grid_yaw_step];
-                evals += 1;
-                if let Some(s) = score(kf, q, &ks[COARSE], COARSE, h, p.min_overlap) {
-                    grid.push((s, h));
+    let nz = (p.grid_dz_m / p.grid_dz_step_m).round() as i64;
+    let mut grid: Vec<(f64, Hyp)> = Vec::new();
+    for iz in -nz..=nz {
+        for ix in -nt..=nt {
+            for iy in -nt..=nt {
+                for iw in -ny..=ny {
+                    let h = [ix as f64 * p.grid_step_m, iy as f64 * p.grid_step_m, iw as f64 * p.grid_yaw_step, iz as f64 * p.grid_dz_step_m];
+                    evals += 1;
+                    if let Some(s) = score(kf, q, &ks[COARSE], COARSE, h, p.min_overlap) {
+                        grid.push((s, h));
+                    }
                 }
             }
         }
@@ -432,9 +517,19 @@ pub fn align(kf: &Keyframe, q: &QueryPyramid, intr: &Intrinsics, p: &RefineParam
         return None;
     }
     grid.sort_by(|a, b| b.0.total_cmp(&a.0));
-    // Distinct seeds: skip grid cells adjacent to an already chosen one.
-    let mut seeds: Vec<[f64; 3]> = Vec::new();
-    for (_, h) in &grid {
+    // The coarse level alone is a poor judge between nearby cells: the best `rescore` cells
+    // are re-scored at 1/4 resolution and the seeds taken in that order, skipping neighbours.
+    let mut top: Vec<(f64, Hyp)> = grid
+        .iter()
+        .take(p.rescore)
+        .map(|&(_, h)| {
+            evals += 1;
+            (score(kf, q, &ks[COARSE - 1], COARSE - 1, h, p.min_overlap).unwrap_or(f64::NEG_INFINITY), h)
+        })
+        .collect();
+    top.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let mut seeds: Vec<Hyp> = Vec::new();
+    for (_, h) in &top {
         if seeds.len() >= p.seeds {
             break;
         }
@@ -445,54 +540,16 @@ pub fn align(kf: &Keyframe, q: &QueryPyramid, intr: &Intrinsics, p: &RefineParam
             seeds.push(*h);
         }
     }
-    let mut best: Option<([f64; 3], f64)> = None;
+    let mut best: Option<(Hyp, f64)> = None;
     for seed in seeds {
-        let mut h = seed;
-        let mut cur = f64::NEG_INFINITY;
-        // Pattern search from coarse to fine; the score is re-evaluated at each new level.
-        for li in (0..LEVELS.len()).rev() {
-            let scale = 0.5f64.powi((COARSE - li) as i32);
-            let mut step = [0.5 * p.grid_step_m * scale, 0.5 * p.grid_step_m * scale, 0.5 * p.grid_yaw_step * scale];
-            let min_step = [step[0] / 4.0, step[1] / 4.0, step[2] / 4.0];
-            evals += 1;
-            cur = match score(kf, q, &ks[li], li, h, p.min_overlap) {
-                Some(s) => s,
-                None => f64::NEG_INFINITY,
-            };
-            let mut iters = 0;
-            while step[0] >= min_step[0] && iters < 60 {
-                iters += 1;
-                let mut moved = false;
-                let mut best_move = (cur, h);
-                for d in 0..3 {
-                    for sign in [-1.0, 1.0] {
-                        let mut t = h;
-                        t[d] += sign * step[d];
-                        evals += 1;
-                        if let Some(s) = score(kf, q, &ks[li], li, t, p.min_overlap) {
-                            if s > best_move.0 + 1e-9 {
-                                best_move = (s, t);
-                                moved = true;
-                            }
-                        }
-                    }
-                }
-                if moved {
-                    cur = best_move.0;
-                    h = best_move.1;
-                } else {
-                    for s in step.iter_mut() {
-                        *s *= 0.5;
-                    }
-                }
-            }
-        }
+        let (h, cur, n) = local_search(kf, q, &ks, p, seed, &[2, 1, 0]);
+        evals += n;
         if cur.is_finite() && best.is_none_or(|b| cur > b.1) {
             best = Some((h, cur));
         }
     }
     let (h, s) = best?;
-    Some(Alignment { rel: RelativePose { dx: h[0], dy: h[1], dz: 0.0, dyaw: crate::geometry::wrap_angle(h[2]) }, score: s, evaluations: evals })
+    Some(Alignment { rel: rel_of_hyp(h), score: s, evaluations: evals })
 }
 
 /// The refined estimate for one query.
@@ -501,7 +558,8 @@ pub struct Refined {
     pub pose: Pose,
     /// max(0, best alignment score), in [0, 1].
     pub score: f64,
-    /// Rank (in the matches) of the database image that gave the pose.
+    /// Rank (in the matches) of the retrieved image whose hypothesis gave the pose (the pose
+    /// itself may come from a verification neighbour of it).
     pub candidate: usize,
     /// Candidates whose refined pose agrees with the chosen one within 0.5 m and 10 deg.
     pub support: usize,
@@ -514,6 +572,8 @@ pub struct Refiner {
     root: PathBuf,
     /// Per index entry: (image, depth) paths relative to `root`.
     files: Vec<(String, String)>,
+    /// Per index entry: its pose (for the verification neighbours).
+    poses: Vec<Pose>,
     intr: Intrinsics,
     pub params: RefineParams,
     cache: Mutex<HashMap<usize, Arc<Keyframe>>>,
@@ -568,13 +628,15 @@ impl Refiner {
         if !(hfov > 1.0 && hfov < 179.0) || w < 16 || h < 16 {
             return Err(RefineError::Read { path: meta_path.display().to_string(), message: format!("image {w}x{h}, hfov {hfov} deg: expected >= 16 px and 1..179 deg") });
         }
-        Ok(Self::with_files(root, files, Intrinsics::from_hfov(w as usize, h as usize, hfov.to_radians()), params))
+        let poses = index.entries().iter().map(|e| e.pose).collect();
+        Ok(Self::with_files(root, files, poses, Intrinsics::from_hfov(w as usize, h as usize, hfov.to_radians()), params))
     }
 
     /// A refiner over explicit files (tests, other datasets): `files[i]` = (image, depth PNG)
-    /// relative to `root` for index entry i.
-    pub fn with_files(root: PathBuf, files: Vec<(String, String)>, intr: Intrinsics, params: RefineParams) -> Self {
-        Self { root, files, intr, params, cache: Mutex::new(HashMap::new()), cache_cap: DEFAULT_CACHE }
+    /// relative to `root` and `poses[i]` its pose, for index entry i.
+    pub fn with_files(root: PathBuf, files: Vec<(String, String)>, poses: Vec<Pose>, intr: Intrinsics, params: RefineParams) -> Self {
+        assert_eq!(files.len(), poses.len(), "one pose per database file");
+        Self { root, files, poses, intr, params, cache: Mutex::new(HashMap::new()), cache_cap: DEFAULT_CACHE }
     }
 
     pub fn intrinsics(&self) -> &Intrinsics {
@@ -624,11 +686,48 @@ impl Refiner {
             return Err(RefineError::QuerySize { expected: format!("{}x{}", self.intr.width, self.intr.height), actual: format!("{}x{}", query.width(), query.height()) });
         }
         let q = QueryPyramid::new(query);
+        let p = &self.params;
         let mut alignments = Vec::new();
-        for (rank, m) in matches.iter().take(self.params.candidates).enumerate() {
+        let mut used: Vec<usize> = Vec::new();
+        for (rank, m) in matches.iter().take(p.candidates).enumerate() {
             let kf = self.keyframe(m.id)?;
-            if let Some(a) = align(&kf, &q, &self.intr, &self.params) {
+            used.push(m.id);
+            if let Some(a) = align(&kf, &q, &self.intr, p) {
                 alignments.push((rank, compose(&m.pose, &a.rel), a.score));
+            }
+        }
+        // Verification: the best distinct hypotheses, re-aligned from database images near
+        // them. A true pose is seen by its neighbours too, and the nearest one warps with the
+        // least distortion; an aliased one finds no support.
+        let mut order: Vec<usize> = (0..alignments.len()).collect();
+        order.sort_by(|&a, &b| alignments[b].2.total_cmp(&alignments[a].2));
+        let mut hyps: Vec<(usize, Pose)> = Vec::new();
+        for i in order {
+            let (rank, pose, _) = alignments[i];
+            if hyps.len() >= p.expand {
+                break;
+            }
+            if hyps.iter().all(|(_, h)| h.planar_distance(&pose) > 1.0 || h.yaw_error(&pose) > 20f64.to_radians()) {
+                hyps.push((rank, pose));
+            }
+        }
+        for (rank, h) in hyps {
+            let mut near: Vec<(f64, usize)> = self
+                .poses
+                .iter()
+                .enumerate()
+                .filter(|(id, dp)| !used.contains(id) && dp.planar_distance(&h) <= p.expand_radius_m && dp.yaw_error(&h) <= p.expand_yaw)
+                // 1 rad of heading counts as 2 m: a view facing the same way shares more.
+                .map(|(id, dp)| (dp.planar_distance(&h) + 2.0 * dp.yaw_error(&h), id))
+                .collect();
+            near.sort_by(|a, b| a.0.total_cmp(&b.0));
+            for &(_, id) in near.iter().take(p.expand_images) {
+                used.push(id);
+                let kf = self.keyframe(id)?;
+                let db = self.poses[id];
+                if let Some(a) = align_from(&kf, &q, &self.intr, p, relative(&h, &db)) {
+                    alignments.push((rank, compose(&db, &a.rel), a.score));
+                }
             }
         }
         Ok(choose(alignments))
@@ -769,9 +868,9 @@ mod tests {
         let (im, d) = synthetic_room_view(&db, &k);
         let kf = Keyframe::new(&im, &d, &k, &RefineParams::default().max_points);
         let q = QueryPyramid::new(&im);
-        let s0 = score(&kf, &q, &k.level(1), 0, [0.0, 0.0, 0.0], 0.3).unwrap();
+        let s0 = score(&kf, &q, &k.level(1), 0, [0.0, 0.0, 0.0, 0.0], 0.3).unwrap();
         assert!(s0 > 0.97, "{s0}");
-        for h in [[0.3, 0.0, 0.0], [0.0, 0.3, 0.0], [0.0, 0.0, 0.05]] {
+        for h in [[0.3, 0.0, 0.0, 0.0], [0.0, 0.3, 0.0, 0.0], [0.0, 0.0, 0.05, 0.0], [0.0, 0.0, 0.0, 0.2]] {
             let s = score(&kf, &q, &k.level(1), 0, h, 0.3).unwrap();
             assert!(s < s0 - 0.05, "{h:?}: {s} vs {s0}");
         }
@@ -789,4 +888,13 @@ mod tests {
         assert!((r.score - 0.8).abs() < 1e-12);
         assert!(choose(vec![]).is_none());
     }
+}
+
+/// Diagnostics for error analysis: the score of hypothesis `rel` against database entry `id`
+/// at pyramid index `li` (0 = 1/2 resolution), and the full alignment.
+pub fn debug_candidate(r: &Refiner, query: &RgbImage, id: usize, rel: RelativePose) -> Result<(Vec<Option<f64>>, Option<Alignment>), RefineError> {
+    let q = QueryPyramid::new(query);
+    let kf = r.keyframe(id)?;
+    let s = (0..LEVELS.len()).map(|li| score(&kf, &q, &r.intr.level(LEVELS[li]), li, [rel.dx, rel.dy, rel.dyaw, rel.dz], r.params.min_overlap)).collect();
+    Ok((s, align(&kf, &q, &r.intr, &r.params)))
 }
