@@ -8,4 +8,5 @@ mod ignet;
 mod index;
 mod nav;
 mod plan;
+mod refine;
 mod server;

@@ -747,7 +747,7 @@ pub fn rel_of(query: &Pose, db: &Pose) -> RelativePose {
 }
 
 /// A synthetic textured box room for tests and checks: renders the view (RGB) and its planar
-/// depth (m) from a camera at `pose` (eye height 1.3 m), with the model above. The room spans
+/// depth (m) from a camera at `pose` (eye at `pose.z + 1.3` m), with the model above. The room spans
 /// [0, 8] x [0, 6] m, floor z = 0, ceiling z = 3; every surface has a smooth non-periodic
 /// pattern, and brightness falls with distance (a stand-in for Doom's light diminishing).
 pub fn synthetic_room_view(pose: &Pose, intr: &Intrinsics) -> (RgbImage, Depth) {
@@ -755,7 +755,7 @@ pub fn synthetic_room_view(pose: &Pose, intr: &Intrinsics) -> (RgbImage, Depth) 
     let mut img = RgbImage::new(w as u32, h as u32);
     let mut depth = vec![0f32; w * h];
     let (s, c) = pose.yaw.sin_cos();
-    let eye = 1.3;
+    let eye = pose.z + 1.3;
     let tex = |a: f64, b: f64, k: f64| -> f64 {
         0.5 + 0.18 * (1.7 * a + k).sin() * (1.3 * b).cos() + 0.12 * (3.1 * a - 2.3 * b + 2.0 * k).sin() + 0.1 * ((0.9 * a + 0.4 * b + k).sin() * 5.0).tanh() + 0.06 * ((5.3 * a).sin() * (4.7 * b + k).sin())
     };
