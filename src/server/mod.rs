@@ -115,6 +115,13 @@ impl AppState {
             .with_context(|| format!("loading the place index {} (build it with `vloc index build`, or run the README's first command)", cfg.index.display()))?;
         let extractor = crate::features::load(&index.meta.model.name, cfg.weights.as_deref())?;
         let mut localizer = Localizer::new(index, extractor)?.with_k(cfg.k)?;
+        // `?estimator=refine` needs the database depth: attach the refiner when the index's
+        // database has it (an older export only loses that estimator, unless it is the default).
+        match crate::localize::refine::Refiner::open(&localizer.index, None, Default::default()) {
+            Ok(r) => localizer = localizer.with_refiner(r),
+            Err(e) if cfg.estimator == Estimator::Refine => return Err(crate::localize::LocalizeError::Refine(e).into()),
+            Err(e) => tracing::info!("estimator refine unavailable: {e}"),
+        }
         localizer.estimator = cfg.estimator;
         let graph = match &cfg.map {
             Some(yaml) => {
