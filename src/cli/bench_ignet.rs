@@ -19,20 +19,22 @@ pub struct BenchIgnetArgs {
     linear: bool,
     #[arg(long)]
     json: bool,
+    #[command(flatten)]
+    size: super::train::ModelSizeArgs,
 }
 
 pub fn run(a: BenchIgnetArgs) -> anyhow::Result<()> {
     if a.batch == 0 || a.steps == 0 || a.embed_dim == 0 {
         return Err(super::BadInput("--batch, --steps and --embed-dim must be positive".into()).into());
     }
-    let t = crate::ignet::bench::bench_step(a.embed_dim, a.batch, a.steps, a.warmup)?;
+    let t = crate::ignet::bench::bench_step(&a.size.config("bench", a.embed_dim)?, a.batch, a.steps, a.warmup)?;
     let lin = if a.linear { crate::ignet::bench::bench_linear(a.steps.max(10))? } else { Vec::new() };
     if a.json {
         println!("{}", serde_json::to_string_pretty(&serde_json::json!({"step": t, "linear": lin}))?);
     } else {
         println!(
-            "IG-Net training step, batch {}, {} parameters, {} thread(s), median of {} steps:",
-            t.batch_size, t.parameters, t.threads, t.steps
+            "IG-Net training step, batch {}, width {} depth {} heads {} mlp ratio {}, {} parameters, {} thread(s), median of {} steps:",
+            t.batch_size, a.size.width, a.size.depth, a.size.heads, a.size.mlp_ratio, t.parameters, t.threads, t.steps
         );
         println!("  batch      {:7.2} ms", t.batch_ms);
         println!("  forward    {:7.2} ms (model + losses)", t.forward_ms);

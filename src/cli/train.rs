@@ -55,6 +55,38 @@ pub struct TrainIgnetArgs {
     /// Only embed the dataset into the cache (DIR/cache/) and stop.
     #[arg(long)]
     cache_only: bool,
+    #[command(flatten)]
+    size: ModelSizeArgs,
+}
+
+/// The fusion transformer's size (the paper gives none; recorded in the checkpoint).
+#[derive(Debug, Clone, Args)]
+pub struct ModelSizeArgs {
+    /// Token width.
+    #[arg(long, default_value_t = IgNetConfig::DEFAULT_WIDTH)]
+    pub width: usize,
+    /// Transformer blocks.
+    #[arg(long, default_value_t = IgNetConfig::DEFAULT_DEPTH)]
+    pub depth: usize,
+    /// Attention heads (must divide the width).
+    #[arg(long, default_value_t = IgNetConfig::DEFAULT_HEADS)]
+    pub heads: usize,
+    /// MLP hidden size / width.
+    #[arg(long, default_value_t = IgNetConfig::DEFAULT_MLP_RATIO)]
+    pub mlp_ratio: usize,
+}
+
+impl ModelSizeArgs {
+    pub fn config(&self, encoder: &str, embed_dim: usize) -> anyhow::Result<IgNetConfig> {
+        if self.width == 0 || self.depth == 0 || self.heads == 0 || self.mlp_ratio == 0 || self.width % self.heads != 0 {
+            return Err(super::BadInput(format!(
+                "--width {} --depth {} --heads {} --mlp-ratio {}: all positive, the width a multiple of the heads",
+                self.width, self.depth, self.heads, self.mlp_ratio
+            ))
+            .into());
+        }
+        Ok(IgNetConfig { width: self.width, depth: self.depth, heads: self.heads, mlp_ratio: self.mlp_ratio, ..IgNetConfig::vloc_default(encoder, embed_dim) })
+    }
 }
 
 pub fn run(c: TrainCmd) -> anyhow::Result<()> {
@@ -74,6 +106,7 @@ fn run_ignet(a: TrainIgnetArgs) -> anyhow::Result<()> {
     if a.out.extension().and_then(|e| e.to_str()) != Some("safetensors") {
         return Err(bad(format!("--out {}: expected a .safetensors path", a.out.display())));
     }
+    a.size.config("check", 1)?;
     let t0 = Instant::now();
     let enc = crate::features::load(&a.encoder, a.encoder_weights.as_deref())?;
     let (data, emb) = ignet::data::load_export(&a.data, enc.as_ref(), true)?;
@@ -104,7 +137,7 @@ fn run_ignet(a: TrainIgnetArgs) -> anyhow::Result<()> {
         },
         ..TrainConfig::paper()
     };
-    let model_cfg = IgNetConfig::vloc_default(enc.name(), emb.dim());
+    let model_cfg = a.size.config(enc.name(), emb.dim())?;
     let steps = ignet::train::steps_per_epoch(&data, cfg.batch_size);
     let pb = indicatif::ProgressBar::new((steps * cfg.epochs) as u64);
     pb.set_style(

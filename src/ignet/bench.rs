@@ -1,6 +1,6 @@
 //! Training-step timing of IG-Net at the comparison configuration (`vloc bench ignet`): batch
 //! preparation, forward (model + losses), backward and optimizer step, each timed separately on
-//! synthetic data of the real shapes (1280-d embeddings, width 256, depth 4, 8 heads).
+//! synthetic data of the real shapes (default: 1280-d embeddings and the training default model).
 
 use super::losses::losses;
 use super::model::{seeded_init, IgNet, IgNetConfig};
@@ -38,13 +38,14 @@ fn median(v: &mut [f64]) -> f64 {
 }
 
 /// Time `steps` training steps (after `warmup` untimed ones) at `batch_size`.
-pub fn bench_step(embed_dim: usize, batch_size: usize, steps: usize, warmup: usize) -> Result<StepTimes, IgNetError> {
+pub fn bench_step(model_cfg: &IgNetConfig, batch_size: usize, steps: usize, warmup: usize) -> Result<StepTimes, IgNetError> {
+    super::ops::keep_freed_memory();
+    let embed_dim = model_cfg.embed_dim;
     let dev = Device::Cpu;
     let data = synthetic_data(embed_dim, 200, 40, 7);
     let cfg = TrainConfig { batch_size, ..TrainConfig::paper() };
-    let model_cfg = IgNetConfig::vloc_default("bench", embed_dim);
     let varmap = VarMap::new();
-    let model = IgNet::new(VarBuilder::from_varmap(&varmap, DType::F32, &dev), &model_cfg)?;
+    let model = IgNet::new(VarBuilder::from_varmap(&varmap, DType::F32, &dev), model_cfg)?;
     seeded_init(&varmap, cfg.seed, &dev)?;
     let parameters = varmap.all_vars().iter().map(|v| v.elem_count()).sum();
     let mut opt = Adam::new(varmap.all_vars(), cfg.lr)?;

@@ -10,6 +10,7 @@ pub mod cache;
 pub mod data;
 pub mod losses;
 pub mod model;
+pub mod ops;
 pub mod report;
 pub mod targets;
 pub mod train;

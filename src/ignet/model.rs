@@ -12,7 +12,8 @@
 
 use super::targets::N_PATH;
 use candle_core::{DType, Device, Module, Result, Tensor, D};
-use candle_nn::{layer_norm, LayerNorm, VarBuilder};
+use super::ops::{gelu, layer_norm, softmax_last_dim, LayerNorm};
+use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -29,9 +30,22 @@ pub struct IgNetConfig {
 }
 
 impl IgNetConfig {
+    pub const DEFAULT_WIDTH: usize = 256;
+    pub const DEFAULT_DEPTH: usize = 4;
+    pub const DEFAULT_HEADS: usize = 8;
+    pub const DEFAULT_MLP_RATIO: usize = 4;
+
     /// The configuration used for the comparison runs (see the module docs for why).
     pub fn vloc_default(encoder: &str, embed_dim: usize) -> Self {
-        Self { encoder: encoder.to_string(), embed_dim, width: 256, depth: 4, heads: 8, mlp_ratio: 4, n_actions: 3 }
+        Self {
+            encoder: encoder.to_string(),
+            embed_dim,
+            width: Self::DEFAULT_WIDTH,
+            depth: Self::DEFAULT_DEPTH,
+            heads: Self::DEFAULT_HEADS,
+            mlp_ratio: Self::DEFAULT_MLP_RATIO,
+            n_actions: 3,
+        }
     }
 
     /// A small configuration for tests.
@@ -95,7 +109,7 @@ impl Module for Attention {
         let k = qkv.get(1)?.contiguous()?;
         let v = qkv.get(2)?.contiguous()?;
         let att = (q.matmul(&k.t()?)? / (dh as f64).sqrt())?;
-        let att = candle_nn::ops::softmax_last_dim(&att)?;
+        let att = softmax_last_dim(&att)?;
         let y = att.matmul(&v)?.transpose(1, 2)?.reshape((b, t, w))?;
         self.proj.forward(&y)
     }
@@ -124,7 +138,7 @@ impl Block {
 impl Module for Block {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let x = (x + self.attn.forward(&self.ln1.forward(x)?)?)?;
-        let h = self.fc2.forward(&self.fc1.forward(&self.ln2.forward(&x)?)?.gelu()?)?;
+        let h = self.fc2.forward(&gelu(&self.fc1.forward(&self.ln2.forward(&x)?)?)?)?;
         x + h
     }
 }
@@ -143,7 +157,7 @@ impl Head {
 
 impl Module for Head {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.fc2.forward(&self.fc1.forward(x)?.gelu()?)
+        self.fc2.forward(&gelu(&self.fc1.forward(x)?)?)
     }
 }
 
@@ -307,6 +321,42 @@ mod tests {
             assert!((x - y).abs() < 1e-5, "{a:?} vs {b:?}");
         }
         assert!(m.forward(&cur, &goal.narrow(1, 0, 6).unwrap()).is_err());
+    }
+
+    /// Every parameter gets a non-zero gradient from the outputs (candle-nn's fused layer norm
+    /// and softmax have no backward: with them only the heads were trained).
+    #[test]
+    fn every_parameter_receives_a_gradient() {
+        let (vm, m) = build(3);
+        let dev = Device::Cpu;
+        let cur = Tensor::randn(0f32, 1.0, (4, 12), &dev).unwrap();
+        let goal = Tensor::randn(0f32, 1.0, (4, 12), &dev).unwrap();
+        let o = m.forward(&cur, &goal).unwrap();
+        // A loss that depends on every output, with non-symmetric weights.
+        let c = |t: &Tensor| -> Tensor {
+            let n = t.elem_count();
+            let w = Tensor::arange(0f32, n as f32, &dev).unwrap().affine(0.37, -1.0).unwrap().sin().unwrap();
+            (t.flatten_all().unwrap() * w).unwrap().sum_all().unwrap()
+        };
+        let loss = [&o.action, &o.relative, &o.absolute, &o.distance, &o.local_path, &o.global_path]
+            .iter()
+            .map(|t| c(t))
+            .reduce(|a, b| (a + b).unwrap())
+            .unwrap();
+        let grads = loss.backward().unwrap();
+        let data = vm.data().lock().unwrap();
+        let mut missing = Vec::new();
+        for (name, var) in data.iter() {
+            let ok = grads
+                .get(var.as_tensor())
+                .map(|g| g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0)
+                .unwrap_or(false);
+            if !ok {
+                missing.push(name.clone());
+            }
+        }
+        missing.sort();
+        assert!(missing.is_empty(), "parameters without gradient: {missing:?}");
     }
 
     #[test]

@@ -301,20 +301,17 @@ impl candle_core::InplaceOp2 for AdamUpdate<'_> {
         if theta.len() != g.len() || m.len() != g.len() {
             candle_core::bail!("ignet-adam: {} parameters, {} gradients, {} moments", theta.len(), g.len(), m.len());
         }
-        // Exactly candle's AdamW::step with weight_decay 0, element-wise: every `x * c` of a
-        // tensor by a scalar is candle's affine `x * c + 0`, `x + eps` is `x * 1 + eps`.
-        for i in 0..g.len() {
-            let gi = g[i];
-            let next_m = (m[i] * self.beta1 + 0.0) + (gi * self.one_minus_beta1 + 0.0);
-            let next_v = (v[i] * self.beta2 + 0.0) + ((gi * gi) * self.one_minus_beta2 + 0.0);
-            let m_hat = next_m * self.scale_m + 0.0;
-            let v_hat = next_v * self.scale_v + 0.0;
-            let next_theta = theta[i] * 1.0 + 0.0;
-            let adjusted = m_hat / (v_hat.sqrt() * 1.0 + self.eps);
-            theta[i] = next_theta - (adjusted * self.lr + 0.0);
-            m[i] = next_m;
-            v[i] = next_v;
-        }
+        let c = super::ops::AdamConsts {
+            beta1: self.beta1,
+            one_minus_beta1: self.one_minus_beta1,
+            beta2: self.beta2,
+            one_minus_beta2: self.one_minus_beta2,
+            scale_m: self.scale_m,
+            scale_v: self.scale_v,
+            eps: self.eps,
+            lr: self.lr,
+        };
+        super::ops::adam_update(theta, g, &mut m, &mut v, c);
         Ok(())
     }
 }
@@ -454,6 +451,7 @@ pub fn train_with_snapshots(
     if cfg.batch_size == 0 || cfg.epochs == 0 || !(0.0..=1.0).contains(&cfg.p_pos) {
         return Err(IgNetError::Data("batch size and epochs must be positive, p_pos in [0, 1]".into()));
     }
+    super::ops::keep_freed_memory();
     let dev = Device::Cpu;
     let varmap = VarMap::new();
     let model = IgNet::new(VarBuilder::from_varmap(&varmap, DType::F32, &dev), model_cfg)?;
