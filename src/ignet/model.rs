@@ -5,7 +5,11 @@
 //! Our choices, recorded in every checkpoint's config:
 //! - tokens: `[ACT, cur, goal]`: a learned action/query token, then each frozen embedding
 //!   projected to `width` plus a learned type embedding (current / goal);
-//! - a pre-LayerNorm transformer encoder, `depth` 4, `width` 256, 8 heads, MLP ratio 4, GELU;
+//! - a pre-LayerNorm transformer encoder, `depth` 3, `width` 192, 8 heads, MLP ratio 2, GELU
+//!   (tanh form). Sized for the 30-minute budget of 100 epochs on one core: 1.41 M parameters,
+//!   16.4 ms of CPU per training step against 36.1 ms for width 256 / depth 4 / ratio 4 (3.96 M)
+//!   once every layer is trained (`vloc bench ignet --width 256 --depth 4 --mlp-ratio 4`);
+//!   three tokens carry little that a wider model would need;
 //! - heads (two-layer MLPs): action (3 logits), distance (1), local path and global path
 //!   (`N_path` x (x, y, z, cos, sin)) read the ACT token; relative pose reads the current and
 //!   goal tokens concatenated; absolute pose reads the current token.
@@ -30,10 +34,10 @@ pub struct IgNetConfig {
 }
 
 impl IgNetConfig {
-    pub const DEFAULT_WIDTH: usize = 256;
-    pub const DEFAULT_DEPTH: usize = 4;
+    pub const DEFAULT_WIDTH: usize = 192;
+    pub const DEFAULT_DEPTH: usize = 3;
     pub const DEFAULT_HEADS: usize = 8;
-    pub const DEFAULT_MLP_RATIO: usize = 4;
+    pub const DEFAULT_MLP_RATIO: usize = 2;
 
     /// The configuration used for the comparison runs (see the module docs for why).
     pub fn vloc_default(encoder: &str, embed_dim: usize) -> Self {
