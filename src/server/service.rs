@@ -106,6 +106,9 @@ async fn blocking<T: Send + 'static>(f: impl FnOnce() -> T + Send + 'static) -> 
 
 /// Images up to this many pixels are decoded inline (512 x 512: a few ms at most).
 pub const INLINE_DECODE_MAX_PIXELS: u64 = 512 * 512;
+/// Databases up to this many descriptor floats (16 MB: e.g. 3,276 x 1280) are searched on the
+/// request's own task (see `localize_bytes`).
+pub const INLINE_SEARCH_MAX_FLOATS: usize = 4 << 20;
 
 /// Width x height from the image header (PNG/JPEG), without decoding; `None` if unreadable.
 fn header_pixels(bytes: &[u8]) -> Option<u64> {
@@ -136,7 +139,7 @@ pub async fn localize_bytes(state: &Arc<AppState>, bytes: axum::body::Bytes, par
     })?;
     let t_search = Instant::now();
     let st = state.clone();
-    let (estimate, snapped) = blocking(move || -> Result<_, ApiError> {
+    let finish = move || -> Result<_, ApiError> {
         let l = &st.localizer;
         let matches = l.matches(&emb.descriptor, k, l.mode)?;
         let estimate = l.estimate_matches(query.as_ref(), matches, estimator)?;
@@ -145,8 +148,13 @@ pub async fn localize_bytes(state: &Arc<AppState>, bytes: axum::body::Bytes, par
             None => None,
         };
         Ok((estimate, snapped))
-    })
-    .await??;
+    };
+    // As with decoding: a search over a small database (an exact scan of a few MB, ~0.3 ms) is
+    // cheaper than the blocking pool's two thread wake-ups, which were a quarter of the
+    // server's own time per request once the forward pass took 10 ms. Large databases and
+    // the refine estimator (hundreds of ms) go to the blocking pool.
+    let small = state.localizer.index.len() * state.localizer.index.dim() <= INLINE_SEARCH_MAX_FLOATS;
+    let (estimate, snapped) = if small && estimator != Estimator::Refine { finish()? } else { blocking(finish).await?? };
     let search = t_search.elapsed().as_secs_f64() * 1e3;
     let total = t0.elapsed().as_secs_f64() * 1e3;
     for (stage, ms) in [("decode", decode), ("queue", emb.queue_ms), ("forward", emb.forward_ms), ("search", search), ("total", total)] {
