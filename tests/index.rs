@@ -8,7 +8,7 @@ use std::path::Path;
 use vloc::dataset::{PosedImage, PosedImageSet};
 use vloc::features::{FeatureError, FeatureExtractor};
 use vloc::geometry::Pose;
-use vloc::index::{self, BuildOptions, HnswParams, IndexError, ModelInfo, PlaceIndex, SearchMode};
+use vloc::index::{self, BuildOptions, HnswParams, IndexError, ModelInfo, PlaceIndex, Quantization, SearchMode};
 use vloc::localize::{eval, Estimator, LocalizeError, Localizer};
 
 /// Deterministic test extractor: the image downsampled to 8x8 RGB, centred on mid-grey
@@ -90,7 +90,7 @@ fn database_poses() -> Vec<Pose> {
 }
 
 fn quick_opts() -> BuildOptions {
-    BuildOptions { batch: 32, hnsw: Some(HnswParams { max_nb_connection: 16, ef_construction: 100, ef_search: 64 }), progress: false }
+    BuildOptions { batch: 32, hnsw: Some(HnswParams { max_nb_connection: 16, ef_construction: 100, ef_search: 64, ..HnswParams::default() }), progress: false }
 }
 
 fn build_small(dir: &Path) -> (PosedImageSet, PlaceIndex) {
@@ -245,30 +245,78 @@ fn clustered(n: usize, dim: usize, rng: &mut ChaCha8Rng) -> Vec<f32> {
 }
 
 #[test]
-fn hnsw_agrees_with_exact_on_a_seeded_set() {
+fn hnsw_and_the_8bit_scan_agree_with_exact_on_a_seeded_set() {
     let mut rng = ChaCha8Rng::seed_from_u64(7);
     let (n, dim) = (3000, 64);
     let data = clustered(n, dim, &mut rng);
     let entries: Vec<PosedImage> = (0..n).map(|i| PosedImage { image: format!("{i}"), pose: Pose::new(i as f64, 0.0, 0.0, 0.0), line: 0 }).collect();
     let model = ModelInfo { name: "synthetic".into(), weights_sha256: String::new(), preprocessing: String::new() };
-    let mut idx = PlaceIndex::from_parts(model, dim, data, entries, None).unwrap();
-    idx.build_hnsw(HnswParams { max_nb_connection: 16, ef_construction: 100, ef_search: 64 }, &|_| {}).unwrap();
     let queries = clustered(200, dim, &mut rng);
-    let (mut r1, mut r10) = (0usize, 0usize);
-    for q in queries.chunks_exact(dim) {
-        let ex = idx.search(q, 10, SearchMode::Exact).unwrap();
-        let hn = idx.search(q, 10, SearchMode::Hnsw { ef: 64 }).unwrap();
-        // Exact results are sorted and their similarities are true dot products.
-        assert!(ex.windows(2).all(|w| w[0].similarity >= w[1].similarity));
-        r1 += (ex[0].id == hn[0].id) as usize;
-        r10 += ex.iter().filter(|h| hn.iter().any(|a| a.id == h.id)).count();
+    let d = tempfile::tempdir().unwrap();
+    for quantization in [Quantization::None, Quantization::Sq8] {
+        let mut idx = PlaceIndex::from_parts(model.clone(), dim, data.clone(), entries.clone(), None).unwrap();
+        let params = HnswParams { max_nb_connection: 16, ef_construction: 100, ef_search: 64, quantization };
+        idx.build_hnsw(params, &|_| {}).unwrap();
+        assert_eq!(idx.meta.hnsw.as_ref().unwrap().quantizer.is_some(), quantization == Quantization::Sq8);
+        let (mut r1, mut r10, mut s1, mut s10) = (0usize, 0usize, 0usize, 0usize);
+        for q in queries.chunks_exact(dim) {
+            let ex = idx.search(q, 10, SearchMode::Exact).unwrap();
+            let hn = idx.search(q, 10, SearchMode::Hnsw { ef: 64 }).unwrap();
+            let s8 = idx.search(q, 10, SearchMode::Scan8 { rescore: 64 }).unwrap();
+            // Results are sorted and their similarities are the true dot products whatever
+            // found them (re-scored in f32).
+            for hits in [&ex, &hn, &s8] {
+                assert_eq!(hits.len(), 10);
+                assert!(hits.windows(2).all(|w| w[0].similarity >= w[1].similarity));
+            }
+            for h in hn.iter().chain(&s8) {
+                if let Some(e) = ex.iter().find(|e| e.id == h.id) {
+                    assert_eq!(e.similarity, h.similarity);
+                }
+            }
+            r1 += (ex[0].id == hn[0].id) as usize;
+            r10 += ex.iter().filter(|h| hn.iter().any(|a| a.id == h.id)).count();
+            s1 += (ex[0].id == s8[0].id) as usize;
+            s10 += ex.iter().filter(|h| s8.iter().any(|a| a.id == h.id)).count();
+        }
+        let (r1, r10) = (r1 as f64 / 200.0, r10 as f64 / 2000.0);
+        assert!(r1 >= 0.98, "{quantization:?}: recall@1 {r1}");
+        assert!(r10 >= 0.95, "{quantization:?}: recall@10 {r10}");
+        let (s1, s10) = (s1 as f64 / 200.0, s10 as f64 / 2000.0);
+        assert!(s1 >= 0.99 && s10 >= 0.99, "scan8 recall@1 {s1}, @10 {s10}");
+        // A database this small is scanned (8-bit + re-scoring) by Auto.
+        let q = &queries[..dim];
+        assert_eq!(idx.search(q, 10, SearchMode::Auto).unwrap(), idx.search(q, 10, SearchMode::Scan8 { rescore: 64 }).unwrap());
+
+        // Saved and reloaded, the graph (and its quantizer) answers the same.
+        let out = d.path().join(quantization.as_str());
+        idx.save(&out, false).unwrap();
+        let back = PlaceIndex::load(&out).unwrap();
+        assert_eq!(back.meta.hnsw, idx.meta.hnsw);
+        for q in queries.chunks_exact(dim).take(20) {
+            assert_eq!(back.search(q, 10, SearchMode::Hnsw { ef: 64 }).unwrap(), idx.search(q, 10, SearchMode::Hnsw { ef: 64 }).unwrap());
+        }
     }
-    let (r1, r10) = (r1 as f64 / 200.0, r10 as f64 / 2000.0);
-    assert!(r1 >= 0.98, "recall@1 {r1}");
-    assert!(r10 >= 0.95, "recall@10 {r10}");
-    // Auto picks exact for a database this small.
-    let q = &queries[..dim];
-    assert_eq!(idx.search(q, 10, SearchMode::Auto).unwrap(), idx.search(q, 10, SearchMode::Exact).unwrap());
+
+    // An index written before graphs could be quantized has no `quantization` / `quantizer`
+    // in meta.json: it still loads, as an f32 graph.
+    let out = d.path().join("none");
+    let meta_path = out.join("meta.json");
+    let mut meta: serde_json::Value = serde_json::from_slice(&std::fs::read(&meta_path).unwrap()).unwrap();
+    meta["hnsw"]["params"].as_object_mut().unwrap().remove("quantization");
+    std::fs::write(&meta_path, serde_json::to_vec_pretty(&meta).unwrap()).unwrap();
+    let old = PlaceIndex::load(&out).unwrap();
+    assert_eq!(old.meta.hnsw.as_ref().unwrap().params.quantization, Quantization::None);
+    assert_eq!(old.search(&queries[..dim], 10, SearchMode::Hnsw { ef: 64 }).unwrap().len(), 10);
+
+    // An sq8 graph whose quantizer was removed from meta.json is refused with a clear error.
+    let out = d.path().join("sq8");
+    let meta_path = out.join("meta.json");
+    let mut meta: serde_json::Value = serde_json::from_slice(&std::fs::read(&meta_path).unwrap()).unwrap();
+    meta["hnsw"].as_object_mut().unwrap().remove("quantizer");
+    std::fs::write(&meta_path, serde_json::to_vec_pretty(&meta).unwrap()).unwrap();
+    let err = PlaceIndex::load(&out).unwrap_err().to_string();
+    assert!(err.contains("quantizer"), "{err}");
 }
 
 #[test]

@@ -1,7 +1,7 @@
 //! `vloc bench index`: HNSW vs exact search figures (see `crate::index::bench`).
 
 use crate::index::bench::{self, BenchConfig, DataKind};
-use crate::index::HnswParams;
+use crate::index::{HnswParams, Quantization};
 use clap::Args;
 
 #[derive(Debug, Args)]
@@ -26,6 +26,12 @@ pub struct BenchIndexArgs {
     /// Queries timed for the exact scan.
     #[arg(long, default_value_t = 30)]
     exact_queries: usize,
+    /// Graph storages to build and search: f32 ("none") and/or 8-bit codes ("sq8").
+    #[arg(long, value_delimiter = ',', value_enum, default_value = "none,sq8")]
+    quantization: Vec<Quantization>,
+    /// Candidates the 8-bit exact scan re-scores in f32.
+    #[arg(long, default_value_t = crate::index::AUTO_RESCORE)]
+    scan8_rescore: usize,
     #[arg(long, default_value_t = HnswParams::default().max_nb_connection)]
     m: usize,
     #[arg(long, default_value_t = HnswParams::default().ef_construction)]
@@ -52,12 +58,17 @@ pub fn run(a: BenchIndexArgs) -> anyhow::Result<()> {
     if cases.iter().any(|&(d, n)| d == 0 || n == 0) || a.ef.contains(&0) {
         return Err(super::BadInput("--dims, --sizes and --ef must be positive".into()).into());
     }
-    let params = HnswParams { max_nb_connection: a.m, ef_construction: a.ef_construction, ef_search: 64 };
+    if a.quantization.is_empty() || a.scan8_rescore == 0 {
+        return Err(super::BadInput("--quantization needs at least one value and --scan8-rescore must be positive".into()).into());
+    }
+    let params = HnswParams { max_nb_connection: a.m, ef_construction: a.ef_construction, ef_search: 64, ..HnswParams::default() };
     params.validate().map_err(super::BadInput)?;
     let cfg = BenchConfig {
         cases,
         data: a.data,
         efs: a.ef,
+        quantizations: a.quantization,
+        scan8_rescore: a.scan8_rescore,
         queries: a.queries,
         exact_queries: a.exact_queries,
         params,

@@ -41,6 +41,10 @@ pub enum IndexCmd {
         /// Default HNSW candidate list size when searching.
         #[arg(long, default_value_t = HnswParams::default().ef_search)]
         ef_search: usize,
+        /// Vectors inside the HNSW graph: 8-bit codes (4x fewer bytes read per distance;
+        /// candidates re-scored in f32) or f32.
+        #[arg(long, value_enum, default_value = "sq8")]
+        quantization: index::Quantization,
     },
     /// Print an index's metadata; with --verify also check every file's size and checksum.
     Info {
@@ -54,9 +58,12 @@ pub enum IndexCmd {
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum SearchKind {
-    /// Exact below 8192 entries or without a graph, HNSW above.
+    /// 8-bit scan + f32 re-scoring below 8192 entries or without a graph, HNSW above.
     Auto,
+    /// f32 scan of every descriptor.
     Exact,
+    /// 8-bit scan of every descriptor, the best 64 (at least 4k) re-scored in f32.
+    Scan8,
     Hnsw,
 }
 
@@ -140,6 +147,7 @@ fn open_localizer(a: &SearchArgs) -> anyhow::Result<Localizer> {
     loc.mode = match a.search {
         SearchKind::Auto => SearchMode::Auto,
         SearchKind::Exact => SearchMode::Exact,
+        SearchKind::Scan8 => SearchMode::Scan8 { rescore: index::AUTO_RESCORE.max(4 * a.k) },
         SearchKind::Hnsw => SearchMode::Hnsw { ef },
     };
     if !(a.radius > 0.0 && a.radius.is_finite()) {
@@ -159,13 +167,13 @@ fn refine_params(a: &SearchArgs) -> crate::localize::refine::RefineParams {
 
 pub fn run(c: IndexCmd) -> anyhow::Result<()> {
     match c {
-        IndexCmd::Build { images, model, weights, out, force, batch, no_hnsw, hnsw_m, ef_construction, ef_search } => {
+        IndexCmd::Build { images, model, weights, out, force, batch, no_hnsw, hnsw_m, ef_construction, ef_search, quantization } => {
             if out.exists() && !force {
                 return Err(index::IndexError::Exists { path: out.display().to_string() }.into());
             }
             let set = PosedImageSet::load(&images)?;
             let extractor = crate::features::load(&model, weights.as_deref()).map_err(index::IndexError::Feature)?;
-            let hnsw = (!no_hnsw).then_some(HnswParams { max_nb_connection: hnsw_m, ef_construction, ef_search });
+            let hnsw = (!no_hnsw).then_some(HnswParams { max_nb_connection: hnsw_m, ef_construction, ef_search, quantization });
             let opts = BuildOptions { batch, hnsw, progress: true };
             let t = std::time::Instant::now();
             let mut idx = index::build_from_set(&set, extractor.as_ref(), &opts)?;
@@ -200,8 +208,15 @@ fn print_info(dir: &Path, m: &index::IndexMeta, verified: bool) {
     println!("  entries: {}", m.count);
     match &m.hnsw {
         Some(h) => println!(
-            "  hnsw: M {}, ef_construction {}, ef_search {}, max_layer {}, {} (files {}.hnsw.*)",
-            h.params.max_nb_connection, h.params.ef_construction, h.params.ef_search, h.max_layer, h.distance, h.basename
+            "  hnsw: M {}, ef_construction {}, ef_search {}, max_layer {}, vectors {}{}, {} (files {}.hnsw.*)",
+            h.params.max_nb_connection,
+            h.params.ef_construction,
+            h.params.ef_search,
+            h.max_layer,
+            h.params.quantization.as_str(),
+            h.quantizer.map(|q| format!(" (scale {:.3e})", q.scale)).unwrap_or_default(),
+            h.distance,
+            h.basename
         ),
         None => println!("  hnsw: none (exact search only)"),
     }

@@ -14,7 +14,8 @@
 //! scanned matrix; the exact-scan row compares its latency with (b).
 
 use super::exact;
-use super::graph::{HnswGraph, HnswParams};
+use super::graph::{HnswGraph, HnswParams, Quantization};
+use super::sq8::{self, Sq8};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -44,6 +45,10 @@ pub struct BenchConfig {
     pub cases: Vec<(usize, usize)>,
     pub data: Vec<DataKind>,
     pub efs: Vec<usize>,
+    /// Graph storages built and searched per case (`params.quantization` is ignored).
+    pub quantizations: Vec<Quantization>,
+    /// Candidates the 8-bit scan re-scores in f32.
+    pub scan8_rescore: usize,
     /// Queries timed per case for HNSW (exact is timed on fewer for large N, see `exact_queries`).
     pub queries: usize,
     pub exact_queries: usize,
@@ -78,6 +83,10 @@ pub struct ExactRow {
     pub read_same_bytes_ms: f64,
     /// p50 / read_same_bytes.
     pub ratio: f64,
+    /// The 8-bit scan (a quarter of the bytes) + f32 re-scoring of the best `scan8_rescore`.
+    pub scan8_p50_ms: f64,
+    pub scan8_recall_at_1: f64,
+    pub scan8_recall_at_10: f64,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -85,6 +94,8 @@ pub struct HnswRow {
     pub data: String,
     pub dim: usize,
     pub n: usize,
+    /// Vectors in the graph: "none" (f32) or "sq8" (codes, candidates re-scored in f32).
+    pub quantization: String,
     pub ef: usize,
     pub p50_ms: f64,
     pub p90_ms: f64,
@@ -101,6 +112,7 @@ pub struct BuildRow {
     pub data: String,
     pub dim: usize,
     pub n: usize,
+    pub quantization: String,
     pub threads: usize,
     pub seconds: f64,
     pub inserts_per_s: f64,
@@ -117,6 +129,7 @@ pub struct BenchReport {
     pub loadavg_end: String,
     pub rayon_threads: usize,
     pub params: HnswParams,
+    pub scan8_rescore: usize,
     pub dram: Bandwidth,
     pub exact: Vec<ExactRow>,
     pub hnsw: Vec<HnswRow>,
@@ -229,6 +242,7 @@ pub fn run(cfg: &BenchConfig) -> BenchReport {
         loadavg_end: String::new(),
         rayon_threads: rayon::current_num_threads(),
         params: cfg.params,
+        scan8_rescore: cfg.scan8_rescore,
         dram,
         exact: vec![],
         hnsw: vec![],
@@ -263,6 +277,31 @@ pub fn run(cfg: &BenchConfig) -> BenchReport {
             let bytes = (n * dim * 4) as u64;
             let read_ms = time_read(as_bytes(&data), 3) * 1e3;
             let p50 = percentile(&mut lat, 0.5);
+
+            // The 8-bit scan: codes made once (not timed, as the index makes them once), the
+            // query encoded, every row scored, the best re-scored in f32, all timed.
+            let quant = Sq8::fit(&data);
+            let codes = quant.encode_matrix(&data, dim);
+            let mut iscores = vec![0i32; n];
+            let (mut lat8, mut r1_8, mut r10_8) = (Vec::with_capacity(nq), 0usize, 0usize);
+            for (q, t) in queries.chunks_exact(dim).zip(&truth) {
+                let st = Instant::now();
+                sq8::scan_into(&codes, dim, &quant.encode(q), &mut iscores);
+                let mut hits: Vec<(usize, f32)> = sq8::top_k_i32(&iscores, cfg.scan8_rescore.max(10))
+                    .into_iter()
+                    .map(|id| (id, exact::dot(&data[id * dim..(id + 1) * dim], q)))
+                    .collect();
+                hits.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+                hits.truncate(10);
+                lat8.push(st.elapsed().as_secs_f64() * 1e3);
+                r1_8 += (hits.first().map(|r| r.0) == t.first().copied()) as usize;
+                r10_8 += t.iter().filter(|id| hits.iter().any(|r| r.0 == **id)).count();
+                if lat8.len() >= neq.max(nq.min(50)) {
+                    break;
+                }
+            }
+            let n8 = lat8.len();
+            drop(codes);
             rep.exact.push(ExactRow {
                 data: kind.as_str().into(),
                 dim,
@@ -274,6 +313,9 @@ pub fn run(cfg: &BenchConfig) -> BenchReport {
                 dram_bound_ms: bytes as f64 / (rep.dram.gb_per_s * 1e9) * 1e3,
                 read_same_bytes_ms: read_ms,
                 ratio: p50 / read_ms,
+                scan8_p50_ms: percentile(&mut lat8, 0.5),
+                scan8_recall_at_1: r1_8 as f64 / n8 as f64,
+                scan8_recall_at_10: r10_8 as f64 / (10 * n8) as f64,
             });
             log(format!("exact p50 {p50:.3} ms (read of the same bytes {read_ms:.3} ms)"));
 
@@ -285,47 +327,54 @@ pub fn run(cfg: &BenchConfig) -> BenchReport {
                 ));
                 continue;
             }
-            let tb = Instant::now();
-            let g = HnswGraph::build(&data, dim, cfg.params, &|_| {});
-            let secs = tb.elapsed().as_secs_f64();
-            let dump_bytes = dump_size(&g).unwrap_or(f64::NAN);
-            rep.build.push(BuildRow {
-                data: kind.as_str().into(),
-                dim,
-                n,
-                threads: rayon::current_num_threads(),
-                seconds: secs,
-                inserts_per_s: n as f64 / secs,
-                hnsw_dump_bytes_per_entry: dump_bytes / n as f64,
-                descriptor_bytes_per_entry: dim * 4,
-            });
-            log(format!("hnsw build {secs:.1} s"));
-            for &ef in &cfg.efs {
-                let mut lat = Vec::with_capacity(nq);
-                let mut cpu = Vec::with_capacity(nq);
-                let (mut r1, mut r10) = (0usize, 0usize);
-                for (q, t) in queries.chunks_exact(dim).zip(&truth) {
-                    let (st, c) = (Instant::now(), crate::util::thread_cpu_ms());
-                    let res = g.search(q, 10, ef);
-                    lat.push(st.elapsed().as_secs_f64() * 1e3);
-                    cpu.push(crate::util::thread_cpu_ms() - c);
-                    r1 += (res.first().map(|r| r.0) == t.first().copied()) as usize;
-                    r10 += t.iter().filter(|id| res.iter().any(|r| r.0 == **id)).count();
-                }
-                let p50 = percentile(&mut lat, 0.5);
-                let p90 = percentile(&mut lat, 0.9);
-                rep.hnsw.push(HnswRow {
+            for &quantization in &cfg.quantizations {
+                let params = HnswParams { quantization, ..cfg.params };
+                let qs = quantization.as_str();
+                let tb = Instant::now();
+                let g = HnswGraph::build(&data, dim, params, &|_| {});
+                let secs = tb.elapsed().as_secs_f64();
+                let dump_bytes = dump_size(&g).unwrap_or(f64::NAN);
+                rep.build.push(BuildRow {
                     data: kind.as_str().into(),
                     dim,
                     n,
-                    ef,
-                    p50_ms: p50,
-                    p90_ms: p90,
-                    cpu_p50_ms: percentile(&mut cpu, 0.5),
-                    recall_at_1: r1 as f64 / nq as f64,
-                    recall_at_10: r10 as f64 / (10 * nq) as f64,
+                    quantization: qs.into(),
+                    threads: rayon::current_num_threads(),
+                    seconds: secs,
+                    inserts_per_s: n as f64 / secs,
+                    hnsw_dump_bytes_per_entry: dump_bytes / n as f64,
+                    descriptor_bytes_per_entry: dim * 4,
                 });
-                log(format!("hnsw ef={ef}: p50 {p50:.3} ms, recall@1 {:.3}", r1 as f64 / nq as f64));
+                log(format!("hnsw ({qs}) build {secs:.1} s"));
+                for &ef in &cfg.efs {
+                    let mut lat = Vec::with_capacity(nq);
+                    let mut cpu = Vec::with_capacity(nq);
+                    let (mut r1, mut r10) = (0usize, 0usize);
+                    for (q, t) in queries.chunks_exact(dim).zip(&truth) {
+                        let (st, c) = (Instant::now(), crate::util::thread_cpu_ms());
+                        // Timed with the f32 re-scoring, as `PlaceIndex::search` runs it.
+                        let res = g.search_rescored(&data, dim, q, 10, ef);
+                        lat.push(st.elapsed().as_secs_f64() * 1e3);
+                        cpu.push(crate::util::thread_cpu_ms() - c);
+                        r1 += (res.first().map(|r| r.0) == t.first().copied()) as usize;
+                        r10 += t.iter().filter(|id| res.iter().any(|r| r.0 == **id)).count();
+                    }
+                    let p50 = percentile(&mut lat, 0.5);
+                    let p90 = percentile(&mut lat, 0.9);
+                    rep.hnsw.push(HnswRow {
+                        data: kind.as_str().into(),
+                        dim,
+                        n,
+                        quantization: qs.into(),
+                        ef,
+                        p50_ms: p50,
+                        p90_ms: p90,
+                        cpu_p50_ms: percentile(&mut cpu, 0.5),
+                        recall_at_1: r1 as f64 / nq as f64,
+                        recall_at_10: r10 as f64 / (10 * nq) as f64,
+                    });
+                    log(format!("hnsw ({qs}) ef={ef}: p50 {p50:.3} ms, recall@1 {:.3}", r1 as f64 / nq as f64));
+                }
             }
         }
     }
@@ -376,34 +425,45 @@ impl BenchReport {
             "vloc bench index: CPU {}, rayon threads {}, HNSW M = {}, ef_construction = {}; DRAM read {:.2} GB/s (1 thread, 2 GiB)\n",
             self.cpu_features, self.rayon_threads, self.params.max_nb_connection, self.params.ef_construction, self.dram.gb_per_s
         );
-        let _ = writeln!(s, "Exact scan (1 thread, top-10):\n");
-        let _ = writeln!(s, "| data | dim | N | MB | p50 ms | CPU p50 ms | read same bytes ms | DRAM bound ms | p50 / read |");
-        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
+        let _ = writeln!(s, "Exact scan (1 thread, top-10); scan8 = 8-bit codes, best {} re-scored in f32:\n", self.scan8_rescore);
+        let _ = writeln!(s, "| data | dim | N | MB | p50 ms | CPU p50 ms | read same bytes ms | DRAM bound ms | p50 / read | scan8 p50 ms | scan8 recall@1 | scan8 recall@10 |");
+        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|---|---|");
         for r in &self.exact {
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {:.0} | {:.3} | {:.3} | {:.3} | {:.3} | {:.2} |",
-                r.data, r.dim, r.n, r.bytes as f64 / 1e6, r.p50_ms, r.cpu_p50_ms, r.read_same_bytes_ms, r.dram_bound_ms, r.ratio
+                "| {} | {} | {} | {:.0} | {:.3} | {:.3} | {:.3} | {:.3} | {:.2} | {:.3} | {:.3} | {:.3} |",
+                r.data,
+                r.dim,
+                r.n,
+                r.bytes as f64 / 1e6,
+                r.p50_ms,
+                r.cpu_p50_ms,
+                r.read_same_bytes_ms,
+                r.dram_bound_ms,
+                r.ratio,
+                r.scan8_p50_ms,
+                r.scan8_recall_at_1,
+                r.scan8_recall_at_10
             );
         }
-        let _ = writeln!(s, "\nHNSW search (1 thread, k = 10; recall vs exact):\n");
-        let _ = writeln!(s, "| data | dim | N | ef | p50 ms | p90 ms | CPU p50 ms | recall@1 | recall@10 |");
-        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
+        let _ = writeln!(s, "\nHNSW search (1 thread, k = 10, including the f32 re-scoring; recall vs exact):\n");
+        let _ = writeln!(s, "| data | dim | N | vectors | ef | p50 ms | p90 ms | CPU p50 ms | recall@1 | recall@10 |");
+        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|");
         for r in &self.hnsw {
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} |",
-                r.data, r.dim, r.n, r.ef, r.p50_ms, r.p90_ms, r.cpu_p50_ms, r.recall_at_1, r.recall_at_10
+                "| {} | {} | {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} |",
+                r.data, r.dim, r.n, r.quantization, r.ef, r.p50_ms, r.p90_ms, r.cpu_p50_ms, r.recall_at_1, r.recall_at_10
             );
         }
         let _ = writeln!(s, "\nHNSW build:\n");
-        let _ = writeln!(s, "| data | dim | N | threads | s | inserts/s | hnsw dump B/entry | descriptors B/entry |");
-        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|");
+        let _ = writeln!(s, "| data | dim | N | vectors | threads | s | inserts/s | hnsw dump B/entry | descriptors B/entry |");
+        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
         for r in &self.build {
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {} | {:.1} | {:.0} | {:.0} | {} |",
-                r.data, r.dim, r.n, r.threads, r.seconds, r.inserts_per_s, r.hnsw_dump_bytes_per_entry, r.descriptor_bytes_per_entry
+                "| {} | {} | {} | {} | {} | {:.1} | {:.0} | {:.0} | {} |",
+                r.data, r.dim, r.n, r.quantization, r.threads, r.seconds, r.inserts_per_s, r.hnsw_dump_bytes_per_entry, r.descriptor_bytes_per_entry
             );
         }
         for k in &self.skipped {

@@ -16,9 +16,11 @@ pub mod bench;
 mod build;
 pub mod exact;
 pub mod graph;
+pub mod sq8;
 
 pub use build::{build_from_set, load_rgb, BuildOptions};
-pub use graph::{HnswGraph, HnswParams};
+pub use graph::{HnswGraph, HnswParams, Quantization};
+pub use sq8::Sq8;
 
 use crate::dataset::{DatasetError, PosedImage, PosedImageSet};
 use crate::features::{FeatureError, FeatureExtractor};
@@ -32,9 +34,15 @@ pub const META_FILE: &str = "meta.json";
 pub const DESCRIPTORS_FILE: &str = "descriptors.f32";
 pub const POSES_FILE: &str = crate::dataset::POSES_FILE;
 pub const HNSW_BASENAME: &str = "hnsw";
-/// With `SearchMode::Auto`, databases up to this size are scanned exactly: at 8k x 1280 the
-/// scan is ~2-3 ms and exact, and HNSW would not be much faster.
+/// With `SearchMode::Auto`, databases up to this size are scanned (8-bit codes, then the best
+/// [`AUTO_RESCORE`] re-scored in f32): at 8k x 1280 that reads 10 MB, well under a
+/// millisecond, and HNSW would not be much faster.
 pub const AUTO_EXACT_MAX: usize = 8192;
+/// Candidates the 8-bit scan hands to the f32 re-scoring under `SearchMode::Auto` (at least
+/// 4k). On the default map (1,994 Lite0 descriptors, the 7,976 grid views as queries) the
+/// re-scored top 10 equals the f32 scan's for 7,975 queries and the top 1 for all, at 0.17 ms
+/// instead of 0.74 per query.
+pub const AUTO_RESCORE: usize = 64;
 /// Unit-norm tolerance for stored descriptors (f32 rounding of a normalised 4096-d vector is ~1e-6).
 const NORM_TOLERANCE: f32 = 1e-3;
 
@@ -137,6 +145,9 @@ pub struct HnswMeta {
     pub max_layer: usize,
     /// Distance used inside the graph (on L2-normalised vectors, same ranking as the dot product).
     pub distance: String,
+    /// The 8-bit quantizer of an `sq8` graph (absent for f32 graphs).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub quantizer: Option<Sq8>,
     /// The basename hnsw_rs wrote (`<basename>.hnsw.graph`, `.hnsw.data`).
     pub basename: String,
 }
@@ -177,6 +188,9 @@ pub enum SearchMode {
     Auto,
     /// Brute force over all descriptors (parallel over rows for large databases).
     Exact,
+    /// Brute force over 8-bit codes of the descriptors (a quarter of the bytes), then the best
+    /// `rescore` (at least k) re-scored with the f32 descriptors.
+    Scan8 { rescore: usize },
     /// HNSW with this candidate list size (>= k).
     Hnsw { ef: usize },
 }
@@ -195,6 +209,8 @@ pub struct PlaceIndex {
     descriptors: Vec<f32>,
     entries: Vec<PosedImage>,
     graph: Option<HnswGraph>,
+    /// 8-bit codes of `descriptors` for `SearchMode::Scan8`, made on first use.
+    codes: std::sync::OnceLock<(Sq8, Vec<i8>)>,
 }
 
 /// Check that `v` is finite and non-zero and scale it to unit length in place.
@@ -256,20 +272,26 @@ impl PlaceIndex {
             created_unix_s: now_unix(),
             build_seconds: Default::default(),
         };
-        Ok(Self { meta, descriptors, entries, graph: None })
+        Ok(Self { meta, descriptors, entries, graph: None, codes: Default::default() })
     }
 
     /// Build (or rebuild) the HNSW graph over the descriptors.
     pub fn build_hnsw(&mut self, params: HnswParams, on_progress: &(dyn Fn(usize) + Sync)) -> Result<(), IndexError> {
         params.validate().map_err(IndexError::Param)?;
         let t = std::time::Instant::now();
-        self.graph = Some(HnswGraph::build(&self.descriptors, self.meta.dim, params, on_progress));
+        let g = HnswGraph::build(&self.descriptors, self.meta.dim, params, on_progress);
+        let distance = match params.quantization {
+            Quantization::None => "L2 on unit vectors (hnsw_rs DistL2)",
+            Quantization::Sq8 => "squared L2 on 8-bit codes of the unit vectors (vloc DistSq8), re-scored by dot product",
+        };
         self.meta.hnsw = Some(HnswMeta {
             params,
             max_layer: graph::MAX_LAYER,
-            distance: "L2 on unit vectors (hnsw_rs DistL2)".into(),
+            distance: distance.into(),
+            quantizer: g.quantizer(),
             basename: HNSW_BASENAME.into(),
         });
+        self.graph = Some(g);
         self.meta.build_seconds.insert("hnsw".into(), t.elapsed().as_secs_f64());
         Ok(())
     }
@@ -292,6 +314,20 @@ impl PlaceIndex {
     pub fn descriptor(&self, id: usize) -> &[f32] {
         &self.descriptors[id * self.meta.dim..(id + 1) * self.meta.dim]
     }
+    /// The 8-bit codes `SearchMode::Scan8` scans (made on first use; a quarter of the
+    /// descriptors' memory). Call once up front to keep the encoding off the first query.
+    pub fn scan8_codes(&self) -> &(Sq8, Vec<i8>) {
+        self.codes.get_or_init(|| {
+            let quant = Sq8::fit(&self.descriptors);
+            (quant, quant.encode_matrix(&self.descriptors, self.meta.dim))
+        })
+    }
+
+    /// True when `SearchMode::Auto` scans (8-bit) rather than walking the graph.
+    pub fn auto_scans(&self) -> bool {
+        self.graph.is_none() || self.len() <= AUTO_EXACT_MAX
+    }
+
     pub fn has_hnsw(&self) -> bool {
         self.graph.is_some()
     }
@@ -335,19 +371,25 @@ impl PlaceIndex {
     pub fn search_normalized(&self, q: &[f32], k: usize, mode: SearchMode) -> Vec<Hit> {
         let mode = match (mode, &self.graph) {
             (SearchMode::Auto, Some(g)) if self.len() > AUTO_EXACT_MAX => SearchMode::Hnsw { ef: g.params.ef_search },
-            (SearchMode::Auto, _) | (SearchMode::Hnsw { .. }, None) => SearchMode::Exact,
+            (SearchMode::Auto, _) => SearchMode::Scan8 { rescore: AUTO_RESCORE.max(4 * k) },
+            (SearchMode::Hnsw { .. }, None) => SearchMode::Exact,
             (m, _) => m,
         };
+        let dim = self.meta.dim;
         match (mode, &self.graph) {
+            // Re-scored with the exact dot product so that similarities do not depend on the
+            // search mode (the graph's distance carries its own rounding or quantization).
             (SearchMode::Hnsw { ef }, Some(g)) => {
-                // Re-score with the exact dot product so that similarities do not depend on
-                // the search mode (the graph's L2 distance carries its own rounding).
-                let mut hits: Vec<Hit> = g
-                    .search(q, k, ef)
-                    .into_iter()
-                    .map(|(id, _)| Hit { id, similarity: exact::dot(self.descriptor(id), q) })
-                    .collect();
+                g.search_rescored(&self.descriptors, dim, q, k, ef).into_iter().map(|(id, similarity)| Hit { id, similarity }).collect()
+            }
+            (SearchMode::Scan8 { rescore }, _) => {
+                let (quant, codes) = self.scan8_codes();
+                let mut scores = vec![0i32; self.len()];
+                sq8::scan_into(codes, dim, &quant.encode(q), &mut scores);
+                let cand = sq8::top_k_i32(&scores, rescore.max(k));
+                let mut hits: Vec<Hit> = cand.into_iter().map(|id| Hit { id, similarity: exact::dot(self.descriptor(id), q) }).collect();
                 hits.sort_by(|a, b| b.similarity.total_cmp(&a.similarity).then(a.id.cmp(&b.id)));
+                hits.truncate(k);
                 hits
             }
             _ => {
@@ -448,7 +490,7 @@ impl PlaceIndex {
                 // hnsw_rs asserts on malformed dumps: only hand it files whose checksums match.
                 verify_file(dir, gf)?;
                 verify_file(dir, df)?;
-                let g = HnswGraph::load(dir, &hm.basename, hm.params)
+                let g = HnswGraph::load(dir, &hm.basename, hm.params, hm.quantizer)
                     .map_err(|message| IndexError::Hnsw { path: dir.join(&gf.name).display().to_string(), message })?;
                 if g.len() != meta.count {
                     return Err(IndexError::Hnsw {
@@ -460,7 +502,7 @@ impl PlaceIndex {
             }
             _ => return Err(IndexError::corrupt(&meta_path, "hnsw parameters and hnsw files must be present together")),
         };
-        Ok(Self { meta, descriptors, entries: set.entries, graph })
+        Ok(Self { meta, descriptors, entries: set.entries, graph, codes: Default::default() })
     }
 }
 

@@ -237,6 +237,10 @@ impl Localizer {
     /// Pair an index with an extractor, refusing a model mismatch.
     pub fn new(index: PlaceIndex, extractor: Box<dyn FeatureExtractor>) -> Result<Self, LocalizeError> {
         index.check_model(extractor.as_ref())?;
+        if index.auto_scans() {
+            // Encode now rather than on the first query (a server's first request).
+            index.scan8_codes();
+        }
         Ok(Self { index, extractor, k: 10, estimator: Estimator::Consensus, consensus: ConsensusParams::default(), mode: SearchMode::Auto, refiner: None })
     }
 
