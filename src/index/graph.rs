@@ -14,6 +14,7 @@
 //! - Loading a corrupt dump trips `assert!`s inside hnsw_rs; callers verify the files' sha256
 //!   first, and the load itself runs under `catch_unwind` as a second line of defence.
 
+use super::flat::FlatSq8;
 use super::sq8::{DistSq8, Sq8};
 use hnsw_rs::prelude::{AnnT, DistL2, Hnsw, HnswIo};
 use serde::{Deserialize, Serialize};
@@ -82,7 +83,9 @@ impl HnswParams {
 
 enum Store {
     F32(Hnsw<'static, f32, DistL2>),
-    Sq8 { hnsw: Hnsw<'static, i8, DistSq8>, quant: Sq8 },
+    /// hnsw_rs builds and dumps the graph; `flat` (a copy of its structure and codes in flat
+    /// arrays) answers the searches, ~2x faster at d = 4096 (see `super::flat`).
+    Sq8 { hnsw: Hnsw<'static, i8, DistSq8>, quant: Sq8, flat: FlatSq8 },
 }
 
 /// An HNSW graph over the rows of a descriptor matrix (row index = id).
@@ -113,7 +116,10 @@ impl HnswGraph {
                 let codes = quant.encode_matrix(matrix, dim);
                 let hnsw = Hnsw::<i8, DistSq8>::new(params.max_nb_connection, n.max(1), MAX_LAYER, params.ef_construction, DistSq8);
                 insert_all(&hnsw, &codes, dim, on_progress);
-                Store::Sq8 { hnsw, quant }
+                drop(codes);
+                // Ids 0..n inserted once each with `dim` codes: the copy cannot fail.
+                let flat = FlatSq8::from_hnsw(&hnsw, dim).expect("a freshly built graph has ids 0..n");
+                Store::Sq8 { hnsw, quant, flat }
             }
         };
         Self { store, params }
@@ -139,8 +145,11 @@ impl HnswGraph {
     }
 
     /// Candidate rows for the `k` nearest to `q` (L2-normalised), in the graph's own distance,
-    /// nearest first: `k` of them from an f32 graph, the whole `ef` list from a quantized one
+    /// nearest first: `k` of them from an f32 graph, the whole `ef` beam from a quantized one
     /// (its order is only approximate: re-score before use, see [`Self::search_rescored`]).
+    /// Re-scoring the whole beam costs ef f32 rows (1 MB at ef 64, d = 4096: ~0.1 ms) and buys
+    /// recall: with only the best 2k re-scored, recall@1 at ef 64 fell from 0.99 to 0.97 on
+    /// clustered 10k x 1280.
     pub fn candidates(&self, q: &[f32], k: usize, ef: usize) -> Vec<usize> {
         if k == 0 || self.is_empty() {
             return Vec::new();
@@ -148,7 +157,9 @@ impl HnswGraph {
         let ef = ef.max(k);
         match &self.store {
             Store::F32(h) => h.search(q, k, ef).into_iter().map(|n| n.d_id).collect(),
-            Store::Sq8 { hnsw, quant } => hnsw.search(&quant.encode(q), ef, ef).into_iter().map(|n| n.d_id).collect(),
+            Store::Sq8 { quant, flat, .. } => {
+                flat.search(&quant.encode(q), ef, ef).into_iter().map(|(id, _)| id as usize).collect()
+            }
         }
     }
 
@@ -186,7 +197,11 @@ impl HnswGraph {
             let io: &'static mut HnswIo = Box::leak(Box::new(HnswIo::new(&dir, &basename)));
             match quant {
                 None => io.load_hnsw::<f32, DistL2>().map(Store::F32),
-                Some(quant) => io.load_hnsw::<i8, DistSq8>().map(|hnsw| Store::Sq8 { hnsw, quant }),
+                Some(quant) => io.load_hnsw::<i8, DistSq8>().and_then(|hnsw| {
+                    let dim = hnsw.get_point_indexation().get_data_dimension();
+                    let flat = FlatSq8::from_hnsw(&hnsw, dim).map_err(|e| anyhow::anyhow!(e))?;
+                    Ok(Store::Sq8 { hnsw, quant, flat })
+                }),
             }
         });
         match res {

@@ -15,6 +15,7 @@
 pub mod bench;
 mod build;
 pub mod exact;
+mod flat;
 pub mod graph;
 pub mod sq8;
 
