@@ -46,7 +46,11 @@ pub fn exp_f32(x: f32) -> f32 {
     const LN2_LO: f32 = 1.428_606_8e-6;
     const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23: adding it rounds to an integer
     let x = x.max(-87.0).min(88.0);
-    let k = (x * LOG2E + ROUND) - ROUND;
+    let kr = x * LOG2E + ROUND;
+    let k = kr - ROUND;
+    // The integer k sits in the low mantissa bits of `kr`: reading it with integer ops keeps the
+    // loops vectorised (`k as i32` is a saturating conversion LLVM leaves scalar).
+    let ki = kr.to_bits().wrapping_sub(ROUND.to_bits()) as i32;
     let r = (x - k * LN2_HI) - k * LN2_LO;
     let p = 1.0 / 5040.0;
     let p = p * r + 1.0 / 720.0;
@@ -56,7 +60,7 @@ pub fn exp_f32(x: f32) -> f32 {
     let p = p * r + 0.5;
     let p = p * r + 1.0;
     let p = p * r + 1.0;
-    f32::from_bits((((k as i32) + 127) << 23) as u32) * p
+    f32::from_bits((ki.wrapping_add(127) << 23) as u32) * p
 }
 
 /// Exact-erf GELU `0.5 x (1 + erf(x / sqrt 2))`, erf by Abramowitz & Stegun 7.1.26 (absolute
