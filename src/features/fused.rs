@@ -118,10 +118,17 @@ impl Linear {
 
     /// `act(x W^T + b)` for `rows` rows of `x`.
     pub fn forward(&self, x: &[f32], rows: usize, act: LinAct) -> Vec<f32> {
-        assert_eq!(x.len(), rows * self.din, "linear input size");
         let mut y = vec![0f32; rows * self.dout];
+        self.forward_into(x, rows, act, &mut y);
+        y
+    }
+
+    /// `y = act(x W^T + b)` into `y` (`rows * dout`; its contents are overwritten).
+    pub fn forward_into(&self, x: &[f32], rows: usize, act: LinAct, y: &mut [f32]) {
+        assert_eq!(x.len(), rows * self.din, "linear input size");
+        assert_eq!(y.len(), rows * self.dout, "linear output size");
         // SAFETY: y is rows x dout, x rows x din, wt din x dout, all row-major and dense.
-        unsafe { self.gemm(x, rows, &mut y, false) };
+        unsafe { self.gemm(x, rows, y, false) };
         let fast = avx512();
         let dout = self.dout;
         let per = (4096 / dout).max(1) * dout;
@@ -133,7 +140,6 @@ impl Linear {
                 bias_act(c, &self.bias, act)
             }
         });
-        y
     }
 
     /// `acc += x W^T + b` (the residual connection fused into the projection).
@@ -171,9 +177,75 @@ fn bias_act(c: &mut [f32], bias: &[f32], act: LinAct) {
     }
 }
 
+/// [`bias_act`] with explicit AVX-512: the auto-vectorised `gelu_erf` loop ran at ~2.5 cycles per
+/// element (a full-precision `vdivps` and scalar tails per row); [`gelu16`] uses a refined
+/// reciprocal estimate instead.
+#[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
 unsafe fn bias_act_avx512(c: &mut [f32], bias: &[f32], act: LinAct) {
+    use std::arch::x86_64::*;
+    let d = bias.len();
+    if act == LinAct::None || d % 16 != 0 {
+        return bias_act(c, bias, act);
+    }
+    for r in c.chunks_exact_mut(d) {
+        let (rp, bp) = (r.as_mut_ptr(), bias.as_ptr());
+        for j in (0..d).step_by(16) {
+            let v = _mm512_add_ps(_mm512_loadu_ps(rp.add(j)), _mm512_loadu_ps(bp.add(j)));
+            _mm512_storeu_ps(rp.add(j), gelu16(v));
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn bias_act_avx512(c: &mut [f32], bias: &[f32], act: LinAct) {
     bias_act(c, bias, act)
+}
+
+/// 16 lanes of [`exp_f32`] (same range reduction, polynomial and clamping).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
+#[inline]
+unsafe fn exp16(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
+    use std::arch::x86_64::*;
+    let round = _mm512_set1_ps(12_582_912.0);
+    let x = _mm512_min_ps(_mm512_max_ps(x, _mm512_set1_ps(-87.0)), _mm512_set1_ps(88.0));
+    let kr = _mm512_fmadd_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E), round);
+    let k = _mm512_sub_ps(kr, round);
+    let ki = _mm512_sub_epi32(_mm512_castps_si512(kr), _mm512_castps_si512(round));
+    let r = _mm512_fnmadd_ps(k, _mm512_set1_ps(0.693_145_75), x);
+    let r = _mm512_fnmadd_ps(k, _mm512_set1_ps(1.428_606_8e-6), r);
+    let mut p = _mm512_set1_ps(1.0 / 5040.0);
+    for c in [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
+    }
+    let scale = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_add_epi32(ki, _mm512_set1_epi32(127))));
+    _mm512_mul_ps(p, scale)
+}
+
+/// 16 lanes of [`gelu_erf`]; `1 / (1 + p z)` from `rcp14` plus one Newton step (relative error
+/// ~1e-8, below the erf approximation's own 1.5e-7).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
+#[inline]
+unsafe fn gelu16(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
+    use std::arch::x86_64::*;
+    let sign = _mm512_set1_epi32(i32::MIN);
+    let xs = _mm512_mul_ps(x, _mm512_set1_ps(std::f32::consts::FRAC_1_SQRT_2));
+    let z = _mm512_castsi512_ps(_mm512_andnot_si512(sign, _mm512_castps_si512(xs)));
+    let one = _mm512_set1_ps(1.0);
+    let den = _mm512_fmadd_ps(z, _mm512_set1_ps(0.327_591_1), one);
+    let r0 = _mm512_rcp14_ps(den);
+    let t = _mm512_mul_ps(r0, _mm512_fnmadd_ps(den, r0, _mm512_set1_ps(2.0)));
+    let mut poly = _mm512_set1_ps(1.061_405_4);
+    for c in [-1.453_152_1, 1.421_413_8, -0.284_496_74, 0.254_829_6] {
+        poly = _mm512_fmadd_ps(poly, t, _mm512_set1_ps(c));
+    }
+    poly = _mm512_mul_ps(poly, t);
+    let e = exp16(_mm512_mul_ps(_mm512_sub_ps(_mm512_setzero_ps(), z), z));
+    let erf_abs = _mm512_fnmadd_ps(poly, e, one);
+    let erf = _mm512_castsi512_ps(_mm512_or_si512(_mm512_castps_si512(erf_abs), _mm512_and_si512(sign, _mm512_castps_si512(x))));
+    _mm512_mul_ps(_mm512_mul_ps(_mm512_set1_ps(0.5), x), _mm512_add_ps(one, erf))
 }
 
 /// LayerNorm over rows of `d` (biased variance, as PyTorch), in f32 with a two-pass variance.
@@ -190,8 +262,15 @@ impl LayerNorm {
     }
 
     pub fn forward(&self, x: &[f32]) -> Vec<f32> {
-        let d = self.gamma.len();
         let mut y = vec![0f32; x.len()];
+        self.forward_into(x, &mut y);
+        y
+    }
+
+    /// LayerNorm of `x` into `y` (same length).
+    pub fn forward_into(&self, x: &[f32], y: &mut [f32]) {
+        assert_eq!(x.len(), y.len(), "layernorm sizes");
+        let d = self.gamma.len();
         y.par_chunks_mut(d * 8).zip(x.par_chunks(d * 8)).for_each(|(yo, xi)| {
             for (yr, xr) in yo.chunks_exact_mut(d).zip(xi.chunks_exact(d)) {
                 let mean = sum16(xr) / d as f32;
@@ -214,7 +293,6 @@ impl LayerNorm {
                 }
             }
         });
-        y
     }
 }
 
@@ -236,15 +314,31 @@ fn sum16(x: &[f32]) -> f32 {
 /// scaled (strided gemm straight on qkv), row softmax in place, context = P v written into its
 /// head's columns of the output.
 pub fn attention(qkv: &[f32], n: usize, t: usize, d: usize, heads: usize) -> Vec<f32> {
+    let mut ctx = vec![0f32; n * t * d];
+    attention_into(qkv, n, t, d, heads, &mut ctx);
+    ctx
+}
+
+thread_local! {
+    /// This thread's `t x t` score block (a fresh 155 KB block per rayon split was an mmap and
+    /// page faults each time).
+    static SCORES: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// [`attention`] into `ctx` (`n * t * d`; overwritten).
+pub fn attention_into(qkv: &[f32], n: usize, t: usize, d: usize, heads: usize, ctx: &mut [f32]) {
     assert_eq!(qkv.len(), n * t * 3 * d, "qkv size");
+    assert_eq!(ctx.len(), n * t * d, "attention output size");
     let hd = d / heads;
     let scale = 1.0 / (hd as f32).sqrt();
-    let mut ctx = vec![0f32; n * t * d];
     let out = SendPtr(ctx.as_mut_ptr());
     let fast = avx512();
-    (0..n * heads).into_par_iter().for_each_init(
-        || vec![0f32; t * t],
-        |scores, task| {
+    (0..n * heads).into_par_iter().for_each(|task| {
+        SCORES.with_borrow_mut(|scores| {
+            if scores.len() < t * t {
+                scores.resize(t * t, 0.0);
+            }
+            let scores = &mut scores[..t * t];
             let (b, h) = (task / heads, task % heads);
             let base = b * t * 3 * d + h * hd;
             let out = out;
@@ -274,9 +368,8 @@ pub fn attention(qkv: &[f32], n: usize, t: usize, d: usize, heads: usize) -> Vec
                     0.0f32, 1.0f32, false, false, false, gemm::Parallelism::None,
                 );
             }
-        },
-    );
-    ctx
+        })
+    });
 }
 
 #[inline(always)]
@@ -289,7 +382,46 @@ fn softmax_rows(s: &mut [f32], t: usize) {
     }
 }
 
+/// [`softmax_rows`] with explicit AVX-512 ([`exp16`], masked tails: rows of 197 are 12 vectors + 5).
+#[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
+unsafe fn softmax_rows_avx512(s: &mut [f32], t: usize) {
+    use std::arch::x86_64::*;
+    let full = t / 16;
+    let tail = t - full * 16;
+    let mask: __mmask16 = ((1u32 << tail) - 1) as u16;
+    for row in s.chunks_exact_mut(t) {
+        let p = row.as_mut_ptr();
+        let mut m = _mm512_set1_ps(f32::NEG_INFINITY);
+        for j in 0..full {
+            m = _mm512_max_ps(m, _mm512_loadu_ps(p.add(j * 16)));
+        }
+        if tail > 0 {
+            m = _mm512_mask_max_ps(m, mask, m, _mm512_maskz_loadu_ps(mask, p.add(full * 16)));
+        }
+        let m = _mm512_set1_ps(_mm512_reduce_max_ps(m));
+        let mut sum = _mm512_setzero_ps();
+        for j in 0..full {
+            let e = exp16(_mm512_sub_ps(_mm512_loadu_ps(p.add(j * 16)), m));
+            sum = _mm512_add_ps(sum, e);
+            _mm512_storeu_ps(p.add(j * 16), e);
+        }
+        if tail > 0 {
+            let e = exp16(_mm512_sub_ps(_mm512_maskz_loadu_ps(mask, p.add(full * 16)), m));
+            sum = _mm512_mask_add_ps(sum, mask, sum, e);
+            _mm512_mask_storeu_ps(p.add(full * 16), mask, e);
+        }
+        let inv = _mm512_set1_ps(1.0 / _mm512_reduce_add_ps(sum));
+        for j in 0..full {
+            _mm512_storeu_ps(p.add(j * 16), _mm512_mul_ps(_mm512_loadu_ps(p.add(j * 16)), inv));
+        }
+        if tail > 0 {
+            _mm512_mask_storeu_ps(p.add(full * 16), mask, _mm512_mul_ps(_mm512_maskz_loadu_ps(mask, p.add(full * 16)), inv));
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
 unsafe fn softmax_rows_avx512(s: &mut [f32], t: usize) {
     softmax_rows(s, t)
 }
@@ -306,37 +438,58 @@ pub struct VitBlock {
     pub heads: usize,
 }
 
+/// Activation buffers of one ViT forward pass, reused across layers and passes: a fresh set per
+/// layer (~48 MB at batch 8) was ~16k page faults per image, ~9 % of the CPU time in the kernel.
+#[derive(Default)]
+pub struct VitScratch {
+    y: Vec<f32>,
+    qkv: Vec<f32>,
+    ctx: Vec<f32>,
+    h: Vec<f32>,
+}
+
+fn sized(v: &mut Vec<f32>, n: usize) -> &mut [f32] {
+    if v.len() < n {
+        v.resize(n, 0.0);
+    }
+    &mut v[..n]
+}
+
 impl VitBlock {
-    pub fn forward(&self, x: &mut [f32], n: usize, t: usize) {
+    pub fn forward(&self, x: &mut [f32], n: usize, t: usize, s: &mut VitScratch) {
         let rows = n * t;
         let d = self.proj.dout();
         let sp = |kind: &'static str, what: &'static str| profile::span(kind, || what.to_string());
-        let y = {
+        let y = sized(&mut s.y, rows * d);
+        {
             let _s = sp("layernorm", "ln1");
-            self.ln1.forward(x)
-        };
-        let qkv = {
+            self.ln1.forward_into(x, y);
+        }
+        let qkv = sized(&mut s.qkv, rows * self.qkv.dout());
+        {
             let _s = sp("gemm", "qkv (fused, +bias)");
-            self.qkv.forward(&y, rows, LinAct::None)
-        };
-        let ctx = {
+            self.qkv.forward_into(y, rows, LinAct::None, qkv);
+        }
+        let ctx = sized(&mut s.ctx, rows * d);
+        {
             let _s = sp("attention", "scores+softmax+context");
-            attention(&qkv, n, t, d, self.heads)
-        };
+            attention_into(qkv, n, t, d, self.heads, ctx);
+        }
         {
             let _s = sp("gemm", "attn out proj (+bias+residual)");
-            self.proj.forward_add(&ctx, rows, x);
+            self.proj.forward_add(ctx, rows, x);
         }
-        let y = {
+        {
             let _s = sp("layernorm", "ln2");
-            self.ln2.forward(x)
-        };
-        let h = {
+            self.ln2.forward_into(x, y);
+        }
+        let h = sized(&mut s.h, rows * self.fc1.dout());
+        {
             let _s = sp("gemm", "fc1 (+bias+gelu)");
-            self.fc1.forward(&y, rows, LinAct::Gelu)
-        };
+            self.fc1.forward_into(y, rows, LinAct::Gelu, h);
+        }
         let _s = sp("gemm", "fc2 (+bias+residual)");
-        self.fc2.forward_add(&h, rows, x);
+        self.fc2.forward_add(h, rows, x);
     }
 }
 
@@ -362,6 +515,36 @@ mod tests {
         assert!(worst_exp < 3e-7, "exp relative error {worst_exp}");
         assert!(worst_gelu < 3e-7, "gelu error {worst_gelu}");
         assert!(exp_f32(-200.0) < 1e-37);
+    }
+
+    #[test]
+    fn vector_gelu_and_softmax_match_scalar() {
+        if !avx512() {
+            return;
+        }
+        let d = 64usize;
+        let bias: Vec<f32> = (0..d).map(|i| (i as f32 * 0.1).cos()).collect();
+        let x: Vec<f32> = (0..d * 50).map(|i| (i as f32 - 1600.0) * 0.0047).collect();
+        let (mut a, mut b) = (x.clone(), x.clone());
+        bias_act(&mut a, &bias, LinAct::Gelu);
+        // SAFETY: features checked above.
+        unsafe { bias_act_avx512(&mut b, &bias, LinAct::Gelu) };
+        for (i, (p, q)) in a.iter().zip(&b).enumerate() {
+            assert!((p - q).abs() <= 2e-7 * p.abs().max(1.0), "gelu {i}: {p} vs {q}");
+        }
+        for t in [5usize, 16, 197] {
+            let s0: Vec<f32> = (0..t * 3).map(|i| ((i * 29 % 61) as f32 - 30.0) * 0.3).collect();
+            let (mut a, mut b) = (s0.clone(), s0.clone());
+            softmax_rows(&mut a, t);
+            // SAFETY: features checked above.
+            unsafe { softmax_rows_avx512(&mut b, t) };
+            for (i, (p, q)) in a.iter().zip(&b).enumerate() {
+                assert!((p - q).abs() <= 1e-6 * p.abs().max(1e-3), "softmax t {t} {i}: {p} vs {q}");
+            }
+            for r in b.chunks(t) {
+                assert!((r.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+            }
+        }
     }
 
     #[test]

@@ -12,7 +12,8 @@
 
 use super::profile;
 use candle_core::{Module, Result, Tensor, D};
-use super::fused::{LayerNorm, Linear, VitBlock};
+use super::fused::{LayerNorm, Linear, VitBlock, VitScratch};
+use std::sync::Mutex;
 use candle_nn::{layer_norm, LayerNormConfig, VarBuilder};
 
 /// Which token(s) make the descriptor.
@@ -123,7 +124,25 @@ pub struct MaeEncoder {
     blocks: Vec<VitBlock>,
     norm: candle_nn::LayerNorm,
     pool: Pool,
+    /// Activation buffers of concurrent forwards (one set per pass in flight).
+    scratch: ScratchPool,
     pub config: Config,
+}
+
+/// Reused [`VitScratch`] sets; a clone starts empty.
+#[derive(Default)]
+struct ScratchPool(Mutex<Vec<VitScratch>>);
+
+impl Clone for ScratchPool {
+    fn clone(&self) -> Self {
+        Self::default()
+    }
+}
+
+impl std::fmt::Debug for ScratchPool {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("ScratchPool")
+    }
 }
 
 impl MaeEncoder {
@@ -144,7 +163,7 @@ impl MaeEncoder {
             .map(|i| load_block(vb.pp("encoder").pp("layer").pp(i), c))
             .collect::<Result<Vec<_>>>()?;
         let norm = layer_norm(c.hidden, LayerNormConfig { eps: c.ln_eps, ..Default::default() }, vb.pp("layernorm"))?;
-        Ok(Self { patch_weight, patch_bias, cls, pos, blocks, norm, pool, config })
+        Ok(Self { patch_weight, patch_bias, cls, pos, blocks, norm, pool, scratch: ScratchPool::default(), config })
     }
 
     /// `(n, 3, s, s)` -> the final-LayerNorm tokens `(n, 1 + patches, hidden)`, CLS first.
@@ -170,9 +189,11 @@ impl MaeEncoder {
         let (nt, d) = (t.dim(1)?, self.config.hidden);
         let mut buf: Vec<f32> = t.flatten_all()?.to_vec1()?;
         drop(_s);
+        let mut s = self.scratch.0.lock().unwrap_or_else(|e| e.into_inner()).pop().unwrap_or_default();
         for b in &self.blocks {
-            b.forward(&mut buf, n, nt);
+            b.forward(&mut buf, n, nt, &mut s);
         }
+        self.scratch.0.lock().unwrap_or_else(|e| e.into_inner()).push(s);
         let _s = profile::span("layernorm", || "final ln".into());
         self.norm.forward(&Tensor::from_vec(buf, (n, nt, d), x.device())?)
     }
