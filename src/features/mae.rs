@@ -12,7 +12,7 @@
 
 use super::profile;
 use candle_core::{Module, Result, Tensor, D};
-use super::fused::{LayerNorm, Linear, VitBlock, VitScratch};
+use super::fused::{LayerNorm, LinAct, Linear, VitBlock, VitScratch};
 use std::sync::Mutex;
 use candle_nn::{layer_norm, LayerNormConfig, VarBuilder};
 
@@ -117,10 +117,10 @@ fn load_block(vb: VarBuilder, c: &Config) -> Result<VitBlock> {
 
 #[derive(Debug, Clone)]
 pub struct MaeEncoder {
-    patch_weight: Tensor,
-    patch_bias: Tensor,
-    cls: Tensor,
-    pos: Tensor,
+    /// The 16x16 stride-16 patch convolution as a linear layer over patch rows `[c][ky][kx]`.
+    patch: Linear,
+    /// `cls_token + pos[0]`, then `pos[1..]`: `(1 + patches) * hidden`.
+    cls_pos: Vec<f32>,
     blocks: Vec<VitBlock>,
     norm: candle_nn::LayerNorm,
     pool: Pool,
@@ -151,8 +151,9 @@ impl MaeEncoder {
         let c = &config;
         let e = vb.pp("embeddings");
         let proj = e.pp("patch_embeddings").pp("projection");
-        let patch_weight = proj.get((c.hidden, 3, c.patch, c.patch), "weight")?;
-        let patch_bias = proj.get(c.hidden, "bias")?.reshape((1, c.hidden, 1, 1))?;
+        let patch_weight: Vec<f32> = proj.get((c.hidden, 3, c.patch, c.patch), "weight")?.flatten_all()?.to_vec1()?;
+        let patch_bias: Vec<f32> = proj.get(c.hidden, "bias")?.to_vec1()?;
+        let patch = Linear::stacked(&[patch_weight], &[patch_bias], 3 * c.patch * c.patch);
         let cls = e.get((1, 1, c.hidden), "cls_token")?;
         let pos = if e.contains_tensor("position_embeddings") {
             e.get((1, c.patches() + 1, c.hidden), "position_embeddings")?
@@ -163,31 +164,56 @@ impl MaeEncoder {
             .map(|i| load_block(vb.pp("encoder").pp("layer").pp(i), c))
             .collect::<Result<Vec<_>>>()?;
         let norm = layer_norm(c.hidden, LayerNormConfig { eps: c.ln_eps, ..Default::default() }, vb.pp("layernorm"))?;
-        Ok(Self { patch_weight, patch_bias, cls, pos, blocks, norm, pool, scratch: ScratchPool::default(), config })
+        let mut cls_pos: Vec<f32> = pos.flatten_all()?.to_vec1()?;
+        for (v, c) in cls_pos.iter_mut().zip(cls.flatten_all()?.to_vec1::<f32>()?) {
+            *v += c;
+        }
+        Ok(Self { patch, cls_pos, blocks, norm, pool, scratch: ScratchPool::default(), config })
     }
 
     /// `(n, 3, s, s)` -> the final-LayerNorm tokens `(n, 1 + patches, hidden)`, CLS first.
     pub fn tokens(&self, x: &Tensor) -> Result<Tensor> {
-        let (n, _, h, w) = x.dims4()?;
+        let (n, ch, h, w) = x.dims4()?;
+        if ch != 3 {
+            candle_core::bail!("MAE encoder expects 3-channel input, got {ch}");
+        }
         if h != self.config.image_size || w != self.config.image_size {
             candle_core::bail!(
                 "MAE encoder expects {0}x{0} input (fixed position embeddings), got {h}x{w}",
                 self.config.image_size
             );
         }
-        let p = self.config.patch;
+        let (p, d) = (self.config.patch, self.config.hidden);
         let _s = profile::span("patch-embed", || "patch embed + pos".into());
-        let patches = x
-            .conv2d(&self.patch_weight, 0, p, 1, 1)?
-            .broadcast_add(&self.patch_bias)?
-            .flatten_from(2)?
-            .transpose(1, 2)?;
-        let np = patches.dim(1)?;
-        let patches = patches.broadcast_add(&self.pos.narrow(1, 1, np)?)?;
-        let cls = (&self.cls + self.pos.narrow(1, 0, 1)?)?.broadcast_as((n, 1, self.config.hidden))?;
-        let t = Tensor::cat(&[&cls, &patches], 1)?;
-        let (nt, d) = (t.dim(1)?, self.config.hidden);
-        let mut buf: Vec<f32> = t.flatten_all()?.to_vec1()?;
+        // Non-overlapping patches: the im2col of the stride-16 convolution is a plain gather of
+        // each patch's 3 x 16 x 16 pixels into one row (candle's conv2d took 2-4 % of the pass
+        // here, with its NCHW->NHWC copies, a bias broadcast, a transpose and a concatenation).
+        let data: Vec<f32> = x.to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1()?;
+        let g = h / p;
+        let (np, k) = (g * g, 3 * p * p);
+        let mut cols = vec![0f32; n * np * k];
+        for (b, img) in data.chunks_exact(3 * h * w).enumerate() {
+            for m in 0..np {
+                let (py, px) = (m / g, m % g);
+                let row = &mut cols[(b * np + m) * k..][..k];
+                for c in 0..3 {
+                    for ky in 0..p {
+                        let src = &img[c * h * w + (py * p + ky) * w + px * p..][..p];
+                        row[(c * p + ky) * p..][..p].copy_from_slice(src);
+                    }
+                }
+            }
+        }
+        let emb = self.patch.forward(&cols, n * np, LinAct::None);
+        let nt = np + 1;
+        let mut buf = vec![0f32; n * nt * d];
+        for b in 0..n {
+            let out = &mut buf[b * nt * d..(b + 1) * nt * d];
+            out.copy_from_slice(&self.cls_pos[..nt * d]);
+            for (o, e) in out[d..].iter_mut().zip(&emb[b * np * d..(b + 1) * np * d]) {
+                *o += e;
+            }
+        }
         drop(_s);
         let mut s = self.scratch.0.lock().unwrap_or_else(|e| e.into_inner()).pop().unwrap_or_default();
         for b in &self.blocks {
