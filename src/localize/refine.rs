@@ -115,6 +115,10 @@ pub struct RefineParams {
     pub expand_images: usize,
     pub expand_radius_m: f64,
     pub expand_yaw: f64,
+    /// Early rejection: a candidate (or verification image) whose best 1/4-resolution score is
+    /// more than `prune` below the best one so far is not searched at 1/2 resolution (infinite =
+    /// every candidate is).
+    pub prune: f64,
 }
 
 impl Default for RefineParams {
@@ -135,6 +139,7 @@ impl Default for RefineParams {
             expand_images: 3,
             expand_radius_m: 2.5,
             expand_yaw: 40f64.to_radians(),
+            prune: 0.1,
         }
     }
 }
@@ -153,6 +158,9 @@ impl RefineParams {
         }
         if self.seeds == 0 || self.rescore < self.seeds || self.max_points.contains(&0) {
             return bad("seeds/max_points", format!("{} / {:?}", self.seeds, self.max_points), "at least 1");
+        }
+        if !(self.prune >= 0.0) {
+            return bad("prune", self.prune.to_string(), ">= 0 (infinity: no pruning)");
         }
         if !(0.0..1.0).contains(&self.min_overlap) {
             return bad("min_overlap", self.min_overlap.to_string(), "in [0, 1)");
@@ -389,22 +397,59 @@ type Hyp = [f64; 4];
 /// Score of one hypothesis `(dx, dy, dyaw, dz)` (the query in the database camera's frame) at
 /// pyramid index `li`: NCC x sqrt(overlap), `None` below the minimum overlap.
 fn score(kf: &Keyframe, q: &QueryPyramid, k: &Intrinsics, li: usize, h: Hyp, min_overlap: f64) -> Option<f64> {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU has the features the function is compiled for (checked above).
+        return unsafe { score_avx2(kf, q, k, li, h, min_overlap) };
+    }
+    score_impl(kf, q, k, li, h, min_overlap)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn score_avx2(kf: &Keyframe, q: &QueryPyramid, k: &Intrinsics, li: usize, h: Hyp, min_overlap: f64) -> Option<f64> {
+    score_impl(kf, q, k, li, h, min_overlap)
+}
+
+/// The hot loop of the fine levels, in f32 (sums of <= a few thousand products of locally
+/// normalised values: f32 keeps ~6 digits, the moments are finished in f64).
+#[inline(always)]
+fn score_impl(kf: &Keyframe, q: &QueryPyramid, k: &Intrinsics, li: usize, h: Hyp, min_overlap: f64) -> Option<f64> {
     let pts = &kf.levels[li];
     let img = &q.levels[li];
-    let (s, c) = h[2].sin_cos();
+    let (w, hh) = (img.w, img.h);
+    if pts.is_empty() || w < 2 || hh < 2 {
+        return None;
+    }
+    let (s, c) = (h[2].sin() as f32, h[2].cos() as f32);
+    let (dx, dy) = (h[0] as f32, h[1] as f32);
     // A query eye higher by dz sees every point dz lower: v' = cy + (hz + f dz) / ahead'.
-    let fdz = k.f * h[3];
-    let (mut n, mut sa, mut sb, mut sab, mut saa, mut sbb) = (0usize, 0f64, 0f64, 0f64, 0f64, 0f64);
+    let fdz = (k.f * h[3]) as f32;
+    let f = k.f as f32;
+    // Continuous coordinates minus the pixel-centre offset: sample at (x, y) with pixel i at i.
+    let (cxo, cyo) = ((k.cx - 0.5) as f32, (k.cy - 0.5) as f32);
+    let (xmax, ymax) = ((w - 1) as f32, (hh - 1) as f32);
+    let v = &img.v[..w * hh];
+    let (mut n, mut sa, mut sb, mut sab, mut saa, mut sbb) = (0u32, 0f32, 0f32, 0f32, 0f32, 0f32);
     for p in pts {
-        let (ox, oy) = (p.ahead as f64 - h[0], p.left as f64 - h[1]);
+        let (ox, oy) = (p.ahead - dx, p.left - dy);
         let ahead = c * ox + s * oy;
-        if ahead < NEAR_M {
-            continue;
-        }
         let left = -s * ox + c * oy;
         let inv = 1.0 / ahead;
-        let Some(b) = img.sample(k.cx - k.f * left * inv, k.cy + (p.hz as f64 + fdz) * inv) else { continue };
-        let (a, b) = (p.val as f64, b as f64);
+        let x = cxo - f * left * inv;
+        let y = cyo + (p.hz + fdz) * inv;
+        // Inside the pixel-centre hull and in front of the camera (NaN fails too).
+        if !(ahead >= NEAR_M as f32 && x >= 0.0 && y >= 0.0 && x <= xmax && y <= ymax) {
+            continue;
+        }
+        let (x0, y0) = ((x as usize).min(w - 2), (y as usize).min(hh - 2));
+        let (fx, fy) = (x - x0 as f32, y - y0 as f32);
+        let i = y0 * w + x0;
+        let (p00, p01, p10, p11) = (v[i], v[i + 1], v[i + w], v[i + w + 1]);
+        let top = p00 + fx * (p01 - p00);
+        let bot = p10 + fx * (p11 - p10);
+        let b = top + fy * (bot - top);
+        let a = p.val;
         n += 1;
         sa += a;
         sb += b;
@@ -412,14 +457,15 @@ fn score(kf: &Keyframe, q: &QueryPyramid, k: &Intrinsics, li: usize, h: Hyp, min
         saa += a * a;
         sbb += b * b;
     }
-    if pts.is_empty() || n < 8 || (n as f64) < min_overlap * pts.len() as f64 {
+    if n < 8 || (n as f64) < min_overlap * pts.len() as f64 {
         return None;
     }
     let nf = n as f64;
+    let (sa, sb, sab, saa, sbb) = (sa as f64, sb as f64, sab as f64, saa as f64, sbb as f64);
     let cov = sab - sa * sb / nf;
     let va = saa - sa * sa / nf;
     let vb = sbb - sb * sb / nf;
-    if va <= 1e-9 || vb <= 1e-9 {
+    if va <= 1e-6 || vb <= 1e-6 {
         return None;
     }
     Some(cov / (va * vb).sqrt() * (nf / pts.len() as f64).sqrt())
@@ -490,38 +536,257 @@ pub struct Alignment {
     pub evaluations: usize,
 }
 
-/// Align a query with one keyframe: coarse grid, then pattern search down the pyramid.
-/// `None` when no hypothesis keeps enough of the database points in view.
-pub fn align(kf: &Keyframe, q: &QueryPyramid, intr: &Intrinsics, p: &RefineParams) -> Option<Alignment> {
-    let ks: Vec<Intrinsics> = LEVELS.iter().map(|&l| intr.level(l)).collect();
-    let mut evals = 0usize;
-    // Coarse grid at 1/8.
+/// The query at the coarse level resampled on a cylinder around the camera: column = bearing
+/// (uniform steps of `yaw_step / sub`), row = `s = (v - cy) cos(bearing)` (pixel units). A point
+/// at floor range rho, bearing theta and `hz` (as [`Point`]) lands at bearing `theta - dyaw` and
+/// `s = hz / rho` whatever the yaw, so a yaw hypothesis is a whole-column shift: the coarse grid
+/// projects each point once per translation and reads the same bilinear weights for all its
+/// yaws (contiguous memory: one plane per column phase). Cells outside the query image are NaN.
+pub struct Cylinder {
+    /// Column phases: plane r holds columns r, r + sub, r + 2 sub, ... (`pw` each), row-major.
+    planes: Vec<Vec<f32>>,
+    sub: usize,
+    pw: usize,
+    cols: usize,
+    rows: usize,
+    /// Bearing of column 0 and the column step (radians); s of row 0 and 1 / the row step (px).
+    phi0: f64,
+    dphi: f64,
+    s0: f64,
+    inv_ds: f64,
+    /// The grid's yaw steps each side (dyaw = k yaw_step, k in -ny..=ny).
+    ny: usize,
+    /// cos of the half field of view: a point at range rho is at least rho cos(hfov/2) ahead when in view.
+    cos_half_fov: f64,
+}
+
+impl Cylinder {
+    /// For the coarse level `k` of `q` and the grid's yaw step and half-width.
+    pub fn new(q: &QueryPyramid, k: &Intrinsics, p: &RefineParams) -> Self {
+        let img = &q.levels[COARSE];
+        // Cells at least twice as fine as the image's pixels (1/f rad at the centre, 1 px
+        // vertically) so that resampling barely smooths it: `sub` columns per yaw step. Only
+        // the build (~10^4 samples per query) pays for the resolution, not the grid.
+        let sub = ((CYL_OVERSAMPLE * p.grid_yaw_step * k.f).ceil() as usize).max(1);
+        let dphi = p.grid_yaw_step / sub as f64;
+        let ny = (p.grid_yaw / p.grid_yaw_step).round() as usize;
+        let half_fov = (k.cx / k.f).atan();
+        // A visible point's bearing is within half_fov + grid_yaw; its columns reach ny steps further.
+        let reach = half_fov + 2.0 * ny as f64 * p.grid_yaw_step + 2.0 * dphi;
+        // + 8: the coarse grid reads its yaws in whole 8-lane vectors.
+        let pw = ((2.0 * reach / p.grid_yaw_step).ceil() as usize) + 2 + 8;
+        let cols = pw * sub;
+        let phi0 = -0.5 * (cols - 1) as f64 * dphi;
+        let ds = 1.0 / CYL_OVERSAMPLE;
+        let rows = (img.h as f64 / ds).ceil() as usize + 1;
+        let s0 = -(0.5 * img.h as f64);
+        let mut planes = vec![vec![f32::NAN; pw * rows]; sub];
+        for x in 0..cols {
+            let phi = phi0 + x as f64 * dphi;
+            if phi.abs() >= half_fov + dphi {
+                continue;
+            }
+            let (sn, cs) = phi.sin_cos();
+            let u = k.cx - k.f * sn / cs;
+            for y in 0..rows {
+                let v = k.cy + (s0 + y as f64 * ds) / cs;
+                if let Some(b) = img.sample(u, v) {
+                    planes[x % sub][y * pw + x / sub] = b;
+                }
+            }
+        }
+        Self { planes, sub, pw, cols, rows, phi0, dphi, s0, inv_ds: CYL_OVERSAMPLE, ny, cos_half_fov: half_fov.cos() }
+    }
+}
+
+/// Cylinder cells per image pixel (each direction).
+const CYL_OVERSAMPLE: f64 = 2.0;
+
+/// atan2 with |error| < 1e-5 rad (the coarse grid's columns are ~2 deg wide): a minimax
+/// polynomial on [0, 1] and the octant symmetries.
+#[inline]
+fn fast_atan2(y: f32, x: f32) -> f32 {
+    let (ax, ay) = (x.abs(), y.abs());
+    let (mn, mx) = if ax < ay { (ax, ay) } else { (ay, ax) };
+    if mx == 0.0 {
+        return 0.0;
+    }
+    let a = mn / mx;
+    let s = a * a;
+    // atan(a) / a as a polynomial in a^2, least squares on [0, 1] (max error 4.9e-6 rad).
+    let mut r = a * (0.999_980_07 + s * (-0.332_694_42 + s * (0.194_019_86 + s * (-0.117_695_17 + s * (0.054_082_715 - 0.012_299_74 * s)))));
+    if ay > ax {
+        r = std::f32::consts::FRAC_PI_2 - r;
+    }
+    if x < 0.0 {
+        r = std::f32::consts::PI - r;
+    }
+    if y < 0.0 {
+        -r
+    } else {
+        r
+    }
+}
+
+/// Scores of the whole coarse grid (dx, dy over the translation grid, every grid yaw, every
+/// dz) at the coarse level, via the cylinder: the same score as [`score`] (NCC x sqrt(overlap),
+/// `min_overlap`) up to the cylinder's resampling. Pushes (score, hypothesis) of the valid cells.
+fn coarse_grid(kf: &Keyframe, cyl: &Cylinder, k: &Intrinsics, p: &RefineParams, out: &mut Vec<(f64, Hyp)>) -> usize {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU has the features the function is compiled for (checked above).
+        return unsafe { coarse_grid_avx2(kf, cyl, k, p, out) };
+    }
+    coarse_grid_impl(kf, cyl, k, p, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn coarse_grid_avx2(kf: &Keyframe, cyl: &Cylinder, k: &Intrinsics, p: &RefineParams, out: &mut Vec<(f64, Hyp)>) -> usize {
+    coarse_grid_impl(kf, cyl, k, p, out)
+}
+
+/// The coarse grid's body (compiled twice: baseline and AVX2 + FMA, where the loop over the
+/// grid yaws vectorises).
+#[inline(always)]
+fn coarse_grid_impl(kf: &Keyframe, cyl: &Cylinder, k: &Intrinsics, p: &RefineParams, out: &mut Vec<(f64, Hyp)>) -> usize {
+    let pts = &kf.levels[COARSE];
     let nt = (p.grid_m / p.grid_step_m).round() as i64;
-    let ny = (p.grid_yaw / p.grid_yaw_step).round() as i64;
     let nz = (p.grid_dz_m / p.grid_dz_step_m).round() as i64;
-    let mut grid: Vec<(f64, Hyp)> = Vec::new();
-    for iz in -nz..=nz {
-        for ix in -nt..=nt {
-            for iy in -nt..=nt {
-                for iw in -ny..=ny {
-                    let h = [ix as f64 * p.grid_step_m, iy as f64 * p.grid_step_m, iw as f64 * p.grid_yaw_step, iz as f64 * p.grid_dz_step_m];
-                    evals += 1;
-                    if let Some(s) = score(kf, q, &ks[COARSE], COARSE, h, p.min_overlap) {
-                        grid.push((s, h));
+    let ny = cyl.ny;
+    let nyaw = 2 * ny + 1;
+    let total = pts.len();
+    if total == 0 {
+        return 0;
+    }
+    let mut evals = 0;
+    let near = (NEAR_M / cyl.cos_half_fov) as f32;
+    let inv_dphi = (1.0 / cyl.dphi) as f32;
+    let (phi0, s0, f, inv_ds) = (cyl.phi0 as f32, cyl.s0 as f32, k.f as f32, cyl.inv_ds as f32);
+    let (xmax, ymax) = ((cyl.cols - 1) as f32, (cyl.rows - 1) as f32);
+    let span = (ny * cyl.sub) as f32;
+    // The reads run to the last padding lane: npad - 1 - ny steps above the point's column.
+    let span_hi = ((nyaw.div_ceil(8) * 8 - 1 - ny) * cyl.sub) as f32;
+    // Per point: (column X, 1 / rho) at the current translation; invalid points have rho = 0.
+    let mut proj: Vec<(f32, f32)> = vec![(0.0, 0.0); total];
+    // Accumulators per yaw (struct of arrays, padded to whole 8-lane vectors; the cylinder
+    // planes are wide enough for the padding lanes, whose sums are ignored): n, sa, saa, sb, sab, sbb.
+    let npad = nyaw.div_ceil(8) * 8;
+    let mut acc = vec![vec![0f32; npad]; 6];
+    for ix in -nt..=nt {
+        for iy in -nt..=nt {
+            let (dx, dy) = ((ix as f64 * p.grid_step_m) as f32, (iy as f64 * p.grid_step_m) as f32);
+            for (pp, pt) in proj.iter_mut().zip(pts) {
+                let (ox, oy) = (pt.ahead - dx, pt.left - dy);
+                let rho = (ox * ox + oy * oy).sqrt();
+                let x = (fast_atan2(oy, ox) - phi0) * inv_dphi;
+                // Every yaw's columns (x - k sub, k in -ny..=ny, the padding lanes, and the next
+                // column) must exist: a point outside them is out of view at every grid yaw.
+                *pp = if rho >= near && x >= span && x + span_hi + 1.0 < xmax { (x, 1.0 / rho) } else { (0.0, 0.0) };
+            }
+            for iz in -nz..=nz {
+                let fdz = f * (iz as f64 * p.grid_dz_step_m) as f32;
+                for a in acc.iter_mut() {
+                    a.fill(0.0);
+                }
+                for (&(x, inv), pt) in proj.iter().zip(pts) {
+                    if inv == 0.0 {
+                        continue;
                     }
+                    let yf = ((pt.hz + fdz) * inv - s0) * inv_ds;
+                    if !(yf >= 0.0 && yf < ymax - 1e-3) {
+                        continue;
+                    }
+                    // Both are >= 0 here: truncation is the floor.
+                    let (xi, yi) = (x as usize, yf as usize);
+                    let (fx, fy) = (x - xi as f32, yf - yi as f32);
+                    // Column for yaw k (k = ny - j): xi - k sub = (xi - ny sub) + j sub.
+                    let c0 = xi - ny * cyl.sub;
+                    let c1 = c0 + 1;
+                    let (pa, ia) = (&cyl.planes[c0 % cyl.sub], c0 / cyl.sub);
+                    let (pb, ib) = (&cyl.planes[c1 % cyl.sub], c1 / cyl.sub);
+                    let (r0, r1) = (yi * cyl.pw, (yi + 1) * cyl.pw);
+                    let (a00, a10) = (&pa[r0 + ia..r0 + ia + npad], &pa[r1 + ia..r1 + ia + npad]);
+                    let (b01, b11) = (&pb[r0 + ib..r0 + ib + npad], &pb[r1 + ib..r1 + ib + npad]);
+                    let (w00, w01, w10, w11) = ((1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy);
+                    let (a, aa) = (pt.val, pt.val * pt.val);
+                    let [an, asa, asaa, asb, asab, asbb] = &mut acc[..] else { unreachable!("six accumulators") };
+                    let (an, asa, asaa) = (&mut an[..npad], &mut asa[..npad], &mut asaa[..npad]);
+                    let (asb, asab, asbb) = (&mut asb[..npad], &mut asab[..npad], &mut asbb[..npad]);
+                    for j in 0..npad {
+                        let b = w00 * a00[j] + w01 * b01[j] + w10 * a10[j] + w11 * b11[j];
+                        // NaN (a corner outside the query) = this yaw does not see the point.
+                        let valid = b == b;
+                        let v = if valid { 1.0 } else { 0.0 };
+                        let b = if valid { b } else { 0.0 };
+                        an[j] += v;
+                        asa[j] += v * a;
+                        asaa[j] += v * aa;
+                        asb[j] += b;
+                        asab[j] += a * b;
+                        asbb[j] += b * b;
+                    }
+                }
+                for j in 0..nyaw {
+                    evals += 1;
+                    let a = [acc[0][j], acc[1][j], acc[2][j], acc[3][j], acc[4][j], acc[5][j]];
+                    let n = a[0] as f64;
+                    if n < 8.0 || n < p.min_overlap * total as f64 {
+                        continue;
+                    }
+                    let (sa, saa, sb, sab, sbb) = (a[1] as f64, a[2] as f64, a[3] as f64, a[4] as f64, a[5] as f64);
+                    let cov = sab - sa * sb / n;
+                    let va = saa - sa * sa / n;
+                    let vb = sbb - sb * sb / n;
+                    if va <= 1e-9 || vb <= 1e-9 {
+                        continue;
+                    }
+                    let kyaw = ny as i64 - j as i64;
+                    let h = [dx as f64, dy as f64, kyaw as f64 * p.grid_yaw_step, iz as f64 * p.grid_dz_step_m];
+                    out.push((cov / (va * vb).sqrt() * (n / total as f64).sqrt(), h));
                 }
             }
         }
     }
+    evals
+}
+
+/// Align a query with one keyframe: coarse grid, then pattern search down the pyramid.
+/// `None` when no hypothesis keeps enough of the database points in view.
+pub fn align(kf: &Keyframe, q: &QueryPyramid, intr: &Intrinsics, p: &RefineParams) -> Option<Alignment> {
+    let cyl = Cylinder::new(q, &intr.level(LEVELS[COARSE]), p);
+    align_cyl(kf, q, &cyl, intr, p)
+}
+
+/// [`align`] with the query's cylinder built once (it depends on the query and the grid only).
+pub fn align_cyl(kf: &Keyframe, q: &QueryPyramid, cyl: &Cylinder, intr: &Intrinsics, p: &RefineParams) -> Option<Alignment> {
+    let ks: Vec<Intrinsics> = LEVELS.iter().map(|&l| intr.level(l)).collect();
+    let (h, _, e1) = coarse_align(kf, q, cyl, &ks, p)?;
+    let (h, s, e0) = local_search(kf, q, &ks, p, h, &[0]);
+    s.is_finite().then(|| Alignment { rel: rel_of_hyp(h), score: s, evaluations: e1 + e0 })
+}
+
+/// The alignment down to 1/4 resolution: coarse grid, re-scoring, pattern search of each seed
+/// at 1/8 and 1/4. Returns the best seed's (hypothesis, 1/4-resolution score, evaluations);
+/// the 1/2-resolution search (the most expensive: 2,500 points) is left to the caller, which
+/// runs it for the best seed only and only for candidates that can still win.
+fn coarse_align(kf: &Keyframe, q: &QueryPyramid, cyl: &Cylinder, ks: &[Intrinsics], p: &RefineParams) -> Option<(Hyp, f64, usize)> {
+    let mut grid: Vec<(f64, Hyp)> = Vec::new();
+    let mut evals = coarse_grid(kf, cyl, &ks[COARSE], p, &mut grid);
     if grid.is_empty() {
         return None;
+    }
+    // Only the best `rescore` cells matter: partial selection, then those sorted.
+    let keep = p.rescore.min(grid.len());
+    if keep < grid.len() {
+        grid.select_nth_unstable_by(keep - 1, |a, b| b.0.total_cmp(&a.0));
+        grid.truncate(keep);
     }
     grid.sort_by(|a, b| b.0.total_cmp(&a.0));
     // The coarse level alone is a poor judge between nearby cells: the best `rescore` cells
     // are re-scored at 1/4 resolution and the seeds taken in that order, skipping neighbours.
     let mut top: Vec<(f64, Hyp)> = grid
         .iter()
-        .take(p.rescore)
         .map(|&(_, h)| {
             evals += 1;
             (score(kf, q, &ks[COARSE - 1], COARSE - 1, h, p.min_overlap).unwrap_or(f64::NEG_INFINITY), h)
@@ -542,14 +807,14 @@ pub fn align(kf: &Keyframe, q: &QueryPyramid, intr: &Intrinsics, p: &RefineParam
     }
     let mut best: Option<(Hyp, f64)> = None;
     for seed in seeds {
-        let (h, cur, n) = local_search(kf, q, &ks, p, seed, &[2, 1, 0]);
+        let (h, cur, n) = local_search(kf, q, ks, p, seed, &[2, 1]);
         evals += n;
         if cur.is_finite() && best.is_none_or(|b| cur > b.1) {
             best = Some((h, cur));
         }
     }
     let (h, s) = best?;
-    Some(Alignment { rel: rel_of_hyp(h), score: s, evaluations: evals })
+    Some((h, s, evals))
 }
 
 /// The refined estimate for one query.
@@ -687,13 +952,31 @@ impl Refiner {
         }
         let q = QueryPyramid::new(query);
         let p = &self.params;
+        let cyl = Cylinder::new(&q, &self.intr.level(LEVELS[COARSE]), p);
+        let ks: Vec<Intrinsics> = LEVELS.iter().map(|&l| self.intr.level(l)).collect();
         let mut alignments = Vec::new();
         let mut used: Vec<usize> = Vec::new();
+        // Phase 1, every candidate down to 1/4 resolution.
+        let mut coarse = Vec::new();
         for (rank, m) in matches.iter().take(p.candidates).enumerate() {
             let kf = self.keyframe(m.id)?;
             used.push(m.id);
-            if let Some(a) = align(&kf, &q, &self.intr, p) {
-                alignments.push((rank, compose(&m.pose, &a.rel), a.score));
+            if let Some((h, s1, _)) = coarse_align(&kf, &q, &cyl, &ks, p) {
+                coarse.push((rank, m.pose, kf, h, s1));
+            }
+        }
+        // Phase 2, at 1/2 resolution only the candidates whose 1/4-resolution score is within
+        // `prune` of the best: the final score is the 1/2-resolution one, and a candidate that far
+        // behind at 1/4 does not overtake (the 1/2-resolution search only moves the pose by a few cm).
+        let best1 = coarse.iter().map(|c| c.4).fold(f64::NEG_INFINITY, f64::max);
+        let mut best1_all = best1;
+        for (rank, db, kf, h, s1) in &coarse {
+            if *s1 < best1 - p.prune {
+                continue;
+            }
+            let (h, s, _) = local_search(kf, &q, &ks, p, *h, &[0]);
+            if s.is_finite() {
+                alignments.push((*rank, compose(db, &rel_of_hyp(h)), s));
             }
         }
         // Verification: the best distinct hypotheses, re-aligned from database images near
@@ -725,8 +1008,16 @@ impl Refiner {
                 used.push(id);
                 let kf = self.keyframe(id)?;
                 let db = self.poses[id];
-                if let Some(a) = align_from(&kf, &q, &self.intr, p, relative(&h, &db)) {
-                    alignments.push((rank, compose(&db, &a.rel), a.score));
+                let r = relative(&h, &db);
+                let (h1, s1, _) = local_search(&kf, &q, &ks, p, [r.dx, r.dy, r.dyaw, r.dz], &[1]);
+                // The same pruning rule, against the best 1/4-resolution score seen so far.
+                if !s1.is_finite() || s1 < best1_all - p.prune {
+                    continue;
+                }
+                best1_all = best1_all.max(s1);
+                let (h0, s0, _) = local_search(&kf, &q, &ks, p, h1, &[0]);
+                if s0.is_finite() {
+                    alignments.push((rank, compose(&db, &rel_of_hyp(h0)), s0));
                 }
             }
         }
@@ -874,6 +1165,54 @@ mod tests {
             let s = score(&kf, &q, &k.level(1), 0, h, 0.3).unwrap();
             assert!(s < s0 - 0.05, "{h:?}: {s} vs {s0}");
         }
+    }
+
+    #[test]
+    fn fast_atan2_matches_std_in_every_quadrant() {
+        for i in 0..2000 {
+            let t = -3.14 + i as f32 * 0.00314;
+            for r in [0.01f32, 1.0, 37.0] {
+                let (y, x) = (r * t.sin(), r * t.cos());
+                let e = (fast_atan2(y, x) - y.atan2(x)).abs();
+                assert!(e < 2e-5, "{t} {r}: {e}");
+            }
+        }
+        assert_eq!(fast_atan2(0.0, 0.0), 0.0);
+    }
+
+    #[test]
+    fn cylinder_coarse_grid_agrees_with_the_direct_score() {
+        // The cylinder resamples the coarse query; its grid scores must track the direct warp's
+        // on every cell (the seeds are then re-scored exactly) and peak at the same hypothesis.
+        let k = Intrinsics::from_hfov(224, 224, 73.74f64.to_radians());
+        let db = Pose::from_degrees(2.0, 3.0, 0.0, 10.0);
+        let truth = Pose::from_degrees(3.0, 3.5, 0.0, 30.0);
+        let (im, d) = synthetic_room_view(&db, &k);
+        let (qi, _) = synthetic_room_view(&truth, &k);
+        let p = RefineParams::default();
+        let kf = Keyframe::new(&im, &d, &k, &p.max_points);
+        let q = QueryPyramid::new(&qi);
+        let kc = k.level(LEVELS[COARSE]);
+        let cyl = Cylinder::new(&q, &kc, &p);
+        let mut grid = Vec::new();
+        let evals = coarse_grid(&kf, &cyl, &kc, &p, &mut grid);
+        assert_eq!(evals, 3 * 13 * 13 * 19);
+        assert!(grid.len() > evals / 4, "{} valid cells", grid.len());
+        let mut worst = 0f64;
+        let mut matched = 0;
+        for (s, h) in &grid {
+            if let Some(e) = score(&kf, &q, &kc, COARSE, *h, p.min_overlap) {
+                worst = worst.max((s - e).abs());
+                matched += 1;
+            }
+        }
+        assert!(matched > grid.len() * 9 / 10, "{matched} of {}", grid.len());
+        assert!(worst < 0.15, "max |cylinder - direct| = {worst}");
+        let best = grid.iter().max_by(|a, b| a.0.total_cmp(&b.0)).unwrap().1;
+        let direct = grid.iter().filter_map(|(_, h)| Some((score(&kf, &q, &kc, COARSE, *h, p.min_overlap)?, *h))).max_by(|a, b| a.0.total_cmp(&b.0)).unwrap().1;
+        assert_eq!(best, direct, "the cylinder and the direct warp peak at the same cell");
+        let r = relative(&truth, &db);
+        assert!((best[0] - r.dx).abs() <= 0.5 && (best[1] - r.dy).abs() <= 0.5 && (best[2] - r.dyaw).abs() <= 5.1f64.to_radians(), "{best:?} vs {r:?}");
     }
 
     #[test]
