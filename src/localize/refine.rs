@@ -24,9 +24,11 @@
 //! gain; the local normalisation removes it. Score = NCC x sqrt(share of the points that land
 //! inside the query), so a hypothesis cannot win by pushing most points out of view.
 //!
-//! Search, per candidate (coarse to fine): an exhaustive grid over (dx, dy, dyaw) at 1/8
-//! resolution (28x28) for a wide basin, the best few grid cells refined by a pattern search
-//! (coordinate steps, halved when no step improves) at 1/8, 1/4 and 1/2 resolution. The
+//! Search, per candidate (coarse to fine): an exhaustive grid over (dx, dy, dyaw, dz) at 1/8
+//! resolution (28x28) for a wide basin, scored on a cylindrical resampling of the query where a
+//! yaw is a column shift ([`Cylinder`]); the best few grid cells refined by a pattern search
+//! (coordinate steps, halved when no step improves) at 1/8 and 1/4, the best of them at 1/2
+//! resolution if the candidate's 1/4 score is within `prune` of the best candidate's. The
 //! candidate with the best final score gives the pose; its score (clamped to [0, 1]) is the
 //! confidence.
 
