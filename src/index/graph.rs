@@ -60,11 +60,13 @@ impl Quantization {
 
 impl Default for HnswParams {
     fn default() -> Self {
-        // Measured with `vloc bench index` on clustered 100k x 1280: M = 24 / ef_c = 200 gives
-        // recall@1 1.000 at ef 64 with p50 0.9 ms; M = 16 / ef_c = 100 builds 3.5x faster but
-        // needs ef 256 (1.4 ms) for 0.995. Databases up to 8192 images are searched exactly.
-        // 8-bit codes: the searches and the build are memory-bound (see `super::sq8`).
-        Self { max_nb_connection: 24, ef_construction: 200, ef_search: 64, quantization: Quantization::Sq8 }
+        // Measured with `vloc bench index` on clustered 100k vectors: M = 24 / ef_c = 200 with
+        // f32 vectors gives recall@1 1.000 at ef 64 with p50 0.9 ms at d = 1280; M = 16 / ef_c
+        // = 100 builds 3.5x faster but needs ef 256 for 0.995. With 8-bit codes (the searches
+        // and the build are memory-bound, see `super::sq8`) ef 96 gives recall@1 1.000 in 0.27
+        // ms at d = 1280 and 0.992 in 0.72 ms at d = 4096. Databases up to 8192 images are
+        // scanned instead (`SearchMode::Auto`).
+        Self { max_nb_connection: 24, ef_construction: 200, ef_search: 96, quantization: Quantization::Sq8 }
     }
 }
 
