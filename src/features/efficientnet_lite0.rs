@@ -14,7 +14,6 @@ use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
 use rayon::prelude::*;
 use std::cell::RefCell;
-use std::sync::Mutex;
 
 /// One stage of MBConv blocks.
 #[derive(Debug, Clone, PartialEq)]
@@ -243,30 +242,6 @@ struct Scratch {
     c: Vec<f32>,
 }
 
-/// Scratch sets for concurrent forwards (one per image in flight; a clone starts empty).
-#[derive(Default)]
-struct ScratchPool(Mutex<Vec<Scratch>>);
-
-impl ScratchPool {
-    fn take(&self) -> Scratch {
-        self.0.lock().unwrap_or_else(|e| e.into_inner()).pop().unwrap_or_default()
-    }
-    fn put(&self, s: Scratch) {
-        self.0.lock().unwrap_or_else(|e| e.into_inner()).push(s);
-    }
-}
-
-impl Clone for ScratchPool {
-    fn clone(&self) -> Self {
-        Self::default()
-    }
-}
-
-impl std::fmt::Debug for ScratchPool {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str("ScratchPool")
-    }
-}
 
 #[derive(Debug, Clone)]
 pub struct EfficientNetLite {
@@ -274,7 +249,7 @@ pub struct EfficientNetLite {
     blocks: Vec<MbConv>,
     head: Pointwise,
     fc: Linear,
-    scratch: ScratchPool,
+    scratch: super::ScratchPool<Scratch>,
     pub config: Config,
 }
 
@@ -297,7 +272,7 @@ impl EfficientNetLite {
         let (w, b) = fold_bn(&w, vb.pp("_bn1"), eps)?;
         let head = Pointwise::new(&w, &b, Act::Relu6)?;
         let fc = candle_nn::linear(config.head, config.num_classes, vb.pp("_fc"))?;
-        Ok(Self { stem, blocks, head, fc, scratch: ScratchPool::default(), config })
+        Ok(Self { stem, blocks, head, fc, scratch: Default::default(), config })
     }
 
     /// `(n, 3, h, w)` normalised input -> `(n, 1280)` pooled head features (the descriptor, before L2).

@@ -13,7 +13,6 @@
 use super::profile;
 use candle_core::{Module, Result, Tensor, D};
 use super::fused::{LayerNorm, LinAct, Linear, VitBlock, VitScratch};
-use std::sync::Mutex;
 use candle_nn::{layer_norm, LayerNormConfig, VarBuilder};
 
 /// Which token(s) make the descriptor.
@@ -125,25 +124,10 @@ pub struct MaeEncoder {
     norm: candle_nn::LayerNorm,
     pool: Pool,
     /// Activation buffers of concurrent forwards (one set per pass in flight).
-    scratch: ScratchPool,
+    scratch: super::ScratchPool<VitScratch>,
     pub config: Config,
 }
 
-/// Reused [`VitScratch`] sets; a clone starts empty.
-#[derive(Default)]
-struct ScratchPool(Mutex<Vec<VitScratch>>);
-
-impl Clone for ScratchPool {
-    fn clone(&self) -> Self {
-        Self::default()
-    }
-}
-
-impl std::fmt::Debug for ScratchPool {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str("ScratchPool")
-    }
-}
 
 impl MaeEncoder {
     pub fn new(vb: VarBuilder, config: Config, pool: Pool) -> Result<Self> {
@@ -168,7 +152,7 @@ impl MaeEncoder {
         for (v, c) in cls_pos.iter_mut().zip(cls.flatten_all()?.to_vec1::<f32>()?) {
             *v += c;
         }
-        Ok(Self { patch, cls_pos, blocks, norm, pool, scratch: ScratchPool::default(), config })
+        Ok(Self { patch, cls_pos, blocks, norm, pool, scratch: Default::default(), config })
     }
 
     /// `(n, 3, s, s)` -> the final-LayerNorm tokens `(n, 1 + patches, hidden)`, CLS first.
@@ -215,11 +199,11 @@ impl MaeEncoder {
             }
         }
         drop(_s);
-        let mut s = self.scratch.0.lock().unwrap_or_else(|e| e.into_inner()).pop().unwrap_or_default();
+        let mut s = self.scratch.take();
         for b in &self.blocks {
             b.forward(&mut buf, n, nt, &mut s);
         }
-        self.scratch.0.lock().unwrap_or_else(|e| e.into_inner()).push(s);
+        self.scratch.put(s);
         let _s = profile::span("layernorm", || "final ln".into());
         self.norm.forward(&Tensor::from_vec(buf, (n, nt, d), x.device())?)
     }

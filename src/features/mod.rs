@@ -24,6 +24,38 @@ pub mod profile;
 pub mod vgg16;
 pub mod winograd;
 
+/// Reusable scratch buffers for concurrent forward passes (one set per pass in flight): a fresh
+/// set of activation buffers per pass cost page faults and zeroing comparable to a small layer.
+/// A clone starts empty (buffers are never shared between model copies).
+pub(crate) struct ScratchPool<T>(std::sync::Mutex<Vec<T>>);
+
+impl<T: Default> ScratchPool<T> {
+    pub(crate) fn take(&self) -> T {
+        self.0.lock().unwrap_or_else(|e| e.into_inner()).pop().unwrap_or_default()
+    }
+    pub(crate) fn put(&self, s: T) {
+        self.0.lock().unwrap_or_else(|e| e.into_inner()).push(s);
+    }
+}
+
+impl<T> Default for ScratchPool<T> {
+    fn default() -> Self {
+        Self(std::sync::Mutex::new(Vec::new()))
+    }
+}
+
+impl<T> Clone for ScratchPool<T> {
+    fn clone(&self) -> Self {
+        Self::default()
+    }
+}
+
+impl<T> std::fmt::Debug for ScratchPool<T> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("ScratchPool")
+    }
+}
+
 pub use preprocess::{for_model as preprocess_for, Preprocess};
 
 /// The default extractor of the project (its weights are obtainable on every machine).
