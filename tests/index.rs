@@ -352,8 +352,12 @@ fn localizer_and_eval_on_synthetic_views() {
     }
     let ann = rep.ann.as_ref().unwrap();
     assert!(ann.recall_at_1 >= 0.9, "{ann:?}");
+    // A database this small is scanned by `auto`: the report says how the 8-bit scan agrees.
+    let scan8 = rep.scan8.as_ref().unwrap();
+    assert!(scan8.recall_at_1 >= 0.95 && scan8.ef >= 64, "{scan8:?}");
     let md = rep.to_markdown();
     assert!(md.contains("| consensus |") && md.contains("| top1 |"), "{md}");
+    assert!(md.contains("8-bit scan (best"), "{md}");
     let json = serde_json::to_value(&rep).unwrap();
     assert_eq!(json["accuracy"].as_array().unwrap().len(), 2);
 

@@ -135,6 +135,9 @@ pub struct LocalizationReport {
     pub retrieval: Vec<RetrievalRecall>,
     /// Absent when the index has no HNSW graph.
     pub ann: Option<AnnRecall>,
+    /// The 8-bit scan (`ef` = candidates re-scored) vs the exact f32 scan; present when the
+    /// index is small enough for `auto` to scan (<= 8,192 entries or no graph).
+    pub scan8: Option<AnnRecall>,
     /// Query images that failed (decode or extractor errors), with the reason.
     pub failed: Vec<(String, String)>,
     /// Per band, the % of queries with at least one database image inside it: the ceiling of
@@ -247,6 +250,13 @@ impl LocalizationReport {
                 let _ = writeln!(s, "\nHNSW vs exact: the index has no HNSW graph (exact search only).");
             }
         }
+        if let Some(a) = &self.scan8 {
+            let _ = writeln!(
+                s,
+                "8-bit scan (best {} re-scored; what `auto` runs here) vs exact: recall@1 {:.4}, recall@{} {:.4}",
+                a.ef, a.recall_at_1, a.k, a.recall_at_k
+            );
+        }
         if let Some(r) = &self.refine {
             let _ = writeln!(
                 s,
@@ -267,6 +277,8 @@ impl LocalizationReport {
 struct QueryResult {
     matches: Vec<Match>,
     ann: Option<(Vec<usize>, Vec<usize>)>,
+    /// Exact and 8-bit-scan id lists when `auto` scans.
+    scan8: Option<(Vec<usize>, Vec<usize>)>,
     /// Refine estimator: Ok((pose, thread CPU ms, rank of the chosen candidate or None =
     /// fallback to top1, oracle pose = the aligned candidate closest to the truth)).
     refined: Option<Result<RefineOutcome, String>>,
@@ -291,6 +303,7 @@ pub fn evaluate(loc: &Localizer, index_name: &str, queries: &PosedImageSet, batc
         pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
     }
     let ann_ef = loc.index.meta.hnsw.as_ref().map(|h| h.params.ef_search);
+    let scan8_rescore = loc.index.auto_scans().then(|| crate::index::AUTO_RESCORE.max(4 * loc.k));
     let mut results: Vec<Result<QueryResult, String>> = Vec::with_capacity(queries.entries.len());
     for chunk in queries.entries.chunks(batch) {
         let decoded: Vec<Result<image::RgbImage, String>> =
@@ -311,13 +324,15 @@ pub fn evaluate(loc: &Localizer, index_name: &str, queries: &PosedImageSet, batc
                 let img = img.as_ref().map_err(|e| e.clone())?;
                 let desc = desc.as_ref().expect("decoded images have a descriptor").as_ref().map_err(|e| e.clone())?;
                 let matches = loc.matches(desc, loc.k, loc.mode).map_err(|e| e.to_string())?;
-                let ann = match ann_ef {
-                    Some(ef) => {
-                        let ex = loc.matches(desc, loc.k, SearchMode::Exact).map_err(|e| e.to_string())?;
-                        let hn = loc.matches(desc, loc.k, SearchMode::Hnsw { ef }).map_err(|e| e.to_string())?;
-                        Some((ex.iter().map(|m| m.id).collect(), hn.iter().map(|m| m.id).collect()))
-                    }
-                    None => None,
+                let ids = |mode| loc.matches(desc, loc.k, mode).map(|m| m.iter().map(|m| m.id).collect::<Vec<usize>>()).map_err(|e| e.to_string());
+                let exact = if ann_ef.is_some() || scan8_rescore.is_some() { Some(ids(SearchMode::Exact)?) } else { None };
+                let ann = match (ann_ef, &exact) {
+                    (Some(ef), Some(ex)) => Some((ex.clone(), ids(SearchMode::Hnsw { ef })?)),
+                    _ => None,
+                };
+                let scan8 = match (scan8_rescore, &exact) {
+                    (Some(rescore), Some(ex)) => Some((ex.clone(), ids(SearchMode::Scan8 { rescore })?)),
+                    _ => None,
                 };
                 let refined = loc.refiner.as_ref().map(|r| {
                     let c0 = crate::util::thread_cpu_ms();
@@ -332,7 +347,7 @@ pub fn evaluate(loc: &Localizer, index_name: &str, queries: &PosedImageSet, batc
                     };
                     Ok(RefineOutcome { score: out.1, pose: out.0, cpu_ms, rank, oracle })
                 });
-                Ok(QueryResult { matches, ann, refined })
+                Ok(QueryResult { matches, ann, scan8, refined })
             })
             .collect();
         results.extend(chunk_results);
@@ -385,6 +400,10 @@ pub fn evaluate(loc: &Localizer, index_name: &str, queries: &PosedImageSet, batc
         let pairs: Vec<&(Vec<usize>, Vec<usize>)> = results.iter().filter_map(|r| r.as_ref().ok()?.ann.as_ref()).collect();
         ann_recall(&pairs, loc.k, ef)
     });
+    let scan8 = scan8_rescore.map(|rescore| {
+        let pairs: Vec<&(Vec<usize>, Vec<usize>)> = results.iter().filter_map(|r| r.as_ref().ok()?.scan8.as_ref()).collect();
+        ann_recall(&pairs, loc.k, rescore)
+    });
     let failed = queries
         .entries
         .iter()
@@ -404,6 +423,7 @@ pub fn evaluate(loc: &Localizer, index_name: &str, queries: &PosedImageSet, batc
         accuracy,
         retrieval: retrieval_recall(&truth, &retrieved),
         ann,
+        scan8,
         failed,
         database_ceiling: database_ceiling(&loc.index.entries().iter().map(|e| e.pose).collect::<Vec<_>>(), &truth),
         refine: refine_stats,
