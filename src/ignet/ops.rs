@@ -24,6 +24,25 @@ fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
     }
 }
 
+/// The shared body of the element-wise backward ops: two contiguous f32 operands of one length
+/// (`what` names the first, e.g. "inputs"), `f` writing the gradient into a fresh buffer of the
+/// first operand's shape.
+fn binary_f32(
+    op: &str,
+    what: &str,
+    (s1, l1): (&CpuStorage, &Layout),
+    (s2, l2): (&CpuStorage, &Layout),
+    f: impl FnOnce(&[f32], &[f32], &mut [f32]),
+) -> Result<(CpuStorage, Shape)> {
+    let (a, g) = (f32_slice(s1, l1, op)?, f32_slice(s2, l2, op)?);
+    if a.len() != g.len() {
+        bail!("{op}: {} {what}, {} gradients", a.len(), g.len());
+    }
+    let mut out = vec![0f32; a.len()];
+    f(a, g, &mut out);
+    Ok((CpuStorage::F32(out), l1.shape().clone()))
+}
+
 /// Make glibc keep freed blocks for reuse instead of returning them to the kernel. A training step
 /// allocates and frees ~100 MB of gradient and activation buffers; above glibc's mmap threshold
 /// each one was a fresh mmap, so every step paid page faults and kernel page zeroing (~10 % of
@@ -177,13 +196,7 @@ impl CustomOp2 for GeluBwd {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (x, g) = (f32_slice(s1, l1, self.name())?, f32_slice(s2, l2, self.name())?);
-        if x.len() != g.len() {
-            bail!("{}: {} inputs, {} gradients", self.name(), x.len(), g.len());
-        }
-        let mut dx = vec![0f32; x.len()];
-        gelu_bwd_slice(x, g, &mut dx);
-        Ok((CpuStorage::F32(dx), l1.shape().clone()))
+        binary_f32(self.name(), "inputs", (s1, l1), (s2, l2), gelu_bwd_slice)
     }
 }
 
@@ -234,19 +247,15 @@ impl CustomOp2 for SoftmaxBwd {
 
     /// dx = y * (g - sum(g * y)) per row.
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (y, g) = (f32_slice(s1, l1, self.name())?, f32_slice(s2, l2, self.name())?);
-        if y.len() != g.len() {
-            bail!("{}: {} outputs, {} gradients", self.name(), y.len(), g.len());
-        }
         let n = (*l1.dims().last().unwrap_or(&1)).max(1);
-        let mut dx = vec![0f32; y.len()];
-        for ((yr, gr), dr) in y.chunks_exact(n).zip(g.chunks_exact(n)).zip(dx.chunks_exact_mut(n)) {
-            let dot: f32 = yr.iter().zip(gr).map(|(a, b)| a * b).sum();
-            for ((d, &yv), &gv) in dr.iter_mut().zip(yr).zip(gr) {
-                *d = yv * (gv - dot);
+        binary_f32(self.name(), "outputs", (s1, l1), (s2, l2), |y, g, dx| {
+            for ((yr, gr), dr) in y.chunks_exact(n).zip(g.chunks_exact(n)).zip(dx.chunks_exact_mut(n)) {
+                let dot: f32 = yr.iter().zip(gr).map(|(a, b)| a * b).sum();
+                for ((d, &yv), &gv) in dr.iter_mut().zip(yr).zip(gr) {
+                    *d = yv * (gv - dot);
+                }
             }
-        }
-        Ok((CpuStorage::F32(dx), l1.shape().clone()))
+        })
     }
 }
 
