@@ -8,7 +8,7 @@
 //! global-average-pooled 1280-d output of the head; `_fc` gives the 1000 ImageNet logits.
 
 use super::layers::{fold_bn, Act};
-use super::nhwc::{for_items, mean_rows, Depthwise, Pointwise, SendPtr, Stem};
+use super::nhwc::{for_items, mean_rows, AlignedBuf, Depthwise, Pointwise, SendPtr, Stem};
 use super::profile;
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
@@ -223,13 +223,11 @@ const BAND_FLOATS: usize = 1 << 18;
 
 thread_local! {
     /// This thread's band buffers (expanded rows, depthwise output); bands never nest.
-    static BAND: RefCell<(Vec<f32>, Vec<f32>)> = const { RefCell::new((Vec::new(), Vec::new())) };
+    static BAND: RefCell<(AlignedBuf, AlignedBuf)> = RefCell::new(Default::default());
 }
 
-fn grow(v: &mut Vec<f32>, n: usize) {
-    if v.len() < n {
-        v.resize(n, 0.0);
-    }
+fn grow(v: &mut AlignedBuf, n: usize) {
+    v.grow(n);
 }
 
 /// Activation buffers of one image in flight: `a` the block input/output, `b` the expanded map (and
@@ -237,9 +235,9 @@ fn grow(v: &mut Vec<f32>, n: usize) {
 /// pass cost page faults and zeroing comparable to a small layer).
 #[derive(Default)]
 struct Scratch {
-    a: Vec<f32>,
-    b: Vec<f32>,
-    c: Vec<f32>,
+    a: AlignedBuf,
+    b: AlignedBuf,
+    c: AlignedBuf,
 }
 
 

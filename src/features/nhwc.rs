@@ -67,6 +67,57 @@ pub(crate) fn for_items(n: usize, par: bool, f: impl Fn(usize) + Sync + Send) {
     }
 }
 
+/// One cache line of floats; [`AlignedBuf`] is made of these so that its start is 64-byte aligned.
+#[repr(C, align(64))]
+#[derive(Clone, Copy)]
+struct Line([f32; LANES]);
+
+/// A growable f32 buffer that starts on a cache line. Every NHWC map here has a channel count
+/// that is a multiple of 16 at the depthwise layers, so with an aligned start every 16-float
+/// vector of a pixel is one cache line; `Vec<f32>` (16-byte aligned from the allocator) split
+/// most vector loads and stores across two lines, which cost 20-35 % on the depthwise kernel.
+#[derive(Clone, Default)]
+pub struct AlignedBuf {
+    lines: Vec<Line>,
+    len: usize,
+}
+
+impl AlignedBuf {
+    pub fn zeroed(n: usize) -> Self {
+        Self { lines: vec![Line([0.0; LANES]); n.div_ceil(LANES)], len: n }
+    }
+
+    pub fn from_slice(v: &[f32]) -> Self {
+        let mut b = Self::zeroed(v.len());
+        b.copy_from_slice(v);
+        b
+    }
+
+    /// At least `n` floats (new ones zero); never shrinks, so a reused buffer stops reallocating.
+    pub fn grow(&mut self, n: usize) {
+        if n > self.len {
+            self.lines.resize(n.div_ceil(LANES), Line([0.0; LANES]));
+            self.len = n;
+        }
+    }
+}
+
+impl std::ops::Deref for AlignedBuf {
+    type Target = [f32];
+    fn deref(&self) -> &[f32] {
+        // SAFETY: `Line` is `repr(C)` over `[f32; 16]`, so the lines are `16 * lines.len() >= len`
+        // contiguous initialised floats.
+        unsafe { std::slice::from_raw_parts(self.lines.as_ptr() as *const f32, self.len) }
+    }
+}
+
+impl std::ops::DerefMut for AlignedBuf {
+    fn deref_mut(&mut self) -> &mut [f32] {
+        // SAFETY: as in `deref`, with unique access through `&mut self`.
+        unsafe { std::slice::from_raw_parts_mut(self.lines.as_mut_ptr() as *mut f32, self.len) }
+    }
+}
+
 fn to_vec(t: &Tensor) -> Result<Vec<f32>> {
     t.to_dtype(DType::F32)?.flatten_all()?.to_vec1()
 }
@@ -92,12 +143,12 @@ pub struct Pointwise {
     /// Panels of output columns: (first column, vectors, offset into `packed`).
     panels: Vec<(usize, usize, usize)>,
     /// Per panel `[cin][vectors * 16]`, zero columns past `cout`.
-    packed: Vec<f32>,
+    packed: AlignedBuf,
     /// `[cin, cout]` row-major for the portable path, made on first use (an AVX-512 machine never
     /// needs this second copy of the weights).
     wt: std::sync::OnceLock<Vec<f32>>,
     /// `cout` rounded up to 16, zero padded.
-    bias: Vec<f32>,
+    bias: AlignedBuf,
     act: Act,
 }
 
@@ -129,7 +180,8 @@ impl Pointwise {
             }
         }
         b.resize(cout.next_multiple_of(LANES), 0.0);
-        Ok(Self { cin, cout, panels, packed, wt: std::sync::OnceLock::new(), bias: b, act })
+        let (packed, bias) = (AlignedBuf::from_slice(&packed), AlignedBuf::from_slice(&b));
+        Ok(Self { cin, cout, panels, packed, wt: std::sync::OnceLock::new(), bias, act })
     }
 
     /// `[cin, cout]` row-major, from the panels.
@@ -325,8 +377,8 @@ pub struct Depthwise {
     k: usize,
     stride: usize,
     /// `[k*k][c]`: the taps of one channel vector are 16 contiguous floats.
-    w: Vec<f32>,
-    bias: Vec<f32>,
+    w: AlignedBuf,
+    bias: AlignedBuf,
     act: Act,
 }
 
@@ -354,7 +406,7 @@ impl Depthwise {
                 w[t * c + ch] = wp[ch * k * k + t];
             }
         }
-        Ok(Self { c, k, stride, w, bias, act })
+        Ok(Self { c, k, stride, w: AlignedBuf::from_slice(&w), bias: AlignedBuf::from_slice(&bias), act })
     }
 
     pub fn k(&self) -> usize {
@@ -497,8 +549,11 @@ impl Depthwise {
         }
     }
 
-    /// One output row, channel vectors `v0..v1`: interior pixels in tiles of 8 without bounds
-    /// checks, the (at most 2 per side) edge pixels with checked taps.
+    /// One output row, channel vectors `v0..v1`, in tiles of 8 output pixels and one shorter
+    /// tile for the rest of the row. Every tile runs the same unrolled kernel: input columns in
+    /// the padding are zero vectors (masked loads), so the edge pixels cost no slower path. (The
+    /// earlier kernel checked every tap of the edge pixels one pixel at a time; on the 7- and
+    /// 14-pixel rows of the late blocks that was 60-100 % of the pixels, at half the speed.)
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,fma")]
     unsafe fn row_avx512<const K: usize, const S: usize>(&self, r: &Rows, oy: usize, v0: usize, v1: usize, out: *mut f32) {
@@ -513,26 +568,24 @@ impl Depthwise {
                 *p = r.x.add((iy as usize - r.row0) * w * c);
             }
         }
-        // Interior: ox*S - pl >= 0 and ox*S - pl + K - 1 <= w - 1.
-        let lo = pl.div_ceil(S).min(ow);
-        let hi = if w + pl >= K { ((w + pl - K) / S + 1).min(ow) } else { 0 }.max(lo);
         let args = DwArgs { rows, c, w, pl, wts: self.w.as_ptr(), bias: self.bias.as_ptr(), out: out.add((oy - r.oy0) * ow * c), act: self.act };
+        let full = ow / 8 * 8;
         for v in v0..v1 {
             let coff = v * LANES;
-            for ox in 0..lo {
-                dw_px::<K, S, 1, true>(&args, ox, coff);
-            }
-            let mut ox = lo;
-            while ox + 8 <= hi {
-                dw_px::<K, S, 8, false>(&args, ox, coff);
+            let mut ox = 0;
+            while ox < full {
+                dw_tile::<K, S, 8>(&args, ox, coff);
                 ox += 8;
             }
-            while ox < hi {
-                dw_px::<K, S, 1, false>(&args, ox, coff);
-                ox += 1;
-            }
-            for ox in hi..ow {
-                dw_px::<K, S, 1, true>(&args, ox, coff);
+            match ow - full {
+                0 => {}
+                1 => dw_tile::<K, S, 1>(&args, ox, coff),
+                2 => dw_tile::<K, S, 2>(&args, ox, coff),
+                3 => dw_tile::<K, S, 3>(&args, ox, coff),
+                4 => dw_tile::<K, S, 4>(&args, ox, coff),
+                5 => dw_tile::<K, S, 5>(&args, ox, coff),
+                6 => dw_tile::<K, S, 6>(&args, ox, coff),
+                _ => dw_tile::<K, S, 7>(&args, ox, coff),
             }
         }
     }
@@ -566,13 +619,17 @@ struct DwArgs<const K: usize> {
     act: Act,
 }
 
-/// `T` consecutive output pixels of one channel vector; `CHECK` bounds-checks the input column.
+/// `T` consecutive output pixels of one channel vector. Per kernel row, each of the
+/// `(T - 1) * S + K` input columns the tile spans is loaded once (a zero vector in the padding)
+/// and feeds every output pixel whose window holds it: `T * K` FMAs for `K + (T - 1) * S + K`
+/// loads, where one load per FMA made the kernel load-bound.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
 #[inline]
-unsafe fn dw_px<const K: usize, const S: usize, const T: usize, const CHECK: bool>(a: &DwArgs<K>, ox0: usize, coff: usize) {
+unsafe fn dw_tile<const K: usize, const S: usize, const T: usize>(a: &DwArgs<K>, ox0: usize, coff: usize) {
     let b = _mm512_loadu_ps(a.bias.add(coff));
     let mut acc = [b; T];
+    let ix0 = (ox0 * S) as isize - a.pl as isize;
     for ky in 0..K {
         let row = a.rows[ky];
         if row.is_null() {
@@ -582,15 +639,16 @@ unsafe fn dw_px<const K: usize, const S: usize, const T: usize, const CHECK: boo
         for kx in 0..K {
             wv[kx] = _mm512_loadu_ps(a.wts.add((ky * K + kx) * a.c + coff));
         }
-        for t in 0..T {
-            let base = ((ox0 + t) * S) as isize - a.pl as isize;
-            for kx in 0..K {
-                let ix = base + kx as isize;
-                if CHECK && (ix < 0 || ix >= a.w as isize) {
-                    continue;
+        // Constant bounds: the loops unroll and `t * S + kx == j` resolves at compile time.
+        for j in 0..(T - 1) * S + K {
+            let ix = ix0 + j as isize;
+            let inside = ix >= 0 && ix < a.w as isize;
+            // A masked-off load reads nothing (no fault), so the padding address is never touched.
+            let v = _mm512_maskz_loadu_ps(if inside { 0xffff } else { 0 }, row.wrapping_offset(ix * a.c as isize).wrapping_add(coff));
+            for t in 0..T {
+                if j >= t * S && j - t * S < K {
+                    acc[t] = _mm512_fmadd_ps(v, wv[j - t * S], acc[t]);
                 }
-                let v = _mm512_loadu_ps(row.offset(ix * a.c as isize).add(coff));
-                acc[t] = _mm512_fmadd_ps(v, wv[kx], acc[t]);
             }
         }
     }
@@ -618,9 +676,9 @@ pub struct Stem {
     k: usize,
     stride: usize,
     /// `[k][k][cin][cout_padded]`.
-    w: Vec<f32>,
+    w: AlignedBuf,
     coutp: usize,
-    bias: Vec<f32>,
+    bias: AlignedBuf,
     act: Act,
 }
 
@@ -652,7 +710,7 @@ impl Stem {
             }
         }
         bias.resize(coutp, 0.0);
-        Ok(Self { cin, cout, k, stride, w, coutp, bias, act })
+        Ok(Self { cin, cout, k, stride, w: AlignedBuf::from_slice(&w), coutp, bias: AlignedBuf::from_slice(&bias), act })
     }
 
     pub fn cin(&self) -> usize {
@@ -822,7 +880,7 @@ mod tests {
     /// explicitly padded input, for the Lite0 kernel/stride pairs and odd/even/tiny sizes.
     #[test]
     fn depthwise_matches_grouped_conv() {
-        for &(k, s, h, w, c) in &[(3, 1, 7, 19, 32), (3, 2, 8, 8, 16), (5, 2, 9, 21, 48), (5, 1, 4, 5, 32), (3, 2, 1, 1, 16), (5, 1, 14, 14, 20)] {
+        for &(k, s, h, w, c) in &[(3, 1, 7, 19, 32), (3, 2, 8, 8, 16), (5, 2, 9, 21, 48), (5, 1, 4, 5, 32), (3, 2, 1, 1, 16), (5, 1, 14, 14, 20), (5, 1, 7, 7, 32), (5, 2, 14, 14, 16), (3, 1, 5, 30, 16), (5, 2, 6, 2, 16)] {
             let x = rand(&[1, c, h, w], 1);
             let wt = rand(&[c, 1, k, k], 2);
             let b = rand(&[c], 3);
