@@ -793,36 +793,78 @@ impl Stem {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,fma")]
     unsafe fn row_avx512<const NV: usize>(&self, x: *const f32, h: usize, w: usize, oy: usize, ow: usize, out: *mut f32) {
+        let (k, s, pl) = (self.k, self.stride, same_padding(w, self.k, self.stride).0);
+        // Tiles of 8 output pixels: 8 x NV independent accumulators. One pixel at a time kept
+        // only NV FMA chains in flight, so the stem ran at the FMA latency (a quarter of peak).
+        // (Tiles of 4 above 2 vectors: 8 x 4 accumulators would not fit the 32 registers.)
+        let tw = if NV <= 2 { 8 } else { 4 };
+        let mut ox = 0;
+        while ox < ow {
+            let t = (ow - ox).min(tw);
+            // Tiles whose every tap column lies inside the image skip the column checks.
+            let inside = ox * s >= pl && (ox + t - 1) * s + k - pl <= w;
+            match (t, inside) {
+                (8, true) => self.tile_avx512::<NV, 8, false>(x, h, w, oy, ox, out),
+                (8, false) => self.tile_avx512::<NV, 8, true>(x, h, w, oy, ox, out),
+                (4, true) => self.tile_avx512::<NV, 4, false>(x, h, w, oy, ox, out),
+                (4, false) => self.tile_avx512::<NV, 4, true>(x, h, w, oy, ox, out),
+                _ => {
+                    for o in ox..ox + t {
+                        self.tile_avx512::<NV, 1, true>(x, h, w, oy, o, out);
+                    }
+                }
+            }
+            ox += t;
+        }
+    }
+
+    /// Output pixels `ox0..ox0 + T` of row `oy`; `CHECK`: test every tap column against the image.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,fma")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn tile_avx512<const NV: usize, const T: usize, const CHECK: bool>(&self, x: *const f32, h: usize, w: usize, oy: usize, ox0: usize, out: *mut f32) {
         let (k, s, cin, coutp, cout) = (self.k, self.stride, self.cin, self.coutp, self.cout);
         let (pt, _) = same_padding(h, k, s);
         let (pl, _) = same_padding(w, k, s);
+        let ow = w.div_ceil(s);
         let (zero, six) = (_mm512_setzero_ps(), _mm512_set1_ps(6.0));
-        for ox in 0..ow {
-            let mut acc = [zero; NV];
-            for (v, a) in acc.iter_mut().enumerate() {
-                *a = _mm512_loadu_ps(self.bias.as_ptr().add(v * LANES));
+        let mut acc = [[zero; NV]; T];
+        for v in 0..NV {
+            let b = _mm512_loadu_ps(self.bias.as_ptr().add(v * LANES));
+            for a in acc.iter_mut() {
+                a[v] = b;
             }
-            for ky in 0..k {
-                let iy = (oy * s + ky) as isize - pt as isize;
-                if iy < 0 || iy >= h as isize {
-                    continue;
-                }
-                for kx in 0..k {
-                    let ix = (ox * s + kx) as isize - pl as isize;
-                    if ix < 0 || ix >= w as isize {
-                        continue;
+        }
+        for ky in 0..k {
+            let iy = (oy * s + ky) as isize - pt as isize;
+            if iy < 0 || iy >= h as isize {
+                continue;
+            }
+            for kx in 0..k {
+                for ci in 0..cin {
+                    let row = x.add((ci * h + iy as usize) * w);
+                    let wp = self.w.as_ptr().add(((ky * k + kx) * cin + ci) * coutp);
+                    let mut wv = [zero; NV];
+                    for v in 0..NV {
+                        wv[v] = _mm512_loadu_ps(wp.add(v * LANES));
                     }
-                    for ci in 0..cin {
-                        let xv = _mm512_set1_ps(*x.add((ci * h + iy as usize) * w + ix as usize));
-                        let wp = self.w.as_ptr().add(((ky * k + kx) * cin + ci) * coutp);
-                        for (v, a) in acc.iter_mut().enumerate() {
-                            *a = _mm512_fmadd_ps(xv, _mm512_loadu_ps(wp.add(v * LANES)), *a);
+                    for t in 0..T {
+                        let ix = ((ox0 + t) * s + kx) as isize - pl as isize;
+                        if CHECK && (ix < 0 || ix >= w as isize) {
+                            continue;
+                        }
+                        let xv = _mm512_set1_ps(*row.offset(ix));
+                        for v in 0..NV {
+                            acc[t][v] = _mm512_fmadd_ps(xv, wv[v], acc[t][v]);
                         }
                     }
                 }
             }
-            let dst = out.add((oy * ow + ox) * cout);
-            for (v, &y) in acc.iter().enumerate() {
+        }
+        for t in 0..T {
+            let dst = out.add((oy * ow + ox0 + t) * cout);
+            for v in 0..NV {
+                let y = acc[t][v];
                 let y = match self.act {
                     Act::None => y,
                     Act::Relu => _mm512_max_ps(y, zero),
@@ -947,7 +989,8 @@ mod tests {
 
     #[test]
     fn stem_matches_padded_conv2d() {
-        for &(h, w, cout, s) in &[(16, 16, 32, 2), (15, 9, 24, 2), (5, 6, 32, 1)] {
+        // Rows of one checked pixel, a checked tile of 8 and unchecked tiles of 8 (40 wide, s1 19 wide).
+        for &(h, w, cout, s) in &[(16, 16, 32, 2), (15, 9, 24, 2), (5, 6, 32, 1), (6, 40, 32, 2), (4, 19, 16, 1), (3, 40, 64, 2), (3, 19, 48, 1)] {
             let x = rand(&[1, 3, h, w], 8);
             let wt = rand(&[cout, 3, 3, 3], 9);
             let b = rand(&[cout], 10);
