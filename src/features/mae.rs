@@ -10,6 +10,7 @@
 //! The encoder layers run on the fused kernels of [`super::fused`] (one qkv gemm, strided
 //! attention without head copies, bias/GELU/residual fused into the gemms).
 
+use rayon::prelude::*;
 use super::profile;
 use candle_core::{Module, Result, Tensor, D};
 use super::fused::{LayerNorm, LinAct, Linear, VitBlock, VitScratch};
@@ -199,11 +200,23 @@ impl MaeEncoder {
             }
         }
         drop(_s);
-        let mut s = self.scratch.take();
-        for b in &self.blocks {
-            b.forward(&mut buf, n, nt, &mut s);
+        let run = |x: &mut [f32], n: usize| {
+            let mut s = self.scratch.take();
+            for b in &self.blocks {
+                b.forward(x, n, nt, &mut s);
+            }
+            self.scratch.put(s);
+        };
+        // A batch that splits evenly over the pool runs as one group of images per thread, each
+        // group's layers single-threaded (see `fused::serial`); other batches (1 image, or 3 on
+        // 2 threads) share every kernel across the pool, which keeps all threads busy.
+        let threads = rayon::current_num_threads();
+        if threads > 1 && n >= threads && n % threads == 0 {
+            let per = n / threads;
+            buf.par_chunks_mut(per * nt * d).for_each(|g| super::fused::serial(|| run(g, per)));
+        } else {
+            run(&mut buf, n);
         }
-        self.scratch.put(s);
         let _s = profile::span("layernorm", || "final ln".into());
         self.norm.forward(&Tensor::from_vec(buf, (n, nt, d), x.device())?)
     }
