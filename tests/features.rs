@@ -167,6 +167,14 @@ fn lite0_batched_and_single_embeddings_agree_and_are_unit() {
         let diff = single.iter().zip(&batch[i]).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
         assert!(diff < 1e-5, "image {i}: batched vs single differ by {diff}");
     }
+    // An even batch (one group of images per pool thread) agrees with the uneven one above
+    // (early blocks per image, then the tail over the whole batch) and with single images.
+    let four: Vec<_> = imgs.iter().chain(&imgs[..1]).cloned().collect();
+    let even = ex.embed(&four).unwrap();
+    for (i, b) in batch.iter().chain(&batch[..1]).enumerate() {
+        let diff = even[i].iter().zip(b).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        assert!(diff < 1e-5, "image {i}: batch of 4 vs batch of 3 differ by {diff}");
+    }
     // Different scenes give different descriptors (cosine well below 1).
     let cos: f32 = batch[0].iter().zip(&batch[1]).map(|(a, b)| a * b).sum();
     assert!(cos < 0.99, "cosine {cos}");

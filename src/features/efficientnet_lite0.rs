@@ -275,11 +275,13 @@ impl EfficientNetLite {
 
     /// `(n, 3, h, w)` normalised input -> `(n, 1280)` pooled head features (the descriptor, before L2).
     ///
-    /// A single image spreads every layer (or every row band) over the pool. A batch runs the
-    /// blocks on maps larger than [`LATE_PX`] one image per pool thread with single-threaded
-    /// layers (one image's activations stay in cache, no fork-join per layer), then the 7x7 tail
-    /// (blocks 12-15 and the head: 9 MB of the 13 MB of convolution weights, tiny maps) over the
-    /// whole batch, so those weights are read once per batch rather than once per image.
+    /// A single image spreads every layer (or every row band) over the pool. A batch that
+    /// splits evenly over the pool runs one group of images per thread, single-threaded: the
+    /// blocks on maps larger than [`LATE_PX`] one image at a time (its activations stay in
+    /// cache), then the 7x7 tail (blocks 12-15 and the head: 9 MB of the 13 MB of convolution
+    /// weights, tiny maps) over the group, so those weights are read once per group rather than
+    /// once per image. Uneven batches run the early blocks one image per thread and the tail
+    /// over the whole batch, each layer spread over the pool.
     pub fn pooled(&self, x: &Tensor) -> Result<Tensor> {
         let (n, c, h, w) = x.dims4()?;
         if c != self.stem.cin() {
@@ -310,16 +312,40 @@ impl EfficientNetLite {
             }
             let ch = if split == 0 { self.stem.cout() } else { self.blocks[split - 1].project.cout() };
             let per = hw.0 * hw.1 * ch;
-            let mut batch = self.scratch.take();
-            grow(&mut batch.a, n * per);
-            batch.a[..n * per].par_chunks_mut(per).zip(data.par_chunks(img)).for_each(|(o, x)| {
+            // `m` images -> `m` pooled rows on one thread: each image's early blocks, then the
+            // tail over the group at once.
+            let group = |x: &[f32], m: usize, o: &mut [f32]| {
+                let mut g = self.scratch.take();
+                grow(&mut g.a, m * per);
                 let mut s = self.scratch.take();
-                self.early(&mut s, x, (h, w), split, false);
-                o.copy_from_slice(&s.a[..per]);
+                for i in 0..m {
+                    self.early(&mut s, &x[i * img..(i + 1) * img], (h, w), split, false);
+                    g.a[i * per..(i + 1) * per].copy_from_slice(&s.a[..per]);
+                }
                 self.scratch.put(s);
-            });
-            self.tail(&mut batch, n, hw, split, true, &mut out);
-            self.scratch.put(batch);
+                self.tail(&mut g, m, hw, split, false, o);
+                self.scratch.put(g);
+            };
+            if n % threads == 0 {
+                // One group of images per thread, everything single-threaded inside: no
+                // fork-join per layer, and a group's tail maps (4 x 7x7x1152 at batch 8: 0.9 MB)
+                // stay in its core's L2 where the whole batch's (1.8 MB per thread) did not.
+                let m = n / threads;
+                out.par_chunks_mut(m * d).zip(data.par_chunks(m * img)).for_each(|(o, x)| group(x, m, o));
+            } else {
+                // Uneven batches: the early blocks one image per thread, the tail over the whole
+                // batch with each layer spread over the pool.
+                let mut batch = self.scratch.take();
+                grow(&mut batch.a, n * per);
+                batch.a[..n * per].par_chunks_mut(per).zip(data.par_chunks(img)).for_each(|(o, x)| {
+                    let mut s = self.scratch.take();
+                    self.early(&mut s, x, (h, w), split, false);
+                    o.copy_from_slice(&s.a[..per]);
+                    self.scratch.put(s);
+                });
+                self.tail(&mut batch, n, hw, split, true, &mut out);
+                self.scratch.put(batch);
+            }
         }
         Tensor::from_vec(out, (n, d), x.device())
     }
