@@ -216,7 +216,9 @@ unsafe fn fma_chains(iters: u64) -> f32 {
 /// Print one profiled pass: per layer (ms/img, share), then per kind.
 fn print_profile(model: &str, batch: usize, entries: &[super::profile::Entry]) {
     let total: f64 = entries.iter().map(|e| e.seconds).sum();
-    eprintln!("profile {model} batch {batch}: {:.1} ms/img in spans", 1e3 * total / batch as f64);
+    // Batches split into one group of images per pool thread run their spans concurrently, so
+    // the sum is thread time there (it can exceed the wall time per image).
+    eprintln!("profile {model} batch {batch}: {:.1} ms/img in spans (summed over threads where groups of images run concurrently)", 1e3 * total / batch as f64);
     for e in entries {
         eprintln!("  {:<14} {:<34} {:>8.2} ms/img {:>5.1} %", e.kind, e.layer, 1e3 * e.seconds / batch as f64, 100.0 * e.seconds / total);
     }

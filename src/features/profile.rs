@@ -1,11 +1,11 @@
-//! Per-layer profiling of the forward passes (`VLOC_PROFILE=1 vloc bench features`, or
-//! `cargo bench --bench features` with the same variable).
+//! Per-layer profiling of the forward passes (`VLOC_PROFILE=1 vloc bench features`).
 //!
 //! Spans are named `(kind, layer)`: `kind` is the cost class the bench summarises (gemm, winograd
 //! transforms, im2col, copy/layout, activation, softmax, gelu, layernorm, pool, ...), `layer` the
 //! place in the network. candle's CPU ops are synchronous, so the wall time between two points of
-//! the forward pass is the cost of the ops between them. When profiling is off (the default) a span
-//! costs one relaxed atomic load and nothing is allocated.
+//! the forward pass is the cost of the ops between them; where a batch runs as one group of images
+//! per pool thread, the groups' spans overlap and their sum is thread time. When profiling is off
+//! (the default) a span costs one relaxed atomic load and nothing is allocated.
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
