@@ -326,8 +326,26 @@ pub struct QueryPyramid {
     levels: Vec<Grey>,
 }
 
-fn pyramid(g: &Grey) -> Vec<Grey> {
-    let mut cur = g.clone();
+/// A map with a 2x2 downsampling (its own rule: box average for grey, nearest depth for depth).
+trait Down2: Clone {
+    fn down2(&self) -> Self;
+}
+
+impl Down2 for Grey {
+    fn down2(&self) -> Self {
+        Grey::down2(self)
+    }
+}
+
+impl Down2 for Depth {
+    fn down2(&self) -> Self {
+        Depth::down2(self)
+    }
+}
+
+/// The maps at the [`LEVELS`] (each level half the previous one's size).
+fn pyramid<T: Down2>(base: &T) -> Vec<T> {
+    let mut cur = base.clone();
     let mut out = Vec::new();
     for l in 1..=*LEVELS.last().expect("levels") {
         cur = cur.down2();
@@ -349,14 +367,7 @@ impl Keyframe {
     /// (std above the normalisation floor), thinned to `max_points` per level by a fixed stride.
     pub fn new(im: &RgbImage, depth: &Depth, intr: &Intrinsics, max_points: &[usize; 3]) -> Self {
         let grey = pyramid(&Grey::from_rgb(im));
-        let mut d = depth.clone();
-        let mut depths = Vec::new();
-        for l in 1..=*LEVELS.last().expect("levels") {
-            d = d.down2();
-            if LEVELS.contains(&l) {
-                depths.push(d.clone());
-            }
-        }
+        let depths = pyramid(depth);
         let levels = LEVELS
             .iter()
             .enumerate()
