@@ -231,10 +231,7 @@ fn print_profile(model: &str, batch: usize, entries: &[super::profile::Entry]) {
 
 /// Run the benchmark; one row per model and batch size.
 pub fn run(cfg: &BenchConfig) -> Result<Vec<BenchRow>, FeatureError> {
-    let peak = if cfg.peak { Some(fp32_peak_gflops()).filter(|p| p.is_finite()) } else { None };
-    if let Some(p) = peak {
-        eprintln!("fp32 FMA peak measured now on {} threads: {p:.0} GFLOP/s", rayon::current_num_threads());
-    }
+    let peak_before = if cfg.peak { Some(fp32_peak_gflops()).filter(|p| p.is_finite()) } else { None };
     let reps = cfg.repeats.max(1);
     let pb = crate::util::progress((cfg.models.len() * reps * (cfg.batches.len() + 1)) as u64, "bench");
     let mut rows = Vec::new();
@@ -314,13 +311,30 @@ pub fn run(cfg: &BenchConfig) -> Result<Vec<BenchRow>, FeatureError> {
                 ref_ms_per_image: ref_ms,
                 ref_gflop_per_s: ref_ms.map(|r| flop / (r * 1e-3) / 1e9),
                 speed_ratio: ratio,
-                peak_fraction: peak.map(|p| flop / (ms * 1e-3) / 1e9 / p),
+                // Set below, once the peak has been measured after the passes too.
+                peak_fraction: None,
                 profile: std::mem::take(&mut profiles[bi]),
             });
         }
     }
     pb.finish_and_clear();
+    // The peak again after the passes, and the larger of the two as the denominator: on shared
+    // cores a single measurement taken while a neighbour ran made some rows exceed 100 %.
+    let peak_after = peak_before.map(|_| fp32_peak_gflops()).filter(|p| p.is_finite());
+    let peak = match (peak_before, peak_after) {
+        (Some(a), Some(b)) => Some(a.max(b)),
+        (a, b) => a.or(b),
+    };
     if let Some(p) = peak {
+        eprintln!(
+            "fp32 FMA peak on {} threads: {:.0} GFLOP/s before the passes, {:.0} after; {p:.0} used",
+            rayon::current_num_threads(),
+            peak_before.unwrap_or(f64::NAN),
+            peak_after.unwrap_or(f64::NAN)
+        );
+        for r in rows.iter_mut() {
+            r.peak_fraction = Some(r.gflop_per_s / p);
+        }
         for r in &rows {
             eprintln!(
                 "{} batch {}: {:.1} GFLOP/s = {:.0} % of the {p:.0} GFLOP/s fp32 peak measured in this run; {:.1} CPU ms/img",
