@@ -8,9 +8,9 @@
 //! global-average-pooled 1280-d output of the head; `_fc` gives the 1000 ImageNet logits.
 
 use super::layers::{fold_bn, Act};
-use super::nhwc::{for_items, mean_rows, AlignedBuf, Depthwise, Pointwise, SendPtr, Stem};
+use super::nhwc::{for_items, mean_rows, with_f32, AlignedBuf, Depthwise, Pointwise, SendPtr, Stem};
 use super::profile;
-use candle_core::{DType, Module, Result, Tensor};
+use candle_core::{Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
 use rayon::prelude::*;
 use std::cell::RefCell;
@@ -287,7 +287,12 @@ impl EfficientNetLite {
         if c != self.stem.cin() {
             candle_core::bail!("efficientnet-lite0: input has {c} channels, expected {}", self.stem.cin());
         }
-        let data: Vec<f32> = x.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
+        let out = with_f32(x, |data| self.pooled_rows(data, n, (c, h, w)))?;
+        Tensor::from_vec(out, (n, self.config.head), x.device())
+    }
+
+    /// [`Self::pooled`] on `n` NCHW images in `data`: `n x 1280` pooled features.
+    fn pooled_rows(&self, data: &[f32], n: usize, (c, h, w): (usize, usize, usize)) -> Vec<f32> {
         let d = self.config.head;
         let mut out = vec![0f32; n * d];
         let img = c * h * w;
@@ -347,7 +352,7 @@ impl EfficientNetLite {
                 self.scratch.put(batch);
             }
         }
-        Tensor::from_vec(out, (n, d), x.device())
+        out
     }
 
     /// Stem and blocks `..upto` of one NCHW image `[3, h, w]` into `s.a`; returns the map size.

@@ -173,22 +173,23 @@ impl MaeEncoder {
         // Non-overlapping patches: the im2col of the stride-16 convolution is a plain gather of
         // each patch's 3 x 16 x 16 pixels into one row (candle's conv2d took 2-4 % of the pass
         // here, with its NCHW->NHWC copies, a bias broadcast, a transpose and a concatenation).
-        let data: Vec<f32> = x.to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1()?;
         let g = h / p;
         let (np, k) = (g * g, 3 * p * p);
         let mut cols = vec![0f32; n * np * k];
-        for (b, img) in data.chunks_exact(3 * h * w).enumerate() {
-            for m in 0..np {
-                let (py, px) = (m / g, m % g);
-                let row = &mut cols[(b * np + m) * k..][..k];
-                for c in 0..3 {
-                    for ky in 0..p {
-                        let src = &img[c * h * w + (py * p + ky) * w + px * p..][..p];
-                        row[(c * p + ky) * p..][..p].copy_from_slice(src);
+        super::nhwc::with_f32(x, |data| {
+            for (b, img) in data.chunks_exact(3 * h * w).enumerate() {
+                for m in 0..np {
+                    let (py, px) = (m / g, m % g);
+                    let row = &mut cols[(b * np + m) * k..][..k];
+                    for c in 0..3 {
+                        for ky in 0..p {
+                            let src = &img[c * h * w + (py * p + ky) * w + px * p..][..p];
+                            row[(c * p + ky) * p..][..p].copy_from_slice(src);
+                        }
                     }
                 }
             }
-        }
+        })?;
         let emb = self.patch.forward(&cols, n * np, LinAct::None);
         let nt = np + 1;
         let mut buf = vec![0f32; n * nt * d];

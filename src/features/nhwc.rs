@@ -118,6 +118,20 @@ impl std::ops::DerefMut for AlignedBuf {
     }
 }
 
+/// `f` on the tensor's f32 values in row-major order: borrowed from the storage when the tensor
+/// is a contiguous f32 CPU tensor (the usual input: a batch of 8 images is a 4.8 MB copy
+/// otherwise, done on one thread before the parallel part), else a converted copy.
+pub fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
+    {
+        let (storage, layout) = t.storage_and_layout();
+        if let (candle_core::Storage::Cpu(candle_core::CpuStorage::F32(v)), Some((a, b))) = (&*storage, layout.contiguous_offsets()) {
+            return Ok(f(&v[a..b]));
+        }
+    }
+    let v: Vec<f32> = t.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
+    Ok(f(&v))
+}
+
 fn to_vec(t: &Tensor) -> Result<Vec<f32>> {
     t.to_dtype(DType::F32)?.flatten_all()?.to_vec1()
 }
