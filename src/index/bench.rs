@@ -425,7 +425,7 @@ impl BenchReport {
             "vloc bench index: CPU {}, rayon threads {}, HNSW M = {}, ef_construction = {}; DRAM read {:.2} GB/s (1 thread, 2 GiB)\n",
             self.cpu_features, self.rayon_threads, self.params.max_nb_connection, self.params.ef_construction, self.dram.gb_per_s
         );
-        let _ = writeln!(s, "Exact scan (1 thread, top-10); scan8 = 8-bit codes, best {} re-scored in f32:\n", self.scan8_rescore);
+        let _ = writeln!(s, "Exact scan (1 thread, top-10); scan8 = 8-bit codes ({} kernel), best {} re-scored in f32:\n", sq8::scan_kernel(), self.scan8_rescore);
         let _ = writeln!(s, "| data | dim | N | MB | p50 ms | CPU p50 ms | read same bytes ms | DRAM bound ms | p50 / read | scan8 p50 ms | scan8 recall@1 | scan8 recall@10 |");
         let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|---|---|");
         for r in &self.exact {
