@@ -139,9 +139,26 @@ pub enum ImageDecodeError {
     Undecodable(String),
 }
 
-/// Decode a PNG or JPEG from memory into RGB8, checking the pixel count from the header
-/// *before* decoding, so a small file that declares a huge image costs nothing.
-pub fn decode_image(bytes: &[u8], max_pixels: u64) -> Result<image::RgbImage, ImageDecodeError> {
+/// A PNG or JPEG whose header has been read (once) and checked against the pixel limit; the
+/// pixels are decoded by [`ImageHeader::decode`]. Lets a caller decide where to decode (the
+/// server decodes small images inline, large ones on the blocking pool) without parsing the
+/// header twice.
+pub struct ImageHeader<'a> {
+    decoder: Box<dyn image::ImageDecoder + 'a>,
+    width: u32,
+    height: u32,
+}
+
+impl std::fmt::Debug for ImageHeader<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ImageHeader").field("width", &self.width).field("height", &self.height).finish_non_exhaustive()
+    }
+}
+
+/// Read the header of a PNG or JPEG in memory and refuse it before any pixel is decoded if it
+/// is empty, of another format, zero-sized or over `max_pixels` (so a small file that declares
+/// a huge image costs nothing).
+pub fn read_image_header(bytes: &[u8], max_pixels: u64) -> Result<ImageHeader<'_>, ImageDecodeError> {
     if bytes.is_empty() {
         return Err(ImageDecodeError::Empty);
     }
@@ -149,8 +166,10 @@ pub fn decode_image(bytes: &[u8], max_pixels: u64) -> Result<image::RgbImage, Im
     if !matches!(fmt, image::ImageFormat::Png | image::ImageFormat::Jpeg) {
         return Err(ImageDecodeError::UnsupportedFormat(format!("{fmt:?}")));
     }
-    let reader = || image::ImageReader::with_format(std::io::Cursor::new(bytes), fmt);
-    let (width, height) = reader().into_dimensions().map_err(|e| ImageDecodeError::Undecodable(e.to_string()))?;
+    let decoder = image::ImageReader::with_format(std::io::Cursor::new(bytes), fmt)
+        .into_decoder()
+        .map_err(|e| ImageDecodeError::Undecodable(e.to_string()))?;
+    let (width, height) = image::ImageDecoder::dimensions(&decoder);
     let pixels = width as u64 * height as u64;
     if pixels > max_pixels {
         return Err(ImageDecodeError::TooLarge { width, height, pixels, limit: max_pixels });
@@ -158,13 +177,38 @@ pub fn decode_image(bytes: &[u8], max_pixels: u64) -> Result<image::RgbImage, Im
     if pixels == 0 {
         return Err(ImageDecodeError::Undecodable("zero-sized image".into()));
     }
-    let mut r = reader();
-    let mut limits = image::Limits::default();
-    limits.max_image_width = Some(width);
-    limits.max_image_height = Some(height);
-    r.limits(limits);
-    let img = r.decode().map_err(|e| ImageDecodeError::Undecodable(e.to_string()))?;
-    Ok(img.to_rgb8())
+    Ok(ImageHeader { decoder: Box::new(decoder), width, height })
+}
+
+impl ImageHeader<'_> {
+    pub fn dimensions(&self) -> (u32, u32) {
+        (self.width, self.height)
+    }
+
+    pub fn pixels(&self) -> u64 {
+        self.width as u64 * self.height as u64
+    }
+
+    /// Decode the pixels into RGB8 (no copy when the image is RGB8 already, as JPEG photos
+    /// and RGB PNGs are). The limits are those `image::ImageReader::decode` applies: the
+    /// header's own dimensions and the default allocation cap.
+    pub fn decode(self) -> Result<image::RgbImage, ImageDecodeError> {
+        let undecodable = |e: image::ImageError| ImageDecodeError::Undecodable(e.to_string());
+        let mut decoder = self.decoder;
+        let mut limits = image::Limits::default();
+        limits.max_image_width = Some(self.width);
+        limits.max_image_height = Some(self.height);
+        limits.reserve(image::ImageDecoder::total_bytes(&decoder)).map_err(undecodable)?;
+        image::ImageDecoder::set_limits(&mut decoder, limits).map_err(undecodable)?;
+        let img = image::DynamicImage::from_decoder(decoder).map_err(undecodable)?;
+        Ok(img.into_rgb8())
+    }
+}
+
+/// Decode a PNG or JPEG from memory into RGB8, checking the pixel count from the header
+/// *before* decoding ([`read_image_header`], then [`ImageHeader::decode`]).
+pub fn decode_image(bytes: &[u8], max_pixels: u64) -> Result<image::RgbImage, ImageDecodeError> {
+    read_image_header(bytes, max_pixels)?.decode()
 }
 
 #[cfg(test)]
@@ -191,5 +235,83 @@ mod decode_tests {
         let mut gif = std::io::Cursor::new(Vec::new());
         image::RgbImage::new(2, 2).write_to(&mut gif, image::ImageFormat::Png).unwrap();
         assert!(decode_image(b"GIF89a\x01\x00\x01\x00\x00\x00\x00;", 100).is_err());
+    }
+
+    /// The decoder before the one-parse version (header read twice, pixels copied by
+    /// `to_rgb8`): the reference for pixels and for every error, variant and message.
+    fn decode_twice(bytes: &[u8], max_pixels: u64) -> Result<image::RgbImage, ImageDecodeError> {
+        if bytes.is_empty() {
+            return Err(ImageDecodeError::Empty);
+        }
+        let fmt = image::guess_format(bytes).map_err(|e| ImageDecodeError::UnsupportedFormat(e.to_string()))?;
+        if !matches!(fmt, image::ImageFormat::Png | image::ImageFormat::Jpeg) {
+            return Err(ImageDecodeError::UnsupportedFormat(format!("{fmt:?}")));
+        }
+        let reader = || image::ImageReader::with_format(std::io::Cursor::new(bytes), fmt);
+        let (width, height) = reader().into_dimensions().map_err(|e| ImageDecodeError::Undecodable(e.to_string()))?;
+        let pixels = width as u64 * height as u64;
+        if pixels > max_pixels {
+            return Err(ImageDecodeError::TooLarge { width, height, pixels, limit: max_pixels });
+        }
+        if pixels == 0 {
+            return Err(ImageDecodeError::Undecodable("zero-sized image".into()));
+        }
+        let mut r = reader();
+        let mut limits = image::Limits::default();
+        limits.max_image_width = Some(width);
+        limits.max_image_height = Some(height);
+        r.limits(limits);
+        let img = r.decode().map_err(|e| ImageDecodeError::Undecodable(e.to_string()))?;
+        Ok(img.to_rgb8())
+    }
+
+    fn encoded(img: image::DynamicImage, fmt: image::ImageFormat) -> Vec<u8> {
+        let mut out = std::io::Cursor::new(Vec::new());
+        img.write_to(&mut out, fmt).unwrap();
+        out.into_inner()
+    }
+
+    #[test]
+    fn one_header_parse_gives_the_same_pixels_and_errors_as_before() {
+        use image::{DynamicImage, ImageFormat, Luma, LumaA, Rgb, Rgba};
+        let (w, h) = (37u32, 23u32);
+        let rgb = image::RgbImage::from_fn(w, h, |x, y| Rgb([(x * 7) as u8, (y * 11) as u8, (x * y) as u8]));
+        let gray = image::GrayImage::from_fn(w, h, |x, y| Luma([(x * 5 + y) as u8]));
+        let good = vec![
+            encoded(DynamicImage::ImageRgb8(rgb.clone()), ImageFormat::Jpeg),
+            encoded(DynamicImage::ImageLuma8(gray.clone()), ImageFormat::Jpeg),
+            encoded(DynamicImage::ImageRgb8(rgb.clone()), ImageFormat::Png),
+            encoded(DynamicImage::ImageRgba8(image::RgbaImage::from_fn(w, h, |x, y| Rgba([x as u8, y as u8, 9, (x * 3) as u8]))), ImageFormat::Png),
+            encoded(DynamicImage::ImageLuma8(gray), ImageFormat::Png),
+            encoded(DynamicImage::ImageLumaA8(image::GrayAlphaImage::from_fn(w, h, |x, _| LumaA([x as u8, 200]))), ImageFormat::Png),
+            encoded(DynamicImage::ImageRgb16(image::ImageBuffer::from_fn(w, h, |x, y| Rgb([x as u16 * 999, y as u16 * 77, 5]))), ImageFormat::Png),
+        ];
+        let mut inputs: Vec<Vec<u8>> = good.clone();
+        // Truncated at every interesting place (inside the signature, the header, the data),
+        // a corrupted middle, and bare signatures.
+        for g in &good {
+            for cut in [1, 3, 8, 12, 20, 33, 60, 120, g.len() / 2, g.len() - 1] {
+                inputs.push(g[..cut.min(g.len())].to_vec());
+            }
+            let mut bad = g.clone();
+            let mid = bad.len() / 2;
+            bad[mid..mid + 8].copy_from_slice(&[0xff, 0xd9, 0, 0xff, 0xff, 0, 1, 2]);
+            inputs.push(bad);
+        }
+        inputs.extend([vec![], b"hello world".to_vec(), b"GIF89a\x01\x00\x01\x00\x00\x00\x00;".to_vec(), vec![0xff, 0xd8, 0xff], b"\x89PNG\r\n\x1a\n".to_vec()]);
+        for (i, b) in inputs.iter().enumerate() {
+            for limit in [u64::MAX, 1 << 20, 100] {
+                let (new, old) = (decode_image(b, limit), decode_twice(b, limit));
+                match (&new, &old) {
+                    (Ok(a), Ok(b)) => assert_eq!(a, b, "input {i}: pixels"),
+                    (Err(a), Err(b)) => assert_eq!(format!("{a:?}"), format!("{b:?}"), "input {i}, limit {limit}"),
+                    _ => panic!("input {i}, limit {limit}: {new:?} vs {old:?}"),
+                }
+            }
+        }
+        // The header alone reports the size and refuses as the full decode does.
+        let hd = read_image_header(&good[0], 10_000).unwrap();
+        assert_eq!((hd.dimensions(), hd.pixels()), ((w, h), (w * h) as u64));
+        assert!(matches!(read_image_header(&good[0], 100), Err(ImageDecodeError::TooLarge { .. })));
     }
 }

@@ -110,13 +110,6 @@ pub const INLINE_DECODE_MAX_PIXELS: u64 = 512 * 512;
 /// request's own task (see `localize_bytes`).
 pub const INLINE_SEARCH_MAX_FLOATS: usize = 4 << 20;
 
-/// Width x height from the image header (PNG/JPEG), without decoding; `None` if unreadable.
-fn header_pixels(bytes: &[u8]) -> Option<u64> {
-    let r = image::ImageReader::new(std::io::Cursor::new(bytes)).with_guessed_format().ok()?;
-    let (w, h) = r.into_dimensions().ok()?;
-    Some(w as u64 * h as u64)
-}
-
 /// Decode, embed (through the batcher), search, estimate, snap.
 pub async fn localize_bytes(state: &Arc<AppState>, bytes: axum::body::Bytes, params: &LocalizeParams) -> Result<(PoseEstimate, LocalizeResponse), ApiError> {
     let t0 = Instant::now();
@@ -125,10 +118,16 @@ pub async fn localize_bytes(state: &Arc<AppState>, bytes: axum::body::Bytes, par
     // A small image (the 224x224 JPEG of a game frame: ~0.4 ms) is decoded on the async worker:
     // the round trip through the blocking pool costs two thread wake-ups, which on loaded cores
     // cost more than the decode. Larger ones (up to `max_pixels`) go to the blocking pool.
-    let image = if header_pixels(&bytes).is_some_and(|p| p <= INLINE_DECODE_MAX_PIXELS) {
-        crate::util::decode_image(&bytes, max_pixels)?
-    } else {
-        blocking(move || crate::util::decode_image(&bytes, max_pixels)).await??
+    // The header is read once here: it refuses bad input (wrong format, over the pixel limit)
+    // before anything is decoded, and its size picks the thread.
+    // (The header's decoder is not Send: it must be gone before the await.)
+    let inline = match crate::util::read_image_header(&bytes, max_pixels)? {
+        h if h.pixels() <= INLINE_DECODE_MAX_PIXELS => Some(h.decode()?),
+        _ => None,
+    };
+    let image = match inline {
+        Some(image) => image,
+        None => blocking(move || crate::util::decode_image(&bytes, max_pixels)).await??,
     };
     let decode = t0.elapsed().as_secs_f64() * 1e3;
     // The refine estimator aligns the image itself: keep a copy (224x224 RGB: 150 KB).
