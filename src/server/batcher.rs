@@ -11,11 +11,20 @@
 //! batch, which is where batching comes from under load. An optional window (`max_wait` > 0)
 //! extends only a batch that is already forming (two or more images), never a lone image. The
 //! queue is bounded; a full queue is reported to the caller (HTTP 503) instead of growing.
+//!
+//! Inline passes: when nothing is queued and a forward slot is free, [`Batcher::embed`] runs the
+//! image's forward pass on the calling thread (a tokio worker, inside `block_in_place`, which
+//! hands the worker's other tasks to another thread) instead of handing it to a worker thread and
+//! waiting for the reply. That batch of one is exactly what an idle worker would have run, minus
+//! two thread wake-ups (to the worker and back), each tens of microseconds on a busy 2-core VM
+//! and more when the woken core was idle. `workers` slots bound the forward passes in flight,
+//! inline ones included.
 
 use crate::localize::Localizer;
 use image::RgbImage;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TryRecvError, TrySendError};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
 /// What the worker calls on each batch (the real one is the [`Localizer`]; tests use fakes).
@@ -56,46 +65,155 @@ pub enum BatchError {
     Failed(String),
 }
 
+/// A counting semaphore over the forward passes in flight. Plain std: it is taken by the worker
+/// threads and by callers running a pass inline (a tokio worker inside `block_in_place`, or a
+/// blocking thread), never awaited.
+struct Slots {
+    free: Mutex<usize>,
+    freed: Condvar,
+}
+
+impl Slots {
+    fn try_take(&self) -> bool {
+        let mut free = self.free.lock().unwrap_or_else(|e| e.into_inner());
+        if *free == 0 {
+            return false;
+        }
+        *free -= 1;
+        true
+    }
+
+    fn take(&self) {
+        let mut free = self.free.lock().unwrap_or_else(|e| e.into_inner());
+        while *free == 0 {
+            free = self.freed.wait(free).unwrap_or_else(|e| e.into_inner());
+        }
+        *free -= 1;
+    }
+
+    fn give(&self) {
+        *self.free.lock().unwrap_or_else(|e| e.into_inner()) += 1;
+        self.freed.notify_one();
+    }
+}
+
+/// A taken slot, given back on drop (also if the extractor panics).
+struct Slot<'a>(&'a Slots);
+
+impl Drop for Slot<'_> {
+    fn drop(&mut self) {
+        self.0.give();
+    }
+}
+
+struct Shared {
+    embedder: Arc<dyn Embedder>,
+    slots: Slots,
+    /// Images submitted and not yet taken into a batch (an inline pass never overtakes them).
+    queued: AtomicUsize,
+}
+
 #[derive(Clone)]
 pub struct Batcher {
     tx: SyncSender<Job>,
     capacity: usize,
+    shared: Arc<Shared>,
+}
+
+/// The descriptors of a batch of `n`, or the message every image of it gets.
+fn check_batch(result: Result<Vec<Vec<f32>>, String>, n: usize) -> Result<Vec<Vec<f32>>, String> {
+    match result {
+        Ok(d) if d.len() == n => Ok(d),
+        Ok(d) => Err(format!("the extractor returned {} descriptors for {n} images", d.len())),
+        Err(m) => Err(m),
+    }
+}
+
+/// True when `tokio::task::block_in_place` may be called here (it panics on a current-thread
+/// runtime).
+fn may_block_in_place() -> bool {
+    tokio::runtime::Handle::try_current().is_ok_and(|h| h.runtime_flavor() == tokio::runtime::RuntimeFlavor::MultiThread)
 }
 
 impl Batcher {
-    /// Start `workers` worker threads (at least one). They end when every `Batcher` clone is
-    /// dropped. An idle worker takes the next batch from the shared queue; with more than one,
-    /// batches run concurrently (useful when one forward pass leaves cores idle).
+    /// Start `workers` worker threads (at least one) and as many forward slots. The threads end
+    /// when every `Batcher` clone is dropped. An idle worker takes the next batch from the shared
+    /// queue; with more than one, batches run concurrently (useful when one forward pass leaves
+    /// cores idle).
     pub fn start(embedder: Arc<dyn Embedder>, max_batch: usize, max_wait: Duration, capacity: usize, workers: usize) -> Self {
         let (tx, rx) = sync_channel::<Job>(capacity.max(1));
         let rx = Arc::new(Mutex::new(rx));
+        let shared = Arc::new(Shared {
+            embedder,
+            slots: Slots { free: Mutex::new(workers.max(1)), freed: Condvar::new() },
+            queued: AtomicUsize::new(0),
+        });
         for i in 0..workers.max(1) {
-            let (embedder, rx) = (embedder.clone(), rx.clone());
+            let (shared, rx) = (shared.clone(), rx.clone());
             std::thread::Builder::new()
                 .name(format!("vloc-embed-{i}"))
-                .spawn(move || worker(embedder.as_ref(), &rx, max_batch.max(1), max_wait))
+                .spawn(move || worker(&shared, &rx, max_batch.max(1), max_wait))
                 .expect("spawn an embedding thread");
         }
-        Self { tx, capacity: capacity.max(1) }
+        Self { tx, capacity: capacity.max(1), shared }
     }
 
     /// Queue an image; the returned receiver yields its embedding.
     pub fn submit(&self, image: RgbImage) -> Result<tokio::sync::oneshot::Receiver<Result<Embedded, String>>, BatchError> {
         let (reply, rx) = tokio::sync::oneshot::channel();
+        self.shared.queued.fetch_add(1, Ordering::SeqCst);
         match self.tx.try_send(Job { image, enqueued: Instant::now(), reply }) {
             Ok(()) => Ok(rx),
-            Err(TrySendError::Full(_)) => Err(BatchError::Full(self.capacity)),
-            Err(TrySendError::Disconnected(_)) => Err(BatchError::Stopped),
+            Err(e) => {
+                self.shared.queued.fetch_sub(1, Ordering::SeqCst);
+                Err(match e {
+                    TrySendError::Full(_) => BatchError::Full(self.capacity),
+                    TrySendError::Disconnected(_) => BatchError::Stopped,
+                })
+            }
         }
     }
 
+    /// A free forward slot, if no image is waiting for one.
+    fn idle_slot(&self) -> Option<Slot<'_>> {
+        let s = &self.shared;
+        // `then`, not `then_some`: an eagerly built guard would be dropped on failure and give
+        // back a slot that was never taken.
+        (s.queued.load(Ordering::SeqCst) == 0 && s.slots.try_take()).then(|| Slot(&s.slots))
+    }
+
+    /// The forward pass of one image on this thread, in a slot already taken.
+    fn run_inline(&self, image: RgbImage, _slot: Slot<'_>, enqueued: Instant) -> Result<Embedded, BatchError> {
+        let start = Instant::now();
+        let result = self.shared.embedder.embed_batch(std::slice::from_ref(&image));
+        drop(image);
+        let forward_ms = start.elapsed().as_secs_f64() * 1e3;
+        metrics::histogram!("vloc_embed_batch_size").record(1.0);
+        let mut d = check_batch(result, 1).map_err(BatchError::Failed)?;
+        let descriptor = d.pop().expect("one descriptor");
+        Ok(Embedded { descriptor, queue_ms: start.duration_since(enqueued).as_secs_f64() * 1e3, forward_ms, batch_size: 1 })
+    }
+
+    /// The embedding of one image: run inline when the extractor is idle (see the module doc),
+    /// otherwise queued for the next batch.
     pub async fn embed(&self, image: RgbImage) -> Result<Embedded, BatchError> {
+        let enqueued = Instant::now();
+        if may_block_in_place() {
+            if let Some(slot) = self.idle_slot() {
+                return tokio::task::block_in_place(move || self.run_inline(image, slot, enqueued));
+            }
+        }
         let rx = self.submit(image)?;
         rx.await.map_err(|_| BatchError::Stopped)?.map_err(BatchError::Failed)
     }
 
-    /// Blocking variant for synchronous callers (agents running on a blocking thread).
+    /// Blocking variant for synchronous callers (agents running on a blocking thread): inline
+    /// when the extractor is idle, as [`embed`](Self::embed).
     pub fn embed_blocking(&self, image: RgbImage) -> Result<Embedded, BatchError> {
+        let enqueued = Instant::now();
+        if let Some(slot) = self.idle_slot() {
+            return self.run_inline(image, slot, enqueued);
+        }
         let rx = self.submit(image)?;
         rx.blocking_recv().map_err(|_| BatchError::Stopped)?.map_err(BatchError::Failed)
     }
@@ -123,36 +241,36 @@ fn next_batch<T>(rx: &Receiver<T>, first: T, max_batch: usize, max_wait: Duratio
     batch
 }
 
-fn worker(embedder: &dyn Embedder, rx: &Mutex<Receiver<Job>>, max_batch: usize, max_wait: Duration) {
+fn worker(shared: &Shared, rx: &Mutex<Receiver<Job>>, max_batch: usize, max_wait: Duration) {
     // Reused across batches: the image vector would otherwise be reallocated on every batch.
     let mut images: Vec<RgbImage> = Vec::with_capacity(max_batch);
     loop {
-        // The queue is held only while taking a batch, not while running it.
-        let mut jobs = {
+        // The queue is held only while taking a batch, not while running it. The slot is taken
+        // before the batch is formed, so images that arrive while an inline pass holds the last
+        // slot join this batch.
+        let (mut jobs, _slot) = {
             let Ok(rx) = rx.lock() else { return };
             let Ok(first) = rx.recv() else { return };
-            next_batch(&rx, first, max_batch, max_wait)
+            shared.slots.take();
+            let slot = Slot(&shared.slots);
+            let jobs = next_batch(&rx, first, max_batch, max_wait);
+            shared.queued.fetch_sub(jobs.len(), Ordering::SeqCst);
+            (jobs, slot)
         };
         let start = Instant::now();
         images.clear();
         images.extend(jobs.iter_mut().map(|j| std::mem::take(&mut j.image)));
-        let result = embedder.embed_batch(&images);
+        let result = shared.embedder.embed_batch(&images);
         // Free the decoded pixels on this thread now rather than keeping the last batch alive.
         images.clear();
         let forward_ms = start.elapsed().as_secs_f64() * 1e3;
         let n = jobs.len();
         metrics::histogram!("vloc_embed_batch_size").record(n as f64);
-        match result {
-            Ok(descs) if descs.len() == n => {
+        match check_batch(result, n) {
+            Ok(descs) => {
                 for (job, descriptor) in jobs.into_iter().zip(descs) {
                     let queue_ms = start.duration_since(job.enqueued).as_secs_f64() * 1e3;
                     let _ = job.reply.send(Ok(Embedded { descriptor, queue_ms, forward_ms, batch_size: n }));
-                }
-            }
-            Ok(descs) => {
-                let msg = format!("the extractor returned {} descriptors for {n} images", descs.len());
-                for job in jobs {
-                    let _ = job.reply.send(Err(msg.clone()));
                 }
             }
             Err(msg) => {
@@ -167,6 +285,7 @@ fn worker(embedder: &dyn Embedder, rx: &Mutex<Receiver<Job>>, max_batch: usize, 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::sync::atomic::AtomicUsize;
     use std::sync::mpsc::{channel, Sender};
 
     /// Records each batch's size; optionally blocks each batch until released.
@@ -269,6 +388,76 @@ mod tests {
         // Connected and empty: a lone item is returned at once, window or not.
         let (_tx2, rx2) = sync_channel::<u32>(8);
         assert_eq!(next_batch(&rx2, 9, 8, Duration::from_secs(3600)), vec![9]);
+    }
+
+    /// Counts forward passes in flight (the maximum seen) and which threads ran them.
+    #[derive(Default)]
+    struct Counting {
+        now: AtomicUsize,
+        max: AtomicUsize,
+        on_workers: AtomicUsize,
+        elsewhere: AtomicUsize,
+        sizes: Mutex<Vec<usize>>,
+    }
+
+    impl Embedder for Counting {
+        fn embed_batch(&self, images: &[RgbImage]) -> Result<Vec<Vec<f32>>, String> {
+            let n = self.now.fetch_add(1, Ordering::SeqCst) + 1;
+            self.max.fetch_max(n, Ordering::SeqCst);
+            let on_worker = std::thread::current().name().is_some_and(|t| t.starts_with("vloc-embed-"));
+            (if on_worker { &self.on_workers } else { &self.elsewhere }).fetch_add(1, Ordering::SeqCst);
+            self.sizes.lock().unwrap().push(images.len());
+            std::thread::sleep(Duration::from_millis(3));
+            self.now.fetch_sub(1, Ordering::SeqCst);
+            Ok(images.iter().map(|i| vec![i.width() as f32]).collect())
+        }
+    }
+
+    // An idle extractor runs a lone image on the caller's thread (no hand-off to a worker).
+    #[test]
+    fn an_idle_extractor_runs_the_image_inline() {
+        let f = Arc::new(Counting::default());
+        let b = Batcher::start(f.clone(), 8, Duration::ZERO, 16, 2);
+        let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).build().unwrap();
+        for w in 1..=3u32 {
+            let e = rt.block_on(b.embed(RgbImage::new(w, 1))).unwrap();
+            assert_eq!((e.descriptor, e.batch_size), (vec![w as f32], 1));
+        }
+        assert_eq!(b.embed_blocking(RgbImage::new(9, 1)).unwrap().descriptor, vec![9.0]);
+        assert_eq!((f.elsewhere.load(Ordering::SeqCst), f.on_workers.load(Ordering::SeqCst)), (4, 0));
+        // A current-thread runtime cannot block in place: the image goes through the queue.
+        let ct = tokio::runtime::Builder::new_current_thread().build().unwrap();
+        assert_eq!(ct.block_on(b.embed(RgbImage::new(5, 1))).unwrap().descriptor, vec![5.0]);
+        assert_eq!(f.on_workers.load(Ordering::SeqCst), 1);
+    }
+
+    // Under load (inline and queued passes mixed) no more than `workers` passes run at once,
+    // every image gets its own descriptor, and queued images are batched.
+    #[test]
+    fn inline_and_queued_passes_share_the_worker_bound() {
+        for workers in [1usize, 2] {
+            let f = Arc::new(Counting::default());
+            let b = Batcher::start(f.clone(), 4, Duration::ZERO, 64, workers);
+            let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+            let got: Vec<Vec<f32>> = rt.block_on(async {
+                let tasks: Vec<_> = (1..=40u32)
+                    .map(|w| {
+                        let b = b.clone();
+                        tokio::spawn(async move { b.embed(RgbImage::new(w, 1)).await.unwrap().descriptor })
+                    })
+                    .collect();
+                let mut out = Vec::new();
+                for t in tasks {
+                    out.push(t.await.unwrap());
+                }
+                out
+            });
+            assert_eq!(got, (1..=40).map(|w| vec![w as f32]).collect::<Vec<_>>());
+            assert!(f.max.load(Ordering::SeqCst) <= workers, "{} passes at once with {workers} slots", f.max.load(Ordering::SeqCst));
+            let sizes = f.sizes.lock().unwrap();
+            assert_eq!(sizes.iter().sum::<usize>(), 40);
+            assert!(sizes.iter().any(|&n| n > 1), "no batch formed: {sizes:?}");
+        }
     }
 
     #[test]

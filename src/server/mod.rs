@@ -1,9 +1,11 @@
 //! `vloc serve`: the localization baseline behind HTTP (axum).
 //!
 //! Handlers (`routes`) only parse requests and call the operations of `service`, which call the
-//! library (`localize`, `map`, `plan`, `agents`). Feature extraction runs on a dedicated thread
-//! with micro-batching (`batcher`); searches and planning run on tokio's blocking pool, so the
-//! async runtime (and `/healthz`) never waits for the CPU-heavy work.
+//! library (`localize`, `map`, `plan`, `agents`). Feature extraction runs on dedicated threads
+//! with micro-batching (`batcher`), or, when the extractor is idle, on the request's own thread
+//! inside `block_in_place` (the runtime moves its other tasks elsewhere); large searches and
+//! planning run on tokio's blocking pool, so the async runtime (and `/healthz`) never waits for
+//! the CPU-heavy work.
 
 pub mod batcher;
 pub mod bench;
@@ -44,7 +46,8 @@ pub struct ServeConfig {
     pub batch_wait: Duration,
     /// Images that may wait for extraction before requests get 503.
     pub queue: usize,
-    /// Extraction worker threads (batches in flight at once). Two by default: one batch-1
+    /// Extraction worker threads, and forward passes in flight at once (inline ones included,
+    /// see `batcher`). Two by default: one batch-1
     /// forward pass keeps ~1.1 of 2 cores busy (CPU 42 ms for 38 ms wall), so a second batch in
     /// flight fills the gaps at no extra CPU per request (`vloc bench serve --embed-workers 1/2`).
     pub embed_workers: usize,
