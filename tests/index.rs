@@ -420,3 +420,39 @@ fn cli_index_info_verify_and_errors() {
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("not a vloc index"), "{err}");
 }
+
+/// The 8-bit search from its definition (public pieces only): per-row integer dots of the codes,
+/// the best `rescore` rows, re-scored in f32, sorted by similarity then id.
+fn scan8_reference(idx: &PlaceIndex, q: &[f32], k: usize, rescore: usize) -> Vec<(usize, f32)> {
+    let (quant, codes) = idx.scan8_codes();
+    let qc = quant.encode(q);
+    let scores: Vec<i32> = codes.chunks_exact(idx.dim()).map(|row| index::sq8::dot_i8(row, &qc)).collect();
+    let mut hits: Vec<(usize, f32)> = index::sq8::top_k_i32(&scores, rescore.max(k)).into_iter().map(|id| (id, index::exact::dot(idx.descriptor(id), q))).collect();
+    hits.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+    hits.truncate(k);
+    hits
+}
+
+// The scan kernels (VNNI / AVX-512BW, four rows per pass, masked tails) give the search exactly
+// the hits of the per-row definition, at dimensions with every kind of tail and at row counts
+// around the four-row blocks.
+#[test]
+fn the_8bit_scan_equals_its_per_row_definition() {
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let model = ModelInfo { name: "synthetic".into(), weights_sha256: String::new(), preprocessing: String::new() };
+    for dim in [3usize, 64, 100, 1280, 1283] {
+        for n in [1usize, 3, 4, 5, 9, 130] {
+            let data: Vec<f32> = (0..n * dim).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+            let entries: Vec<PosedImage> = (0..n).map(|i| PosedImage { image: format!("{i}"), pose: Pose::new(i as f64, 0.0, 0.0, 0.0), line: 0 }).collect();
+            let idx = PlaceIndex::from_parts(model.clone(), dim, data, entries, None).unwrap();
+            for _ in 0..4 {
+                let mut q: Vec<f32> = (0..dim).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+                index::normalize(&mut q, "query").unwrap();
+                for (k, rescore) in [(1, 1), (3, 8), (10, 64)] {
+                    let got: Vec<(usize, f32)> = idx.search_normalized(&q, k, SearchMode::Scan8 { rescore }).into_iter().map(|h| (h.id, h.similarity)).collect();
+                    assert_eq!(got, scan8_reference(&idx, &q, k, rescore), "dim {dim}, n {n}, k {k}, rescore {rescore}");
+                }
+            }
+        }
+    }
+}

@@ -358,3 +358,50 @@ fn bad_input_corpus_gets_4xx_envelopes_and_the_server_keeps_answering() {
     assert_eq!(v["state"], 3);
     assert_eq!(s.state.episodes.len(), 1);
 }
+
+// Concurrent /localize requests mix passes run inline (an idle extractor) with queued, batched
+// ones: every client gets its own view's state, with the similarity a lone request gets.
+#[test]
+fn concurrent_localize_requests_get_the_answers_of_lone_ones() {
+    if !weights_present() {
+        return;
+    }
+    let s = start(|cfg| cfg.embed_workers = 1);
+    let c = client();
+    let states: Vec<u64> = vec![1, 4, 7, 10, 13, 16];
+    // Lone requests first (the extractor is idle: inline passes of one image).
+    let lone: Vec<(u64, f64)> = states
+        .iter()
+        .map(|&st| {
+            let v: serde_json::Value = post_image(&c, &s.url("/localize?k=1"), png(&view(st)), "image/png").json().unwrap();
+            assert_eq!(v["timing_ms"]["batch_size"], 1, "{v}");
+            (v["state"].as_u64().unwrap(), v["matches"][0]["similarity"].as_f64().unwrap())
+        })
+        .collect();
+    assert_eq!(lone.iter().map(|l| l.0).collect::<Vec<_>>(), states);
+    let url = s.url("/localize?k=1");
+    let batches: Vec<u64> = std::thread::scope(|sc| {
+        let handles: Vec<_> = (0..12)
+            .map(|i| {
+                let (url, states, lone) = (url.clone(), &states, &lone);
+                sc.spawn(move || {
+                    let c = client();
+                    let mut sizes = Vec::new();
+                    for r in 0..3 {
+                        let j = (i + r) % states.len();
+                        let v: serde_json::Value = post_image(&c, &url, png(&view(states[j])), "image/png").json().unwrap();
+                        assert_eq!(v["state"].as_u64(), Some(states[j]), "{v}");
+                        let sim = v["matches"][0]["similarity"].as_f64().unwrap();
+                        assert!((sim - lone[j].1).abs() < 1e-4, "similarity {sim} under load vs {} alone", lone[j].1);
+                        sizes.push(v["timing_ms"]["batch_size"].as_u64().unwrap());
+                    }
+                    sizes
+                })
+            })
+            .collect();
+        handles.into_iter().flat_map(|h| h.join().unwrap()).collect()
+    });
+    assert_eq!(batches.len(), 36);
+    assert!(batches.iter().any(|&b| b > 1), "12 concurrent clients on one slot never formed a batch: {batches:?}");
+    assert_eq!(c.get(s.url("/healthz")).send().unwrap().status(), 200);
+}
