@@ -184,6 +184,7 @@ pub async fn serve_on(
 ) -> anyhow::Result<()> {
     use axum::serve::ListenerExt;
     let sweeper = episodes::spawn_sweeper(state.clone());
+    let upkeep = spawn_metrics_upkeep(state.metrics.clone());
     let app = routes::router(state);
     // TCP_NODELAY: a response (or a client's request) written in more than one segment must not
     // wait for the peer's delayed ACK (Nagle + delayed ACK = a ~40 ms stall per request; that was
@@ -195,7 +196,21 @@ pub async fn serve_on(
     });
     let r = axum::serve(listener, app).with_graceful_shutdown(shutdown).await;
     sweeper.abort();
+    upkeep.abort();
     r.context("server error")
+}
+
+/// The Prometheus recorder keeps every histogram sample until it is drained, which `/metrics`
+/// does only when scraped; `install_recorder` leaves the periodic drain to the caller. Without
+/// it an unscraped server grows by ~60 bytes per request (seven samples) for ever.
+fn spawn_metrics_upkeep(handle: metrics_exporter_prometheus::PrometheusHandle) -> tokio::task::JoinHandle<()> {
+    tokio::spawn(async move {
+        let mut tick = tokio::time::interval(Duration::from_secs(5));
+        loop {
+            tick.tick().await;
+            handle.run_upkeep();
+        }
+    })
 }
 
 async fn shutdown_signal() {
