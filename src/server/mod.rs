@@ -1,9 +1,11 @@
 //! `vloc serve`: the localization baseline behind HTTP (axum).
 //!
 //! Handlers (`routes`) only parse requests and call the operations of `service`, which call the
-//! library (`localize`, `map`, `plan`, `agents`). Feature extraction runs on a dedicated thread
-//! with micro-batching (`batcher`); searches and planning run on tokio's blocking pool, so the
-//! async runtime (and `/healthz`) never waits for the CPU-heavy work.
+//! library (`localize`, `map`, `plan`, `agents`). Feature extraction runs on dedicated threads
+//! with micro-batching (`batcher`), or, when the extractor is idle, on the request's own thread
+//! inside `block_in_place` (the runtime moves its other tasks elsewhere); large searches and
+//! planning run on tokio's blocking pool, so the async runtime (and `/healthz`) never waits for
+//! the CPU-heavy work.
 
 pub mod batcher;
 pub mod bench;
@@ -44,7 +46,8 @@ pub struct ServeConfig {
     pub batch_wait: Duration,
     /// Images that may wait for extraction before requests get 503.
     pub queue: usize,
-    /// Extraction worker threads (batches in flight at once). Two by default: one batch-1
+    /// Extraction worker threads, and forward passes in flight at once (inline ones included,
+    /// see `batcher`). Two by default: one batch-1
     /// forward pass keeps ~1.1 of 2 cores busy (CPU 42 ms for 38 ms wall), so a second batch in
     /// flight fills the gaps at no extra CPU per request (`vloc bench serve --embed-workers 1/2`).
     pub embed_workers: usize,
@@ -181,6 +184,7 @@ pub async fn serve_on(
 ) -> anyhow::Result<()> {
     use axum::serve::ListenerExt;
     let sweeper = episodes::spawn_sweeper(state.clone());
+    let upkeep = spawn_metrics_upkeep(state.metrics.clone());
     let app = routes::router(state);
     // TCP_NODELAY: a response (or a client's request) written in more than one segment must not
     // wait for the peer's delayed ACK (Nagle + delayed ACK = a ~40 ms stall per request; that was
@@ -192,7 +196,21 @@ pub async fn serve_on(
     });
     let r = axum::serve(listener, app).with_graceful_shutdown(shutdown).await;
     sweeper.abort();
+    upkeep.abort();
     r.context("server error")
+}
+
+/// The Prometheus recorder keeps every histogram sample until it is drained, which `/metrics`
+/// does only when scraped; `install_recorder` leaves the periodic drain to the caller. Without
+/// it an unscraped server grows by ~60 bytes per request (seven samples) for ever.
+fn spawn_metrics_upkeep(handle: metrics_exporter_prometheus::PrometheusHandle) -> tokio::task::JoinHandle<()> {
+    tokio::spawn(async move {
+        let mut tick = tokio::time::interval(Duration::from_secs(5));
+        loop {
+            tick.tick().await;
+            handle.run_upkeep();
+        }
+    })
 }
 
 async fn shutdown_signal() {
