@@ -247,7 +247,13 @@ pub struct EfficientNetLite {
     blocks: Vec<MbConv>,
     head: Pointwise,
     fc: Linear,
+    /// Buffers of passes through the early blocks (they grow to the 112x112x96 map: 14 MB).
     scratch: super::ScratchPool<Scratch>,
+    /// Buffers of batched 7x7 tails (a group's or an uneven batch's): kept apart so that a tail
+    /// never takes, and grows, a set sized for the early blocks. With one pool the sets were
+    /// handed out in whatever order the threads finished, and a set first used by a tail could
+    /// be grown to 14 MB minutes later: RSS rose in 4.6 MiB steps during the service soak.
+    tail_scratch: super::ScratchPool<Scratch>,
     pub config: Config,
 }
 
@@ -270,7 +276,7 @@ impl EfficientNetLite {
         let (w, b) = fold_bn(&w, vb.pp("_bn1"), eps)?;
         let head = Pointwise::new(&w, &b, Act::Relu6)?;
         let fc = candle_nn::linear(config.head, config.num_classes, vb.pp("_fc"))?;
-        Ok(Self { stem, blocks, head, fc, scratch: Default::default(), config })
+        Ok(Self { stem, blocks, head, fc, scratch: Default::default(), tail_scratch: Default::default(), config })
     }
 
     /// `(n, 3, h, w)` normalised input -> `(n, 1280)` pooled head features (the descriptor, before L2).
@@ -320,7 +326,7 @@ impl EfficientNetLite {
             // `m` images -> `m` pooled rows on one thread: each image's early blocks, then the
             // tail over the group at once.
             let group = |x: &[f32], m: usize, o: &mut [f32]| {
-                let mut g = self.scratch.take();
+                let mut g = self.tail_scratch.take();
                 grow(&mut g.a, m * per);
                 let mut s = self.scratch.take();
                 for i in 0..m {
@@ -329,7 +335,7 @@ impl EfficientNetLite {
                 }
                 self.scratch.put(s);
                 self.tail(&mut g, m, hw, split, false, o);
-                self.scratch.put(g);
+                self.tail_scratch.put(g);
             };
             if n % threads == 0 {
                 // One group of images per thread, everything single-threaded inside: no
@@ -340,7 +346,7 @@ impl EfficientNetLite {
             } else {
                 // Uneven batches: the early blocks one image per thread, the tail over the whole
                 // batch with each layer spread over the pool.
-                let mut batch = self.scratch.take();
+                let mut batch = self.tail_scratch.take();
                 grow(&mut batch.a, n * per);
                 batch.a[..n * per].par_chunks_mut(per).zip(data.par_chunks(img)).for_each(|(o, x)| {
                     let mut s = self.scratch.take();
@@ -349,7 +355,7 @@ impl EfficientNetLite {
                     self.scratch.put(s);
                 });
                 self.tail(&mut batch, n, hw, split, true, &mut out);
-                self.scratch.put(batch);
+                self.tail_scratch.put(batch);
             }
         }
         out
