@@ -154,7 +154,7 @@ impl MbConv {
     fn run_banded(&self, s: &mut Scratch, (h, w): (usize, usize), rows: usize, par: bool) {
         let (oh, ow) = self.depthwise.out_size(h, w);
         let (cin, mid, cout) = (self.cin(), self.depthwise.channels(), self.project.cout());
-        grow(&mut s.b, oh * ow * cout);
+        s.b.grow(oh * ow * cout);
         let Scratch { a, b, .. } = s;
         let a: &[f32] = a;
         let out = SendPtr(b.as_mut_ptr());
@@ -168,13 +168,13 @@ impl MbConv {
                 let (e, d) = &mut *g;
                 let src: &[f32] = match &self.expand {
                     Some(ex) => {
-                        grow(e, need.len() * w * mid);
+                        e.grow(need.len() * w * mid);
                         ex.run(x, need.len() * w, e, None, false);
                         e
                     }
                     None => x,
                 };
-                grow(d, oy.len() * ow * mid);
+                d.grow(oy.len() * ow * mid);
                 self.depthwise.run_rows(src, need.start, (h, w), oy.clone(), d, false);
                 // SAFETY: band i writes only output rows `oy` of `s.b` (grown to oh x ow x cout above).
                 let o = unsafe { std::slice::from_raw_parts_mut(out.0.add(oy.start * ow * cout), oy.len() * ow * cout) };
@@ -192,21 +192,21 @@ impl MbConv {
         let dw_in: &[f32] = match &self.expand {
             Some(e) => {
                 let _s = profile::span("pointwise", || format!("expand {h}x{w} {}->{mid}", e.cin()));
-                grow(&mut s.b, p * mid);
+                s.b.grow(p * mid);
                 e.run(&s.a, p, &mut s.b, None, par);
                 &s.b
             }
             None => &s.a,
         };
         let (oh, ow) = self.depthwise.out_size(h, w);
-        grow(&mut s.c, n * oh * ow * mid);
+        s.c.grow(n * oh * ow * mid);
         {
             let _s = profile::span("depthwise", || format!("dw k{} s{} {h}x{w} {mid}", self.depthwise.k(), self.depthwise.stride()));
             self.depthwise.run_images(dw_in, n, (h, w), &mut s.c, par);
         }
         let op = n * oh * ow;
         let cout = self.project.cout();
-        grow(&mut s.b, op * cout);
+        s.b.grow(op * cout);
         {
             let _s = profile::span("pointwise", || format!("project {mid}->{cout}{}", if self.skip { " +skip" } else { "" }));
             self.project.run(&s.c, op, &mut s.b, self.skip.then_some(&s.a[..]), par);
@@ -226,9 +226,6 @@ thread_local! {
     static BAND: RefCell<(AlignedBuf, AlignedBuf)> = RefCell::new(Default::default());
 }
 
-fn grow(v: &mut AlignedBuf, n: usize) {
-    v.grow(n);
-}
 
 /// Activation buffers of one image in flight: `a` the block input/output, `b` the expanded map (and
 /// the next output), `c` the depthwise output. Reused across forward passes (a fresh 14 MB per
@@ -327,7 +324,7 @@ impl EfficientNetLite {
             // tail over the group at once.
             let group = |x: &[f32], m: usize, o: &mut [f32]| {
                 let mut g = self.tail_scratch.take();
-                grow(&mut g.a, m * per);
+                g.a.grow(m * per);
                 let mut s = self.scratch.take();
                 for i in 0..m {
                     self.early(&mut s, &x[i * img..(i + 1) * img], (h, w), split, false);
@@ -337,17 +334,16 @@ impl EfficientNetLite {
                 self.tail(&mut g, m, hw, split, false, o);
                 self.tail_scratch.put(g);
             };
-            if n % threads == 0 {
+            if let Some(m) = super::images_per_thread(n) {
                 // One group of images per thread, everything single-threaded inside: no
                 // fork-join per layer, and a group's tail maps (4 x 7x7x1152 at batch 8: 0.9 MB)
                 // stay in its core's L2 where the whole batch's (1.8 MB per thread) did not.
-                let m = n / threads;
                 out.par_chunks_mut(m * d).zip(data.par_chunks(m * img)).for_each(|(o, x)| group(x, m, o));
             } else {
                 // Uneven batches: the early blocks one image per thread, the tail over the whole
                 // batch with each layer spread over the pool.
                 let mut batch = self.tail_scratch.take();
-                grow(&mut batch.a, n * per);
+                batch.a.grow(n * per);
                 batch.a[..n * per].par_chunks_mut(per).zip(data.par_chunks(img)).for_each(|(o, x)| {
                     let mut s = self.scratch.take();
                     self.early(&mut s, x, (h, w), split, false);
@@ -364,7 +360,7 @@ impl EfficientNetLite {
     /// Stem and blocks `..upto` of one NCHW image `[3, h, w]` into `s.a`; returns the map size.
     fn early(&self, s: &mut Scratch, x: &[f32], (h, w): (usize, usize), upto: usize, par: bool) -> (usize, usize) {
         let (mut hh, mut ww) = self.stem.out_size(h, w);
-        grow(&mut s.a, hh * ww * self.stem.cout());
+        s.a.grow(hh * ww * self.stem.cout());
         {
             let _s = profile::span("stem", || "stem conv 3x3 s2".into());
             self.stem.run(x, h, w, &mut s.a, par);
@@ -384,7 +380,7 @@ impl EfficientNetLite {
         }
         let p = hh * ww;
         let d = self.head.cout();
-        grow(&mut s.b, n * p * d);
+        s.b.grow(n * p * d);
         {
             let _s = profile::span("pointwise", || format!("head 1x1 {}->{}", self.head.cin(), d));
             self.head.run(&s.a, n * p, &mut s.b, None, par);

@@ -211,9 +211,7 @@ impl MaeEncoder {
         // A batch that splits evenly over the pool runs as one group of images per thread, each
         // group's layers single-threaded (see `fused::serial`); other batches (1 image, or 3 on
         // 2 threads) share every kernel across the pool, which keeps all threads busy.
-        let threads = rayon::current_num_threads();
-        if threads > 1 && n >= threads && n % threads == 0 {
-            let per = n / threads;
+        if let Some(per) = super::images_per_thread(n) {
             buf.par_chunks_mut(per * nt * d).for_each(|g| super::fused::serial(|| run(g, per)));
         } else {
             run(&mut buf, n);

@@ -56,6 +56,14 @@ impl<T> std::fmt::Debug for ScratchPool<T> {
     }
 }
 
+/// Images per pool thread when a batch of `n` splits evenly over two or more threads (the models
+/// then run one group of images per thread, single-threaded inside); `None` otherwise (one image,
+/// or e.g. 3 on 2 threads), where every kernel is shared across the pool to keep all threads busy.
+pub(crate) fn images_per_thread(n: usize) -> Option<usize> {
+    let threads = rayon::current_num_threads();
+    (threads > 1 && n >= threads && n.is_multiple_of(threads)).then(|| n / threads)
+}
+
 pub use preprocess::{for_model as preprocess_for, Preprocess};
 
 /// The default extractor of the project (its weights are obtainable on every machine).

@@ -128,8 +128,7 @@ pub fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
             return Ok(f(&v[a..b]));
         }
     }
-    let v: Vec<f32> = t.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
-    Ok(f(&v))
+    Ok(f(&to_vec(t)?))
 }
 
 fn to_vec(t: &Tensor) -> Result<Vec<f32>> {
