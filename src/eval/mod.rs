@@ -11,6 +11,7 @@ pub mod metrics;
 pub mod nav;
 pub mod plots;
 pub mod prepare;
+pub mod provenance;
 pub mod report;
 
 #[derive(Debug, thiserror::Error)]

@@ -699,6 +699,10 @@ pub struct NavRun {
     pub memo: Option<MemoStats>,
     pub sampling_s: f64,
     pub notes: Vec<String>,
+    /// One line per agent: what it uses (map, database, data, ground truth).
+    pub descriptions: Vec<super::provenance::AgentDescription>,
+    /// How much of the episodes the learned agents' training data holds (IG-Net protocol).
+    pub overlap: Option<super::provenance::TrainingOverlap>,
 }
 
 /// Run every agent of `cfg` on the same episodes of the prepared environment.
@@ -786,5 +790,7 @@ pub fn run(env: &PreparedEnv, cfg: &NavConfig) -> Result<NavRun, EvalError> {
         memo,
         sampling_s,
         notes,
+        descriptions: Vec::new(),
+        overlap: None,
     })
 }
