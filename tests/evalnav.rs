@@ -225,3 +225,44 @@ fn cli_bad_env_agent_and_episode_file_exit_2_with_clear_errors() {
     }
     assert!(!out.exists(), "nothing written on bad input");
 }
+
+/// The harness tells an agent nothing of its success test: every agent, driven over the same
+/// episodes once by a harness that ends them as the protocol says and once by one that runs
+/// them all to the step limit, takes the same actions wherever both ran. Agents are made fresh
+/// for each harness so that nothing carries over.
+#[test]
+fn agents_act_the_same_whether_or_not_the_harness_would_end_the_episode() {
+    use vloc::eval::nav::{build_agent, run_episode_with, AgentContext, EndRule};
+    if !have_venv() || !have_weights() {
+        return;
+    }
+    let settings = small_ignet();
+    let sampled = run(env(), &config(settings.clone(), &["oracle"])).unwrap();
+    let export = vloc::dataset::export::ExportDir::open(&env().export_dir).unwrap();
+    let mut grid = vloc::env::GridEnv::open(&env().export_dir).unwrap();
+    let mut cx = AgentContext::new(&export, &settings, env(), vloc::features::DEFAULT_MODEL, false);
+    let states: Vec<(usize, usize)> = sampled
+        .set
+        .episodes
+        .iter()
+        .map(|ep| (export.state_of_pose(&ep.start_pose()).unwrap(), export.state_of_pose(&ep.goal_pose()).unwrap()))
+        .collect();
+    for spec in ["lb", "lb-markov", "lb-offline", "lb-markov-offline", "random", "oracle"] {
+        let mut ends = build_agent(spec, &mut cx).unwrap();
+        let mut runs_on = build_agent(spec, &mut cx).unwrap();
+        let mut ended_early = 0;
+        for (ep, &(s, g)) in sampled.set.episodes.iter().zip(&states) {
+            let a = run_episode_with(&mut grid, &mut ends, ep, s, g, &settings, EndRule::Protocol);
+            let b = run_episode_with(&mut grid, &mut runs_on, ep, s, g, &settings, EndRule::StepLimit);
+            assert!(a.error.is_none() && b.error.is_none(), "{spec}: {:?} {:?}", a.error, b.error);
+            assert_eq!(b.actions.len(), settings.max_steps as usize, "{spec}: the second harness runs to the limit");
+            assert_eq!(a.actions[..], b.actions[..a.actions.len()], "{spec} on {}: the actions differ", ep.episode_id);
+            assert_eq!(a.outcome, b.outcome, "{spec} on {}: the same walk scores the same", ep.episode_id);
+            ended_early += usize::from(a.actions.len() < b.actions.len());
+        }
+        // The comparison means something only where the first harness did end early.
+        if spec == "oracle" || spec == "lb-markov" {
+            assert!(ended_early > 0, "{spec}: no episode ended early");
+        }
+    }
+}

@@ -6,7 +6,7 @@ use image::RgbImage;
 use std::path::Path;
 use std::process::Command;
 use std::sync::atomic::{AtomicUsize, Ordering};
-use vloc::agents::{Agent, Observation};
+use vloc::agents::{Agent, Goal, Percept};
 use vloc::features::{FeatureError, FeatureExtractor};
 use vloc::ignet::cache::{cache_path, embeddings};
 use vloc::ignet::{IgNetAgent, IgNetAgentOptions};
@@ -180,12 +180,12 @@ fn train_cli_writes_checkpoint_and_curves_and_the_agent_acts() {
     let run = |stop: f64| -> (Vec<vloc::Action>, Vec<bool>) {
         let mut a = IgNetAgent::load(&out, IgNetAgentOptions { stop_distance_m: stop, ..Default::default() }).unwrap();
         assert_eq!(a.name(), "ignet-small");
-        a.reset(&Observation { image: &goal, pose: None }).unwrap();
+        a.reset(&Goal { image: &goal, state_pose: None }).unwrap();
         assert!(!a.declares_arrival(), "no arrival before the first step");
         let mut acts = Vec::new();
         let mut arrived = Vec::new();
         for o in obs.iter().chain(obs.iter()) {
-            acts.push(a.act(&Observation { image: o, pose: None }, true).unwrap());
+            acts.push(a.act(&Percept { image: o, moved: true }).unwrap());
             let d = a.predicted_distance_m().expect("path-length checkpoint predicts metres");
             assert_eq!(a.declares_arrival(), d <= stop);
             arrived.push(a.declares_arrival());

@@ -8,7 +8,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::collections::HashSet;
 use std::sync::Arc;
-use vloc::agents::{Agent, Hypothesis, LbAgent, LbConfig, Observation, OracleAgent, PoseSource};
+use vloc::agents::{Agent, Goal, Hypothesis, LbAgent, LbConfig, OracleAgent, Percept, PoseSource, PrivilegedAgent};
 use vloc::dataset::export::ExportDir;
 use vloc::env::{Env, GridEnv};
 use vloc::geometry::Action;
@@ -88,24 +88,37 @@ fn offline_graph_holds_only_observed_moves() {
     assert_eq!(forward, observed.len());
 }
 
-/// One episode in `GridEnv`; returns (reached the goal cell, steps). The LB agent never sees a
-/// true pose: it is given `None`.
-fn episode(env: &mut GridEnv, agent: &mut dyn Agent, start: usize, goal: usize, max_steps: usize, show_pose: bool) -> (bool, usize) {
+/// One episode in `GridEnv`; returns (reached the goal cell, steps). The goal is given as its
+/// state (Rosano et al.'s protocol: target states); a robot agent gets percepts only.
+fn episode(env: &mut GridEnv, agent: &mut dyn Agent, start: usize, goal: usize, max_steps: usize) -> (bool, usize) {
     let goal_cell = env.export().states[goal].cell;
     let goal_img = env.reset_state(goal).unwrap().observation;
     let goal_pose = env.export().states[goal].pose;
-    // The goal's pose is given to every agent (Rosano et al.'s protocol: target states); only
-    // the oracle is shown the current pose.
-    agent.reset(&Observation { image: &goal_img, pose: Some(goal_pose) }).unwrap();
+    agent.reset(&Goal { image: &goal_img, state_pose: Some(goal_pose) }).unwrap();
     let mut step = env.reset_state(start).unwrap();
-    let mut ok = true;
+    let mut moved = true;
     for t in 0..max_steps {
         if env.export().states[env.state()].cell == goal_cell {
             return (true, t);
         }
-        let a = agent.act(&Observation { image: &step.observation, pose: show_pose.then_some(step.pose) }, ok).unwrap();
+        let a = agent.act(&Percept { image: &step.observation, moved }).unwrap();
         step = env.step(a).unwrap();
-        ok = !step.blocked;
+        moved = !step.blocked;
+    }
+    (env.export().states[env.state()].cell == goal_cell, max_steps)
+}
+
+/// The oracle's episode: it reads the true pose.
+fn oracle_episode(env: &mut GridEnv, oracle: &mut OracleAgent, start: usize, goal: usize, max_steps: usize) -> (bool, usize) {
+    let goal_cell = env.export().states[goal].cell;
+    oracle.reset(env.export().states[goal].pose).unwrap();
+    let mut step = env.reset_state(start).unwrap();
+    for t in 0..max_steps {
+        if env.export().states[env.state()].cell == goal_cell {
+            return (true, t);
+        }
+        let a = oracle.act(step.pose).unwrap();
+        step = env.step(a).unwrap();
     }
     (env.export().states[env.state()].cell == goal_cell, max_steps)
 }
@@ -123,8 +136,8 @@ fn closed_loop_lb_agent_with_the_real_localizer_reaches_its_goals() {
     let extractor = vloc::features::load("efficientnet-lite0", None).unwrap();
     let index = build_from_set(&e.loc_set().unwrap(), extractor.as_ref(), &BuildOptions { progress: false, ..Default::default() }).unwrap();
     let loc = Memo { inner: Localizer::new(index, extractor).unwrap(), cache: Default::default() };
-    let mut lb = LbAgent::new(graph.clone(), &loc, LbConfig { actions: Action::IGNET.to_vec(), seed: 3, goal_from_pose: true, ..Default::default() });
-    let mut printed = LbAgent::new(graph.clone(), &loc, LbConfig { actions: Action::IGNET.to_vec(), seed: 3, goal_from_pose: true, ..LbConfig::rosano() });
+    let mut lb = LbAgent::new(graph.clone(), &loc, LbConfig { actions: Action::IGNET.to_vec(), seed: 3, ..LbConfig::markov() });
+    let mut printed = LbAgent::new(graph.clone(), &loc, LbConfig { actions: Action::IGNET.to_vec(), seed: 3, ..LbConfig::printed() });
     let mut printed_reached = 0;
     let mut oracle = OracleAgent::new(graph.clone());
     let mut rng = ChaCha8Rng::seed_from_u64(21);
@@ -139,14 +152,14 @@ fn closed_loop_lb_agent_with_the_real_localizer_reaches_its_goals() {
                 break (a, b, p.actions.len());
             }
         };
-        let (ok, steps) = episode(&mut env, &mut lb, start, goal, MAX_STEPS, false);
+        let (ok, steps) = episode(&mut env, &mut lb, start, goal, MAX_STEPS);
         eprintln!("LB {start} -> {goal}: reached {ok} in {steps} steps (optimal {optimal}), {} re-plans", lb.replans().len());
         reached += usize::from(ok);
         lb_steps += steps;
-        let (ok, steps) = episode(&mut env, &mut printed, start, goal, MAX_STEPS, false);
+        let (ok, steps) = episode(&mut env, &mut printed, start, goal, MAX_STEPS);
         eprintln!("printed LB {start} -> {goal}: reached {ok} in {steps} steps");
         printed_reached += usize::from(ok);
-        let (ok, steps) = episode(&mut env, &mut oracle, start, goal, MAX_STEPS, true);
+        let (ok, steps) = oracle_episode(&mut env, &mut oracle, start, goal, MAX_STEPS);
         assert!(ok, "the oracle must reach {goal} from {start}");
         assert!(steps <= optimal, "the oracle reaches the goal cell no later than the goal state");
         or_steps += steps;

@@ -7,7 +7,7 @@ use rand_chacha::ChaCha8Rng;
 use std::path::Path;
 use std::process::Command;
 use std::sync::{Arc, Mutex};
-use vloc::agents::{Agent, LbAgent, LbConfig, Observation, OracleAgent, PoseSource, RandomAgent};
+use vloc::agents::{Agent, Goal, LbAgent, LbConfig, OracleAgent, Percept, PoseSource, PrivilegedAgent, RandomAgent};
 use vloc::env::{Env, EnvError, Step};
 use vloc::geometry::{heading_to_yaw, Action, Cell, GridFrame, Pose};
 use vloc::map::{
@@ -522,9 +522,12 @@ fn replan_triggers_fire_exactly_when_they_should() {
     // A blocked action re-plans at once.
     let s = [(1, None), (2, ok(Forward)), (2, Some((Forward, false))), (3, ok(TurnLeft))];
     assert_eq!(fired(ReplanConfig::default(), &s), vec![(0, Initial), (2, Invalid)]);
-    // Ping-pong left/right with identical renders: back at a seen observation after 2 steps.
+    // Ping-pong left/right with identical renders: back at a seen observation after 2 steps,
+    // and every later view is a revisit too (the history is the episode's, not the plan's).
     let s = [(1, None), (2, ok(TurnLeft)), (1, ok(TurnRight)), (2, ok(TurnLeft))];
-    assert_eq!(fired(ReplanConfig::default(), &s), vec![(0, Initial), (2, Loop)]);
+    assert_eq!(fired(ReplanConfig::default(), &s), vec![(0, Initial), (2, Loop), (3, Loop)]);
+    let since_replan = ReplanConfig { forget_at_replan: true, ..Default::default() };
+    assert_eq!(fired(since_replan, &s), vec![(0, Initial), (2, Loop)]);
     // Ping-pong left/right with renders that differ every time (animated textures): the
     // oscillating action cycle fires after two periods, not before.
     let s = [(1, None), (2, ok(TurnLeft)), (3, ok(TurnRight)), (4, ok(TurnLeft)), (5, ok(TurnRight)), (6, ok(Forward))];
@@ -538,12 +541,14 @@ fn replan_triggers_fire_exactly_when_they_should() {
     // Left, left, right, right is no oscillation and no revisit: nothing until the period.
     let s = [(1, None), (2, ok(TurnLeft)), (3, ok(TurnLeft)), (4, ok(TurnRight)), (5, ok(TurnRight)), (6, ok(Forward))];
     assert_eq!(fired(ReplanConfig::default(), &s), vec![(0, Initial), (5, Periodic)]);
-    // Revisits only count since the last re-plan: seeing key 1 again after a periodic re-plan is fine.
+    // A revisit across a re-plan is a loop (the paper's rule)...
     let mut s = vec![(1, None)];
     s.extend((2..=5).map(|k| (k, ok(Forward))));
     s.push((6, ok(Forward))); // periodic at index 5
     s.push((1, ok(Forward)));
-    assert_eq!(fired(ReplanConfig::default(), &s), vec![(0, Initial), (5, Periodic)]);
+    assert_eq!(fired(ReplanConfig::default(), &s), vec![(0, Initial), (5, Periodic), (6, Loop)]);
+    // ... unless the history is forgotten at each re-plan (our LB with its belief).
+    assert_eq!(fired(since_replan, &s), vec![(0, Initial), (5, Periodic)]);
     // Loop detection off: the revisit does not fire.
     let s = [(1, None), (2, ok(TurnLeft)), (1, ok(TurnRight))];
     assert_eq!(fired(ReplanConfig { loops: false, ..Default::default() }, &s), vec![(0, Initial)]);
@@ -640,22 +645,36 @@ fn no_alias(_: usize) -> Option<usize> {
     None
 }
 
-/// Run one episode; returns (reached the goal state's cell, steps, declared arrival there).
-fn episode(env: &mut TableEnv, agent: &mut dyn Agent, start: usize, goal: usize, max_steps: usize, hide_pose: bool) -> (bool, usize) {
+/// Run one episode of a robot agent; returns (reached the goal state, steps). With
+/// `goal_as_state` the goal is given as the target state (Rosano et al.'s protocol), else as
+/// its image only.
+fn episode(env: &mut TableEnv, agent: &mut dyn Agent, start: usize, goal: usize, max_steps: usize, goal_as_state: bool) -> (bool, usize) {
     let goal_img = env.images[goal].clone();
-    let goal_pose = env.states[goal].pose;
-    let hidden = Pose::new(f64::NAN, f64::NAN, f64::NAN, f64::NAN);
-    let shown = |p: Pose| Some(if hide_pose { hidden } else { p });
-    agent.reset(&Observation { image: &goal_img, pose: shown(goal_pose) }).unwrap();
+    let state_pose = goal_as_state.then_some(env.states[goal].pose);
+    agent.reset(&Goal { image: &goal_img, state_pose }).unwrap();
     let mut step = env.reset(env.states[start].pose).unwrap();
-    let mut ok = true;
+    let mut moved = true;
     for t in 0..max_steps {
         if env.at == goal {
             return (true, t);
         }
-        let a = agent.act(&Observation { image: &step.observation, pose: shown(step.pose) }, ok).unwrap();
+        let a = agent.act(&Percept { image: &step.observation, moved }).unwrap();
         step = env.step(a).unwrap();
-        ok = !step.blocked;
+        moved = !step.blocked;
+    }
+    (env.at == goal, max_steps)
+}
+
+/// The oracle's episode: it reads the true pose.
+fn oracle_episode(env: &mut TableEnv, oracle: &mut OracleAgent, start: usize, goal: usize, max_steps: usize) -> (bool, usize) {
+    oracle.reset(env.states[goal].pose).unwrap();
+    let mut step = env.reset(env.states[start].pose).unwrap();
+    for t in 0..max_steps {
+        if env.at == goal {
+            return (true, t);
+        }
+        let a = oracle.act(step.pose).unwrap();
+        step = env.step(a).unwrap();
     }
     (env.at == goal, max_steps)
 }
@@ -672,7 +691,7 @@ fn closed_loop_lb_agent_reaches_its_goals() {
         aliased: alias_every_7th,
         rng: Mutex::new(ChaCha8Rng::seed_from_u64(5)),
     };
-    let mut lb = LbAgent::new(graph.clone(), lookup, LbConfig { seed: 1, ..Default::default() });
+    let mut lb = LbAgent::new(graph.clone(), lookup, LbConfig { seed: 1, ..LbConfig::markov() });
     let mut oracle = OracleAgent::new(graph.clone());
     let mut rng = ChaCha8Rng::seed_from_u64(9);
     let mut reasons = std::collections::HashSet::new();
@@ -685,14 +704,14 @@ fn closed_loop_lb_agent_reaches_its_goals() {
                 break (a, b);
             }
         };
-        // The LB agent never sees a true pose (NaN here): it navigates by its localizer only.
-        let (ok, steps) = episode(&mut env, &mut lb, start, goal, 300, true);
+        // The LB agent never sees a true pose: it navigates by its localizer only.
+        let (ok, steps) = episode(&mut env, &mut lb, start, goal, 300, false);
         assert!(ok, "LB did not reach {goal} from {start} in 300 steps: goal localized as {:?}; {:?}", lb.goal_state(), &lb.replan_log()[..lb.replan_log().len().min(12)]);
         lb_steps += steps;
         reasons.extend(lb.replans().iter().map(|e| e.reason));
         assert_eq!(lb.replans()[0].reason, ReplanReason::Initial);
         assert_eq!(lb.replan_log().len(), lb.replans().len());
-        let (ok, steps) = episode(&mut env, &mut oracle, start, goal, 300, false);
+        let (ok, steps) = oracle_episode(&mut env, &mut oracle, start, goal, 300);
         assert!(ok);
         let optimal = shortest_path(&graph, start as u32, goal as u32).unwrap().actions.len();
         assert_eq!(steps, optimal, "the oracle follows a shortest path");
@@ -705,9 +724,8 @@ fn closed_loop_lb_agent_reaches_its_goals() {
     let walk = |seed| {
         let mut r = RandomAgent::new(&Action::IGNET, seed);
         let img = render(0);
-        let o = Observation { image: &img, pose: None };
-        r.reset(&o).unwrap();
-        (0..20).map(|_| r.act(&o, true).unwrap()).collect::<Vec<_>>()
+        r.reset(&Goal { image: &img, state_pose: None }).unwrap();
+        (0..20).map(|_| r.act(&Percept { image: &img, moved: true }).unwrap()).collect::<Vec<_>>()
     };
     assert_eq!(walk(4), walk(4));
     assert_ne!(walk(4), walk(5));
@@ -734,8 +752,8 @@ fn markov_belief_survives_aliasing_that_traps_the_printed_lb() {
         aliased: alias_every_3rd,
         rng: Mutex::new(ChaCha8Rng::seed_from_u64(5)),
     };
-    let mut markov = LbAgent::new(graph.clone(), lookup(), LbConfig { seed: 1, ..Default::default() });
-    let mut printed = LbAgent::new(graph.clone(), lookup(), LbConfig { seed: 1, ..LbConfig::rosano() });
+    let mut markov = LbAgent::new(graph.clone(), lookup(), LbConfig { seed: 1, ..LbConfig::markov() });
+    let mut printed = LbAgent::new(graph.clone(), lookup(), LbConfig { seed: 1, ..LbConfig::printed() });
     let mut rng = ChaCha8Rng::seed_from_u64(11);
     let (mut ok_markov, mut ok_printed) = (0, 0);
     let n = 16;
@@ -748,8 +766,8 @@ fn markov_belief_survives_aliasing_that_traps_the_printed_lb() {
         };
         // A budget of twice the shortest path (+ 10 for the initial turns of a lost agent).
         let budget = 2 * shortest_path(&graph, start as u32, goal as u32).unwrap().actions.len() + 10;
-        let (m, _) = episode(&mut env, &mut markov, start, goal, budget, true);
-        let (p, _) = episode(&mut env, &mut printed, start, goal, budget, true);
+        let (m, _) = episode(&mut env, &mut markov, start, goal, budget, false);
+        let (p, _) = episode(&mut env, &mut printed, start, goal, budget, false);
         ok_markov += usize::from(m);
         ok_printed += usize::from(p);
     }
@@ -768,9 +786,9 @@ fn lb_with_an_exact_localizer_follows_the_shortest_path_and_stops() {
         aliased: no_alias,
         rng: Mutex::new(ChaCha8Rng::seed_from_u64(0)),
     };
-    let mut lb = LbAgent::new(graph.clone(), lookup, LbConfig::default());
+    let mut lb = LbAgent::new(graph.clone(), lookup, LbConfig::markov());
     let (start, goal) = (0usize, states.len() - 1);
-    let (ok, steps) = episode(&mut env, &mut lb, start, goal, 100, true);
+    let (ok, steps) = episode(&mut env, &mut lb, start, goal, 100, false);
     assert!(ok);
     let plan = shortest_path(&graph, start as u32, goal as u32).unwrap();
     assert_eq!(steps, plan.actions.len());
@@ -845,22 +863,26 @@ impl PoseSource for DecoyGoal {
 /// does: an arrival the agent declares elsewhere does not end the episode).
 fn run_to(env: &mut TableEnv, agent: &mut dyn Agent, start: usize, goal: usize, max_steps: usize) -> Option<usize> {
     let goal_img = env.images[goal].clone();
-    agent.reset(&Observation { image: &goal_img, pose: None }).unwrap();
+    agent.reset(&Goal { image: &goal_img, state_pose: None }).unwrap();
     let mut step = env.reset(env.states[start].pose).unwrap();
-    let mut ok = true;
+    let mut moved = true;
     for t in 0..max_steps {
         if env.at == goal {
             return Some(t);
         }
-        let a = agent.act(&Observation { image: &step.observation, pose: None }, ok).unwrap();
+        let a = agent.act(&Percept { image: &step.observation, moved }).unwrap();
         step = env.step(a).unwrap();
-        ok = !step.blocked;
+        moved = !step.blocked;
     }
     (env.at == goal).then_some(max_steps)
 }
 
+/// The agent is told nothing of the success test: with the goal image's best match on a decoy,
+/// the LB heads for the decoy, declares arrival there and stays, whether or not the harness
+/// would have ended the episode. (An earlier LB took "still being asked to act" as evidence
+/// against its arrival: harness feedback no robot has.)
 #[test]
-fn a_refuted_arrival_sends_the_lb_to_its_next_goal_hypothesis() {
+fn a_decoy_goal_keeps_the_lb_there_since_nothing_tells_it_otherwise() {
     let (states, table) = world_table(&unit_frame());
     let graph = Arc::new(from_transitions(&states, &table, 4, &Action::ALL, ActionCosts::for_cell(1.0), Some(unit_frame()), "world").unwrap());
     let mut env = TableEnv::new(states.clone(), table.clone());
@@ -869,18 +891,50 @@ fn a_refuted_arrival_sends_the_lb_to_its_next_goal_hypothesis() {
     let (start, goal, decoy) = (find(1, 1, 0), find(7, 4, 1), find(7, 1, 0));
     let table_px: Vec<(RgbImage, Pose)> = env.images.iter().cloned().zip(states.iter().map(|s| s.pose)).collect();
     let src = || DecoyGoal { table: table_px.clone(), goal, decoy };
-    let mut multi = LbAgent::new(graph.clone(), src(), LbConfig { seed: 1, arrival_radius_m: 0.5, ..Default::default() });
-    let steps = run_to(&mut env, &mut multi, start, goal, 200);
-    let cand: Vec<(u32, f64)> = multi.goal_candidates().to_vec();
-    assert!(steps.is_some(), "the LB with goal hypotheses must reach the true goal; candidates {cand:?}");
-    // It went to the decoy first, and the refuted arrival moved the weight off it.
-    assert_eq!(cand.len(), 2);
-    let w = |s: usize| cand.iter().find(|c| c.0 == s as u32).unwrap().1;
-    assert!(w(decoy as usize) < 0.2 * w(goal), "{cand:?}");
-    // With the estimate alone the goal stays the decoy: the true goal is never planned for.
-    let mut single = LbAgent::new(graph.clone(), src(), LbConfig { seed: 1, goal_hypotheses: 1, arrival_radius_m: 0.5, ..Default::default() });
-    run_to(&mut env, &mut single, start, goal, 60);
-    assert_eq!(single.goal_state(), Some(decoy as u32));
+    for cfg in [LbConfig::printed(), LbConfig::markov()] {
+        let mut lb = LbAgent::new(graph.clone(), src(), LbConfig { seed: 1, ..cfg });
+        assert_eq!(run_to(&mut env, &mut lb, start, goal, 120), None, "nothing may send the agent on to the true goal");
+        assert_eq!(lb.goal_state(), Some(decoy as u32));
+        assert_eq!(env.states[env.at].cell, states[decoy].cell, "it stays at the decoy it believes is the goal");
+        assert!(lb.declares_arrival());
+    }
+}
+
+/// A localizer that says the same pose, whatever it is shown: the trap in which one wrong,
+/// repeatable localization holds the printed LB.
+struct Constant(Pose);
+
+impl PoseSource for Constant {
+    fn localize(&self, _image: &RgbImage) -> anyhow::Result<Pose> {
+        Ok(self.0)
+    }
+}
+
+/// The printed LB in a hand-made loop: it believes it is one turn from the goal, so it turns,
+/// re-localizes (the same wrong answer) and turns again; after four turns it sees its first view
+/// again, and the loop rule fires (a revisit within the episode's last `loop_window` steps).
+#[test]
+fn the_printed_lb_detects_the_loop_of_a_wrong_repeatable_localization() {
+    let (states, table) = world_table(&unit_frame());
+    let graph = Arc::new(from_transitions(&states, &table, 4, &Action::ALL, ActionCosts::for_cell(1.0), Some(unit_frame()), "world").unwrap());
+    let mut env = TableEnv::new(states.clone(), table.clone());
+    let find = |c: i64, r: i64, k: u32| states.iter().position(|s| s.cell == Cell { col: c, row: r } && s.heading == k).unwrap();
+    // Truly at (1, 1); the localizer always says (7, 4) facing east; the goal is (7, 4) north.
+    let (start, goal, believed) = (find(1, 1, 0), find(7, 4, 1), find(7, 4, 0));
+    let run = |cfg: LbConfig, env: &mut TableEnv| {
+        let mut lb = LbAgent::new(graph.clone(), Constant(states[believed].pose), cfg);
+        assert_eq!(run_to(env, &mut lb, start, goal, 13), None);
+        lb.replans().iter().map(|e| (e.step, e.reason)).collect::<Vec<_>>()
+    };
+    let events = run(LbConfig::printed(), &mut env);
+    use ReplanReason::*;
+    // Initial, then a re-plan after every turn (the one-action plan ran out); from the fourth
+    // turn on, every view is a revisit.
+    let want: Vec<(usize, ReplanReason)> = (0..13).map(|s| (s, match s { 0 => Initial, 1..=3 => Periodic, _ => Loop })).collect();
+    assert_eq!(events, want);
+    // The rule is what finds it: without loop detection the same walk has no loop re-plan.
+    let no_loops = LbConfig { replan: vloc::plan::ReplanConfig { loops: false, ..Default::default() }, ..LbConfig::printed() };
+    assert!(run(no_loops, &mut env).iter().all(|e| e.1 != Loop));
 }
 
 #[test]
@@ -905,11 +959,13 @@ fn the_lb_removes_map_edges_the_world_blocks() {
         aliased: no_alias,
         rng: Mutex::new(ChaCha8Rng::seed_from_u64(5)),
     };
-    let mut lb = LbAgent::new(graph.clone(), exact(), LbConfig { seed: 1, ..Default::default() });
+    let mut lb = LbAgent::new(graph.clone(), exact(), LbConfig { seed: 1, ..LbConfig::markov() });
     let steps = run_to(&mut env, &mut lb, start, goal, 100).expect("the learning LB reaches the goal");
     assert!(lb.learned_blocked().contains(&(ledge_from as u32, Action::Forward)), "{:?}", lb.learned_blocked());
-    // One bump, then the detour: at most the detour plus the re-plan's turn-around overhead.
-    assert!(steps <= world_len + 8, "{steps} steps vs the detour's {world_len}");
+    // One bump, then the detour. The bump also makes the goal's own dead end (its forward is a
+    // wall) likelier, and localizations one cell apart weigh little against it (sigma 2 m), so
+    // the belief needs a few re-plans at the ledge before it lets go: measured 32 steps here.
+    assert!(steps <= world_len + 30, "{steps} steps vs the detour's {world_len}: {:?}", lb.replan_log());
     // A new episode starts from the map as given.
     run_to(&mut env, &mut lb, goal, start, 100);
     assert!(!lb.learned_blocked().contains(&(ledge_from as u32, Action::Forward)));

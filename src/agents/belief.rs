@@ -113,26 +113,6 @@ impl MarkovBelief {
         &self.params
     }
 
-    /// Probability that the agent stands within `radius` metres of `at` (planar).
-    pub fn mass_within(&self, graph: &NavGraph, at: &crate::geometry::Pose, radius: f64) -> f64 {
-        let r = radius + 1e-9;
-        self.p.iter().enumerate().filter(|&(s, _)| graph.state(s as StateId).pose.planar_distance(at) <= r).map(|(_, p)| p).sum()
-    }
-
-    /// Negative evidence: the agent is not within `radius` of the goal, whose place is one of
-    /// `places` with the given probabilities (e.g. it believed it had arrived and the episode
-    /// went on). Each state keeps the goal probability farther than `radius` from it, at least
-    /// `mismatch`. One place at radius 0 refutes that place's cell (every heading).
-    pub fn refute_near(&mut self, graph: &NavGraph, places: &[(crate::geometry::Pose, f64)], radius: f64) {
-        let (m, r) = (self.params.mismatch, radius + 1e-9);
-        for (s, p) in self.p.iter_mut().enumerate() {
-            let at = graph.state(s as StateId).pose;
-            let near: f64 = places.iter().filter(|(g, _)| g.planar_distance(&at) <= r).map(|(_, w)| w).sum();
-            *p *= (1.0 - near).max(m);
-        }
-        self.normalize();
-    }
-
     /// The most probable state and its probability.
     pub fn best(&self) -> (StateId, f64) {
         let (i, &p) = self.p.iter().enumerate().fold((0, &f64::MIN), |a, b| if *b.1 > *a.1 { b } else { a });
@@ -220,44 +200,6 @@ mod tests {
         b.observe(&g, &[]);
         b.observe(&g, &[Hypothesis { pose: Pose::new(0.5, 0.5, 0.0, 0.0), weight: 0.0 }]);
         assert_eq!(b.probabilities(), &before[..]);
-    }
-
-    #[test]
-    fn refuting_a_cell_moves_the_belief_off_it() {
-        let g = corridor(4);
-        let mut b = MarkovBelief::uniform(&g, exact());
-        b.observe(&g, &[Hypothesis { pose: Pose::new(1.5, 0.5, 0.0, 0.0), weight: 1.0 }]);
-        assert_eq!(b.best().0, 1);
-        let at1 = g.state(1).pose;
-        assert!((b.mass_within(&g, &at1, 0.0) - b.probabilities()[1]).abs() < 1e-15);
-        let before = b.probabilities().to_vec();
-        b.refute_near(&g, &[(at1, 1.0)], 0.0);
-        assert_ne!(b.best().0, 1);
-        assert!((b.probabilities().iter().sum::<f64>() - 1.0).abs() < 1e-12);
-        // Exactly Bayes with the mismatch floor: state 1 keeps `mismatch` of its mass, the rest
-        // keep theirs, then the whole is normalised.
-        let want: Vec<f64> = before.iter().enumerate().map(|(i, &p)| if i == 1 { p * 0.05 } else { p }).collect();
-        let z: f64 = want.iter().sum();
-        for (got, w) in b.probabilities().iter().zip(&want) {
-            assert!((got - w / z).abs() < 1e-12);
-        }
-    }
-
-    #[test]
-    fn refuting_a_disc_weighs_by_the_goal_mass_inside() {
-        let g = corridor(10);
-        let mut b = MarkovBelief::uniform(&g, exact());
-        // The goal is at cell 2 (0.6) or cell 8 (0.4); "not within 1.5 m of it".
-        let places = [(g.state(2).pose, 0.6), (g.state(8).pose, 0.4)];
-        b.refute_near(&g, &places, 1.5);
-        let p = b.probabilities();
-        // Cells 1-3 keep 0.4 of their mass, 7-9 keep 0.6, the others all of it.
-        let keep = |i: usize| match i { 1..=3 => 0.4, 7..=9 => 0.6, _ => 1.0 };
-        let z: f64 = (0..10).map(keep).sum();
-        for (i, &v) in p.iter().enumerate() {
-            assert!((v - keep(i) / z).abs() < 1e-12, "{i}: {p:?}");
-        }
-        assert!((b.mass_within(&g, &g.state(5).pose, 0.5) - 1.0 / z).abs() < 1e-12);
     }
 
     #[test]

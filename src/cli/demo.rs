@@ -4,7 +4,7 @@
 //! 1. `vloc doom export` of the map into `data/<wad>-<map>` (+ `static-maps/<wad>-<map>`);
 //! 2. `vloc index build` of its localization images (`loc/`) into `index/<wad>-<map>`;
 //! 3. `vloc eval localization` of a seeded sample of grid-state views against that index;
-//! 4. a short `vloc eval nav --protocol ignet` comparison (lb, lb-offline, oracle, random) on
+//! 4. a short `vloc eval nav --protocol ignet` comparison (lb, lb-markov, oracle, random) on
 //!    the same export and index, into `reports/demo`.
 //!
 //! After it, `vloc serve` (no arguments) serves that index and map.
@@ -104,7 +104,7 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
             // The export and index of stages 1-2, whatever their settings.
             env: format!("grid:{}", out.display()),
             protocol: "ignet".into(),
-            agents: "lb,lb-offline,oracle,random".into(),
+            agents: "lb,lb-markov,oracle,random".into(),
             episodes: Some(a.compare_episodes),
             seed: Some(a.seed),
             episodes_file: None,

@@ -13,8 +13,10 @@ pub struct NavArgs {
     /// grid states, 4 actions, goal state within 100 steps, episodes up to 5000 steps).
     #[arg(long)]
     pub protocol: String,
-    /// Comma-separated agent specs: lb, lb-offline, oracle, random.
-    #[arg(long, default_value = "lb,lb-offline,oracle,random")]
+    /// Comma-separated agent specs: lb (Rosano et al.'s LB as printed), lb-markov (ours),
+    /// lb-offline and lb-markov-offline (IG-Net's data only), ignet[:PATH], ignet-noaux[:PATH],
+    /// oracle, random.
+    #[arg(long, default_value = "lb,lb-markov,oracle,random")]
     pub agents: String,
     /// Episodes per difficulty bin (ignet, default 50) or in total (rosano, default 100).
     #[arg(long)]

@@ -72,7 +72,7 @@ pub enum Command {
 pub enum EvalCmd {
     /// Localization accuracy of an index on a posed query set (both estimators, HNSW vs exact).
     Localization(index::EvalLocalizationArgs),
-    /// Comparison run of navigation agents (lb, lb-offline, oracle, random) on the same saved
+    /// Comparison run of navigation agents (lb, lb-markov, lb-offline, ignet, oracle, random...) on the same saved
     /// episodes under the IG-Net or Rosano protocol; paper-layout reports and plots.
     Nav(eval::NavArgs),
 }

@@ -399,6 +399,32 @@ impl ExportDir {
         Ok(PosedImageSet::load(&self.root.join("offline").join("positions"))?)
     }
 
+    /// IG-Net's training data as one posed-image set rooted at `offline/`: the position samples
+    /// (`positions/...`) and every trajectory frame, with their poses. It is written once as
+    /// `offline/poses.csv` (rewritten, atomically, only when its content would change), so that
+    /// an index of it records the database it was built from like any other set. The LB agents
+    /// given only IG-Net's data localize against it.
+    pub fn offline_database(&self) -> Result<PosedImageSet, ExportError> {
+        let root = self.root.join("offline");
+        let mut csv = String::from("image,x,y,z,yaw_deg\n");
+        let row = |csv: &mut String, image: &str, p: &Pose| {
+            csv.push_str(&format!("{image},{},{},{},{}\n", p.x, p.y, p.z, p.yaw_deg()));
+        };
+        for e in &self.positions_set()?.entries {
+            row(&mut csv, &format!("positions/{}", e.image), &e.pose);
+        }
+        for t in self.trajectories()? {
+            for st in &t.steps {
+                row(&mut csv, &st.image, &st.pose);
+            }
+        }
+        let path = root.join(crate::dataset::POSES_FILE);
+        if std::fs::read(&path).ok().as_deref() != Some(csv.as_bytes()) {
+            crate::util::write_atomic(&path, csv.as_bytes()).map_err(|e| ExportError::Io { path: path.display().to_string(), source: e })?;
+        }
+        Ok(PosedImageSet::load(&root)?)
+    }
+
     /// `offline/trajectories.csv`, grouped and validated: steps contiguous from 0, states known,
     /// every row but the last of a trajectory has an action and the last has none.
     pub fn trajectories(&self) -> Result<Vec<Trajectory>, ExportError> {

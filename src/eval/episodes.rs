@@ -75,6 +75,9 @@ pub struct Goal {
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeInfo {
+    /// habitat-lab's DistanceToGoal at reset: the geodesic distance in metres from the start
+    /// to the nearest state inside the success region (IG-Net protocol: within the radius of
+    /// the goal position; Rosano: the goal state itself). SPL-geo divides by it.
     pub geodesic_distance: Option<f64>,
     pub euclidean_distance: f64,
     /// IG-Net bin, or absent under the Rosano protocol.
@@ -204,6 +207,18 @@ pub fn sample_ignet(
     s: &IgnetSampling,
     oracle: impl Fn(&Candidate, &Candidate) -> Option<(u32, f64)>,
 ) -> Result<EpisodeSet, BinTooSparse> {
+    sample_ignet_held_out(candidates, s, |_, _| true, oracle)
+}
+
+/// `sample_ignet` with a held-out rule: a drawn pair of the right bin is kept only when
+/// `held_out(start, goal)` (e.g. not on one training trajectory), before the oracle filter.
+/// Refused pairs do not count as the oracle's rejections.
+pub fn sample_ignet_held_out(
+    candidates: &[Candidate],
+    s: &IgnetSampling,
+    held_out: impl Fn(&Candidate, &Candidate) -> bool,
+    oracle: impl Fn(&Candidate, &Candidate) -> Option<(u32, f64)>,
+) -> Result<EpisodeSet, BinTooSparse> {
     let mut rng = ChaCha8Rng::seed_from_u64(s.seed);
     let mut episodes = Vec::new();
     let mut rejected = std::collections::BTreeMap::new();
@@ -228,7 +243,7 @@ pub fn sample_ignet(
             let a = &candidates[rng.random_range(0..candidates.len())];
             let b = &candidates[rng.random_range(0..candidates.len())];
             let d = a.pose.planar_distance(&b.pose);
-            if Difficulty::of_distance_in(d, s.bin_edges_m) != Some(bin) {
+            if Difficulty::of_distance_in(d, s.bin_edges_m) != Some(bin) || !held_out(a, b) {
                 continue;
             }
             match oracle(a, b) {

@@ -9,16 +9,17 @@
 //! wall time, and the outcome that `metrics` scores. An agent error ends that episode as a
 //! failure with the error kept: failures are counted, never dropped.
 
-use super::episodes::{sample_ignet, sample_rosano, Candidate, Difficulty, Episode, EpisodeSet, IgnetSampling, RosanoSampling};
+use super::episodes::{sample_ignet_held_out, sample_rosano, Candidate, Difficulty, Episode, EpisodeSet, IgnetSampling, RosanoSampling};
 use super::metrics::EpisodeOutcome;
-use super::prepare::{ensure_index, PreparedEnv};
+use super::prepare::{ensure_index, ensure_index_of, PreparedEnv};
+use super::provenance::{AgentDescription, OverlapBin, TrainingOverlap};
 use super::EvalError;
-use crate::agents::{image_fingerprint, Agent, Hypothesis, LbAgent, LbConfig, Observation, OracleAgent, PoseSource, RandomAgent};
+use crate::agents::{hypotheses_of, image_fingerprint, Agent, Goal, Hypothesis, LbAgent, LbConfig, OracleAgent, Percept, PoseSource, PrivilegedAgent, RandomAgent};
 use crate::dataset::export::ExportDir;
 use crate::env::GridEnv;
 use crate::env::Env;
 use crate::geometry::{Action, Pose};
-use crate::localize::Localizer;
+use crate::localize::{Estimator, Localizer, Match, PoseEstimate};
 use crate::map::{from_export, from_export_offline, from_static_map, MapGraphOptions, NavGraph, StateId, StaticMap};
 use crate::plan::{GoalTree, ReplanReason};
 use image::RgbImage;
@@ -125,54 +126,60 @@ impl NavSettings {
     }
 }
 
-/// A pose source that remembers its answer (the ranked hypotheses, estimate first) per image
-/// fingerprint. `GridEnv` shows one image per state, so a revisited state (or the same state seen
-/// by another agent) costs no forward pass; the results are identical to calling the inner source
-/// every time. It keeps the hypotheses, not only the estimate: the LB's Markov belief weighs all
-/// of the top-k at each re-plan, and its goal is the set of the goal image's hypotheses.
-pub struct MemoSource<P> {
-    inner: P,
-    cache: Mutex<HashMap<u64, Arc<[Hypothesis]>>>,
+/// The localizer of a run, memoized per image fingerprint: it keeps the ranked matches of each
+/// image (one forward pass and one search), from which every agent's estimator makes its pose.
+/// `GridEnv` shows one image per state, so a revisited state, or the same state seen by another
+/// agent, costs nothing; the answers are identical to calling the localizer every time.
+pub struct MemoSource {
+    localizer: Localizer,
+    cache: Mutex<HashMap<u64, Arc<[Match]>>>,
+    /// Refined estimates (the costly estimator) by image fingerprint.
+    refined: Mutex<HashMap<u64, PoseEstimate>>,
     hits: AtomicU64,
     misses: AtomicU64,
 }
 
-impl<P: PoseSource> MemoSource<P> {
-    pub fn new(inner: P) -> Self {
-        MemoSource { inner, cache: Mutex::new(HashMap::new()), hits: AtomicU64::new(0), misses: AtomicU64::new(0) }
+impl MemoSource {
+    pub fn new(localizer: Localizer) -> Self {
+        MemoSource { localizer, cache: Mutex::new(HashMap::new()), refined: Mutex::new(HashMap::new()), hits: AtomicU64::new(0), misses: AtomicU64::new(0) }
     }
-    /// The hypotheses (estimate first) and whether they came from the memo.
-    pub fn hypotheses_memo(&self, image: &RgbImage) -> anyhow::Result<(Arc<[Hypothesis]>, bool)> {
+    /// The `refine` estimator is available (the database has depth).
+    pub fn can_refine(&self) -> bool {
+        self.localizer.refiner.is_some()
+    }
+    /// The ranked matches of `image` and whether they came from the memo.
+    pub fn matches_memo(&self, image: &RgbImage) -> anyhow::Result<(Arc<[Match]>, bool)> {
         let key = image_fingerprint(image);
-        if let Some(h) = self.cache.lock().expect("memo").get(&key) {
+        if let Some(m) = self.cache.lock().expect("memo").get(&key) {
             self.hits.fetch_add(1, Ordering::Relaxed);
-            return Ok((h.clone(), true));
+            return Ok((m.clone(), true));
         }
         // Errors are not memoized: the next call tries again.
-        let h: Arc<[Hypothesis]> = self.inner.hypotheses(image)?.into();
-        if h.is_empty() {
-            anyhow::bail!("the localizer returned no pose hypothesis");
+        let d = self.localizer.embed(std::slice::from_ref(image))?;
+        let m: Arc<[Match]> = self.localizer.matches(&d[0], self.localizer.k, self.localizer.mode)?.into();
+        if m.is_empty() {
+            anyhow::bail!("the localizer returned no match");
         }
-        self.cache.lock().expect("memo").insert(key, h.clone());
+        self.cache.lock().expect("memo").insert(key, m.clone());
         self.misses.fetch_add(1, Ordering::Relaxed);
-        Ok((h, false))
+        Ok((m, false))
     }
-    /// The estimate and whether it came from the memo.
-    pub fn localize_memo(&self, image: &RgbImage) -> anyhow::Result<(Pose, bool)> {
-        let (h, hit) = self.hypotheses_memo(image)?;
-        Ok((h[0].pose, hit))
+    /// The estimate of `estimator` from memoized matches (refined estimates memoized too).
+    pub fn estimate(&self, image: &RgbImage, estimator: Estimator) -> anyhow::Result<(PoseEstimate, bool)> {
+        let (m, hit) = self.matches_memo(image)?;
+        if estimator != Estimator::Refine {
+            return Ok((self.localizer.estimate_matches(Some(image), m.to_vec(), estimator)?, hit));
+        }
+        let key = image_fingerprint(image);
+        if let Some(e) = self.refined.lock().expect("memo").get(&key) {
+            return Ok((e.clone(), hit));
+        }
+        let e = self.localizer.estimate_matches(Some(image), m.to_vec(), estimator)?;
+        self.refined.lock().expect("memo").insert(key, e.clone());
+        Ok((e, hit))
     }
     pub fn stats(&self) -> MemoStats {
         MemoStats::new(self.hits.load(Ordering::Relaxed), self.misses.load(Ordering::Relaxed))
-    }
-}
-
-impl<P: PoseSource> PoseSource for MemoSource<P> {
-    fn localize(&self, image: &RgbImage) -> anyhow::Result<Pose> {
-        Ok(self.localize_memo(image)?.0)
-    }
-    fn hypotheses(&self, image: &RgbImage) -> anyhow::Result<Vec<Hypothesis>> {
-        Ok(self.hypotheses_memo(image)?.0.to_vec())
     }
 }
 
@@ -192,7 +199,7 @@ impl MemoStats {
 }
 
 /// What an agent's localizer answered during the current step (drained by the runner), with
-/// per-agent memo counters.
+/// per-agent memo counters. The harness reads it to score the estimates; the agent never does.
 #[derive(Default)]
 pub struct LocProbe {
     log: Mutex<Vec<Pose>>,
@@ -209,45 +216,83 @@ impl LocProbe {
     }
 }
 
-/// The LB agents' pose source: the shared memoized localizer, recording every answer.
+/// A localizing agent's pose source: the run's memoized localizer with the agent's estimator,
+/// recording every answer for the report.
 struct ProbedSource {
-    memo: Arc<MemoSource<Localizer>>,
+    memo: Arc<MemoSource>,
+    estimator: Estimator,
     probe: Arc<LocProbe>,
 }
 
 impl ProbedSource {
-    fn record(&self, h: Arc<[Hypothesis]>, hit: bool) -> Arc<[Hypothesis]> {
+    fn answer(&self, image: &RgbImage) -> anyhow::Result<PoseEstimate> {
+        let (e, hit) = self.memo.estimate(image, self.estimator)?;
         let c = if hit { &self.probe.hits } else { &self.probe.misses };
         c.fetch_add(1, Ordering::Relaxed);
-        // The estimate (the first hypothesis) is what the report scores against the true pose.
-        self.probe.log.lock().expect("probe").push(h[0].pose);
-        h
+        // The estimate is what the report scores against the true pose.
+        self.probe.log.lock().expect("probe").push(e.pose);
+        Ok(e)
     }
 }
 
 impl PoseSource for ProbedSource {
     fn localize(&self, image: &RgbImage) -> anyhow::Result<Pose> {
-        let (h, hit) = self.memo.hypotheses_memo(image)?;
-        Ok(self.record(h, hit)[0].pose)
+        Ok(self.answer(image)?.pose)
     }
     fn hypotheses(&self, image: &RgbImage) -> anyhow::Result<Vec<Hypothesis>> {
-        let (h, hit) = self.memo.hypotheses_memo(image)?;
-        Ok(self.record(h, hit).to_vec())
+        Ok(hypotheses_of(&self.answer(image)?))
     }
 }
 
-/// An agent of the run: its spec (the report's row name), the agent, and its localization probe
-/// when it localizes.
+/// How the harness drives an agent: a robot agent gets percepts only; a privileged reference
+/// (the oracle) gets the true pose. The split is the type-level guarantee that no robot agent
+/// reads the ground truth.
+pub enum Driven {
+    Robot(Box<dyn Agent>),
+    Privileged(Box<dyn PrivilegedAgent>),
+}
+
+impl Driven {
+    fn declares_arrival(&self) -> bool {
+        match self {
+            Driven::Robot(a) => a.declares_arrival(),
+            Driven::Privileged(a) => a.declares_arrival(),
+        }
+    }
+    fn replans(&self) -> &[crate::plan::ReplanEvent] {
+        match self {
+            Driven::Robot(a) => a.replans(),
+            Driven::Privileged(_) => &[],
+        }
+    }
+}
+
+/// An agent of the run: its spec (the report's row name), the agent, its one-line description,
+/// and its localization probe when it localizes.
 pub struct NavAgent {
     pub spec: String,
-    pub agent: Box<dyn Agent>,
+    pub agent: Driven,
+    pub description: AgentDescription,
     pub probe: Option<Arc<LocProbe>>,
 }
 
 impl NavAgent {
-    fn plain(spec: &str, agent: impl Agent + 'static) -> NavAgent {
-        NavAgent { spec: spec.to_string(), agent: Box::new(agent), probe: None }
+    fn robot(spec: &str, agent: impl Agent + 'static, uses: &str) -> NavAgent {
+        NavAgent { spec: spec.to_string(), agent: Driven::Robot(Box::new(agent)), description: describe(spec, uses, None, false), probe: None }
     }
+}
+
+fn describe(spec: &str, uses: &str, estimator: Option<Estimator>, privileged: bool) -> AgentDescription {
+    AgentDescription { agent: spec.to_string(), uses: uses.to_string(), estimator: estimator.map(|e| e.as_str().to_string()), privileged }
+}
+
+/// Which localization database an LB agent localizes against.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Database {
+    /// The export's `loc/` set (random walks at 1 image/m2).
+    Loc,
+    /// IG-Net's training data only: the offline position samples and trajectory frames.
+    Offline,
 }
 
 /// The resources agents are built from, loaded on first use (a run of `oracle,random` needs
@@ -258,28 +303,52 @@ pub struct AgentContext<'a> {
     env: &'a PreparedEnv,
     model: String,
     progress: bool,
-    localizer: Option<Arc<MemoSource<Localizer>>>,
+    localizers: HashMap<&'static str, Arc<MemoSource>>,
     true_graph: Option<Arc<NavGraph>>,
     pub notes: Vec<String>,
 }
 
 impl<'a> AgentContext<'a> {
     pub fn new(export: &'a ExportDir, settings: &'a NavSettings, env: &'a PreparedEnv, model: &str, progress: bool) -> Self {
-        AgentContext { export, settings, env, model: model.to_string(), progress, localizer: None, true_graph: None, notes: Vec::new() }
+        AgentContext { export, settings, env, model: model.to_string(), progress, localizers: HashMap::new(), true_graph: None, notes: Vec::new() }
     }
 
-    /// The memoized Lite0 (or `--model`) localizer over the export's `loc/` index, shared by
-    /// every LB agent of the run.
-    pub fn localizer(&mut self) -> Result<Arc<MemoSource<Localizer>>, EvalError> {
-        if let Some(l) = &self.localizer {
+    /// The memoized Lite0 (or `--model`) localizer over a database, shared by every LB agent
+    /// of the run that uses it: the export's `loc/` index, or the index of IG-Net's offline
+    /// images (built beside it on first use, `<index>-offline`).
+    fn localizer(&mut self, db: Database) -> Result<Arc<MemoSource>, EvalError> {
+        let name = match db {
+            Database::Loc => "loc",
+            Database::Offline => "offline",
+        };
+        if let Some(l) = self.localizers.get(name) {
             return Ok(l.clone());
         }
         let (dir, user) = self.env.index.clone().ok_or_else(|| EvalError::BadEnv(format!("{}: no index location", self.env.spec)))?;
-        ensure_index(self.export, &dir, &self.model, user, self.progress, &mut self.notes)?;
+        let dir = match db {
+            Database::Loc => {
+                ensure_index(self.export, &dir, &self.model, user, self.progress, &mut self.notes)?;
+                dir
+            }
+            Database::Offline => {
+                let mut d = dir.into_os_string();
+                d.push("-offline");
+                let d = PathBuf::from(d);
+                let set = self.export.offline_database().map_err(|e| EvalError::BadEnv(format!("{}: {e}", self.export.root.display())))?;
+                ensure_index_of(&set, &d, &self.model, false, self.progress, &mut self.notes)?;
+                d
+            }
+        };
         let index = crate::index::PlaceIndex::load(&dir)?;
         let extractor = crate::features::load(&self.model, None)?;
-        let l = Arc::new(MemoSource::new(Localizer::new(index, extractor)?));
-        self.localizer = Some(l.clone());
+        let mut loc = Localizer::new(index, extractor)?;
+        // The refine estimator needs the database's depth; without it, agents asking for it are refused.
+        match crate::localize::refine::Refiner::open(&loc.index, None, crate::localize::refine::RefineParams::default()) {
+            Ok(r) => loc = loc.with_refiner(r),
+            Err(e) => self.notes.push(format!("{name} database: no refine estimator ({e})")),
+        }
+        let l = Arc::new(MemoSource::new(loc));
+        self.localizers.insert(name, l.clone());
         Ok(l)
     }
 
@@ -306,26 +375,31 @@ impl<'a> AgentContext<'a> {
         Ok(from_static_map(&map, &opts)?)
     }
 
-    fn lb(&mut self, spec: &str, graph: NavGraph, base: LbConfig) -> Result<NavAgent, EvalError> {
+    fn lb(&mut self, spec: &str, graph: NavGraph, base: LbConfig, db: Database, estimator: Estimator, uses: &str) -> Result<NavAgent, EvalError> {
         let probe = Arc::new(LocProbe::default());
-        let source = ProbedSource { memo: self.localizer()?, probe: probe.clone() };
+        let memo = self.localizer(db)?;
+        if estimator == Estimator::Refine && !memo.can_refine() {
+            return Err(EvalError::BadAgent { spec: spec.into(), message: "the refine estimator needs a localization database with depth".into() });
+        }
+        let source = ProbedSource { memo, estimator, probe: probe.clone() };
         // The LB's escape moves draw from their own stream: with the walker's seed an LB without
         // a plan would replay the random walker's moves exactly (correlated rows).
         let tag = u64::from_str_radix(&crate::util::sha256_bytes(spec.as_bytes())[..16], 16).expect("sha256 is hex");
         let seed = self.settings.seed ^ tag;
-        // Rosano et al.'s protocol samples target states, and their LB plans to the target
-        // state; IG-Net's gives the goal as an image only.
-        let goal_from_pose = self.settings.protocol == Protocol::Rosano;
-        // IG-Net's episode ends when the agent declares arrival within the success radius, so
-        // an episode that goes on says "not within that radius"; Rosano's ends at the goal state.
-        let arrival_radius_m = match self.settings.protocol {
-            Protocol::Ignet => self.settings.success_radius,
-            Protocol::Rosano => 0.0,
-        };
-        let cfg = LbConfig { actions: self.settings.protocol.actions().to_vec(), seed, goal_from_pose, arrival_radius_m, ..base };
-        Ok(NavAgent { spec: spec.to_string(), agent: Box::new(LbAgent::new(Arc::new(graph), source, cfg)), probe: Some(probe) })
+        let cfg = LbConfig { actions: self.settings.protocol.actions().to_vec(), seed, ..base };
+        let agent = LbAgent::new(Arc::new(graph), source, cfg).with_name(spec);
+        Ok(NavAgent { spec: spec.to_string(), agent: Driven::Robot(Box::new(agent)), description: describe(spec, uses, Some(estimator), false), probe: Some(probe) })
     }
 }
+
+const USES_LB: &str = "Rosano et al.'s LB as printed: the nearest neighbour's pose (top-1) in the export's localization database (loc/), Dijkstra on the graph of the static map, re-plan every 5 steps, after a blocked move or on a loop";
+const USES_LB_MARKOV: &str = "our LB: the printed LB plus a Markov belief over the graph states, the goal image's top-10 as goal candidates, edges learned blocked, random escapes; static map + loc/ database";
+const USES_LB_OFFLINE: &str = "the printed LB given only IG-Net's training data: graph of the offline trajectories and position samples, database of those same images and poses (no static map, no loc/)";
+const USES_LB_MARKOV_OFFLINE: &str = "lb-markov given only IG-Net's training data (offline graph and offline database, no static map, no loc/)";
+const USES_IGNET: &str = "IG-Net trained offline on the export's expert trajectories and position samples (offline/), with the auxiliary losses; sees only its views and the goal image";
+const USES_IGNET_NOAUX: &str = "IG-Net without the auxiliary losses, same data";
+const USES_ORACLE: &str = "plans on the true transition graph from the true state at every step (ground truth: a reference, not a competitor)";
+const USES_RANDOM: &str = "uniformly random actions of the protocol, seeded per episode";
 
 fn no_argument(spec: &str, arg: Option<&str>) -> Result<(), EvalError> {
     match arg {
@@ -340,23 +414,36 @@ pub fn build_agent(spec: &str, cx: &mut AgentContext) -> Result<NavAgent, EvalEr
         Some((k, a)) => (k, Some(a)),
         None => (spec, None),
     };
+    // The LB kinds take an estimator as their argument (`lb-markov:refine`); the defaults are
+    // the printed LB's top-1 and, for ours, the consensus of the top-k.
+    let estimator = |default: Estimator| -> Result<Estimator, EvalError> {
+        match arg {
+            None => Ok(default),
+            Some(a) => a.parse::<Estimator>().map_err(|_| EvalError::BadAgent { spec: spec.into(), message: format!("estimator '{a}': expected top1, consensus or refine") }),
+        }
+    };
     match kind {
         "lb" => {
-            no_argument(spec, arg)?;
+            let e = estimator(Estimator::Top1)?;
             let g = cx.static_map_graph()?;
-            cx.lb(spec, g, LbConfig::default())
+            cx.lb(spec, g, LbConfig::printed(), Database::Loc, e, USES_LB)
         }
-        // The LB as printed: the nearest neighbour's pose at each re-plan, no belief.
-        "lb-rosano" => {
-            no_argument(spec, arg)?;
+        "lb-markov" => {
+            let e = estimator(Estimator::Consensus)?;
             let g = cx.static_map_graph()?;
-            cx.lb(spec, g, LbConfig::rosano())
+            cx.lb(spec, g, LbConfig::markov(), Database::Loc, e, USES_LB_MARKOV)
         }
         "lb-offline" => {
-            no_argument(spec, arg)?;
+            let e = estimator(Estimator::Top1)?;
             let g = from_export_offline(cx.export)?;
-            cx.lb(spec, g, LbConfig::default())
+            cx.lb(spec, g, LbConfig::printed(), Database::Offline, e, USES_LB_OFFLINE)
         }
+        "lb-markov-offline" => {
+            let e = estimator(Estimator::Consensus)?;
+            let g = from_export_offline(cx.export)?;
+            cx.lb(spec, g, LbConfig::markov(), Database::Offline, e, USES_LB_MARKOV_OFFLINE)
+        }
+        "lb-rosano" => Err(EvalError::BadAgent { spec: spec.into(), message: "no longer an agent: `lb` is now Rosano et al.'s LB as printed, and `lb-markov` the LB with our additions".into() }),
         // IG-Net from a checkpoint (`vloc train ignet`): `ignet:PATH`, or `ignet` / `ignet-noaux`
         // = models/ignet[-noaux]-<scene>.safetensors (the README's training commands).
         "ignet" | "ignet-noaux" => {
@@ -379,11 +466,19 @@ pub fn build_agent(spec: &str, cx: &mut AgentContext) -> Result<NavAgent, EvalEr
             let agent = crate::ignet::IgNetAgent::load(&path, crate::ignet::IgNetAgentOptions::default())
                 .map_err(|e| EvalError::BadAgent { spec: spec.into(), message: format!("{e:#}") })?
                 .with_name(spec);
-            Ok(NavAgent::plain(spec, agent))
+            let uses = if kind == "ignet" { USES_IGNET } else { USES_IGNET_NOAUX };
+            Ok(NavAgent::robot(spec, agent, &format!("{uses} (checkpoint {})", path.display())))
         }
-        "oracle" => no_argument(spec, arg).and_then(|_| Ok(NavAgent::plain(spec, OracleAgent::new(cx.true_graph()?)))),
-        "random" => no_argument(spec, arg).map(|_| NavAgent::plain(spec, RandomAgent::new(cx.settings.protocol.actions(), cx.settings.seed))),
-        _ => Err(EvalError::BadAgent { spec: spec.into(), message: "unknown agent kind: expected lb, lb-rosano, lb-offline, oracle, random, ignet[:PATH] or ignet-noaux[:PATH]".into() }),
+        "oracle" => {
+            no_argument(spec, arg)?;
+            let agent = OracleAgent::new(cx.true_graph()?);
+            Ok(NavAgent { spec: spec.into(), agent: Driven::Privileged(Box::new(agent)), description: describe(spec, USES_ORACLE, None, true), probe: None })
+        }
+        "random" => no_argument(spec, arg).map(|_| NavAgent::robot(spec, RandomAgent::new(cx.settings.protocol.actions(), cx.settings.seed), USES_RANDOM)),
+        _ => Err(EvalError::BadAgent {
+            spec: spec.into(),
+            message: "unknown agent kind: expected lb, lb-markov, lb-offline, lb-markov-offline, oracle, random, ignet[:PATH] or ignet-noaux[:PATH]".into(),
+        }),
     }
 }
 
@@ -401,17 +496,102 @@ pub fn parse_agent_list(s: &str) -> Result<Vec<String>, EvalError> {
     Ok(specs)
 }
 
-/// The oracle's walk from `start` toward `goal` on the true graph: steps until within `radius`
-/// (planar) of the goal and the geodesic start-goal distance in metres, `None` if unreachable.
-fn oracle_walk(graph: &NavGraph, tree: &GoalTree, start: StateId, goal: &Pose, radius: f64) -> Option<(u32, f64)> {
+/// The oracle's walk from `start` toward `goal` on the true graph: the steps until within
+/// `radius` (planar) of the goal, `None` if unreachable.
+fn oracle_steps(graph: &NavGraph, tree: &GoalTree, start: StateId, goal: &Pose, radius: f64) -> Option<u32> {
     let plan = tree.path_from(graph, start).ok()?;
-    let steps = plan.states.iter().position(|&s| graph.state(s).pose.planar_distance(goal) <= radius)?;
-    Some((steps as u32, plan.length_m))
+    plan.states.iter().position(|&s| graph.state(s).pose.planar_distance(goal) <= radius).map(|s| s as u32)
 }
 
+/// habitat-lab's DistanceToGoal at reset: the geodesic distance in metres from `start` to the
+/// nearest state inside the success region (planar distance to `goal` at most `radius`).
+pub fn geodesic_to_region(graph: &NavGraph, start: StateId, goal: &Pose, radius: f64) -> Option<f64> {
+    let cost = crate::plan::distances_from(graph, start).ok()?;
+    let nearest = (0..graph.state_count())
+        .filter(|&s| cost[s].is_finite() && graph.state(s as StateId).pose.planar_distance(goal) <= radius)
+        .min_by(|&a, &b| cost[a].total_cmp(&cost[b]))?;
+    crate::plan::shortest_path(graph, start, nearest as StateId).ok().map(|p| p.length_m)
+}
+
+/// What the learned agents' training data covers: the export's offline trajectories (their
+/// states are grid states, rendered as the grid views are) and position samples (continuous
+/// poses: they count for their cell only).
+pub struct TrainingCoverage {
+    /// Grid states on a training trajectory.
+    states: std::collections::HashSet<usize>,
+    /// Cells of the trajectories and of the position samples.
+    cells: std::collections::HashSet<crate::geometry::Cell>,
+    /// Per cell, the trajectories passing through it (sorted, deduplicated).
+    cell_trajectories: HashMap<crate::geometry::Cell, Vec<u32>>,
+}
+
+impl TrainingCoverage {
+    /// `None` when the export has no offline data.
+    pub fn of(export: &ExportDir) -> Result<Option<Self>, EvalError> {
+        if !export.root.join("offline").join("trajectories.csv").is_file() {
+            return Ok(None);
+        }
+        let bad = |e: crate::dataset::export::ExportError| EvalError::BadEnv(format!("{}: {e}", export.root.display()));
+        let mut c = TrainingCoverage { states: Default::default(), cells: Default::default(), cell_trajectories: HashMap::new() };
+        for t in export.trajectories().map_err(bad)? {
+            for st in &t.steps {
+                c.states.insert(st.state);
+                let cell = export.states[st.state].cell;
+                c.cells.insert(cell);
+                let v = c.cell_trajectories.entry(cell).or_default();
+                if v.last() != Some(&(t.id as u32)) {
+                    v.push(t.id as u32);
+                }
+            }
+        }
+        if let Ok(set) = export.positions_set() {
+            let f = export.frame();
+            c.cells.extend(set.entries.iter().map(|e| f.world_to_cell(e.pose.x, e.pose.y)));
+        }
+        Ok(Some(c))
+    }
+
+    /// True when one training trajectory passes through both states' cells.
+    pub fn on_one_trajectory(&self, export: &ExportDir, a: usize, b: usize) -> bool {
+        let (Some(ta), Some(tb)) = (self.cell_trajectories.get(&export.states[a].cell), self.cell_trajectories.get(&export.states[b].cell)) else {
+            return false;
+        };
+        ta.iter().any(|t| tb.binary_search(t).is_ok())
+    }
+
+    /// The per-bin overlap counts of an episode set.
+    pub fn overlap(&self, export: &ExportDir, set: &EpisodeSet, resolved: &[(usize, usize)], excluded_pairs: usize, rule: &str) -> TrainingOverlap {
+        let mut bins: Vec<OverlapBin> = Vec::new();
+        for (ep, &(s, g)) in set.episodes.iter().zip(resolved) {
+            let name = ep.info.difficulty.map_or("all", |d| d.as_str()).to_string();
+            let i = match bins.iter().position(|b| b.bin == name) {
+                Some(i) => i,
+                None => {
+                    bins.push(OverlapBin { bin: name, episodes: 0, start_states_in_training: 0, goal_states_in_training: 0, start_cells_in_training: 0, goal_cells_in_training: 0 });
+                    bins.len() - 1
+                }
+            };
+            let b = &mut bins[i];
+            b.episodes += 1;
+            b.start_states_in_training += usize::from(self.states.contains(&s));
+            b.goal_states_in_training += usize::from(self.states.contains(&g));
+            b.start_cells_in_training += usize::from(self.cells.contains(&export.states[s].cell));
+            b.goal_cells_in_training += usize::from(self.cells.contains(&export.states[g].cell));
+        }
+        TrainingOverlap { rule: rule.to_string(), excluded_pairs, per_bin: bins }
+    }
+}
+
+/// The held-out rule of IG-Net-protocol episode sets.
+pub const HELD_OUT_RULE: &str = "same map, new tasks: a start-goal pair is refused when one training trajectory passes through both the start cell and the goal cell";
+
 /// Sample the protocol's episodes on the export (goal images = the goal states' grid renders).
-pub fn sample_episodes(export: &ExportDir, graph: &NavGraph, settings: &NavSettings, scene_id: &str) -> Result<EpisodeSet, EvalError> {
+/// IG-Net-protocol sets are held out from the export's training trajectories
+/// ([`HELD_OUT_RULE`]); the returned count is the pairs that rule refused.
+pub fn sample_episodes(export: &ExportDir, graph: &NavGraph, settings: &NavSettings, scene_id: &str) -> Result<(EpisodeSet, usize), EvalError> {
     let candidates: Vec<Candidate> = export.states.iter().map(|s| Candidate { state: s.id as u32, pose: s.pose }).collect();
+    let coverage = TrainingCoverage::of(export)?;
+    let excluded = std::cell::Cell::new(0usize);
     let mut set = match settings.protocol {
         Protocol::Ignet => {
             let s = IgnetSampling {
@@ -423,9 +603,15 @@ pub fn sample_episodes(export: &ExportDir, graph: &NavGraph, settings: &NavSetti
                 max_draws_per_episode: 2000,
                 bin_edges_m: settings.bin_edges_m,
             };
-            sample_ignet(&candidates, &s, |a, b| {
+            let held_out = |a: &Candidate, b: &Candidate| {
+                let on = coverage.as_ref().is_some_and(|c| c.on_one_trajectory(export, a.state as usize, b.state as usize));
+                excluded.set(excluded.get() + usize::from(on));
+                !on
+            };
+            sample_ignet_held_out(&candidates, &s, held_out, |a, b| {
                 let tree = GoalTree::build(graph, b.state).ok()?;
-                oracle_walk(graph, &tree, a.state, &b.pose, settings.success_radius)
+                let steps = oracle_steps(graph, &tree, a.state, &b.pose, settings.success_radius)?;
+                Some((steps, geodesic_to_region(graph, a.state, &b.pose, settings.success_radius)?))
             })?
         }
         Protocol::Rosano => {
@@ -450,7 +636,7 @@ pub fn sample_episodes(export: &ExportDir, graph: &NavGraph, settings: &NavSetti
             ep.goal_image = Some(grid.join(&images[g as usize]).display().to_string());
         }
     }
-    Ok(set)
+    Ok((set, excluded.get()))
 }
 
 /// The (start, goal) grid states of an episode on this export, checking a replayed file.
@@ -534,8 +720,20 @@ struct Drive {
     stop_at_goal: bool,
 }
 
+/// When the harness ends an episode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EndRule {
+    /// As the protocol says (IG-Net: once the agent is within the radius and has declared
+    /// arrival; Rosano: at the goal state), or at the step limit.
+    Protocol,
+    /// Only at the step limit: a harness that never ends an episode early. An agent must act
+    /// the same under both (it is told nothing of the success test); the tests check it.
+    StepLimit,
+}
+
 /// Run one agent on one episode (the loop of both protocols).
-fn drive(env: &mut GridEnv, a: &mut NavAgent, ep: &Episode, start: usize, goal: usize, st: &NavSettings, r: &mut EpisodeResult, d: &mut Drive) -> anyhow::Result<()> {
+#[allow(clippy::too_many_arguments)]
+fn drive(env: &mut GridEnv, a: &mut NavAgent, ep: &Episode, start: usize, goal: usize, st: &NavSettings, end: EndRule, r: &mut EpisodeResult, d: &mut Drive) -> anyhow::Result<()> {
     let goal_step = env.reset_state(goal)?;
     let goal_pose = goal_step.pose;
     let goal_xy = Pose::new(ep.goals[0].position[0], ep.goals[0].position[1], 0.0, 0.0);
@@ -543,7 +741,12 @@ fn drive(env: &mut GridEnv, a: &mut NavAgent, ep: &Episode, start: usize, goal: 
     if let Some(p) = &a.probe {
         p.drain();
     }
-    a.agent.reset(&Observation { image: &goal_step.observation, pose: Some(goal_pose) })?;
+    // The goal as the protocol gives it: IG-Net a goal image only; Rosano et al. a target state.
+    let state_pose = (st.protocol == Protocol::Rosano).then_some(goal_pose);
+    match &mut a.agent {
+        Driven::Robot(agent) => agent.reset(&Goal { image: &goal_step.observation, state_pose })?,
+        Driven::Privileged(agent) => agent.reset(goal_pose)?,
+    }
     if let Some(p) = &a.probe {
         r.goal_loc_error_m = p.drain().last().map(|e| e.planar_distance(&goal_pose));
     }
@@ -560,7 +763,10 @@ fn drive(env: &mut GridEnv, a: &mut NavAgent, ep: &Episode, start: usize, goal: 
     }
     let (mut ok, mut seen) = (true, 0usize);
     for t in 0..st.max_steps {
-        let action = a.agent.act(&Observation { image: env.observation(), pose: Some(pose) }, ok)?;
+        let action = match &mut a.agent {
+            Driven::Robot(agent) => agent.act(&Percept { image: env.observation(), moved: ok })?,
+            Driven::Privileged(agent) => agent.act(pose)?,
+        };
         let events = a.agent.replans();
         if events.len() > seen {
             let est = a.probe.as_ref().map(|p| p.drain()).unwrap_or_default();
@@ -600,7 +806,7 @@ fn drive(env: &mut GridEnv, a: &mut NavAgent, ep: &Episode, start: usize, goal: 
             Protocol::Ignet => d.reached.is_some() && d.stop.is_some(),
             Protocol::Rosano => d.reached.is_some(),
         };
-        if done {
+        if done && end == EndRule::Protocol {
             break;
         }
     }
@@ -609,6 +815,12 @@ fn drive(env: &mut GridEnv, a: &mut NavAgent, ep: &Episode, start: usize, goal: 
 
 /// Run one agent on one episode and score it.
 pub fn run_episode(env: &mut GridEnv, a: &mut NavAgent, ep: &Episode, start: usize, goal: usize, st: &NavSettings) -> EpisodeResult {
+    run_episode_with(env, a, ep, start, goal, st, EndRule::Protocol)
+}
+
+/// `run_episode` with a chosen end rule (`EndRule::StepLimit` runs every episode to the step
+/// limit; its scores then count the first arrival and the first stop as usual).
+pub fn run_episode_with(env: &mut GridEnv, a: &mut NavAgent, ep: &Episode, start: usize, goal: usize, st: &NavSettings, end: EndRule) -> EpisodeResult {
     let t0 = Instant::now();
     let mut r = EpisodeResult {
         episode_id: ep.episode_id.clone(),
@@ -635,7 +847,7 @@ pub fn run_episode(env: &mut GridEnv, a: &mut NavAgent, ep: &Episode, start: usi
         wall_ms: 0.0,
     };
     let mut d = Drive { reached: None, stop: None, stop_at_goal: false };
-    if let Err(e) = drive(env, a, ep, start, goal, st, &mut r, &mut d) {
+    if let Err(e) = drive(env, a, ep, start, goal, st, end, &mut r, &mut d) {
         r.error = Some(format!("{e:#}"));
     }
     let executed = r.actions.len() as u32;
@@ -739,14 +951,26 @@ pub fn run(env: &PreparedEnv, cfg: &NavConfig) -> Result<NavRun, EvalError> {
     let mut cx = AgentContext::new(&export, &settings, env, &cfg.model, cfg.progress);
     let mut agents = cfg.agents.iter().map(|s| build_agent(s, &mut cx)).collect::<Result<Vec<_>, _>>()?;
     let t0 = Instant::now();
-    let (set, source) = match loaded {
-        Some(x) => x,
+    let (set, source, excluded) = match loaded {
+        Some((set, f)) => (set, f, None),
         None => {
             let g = cx.true_graph()?;
-            (sample_episodes(&export, &g, &settings, &env.scene_id)?, format!("sampled (seed {})", settings.seed))
+            let (set, excluded) = sample_episodes(&export, &g, &settings, &env.scene_id)?;
+            (set, format!("sampled (seed {})", settings.seed), Some(excluded))
         }
     };
     let resolved = set.episodes.iter().map(|e| resolve(e, &export, &source)).collect::<Result<Vec<_>, _>>()?;
+    let overlap = match (settings.protocol, TrainingCoverage::of(&export)?) {
+        (Protocol::Ignet, Some(c)) => {
+            // A replayed file was sampled elsewhere: the refusals are not known, the overlap is.
+            let rule = match excluded {
+                Some(_) => HELD_OUT_RULE.to_string(),
+                None => format!("replayed from {source} (the rule of the sampler that wrote it applies)"),
+            };
+            Some(c.overlap(&export, &set, &resolved, excluded.unwrap_or(0), &rule))
+        }
+        _ => None,
+    };
     let sampling_s = t0.elapsed().as_secs_f64();
     let pb = crate::util::progress((set.episodes.len() * agents.len()) as u64, "episodes");
     if !cfg.progress {
@@ -774,14 +998,18 @@ pub fn run(env: &PreparedEnv, cfg: &NavConfig) -> Result<NavRun, EvalError> {
         });
     }
     pb.finish_and_clear();
-    let memo = cx.localizer.as_ref().map(|m| m.stats());
+    let memo = (!cx.localizers.is_empty()).then(|| {
+        let (h, m) = cx.localizers.values().map(|l| l.stats()).fold((0, 0), |(h, m), s| (h + s.hits, m + s.misses));
+        MemoStats::new(h, m)
+    });
+    let descriptions = agents.iter().map(|a| a.description.clone()).collect();
     let mut notes = env.notes.clone();
     notes.extend(cx.notes.drain(..));
     Ok(NavRun {
         settings: settings.clone(),
         env_spec: env.spec.clone(),
         export_dir: env.export_dir.display().to_string(),
-        index_dir: cx.localizer.as_ref().and(env.index.as_ref()).map(|(d, _)| d.display().to_string()),
+        index_dir: cx.localizers.get("loc").and(env.index.as_ref()).map(|(d, _)| d.display().to_string()),
         episodes_source: source,
         set,
         agents: cfg.agents.clone(),
@@ -790,7 +1018,7 @@ pub fn run(env: &PreparedEnv, cfg: &NavConfig) -> Result<NavRun, EvalError> {
         memo,
         sampling_s,
         notes,
-        descriptions: Vec::new(),
-        overlap: None,
+        descriptions,
+        overlap,
     })
 }

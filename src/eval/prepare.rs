@@ -186,7 +186,12 @@ pub fn prepare(spec: &EnvSpec, o: &PrepareOptions) -> Result<PreparedEnv, EvalEr
 /// and save it (a user-given index is never overwritten: a mismatch is an error).
 pub fn ensure_index(export: &ExportDir, dir: &Path, model: &str, user: bool, progress: bool, notes: &mut Vec<String>) -> Result<(), EvalError> {
     let set = export.loc_set().map_err(|e| EvalError::BadEnv(format!("{}: {e}", export.root.display())))?;
-    let want = crate::index::dataset_info(&set)?;
+    ensure_index_of(&set, dir, model, user, progress, notes)
+}
+
+/// `ensure_index` for any posed-image set (e.g. the export's offline database).
+pub fn ensure_index_of(set: &crate::dataset::PosedImageSet, dir: &Path, model: &str, user: bool, progress: bool, notes: &mut Vec<String>) -> Result<(), EvalError> {
+    let want = crate::index::dataset_info(set)?;
     let extractor = crate::features::load(model, None)?;
     match PlaceIndex::load(dir) {
         Ok(idx) => {

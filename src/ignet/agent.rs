@@ -11,7 +11,7 @@
 //! depend on it.
 
 use super::train::{IgNetPolicy, IGNET_ACTIONS};
-use crate::agents::{image_fingerprint, Agent, Observation};
+use crate::agents::{image_fingerprint, Agent, Goal, Percept};
 use crate::features::FeatureExtractor;
 use crate::geometry::Action;
 use anyhow::Context;
@@ -149,7 +149,7 @@ impl Agent for IgNetAgent {
         &self.name
     }
 
-    fn reset(&mut self, goal: &Observation<'_>) -> anyhow::Result<()> {
+    fn reset(&mut self, goal: &Goal<'_>) -> anyhow::Result<()> {
         self.goal = Some(self.embed(goal.image)?);
         self.last_distance_m = None;
         self.episode += 1;
@@ -157,8 +157,8 @@ impl Agent for IgNetAgent {
         Ok(())
     }
 
-    fn act(&mut self, obs: &Observation<'_>, _last_action_ok: bool) -> anyhow::Result<Action> {
-        let cur = self.embed(obs.image)?;
+    fn act(&mut self, percept: &Percept<'_>) -> anyhow::Result<Action> {
+        let cur = self.embed(percept.image)?;
         let goal = self.goal.as_ref().context("IgNetAgent::act before reset")?;
         let out = self.policy.predict(&cur, goal)?;
         self.last_distance_m = out.distance_m;

@@ -5,9 +5,17 @@
 //! The policy sees, at every decision, a fingerprint of the current observation (for LB a hash
 //! of the image: in a pre-rendered grid one state always gives the same image, so a repeated
 //! fingerprint is a revisited state, found without localizing) and the previous action with its
-//! outcome. A loop is either a fingerprint seen again since the last re-plan or an oscillating
-//! action cycle (turn left/turn right or forward/backward alternating), which also catches
-//! loops when renders of one state differ (animated textures in the live game).
+//! outcome.
+//!
+//! **A loop** is detected when the current observation repeats one of the observations of the
+//! episode's last `loop_window` steps (20 by default), whatever re-plans happened in between,
+//! or when the executed actions oscillate (turn left/turn right or forward/backward
+//! alternating), which also catches loops when renders of one state differ (animated textures
+//! in the live game). Why 20 steps: the shortest cycles on a four-heading grid are four turns in
+//! place and eight steps round one cell, and a window of four re-plan periods holds any cycle
+//! round an obstacle a few cells wide; longer cycles are cut by the periodic re-plan. The window
+//! is not cleared at a re-plan: a cycle spanning several re-plans (each re-plan sending the
+//! agent back the same way) is exactly the loop the paper's rule is for.
 
 use crate::geometry::Action;
 use serde::Serialize;
@@ -53,11 +61,18 @@ pub struct ReplanConfig {
     /// Length of the alternating action run that counts as an oscillation (>= 2; 4 = two
     /// back-and-forth periods, e.g. left, right, left, right).
     pub oscillation_len: usize,
+    /// Steps of observation history a revisit is looked for in (see the module doc).
+    pub loop_window: usize,
+    /// Forget the history at every re-plan: only a revisit along the current plan's path is a
+    /// loop. Our LB with a Markov belief uses it: its belief already integrates the whole
+    /// history, and re-planning at every step of a repeated stretch would weigh the same views
+    /// again as if they were new evidence. Off for the printed LB (the paper's rule).
+    pub forget_at_replan: bool,
 }
 
 impl Default for ReplanConfig {
     fn default() -> Self {
-        ReplanConfig { every: 5, loops: true, oscillation_len: 4 }
+        ReplanConfig { every: 5, loops: true, oscillation_len: 4, loop_window: 20, forget_at_replan: false }
     }
 }
 
@@ -76,7 +91,8 @@ pub struct Replanner {
     /// Actions executed in the episode.
     step: usize,
     steps_since: usize,
-    keys_since: Vec<u64>,
+    /// Fingerprints of the last `loop_window` observations, oldest first.
+    recent_keys: VecDeque<u64>,
     recent: VecDeque<Action>,
     events: Vec<ReplanEvent>,
 }
@@ -93,7 +109,7 @@ fn inverse(a: Action) -> Action {
 impl Replanner {
     pub fn new(cfg: ReplanConfig) -> Self {
         assert!(cfg.every >= 1, "re-plan period must be >= 1");
-        Replanner { cfg, started: false, step: 0, steps_since: 0, keys_since: Vec::new(), recent: VecDeque::new(), events: Vec::new() }
+        Replanner { cfg, started: false, step: 0, steps_since: 0, recent_keys: VecDeque::new(), recent: VecDeque::new(), events: Vec::new() }
     }
 
     pub fn config(&self) -> &ReplanConfig {
@@ -131,7 +147,7 @@ impl Replanner {
             Some(ReplanReason::Initial)
         } else if matches!(last, Some((_, false))) {
             Some(ReplanReason::Invalid)
-        } else if self.cfg.loops && (self.keys_since.contains(&key) || self.oscillating()) {
+        } else if self.cfg.loops && (self.recent_keys.contains(&key) || self.oscillating()) {
             Some(ReplanReason::Loop)
         } else if self.steps_since >= self.cfg.every || plan_exhausted {
             Some(ReplanReason::Periodic)
@@ -140,14 +156,19 @@ impl Replanner {
         };
         if let Some(r) = reason {
             self.steps_since = 0;
-            self.keys_since.clear();
+            if self.cfg.forget_at_replan {
+                self.recent_keys.clear();
+            }
             if r == ReplanReason::Loop {
-                // The cycle is dealt with; do not fire again on the same actions.
+                // The oscillation is dealt with; do not fire again on the same actions.
                 self.recent.clear();
             }
             self.events.push(ReplanEvent { step: self.step, reason: r });
         }
-        self.keys_since.push(key);
+        self.recent_keys.push_back(key);
+        while self.recent_keys.len() > self.cfg.loop_window.max(1) {
+            self.recent_keys.pop_front();
+        }
         reason
     }
 
@@ -177,6 +198,20 @@ mod tests {
         assert_eq!(fired, vec![0, 5, 10]);
         assert_eq!(got[0], Some(ReplanReason::Initial));
         assert_eq!(got[5], Some(ReplanReason::Periodic));
+    }
+
+    #[test]
+    fn a_revisit_across_re_plans_is_a_loop_and_old_ones_are_forgotten() {
+        // Observations 1..=7 then 2 again: seven steps later, past one periodic re-plan.
+        let mut script = vec![(0, None)];
+        script.extend((1..=7).map(|k| (k, Some((Forward, true)))));
+        script.push((2, Some((Forward, true))));
+        let got = run(ReplanConfig::default(), &script);
+        assert_eq!(got[5], Some(ReplanReason::Periodic));
+        assert_eq!(got[8], Some(ReplanReason::Loop), "{got:?}");
+        // With a window of 3 steps the same revisit is too old to count.
+        let got = run(ReplanConfig { loop_window: 3, ..ReplanConfig::default() }, &script);
+        assert_ne!(got[8], Some(ReplanReason::Loop), "{got:?}");
     }
 
     #[test]

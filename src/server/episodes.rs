@@ -3,7 +3,7 @@
 
 use super::service::{self, Place, Role};
 use super::{ApiError, AppState};
-use crate::agents::{Agent, LbAgent, LbConfig, Observation, PoseSource};
+use crate::agents::{Agent, LbAgent, LbConfig, Percept, PoseSource};
 use crate::geometry::Pose;
 use crate::map::StateId;
 use crate::plan::ReplanConfig;
@@ -14,19 +14,29 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use utoipa::ToSchema;
 
-/// The agent's localizer on the server: the shared batcher and index.
+/// The agent's localizer on the server: the shared batcher and index, with the episode's
+/// estimator (`top1` for the printed LB, the server's own for ours; `refine` is read as the
+/// top-1 here: an episode step localizes from the descriptor).
 pub struct ServerPoseSource {
     state: Arc<AppState>,
+    estimator: crate::localize::Estimator,
+}
+
+impl ServerPoseSource {
+    fn estimate(&self, image: &image::RgbImage) -> anyhow::Result<crate::localize::PoseEstimate> {
+        let emb = self.state.batcher.embed_blocking(image.clone())?;
+        let l = &self.state.localizer;
+        let matches = l.matches(&emb.descriptor, l.k, l.mode)?;
+        Ok(l.estimate_matches(None, matches, self.estimator)?)
+    }
 }
 
 impl PoseSource for ServerPoseSource {
     fn localize(&self, image: &image::RgbImage) -> anyhow::Result<Pose> {
-        let emb = self.state.batcher.embed_blocking(image.clone())?;
-        Ok(self.state.localizer.localize_descriptor(&emb.descriptor)?.pose)
+        Ok(self.estimate(image)?.pose)
     }
     fn hypotheses(&self, image: &image::RgbImage) -> anyhow::Result<Vec<crate::agents::Hypothesis>> {
-        let emb = self.state.batcher.embed_blocking(image.clone())?;
-        Ok(crate::agents::hypotheses_of(&self.state.localizer.localize_descriptor(&emb.descriptor)?))
+        Ok(crate::agents::hypotheses_of(&self.estimate(image)?))
     }
 }
 
@@ -37,9 +47,9 @@ pub struct CreateEpisode {
     /// Re-plan every N steps (Rosano et al.: 5).
     #[serde(default = "default_replan_every")]
     pub replan_every: usize,
-    /// Where the agent believes it is at a re-plan: `markov` (default: a belief over the graph
-    /// states moved by the actions and weighed by the localizations) or `nearest` (the
-    /// nearest neighbour's pose alone: Rosano et al.'s LB as printed).
+    /// Which LB: `markov` (default: our LB, a belief over the graph states moved by the
+    /// actions and weighed by the localizations, with learned blocked edges and escapes) or
+    /// `nearest` (the nearest neighbour's pose alone: Rosano et al.'s LB as printed).
     #[serde(default)]
     pub belief: Option<String>,
 }
@@ -173,13 +183,18 @@ pub async fn create(state: &Arc<AppState>, req: CreateEpisode) -> Result<Episode
     }
     let graph = service::graph(state)?.clone();
     let (goal_state, _) = service::resolve_place(state, &req.goal, Role::Goal).await?;
-    let base = match req.belief.as_deref() {
-        None | Some("markov") => LbConfig::default(),
-        Some("nearest") => LbConfig::rosano(),
+    use crate::localize::Estimator;
+    let own = match state.localizer.estimator {
+        Estimator::Refine => Estimator::Top1,
+        e => e,
+    };
+    let (base, estimator) = match req.belief.as_deref() {
+        None | Some("markov") => (LbConfig::markov(), own),
+        Some("nearest") => (LbConfig::printed(), Estimator::Top1),
         Some(other) => return Err(ApiError::BadRequest(format!("belief = {other:?}: expected \"markov\" or \"nearest\""))),
     };
     let cfg = LbConfig { replan: ReplanConfig { every: req.replan_every, ..ReplanConfig::default() }, ..base };
-    let mut agent = LbAgent::new(graph, ServerPoseSource { state: state.clone() }, cfg);
+    let mut agent = LbAgent::new(graph, ServerPoseSource { state: state.clone(), estimator }, cfg);
     agent.reset_to_state(goal_state);
     let id = state.episodes.insert(Episode { agent, goal_state, replan_every: req.replan_every, history: Vec::new(), last_used: Instant::now() })?;
     Ok(EpisodeCreated { id, goal_state })
@@ -199,7 +214,7 @@ pub async fn step(state: &Arc<AppState>, id: &str, image: axum::body::Bytes, las
         let before = ep.agent.replan_log().len();
         let action = ep
             .agent
-            .act(&Observation { image: &image, pose: None }, last_action_ok)
+            .act(&Percept { image: &image, moved: last_action_ok })
             .map_err(|e| match e.downcast::<crate::server::batcher::BatchError>() {
                 Ok(b) => ApiError::Unavailable(b.to_string()),
                 Err(e) => ApiError::Internal(format!("{e:#}")),

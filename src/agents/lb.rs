@@ -1,0 +1,469 @@
+//! The localization baseline (LB) of Rosano et al. (VISAPP 2020, sec. 4.3), and our LB with a
+//! Markov belief.
+//!
+//! The LB localizes the goal image once, then at every re-plan localizes the current view,
+//! snaps the estimate to the navigation graph and follows the cheapest path to the goal state;
+//! it re-plans every 5 steps, after an invalid action, or when a loop in the followed path is
+//! detected (`plan::Replanner`).
+//!
+//! Two configurations, two report rows:
+//! - [`LbConfig::printed`] (`lb`): the paper's LB exactly. The pose of the nearest neighbour
+//!   (the localizer's top-1 estimate), no memory of earlier localizations, one goal estimate.
+//!   When the snapped state has no path to the goal the agent turns in place, which changes
+//!   the view and so the next localization (the plan is empty, so it re-plans at the next step):
+//!   the paper gives no rule for this case, and a turn is the one action that cannot move the
+//!   robot into anything.
+//! - [`LbConfig::markov`] (`lb-markov`): what we add to the paper, each because the printed LB
+//!   fails in a way the trajectories show. (1) Markov localization over the graph states
+//!   (`belief`): retrieval is wrong in a repeatable way, so one wrong nearest neighbour can send
+//!   the printed LB round the same loop for ever; a belief moved by every action and its
+//!   outcome and weighed by every localization's top-k singles out the true state. (2) Goal
+//!   hypotheses: a goal image is often retrieved far from the goal; the agent keeps the top-k
+//!   of the goal image and heads for the place that holds most of their weight. (3) Learned
+//!   blocked edges: a static map shows ledges as floor, so a move that the belief is sure of and
+//!   that is blocked is removed from the agent's graph for the episode. (4) Random escape moves
+//!   when no path exists. None of it uses anything but the robot's own percepts.
+
+use super::{image_fingerprint, Agent, Goal, Hypothesis, MarkovBelief, MarkovParams, Percept, PoseSource};
+use crate::geometry::{Action, Pose};
+use crate::map::{NavGraph, StateId};
+use crate::plan::{PlanError, Planner, ReplanConfig, ReplanEvent, ReplanReason, Replanner};
+use image::RgbImage;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+use std::collections::{HashMap, HashSet, VecDeque};
+use std::sync::Arc;
+
+/// One LB re-plan with what the localizer said.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct LbReplan {
+    pub step: usize,
+    pub reason: ReplanReason,
+    /// The localizer's pose estimate.
+    pub estimate: Pose,
+    /// The graph state it was snapped to (or the belief's best state).
+    pub state: StateId,
+    /// Actions in the new plan (0 when no path was found or the goal is reached).
+    pub plan_len: usize,
+}
+
+/// What the agent does when its believed state has no path to the goal.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NoPathPolicy {
+    /// Turn left in place and re-localize at the next step (the printed LB: see the module doc).
+    TurnInPlace,
+    /// A seeded random action (avoiding the action just found blocked).
+    RandomEscape,
+}
+
+#[derive(Debug, Clone)]
+pub struct LbConfig {
+    pub replan: ReplanConfig,
+    /// The actions the agent may take (the protocol's action set).
+    pub actions: Vec<Action>,
+    /// Seed of the escape moves (`NoPathPolicy::RandomEscape`).
+    pub seed: u64,
+    /// How the agent decides where it is at a re-plan.
+    pub belief: BeliefMode,
+    /// Break limit cycles (`Nearest`): a re-plan from an observation the agent already
+    /// re-planned from in this episode takes the next-ranked hypothesis (the n-th revisit takes
+    /// the n-th). Not in the paper.
+    pub break_cycles: bool,
+    /// How many of the goal image's ranked hypotheses the agent keeps as candidate goals (1 =
+    /// the estimate alone, as printed).
+    pub goal_hypotheses: usize,
+    /// Candidate goals within this distance (metres) of one another pool their weight when the
+    /// agent chooses where to head for.
+    pub goal_cluster_m: f64,
+    /// Correct the map where the world contradicts it: a blocked move tried from a state the
+    /// belief holds with at least this probability is removed from the agent's graph for the
+    /// episode. `None` = never (as printed). Needs the Markov belief.
+    pub learn_blocked_p: Option<f64>,
+    pub no_path: NoPathPolicy,
+    /// After a blocked action, when the re-plan from the same state starts with the same action
+    /// again, drop that plan and escape instead of bumping into the wall again. Not in the paper.
+    pub avoid_repeated_block: bool,
+}
+
+impl LbConfig {
+    /// Rosano et al.'s LB as printed (the `lb` row).
+    pub fn printed() -> Self {
+        LbConfig {
+            replan: ReplanConfig::default(),
+            actions: Action::ALL.to_vec(),
+            seed: 0,
+            belief: BeliefMode::Nearest,
+            break_cycles: false,
+            goal_hypotheses: 1,
+            goal_cluster_m: 0.0,
+            learn_blocked_p: None,
+            no_path: NoPathPolicy::TurnInPlace,
+            avoid_repeated_block: false,
+        }
+    }
+
+    /// Our LB (the `lb-markov` row): the printed LB plus the Markov belief, goal hypotheses,
+    /// learned blocked edges and escape moves (see the module doc); its loop check looks at the
+    /// current plan's path only (`ReplanConfig::forget_at_replan`).
+    pub fn markov() -> Self {
+        LbConfig {
+            replan: ReplanConfig { forget_at_replan: true, ..ReplanConfig::default() },
+            belief: BeliefMode::Markov(MarkovParams::default()),
+            break_cycles: true,
+            goal_hypotheses: 10,
+            goal_cluster_m: 8.0,
+            learn_blocked_p: Some(0.3),
+            no_path: NoPathPolicy::RandomEscape,
+            avoid_repeated_block: true,
+            ..LbConfig::printed()
+        }
+    }
+}
+
+/// Where the LB believes it is when it re-plans.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum BeliefMode {
+    /// The localizer's estimate alone (Rosano et al.'s LB).
+    Nearest,
+    /// Markov localization over the graph states (`belief::MarkovBelief`): every action and
+    /// its outcome moves the belief, every localization weighs it; plans start from the most
+    /// probable state.
+    Markov(MarkovParams),
+}
+
+impl BeliefMode {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            BeliefMode::Nearest => "nearest",
+            BeliefMode::Markov(_) => "markov",
+        }
+    }
+}
+
+/// The localization baseline (see the module doc).
+pub struct LbAgent<P: PoseSource> {
+    name: String,
+    planner: Planner,
+    /// The graph the agent was given (its planner's graph loses the edges learned blocked).
+    map_graph: Arc<NavGraph>,
+    /// Edges found blocked in this episode (`LbConfig::learn_blocked_p`).
+    learned_blocked: HashSet<(StateId, Action)>,
+    source: P,
+    cfg: LbConfig,
+    replanner: Replanner,
+    rng: ChaCha8Rng,
+    goal: Option<StateId>,
+    goal_estimate: Option<Pose>,
+    /// Candidate goal states with their weights (one, weight 1, for a goal given as a state).
+    goals: Vec<(StateId, f64)>,
+    plan: VecDeque<Action>,
+    /// The believed state at the last re-plan.
+    belief: Option<StateId>,
+    last_action: Option<Action>,
+    /// The (state, action) that was last found blocked (`avoid_repeated_block`).
+    blocked: Option<(StateId, Action)>,
+    arrived: bool,
+    log: Vec<LbReplan>,
+    episode: u64,
+    /// The histogram belief (`BeliefMode::Markov`), made at the episode's first re-plan.
+    markov: Option<MarkovBelief>,
+    /// Re-plans so far at each observation fingerprint (see `LbConfig::break_cycles`).
+    replan_visits: HashMap<u64, usize>,
+}
+
+impl<P: PoseSource> LbAgent<P> {
+    pub fn new(graph: Arc<NavGraph>, source: P, cfg: LbConfig) -> Self {
+        let replanner = Replanner::new(cfg.replan);
+        let name = match cfg.belief {
+            BeliefMode::Nearest => "lb",
+            BeliefMode::Markov(_) => "lb-markov",
+        };
+        LbAgent {
+            name: name.to_string(),
+            map_graph: graph.clone(),
+            learned_blocked: HashSet::new(),
+            planner: Planner::new(graph),
+            source,
+            rng: ChaCha8Rng::seed_from_u64(cfg.seed),
+            cfg,
+            replanner,
+            goal: None,
+            goal_estimate: None,
+            goals: Vec::new(),
+            plan: VecDeque::new(),
+            belief: None,
+            last_action: None,
+            blocked: None,
+            arrived: false,
+            log: Vec::new(),
+            episode: 0,
+            markov: None,
+            replan_visits: HashMap::new(),
+        }
+    }
+
+    /// The row name (`lb`, `lb-markov`, or the evaluation's spec).
+    pub fn with_name(mut self, name: &str) -> Self {
+        self.name = name.to_string();
+        self
+    }
+
+    pub fn config(&self) -> &LbConfig {
+        &self.cfg
+    }
+
+    /// The localized goal state of the episode.
+    pub fn goal_state(&self) -> Option<StateId> {
+        self.goal
+    }
+    pub fn goal_estimate(&self) -> Option<Pose> {
+        self.goal_estimate
+    }
+    /// The re-plans of the episode with their localizations.
+    pub fn replan_log(&self) -> &[LbReplan] {
+        &self.log
+    }
+
+    /// The (state, action) edges this episode found blocked and removed from the agent's graph.
+    pub fn learned_blocked(&self) -> &HashSet<(StateId, Action)> {
+        &self.learned_blocked
+    }
+
+    /// The candidate goal states and their (unnormalised) weights.
+    pub fn goal_candidates(&self) -> &[(StateId, f64)] {
+        &self.goals
+    }
+
+    /// Planned actions not executed yet.
+    pub fn remaining_actions(&self) -> usize {
+        self.plan.len()
+    }
+
+    /// The candidate to head for: the one with the most goal weight within `goal_cluster_m`
+    /// of it, ties to the heavier one.
+    fn choose_goal(&self) -> Option<StateId> {
+        let graph = self.planner.graph();
+        let r = self.cfg.goal_cluster_m + 1e-9;
+        let cover = |g: StateId| {
+            let p = graph.state(g).pose;
+            self.goals.iter().filter(|&&(h, _)| graph.state(h).pose.planar_distance(&p) <= r).map(|&(_, w)| w).sum::<f64>()
+        };
+        let mut best: Option<(StateId, f64, f64)> = None;
+        for &(g, w) in &self.goals {
+            let c = cover(g);
+            if best.is_none_or(|(_, bc, bw)| c > bc || (c == bc && w > bw)) {
+                best = Some((g, c, w));
+            }
+        }
+        best.map(|(g, _, _)| g)
+    }
+
+    fn replan(&mut self, reason: ReplanReason, image: &RgbImage, key: u64) -> anyhow::Result<()> {
+        let goal = self.goal.ok_or_else(|| anyhow::anyhow!("LbAgent::act before reset"))?;
+        let graph = self.planner.graph().clone();
+        let hyps = self.source.hypotheses(image)?;
+        if hyps.is_empty() {
+            anyhow::bail!("the localizer returned no pose hypothesis");
+        }
+        let (state, estimate) = match self.cfg.belief {
+            BeliefMode::Markov(params) => {
+                for h in &hyps {
+                    if !(h.pose.x.is_finite() && h.pose.y.is_finite() && h.pose.yaw.is_finite()) {
+                        anyhow::bail!("the localizer returned a non-finite pose {}", h.pose);
+                    }
+                }
+                let b = self.markov.get_or_insert_with(|| MarkovBelief::uniform(&graph, params));
+                b.observe(&graph, &hyps);
+                let (s, _) = b.best();
+                (s, hyps[0].pose)
+            }
+            BeliefMode::Nearest => self.pick_hypothesis(&graph, &hyps, key)?,
+        };
+        self.plan.clear();
+        match self.planner.plan(state, goal) {
+            Ok(p) => self.plan.extend(p.actions),
+            // The estimate sits where the goal cannot be reached from: see `NoPathPolicy`.
+            Err(PlanError::NoPath { .. }) => {}
+            Err(e) => return Err(e.into()),
+        }
+        if reason == ReplanReason::Invalid && self.cfg.avoid_repeated_block {
+            if let (Some(last), Some(&first)) = (self.last_action, self.plan.front()) {
+                if self.blocked == Some((state, last)) && first == last {
+                    self.plan.clear();
+                }
+                self.blocked = Some((state, last));
+            }
+        }
+        self.arrived = state == goal;
+        self.belief = Some(state);
+        self.log.push(LbReplan { step: self.replanner.events().last().map_or(0, |e| e.step), reason, estimate, state, plan_len: self.plan.len() });
+        Ok(())
+    }
+
+    /// `Nearest`: the graph state of the best hypothesis (the estimate), or of the n-th best at
+    /// the n-th re-plan from the same observation (`break_cycles`).
+    fn pick_hypothesis(&mut self, graph: &NavGraph, hyps: &[Hypothesis], key: u64) -> anyhow::Result<(StateId, Pose)> {
+        if !self.cfg.break_cycles {
+            return Ok((graph.snap(&hyps[0].pose)?, hyps[0].pose));
+        }
+        // Ranked distinct graph states of the hypotheses (several matches snap to one state).
+        let mut ranked: Vec<(StateId, Pose)> = Vec::with_capacity(hyps.len());
+        for (i, h) in hyps.iter().enumerate() {
+            let st = match graph.snap(&h.pose) {
+                Ok(st) => st,
+                Err(e) if i == 0 => return Err(e.into()),
+                Err(_) => continue,
+            };
+            if !ranked.iter().any(|&(r, _)| r == st) {
+                ranked.push((st, h.pose));
+            }
+        }
+        let visits = self.replan_visits.entry(key).or_insert(0);
+        let pick = *visits % ranked.len();
+        *visits += 1;
+        Ok(ranked[pick])
+    }
+
+    fn no_path_action(&mut self) -> Action {
+        match self.cfg.no_path {
+            NoPathPolicy::TurnInPlace => {
+                if self.cfg.actions.contains(&Action::TurnLeft) {
+                    Action::TurnLeft
+                } else {
+                    self.cfg.actions[0]
+                }
+            }
+            NoPathPolicy::RandomEscape => {
+                let avoid = self.blocked.map(|(_, a)| a);
+                let choices: Vec<Action> = self.cfg.actions.iter().copied().filter(|&a| Some(a) != avoid).collect();
+                let pool = if choices.is_empty() { &self.cfg.actions } else { &choices };
+                pool[self.rng.random_range(0..pool.len())]
+            }
+        }
+    }
+
+    /// Start an episode toward a known goal state (a goal given as a state, e.g. Rosano et al.'s
+    /// target states or a pose over HTTP).
+    pub fn reset_to_state(&mut self, goal: StateId) {
+        self.goal = Some(goal);
+        self.goals = vec![(goal, 1.0)];
+        self.goal_estimate = Some(self.planner.graph().state(goal).pose);
+        self.start_episode();
+    }
+
+    fn start_episode(&mut self) {
+        if !self.learned_blocked.is_empty() {
+            // Episodes are independent: each starts from the map as given.
+            self.learned_blocked.clear();
+            self.planner = Planner::new(self.map_graph.clone());
+        }
+        self.replanner.reset();
+        self.plan.clear();
+        self.belief = None;
+        self.last_action = None;
+        self.blocked = None;
+        self.arrived = false;
+        self.log.clear();
+        self.markov = None;
+        self.replan_visits.clear();
+        self.episode += 1;
+        self.rng = ChaCha8Rng::seed_from_u64(self.cfg.seed ^ self.episode.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    }
+
+    /// Localize the goal image: one estimate (as printed) or the ranked candidates.
+    fn localize_goal(&mut self, image: &RgbImage) -> anyhow::Result<()> {
+        if self.cfg.goal_hypotheses <= 1 {
+            let estimate = self.source.localize(image)?;
+            let g = self.planner.graph().snap(&estimate)?;
+            self.goal = Some(g);
+            self.goals = vec![(g, 1.0)];
+            self.goal_estimate = Some(estimate);
+            return Ok(());
+        }
+        let hyps = self.source.hypotheses(image)?;
+        let first = hyps.first().ok_or_else(|| anyhow::anyhow!("the localizer returned no hypothesis for the goal image"))?;
+        let graph = self.planner.graph().clone();
+        // The estimate must lie on the map (as with one hypothesis); other candidates that do
+        // not are dropped. Several hypotheses snapping to one state add up.
+        let mut goals: Vec<(StateId, f64)> = vec![(graph.snap(&first.pose)?, first.weight.max(0.0))];
+        for h in hyps.iter().skip(1) {
+            if goals.len() >= self.cfg.goal_hypotheses {
+                break;
+            }
+            let Ok(g) = graph.snap(&h.pose) else { continue };
+            match goals.iter_mut().find(|(s, _)| *s == g) {
+                Some(e) => e.1 += h.weight.max(0.0),
+                None => goals.push((g, h.weight.max(0.0))),
+            }
+        }
+        self.goals = goals;
+        self.goal_estimate = Some(first.pose);
+        self.goal = self.choose_goal();
+        Ok(())
+    }
+}
+
+impl<P: PoseSource> Agent for LbAgent<P> {
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn reset(&mut self, goal: &Goal<'_>) -> anyhow::Result<()> {
+        match goal.state_pose {
+            // The protocol gives the target state (Rosano et al.): plan to it.
+            Some(pose) => {
+                let g = self.planner.graph().snap(&pose)?;
+                self.reset_to_state(g);
+            }
+            None => {
+                self.localize_goal(goal.image)?;
+                self.start_episode();
+            }
+        }
+        Ok(())
+    }
+
+    fn act(&mut self, percept: &Percept<'_>) -> anyhow::Result<Action> {
+        let key = image_fingerprint(percept.image);
+        let moved = percept.moved;
+        if let (Some(b), Some(a)) = (self.markov.as_ref(), self.last_action) {
+            if let (false, Some(min_p)) = (moved, self.cfg.learn_blocked_p) {
+                let (s, p) = b.best();
+                if p >= min_p && self.planner.graph().next_state(s, a).is_some() && self.learned_blocked.insert((s, a)) {
+                    // The new planner starts with an empty goal-tree cache: the trees of the
+                    // old graph would route through the removed edge.
+                    self.planner = Planner::new(Arc::new(self.map_graph.without_edges(&self.learned_blocked)));
+                }
+            }
+        }
+        if let (Some(b), Some(a)) = (self.markov.as_mut(), self.last_action) {
+            b.predict(self.planner.graph(), a, moved);
+        }
+        let last = self.last_action.map(|a| (a, moved));
+        if let Some(reason) = self.replanner.check(key, last, self.plan.is_empty()) {
+            self.replan(reason, percept.image, key)?;
+        }
+        let action = match self.plan.pop_front() {
+            Some(a) => {
+                // Executing the last planned action: the agent believes it then stands at the goal.
+                self.arrived = self.plan.is_empty();
+                a
+            }
+            // At the believed goal: turning in place keeps the position (and shows the next
+            // view, which the next re-plan localizes).
+            None if self.arrived => Action::TurnLeft,
+            None => self.no_path_action(),
+        };
+        self.last_action = Some(action);
+        Ok(action)
+    }
+
+    fn declares_arrival(&self) -> bool {
+        self.arrived && self.plan.is_empty()
+    }
+
+    fn replans(&self) -> &[ReplanEvent] {
+        self.replanner.events()
+    }
+}
