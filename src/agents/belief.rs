@@ -113,6 +113,15 @@ impl MarkovBelief {
         &self.params
     }
 
+    /// Negative evidence about one state: its probability is multiplied by `factor` (in
+    /// [0, 1]), then the whole is normalised.
+    pub fn scale_state(&mut self, s: StateId, factor: f64) {
+        if let Some(p) = self.p.get_mut(s as usize) {
+            *p *= factor.clamp(0.0, 1.0);
+        }
+        self.normalize();
+    }
+
     /// The most probable state and its probability.
     pub fn best(&self) -> (StateId, f64) {
         let (i, &p) = self.p.iter().enumerate().fold((0, &f64::MIN), |a, b| if *b.1 > *a.1 { b } else { a });
@@ -200,6 +209,16 @@ mod tests {
         b.observe(&g, &[]);
         b.observe(&g, &[Hypothesis { pose: Pose::new(0.5, 0.5, 0.0, 0.0), weight: 0.0 }]);
         assert_eq!(b.probabilities(), &before[..]);
+    }
+
+    #[test]
+    fn scaling_a_state_is_bayes_with_that_likelihood() {
+        let g = corridor(4);
+        let mut b = MarkovBelief::uniform(&g, exact());
+        b.scale_state(1, 0.2);
+        let z = 3.0 + 0.2;
+        let p = b.probabilities();
+        assert!((p[1] - 0.2 / z).abs() < 1e-12 && (p[0] - 1.0 / z).abs() < 1e-12, "{p:?}");
     }
 
     #[test]

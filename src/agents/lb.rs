@@ -84,6 +84,13 @@ pub struct LbConfig {
     /// After a blocked action, when the re-plan from the same state starts with the same action
     /// again, drop that plan and escape instead of bumping into the wall again. Not in the paper.
     pub avoid_repeated_block: bool,
+    /// Check an arrival with the robot's own camera: when the agent believes it stands at the
+    /// goal state, its view must look like the goal image (the cosine of their descriptors at
+    /// least this; the goal image was taken at the goal state, so the true arrival shows the
+    /// same picture). A mismatch is evidence that the agent is not there or the goal is not
+    /// there (see `LbAgent::goal_not_here`), and no arrival is declared. `None` = never (as
+    /// printed). Only with a goal given as an image.
+    pub verify_goal: Option<f64>,
 }
 
 impl LbConfig {
@@ -100,6 +107,7 @@ impl LbConfig {
             learn_blocked_p: None,
             no_path: NoPathPolicy::TurnInPlace,
             avoid_repeated_block: false,
+            verify_goal: None,
         }
     }
 
@@ -116,6 +124,7 @@ impl LbConfig {
             learn_blocked_p: Some(0.3),
             no_path: NoPathPolicy::RandomEscape,
             avoid_repeated_block: true,
+            verify_goal: Some(0.9),
             ..LbConfig::printed()
         }
     }
@@ -170,6 +179,10 @@ pub struct LbAgent<P: PoseSource> {
     markov: Option<MarkovBelief>,
     /// Re-plans so far at each observation fingerprint (see `LbConfig::break_cycles`).
     replan_visits: HashMap<u64, usize>,
+    /// The goal image (kept for `LbConfig::verify_goal`).
+    goal_image: Option<RgbImage>,
+    /// Arrival checks that failed in this episode.
+    goal_checks_failed: usize,
 }
 
 impl<P: PoseSource> LbAgent<P> {
@@ -200,6 +213,8 @@ impl<P: PoseSource> LbAgent<P> {
             episode: 0,
             markov: None,
             replan_visits: HashMap::new(),
+            goal_image: None,
+            goal_checks_failed: 0,
         }
     }
 
@@ -238,6 +253,37 @@ impl<P: PoseSource> LbAgent<P> {
     /// Planned actions not executed yet.
     pub fn remaining_actions(&self) -> usize {
         self.plan.len()
+    }
+
+    /// Arrival checks (`LbConfig::verify_goal`) that failed in this episode.
+    pub fn goal_checks_failed(&self) -> usize {
+        self.goal_checks_failed
+    }
+
+    /// The robot's view at the believed goal state `g` does not look like the goal image: it is
+    /// not both standing at `g` and the goal being at `g`. With the belief `b` over where it
+    /// stands and the goal weights `w` over where the goal is (independent), that multiplies the
+    /// belief at `g` by the goal weight elsewhere and the goal candidate `g` by the belief
+    /// elsewhere, both floored at the model-mismatch probability (the check itself can be
+    /// wrong). Then the agent heads for the best remaining candidate.
+    fn goal_not_here(&mut self, g: StateId) {
+        self.goal_checks_failed += 1;
+        let floor = MarkovParams::default().mismatch;
+        let wsum: f64 = self.goals.iter().map(|c| c.1).sum();
+        let w_here = self.goals.iter().filter(|c| c.0 == g).map(|c| c.1).sum::<f64>() / wsum.max(f64::MIN_POSITIVE);
+        let b_here = match self.markov.as_mut() {
+            Some(b) => {
+                let p = b.probabilities()[g as usize];
+                b.scale_state(g, (1.0 - w_here).max(floor));
+                p
+            }
+            // No belief: trust the state of the re-plan.
+            None => 1.0,
+        };
+        for c in self.goals.iter_mut().filter(|c| c.0 == g) {
+            c.1 *= (1.0 - b_here).max(floor);
+        }
+        self.goal = self.choose_goal();
     }
 
     /// The candidate to head for: the one with the most goal weight within `goal_cluster_m`
@@ -280,6 +326,23 @@ impl<P: PoseSource> LbAgent<P> {
             }
             BeliefMode::Nearest => self.pick_hypothesis(&graph, &hyps, key)?,
         };
+        let mut state = state;
+        let mut goal = goal;
+        let mut checked = true;
+        if let (Some(tau), true) = (self.cfg.verify_goal, state == goal) {
+            if let Some(goal_img) = self.goal_image.as_ref() {
+                if let Some(sim) = self.source.view_similarity(image, goal_img)? {
+                    if sim < tau {
+                        checked = false;
+                        self.goal_not_here(goal);
+                        goal = self.goal.unwrap_or(goal);
+                        if let Some(b) = self.markov.as_ref() {
+                            state = b.best().0;
+                        }
+                    }
+                }
+            }
+        }
         self.plan.clear();
         match self.planner.plan(state, goal) {
             Ok(p) => self.plan.extend(p.actions),
@@ -295,7 +358,8 @@ impl<P: PoseSource> LbAgent<P> {
                 self.blocked = Some((state, last));
             }
         }
-        self.arrived = state == goal;
+        // An arrival the camera contradicted is not declared; the next re-plan looks again.
+        self.arrived = state == goal && checked;
         self.belief = Some(state);
         self.log.push(LbReplan { step: self.replanner.events().last().map_or(0, |e| e.step), reason, estimate, state, plan_len: self.plan.len() });
         Ok(())
@@ -367,6 +431,7 @@ impl<P: PoseSource> LbAgent<P> {
         self.log.clear();
         self.markov = None;
         self.replan_visits.clear();
+        self.goal_checks_failed = 0;
         self.episode += 1;
         self.rng = ChaCha8Rng::seed_from_u64(self.cfg.seed ^ self.episode.wrapping_mul(0x9E37_79B9_7F4A_7C15));
     }
@@ -414,10 +479,12 @@ impl<P: PoseSource> Agent for LbAgent<P> {
             // The protocol gives the target state (Rosano et al.): plan to it.
             Some(pose) => {
                 let g = self.planner.graph().snap(&pose)?;
+                self.goal_image = None;
                 self.reset_to_state(g);
             }
             None => {
                 self.localize_goal(goal.image)?;
+                self.goal_image = self.cfg.verify_goal.map(|_| goal.image.clone());
                 self.start_episode();
             }
         }

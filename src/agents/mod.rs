@@ -80,6 +80,28 @@ pub trait PoseSource {
     fn hypotheses(&self, image: &RgbImage) -> anyhow::Result<Vec<Hypothesis>> {
         Ok(vec![Hypothesis { pose: self.localize(image)?, weight: 1.0 }])
     }
+    /// How alike two views look, in [-1, 1] (the cosine of their descriptors; 1 = the same
+    /// picture), or `None` when this source cannot compare views. Our LB compares its view with
+    /// the goal image when it believes it has arrived.
+    fn view_similarity(&self, _a: &RgbImage, _b: &RgbImage) -> anyhow::Result<Option<f64>> {
+        Ok(None)
+    }
+}
+
+/// The cosine of two descriptors (the extractors' descriptors are L2-normalised; this divides
+/// by the norms anyway so that any source may use it).
+pub fn cosine(a: &[f32], b: &[f32]) -> f64 {
+    let (mut ab, mut aa, mut bb) = (0.0f64, 0.0f64, 0.0f64);
+    for (&x, &y) in a.iter().zip(b) {
+        ab += x as f64 * y as f64;
+        aa += x as f64 * x as f64;
+        bb += y as f64 * y as f64;
+    }
+    if aa > 0.0 && bb > 0.0 {
+        ab / (aa.sqrt() * bb.sqrt())
+    } else {
+        0.0
+    }
 }
 
 /// One ranked localization hypothesis: a pose and a non-negative weight (higher = likelier).
@@ -98,6 +120,10 @@ impl PoseSource for crate::localize::Localizer {
     }
     fn hypotheses(&self, image: &RgbImage) -> anyhow::Result<Vec<Hypothesis>> {
         Ok(hypotheses_of(&self.localize_images(std::slice::from_ref(image))?.remove(0)))
+    }
+    fn view_similarity(&self, a: &RgbImage, b: &RgbImage) -> anyhow::Result<Option<f64>> {
+        let d = self.embed(&[a.clone(), b.clone()])?;
+        Ok(Some(cosine(&d[0], &d[1])))
     }
 }
 
@@ -119,6 +145,9 @@ impl<T: PoseSource + ?Sized> PoseSource for &T {
     fn hypotheses(&self, image: &RgbImage) -> anyhow::Result<Vec<Hypothesis>> {
         (**self).hypotheses(image)
     }
+    fn view_similarity(&self, a: &RgbImage, b: &RgbImage) -> anyhow::Result<Option<f64>> {
+        (**self).view_similarity(a, b)
+    }
 }
 impl<T: PoseSource + ?Sized> PoseSource for Box<T> {
     fn localize(&self, image: &RgbImage) -> anyhow::Result<Pose> {
@@ -127,6 +156,9 @@ impl<T: PoseSource + ?Sized> PoseSource for Box<T> {
     fn hypotheses(&self, image: &RgbImage) -> anyhow::Result<Vec<Hypothesis>> {
         (**self).hypotheses(image)
     }
+    fn view_similarity(&self, a: &RgbImage, b: &RgbImage) -> anyhow::Result<Option<f64>> {
+        (**self).view_similarity(a, b)
+    }
 }
 impl<T: PoseSource + ?Sized> PoseSource for Arc<T> {
     fn localize(&self, image: &RgbImage) -> anyhow::Result<Pose> {
@@ -134,6 +166,9 @@ impl<T: PoseSource + ?Sized> PoseSource for Arc<T> {
     }
     fn hypotheses(&self, image: &RgbImage) -> anyhow::Result<Vec<Hypothesis>> {
         (**self).hypotheses(image)
+    }
+    fn view_similarity(&self, a: &RgbImage, b: &RgbImage) -> anyhow::Result<Option<f64>> {
+        (**self).view_similarity(a, b)
     }
 }
 

@@ -133,6 +133,8 @@ impl NavSettings {
 pub struct MemoSource {
     localizer: Localizer,
     cache: Mutex<HashMap<u64, Arc<[Match]>>>,
+    /// Descriptors by image fingerprint (views compared with the goal image).
+    descriptors: Mutex<HashMap<u64, Arc<[f32]>>>,
     /// Refined estimates (the costly estimator) by image fingerprint.
     refined: Mutex<HashMap<u64, PoseEstimate>>,
     hits: AtomicU64,
@@ -141,7 +143,14 @@ pub struct MemoSource {
 
 impl MemoSource {
     pub fn new(localizer: Localizer) -> Self {
-        MemoSource { localizer, cache: Mutex::new(HashMap::new()), refined: Mutex::new(HashMap::new()), hits: AtomicU64::new(0), misses: AtomicU64::new(0) }
+        MemoSource {
+            localizer,
+            cache: Mutex::new(HashMap::new()),
+            descriptors: Mutex::new(HashMap::new()),
+            refined: Mutex::new(HashMap::new()),
+            hits: AtomicU64::new(0),
+            misses: AtomicU64::new(0),
+        }
     }
     /// The `refine` estimator is available (the database has depth).
     pub fn can_refine(&self) -> bool {
@@ -155,14 +164,24 @@ impl MemoSource {
             return Ok((m.clone(), true));
         }
         // Errors are not memoized: the next call tries again.
-        let d = self.localizer.embed(std::slice::from_ref(image))?;
-        let m: Arc<[Match]> = self.localizer.matches(&d[0], self.localizer.k, self.localizer.mode)?.into();
+        let d = self.descriptor(image)?;
+        let m: Arc<[Match]> = self.localizer.matches(&d, self.localizer.k, self.localizer.mode)?.into();
         if m.is_empty() {
             anyhow::bail!("the localizer returned no match");
         }
         self.cache.lock().expect("memo").insert(key, m.clone());
         self.misses.fetch_add(1, Ordering::Relaxed);
         Ok((m, false))
+    }
+    /// The descriptor of `image` (memoized).
+    pub fn descriptor(&self, image: &RgbImage) -> anyhow::Result<Arc<[f32]>> {
+        let key = image_fingerprint(image);
+        if let Some(d) = self.descriptors.lock().expect("memo").get(&key) {
+            return Ok(d.clone());
+        }
+        let d: Arc<[f32]> = self.localizer.embed(std::slice::from_ref(image))?.remove(0).into();
+        self.descriptors.lock().expect("memo").insert(key, d.clone());
+        Ok(d)
     }
     /// The estimate of `estimator` from memoized matches (refined estimates memoized too).
     pub fn estimate(&self, image: &RgbImage, estimator: Estimator) -> anyhow::Result<(PoseEstimate, bool)> {
@@ -241,6 +260,9 @@ impl PoseSource for ProbedSource {
     }
     fn hypotheses(&self, image: &RgbImage) -> anyhow::Result<Vec<Hypothesis>> {
         Ok(hypotheses_of(&self.answer(image)?))
+    }
+    fn view_similarity(&self, a: &RgbImage, b: &RgbImage) -> anyhow::Result<Option<f64>> {
+        Ok(Some(crate::agents::cosine(&self.memo.descriptor(a)?, &self.memo.descriptor(b)?)))
     }
 }
 

@@ -38,6 +38,11 @@ impl PoseSource for ServerPoseSource {
     fn hypotheses(&self, image: &image::RgbImage) -> anyhow::Result<Vec<crate::agents::Hypothesis>> {
         Ok(crate::agents::hypotheses_of(&self.estimate(image)?))
     }
+    fn view_similarity(&self, a: &image::RgbImage, b: &image::RgbImage) -> anyhow::Result<Option<f64>> {
+        let da = self.state.batcher.embed_blocking(a.clone())?;
+        let db = self.state.batcher.embed_blocking(b.clone())?;
+        Ok(Some(crate::agents::cosine(&da.descriptor, &db.descriptor)))
+    }
 }
 
 #[derive(Debug, Clone, Deserialize, ToSchema)]
