@@ -125,12 +125,16 @@ fn cli_writes_every_report_file_and_replays_its_episode_file() {
     let d = tempfile::tempdir().unwrap();
     let out1 = d.path().join("r1");
     let g = grid_arg();
-    let mut args = vec!["eval", "nav", "--env", &g, "--agents", "oracle,random", "--out", out1.to_str().unwrap()];
+    let mut args = vec!["eval", "nav", "--env", &g, "--agents", "oracle,random", "--out", out1.to_str().unwrap(), "--compare", "oracle,random"];
     args.extend(SMALL);
     let o = vloc_cmd(&args);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let stdout = String::from_utf8_lossy(&o.stdout);
-    assert!(stdout.contains("| oracle (OR) | 1.00 |"), "{stdout}");
+    // 2 of 2 easy episodes: SR 1.00 with its Wilson interval [0.34, 1.00].
+    assert!(stdout.contains("| oracle (OR) | 1.00 [0.34, 1.00] |"), "{stdout}");
+    assert!(stdout.contains("## Paired comparisons") && stdout.contains("### oracle vs random"), "{stdout}");
+    let md = std::fs::read_to_string(out1.join("results.md")).unwrap();
+    assert!(md.contains("### oracle vs random") && md.contains("## Agents") && md.contains("## Held-out episodes"), "{md}");
     for f in ["results.md", "episodes.jsonl", "trajectories.jsonl", "summary.json", "episodes.json", "sr_spl.png", "trajectories-oracle.png", "trajectories-random.png"] {
         let p = out1.join(f);
         assert!(p.is_file() && std::fs::metadata(&p).unwrap().len() > 0, "{f} missing");
@@ -199,6 +203,7 @@ fn cli_bad_env_agent_and_episode_file_exit_2_with_clear_errors() {
     check(&["--agents", "oracle,bogus"], &g, "agent spec 'bogus': unknown agent kind");
     check(&["--agents", "oracle:x"], &g, "takes no argument");
     check(&["--agents", "oracle,oracle"], &g, "listed twice");
+    check(&["--agents", "oracle,random", "--compare", "oracle,lb"], &g, "unknown agent 'lb'; the agents of this report are: oracle, random");
     let bad = d.path().join("bad.json");
     std::fs::write(&bad, b"{\"episodes\": 3}").unwrap();
     check(&["--agents", "oracle", "--episodes-file", bad.to_str().unwrap()], &g, "not a vloc episode set");

@@ -10,3 +10,4 @@ mod nav;
 mod plan;
 mod refine;
 mod server;
+mod stats;

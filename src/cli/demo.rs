@@ -121,6 +121,7 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
             loc_density: 1.0,
             export_seed: a.seed,
             max_cells: 0,
+            compare: Vec::new(),
         };
         let (run, tables) = super::eval::run_nav_quiet(&nav, true)?;
         print!("{tables}");

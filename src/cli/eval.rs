@@ -1,4 +1,5 @@
-//! `vloc eval nav`: the comparison run of the agents under the IG-Net or Rosano protocol.
+//! `vloc eval nav`: the comparison run of the agents under the IG-Net or Rosano protocol;
+//! `vloc eval compare`: paired comparisons of two agents of a written report.
 
 use crate::eval::nav::{parse_agent_list, NavConfig, NavSettings, Protocol};
 use crate::eval::prepare::{prepare, EnvSpec, ExportSettings, PrepareOptions};
@@ -64,6 +65,20 @@ pub struct NavArgs {
     /// doom:... export setting: only the N cells nearest the start (0 = the whole map).
     #[arg(long, default_value_t = 0)]
     pub max_cells: usize,
+    /// Paired comparison of two agents of --agents on the same episodes (McNemar for SR and
+    /// SR-stop, paired bootstrap for SPL), appended to results.md; repeat for more pairs.
+    #[arg(long, value_name = "A,B")]
+    pub compare: Vec<String>,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct CompareArgs {
+    /// A report directory of `vloc eval nav` (its episodes.jsonl is read; no agent is run).
+    #[arg(long)]
+    pub report: PathBuf,
+    /// Two agents of the report, A,B; repeat for more pairs.
+    #[arg(long, value_name = "A,B", required = true)]
+    pub compare: Vec<String>,
 }
 
 /// The library calls of `vloc eval nav` (also used by the demo's last stage); returns the tables.
@@ -71,6 +86,9 @@ pub fn run_nav_quiet(a: &NavArgs, progress: bool) -> anyhow::Result<(crate::eval
     let spec: EnvSpec = a.env.parse()?;
     let protocol: Protocol = a.protocol.parse()?;
     let agents = parse_agent_list(&a.agents)?;
+    // Bad --compare names fail before anything is exported or run.
+    let pairs = crate::eval::compare::parse_pairs(&a.compare)?;
+    crate::eval::compare::check_pairs(&pairs, &agents)?;
     let mut settings = NavSettings::new(protocol);
     if let Some(n) = a.episodes {
         settings.episodes = n;
@@ -109,8 +127,12 @@ pub fn run_nav_quiet(a: &NavArgs, progress: bool) -> anyhow::Result<(crate::eval
     }
     let cfg = NavConfig { settings, agents, episodes_file: a.episodes_file.clone(), model: a.model.clone(), progress };
     let run = crate::eval::nav::run(&env, &cfg)?;
-    crate::eval::report::write(&run, &a.out)?;
-    let tables = crate::eval::report::tables_markdown(&run, &crate::eval::report::summarize(&run));
+    crate::eval::report::write_with_comparisons(&run, &a.out, &pairs)?;
+    let mut tables = crate::eval::report::tables_markdown(&run, &crate::eval::report::summarize(&run));
+    if !pairs.is_empty() {
+        tables.push('\n');
+        tables.push_str(&crate::eval::compare::markdown(&crate::eval::report::comparisons(&run, &pairs)?));
+    }
     Ok((run, tables))
 }
 
@@ -123,5 +145,12 @@ pub fn run_nav(a: NavArgs) -> anyhow::Result<()> {
         println!("{}: {} episodes in {:.1} s ({:.2} episodes/s, {} steps){memo}", t.agent, t.episodes, t.wall_s, t.episodes_per_s, t.steps);
     }
     println!("report: {} (results.md, episodes.jsonl, trajectories.jsonl, summary.json, episodes.json, PNG plots)", a.out.display());
+    Ok(())
+}
+
+pub fn run_compare(a: CompareArgs) -> anyhow::Result<()> {
+    let (_, section) = crate::eval::compare::compare_report(&a.report, &a.compare)?;
+    print!("{section}");
+    println!("\nadded to {} (results.md, summary.json)", a.report.display());
     Ok(())
 }

@@ -75,6 +75,9 @@ pub enum EvalCmd {
     /// Comparison run of navigation agents (lb, lb-offline, oracle, random) on the same saved
     /// episodes under the IG-Net or Rosano protocol; paper-layout reports and plots.
     Nav(eval::NavArgs),
+    /// Paired comparisons of two agents of a `vloc eval nav` report, read from its
+    /// episodes.jsonl (no rerun): SR / SR-stop with McNemar's exact test, SPL with a paired bootstrap.
+    Compare(eval::CompareArgs),
 }
 
 /// Parse the command line, run, and return the process exit code.
@@ -97,6 +100,7 @@ pub fn main() -> i32 {
         Command::Localize(a) => index::run_localize(a),
         Command::Eval(EvalCmd::Localization(a)) => index::run_eval(a),
         Command::Eval(EvalCmd::Nav(a)) => eval::run_nav(a),
+        Command::Eval(EvalCmd::Compare(a)) => eval::run_compare(a),
         Command::Plan(a) => plan::run(a),
         Command::Serve(a) => serve::run(a),
         Command::Train(c) => train::run(c),

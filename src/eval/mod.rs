@@ -5,7 +5,10 @@
 //! sets, saved once and replayed by every agent. `prepare`: the `--env` artifacts (export,
 //! index), built on first use. `nav`: the comparison run (every agent on the same episodes in
 //! `GridEnv`). `report` / `plots`: results.md, episodes.jsonl, summary.json and PNG plots.
+//! `stats`: the intervals beside every rate and the paired tests; `compare`: paired comparisons
+//! of two agents on the same episodes (of a run, or read back from a report's episodes.jsonl).
 
+pub mod compare;
 pub mod episodes;
 pub mod metrics;
 pub mod nav;
@@ -13,6 +16,7 @@ pub mod plots;
 pub mod prepare;
 pub mod provenance;
 pub mod report;
+pub mod stats;
 
 #[derive(Debug, thiserror::Error)]
 pub enum EvalError {

@@ -1,6 +1,6 @@
 //! PNG plots of a comparison run (plotters, bitmap backend, PNG encoded with the `image` crate):
 //! per agent its trajectories over the export's static map (start, goal, path, re-plan points),
-//! and a bar chart of SR and SPL per difficulty bin for every agent.
+//! and a bar chart of SR and SPL per difficulty bin for every agent with 95 % interval whiskers.
 //!
 //! Text needs a TrueType font: `VLOC_FONT`, else /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf
 //! (Debian's fonts-dejavu-core), loaded once at run time.
@@ -8,6 +8,7 @@
 use super::episodes::Difficulty;
 use super::nav::{NavRun, Protocol};
 use super::report::{file_stem, AgentSummary};
+use super::stats::Interval;
 use super::EvalError;
 use crate::map::StaticMap;
 use plotters::prelude::*;
@@ -131,21 +132,31 @@ fn trajectories(run: &NavRun, agent: &str, map: &StaticMap, path: &Path) -> Resu
     })
 }
 
-/// SR and SPL per bin (IG-Net) or overall (Rosano), grouped by agent.
+/// One bar pair: SR and SPL with their intervals.
+type Bar = ((f64, Option<Interval>), (f64, Option<Interval>));
+
+/// SR and SPL per bin (IG-Net) or overall (Rosano), grouped by agent, each bar with a whisker
+/// over its 95 % interval (Wilson for SR, bootstrap for SPL).
 fn bars(run: &NavRun, sums: &[AgentSummary], path: &Path) -> Result<(), EvalError> {
-    let groups: Vec<(String, Vec<(f64, f64)>)> = match run.settings.protocol {
-        Protocol::Ignet => Difficulty::ALL
-            .iter()
-            .map(|b| (b.as_str().to_string(), sums.iter().map(|a| (a.bins[b.as_str()].sr, a.bins[b.as_str()].spl)).collect()))
-            .collect(),
-        Protocol::Rosano => vec![("all".into(), sums.iter().map(|a| (a.rosano_sr.unwrap_or(0.0), a.all.spl)).collect())],
+    let of = |g: &super::metrics::Aggregate| ((g.sr, g.sr_ci), (g.spl, g.spl_ci));
+    let groups: Vec<(String, Vec<Bar>)> = match run.settings.protocol {
+        Protocol::Ignet => Difficulty::ALL.iter().map(|b| (b.as_str().to_string(), sums.iter().map(|a| of(&a.bins[b.as_str()])).collect())).collect(),
+        Protocol::Rosano => vec![(
+            "all".into(),
+            sums.iter()
+                .map(|a| {
+                    let sr = a.rosano.as_ref().map_or((0.0, None), |r| (r.sr, r.sr_ci));
+                    (sr, (a.all.spl, a.all.spl_ci))
+                })
+                .collect(),
+        )],
     };
     let n_agents = sums.len().max(1);
     let slot = 0.8 / n_agents as f64;
     let names: Vec<String> = groups.iter().map(|g| g.0.clone()).collect();
     render(path, (900, 520), |root| {
         let mut chart = ChartBuilder::on(&root)
-            .caption(format!("SR (solid) and SPL (light) per bin, {} protocol", run.settings.protocol.as_str()), ("sans-serif", 20))
+            .caption(format!("SR (solid) and SPL (light) per bin, 95 % intervals, {} protocol", run.settings.protocol.as_str()), ("sans-serif", 20))
             .margin(10)
             .x_label_area_size(35)
             .y_label_area_size(45)
@@ -169,12 +180,23 @@ fn bars(run: &NavRun, sums: &[AgentSummary], path: &Path) -> Result<(), EvalErro
             .draw()
             .map_err(|e| e.to_string())?;
         for (gi, (_, vals)) in groups.iter().enumerate() {
-            for (ai, &(sr, spl)) in vals.iter().enumerate() {
+            for (ai, &((sr, sr_ci), (spl, spl_ci))) in vals.iter().enumerate() {
                 let color = PALETTE[ai % PALETTE.len()];
                 let left = gi as f64 - 0.4 + ai as f64 * slot;
                 let mid = left + slot / 2.0;
+                let right = left + slot * 0.95;
                 chart.draw_series([Rectangle::new([(left, 0.0), (mid, sr)], color.filled())]).map_err(|e| e.to_string())?;
-                chart.draw_series([Rectangle::new([(mid, 0.0), (left + slot * 0.95, spl)], color.mix(0.4).filled())]).map_err(|e| e.to_string())?;
+                chart.draw_series([Rectangle::new([(mid, 0.0), (right, spl)], color.mix(0.4).filled())]).map_err(|e| e.to_string())?;
+                for (x, ci) in [((left + mid) / 2.0, sr_ci), ((mid + right) / 2.0, spl_ci)] {
+                    let Some(ci) = ci else { continue };
+                    let cap = slot * 0.12;
+                    let lines = [
+                        vec![(x, ci.lo), (x, ci.hi)],
+                        vec![(x - cap, ci.lo), (x + cap, ci.lo)],
+                        vec![(x - cap, ci.hi), (x + cap, ci.hi)],
+                    ];
+                    chart.draw_series(lines.into_iter().map(|l| PathElement::new(l, BLACK.stroke_width(1)))).map_err(|e| e.to_string())?;
+                }
             }
         }
         for (ai, a) in sums.iter().enumerate() {

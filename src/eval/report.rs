@@ -1,16 +1,20 @@
 //! The reports of a comparison run, in the layout of the two papers: `results.md` (IG-Net's
-//! Table 2: rows = agents, column groups = bins x SR/SPL/DDR; Rosano's Table 3: average steps
-//! (success rate) per agent), `episodes.jsonl` (one row per episode x agent, the issue's
-//! fields), `trajectories.jsonl` (poses, actions, re-plans with localization errors, errors),
-//! `summary.json`, `episodes.json` (the set used, replayable with `--episodes-file`) and PNG
-//! plots. Everything is written into a temp directory beside `--out`, then renamed into place.
+//! Table 2: rows = agents, column groups = bins x SR/SPL/DDR; Rosano's Table 3: steps and
+//! success rate per agent; every rate with its 95 % interval; what each agent row uses; how much
+//! of the episodes the training data holds; optional paired comparisons), `episodes.jsonl` (one
+//! row per episode x agent), `trajectories.jsonl` (poses, actions, re-plans with localization
+//! errors, errors), `summary.json`, `episodes.json` (the set used, replayable with
+//! `--episodes-file`) and PNG plots. Everything is written into a temp directory beside `--out`,
+//! then renamed into place.
 
+use super::compare::{check_pairs, compare, rows_of_run, Comparison};
 use super::episodes::Difficulty;
-use super::metrics::{aggregate, rosano_cell, Aggregate, EpisodeOutcome};
+use super::metrics::{aggregate, rosano_cell, Aggregate, EpisodeOutcome, RosanoCell};
 use super::nav::{EpisodeResult, NavRun, Protocol};
+use super::stats::{Interval, BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED};
 use super::EvalError;
 use serde::Serialize;
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::fmt::Write as _;
 use std::path::Path;
 
@@ -21,9 +25,8 @@ pub struct AgentSummary {
     /// Per IG-Net bin (empty under the Rosano protocol).
     pub bins: BTreeMap<String, Aggregate>,
     pub all: Aggregate,
-    /// Rosano's Table 3 cell: average steps (failures count the step limit) and success rate.
-    pub rosano_avg_steps: Option<f64>,
-    pub rosano_sr: Option<f64>,
+    /// Rosano's Table 3 figures (Rosano protocol only).
+    pub rosano: Option<RosanoCell>,
     /// Mean steps of the successful episodes.
     pub mean_steps_success: Option<f64>,
     pub errors: usize,
@@ -57,22 +60,17 @@ pub fn summarize(run: &NavRun) -> Vec<AgentSummary> {
                     bins.insert(b.as_str().to_string(), aggregate(&o));
                 }
             }
-            let (ra, rs) = match run.settings.protocol {
-                Protocol::Rosano => {
-                    let steps: Vec<Option<u32>> = rows.iter().map(|r| r.reached_step).collect();
-                    let (a, s) = rosano_cell(&steps, run.settings.max_steps, run.settings.success_steps);
-                    (Some(a), Some(s))
-                }
-                Protocol::Ignet => (None, None),
-            };
+            let rosano = (run.settings.protocol == Protocol::Rosano).then(|| {
+                let steps: Vec<Option<u32>> = rows.iter().map(|r| r.reached_step).collect();
+                rosano_cell(&steps, run.settings.max_steps, run.settings.success_steps)
+            });
             let t = run.timing.iter().find(|t| &t.agent == agent);
             let n = rows.len().max(1) as f64;
             AgentSummary {
                 agent: agent.clone(),
                 bins,
                 all: aggregate(&outcomes),
-                rosano_avg_steps: ra,
-                rosano_sr: rs,
+                rosano,
                 mean_steps_success: mean(rows.iter().filter(|r| r.outcome.success).map(|r| r.outcome.steps as f64)),
                 errors: rows.iter().filter(|r| r.error.is_some()).count(),
                 replans_per_episode: rows.iter().map(|r| r.replan_count()).sum::<usize>() as f64 / n,
@@ -101,10 +99,55 @@ fn opt(v: Option<f64>, prec: usize) -> String {
     v.map_or("-".into(), |x| format!("{x:.prec$}"))
 }
 
-/// The paper-layout tables of the run (the demo prints them).
+/// A rate with its interval, compactly: `0.82 [0.69, 0.90]`.
+fn with_ci(v: f64, ci: Option<Interval>) -> String {
+    match ci {
+        Some(i) => format!("{v:.2} [{:.2}, {:.2}]", i.lo, i.hi),
+        None => format!("{v:.2}"),
+    }
+}
+
+/// The markdown anchor of every agent's entry in the "Agents" section, unique within the run.
+fn anchors(agents: &[String]) -> HashMap<String, String> {
+    let mut out = HashMap::new();
+    let mut used: Vec<String> = Vec::new();
+    for a in agents {
+        let mut slug = String::from("agent-");
+        for c in a.chars().flat_map(char::to_lowercase) {
+            if c.is_ascii_alphanumeric() {
+                slug.push(c);
+            } else if !slug.ends_with('-') {
+                slug.push('-');
+            }
+        }
+        let base = slug.trim_end_matches('-').to_string();
+        let (mut id, mut k) = (base.clone(), 2);
+        while used.contains(&id) {
+            id = format!("{base}-{k}");
+            k += 1;
+        }
+        used.push(id.clone());
+        out.insert(a.clone(), id);
+    }
+    out
+}
+
+/// The paper-layout tables of the run (the CLI and the demo print them; plain row names).
 pub fn tables_markdown(run: &NavRun, sums: &[AgentSummary]) -> String {
+    tables(run, sums, None)
+}
+
+/// The tables, with each row name linked to its "Agents" entry when `links` is given.
+fn tables(run: &NavRun, sums: &[AgentSummary], links: Option<&HashMap<String, String>>) -> String {
     let mut s = String::new();
     let edges = run.settings.bin_edges_m;
+    let row = |agent: &str| match links.and_then(|l| l.get(agent)) {
+        Some(id) => format!("[{}](#{id})", label(agent)),
+        None => label(agent),
+    };
+    let method = format!(
+        "95 % intervals in brackets: Wilson score for SR and SR-stop, percentile bootstrap over the episodes ({BOOTSTRAP_RESAMPLES} resamples, seed {BOOTSTRAP_SEED}) for SPL, SPL-geo and DDR."
+    );
     match run.settings.protocol {
         Protocol::Ignet => {
             let head = |b: Difficulty| {
@@ -115,20 +158,20 @@ pub fn tables_markdown(run: &NavRun, sums: &[AgentSummary]) -> String {
                     format!("{} D0 > {lo:.0} m", b.as_str())
                 }
             };
-            let _ = writeln!(s, "IG-Net Table 2 layout: SR / SPL (Euclidean d, as the paper) / DDR per difficulty bin.\n");
+            let _ = writeln!(s, "IG-Net Table 2 layout: SR / SPL (Euclidean d0, the paper's) / DDR per difficulty bin. {method}\n");
             let _ = write!(s, "| Agent |");
             for b in Difficulty::ALL {
                 let _ = write!(s, " {} SR | SPL | DDR |", head(b));
             }
             let _ = writeln!(s, "\n|---|{}", "---:|".repeat(9));
             for a in sums {
-                let _ = write!(s, "| {} |", label(&a.agent));
+                let _ = write!(s, "| {} |", row(&a.agent));
                 for b in Difficulty::ALL {
                     let g = &a.bins[b.as_str()];
                     if g.episodes == 0 {
                         let _ = write!(s, " n/a | n/a | n/a |");
                     } else {
-                        let _ = write!(s, " {:.2} | {:.2} | {:.2} |", g.sr, g.spl, g.ddr);
+                        let _ = write!(s, " {} | {} | {} |", with_ci(g.sr, g.sr_ci), with_ci(g.spl, g.spl_ci), with_ci(g.ddr, g.ddr_ci));
                     }
                 }
                 let _ = writeln!(s);
@@ -136,43 +179,66 @@ pub fn tables_markdown(run: &NavRun, sums: &[AgentSummary]) -> String {
             for (b, why) in &run.set.impossible_bins {
                 let _ = writeln!(s, "\nn/a: the {b} bin is impossible on this map: {why}.");
             }
-            let _ = writeln!(s, "\nSuccess with stop (the agent declared arrival within the radius) and SPL with the geodesic d.\n");
+            let _ = writeln!(
+                s,
+                "\nSuccess with stop (the agent declared arrival within the radius), SPL-geo (habitat-lab's SPL: d0 = the geodesic distance from the start \
+                 to the nearest state inside the success region) and all episodes together, SPL (Euclidean d0) beside SPL-geo.\n"
+            );
             let _ = write!(s, "| Agent |");
             for b in Difficulty::ALL {
                 let _ = write!(s, " {} SR-stop | SPL-geo |", b.as_str());
             }
-            let _ = writeln!(s, " all SR | all SR-stop |\n|---|{}", "---:|".repeat(8));
+            let _ = writeln!(s, " all SR | all SR-stop | all SPL | all SPL-geo | all DDR |\n|---|{}", "---:|".repeat(11));
             for a in sums {
-                let _ = write!(s, "| {} |", label(&a.agent));
+                let _ = write!(s, "| {} |", row(&a.agent));
                 for b in Difficulty::ALL {
                     let g = &a.bins[b.as_str()];
                     if g.episodes == 0 {
                         let _ = write!(s, " n/a | n/a |");
                     } else {
-                        let _ = write!(s, " {:.2} | {} |", g.sr_stop, opt(g.spl_geodesic, 2));
+                        let _ = write!(s, " {} | {} |", with_ci(g.sr_stop, g.sr_stop_ci), geo(g));
                     }
                 }
-                let _ = writeln!(s, " {:.2} | {:.2} |", a.all.sr, a.all.sr_stop);
+                let g = &a.all;
+                let _ = writeln!(
+                    s,
+                    " {} | {} | {} | {} | {} |",
+                    with_ci(g.sr, g.sr_ci),
+                    with_ci(g.sr_stop, g.sr_stop_ci),
+                    with_ci(g.spl, g.spl_ci),
+                    geo(g),
+                    with_ci(g.ddr, g.ddr_ci)
+                );
             }
         }
         Protocol::Rosano => {
+            let st = &run.settings;
+            let (k, n) = (st.success_steps, st.max_steps);
             let _ = writeln!(
                 s,
-                "Rosano Table 3 layout: average steps (success rate %, the goal state within {} steps); a failed episode counts {} steps.\n",
-                run.settings.success_steps, run.settings.max_steps
+                "Rosano Table 3 layout: SR = the goal state reached within {k} steps, with its 95 % Wilson interval. The paper's average steps \
+                 is neither capped at 5000 nor a mean over its successes (several of its averages exceed 5000 and its test budget is not \
+                 stated), so both readings are given at this run's budget of {n} steps: the capped mean (a failure counts {n} steps) and the \
+                 mean over the episodes that reached the goal.\n"
             );
-            let _ = writeln!(s, "| Agent | avg steps (SR) | mean steps of successes | reached within {} steps |\n|---|---:|---:|---:|", run.settings.max_steps);
+            let _ = writeln!(
+                s,
+                "| Agent | SR (within {k} steps) | capped mean steps (failures count {n}) | mean steps, reached within {n} (reached / N) | mean steps, successes (successes / N) |\n|---|---:|---:|---:|---:|"
+            );
             for a in sums {
-                let reached = run.results.iter().filter(|r| r.agent == a.agent && r.reached_step.is_some()).count() as f64
-                    / a.all.episodes.max(1) as f64;
+                let c = a.rosano.clone().unwrap_or_default();
                 let _ = writeln!(
                     s,
-                    "| {} | {:.1} ({:.0}) | {} | {:.0} % |",
-                    label(&a.agent),
-                    a.rosano_avg_steps.unwrap_or(0.0),
-                    100.0 * a.rosano_sr.unwrap_or(0.0),
-                    opt(a.mean_steps_success, 1),
-                    100.0 * reached
+                    "| {} | {} | {:.1} | {} ({} / {}) | {} ({} / {}) |",
+                    row(&a.agent),
+                    with_ci(c.sr, c.sr_ci),
+                    c.capped_mean_steps,
+                    opt(c.mean_steps_reached, 1),
+                    c.reached,
+                    c.episodes,
+                    opt(c.mean_steps_successes, 1),
+                    c.successes,
+                    c.episodes
                 );
             }
         }
@@ -180,7 +246,55 @@ pub fn tables_markdown(run: &NavRun, sums: &[AgentSummary]) -> String {
     s
 }
 
-fn results_markdown(run: &NavRun, sums: &[AgentSummary]) -> String {
+/// SPL-geo with its interval, `-` when no episode of the group has a geodesic distance.
+fn geo(g: &Aggregate) -> String {
+    g.spl_geodesic.map_or("-".into(), |v| with_ci(v, g.spl_geodesic_ci))
+}
+
+/// The "Agents" section: every row's anchor and what it uses.
+fn agents_markdown(run: &NavRun, links: &HashMap<String, String>) -> String {
+    let mut s = String::from("\n## Agents\n\n");
+    for a in &run.agents {
+        let id = &links[a];
+        match run.descriptions.iter().find(|d| &d.agent == a) {
+            Some(d) => {
+                let est = d.estimator.as_ref().map_or(String::new(), |e| format!("; estimator: {e}"));
+                let privileged = if d.privileged { " (privileged: reads the true pose)" } else { "" };
+                let _ = writeln!(s, "- <a id=\"{id}\"></a>**{}**: {}{est}{privileged}", label(a), d.uses);
+            }
+            None => {
+                let _ = writeln!(s, "- <a id=\"{id}\"></a>**{}**: no description recorded for this run", label(a));
+            }
+        }
+    }
+    s
+}
+
+/// The "Held-out episodes" section: how much of the episodes the training data holds.
+fn overlap_markdown(run: &NavRun) -> String {
+    let mut s = String::from("\n## Held-out episodes\n\n");
+    let Some(o) = &run.overlap else {
+        let _ = writeln!(s, "No training-data overlap was recorded for this run.");
+        return s;
+    };
+    let _ = writeln!(s, "Rule: {}. Sampled pairs refused by it: {}.\n", o.rule.trim_end_matches('.'), o.excluded_pairs);
+    let _ = writeln!(
+        s,
+        "Episodes whose start or goal appears in the training data (a state is a cell and a heading; a cell is any heading):\n"
+    );
+    let _ = writeln!(s, "| bin | episodes | start state | goal state | start cell | goal cell |\n|---|---:|---:|---:|---:|---:|");
+    for b in &o.per_bin {
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} | {} | {} |",
+            b.bin, b.episodes, b.start_states_in_training, b.goal_states_in_training, b.start_cells_in_training, b.goal_cells_in_training
+        );
+    }
+    s
+}
+
+/// The text of results.md (with the "Paired comparisons" section when `comparisons` has any).
+pub fn results_markdown(run: &NavRun, sums: &[AgentSummary], comparisons: &[Comparison]) -> String {
     let st = &run.settings;
     let mut s = String::new();
     let scene = run.set.episodes.first().map_or("-", |e| e.scene_id.as_str());
@@ -192,15 +306,18 @@ fn results_markdown(run: &NavRun, sums: &[AgentSummary]) -> String {
         Protocol::Rosano => format!("the goal state within {} steps", st.success_steps),
     };
     let _ = writeln!(s, "- episodes: {} ({} episodes), at most {} steps, success = {success}, actions {}", run.episodes_source, run.set.episodes.len(), st.max_steps, acts.join(" / "));
-    let _ = writeln!(s, "- agents: {}\n", run.agents.join(", "));
-    s.push_str(&tables_markdown(run, sums));
+    let _ = writeln!(s, "- agents: {} (see [Agents](#agents))\n", run.agents.join(", "));
+    let links = anchors(&run.agents);
+    s.push_str(&tables(run, sums, Some(&links)));
+    s.push_str(&agents_markdown(run, &links));
+    s.push_str(&overlap_markdown(run));
     let _ = writeln!(s, "\n## Run figures\n");
     let _ = writeln!(s, "| Agent | episodes | errors | mean steps | re-plans / ep | loops / ep | mean loc. error (m) | goal loc. error (m) | wall (s) | episodes/s | memo hit rate | localizer runs |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     for a in sums {
         let _ = writeln!(
             s,
             "| {} | {} | {} | {:.1} | {:.1} | {:.2} | {} | {} | {:.1} | {:.2} | {} | {} |",
-            label(&a.agent),
+            format_args!("[{}](#{})", label(&a.agent), links[&a.agent]),
             a.all.episodes,
             a.errors,
             a.all.mean_steps,
@@ -269,10 +386,53 @@ fn results_markdown(run: &NavRun, sums: &[AgentSummary]) -> String {
         }
     }
     let _ = writeln!(s, "\nFiles: episodes.jsonl (episode x agent), trajectories.jsonl (poses, actions, re-plans), summary.json, episodes.json (replay with --episodes-file), trajectories-<agent>.png, sr_spl.png.");
+    if !comparisons.is_empty() {
+        let _ = writeln!(s);
+        s.push_str(&super::compare::markdown(comparisons));
+    }
     s
 }
 
-/// One `episodes.jsonl` row: exactly the issue's fields.
+/// The paired comparisons of `pairs` (agent specs of the run) on the run's episodes.
+pub fn comparisons(run: &NavRun, pairs: &[(String, String)]) -> Result<Vec<Comparison>, EvalError> {
+    check_pairs(pairs, &run.agents)?;
+    let rows = rows_of_run(run);
+    Ok(pairs.iter().map(|(a, b)| compare(&rows, a, b)).collect())
+}
+
+/// The content of summary.json.
+pub fn summary_json(run: &NavRun, sums: &[AgentSummary], comparisons: &[Comparison]) -> serde_json::Value {
+    serde_json::json!({
+        "format": "vloc-eval-nav/1",
+        "protocol": run.settings.protocol,
+        "settings": run.settings,
+        "env": run.env_spec,
+        "export": run.export_dir,
+        "index": run.index_dir,
+        "episodes": {
+            "source": run.episodes_source,
+            "count": run.set.episodes.len(),
+            "rejected": run.set.rejected_by_oracle,
+            "sampling_s": run.sampling_s,
+        },
+        "intervals": {
+            "level": 0.95,
+            "sr": "Wilson score",
+            "spl_ddr": "percentile bootstrap over episodes",
+            "bootstrap_resamples": BOOTSTRAP_RESAMPLES,
+            "bootstrap_seed": BOOTSTRAP_SEED,
+        },
+        "agents": sums,
+        "agent_descriptions": run.descriptions,
+        "training_overlap": run.overlap,
+        "paired_comparisons": comparisons,
+        "timing": run.timing,
+        "memo": run.memo,
+        "notes": run.notes,
+    })
+}
+
+/// One `episodes.jsonl` row: the fields the README lists.
 #[derive(Serialize)]
 struct EpisodeRow<'a> {
     episode_id: &'a str,
@@ -308,6 +468,12 @@ pub fn file_stem(agent: &str) -> String {
 
 /// Write every report file of `run` into `out` atomically; returns the results.md text.
 pub fn write(run: &NavRun, out: &Path) -> Result<String, EvalError> {
+    write_with_comparisons(run, out, &[])
+}
+
+/// `write` with a "Paired comparisons" section for each pair of agents (`--compare A,B`).
+pub fn write_with_comparisons(run: &NavRun, out: &Path, pairs: &[(String, String)]) -> Result<String, EvalError> {
+    let comps = comparisons(run, pairs)?;
     let sums = summarize(run);
     let parent = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     std::fs::create_dir_all(parent).map_err(|e| EvalError::io(parent, e))?;
@@ -317,7 +483,7 @@ pub fn write(run: &NavRun, out: &Path) -> Result<String, EvalError> {
         let p = tmp.path().join(file);
         std::fs::write(&p, bytes).map_err(|e| EvalError::io(&p, e))
     };
-    let md = results_markdown(run, &sums);
+    let md = results_markdown(run, &sums, &comps);
     put("results.md", md.as_bytes())?;
     put(
         "episodes.jsonl",
@@ -340,24 +506,7 @@ pub fn write(run: &NavRun, out: &Path) -> Result<String, EvalError> {
         })),
     )?;
     put("trajectories.jsonl", &jsonl(run.results.iter()))?;
-    let summary = serde_json::json!({
-        "format": "vloc-eval-nav/1",
-        "protocol": run.settings.protocol,
-        "settings": run.settings,
-        "env": run.env_spec,
-        "export": run.export_dir,
-        "index": run.index_dir,
-        "episodes": {
-            "source": run.episodes_source,
-            "count": run.set.episodes.len(),
-            "rejected": run.set.rejected_by_oracle,
-            "sampling_s": run.sampling_s,
-        },
-        "agents": sums,
-        "timing": run.timing,
-        "memo": run.memo,
-        "notes": run.notes,
-    });
+    let summary = summary_json(run, &sums, &comps);
     put("summary.json", &serde_json::to_vec_pretty(&summary).expect("summary serialises"))?;
     put("episodes.json", &serde_json::to_vec_pretty(&run.set).expect("episode set serialises"))?;
     super::plots::write_all(run, &sums, tmp.path())?;
