@@ -26,6 +26,17 @@ if [ ! -f "$FONT" ] && [ -z "${VLOC_FONT:-}" ]; then
   fi
 fi
 
+# The viewer's browser test drives headless Chromium through chromedriver (Debian: chromium,
+# chromium-driver); the page itself needs nothing from outside the binary.
+if ! command -v chromium >/dev/null || ! command -v chromedriver >/dev/null; then
+  echo "setup.sh: installing chromium and chromium-driver (the viewer's browser test)" >&2
+  SUDO=; [ "$(id -u)" -ne 0 ] && SUDO=sudo
+  if ! { $SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq chromium chromium-driver; } >&2; then
+    echo "setup.sh: could not install chromium and chromium-driver (apt-get install chromium chromium-driver)" >&2
+    exit 1
+  fi
+fi
+
 if [ ! -x .venv/bin/python ]; then
   echo "setup.sh: creating .venv" >&2
   "$PY" -m venv .venv

@@ -17,9 +17,9 @@ use vloc::server::{AppState, ServeConfig};
 const W: usize = 5;
 const H: usize = 4;
 /// The occupied cell (col, row) in grid coordinates (row 0 = bottom).
-const WALL: (usize, usize) = (2, 1);
+pub(crate) const WALL: (usize, usize) = (2, 1);
 
-fn weights_present() -> bool {
+pub(crate) fn weights_present() -> bool {
     let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/efficientnet-lite0.safetensors");
     if p.exists() {
         return true;
@@ -32,7 +32,7 @@ fn weights_present() -> bool {
 }
 
 /// A view unique to a state: smooth colour blobs placed from a per-state seed.
-fn view(seed: u64) -> image::RgbImage {
+pub(crate) fn view(seed: u64) -> image::RgbImage {
     let mut s = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
     let mut next = || {
         s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
@@ -52,18 +52,18 @@ fn view(seed: u64) -> image::RgbImage {
     })
 }
 
-fn png(img: &image::RgbImage) -> Vec<u8> {
+pub(crate) fn png(img: &image::RgbImage) -> Vec<u8> {
     let mut out = Cursor::new(Vec::new());
     img.write_to(&mut out, image::ImageFormat::Png).unwrap();
     out.into_inner()
 }
 
-struct World {
-    dir: PathBuf,
-    graph: NavGraph,
+pub(crate) struct World {
+    pub(crate) dir: PathBuf,
+    pub(crate) graph: NavGraph,
 }
 
-fn world() -> &'static World {
+pub(crate) fn world() -> &'static World {
     static W_: OnceLock<World> = OnceLock::new();
     W_.get_or_init(|| {
         let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("server-world");
@@ -96,8 +96,8 @@ fn world() -> &'static World {
     })
 }
 
-struct Server {
-    addr: SocketAddr,
+pub(crate) struct Server {
+    pub(crate) addr: SocketAddr,
     stop: Option<tokio::sync::oneshot::Sender<()>>,
     thread: Option<std::thread::JoinHandle<()>>,
     state: Arc<AppState>,
@@ -115,12 +115,12 @@ impl Drop for Server {
 }
 
 impl Server {
-    fn url(&self, path: &str) -> String {
+    pub(crate) fn url(&self, path: &str) -> String {
         format!("http://{}{}", self.addr, path)
     }
 }
 
-fn start(tweak: impl FnOnce(&mut ServeConfig)) -> Server {
+pub(crate) fn start(tweak: impl FnOnce(&mut ServeConfig)) -> Server {
     let w = world();
     let set = vloc::dataset::PosedImageSet::load(&w.dir).unwrap();
     let extractor = vloc::features::load("efficientnet-lite0", None).unwrap();
@@ -137,7 +137,7 @@ fn start(tweak: impl FnOnce(&mut ServeConfig)) -> Server {
     };
     tweak(&mut cfg);
     let graph = vloc::map::from_static_map(&vloc::map::StaticMap::load(&w.dir.join("map.yaml")).unwrap(), &MapGraphOptions::default()).unwrap();
-    let state = AppState::from_parts(cfg, localizer, Some(graph));
+    let state = AppState::from_parts(cfg, localizer, Some(graph)).unwrap();
     let (tx, rx) = tokio::sync::oneshot::channel::<()>();
     let (addr_tx, addr_rx) = std::sync::mpsc::channel();
     let st = state.clone();
@@ -157,12 +157,12 @@ fn start(tweak: impl FnOnce(&mut ServeConfig)) -> Server {
     Server { addr, stop: Some(tx), thread: Some(thread), state }
 }
 
-fn client() -> reqwest::blocking::Client {
+pub(crate) fn client() -> reqwest::blocking::Client {
     reqwest::blocking::Client::builder().timeout(Duration::from_secs(60)).build().unwrap()
 }
 
 /// Status and the envelope's code of an error response.
-fn error_of(r: reqwest::blocking::Response) -> (u16, String) {
+pub(crate) fn error_of(r: reqwest::blocking::Response) -> (u16, String) {
     let status = r.status().as_u16();
     let v: serde_json::Value = r.json().expect("error bodies are JSON envelopes");
     let code = v["error"]["code"].as_str().expect("envelope has error.code").to_string();
@@ -231,13 +231,13 @@ fn routes_happy_paths() {
     assert!(m.contains("vloc_localize_stage_seconds"), "{m}");
 }
 
-fn base64_png(img: &image::RgbImage) -> String {
+pub(crate) fn base64_png(img: &image::RgbImage) -> String {
     use base64::Engine;
     base64::engine::general_purpose::STANDARD.encode(png(img))
 }
 
 /// A table environment over the same graph: the observation is the state's view.
-fn step_env(g: &NavGraph, s: u32, a: Action) -> (u32, bool) {
+pub(crate) fn step_env(g: &NavGraph, s: u32, a: Action) -> (u32, bool) {
     match g.next_state(s, a) {
         Some(n) => (n, true),
         None => (s, false),

@@ -10,3 +10,5 @@ mod nav;
 mod plan;
 mod refine;
 mod server;
+mod viewer;
+mod webdriver;

@@ -15,6 +15,7 @@ mod eval;
 mod features;
 mod index;
 mod plan;
+mod report;
 mod serve;
 mod train;
 
@@ -58,8 +59,11 @@ pub enum Command {
     Eval(EvalCmd),
     /// Plan the cheapest path between two poses on a ROS static map.
     Plan(plan::PlanArgs),
-    /// The HTTP service: /localize, /plan, /episodes, /healthz, /readyz, /metrics, /openapi.json.
+    /// The HTTP service: the map viewer at /, /localize, /plan, /episodes, /healthz, /readyz, /metrics, /openapi.json.
     Serve(serve::ServeArgs),
+    /// Evaluation reports: play a report's episodes in the map viewer.
+    #[command(subcommand)]
+    Report(report::ReportCmd),
     /// Train learned agents offline (IG-Net).
     #[command(subcommand)]
     Train(train::TrainCmd),
@@ -99,6 +103,7 @@ pub fn main() -> i32 {
         Command::Eval(EvalCmd::Nav(a)) => eval::run_nav(a),
         Command::Plan(a) => plan::run(a),
         Command::Serve(a) => serve::run(a),
+        Command::Report(c) => report::run(c),
         Command::Train(c) => train::run(c),
         Command::Bench(c) => bench::run(c),
     };

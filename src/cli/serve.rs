@@ -50,6 +50,10 @@ pub struct ServeArgs {
     /// Seconds after which an untouched episode is dropped.
     #[arg(long, default_value_t = 600)]
     pub episode_idle_s: u64,
+    /// An evaluation report directory (`vloc eval nav --out DIR`) whose episodes the viewer at `/`
+    /// may play (its files are served read-only at `/report/{file}`).
+    #[arg(long)]
+    pub report: Option<PathBuf>,
 }
 
 pub fn run(a: ServeArgs) -> anyhow::Result<()> {
@@ -71,7 +75,13 @@ pub fn run(a: ServeArgs) -> anyhow::Result<()> {
         episode_idle: Duration::from_secs(a.episode_idle_s),
         k: a.k,
         estimator: a.estimator,
+        report: a.report,
     };
+    if let Some(r) = &cfg.report {
+        if !r.is_dir() {
+            return Err(super::BadInput(format!("--report {}: not a directory (expected a `vloc eval nav --out` report)", r.display())).into());
+        }
+    }
     crate::server::tune_process();
     let state = AppState::load(cfg)?;
     let rt = crate::server::runtime()?;

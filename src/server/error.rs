@@ -137,3 +137,17 @@ impl From<LocalizeError> for ApiError {
         }
     }
 }
+
+impl From<super::viewer::ViewerError> for ApiError {
+    fn from(e: super::viewer::ViewerError) -> Self {
+        use super::viewer::ViewerError as V;
+        match e {
+            V::NoMap => ApiError::Unavailable(e.to_string()),
+            V::NoReport | V::NotAReportFile { .. } | V::MissingReportFile { .. } | V::UnknownPlace { .. } => ApiError::NotFound(e.to_string()),
+            // An index without its database images: nothing to show, not a client mistake.
+            V::NoDatabase | V::DatabaseImage { .. } => ApiError::NotFound(e.to_string()),
+            V::Io { .. } => ApiError::Internal(e.to_string()),
+            V::Map(m) => m.into(),
+        }
+    }
+}

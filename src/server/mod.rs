@@ -13,6 +13,7 @@ pub mod episodes;
 pub mod error;
 pub mod routes;
 pub mod service;
+pub mod viewer;
 
 pub use error::ApiError;
 
@@ -58,6 +59,8 @@ pub struct ServeConfig {
     /// Default retrieval depth and estimator of `/localize`.
     pub k: usize,
     pub estimator: Estimator,
+    /// An evaluation report directory whose files the viewer may read (`/report/{file}`).
+    pub report: Option<PathBuf>,
 }
 
 impl Default for ServeConfig {
@@ -77,6 +80,7 @@ impl Default for ServeConfig {
             episode_idle: Duration::from_secs(600),
             k: 10,
             estimator: Estimator::Consensus,
+            report: None,
         }
     }
 }
@@ -93,6 +97,8 @@ pub struct AppState {
     pub graph: Option<Arc<NavGraph>>,
     pub episodes: episodes::EpisodeStore,
     pub metrics: metrics_exporter_prometheus::PrometheusHandle,
+    /// The page's map image and report directory (`viewer`).
+    pub viewer: Arc<viewer::ViewerState>,
 }
 
 /// The process-wide Prometheus recorder (metrics macros report to one global recorder, so it is
@@ -134,15 +140,27 @@ impl AppState {
             }
             None => None,
         };
-        Ok(Self::from_parts(cfg, localizer, graph))
+        Self::from_parts(cfg, localizer, graph)
     }
 
-    /// Assemble from already-loaded parts (tests, embedding in other programs).
-    pub fn from_parts(cfg: ServeConfig, localizer: Localizer, graph: Option<NavGraph>) -> Arc<Self> {
+    /// Assemble from already-loaded parts (tests, embedding in other programs). The viewer's
+    /// map image is rendered from `cfg.map` (the file `graph` was built from) and its report
+    /// directory opened from `cfg.report`.
+    pub fn from_parts(cfg: ServeConfig, localizer: Localizer, graph: Option<NavGraph>) -> anyhow::Result<Arc<Self>> {
         let localizer = Arc::new(localizer);
+        let graph = graph.map(Arc::new);
+        let map = match &cfg.map {
+            Some(yaml) => Some(viewer::MapView::load(yaml, graph.clone()).with_context(|| format!("rendering the static map {}", yaml.display()))?),
+            None => None,
+        };
+        let report = match &cfg.report {
+            Some(dir) => Some(viewer::ReportDir::open(dir).context("opening the report directory (--report)")?),
+            None => None,
+        };
+        let viewer = Arc::new(viewer::ViewerState { mode: "service", map, report });
         let batcher = batcher::Batcher::start(localizer.clone() as Arc<dyn batcher::Embedder>, cfg.batch_max, cfg.batch_wait, cfg.queue, cfg.embed_workers);
         let episodes = episodes::EpisodeStore::new(cfg.max_episodes, cfg.episode_idle);
-        Arc::new(Self { localizer, batcher, graph: graph.map(Arc::new), episodes, metrics: metrics_handle(), cfg })
+        Ok(Arc::new(Self { localizer, batcher, graph, episodes, metrics: metrics_handle(), viewer, cfg }))
     }
 }
 
@@ -174,6 +192,17 @@ pub async fn serve(state: Arc<AppState>) -> anyhow::Result<()> {
     tracing::info!(addr = %listener.local_addr()?, "vloc serving");
     eprintln!("vloc: serving on http://{}", listener.local_addr()?);
     serve_on(listener, state, shutdown_signal()).await
+}
+
+/// `vloc report serve`: the viewer over a report directory until SIGINT/SIGTERM.
+pub async fn serve_report(cfg: viewer::ReportServeConfig) -> anyhow::Result<()> {
+    let v = viewer::report_state(&cfg)?;
+    let listener = tokio::net::TcpListener::bind(cfg.addr).await.with_context(|| format!("cannot bind {}", cfg.addr))?;
+    eprintln!("vloc: serving the report {} on http://{}", cfg.dir.display(), listener.local_addr()?);
+    if v.map.is_none() {
+        eprintln!("vloc: no static map (the report's export has none): pass --map static-maps/NAME/map.yaml to draw one");
+    }
+    viewer::serve_report_on(listener, v, shutdown_signal()).await
 }
 
 /// Serve on an already-bound listener until `shutdown` resolves.

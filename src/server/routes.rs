@@ -2,7 +2,8 @@
 
 use super::episodes::{self, CreateEpisode, EpisodeCreated, EpisodeInfo, StepOut, StepParams};
 use super::error::ErrorEnvelope;
-use super::service::{self, LocalizeParams, LocalizeResponse, PlanRequest};
+use super::service::{self, LocalizeParams, LocalizeResponse, PlanRequest, PlanResponse};
+use super::viewer;
 use super::{ApiError, AppState};
 use crate::plan::PlanReport;
 use axum::body::{Body, Bytes, HttpBody};
@@ -26,8 +27,9 @@ type St = State<Arc<AppState>>;
 #[derive(OpenApi)]
 #[openapi(
     info(title = "vloc", description = "Visual localization by image retrieval and map-based navigation (the localization baseline of Rosano et al.)"),
-    paths(healthz, readyz, metrics_route, openapi_json, localize, plan, create_episode, step_episode, get_episode, delete_episode),
-    components(schemas(ErrorEnvelope, LocalizeResponse, PlanReport, PlanRequest, CreateEpisode, EpisodeCreated, StepOut, EpisodeInfo))
+    paths(healthz, readyz, metrics_route, openapi_json, localize, plan, create_episode, step_episode, get_episode, delete_episode,
+          database, database_image),
+    components(schemas(ErrorEnvelope, LocalizeResponse, PlanReport, PlanResponse, PlanRequest, CreateEpisode, EpisodeCreated, StepOut, EpisodeInfo))
 )]
 pub struct ApiDoc;
 
@@ -43,6 +45,9 @@ pub fn router(state: Arc<AppState>) -> Router {
         .route("/episodes", post(create_episode))
         .route("/episodes/{id}", get(get_episode).delete(delete_episode))
         .route("/episodes/{id}/step", post(step_episode))
+        .route("/database", get(database))
+        .route("/database/{id}/image", get(database_image))
+        .merge(viewer::router(state.viewer.clone()))
         .route_layer(middleware::from_fn(track))
         .fallback(|| async { ApiError::NotFound("no such route: see GET /openapi.json".into()) })
         .method_not_allowed_fallback(|| async { ApiError::MethodNotAllowed("method not allowed on this route".into()) })
@@ -212,7 +217,9 @@ async fn metrics_route(State(s): St) -> impl IntoResponse {
 
 #[utoipa::path(get, path = "/openapi.json", responses((status = 200, description = "This document")))]
 async fn openapi_json() -> Json<utoipa::openapi::OpenApi> {
-    Json(ApiDoc::openapi())
+    let mut doc = ApiDoc::openapi();
+    doc.merge(viewer::ViewerDoc::openapi());
+    Json(doc)
 }
 
 #[utoipa::path(post, path = "/localize", params(LocalizeParams),
@@ -227,11 +234,53 @@ async fn localize(State(s): St, req: Request) -> Result<Json<LocalizeResponse>, 
 }
 
 #[utoipa::path(post, path = "/plan", request_body = PlanRequest,
-    responses((status = 200, body = PlanReport), (status = 400, body = ErrorEnvelope), (status = 404, body = ErrorEnvelope),
+    responses((status = 200, body = PlanResponse), (status = 400, body = ErrorEnvelope), (status = 404, body = ErrorEnvelope),
               (status = 422, body = ErrorEnvelope)))]
-async fn plan(State(s): St, req: Request) -> Result<Json<PlanReport>, ApiError> {
+async fn plan(State(s): St, req: Request) -> Result<Json<PlanResponse>, ApiError> {
     let body: PlanRequest = json_body(&s, req).await?;
     Ok(Json(service::plan(&s, &body).await?))
+}
+
+/// Query of `GET /database`.
+#[derive(Debug, Clone, Default, serde::Deserialize, utoipa::IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct DatabaseParams {
+    /// First entry (default 0).
+    pub offset: Option<usize>,
+    /// Entries at most (default and maximum 100,000).
+    pub limit: Option<usize>,
+}
+
+#[utoipa::path(get, path = "/database", params(DatabaseParams),
+    responses((status = 200, body = viewer::DatabasePage), (status = 400, body = ErrorEnvelope)))]
+async fn database(State(s): St, uri: axum::http::Uri) -> Result<Json<viewer::DatabasePage>, ApiError> {
+    let p: DatabaseParams = query(&uri)?;
+    let limit = p.limit.unwrap_or(100_000).min(100_000);
+    Ok(Json(viewer::database_page(&s.localizer.index, p.offset.unwrap_or(0), limit)))
+}
+
+/// Query of `GET /database/{id}/image`.
+#[derive(Debug, Clone, Default, serde::Deserialize, utoipa::IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct DatabaseImageParams {
+    /// The original file instead of a thumbnail (default false).
+    pub full: Option<bool>,
+}
+
+#[utoipa::path(get, path = "/database/{id}/image", params(("id" = usize, Path, description = "the database image's row in the index (`matches[].id` of /localize)"), DatabaseImageParams),
+    responses((status = 200, description = "A PNG thumbnail (at most 160 px a side), or the original file with full=true", content_type = "image/png"),
+              (status = 400, body = ErrorEnvelope), (status = 404, body = ErrorEnvelope)))]
+async fn database_image(State(s): St, Path(id): Path<String>, uri: axum::http::Uri) -> Result<Response, ApiError> {
+    let p: DatabaseImageParams = query(&uri)?;
+    let id: usize = id.parse().map_err(|_| ApiError::BadRequest(format!("database image id '{id}': expected a non-negative integer")))?;
+    let st = s.clone();
+    let (bytes, ct) = tokio::task::spawn_blocking(move || match p.full {
+        Some(true) => viewer::database_file(&st.localizer.index, id),
+        _ => viewer::database_thumbnail(&st.localizer.index, id, viewer::THUMB_MAX_SIDE).map(|b| (b, "image/png")),
+    })
+    .await
+    .map_err(|e| ApiError::Internal(format!("worker task failed: {e}")))??;
+    Ok(([(header::CONTENT_TYPE, ct), (header::CACHE_CONTROL, "max-age=3600")], bytes).into_response())
 }
 
 #[utoipa::path(post, path = "/episodes", request_body = CreateEpisode,

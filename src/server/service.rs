@@ -24,6 +24,8 @@ pub struct LocalizeParams {
 
 #[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct MatchOut {
+    /// The database image's row in the index (`GET /database/{id}/image`).
+    pub id: usize,
     pub image: String,
     pub similarity: f32,
     pub x: f64,
@@ -75,6 +77,7 @@ impl LocalizeResponse {
                 .matches
                 .iter()
                 .map(|m| MatchOut {
+                    id: m.id,
                     image: m.image.clone(),
                     similarity: m.similarity,
                     x: m.pose.x,
@@ -258,14 +261,37 @@ pub struct PlanRequest {
     pub to: Place,
 }
 
-/// `POST /plan`: the same object as `vloc plan --json`.
-pub async fn plan(state: &Arc<AppState>, req: &PlanRequest) -> Result<PlanReport, ApiError> {
+/// Timings of one `/plan`, in milliseconds.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct PlanTiming {
+    /// Resolving both places (localizing image places).
+    pub resolve: f64,
+    /// The planner itself (Dijkstra, on the planning thread).
+    pub plan: f64,
+    pub total: f64,
+}
+
+/// The `POST /plan` response: the `vloc plan --json` object plus timings.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct PlanResponse {
+    #[serde(flatten)]
+    pub report: PlanReport,
+    pub timing_ms: PlanTiming,
+}
+
+/// `POST /plan`.
+pub async fn plan(state: &Arc<AppState>, req: &PlanRequest) -> Result<PlanResponse, ApiError> {
+    let t0 = Instant::now();
     let (from, _) = resolve_place(state, &req.from, Role::Start).await?;
     let (to, _) = resolve_place(state, &req.to, Role::Goal).await?;
+    let resolve = t0.elapsed().as_secs_f64() * 1e3;
     let g = graph(state)?.clone();
-    blocking(move || -> Result<PlanReport, ApiError> {
+    let (report, plan) = blocking(move || -> Result<(PlanReport, f64), ApiError> {
+        let t = Instant::now();
         let p = crate::plan::shortest_path(&g, from, to)?;
-        Ok(PlanReport::new(&g, &p))
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        Ok((PlanReport::new(&g, &p), ms))
     })
-    .await?
+    .await??;
+    Ok(PlanResponse { report, timing_ms: PlanTiming { resolve, plan, total: t0.elapsed().as_secs_f64() * 1e3 } })
 }
