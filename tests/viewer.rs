@@ -292,6 +292,25 @@ fn report_server_refuses_everything_but_the_report_files() {
     th.join().unwrap();
 }
 
+#[test]
+fn report_serve_cli_refuses_bad_input_with_exit_2() {
+    let root = Path::new(env!("CARGO_TARGET_TMPDIR")).join("viewer-report-cli");
+    let _ = std::fs::remove_dir_all(&root);
+    std::fs::create_dir_all(&root).unwrap();
+    let run = |args: &[&str]| Command::new(env!("CARGO_BIN_EXE_vloc")).args(args).output().unwrap();
+    let dir = root.to_str().unwrap();
+    let o = run(&["report", "serve", &format!("{dir}/missing")]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("not a directory"), "{o:?}");
+    let o = run(&["report", "serve", dir]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("no trajectories.jsonl"), "{o:?}");
+    std::fs::write(root.join("trajectories.jsonl"), "").unwrap();
+    let o = run(&["report", "serve", dir, "--map", &format!("{dir}/nope.yaml")]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--map"), "{o:?}");
+}
+
 /// `vloc serve` as a child process; killed on drop.
 struct ServeProcess {
     child: Child,

@@ -35,7 +35,7 @@ pub struct ApiDoc;
 
 pub fn router(state: Arc<AppState>) -> Router {
     let limit = state.cfg.body_limit;
-    Router::new()
+    let app = Router::new()
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics_route))
@@ -48,9 +48,8 @@ pub fn router(state: Arc<AppState>) -> Router {
         .route("/database", get(database))
         .route("/database/{id}/image", get(database_image))
         .merge(viewer::router(state.viewer.clone()))
-        .route_layer(middleware::from_fn(track))
-        .fallback(|| async { ApiError::NotFound("no such route: see GET /openapi.json".into()) })
-        .method_not_allowed_fallback(|| async { ApiError::MethodNotAllowed("method not allowed on this route".into()) })
+        .route_layer(middleware::from_fn(track));
+    envelope_fallbacks(app)
         .layer(DefaultBodyLimit::max(limit))
         .layer(middleware::from_fn(close_if_body_unread))
         .layer(tower_http::catch_panic::CatchPanicLayer::custom(|_| {
@@ -58,6 +57,12 @@ pub fn router(state: Arc<AppState>) -> Router {
         }))
         .layer(tower_http::timeout::TimeoutLayer::with_status_code(StatusCode::SERVICE_UNAVAILABLE, Duration::from_secs(120)))
         .with_state(state)
+}
+
+/// Unknown routes and methods answer in the error envelope too.
+pub(crate) fn envelope_fallbacks<S: Clone + Send + Sync + 'static>(r: Router<S>) -> Router<S> {
+    r.fallback(|| async { ApiError::NotFound("no such route: see GET /openapi.json".into()) })
+        .method_not_allowed_fallback(|| async { ApiError::MethodNotAllowed("method not allowed on this route".into()) })
 }
 
 /// Request counts and latency histograms per route.
@@ -195,7 +200,7 @@ fn query<T: DeserializeOwned>(uri: &axum::http::Uri) -> Result<T, ApiError> {
 }
 
 #[utoipa::path(get, path = "/healthz", responses((status = 200, description = "The process is up")))]
-async fn healthz() -> Json<serde_json::Value> {
+pub(crate) async fn healthz() -> Json<serde_json::Value> {
     Json(serde_json::json!({ "status": "ok" }))
 }
 

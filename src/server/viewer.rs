@@ -398,12 +398,11 @@ pub fn report_state(cfg: &ReportServeConfig) -> Result<Arc<ViewerState>, ViewerE
 pub struct ViewerDoc;
 
 pub fn report_router(v: Arc<ViewerState>) -> Router {
-    Router::new()
-        .route("/healthz", get(|| async { Json(serde_json::json!({ "status": "ok" })) }))
+    let app = Router::new()
+        .route("/healthz", get(super::routes::healthz))
         .route("/openapi.json", get(|| async { Json(<ViewerDoc as utoipa::OpenApi>::openapi()) }))
-        .merge(router(v))
-        .fallback(|| async { ApiError::NotFound("no such route: see GET /openapi.json".into()) })
-        .method_not_allowed_fallback(|| async { ApiError::MethodNotAllowed("method not allowed on this route".into()) })
+        .merge(router(v));
+    super::routes::envelope_fallbacks(app)
 }
 
 /// Serve a report until `shutdown` resolves.
