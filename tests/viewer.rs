@@ -23,8 +23,8 @@ fn xyd(g: &vloc::map::NavGraph, s: u32) -> [f64; 3] {
 /// Two agents on one episode of the test world, recorded as `vloc eval nav` records them (the
 /// real `EpisodeResult` / `EpisodeSet` types, so the files have the report's fields): `lb` driven
 /// through the server's episode API in a table environment over the graph, `oracle` following
-/// the server's `/plan`.
-fn write_report(dir: &Path, base: &str) -> (Vec<EpisodeResult>, EpisodeSet) {
+/// the server's `/plan`. Returns the rows and the id of the LB's server episode (left open).
+fn write_report(dir: &Path, base: &str) -> (Vec<EpisodeResult>, String) {
     let c = client();
     let g = &world().graph;
     let start = g.state_at(&Pose::from_degrees(0.5, 0.5, 0.0, 0.0), "start").unwrap();
@@ -152,7 +152,7 @@ fn write_report(dir: &Path, base: &str) -> (Vec<EpisodeResult>, EpisodeSet) {
     std::fs::write(dir.join("trajectories.jsonl"), jsonl).unwrap();
     std::fs::write(dir.join("episodes.json"), serde_json::to_vec_pretty(&set).unwrap()).unwrap();
     std::fs::write(dir.join("summary.json"), br#"{"format": "vloc-eval-nav/1", "export": null}"#).unwrap();
-    (rows, set)
+    (rows, id)
 }
 
 #[test]
@@ -384,7 +384,7 @@ fn viewer_in_headless_chromium() {
     let mut index = vloc::index::build_from_set(&set, extractor.as_ref(), &Default::default()).unwrap();
     index.save(&root.join("index"), true).unwrap();
     let srv = spawn_serve(&root.join("index"), &w.dir.join("map.yaml"), &report);
-    let (rows, _) = write_report(&report, &srv.base);
+    let (rows, live_id) = write_report(&report, &srv.base);
     let c = client();
 
     let driver = Driver::start(&browser);
@@ -506,6 +506,19 @@ fn viewer_in_headless_chromium() {
     s.screenshot(&shots.join("05-episodes-phone-390x844.png"));
     s.click("#tab-plan");
     s.screenshot(&shots.join("06-plan-phone-390x844.png"));
+
+    // ---- The LB's episode on the server, opened live: its re-plans and estimates, no true pose ----
+    s.cdp("Emulation.setDeviceMetricsOverride", json!({"width": 1280, "height": 800, "deviceScaleFactor": 1, "mobile": false}));
+    s.click("#tab-episodes");
+    s.send_keys("#ep-live-id", &live_id);
+    s.click("#ep-live-go");
+    s.wait_for("the live episode", "return document.getElementById('ep-list').value.includes('(live)')", Duration::from_secs(20));
+    assert_eq!(s.js("return document.querySelectorAll('#ep-replans li[data-step]').length", json!([])).as_u64(), Some(lb.replans.len() as u64));
+    s.click("#ep-last");
+    let last_est = lb.replans.last().unwrap().estimate.unwrap();
+    let shown = s.js("return document.getElementById('ep-state').textContent", json!([]));
+    assert!(shown.as_str().unwrap().contains(&format!("x {:.2}, y {:.2}", last_est[0], last_est[1])), "{shown}");
+    assert_eq!(s.js("return document.querySelectorAll('#map-main [data-layer=goal]').length", json!([])).as_u64(), Some(1), "the live goal state is drawn");
 
     // ---- No console errors: the page's own record and the browser's log ----
     let recorded = s.js("const e = document.getElementById('console-errors'); return [e.dataset.count, e.textContent]", json!([]));
