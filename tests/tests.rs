@@ -11,3 +11,5 @@ mod plan;
 mod refine;
 mod server;
 mod stats;
+mod viewer;
+mod webdriver;
