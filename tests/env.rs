@@ -1,4 +1,4 @@
-//! Freedoom environment: the export against the live engine (issue #2, item 6).
+//! Freedoom environment: the export against the live engine.
 //!
 //! Needs the repo's `.venv` with vizdoom (`./setup.sh`). Without it these tests fail under CI
 //! (the `CI` variable is set) and are skipped with a note otherwise.

@@ -1,4 +1,4 @@
-//! `vloc eval nav` (issue #7): the comparison harness on the small shared Freedoom export (60
+//! `vloc eval nav`: the comparison harness on the small shared Freedoom export (60
 //! cells of freedoom2 MAP01, about 10 m across, so the IG-Net bins are scaled with
 //! `bin_edges_m` and the success radius is 1 m).
 //!
@@ -150,7 +150,7 @@ fn cli_writes_every_report_file_and_replays_its_episode_file() {
     let mut got = keys.clone();
     got.sort();
     want.sort();
-    assert_eq!(got, want, "the issue's episodes.jsonl fields");
+    assert_eq!(got, want, "the documented episodes.jsonl fields");
     let png = image::open(out1.join("sr_spl.png")).unwrap();
     assert!(png.width() > 100);
     // Replay the saved set: same episodes, same results; the report directory is replaced whole.

@@ -61,7 +61,7 @@ pub fn shared() -> &'static Path {
 
 
 /// The same 60-cell region with a denser localization database (4 walk images per m2, one of
-/// the two densities), for the closed-loop navigation tests.
+/// the two measured densities), for the closed-loop navigation tests.
 pub fn nav_export() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
     DIR.get_or_init(|| {

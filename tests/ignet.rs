@@ -1,4 +1,4 @@
-//! IG-Net (issue 8): the embedding cache, `vloc train ignet` end to end on a small Freedoom
+//! IG-Net: the embedding cache, `vloc train ignet` end to end on a small Freedoom
 //! export, and the agent loading the checkpoint it writes.
 
 use crate::fixtures::{have_venv, shared};

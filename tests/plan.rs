@@ -1,4 +1,4 @@
-//! Navigability graphs, the planner, the re-planning policy and the agents (issue 5).
+//! Navigability graphs, the planner, the re-planning policy and the agents.
 
 use image::{Rgb, RgbImage};
 use proptest::prelude::*;

@@ -1,4 +1,4 @@
-//! Pose refinement (issue 4, the 0.5 m / 10 deg bar): synthetic warp round trip, missing-depth
+//! Pose refinement (the 0.5 m / 10 deg bar): synthetic warp round trip, missing-depth
 //! errors, and a real Freedoom check where no database pose is close enough.
 
 use image::{ImageBuffer, Luma};

@@ -1,4 +1,4 @@
-//! The HTTP service end to end (issue #6): the real server on a loopback port, a real HTTP client.
+//! The HTTP service end to end: the real server on a loopback port, a real HTTP client.
 //!
 //! The world is a small static map (5 x 4 free cells, one occupied) whose every grid state has a
 //! distinct synthetic view; the index holds those views embedded with the real EfficientNet-Lite0
@@ -317,7 +317,7 @@ fn bad_input_corpus_gets_4xx_envelopes_and_the_server_keeps_answering() {
         let (status, _) = error_of(req.send().unwrap_or_else(|e| panic!("{what}: {e:?}")));
         assert_eq!(status, want, "{what}");
     }
-    // Regression (issue #6, a reset seen under load): a response sent without reading the request
+    // Regression (a reset seen under load): a response sent without reading the request
     // body says `Connection: close`, so a keep-alive client does not reuse the closing connection;
     // a request whose body was read keeps its connection.
     let r = post_image(&c, &s.url("/localize"), good.clone(), "text/plain");

@@ -1,7 +1,5 @@
 //! Environments the agents act in: the live Freedoom/ViZDoom bridge (`DoomEnv`, a Python
 //! sidecar) and the pre-rendered grid over an export directory (`GridEnv`, no Python).
-//!
-//! Owned by the environment work (issue #2).
 
 pub mod doom;
 pub mod grid;

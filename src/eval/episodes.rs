@@ -448,6 +448,22 @@ mod tests {
     }
 
     #[test]
+    fn the_held_out_rule_refuses_pairs_before_the_oracle() {
+        let c = line_of_states(12);
+        let mut s = settings(3);
+        s.bin_edges_m = [2.0, 4.0, 6.0];
+        // A "training trajectory" covers states 0..9: no episode may have both ends on it.
+        let on_training = |a: &Candidate, b: &Candidate| a.state < 9 && b.state < 9;
+        let set = sample_ignet_held_out(&c, &s, |a, b| !on_training(a, b), |a, b| Some((1, a.pose.planar_distance(&b.pose)))).unwrap();
+        assert!(set.episodes.iter().all(|e| !(e.start_state.unwrap() < 9 && e.goal_state.unwrap() < 9)));
+        // The unfiltered sampler does draw such pairs with this seed, so the rule did something.
+        let all = sample_ignet(&c, &s, |a, b| Some((1, a.pose.planar_distance(&b.pose)))).unwrap();
+        assert!(all.episodes.iter().any(|e| e.start_state.unwrap() < 9 && e.goal_state.unwrap() < 9));
+        // Refusals are not the oracle's rejections.
+        assert!(set.rejected_by_oracle.values().all(|&v| v == 0));
+    }
+
+    #[test]
     fn too_small_a_map_is_a_clear_error() {
         // No pair beyond 29 m: medium and hard are impossible (skipped and reported).
         let c = line_of_states(30);

@@ -1,4 +1,4 @@
-//! Evaluation protocols, metrics and reports (issue #7).
+//! Evaluation protocols, metrics and reports.
 //!
 //! `metrics`: per-episode SR / SPL / DDR (IG-Net sec. 5) and average steps / success (Rosano
 //! sec. 4), and their aggregation per agent and difficulty bin. `episodes`: habitat-style episode

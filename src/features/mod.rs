@@ -1,7 +1,7 @@
 //! Image feature extractors (candle): one trait, one preprocessing function per model.
 //!
-//! Owned by the features work (issue #3). The trait below is the contract the index,
-//! localization, server and IG-Net code are written against. Get an extractor with [`load`]
+//! The trait below is the contract the index, localization, server and IG-Net code are
+//! written against. Get an extractor with [`load`]
 //! (default weights from `models/manifest.json`) or [`load_with`] (descriptor options).
 //!
 //! Models: `efficientnet-lite0` (default, 1280-d, real ImageNet weights from PyPI), `vgg16`

@@ -4,7 +4,7 @@
 //! cores, so concurrent passes would only time-slice: a single worker with batching is what
 //! raises throughput with more clients.
 //!
-//! Dispatch rule (issue #6: a lone request must cost no more than the forward pass): when the
+//! Dispatch rule (a lone request must cost no more than the forward pass): when the
 //! worker is idle it dispatches the first image at once, together with whatever is already queued
 //! (up to `max_batch`). It never waits for a batch to fill while the queue is empty, so a single
 //! client never pays the window. Images that arrive while a batch runs queue up and form the next
@@ -317,7 +317,7 @@ mod tests {
         (f, started_rx, gated.then_some(gate_tx))
     }
 
-    // Regression (issue #6): a lone image is dispatched at once, not after the batch window.
+    // Regression: a lone image is dispatched at once, not after the batch window.
     // With a one-hour window, any wait for the window would stall this test (and report a queue
     // time of an hour); the bound below is far from both.
     #[test]

@@ -16,7 +16,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::io::{AsyncBufReadExt, AsyncReadExt, AsyncWriteExt, BufReader};
 
-/// The targets of issue #6.
+/// The service's latency, throughput and memory targets.
 pub const TARGET_P50_OVER_FORWARD: f64 = 1.15;
 pub const TARGET_SCALING: f64 = 1.5;
 /// RSS growth allowed over the second half of the soak (MiB): "flat".

@@ -217,7 +217,7 @@ pub async fn serve_on(
     let app = routes::router(state);
     // TCP_NODELAY: a response (or a client's request) written in more than one segment must not
     // wait for the peer's delayed ACK (Nagle + delayed ACK = a ~40 ms stall per request; that was
-    // half of the single-client latency measured in issue #6).
+    // half of the single-client latency once measured).
     let listener = listener.tap_io(|tcp| {
         if let Err(e) = tcp.set_nodelay(true) {
             tracing::debug!("cannot set TCP_NODELAY on an accepted connection: {e}");
