@@ -352,6 +352,9 @@ fn bad_input_corpus_gets_4xx_envelopes_and_the_server_keeps_answering() {
     assert_eq!(c.post(s.url("/episodes")).json(&ep).send().unwrap().status(), 201);
     assert_eq!(error_of(c.post(s.url("/episodes")).json(&ep).send().unwrap()).0, 429);
     assert_eq!(error_of(c.post(s.url("/episodes")).json(&serde_json::json!({"goal": {"state": 0}, "replan_every": 0})).send().unwrap()).0, 400);
+    // The estimator of an episode: a known name, and refine only with a database with depth.
+    assert_eq!(error_of(c.post(s.url("/episodes")).json(&serde_json::json!({"goal": {"state": 0}, "estimator": "median"})).send().unwrap()).0, 400);
+    assert_eq!(error_of(c.post(s.url("/episodes")).json(&serde_json::json!({"goal": {"state": 0}, "estimator": "refine"})).send().unwrap()).0, 400);
     // Still healthy, and still localizing correctly.
     assert_eq!(c.get(s.url("/healthz")).send().unwrap().status(), 200);
     let v: serde_json::Value = post_image(&c, &s.url("/localize"), good, "image/png").json().unwrap();

@@ -132,9 +132,33 @@ fn anchors(agents: &[String]) -> HashMap<String, String> {
     out
 }
 
-/// The paper-layout tables of the run (the CLI and the demo print them; plain row names).
+/// The paper-layout tables of the run (the CLI and the demo print them; plain row names),
+/// followed by what each agent uses and the held-out counts.
 pub fn tables_markdown(run: &NavRun, sums: &[AgentSummary]) -> String {
-    tables(run, sums, None)
+    let mut s = tables(run, sums, None);
+    s.push_str(&plain_agents(run));
+    if run.overlap.is_some() {
+        s.push_str(&overlap_markdown(run));
+    }
+    s
+}
+
+/// What each agent uses, one line each, for a terminal.
+fn plain_agents(run: &NavRun) -> String {
+    let mut s = String::from("\nAgents:\n");
+    for a in &run.agents {
+        match run.descriptions.iter().find(|d| &d.agent == a) {
+            Some(d) => {
+                let est = d.estimator.as_ref().map_or(String::new(), |e| format!(" [estimator {e}]"));
+                let privileged = if d.privileged { " [privileged: reads the true pose]" } else { "" };
+                let _ = writeln!(s, "- {a}: {}{est}{privileged}", d.uses);
+            }
+            None => {
+                let _ = writeln!(s, "- {a}: no description recorded");
+            }
+        }
+    }
+    s
 }
 
 /// The tables, with each row name linked to its "Agents" entry when `links` is given.

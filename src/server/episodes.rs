@@ -15,8 +15,7 @@ use std::time::{Duration, Instant};
 use utoipa::ToSchema;
 
 /// The agent's localizer on the server: the shared batcher and index, with the episode's
-/// estimator (`top1` for the printed LB, the server's own for ours; `refine` is read as the
-/// top-1 here: an episode step localizes from the descriptor).
+/// estimator (by default `top1` for the printed LB and the server's own for ours).
 pub struct ServerPoseSource {
     state: Arc<AppState>,
     estimator: crate::localize::Estimator,
@@ -27,7 +26,7 @@ impl ServerPoseSource {
         let emb = self.state.batcher.embed_blocking(image.clone())?;
         let l = &self.state.localizer;
         let matches = l.matches(&emb.descriptor, l.k, l.mode)?;
-        Ok(l.estimate_matches(None, matches, self.estimator)?)
+        Ok(l.estimate_matches(Some(image), matches, self.estimator)?)
     }
 }
 
@@ -57,6 +56,11 @@ pub struct CreateEpisode {
     /// `nearest` (the nearest neighbour's pose alone: Rosano et al.'s LB as printed).
     #[serde(default)]
     pub belief: Option<String>,
+    /// The localization estimator of the agent's re-plans and goal image: `top1`, `consensus`
+    /// or `refine` (needs a database with depth). Default: `top1` for `nearest` (as printed),
+    /// the server's estimator for `markov`.
+    #[serde(default)]
+    pub estimator: Option<String>,
 }
 
 fn default_replan_every() -> usize {
@@ -189,15 +193,19 @@ pub async fn create(state: &Arc<AppState>, req: CreateEpisode) -> Result<Episode
     let graph = service::graph(state)?.clone();
     let (goal_state, _) = service::resolve_place(state, &req.goal, Role::Goal).await?;
     use crate::localize::Estimator;
-    let own = match state.localizer.estimator {
-        Estimator::Refine => Estimator::Top1,
-        e => e,
-    };
-    let (base, estimator) = match req.belief.as_deref() {
+    let own = state.localizer.estimator;
+    let (base, default_estimator) = match req.belief.as_deref() {
         None | Some("markov") => (LbConfig::markov(), own),
         Some("nearest") => (LbConfig::printed(), Estimator::Top1),
         Some(other) => return Err(ApiError::BadRequest(format!("belief = {other:?}: expected \"markov\" or \"nearest\""))),
     };
+    let estimator = match req.estimator.as_deref() {
+        None => default_estimator,
+        Some(e) => e.parse::<Estimator>().map_err(|_| ApiError::BadRequest(format!("estimator = {e:?}: expected \"top1\", \"consensus\" or \"refine\"")))?,
+    };
+    if estimator == Estimator::Refine && state.localizer.refiner.is_none() {
+        return Err(ApiError::BadRequest("estimator = \"refine\": this server's database has no depth (start it with a database that has a depth column)".into()));
+    }
     let cfg = LbConfig { replan: ReplanConfig { every: req.replan_every, ..ReplanConfig::default() }, ..base };
     let mut agent = LbAgent::new(graph, ServerPoseSource { state: state.clone(), estimator }, cfg);
     agent.reset_to_state(goal_state);
