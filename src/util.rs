@@ -46,6 +46,25 @@ pub fn process_cpu_ms() -> f64 {
     clock_ms(libc::CLOCK_PROCESS_CPUTIME_ID)
 }
 
+/// A `kB` field of `/proc/self/status` (`VmRSS:`, `VmHWM:`, ...), `None` where unreadable.
+pub fn proc_status_kib(name: &str) -> Option<f64> {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()?
+        .lines()
+        .find(|l| l.starts_with(name))
+        .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+}
+
+/// Peak resident set size of this process so far in MiB (`VmHWM`; NaN where unreadable).
+pub fn peak_rss_mib() -> f64 {
+    proc_status_kib("VmHWM:").map_or(f64::NAN, |kib| kib / 1024.0)
+}
+
+/// Resident set size of this process now in MiB (`VmRSS`; NaN where unreadable).
+pub fn rss_mib() -> f64 {
+    proc_status_kib("VmRSS:").map_or(f64::NAN, |kib| kib / 1024.0)
+}
+
 /// The machine's 1-, 5- and 15-minute load averages (`/proc/loadavg`; NaN where unreadable).
 /// Benchmarks print them: on a shared machine they say how much of the cores a figure had.
 pub fn loadavg() -> [f64; 3] {

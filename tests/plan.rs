@@ -163,7 +163,7 @@ proptest! {
         for s in 0..n {
             let reference = if unit { bfs(n, &edges, s) } else { bellman_ford(n, &edges, s) };
             let d = distances_from(&g, s as u32).unwrap();
-            let pg = petgraph::algo::dijkstra(g.graph(), petgraph::graph::NodeIndex::new(s), None, |e| e.weight().cost);
+            let pg = petgraph::algo::dijkstra(&g.to_petgraph(), petgraph::graph::NodeIndex::new(s), None, |e| e.weight().cost);
             for t in 0..n {
                 prop_assert!((d[t] - reference[t]).abs() < 1e-9 || (d[t].is_infinite() && reference[t].is_infinite()));
                 prop_assert_eq!(pg.get(&petgraph::graph::NodeIndex::new(t)).copied().unwrap_or(f64::INFINITY).is_finite(), reference[t].is_finite());

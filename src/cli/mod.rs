@@ -14,6 +14,7 @@ mod doom;
 mod eval;
 mod features;
 mod index;
+mod map;
 mod plan;
 mod serve;
 mod train;
@@ -56,6 +57,9 @@ pub enum Command {
     /// Evaluations against ground truth.
     #[command(subcommand)]
     Eval(EvalCmd),
+    /// Static maps: import an MRPT grid map as a ROS map.
+    #[command(subcommand)]
+    Map(map::MapCmd),
     /// Plan the cheapest path between two poses on a ROS static map.
     Plan(plan::PlanArgs),
     /// The HTTP service: /localize, /plan, /episodes, /healthz, /readyz, /metrics, /openapi.json.
@@ -97,6 +101,7 @@ pub fn main() -> i32 {
         Command::Localize(a) => index::run_localize(a),
         Command::Eval(EvalCmd::Localization(a)) => index::run_eval(a),
         Command::Eval(EvalCmd::Nav(a)) => eval::run_nav(a),
+        Command::Map(c) => map::run(c),
         Command::Plan(a) => plan::run(a),
         Command::Serve(a) => serve::run(a),
         Command::Train(c) => train::run(c),

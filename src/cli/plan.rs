@@ -33,9 +33,17 @@ pub struct PlanArgs {
     /// Planning cell size in metres (default: the map's resolution).
     #[arg(long)]
     pub cell: Option<f64>,
-    /// Inflate obstacles by this radius in metres (default: no inflation).
+    /// Robot radius in metres: keep this far from every non-free pixel (occupied, unknown and
+    /// the map's edge). Default: 0.
     #[arg(long, default_value_t = 0.0)]
     pub robot_radius: f64,
+    /// Inflation radius in metres applied to the occupied pixels, as Nav2's inflation layer does
+    /// for the planner (unknown space is not inflated). Default: 0.
+    #[arg(long, default_value_t = 0.0)]
+    pub inflate: f64,
+    /// Search: dijkstra (default) or astar (the same cost; ties may resolve differently).
+    #[arg(long, value_enum, default_value = "dijkstra")]
+    pub search: crate::plan::Search,
     /// Discrete headings: 4 or 8.
     #[arg(long, default_value_t = 4)]
     pub headings: u32,
@@ -63,6 +71,7 @@ pub fn run(a: PlanArgs) -> anyhow::Result<()> {
     let opts = MapGraphOptions {
         cell_m: a.cell,
         robot_radius_m: a.robot_radius,
+        inflate_m: a.inflate,
         headings: a.headings,
         backward: !a.no_backward,
         turn_cost: a.turn_cost,
@@ -93,7 +102,7 @@ pub fn run(a: PlanArgs) -> anyhow::Result<()> {
     let graph = crate::map::from_static_map(&map, &opts)?;
     // A localized goal is an estimate, not a chosen cell: snap it like the LB agent does.
     let to = if a.to.is_none() { graph.state(graph.snap(&to)?).pose } else { to };
-    let (_, report) = crate::plan::plan_between(&graph, &from, &to)?;
+    let (_, report) = crate::plan::plan_between_with(&graph, &from, &to, a.search)?;
     if a.json {
         println!("{}", serde_json::to_string(&report)?);
         return Ok(());

@@ -50,6 +50,12 @@ pub struct ServeArgs {
     /// Seconds after which an untouched episode is dropped.
     #[arg(long, default_value_t = 600)]
     pub episode_idle_s: u64,
+    /// The search answering /plan for a goal without a cached goal tree.
+    #[arg(long, value_enum, default_value = "astar")]
+    pub plan_search: crate::plan::Search,
+    /// MiB of goal trees /plan keeps for goals asked for again (a tree takes 9 bytes per state).
+    #[arg(long, default_value_t = 512)]
+    pub tree_cache_mib: usize,
 }
 
 pub fn run(a: ServeArgs) -> anyhow::Result<()> {
@@ -71,6 +77,8 @@ pub fn run(a: ServeArgs) -> anyhow::Result<()> {
         episode_idle: Duration::from_secs(a.episode_idle_s),
         k: a.k,
         estimator: a.estimator,
+        plan_search: a.plan_search,
+        tree_cache_bytes: a.tree_cache_mib << 20,
     };
     crate::server::tune_process();
     let state = AppState::load(cfg)?;

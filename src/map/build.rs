@@ -1,7 +1,8 @@
 //! The three ways to build a `NavGraph`: a static map, a transition table, offline data only.
 
+use super::lattice::heading_step;
 use super::{MapError, NavGraph, NavGraphBuilder, PlanningGrid, StateId, StaticMap};
-use crate::geometry::{heading_to_yaw, wrap_degrees, yaw_to_heading, Action, Cell, GridFrame, Pose};
+use crate::geometry::{wrap_degrees, yaw_to_heading, Action, Cell, GridFrame, Pose};
 use std::path::Path;
 
 /// Planning costs of the actions. Translations cost their length in metres; turns a small
@@ -24,9 +25,15 @@ impl ActionCosts {
 pub struct MapGraphOptions {
     /// Cell size in metres; `None` = the map's own resolution.
     pub cell_m: Option<f64>,
-    /// Obstacle inflation radius in metres (0 = none: exported maps already mark only the
-    /// cells the agent can stand in).
+    /// Robot radius in metres: a cell stays free only when no non-free pixel (occupied,
+    /// unknown, or outside the map) has its centre within this distance (0 = none: exported
+    /// maps already mark only the cells the agent can stand in).
     pub robot_radius_m: f64,
+    /// Inflation radius in metres as Nav2's inflation layer applies it to the planner's
+    /// lethal cells: a free cell within this distance of an occupied pixel (occupancy 100, the
+    /// lethal threshold) is not entered; unknown space and the map's edge are not inflated.
+    /// 0 = none.
+    pub inflate_m: f64,
     /// 4 or 8 headings.
     pub headings: u32,
     /// Include the backward action (Rosano's protocol has it, IG-Net's does not).
@@ -37,49 +44,80 @@ pub struct MapGraphOptions {
 
 impl Default for MapGraphOptions {
     fn default() -> Self {
-        MapGraphOptions { cell_m: None, robot_radius_m: 0.0, headings: 4, backward: true, turn_cost: None }
+        MapGraphOptions { cell_m: None, robot_radius_m: 0.0, inflate_m: 0.0, headings: 4, backward: true, turn_cost: None }
     }
 }
 
-/// Unit step of heading `k` of `n` on the grid (8 headings include the diagonals).
-fn heading_step(k: u32, n: u32) -> (i64, i64) {
-    let yaw = heading_to_yaw(k, n);
-    (yaw.cos().round() as i64, yaw.sin().round() as i64)
-}
-
-/// Free mask at map resolution after inflation: a pixel stays free when no non-free pixel
-/// (occupied or unknown, and the outside of the map) has its centre within `radius` cells.
-fn inflate(free: &[bool], w: usize, h: usize, radius_cells: f64) -> Vec<bool> {
-    if radius_cells <= 0.0 {
-        return free.to_vec();
+/// Clear the free pixels that have an obstacle pixel's centre within `radius_cells` (squared
+/// distance <= radius^2): `obstacle(i)` names the obstacle pixels and `outside_blocks` makes
+/// everything outside the map an obstacle too. Exact (every obstacle within the radius counts),
+/// in O(pixels x radius): each row first holds the distance to its nearest obstacle, then each
+/// free pixel looks at the rows within the radius.
+fn inflate_mask(free: &mut [bool], w: usize, h: usize, radius_cells: f64, obstacle: impl Fn(usize) -> bool, outside_blocks: bool) {
+    if radius_cells <= 0.0 || w == 0 || h == 0 {
+        return;
     }
-    let r = radius_cells.floor() as i64;
-    let disk: Vec<(i64, i64)> = (-r..=r)
-        .flat_map(|dy| (-r..=r).map(move |dx| (dx, dy)))
-        .filter(|&(dx, dy)| ((dx * dx + dy * dy) as f64) <= radius_cells * radius_cells + 1e-9)
-        .collect();
-    let mut out = free.to_vec();
-    let is_free = |x: i64, y: i64| x >= 0 && y >= 0 && (x as usize) < w && (y as usize) < h && free[y as usize * w + x as usize];
-    // Only obstacle pixels that border free space can reach a free pixel first; the map's
-    // outside counts as obstacle, so its border ring is included by iterating one pixel out.
-    for y in -1..=h as i64 {
-        for x in -1..=w as i64 {
-            if is_free(x, y) {
-                continue;
+    let r2 = radius_cells * radius_cells + 1e-9;
+    let r = radius_cells.floor() as usize;
+    let cap = (r + 1).min(u16::MAX as usize) as u16;
+    // Horizontal distance (in pixels, capped) to the nearest obstacle in the same row.
+    let mut hd = vec![cap; w * h];
+    for y in 0..h {
+        let row = &mut hd[y * w..(y + 1) * w];
+        let mut last: Option<usize> = None; // nearest obstacle to the left
+        if outside_blocks {
+            // the pixel at x = -1
+            for (x, d) in row.iter_mut().enumerate() {
+                *d = (*d).min((x + 1).min(cap as usize) as u16);
             }
-            let borders = [(1, 0), (-1, 0), (0, 1), (0, -1)].iter().any(|&(dx, dy)| is_free(x + dx, y + dy));
-            if !borders {
-                continue;
+        }
+        for x in 0..w {
+            if obstacle(y * w + x) {
+                last = Some(x);
             }
-            for &(dx, dy) in &disk {
-                let (px, py) = (x + dx, y + dy);
-                if px >= 0 && py >= 0 && (px as usize) < w && (py as usize) < h {
-                    out[py as usize * w + px as usize] = false;
-                }
+            if let Some(l) = last {
+                row[x] = row[x].min((x - l).min(cap as usize) as u16);
+            }
+        }
+        let mut next: Option<usize> = None;
+        for x in (0..w).rev() {
+            if obstacle(y * w + x) {
+                next = Some(x);
+            }
+            if let Some(n) = next {
+                row[x] = row[x].min((n - x).min(cap as usize) as u16);
+            } else if outside_blocks {
+                row[x] = row[x].min((w - x).min(cap as usize) as u16);
             }
         }
     }
-    out
+    for y in 0..h {
+        for x in 0..w {
+            if !free[y * w + x] {
+                continue;
+            }
+            let blocked = (-(r as i64)..=r as i64).any(|dy| {
+                let yy = y as i64 + dy;
+                let dy2 = (dy * dy) as f64;
+                if yy < 0 || yy >= h as i64 {
+                    return outside_blocks && dy2 <= r2;
+                }
+                let d = hd[yy as usize * w + x] as f64;
+                d < cap as f64 && dy2 + d * d <= r2
+            });
+            if blocked {
+                free[y * w + x] = false;
+            }
+        }
+    }
+}
+
+/// The free pixels of `map` (occupancy exactly 0) after Nav2-style inflation of its occupied
+/// pixels by `radius_m` (see `MapGraphOptions::inflate_m`), row-major, row 0 = minimum y.
+pub fn inflate_occupied(map: &StaticMap, radius_m: f64) -> Vec<bool> {
+    let mut free: Vec<bool> = map.data.iter().map(|&v| v == 0).collect();
+    inflate_mask(&mut free, map.width, map.height, radius_m / map.meta.resolution, |i| map.data[i] >= 100, false);
+    free
 }
 
 /// Build the planning grid of a static map: free cells at `cell_m` after inflation. A coarse
@@ -90,14 +128,16 @@ pub fn planning_grid(map: &StaticMap, opts: &MapGraphOptions) -> Result<Planning
     if !(cell > 0.0 && cell.is_finite()) {
         return Err(MapError::BadOptions(format!("cell size {cell}: expected > 0 metres")));
     }
-    if !(opts.robot_radius_m >= 0.0 && opts.robot_radius_m.is_finite()) {
-        return Err(MapError::BadOptions(format!("robot radius {}: expected >= 0 metres", opts.robot_radius_m)));
+    for (what, r) in [("robot radius", opts.robot_radius_m), ("inflation radius", opts.inflate_m)] {
+        if !(r >= 0.0 && r.is_finite()) {
+            return Err(MapError::BadOptions(format!("{what} {r}: expected >= 0 metres")));
+        }
     }
     let (w, h) = (map.width, map.height);
-    let free: Vec<bool> = map.data.iter().map(|&v| v == 0).collect();
-    let free = inflate(&free, w, h, opts.robot_radius_m / res);
+    let mut free = inflate_occupied(map, opts.inflate_m);
+    inflate_mask(&mut free, w, h, opts.robot_radius_m / res, |i| map.data[i] != 0, true);
     if (cell - res).abs() < 1e-9 * res {
-        return Ok(PlanningGrid { frame: map.frame(), cols: w, rows: h, free });
+        return Ok(PlanningGrid::from_mask(map.frame(), w, h, &free));
     }
     let frame = GridFrame::new(map.meta.origin[0], map.meta.origin[1], cell);
     let cols = ((w as f64 * res) / cell + 1e-9).floor() as usize;
@@ -127,41 +167,61 @@ pub fn planning_grid(map: &StaticMap, opts: &MapGraphOptions) -> Result<Planning
     for (c, a) in coarse.iter_mut().zip(&any) {
         *c &= *a;
     }
-    Ok(PlanningGrid { frame, cols, rows, free: coarse })
+    Ok(PlanningGrid::from_mask(frame, cols, rows, &coarse))
 }
 
-/// (1) From a static map: every free cell x heading; forward/backward to the neighbour in the
-/// heading direction when it is free (diagonals also need both side cells free: no corner
-/// cutting), turns always.
-pub fn from_static_map(map: &StaticMap, opts: &MapGraphOptions) -> Result<NavGraph, MapError> {
+/// The checked options shared by both static-map builders: the grid, headings and turn cost.
+fn static_map_parts(map: &StaticMap, opts: &MapGraphOptions) -> Result<(PlanningGrid, u32, f64), MapError> {
     if opts.headings != 4 && opts.headings != 8 {
         return Err(MapError::BadOptions(format!("{} headings: expected 4 or 8", opts.headings)));
     }
     let grid = planning_grid(map, opts)?;
-    let cell = grid.frame.resolution;
-    let n = opts.headings;
-    let turn = opts.turn_cost.unwrap_or(ActionCosts::for_cell(cell).turn);
+    let turn = opts.turn_cost.unwrap_or(ActionCosts::for_cell(grid.frame.resolution).turn);
     if !(turn >= 0.0 && turn.is_finite()) {
         return Err(MapError::BadOptions(format!("turn cost {turn}: expected >= 0 (Dijkstra needs non-negative costs)")));
     }
+    if grid.cols * grid.rows > u32::MAX as usize || grid.free_count() > super::MAX_STATES / opts.headings as usize {
+        return Err(MapError::BadOptions(format!(
+            "{} x {} cells with {} free at {} headings: more than the {} states a graph can hold (use a coarser --cell)",
+            grid.cols,
+            grid.rows,
+            grid.free_count(),
+            opts.headings,
+            super::MAX_STATES
+        )));
+    }
+    Ok((grid, opts.headings, turn))
+}
+
+/// (1) From a static map: every free cell x heading; forward/backward to the neighbour in the
+/// heading direction when it is free (diagonals also need both side cells free: no corner
+/// cutting), turns always. The graph is a lattice derived from the grid on the fly (nothing
+/// per edge is stored); state ids are `rank(cell) * headings + heading` with cells ranked in
+/// row-major order.
+pub fn from_static_map(map: &StaticMap, opts: &MapGraphOptions) -> Result<NavGraph, MapError> {
+    let (grid, n, turn) = static_map_parts(map, opts)?;
+    Ok(NavGraph::from_lattice(super::lattice::Lattice::new(grid, n, opts.backward, turn)))
+}
+
+/// The same graph as `from_static_map` with every state and edge materialised in explicit
+/// tables: the reference the lattice is checked against (same ids, edges, costs and plans).
+/// It needs ~50 times the memory; prefer `from_static_map`.
+pub fn from_static_map_explicit(map: &StaticMap, opts: &MapGraphOptions) -> Result<NavGraph, MapError> {
+    let (grid, n, turn) = static_map_parts(map, opts)?;
+    let cell = grid.frame.resolution;
     let mut b = NavGraphBuilder::new(n, cell);
-    // States in row-major cell order, headings innermost: state = n * rank(cell) + heading,
-    // with `rank` the index of the cell among the free ones (a dense table, no hashing).
-    let mut rank = vec![u32::MAX; grid.cols * grid.rows];
-    let mut next = 0u32;
+    // States in row-major cell order, headings innermost: state = n * rank(cell) + heading.
     for row in 0..grid.rows as i64 {
         for col in 0..grid.cols as i64 {
             let c = Cell { col, row };
             if grid.is_free(c) {
-                rank[row as usize * grid.cols + col as usize] = next;
-                next += 1;
                 for k in 0..n {
                     b.grid_state(&grid.frame, c, k);
                 }
             }
         }
     }
-    let state = |c: Cell, k: u32| -> StateId { rank[c.row as usize * grid.cols + c.col as usize] * n + k };
+    let state = |c: Cell, k: u32| -> StateId { grid.rank(c.row as usize * grid.cols + c.col as usize) * n + k };
     let can_move = |c: Cell, (dx, dy): (i64, i64)| -> bool {
         let t = Cell { col: c.col + dx, row: c.row + dy };
         grid.is_free(t)

@@ -1,31 +1,50 @@
 //! Static maps and the navigability graph.
 //!
-//! `NavGraph` is a petgraph `DiGraph` whose nodes are grid states (cell, heading) and whose
-//! edges are actions with costs (translations cost their length in metres; turns a small
-//! configurable cost). It is built from a ROS static map (`build::from_static_map`), from a
-//! transition table (Freedoom export `transitions.csv`, or the Zhu et al. / AI2-THOR `graph`)
-//! or from offline trajectories and position samples only (the IG-Net setting). Beside the
-//! petgraph graph it keeps forward and reverse CSR arrays, which the planner walks (a
-//! `Vec`-indexed Dijkstra is several times faster than petgraph's HashMap-based one).
+//! `NavGraph` is a directed graph whose states are grid states (cell, heading) and whose edges
+//! are actions with costs (translations cost their length in metres; turns a small configurable
+//! cost); a state has at most one edge per action (a deterministic model), so an edge is named by
+//! (state, action). It is built from a ROS static map (`build::from_static_map`), from a
+//! transition table (Freedoom export `transitions.csv`, or the Zhu et al. / AI2-THOR `graph`) or
+//! from offline trajectories and position samples only (the IG-Net setting).
+//!
+//! Two representations sit behind the one type:
+//! - a **lattice** for map-built graphs: states and edges are derived on the fly from a bit per
+//!   grid cell (free or not) and a rank index (free cells before each 64-cell word), so a state
+//!   costs 1 byte per `headings` plus 4 bytes per free cell (its cell index), about 4.6 bytes per
+//!   free cell in all on a typical SLAM map, instead of ~200 bytes for materialised edge lists;
+//! - **explicit** per-(state, action) tables with a reverse index, for transition tables and
+//!   offline data (small graphs whose edges follow no grid rule).
+//!
+//! On top of either, an **overlay** holds what the base cannot express: edges removed (moves an
+//! agent learned to be blocked) and edges added or redirected (a drop-off that only goes one way,
+//! an engine-measured exception to the grid rule). `without_edges` and `with_edges` return a new
+//! graph sharing the base.
 
 pub mod build;
 pub mod export;
+mod lattice;
+pub mod mrpt;
 pub mod ros;
 
 pub use build::{
-    from_offline, from_static_map, from_transitions, load_zhu_json, ActionCosts, MapGraphOptions, OfflineStep,
-    StateRecord,
+    from_offline, from_static_map, from_static_map_explicit, from_transitions, inflate_occupied, load_zhu_json,
+    ActionCosts, MapGraphOptions, OfflineStep, StateRecord,
 };
 pub use export::{from_export, from_export_offline, from_export_with};
 pub use ros::{MapMeta, MapMode, StaticMap};
 
 use crate::geometry::{angle_diff, heading_to_yaw, yaw_to_heading, Action, Cell, GridFrame, Pose};
+use lattice::Lattice;
 use petgraph::graph::{DiGraph, NodeIndex};
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::path::Path;
+use std::sync::{Arc, OnceLock};
 
-/// A state id: the node index in the graph (0..n, contiguous).
+/// A state id: dense in 0..n.
 pub type StateId = u32;
+
+/// The largest state count: an edge key `state * 4 + action + 1` must fit in a `u32`.
+pub const MAX_STATES: usize = (u32::MAX as usize - 4) / 4;
 
 #[derive(Debug, thiserror::Error)]
 pub enum MapError {
@@ -53,6 +72,8 @@ pub enum MapError {
     BadTable { source_name: String, message: String },
     #[error("bad graph options: {0}")]
     BadOptions(String),
+    #[error("{path}: bad MRPT grid map: {message}")]
+    Mrpt { path: String, message: String },
 }
 
 impl MapError {
@@ -86,22 +107,74 @@ impl NavEdge {
     }
 }
 
-/// The free/occupied planning grid a map-built graph was made from, so that off-map and
-/// occupied queries get their typed errors.
+/// The free/occupied planning grid a map-built graph was made from (one bit per cell), so that
+/// off-map and occupied queries get their typed errors; it also ranks the free cells (the index
+/// of a free cell among the free cells in row-major order), which is how lattice states are
+/// numbered.
 #[derive(Debug, Clone)]
 pub struct PlanningGrid {
     pub frame: GridFrame,
     pub cols: usize,
     pub rows: usize,
-    pub free: Vec<bool>,
+    /// Bit `i % 64` of word `i / 64` is cell `i = row * cols + col`.
+    bits: Vec<u64>,
+    /// Free cells in the words before each word.
+    prefix: Vec<u32>,
+    free_count: usize,
 }
 
 impl PlanningGrid {
+    /// From one flag per cell (row-major, row 0 = minimum y).
+    pub fn from_mask(frame: GridFrame, cols: usize, rows: usize, free: &[bool]) -> PlanningGrid {
+        assert_eq!(free.len(), cols * rows, "one flag per cell");
+        let mut bits = vec![0u64; (cols * rows).div_ceil(64)];
+        for (i, _) in free.iter().enumerate().filter(|(_, &f)| f) {
+            bits[i >> 6] |= 1 << (i & 63);
+        }
+        Self::from_bits(frame, cols, rows, bits)
+    }
+
+    /// From the packed bits (`bits.len() == ceil(cols * rows / 64)`, no bits past the end).
+    pub fn from_bits(frame: GridFrame, cols: usize, rows: usize, bits: Vec<u64>) -> PlanningGrid {
+        assert_eq!(bits.len(), (cols * rows).div_ceil(64), "one bit per cell");
+        let mut prefix = Vec::with_capacity(bits.len());
+        let mut n = 0usize;
+        for w in &bits {
+            prefix.push(n as u32);
+            n += w.count_ones() as usize;
+        }
+        PlanningGrid { frame, cols, rows, bits, prefix, free_count: n }
+    }
+
     pub fn in_bounds(&self, c: Cell) -> bool {
         c.col >= 0 && c.row >= 0 && (c.col as usize) < self.cols && (c.row as usize) < self.rows
     }
     pub fn is_free(&self, c: Cell) -> bool {
-        self.in_bounds(c) && self.free[c.row as usize * self.cols + c.col as usize]
+        self.in_bounds(c) && self.free_at(c.row as usize * self.cols + c.col as usize)
+    }
+    /// Free flag of cell index `i` (in bounds).
+    #[inline]
+    pub fn free_at(&self, i: usize) -> bool {
+        self.bits[i >> 6] >> (i & 63) & 1 != 0
+    }
+    /// The rank of free cell index `i` among the free cells (row-major); meaningless when the
+    /// cell is not free.
+    #[inline]
+    pub fn rank(&self, i: usize) -> u32 {
+        let w = self.bits[i >> 6] & ((1u64 << (i & 63)) - 1);
+        self.prefix[i >> 6] + w.count_ones()
+    }
+    /// Number of free cells.
+    pub fn free_count(&self) -> usize {
+        self.free_count
+    }
+    /// The free flags as one bool per cell (row-major).
+    pub fn to_mask(&self) -> Vec<bool> {
+        (0..self.cols * self.rows).map(|i| self.free_at(i)).collect()
+    }
+    /// Heap bytes held.
+    pub fn heap_bytes(&self) -> usize {
+        self.bits.capacity() * 8 + self.prefix.capacity() * 4
     }
     pub fn bounds(&self) -> [f64; 4] {
         let f = &self.frame;
@@ -114,25 +187,7 @@ impl PlanningGrid {
     }
 }
 
-/// Compressed sparse rows: the out-edges of node `v` are `offsets[v]..offsets[v+1]`.
-#[derive(Debug, Clone, Default)]
-pub struct Csr {
-    pub offsets: Vec<u32>,
-    /// The other end of each edge (target in the forward CSR, source in the reverse one).
-    pub nodes: Vec<u32>,
-    pub costs: Vec<f64>,
-    /// Index of the edge in the forward CSR (identity there).
-    pub edge: Vec<u32>,
-}
-
-impl Csr {
-    #[inline]
-    pub fn range(&self, v: u32) -> std::ops::Range<usize> {
-        self.offsets[v as usize] as usize..self.offsets[v as usize + 1] as usize
-    }
-}
-
-/// One distinct position of the graph (a cell) and the states there.
+/// One distinct position of an explicit graph (a cell) and the states there.
 #[derive(Debug, Clone)]
 struct Position {
     x: f64,
@@ -140,35 +195,86 @@ struct Position {
     states: Vec<StateId>,
 }
 
-/// The navigability graph.
+const NONE: u32 = u32::MAX;
+
+/// The key of edge (state, action): `state * 4 + action index`.
+#[inline]
+pub fn edge_key(s: StateId, a: Action) -> u32 {
+    s * 4 + a.index() as u32
+}
+
+/// An explicit graph: one slot per (state, action) and a reverse index sorted by (source, action).
 #[derive(Debug, Clone)]
-pub struct NavGraph {
-    graph: DiGraph<NavState, NavEdge, u32>,
-    headings: u32,
-    cell_m: f64,
-    grid: Option<PlanningGrid>,
-    frame: Option<GridFrame>,
+struct Explicit {
+    states: Vec<NavState>,
     lookup: HashMap<(Cell, u32), StateId>,
     positions: Vec<Position>,
     cell_pos: HashMap<Cell, usize>,
-    fwd: Csr,
-    rev: Csr,
-    /// Forward-CSR edge index -> action.
-    actions: Vec<Action>,
-    /// State positions (x, y), for the A* heuristic.
-    xy: Vec<[f64; 2]>,
+    /// `next[4 s + a]`: the target of (s, a), NONE when blocked.
+    next: Vec<u32>,
+    cost: Vec<f64>,
+    /// In-edges of `t` are `rev[rev_off[t]..rev_off[t + 1]]`: (source, action index).
+    rev_off: Vec<u32>,
+    rev: Vec<(u32, u8)>,
+    edges: usize,
+    grid: Option<PlanningGrid>,
+    frame: Option<GridFrame>,
     /// Largest factors with `cost >= f * distance` on every edge, Euclidean and Manhattan:
     /// `max(fe * euclid, fm * manhattan)` is then a consistent A* heuristic on this graph.
     h_scale: [f64; 2],
 }
 
-/// Collects states and edges, then freezes them into a `NavGraph`.
+#[derive(Debug)]
+enum Base {
+    Lattice(Lattice),
+    Explicit(Explicit),
+}
+
+/// Edges that replace the base's: `None` removes (state, action), `Some((target, cost))` adds or
+/// redirects it.
+#[derive(Debug, Clone, Default)]
+struct Overlay {
+    over: HashMap<u32, Option<(StateId, f64)>>,
+    /// Added edges by target: (source, action, cost), for the reverse search.
+    added_in: HashMap<StateId, Vec<(StateId, Action, f64)>>,
+}
+
+impl Overlay {
+    fn rebuild_index(&mut self) {
+        self.added_in.clear();
+        for (&k, v) in &self.over {
+            if let Some((t, c)) = *v {
+                let a = Action::from_index((k % 4) as usize).expect("action index");
+                self.added_in.entry(t).or_default().push((k / 4, a, c));
+            }
+        }
+        for v in self.added_in.values_mut() {
+            v.sort_by_key(|&(s, a, _)| (s, a.index()));
+        }
+    }
+    fn has_added(&self) -> bool {
+        !self.added_in.is_empty()
+    }
+}
+
+/// The navigability graph.
+#[derive(Debug, Clone)]
+pub struct NavGraph {
+    base: Arc<Base>,
+    overlay: Arc<Overlay>,
+    headings: u32,
+    cell_m: f64,
+    edge_count: Arc<OnceLock<usize>>,
+}
+
+/// Collects states and edges, then freezes them into an explicit `NavGraph`.
 #[derive(Debug)]
 pub struct NavGraphBuilder {
-    graph: DiGraph<NavState, NavEdge, u32>,
+    states: Vec<NavState>,
     lookup: HashMap<(Cell, u32), StateId>,
-    /// Per state, a bit per action already given an edge.
-    seen_edges: Vec<u8>,
+    /// `next[4 s + a]` and its cost, as in `Explicit`.
+    next: Vec<u32>,
+    cost: Vec<f64>,
     headings: u32,
     cell_m: f64,
 }
@@ -176,13 +282,7 @@ pub struct NavGraphBuilder {
 impl NavGraphBuilder {
     pub fn new(headings: u32, cell_m: f64) -> Self {
         assert!(headings > 0 && cell_m > 0.0);
-        NavGraphBuilder {
-            graph: DiGraph::default(),
-            lookup: HashMap::new(),
-            seen_edges: Vec::new(),
-            headings,
-            cell_m,
-        }
+        NavGraphBuilder { states: Vec::new(), lookup: HashMap::new(), next: Vec::new(), cost: Vec::new(), headings, cell_m }
     }
 
     /// Add (or find) the state at (cell, heading) with the given pose; returns its id.
@@ -190,7 +290,11 @@ impl NavGraphBuilder {
         if let Some(&id) = self.lookup.get(&(cell, heading)) {
             return id;
         }
-        let id = self.graph.add_node(NavState { cell, heading, pose }).index() as StateId;
+        assert!(self.states.len() < MAX_STATES, "more than {MAX_STATES} states");
+        let id = self.states.len() as StateId;
+        self.states.push(NavState { cell, heading, pose });
+        self.next.extend([NONE; 4]);
+        self.cost.extend([0.0; 4]);
         self.lookup.insert((cell, heading), id);
         id
     }
@@ -206,11 +310,11 @@ impl NavGraphBuilder {
     }
 
     pub fn state_count(&self) -> usize {
-        self.graph.node_count()
+        self.states.len()
     }
 
     pub fn state_info(&self, id: StateId) -> NavState {
-        self.graph[NodeIndex::new(id as usize)]
+        self.states[id as usize]
     }
 
     /// Add an edge; the first edge for a (state, action) pair wins (a deterministic model),
@@ -219,130 +323,201 @@ impl NavGraphBuilder {
     /// Costs must be finite and non-negative (Dijkstra's precondition; the builders check theirs).
     pub fn edge(&mut self, from: StateId, to: StateId, action: Action, cost: f64) -> bool {
         assert!(cost >= 0.0 && cost.is_finite(), "edge cost {cost}: expected finite and >= 0");
+        assert!((from as usize) < self.states.len() && (to as usize) < self.states.len(), "edge between unknown states");
         if from == to {
             return false;
         }
-        if self.seen_edges.len() <= from as usize {
-            self.seen_edges.resize(self.graph.node_count().max(from as usize + 1), 0);
-        }
-        let bit = 1u8 << action.index();
-        if self.seen_edges[from as usize] & bit != 0 {
+        let k = edge_key(from, action) as usize;
+        if self.next[k] != NONE {
             return false;
         }
-        self.seen_edges[from as usize] |= bit;
-        self.graph.add_edge(NodeIndex::new(from as usize), NodeIndex::new(to as usize), NavEdge { action, cost });
+        self.next[k] = to;
+        self.cost[k] = cost;
         true
     }
 
     pub fn finish(self, grid: Option<PlanningGrid>, frame: Option<GridFrame>) -> NavGraph {
-        let n = self.graph.node_count();
-        let m = self.graph.edge_count();
-        // Forward CSR sorted by (source, action) so paths and ties are deterministic.
-        let mut order: Vec<(u32, u8, u32, f64)> = self
-            .graph
-            .raw_edges()
-            .iter()
-            .map(|e| (e.source().index() as u32, e.weight.action.index() as u8, e.target().index() as u32, e.weight.cost))
-            .collect();
-        order.sort_by_key(|&(s, a, _, _)| (s, a));
-        let mut fwd = Csr { offsets: vec![0; n + 1], nodes: Vec::with_capacity(m), costs: Vec::with_capacity(m), edge: Vec::with_capacity(m) };
-        let mut actions = Vec::with_capacity(m);
-        for (i, &(s, a, t, c)) in order.iter().enumerate() {
-            fwd.offsets[s as usize + 1] += 1;
-            fwd.nodes.push(t);
-            fwd.costs.push(c);
-            fwd.edge.push(i as u32);
-            actions.push(Action::from_index(a as usize).expect("action index"));
+        let n = self.states.len();
+        // Reverse index by counting sort on the target; sources ascend, then actions, as the
+        // forward slots are visited in that order.
+        let mut rev_off = vec![0u32; n + 1];
+        let mut edges = 0;
+        for &t in &self.next {
+            if t != NONE {
+                rev_off[t as usize + 1] += 1;
+                edges += 1;
+            }
         }
         for v in 0..n {
-            fwd.offsets[v + 1] += fwd.offsets[v];
+            rev_off[v + 1] += rev_off[v];
         }
-        // Reverse CSR by counting sort on the target.
-        let mut rev = Csr { offsets: vec![0; n + 1], nodes: vec![0; m], costs: vec![0.0; m], edge: vec![0; m] };
-        for &(_, _, t, _) in &order {
-            rev.offsets[t as usize + 1] += 1;
-        }
-        for v in 0..n {
-            rev.offsets[v + 1] += rev.offsets[v];
-        }
-        let mut fill = rev.offsets.clone();
-        for (i, &(s, _, t, c)) in order.iter().enumerate() {
-            let k = fill[t as usize] as usize;
-            fill[t as usize] += 1;
-            rev.nodes[k] = s;
-            rev.costs[k] = c;
-            rev.edge[k] = i as u32;
+        let mut fill = rev_off.clone();
+        let mut rev = vec![(0u32, 0u8); edges];
+        for (k, &t) in self.next.iter().enumerate() {
+            if t != NONE {
+                rev[fill[t as usize] as usize] = ((k / 4) as u32, (k % 4) as u8);
+                fill[t as usize] += 1;
+            }
         }
         let mut positions: Vec<Position> = Vec::new();
         let mut cell_pos: HashMap<Cell, usize> = HashMap::new();
-        for (i, s) in self.graph.node_weights().enumerate() {
+        for (i, s) in self.states.iter().enumerate() {
             let k = *cell_pos.entry(s.cell).or_insert_with(|| {
                 positions.push(Position { x: s.pose.x, y: s.pose.y, states: Vec::new() });
                 positions.len() - 1
             });
             positions[k].states.push(i as StateId);
         }
-        let xy: Vec<[f64; 2]> = self.graph.node_weights().map(|s| [s.pose.x, s.pose.y]).collect();
         let (mut fe, mut fm) = (f64::INFINITY, f64::INFINITY);
-        for v in 0..n {
-            for k in fwd.range(v as u32) {
-                let [ax, ay] = xy[v];
-                let [bx, by] = xy[fwd.nodes[k] as usize];
-                let (dx, dy) = ((ax - bx).abs(), (ay - by).abs());
-                let c = fwd.costs[k];
-                if dx + dy > 0.0 {
-                    fe = fe.min(c / dx.hypot(dy));
-                    fm = fm.min(c / (dx + dy));
-                }
+        for (k, &t) in self.next.iter().enumerate() {
+            if t == NONE {
+                continue;
+            }
+            let a = self.states[k / 4].pose;
+            let b = self.states[t as usize].pose;
+            let (dx, dy) = ((a.x - b.x).abs(), (a.y - b.y).abs());
+            let c = self.cost[k];
+            if dx + dy > 0.0 {
+                fe = fe.min(c / dx.hypot(dy));
+                fm = fm.min(c / (dx + dy));
             }
         }
         // No moving edge at all: the heuristic is 0 (plain Dijkstra).
         let h_scale = [if fe.is_finite() { fe } else { 0.0 }, if fm.is_finite() { fm } else { 0.0 }];
-        NavGraph {
-            xy,
-            h_scale,
-            graph: self.graph,
-            headings: self.headings,
-            cell_m: self.cell_m,
-            grid,
-            frame,
+        let base = Explicit {
+            states: self.states,
             lookup: self.lookup,
             positions,
             cell_pos,
-            fwd,
+            next: self.next,
+            cost: self.cost,
+            rev_off,
             rev,
-            actions,
-        }
+            edges,
+            grid,
+            frame,
+            h_scale,
+        };
+        NavGraph::from_base(Base::Explicit(base), self.headings, self.cell_m)
+    }
+}
+
+/// The out-edges of one state, at most one per action, in action order (no allocation).
+#[derive(Debug, Clone, Copy)]
+pub struct EdgeList {
+    items: [(Action, StateId, f64); 4],
+    len: u8,
+    pos: u8,
+}
+
+impl EdgeList {
+    fn new() -> Self {
+        EdgeList { items: [(Action::Forward, 0, 0.0); 4], len: 0, pos: 0 }
+    }
+    #[inline]
+    fn push(&mut self, e: (Action, StateId, f64)) {
+        self.items[self.len as usize] = e;
+        self.len += 1;
+    }
+}
+
+impl Iterator for EdgeList {
+    type Item = (Action, StateId, f64);
+    fn next(&mut self) -> Option<Self::Item> {
+        (self.pos < self.len).then(|| {
+            self.pos += 1;
+            self.items[self.pos as usize - 1]
+        })
     }
 }
 
 impl NavGraph {
+    fn from_base(base: Base, headings: u32, cell_m: f64) -> NavGraph {
+        NavGraph { base: Arc::new(base), overlay: Arc::new(Overlay::default()), headings, cell_m, edge_count: Arc::new(OnceLock::new()) }
+    }
+
+    pub(crate) fn from_lattice(l: Lattice) -> NavGraph {
+        let (h, c) = (l.headings(), l.cell_m());
+        Self::from_base(Base::Lattice(l), h, c)
+    }
+
+    fn with_overlay(&self, overlay: Overlay) -> NavGraph {
+        NavGraph {
+            base: self.base.clone(),
+            overlay: Arc::new(overlay),
+            headings: self.headings,
+            cell_m: self.cell_m,
+            edge_count: Arc::new(OnceLock::new()),
+        }
+    }
+
     /// This graph without the given (state, action) edges: the same states and ids, the same
     /// grid and frame. An agent uses it to correct its map where the world blocked a move the
     /// map allowed (a ledge the static map shows as free floor).
-    pub fn without_edges(&self, removed: &std::collections::HashSet<(StateId, Action)>) -> NavGraph {
-        let mut b = NavGraphBuilder::new(self.headings, self.cell_m);
-        for s in self.graph.node_weights() {
-            b.state(s.cell, s.heading, s.pose);
-        }
-        for e in self.graph.raw_edges() {
-            let from = e.source().index() as StateId;
-            if !removed.contains(&(from, e.weight.action)) {
-                b.edge(from, e.target().index() as StateId, e.weight.action, e.weight.cost);
+    pub fn without_edges(&self, removed: &HashSet<(StateId, Action)>) -> NavGraph {
+        let mut o = (*self.overlay).clone();
+        for &(s, a) in removed {
+            if (s as usize) < self.state_count() {
+                o.over.insert(edge_key(s, a), None);
             }
         }
-        b.finish(self.grid.clone(), self.frame)
+        o.rebuild_index();
+        self.with_overlay(o)
     }
 
-    /// The petgraph graph (node index = state id), for petgraph's algorithms.
-    pub fn graph(&self) -> &DiGraph<NavState, NavEdge, u32> {
-        &self.graph
+    /// This graph with the given edges (state, action, target, cost) added, or replacing the
+    /// edge of that (state, action): what a grid cannot express, such as a one-way drop-off or
+    /// a move the engine resolves elsewhere than the grid rule says. Self-loops remove the edge
+    /// (an action that leaves the agent in place is a blocked one).
+    pub fn with_edges(&self, added: &[(StateId, Action, StateId, f64)]) -> Result<NavGraph, MapError> {
+        let n = self.state_count();
+        let mut o = (*self.overlay).clone();
+        for &(s, a, t, c) in added {
+            if s as usize >= n || t as usize >= n {
+                return Err(MapError::BadOptions(format!("edge {s} -{a}-> {t}: state out of range (the graph has {n} states)")));
+            }
+            if !(c >= 0.0 && c.is_finite()) {
+                return Err(MapError::BadOptions(format!("edge {s} -{a}-> {t}: cost {c}, expected finite and >= 0")));
+            }
+            o.over.insert(edge_key(s, a), (s != t).then_some((t, c)));
+        }
+        o.rebuild_index();
+        Ok(self.with_overlay(o))
     }
+
+    /// The graph as a petgraph `DiGraph` (node index = state id), for petgraph's algorithms and
+    /// reference checks; this materialises every state and edge.
+    pub fn to_petgraph(&self) -> DiGraph<NavState, NavEdge, u32> {
+        let n = self.state_count();
+        let mut g = DiGraph::with_capacity(n, n * 3);
+        for s in 0..n as StateId {
+            g.add_node(self.state(s));
+        }
+        for s in 0..n as StateId {
+            for (action, t, cost) in self.edges_from(s) {
+                g.add_edge(NodeIndex::new(s as usize), NodeIndex::new(t as usize), NavEdge { action, cost });
+            }
+        }
+        g
+    }
+
+    /// Whether this graph is a grid lattice (built from a static map).
+    pub fn is_lattice(&self) -> bool {
+        matches!(*self.base, Base::Lattice(_))
+    }
+
     pub fn state_count(&self) -> usize {
-        self.graph.node_count()
+        match &*self.base {
+            Base::Lattice(l) => l.state_count(),
+            Base::Explicit(e) => e.states.len(),
+        }
     }
+    /// Number of edges (counted once, on first use, for a lattice).
     pub fn edge_count(&self) -> usize {
-        self.graph.edge_count()
+        *self.edge_count.get_or_init(|| match (&*self.base, self.overlay.over.is_empty()) {
+            (Base::Explicit(e), true) => e.edges,
+            _ => (0..self.state_count() as StateId).map(|s| self.edges_from(s).count()).sum(),
+        })
     }
     pub fn headings(&self) -> u32 {
         self.headings
@@ -352,42 +527,156 @@ impl NavGraph {
         self.cell_m
     }
     pub fn planning_grid(&self) -> Option<&PlanningGrid> {
-        self.grid.as_ref()
+        match &*self.base {
+            Base::Lattice(l) => Some(l.grid()),
+            Base::Explicit(e) => e.grid.as_ref(),
+        }
     }
-    pub fn state(&self, id: StateId) -> &NavState {
-        &self.graph[NodeIndex::new(id as usize)]
+    fn frame(&self) -> Option<GridFrame> {
+        match &*self.base {
+            Base::Lattice(l) => Some(l.grid().frame),
+            Base::Explicit(e) => e.grid.as_ref().map(|g| g.frame).or(e.frame),
+        }
+    }
+    /// Heap bytes held by the graph (base and overlay; shared bases count in full).
+    pub fn heap_bytes(&self) -> usize {
+        let base = match &*self.base {
+            Base::Lattice(l) => l.heap_bytes(),
+            Base::Explicit(e) => {
+                e.states.capacity() * std::mem::size_of::<NavState>()
+                    + e.lookup.capacity() * (std::mem::size_of::<((Cell, u32), StateId)>() + 1)
+                    + e.positions.iter().map(|p| std::mem::size_of::<Position>() + p.states.capacity() * 4).sum::<usize>()
+                    + e.cell_pos.capacity() * (std::mem::size_of::<(Cell, usize)>() + 1)
+                    + e.next.capacity() * 4
+                    + e.cost.capacity() * 8
+                    + e.rev_off.capacity() * 4
+                    + e.rev.capacity() * 8
+                    + e.grid.as_ref().map_or(0, |g| g.heap_bytes())
+            }
+        };
+        base + self.overlay.over.capacity() * 32 + self.overlay.added_in.values().map(|v| 24 + v.capacity() * 24).sum::<usize>()
+    }
+    /// The state `id` (cell, heading, pose). Panics when `id` is out of range.
+    pub fn state(&self, id: StateId) -> NavState {
+        match &*self.base {
+            Base::Lattice(l) => l.state(id),
+            Base::Explicit(e) => e.states[id as usize],
+        }
     }
     pub fn find(&self, cell: Cell, heading: u32) -> Option<StateId> {
-        self.lookup.get(&(cell, heading)).copied()
-    }
-    pub fn forward_csr(&self) -> &Csr {
-        &self.fwd
-    }
-    pub fn reverse_csr(&self) -> &Csr {
-        &self.rev
-    }
-    /// A consistent lower bound on the cost from `s` to `t` (A* heuristic): the edge costs of
-    /// this graph are never below these multiples of the Euclidean and Manhattan distances.
-    #[inline]
-    pub fn cost_lower_bound(&self, s: StateId, t: StateId) -> f64 {
-        let [ax, ay] = self.xy[s as usize];
-        let [bx, by] = self.xy[t as usize];
-        let (dx, dy) = ((ax - bx).abs(), (ay - by).abs());
-        (self.h_scale[0] * dx.hypot(dy)).max(self.h_scale[1] * (dx + dy))
+        match &*self.base {
+            Base::Lattice(l) => l.find(cell, heading),
+            Base::Explicit(e) => e.lookup.get(&(cell, heading)).copied(),
+        }
     }
 
-    /// The action of forward-CSR edge `e`.
+    /// A consistent lower bound on the cost from `s` to `t` (A* heuristic). On a lattice it
+    /// knows the headings (a state must turn to face where it goes, and to end in the goal's
+    /// heading); on an explicit graph it scales the Euclidean and Manhattan distances by the
+    /// smallest cost per metre of its edges. With added overlay edges (which may be shortcuts)
+    /// it is 0.
     #[inline]
-    pub fn edge_action(&self, e: u32) -> Action {
-        self.actions[e as usize]
+    pub fn cost_lower_bound(&self, s: StateId, t: StateId) -> f64 {
+        if self.overlay.has_added() {
+            return 0.0;
+        }
+        match &*self.base {
+            Base::Lattice(l) => l.lower_bound(s, t),
+            Base::Explicit(e) => {
+                let (a, b) = (e.states[s as usize].pose, e.states[t as usize].pose);
+                let (dx, dy) = ((a.x - b.x).abs(), (a.y - b.y).abs());
+                (e.h_scale[0] * dx.hypot(dy)).max(e.h_scale[1] * (dx + dy))
+            }
+        }
+    }
+
+    /// Calls `f(action, target, cost)` for each out-edge of `s`, in action order.
+    #[inline]
+    pub fn for_each_out(&self, s: StateId, mut f: impl FnMut(Action, StateId, f64)) {
+        if self.overlay.over.is_empty() {
+            return self.base_out(s, f);
+        }
+        let mut slots: [Option<(StateId, f64)>; 4] = [None; 4];
+        self.base_out(s, |a, t, c| slots[a.index()] = Some((t, c)));
+        for (i, slot) in slots.iter_mut().enumerate() {
+            let a = Action::from_index(i).expect("action index");
+            if let Some(o) = self.overlay.over.get(&edge_key(s, a)) {
+                *slot = *o;
+            }
+            if let Some((t, c)) = *slot {
+                f(a, t, c);
+            }
+        }
+    }
+
+    #[inline]
+    fn base_out(&self, s: StateId, mut f: impl FnMut(Action, StateId, f64)) {
+        match &*self.base {
+            Base::Lattice(l) => l.for_each_out(s, f),
+            Base::Explicit(e) => {
+                let k = s as usize * 4;
+                for (i, a) in Action::ALL.iter().enumerate() {
+                    let t = e.next[k + i];
+                    if t != NONE {
+                        f(*a, t, e.cost[k + i]);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Calls `f(source, action, cost)` for each in-edge of `t`, ordered by (source, action).
+    #[inline]
+    pub fn for_each_in(&self, t: StateId, mut f: impl FnMut(StateId, Action, f64)) {
+        if self.overlay.over.is_empty() {
+            return self.base_in(t, f);
+        }
+        let mut v: Vec<(StateId, Action, f64)> = Vec::with_capacity(4);
+        self.base_in(t, |s, a, c| {
+            if !self.overlay.over.contains_key(&edge_key(s, a)) {
+                v.push((s, a, c));
+            }
+        });
+        if let Some(added) = self.overlay.added_in.get(&t) {
+            v.extend_from_slice(added);
+            v.sort_by_key(|&(s, a, _)| (s, a.index()));
+        }
+        for (s, a, c) in v {
+            f(s, a, c);
+        }
+    }
+
+    #[inline]
+    fn base_in(&self, t: StateId, mut f: impl FnMut(StateId, Action, f64)) {
+        match &*self.base {
+            Base::Lattice(l) => l.for_each_in(t, f),
+            Base::Explicit(e) => {
+                for &(s, a) in &e.rev[e.rev_off[t as usize] as usize..e.rev_off[t as usize + 1] as usize] {
+                    f(s, Action::ALL[a as usize], e.cost[s as usize * 4 + a as usize]);
+                }
+            }
+        }
+    }
+
+    /// The edge (state, action): its target and cost, `None` when the action is blocked there.
+    pub fn edge(&self, s: StateId, action: Action) -> Option<(StateId, f64)> {
+        let mut out = None;
+        self.for_each_out(s, |a, t, c| {
+            if a == action {
+                out = Some((t, c));
+            }
+        });
+        out
     }
     /// The state reached by `action` from `s`, `None` when the action is blocked there.
     pub fn next_state(&self, s: StateId, action: Action) -> Option<StateId> {
-        self.fwd.range(s).find(|&e| self.actions[e] == action).map(|e| self.fwd.nodes[e])
+        self.edge(s, action).map(|(t, _)| t)
     }
-    /// The out-edges of `s` as (action, target, cost).
-    pub fn edges_from(&self, s: StateId) -> impl Iterator<Item = (Action, StateId, f64)> + '_ {
-        self.fwd.range(s).map(move |e| (self.actions[e], self.fwd.nodes[e], self.fwd.costs[e]))
+    /// The out-edges of `s` as (action, target, cost), in action order.
+    pub fn edges_from(&self, s: StateId) -> EdgeList {
+        let mut e = EdgeList::new();
+        self.for_each_out(s, |a, t, c| e.push((a, t, c)));
+        e
     }
 
     /// The state for a pose that must lie exactly on the graph: on a map-built graph the pose
@@ -397,16 +686,17 @@ impl NavGraph {
         if !(pose.x.is_finite() && pose.y.is_finite() && pose.yaw.is_finite()) {
             return Err(MapError::NonFinite { what: what.into(), pose: *pose });
         }
-        if let Some(g) = &self.grid {
+        if let Some(g) = self.planning_grid() {
             let c = g.frame.world_to_cell(pose.x, pose.y);
             let [min_x, min_y, max_x, max_y] = g.bounds();
             if !g.in_bounds(c) {
                 return Err(MapError::OffMap { what: what.into(), x: pose.x, y: pose.y, min_x, min_y, max_x, max_y });
             }
-            if !g.is_free(c) || !self.cell_pos.contains_key(&c) {
-                return Err(MapError::Occupied { what: what.into(), x: pose.x, y: pose.y, col: c.col, row: c.row });
-            }
-            return Ok(self.heading_at(self.cell_pos[&c], pose.yaw));
+            let k = if g.is_free(c) { self.position_of(c) } else { None };
+            return match k {
+                Some(k) => Ok(self.heading_at(k, pose.yaw)),
+                None => Err(MapError::Occupied { what: what.into(), x: pose.x, y: pose.y, col: c.col, row: c.row }),
+            };
         }
         let (k, d) = self.nearest_position(pose).ok_or(MapError::EmptyGraph)?;
         if d > self.cell_m {
@@ -426,10 +716,35 @@ impl NavGraph {
         Ok(self.heading_at(k, pose.yaw))
     }
 
+    /// Positions are the distinct cells of the graph: on a lattice the rank of a free cell, on
+    /// an explicit graph the index of the cell's first state.
+    fn position_count(&self) -> usize {
+        match &*self.base {
+            Base::Lattice(l) => l.grid().free_count(),
+            Base::Explicit(e) => e.positions.len(),
+        }
+    }
+    fn position_of(&self, c: Cell) -> Option<usize> {
+        match &*self.base {
+            Base::Lattice(l) => l.grid().is_free(c).then(|| l.grid().rank(c.row as usize * l.grid().cols + c.col as usize) as usize),
+            Base::Explicit(e) => e.cell_pos.get(&c).copied(),
+        }
+    }
+    fn position_xy(&self, k: usize) -> (f64, f64) {
+        match &*self.base {
+            Base::Lattice(l) => l.position_xy(k),
+            Base::Explicit(e) => (e.positions[k].x, e.positions[k].y),
+        }
+    }
+
     fn heading_at(&self, k: usize, yaw: f64) -> StateId {
-        let states = &self.positions[k].states;
-        // Exact heading first (the common case), else the smallest yaw difference.
         let want = yaw_to_heading(yaw, self.headings);
+        let states = match &*self.base {
+            // Every heading exists at every free cell of a lattice.
+            Base::Lattice(_) => return k as StateId * self.headings + want,
+            Base::Explicit(e) => &e.positions[k].states,
+        };
+        // Exact heading first (the common case), else the smallest yaw difference.
         if let Some(&s) = states.iter().find(|&&s| self.state(s).heading == want) {
             return s;
         }
@@ -445,17 +760,20 @@ impl NavGraph {
 
     /// The nearest position to a pose and its planar distance.
     fn nearest_position(&self, pose: &Pose) -> Option<(usize, f64)> {
-        if self.positions.is_empty() {
+        let count = self.position_count();
+        if count == 0 {
             return None;
         }
-        let frame = self.grid.as_ref().map(|g| g.frame).or(self.frame);
-        if let Some(f) = frame {
+        if let Some(f) = self.frame() {
             // On a regular grid the cell containing the point has the nearest centre.
             if pose.x.is_finite() && pose.y.is_finite() {
                 let c = f.world_to_cell(pose.x, pose.y);
-                if let Some(&k) = self.cell_pos.get(&c) {
-                    let p = &self.positions[k];
-                    return Some((k, (p.x - pose.x).hypot(p.y - pose.y)));
+                let dist = |k: usize| {
+                    let (x, y) = self.position_xy(k);
+                    (x - pose.x).hypot(y - pose.y)
+                };
+                if let Some(k) = self.position_of(c) {
+                    return Some((k, dist(k)));
                 }
                 // Search square rings of cells outward; a cell on ring r has its centre at least
                 // (r - 0.5) cells from the point, so stop once that exceeds the best distance.
@@ -471,9 +789,8 @@ impl NavGraph {
                         let step = if dy == -r || dy == r { 1 } else { 2 * r };
                         let mut dx = -r;
                         while dx <= r {
-                            if let Some(&k) = self.cell_pos.get(&Cell { col: c.col + dx, row: c.row + dy }) {
-                                let p = &self.positions[k];
-                                let d = (p.x - pose.x).hypot(p.y - pose.y);
+                            if let Some(k) = self.position_of(Cell { col: c.col + dx, row: c.row + dy }) {
+                                let d = dist(k);
                                 if best.is_none_or(|(bk, bd)| d < bd || (d == bd && k < bk)) {
                                     best = Some((k, d));
                                 }
@@ -485,8 +802,9 @@ impl NavGraph {
             }
         }
         let (mut best, mut best_d) = (0, f64::INFINITY);
-        for (k, p) in self.positions.iter().enumerate() {
-            let d = (p.x - pose.x).hypot(p.y - pose.y);
+        for k in 0..count {
+            let (x, y) = self.position_xy(k);
+            let d = (x - pose.x).hypot(y - pose.y);
             if d < best_d {
                 best = k;
                 best_d = d;

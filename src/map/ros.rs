@@ -64,22 +64,31 @@ pub struct StaticMap {
 }
 
 impl StaticMap {
-    /// Load `map.yaml` and its image with map_server semantics.
+    /// Load `map.yaml` and its image with map_server semantics. A PGM is read and thresholded
+    /// in one pass through a lookup table into the occupancy grid (no intermediate grey image),
+    /// after its header's size has been checked against the file.
     pub fn load(yaml: &Path) -> Result<StaticMap, MapError> {
         let text = std::fs::read_to_string(yaml).map_err(|e| MapError::io(yaml, e))?;
         let meta = parse_yaml(yaml, &text)?;
-        let (width, height, gray) = read_image(&meta.image)?;
+        let bytes = std::fs::read(&meta.image).map_err(|e| MapError::io(&meta.image, e))?;
+        let bad = |message: String| MapError::Image { path: meta.image.display().to_string(), message };
+        if bytes.starts_with(b"P5") || bytes.starts_with(b"P2") {
+            let (width, height, data) = pgm_to_occupancy(&meta, &bytes).map_err(bad)?;
+            return Ok(StaticMap { meta, width, height, data });
+        }
+        let (width, height, gray) = decode_other(&bytes).map_err(bad)?;
         Ok(Self::from_gray(meta, width, height, &gray))
     }
 
     /// Build from an 8-bit grey image in image order (row 0 = top), already channel-averaged.
     pub fn from_gray(meta: MapMeta, width: usize, height: usize, gray: &[u8]) -> StaticMap {
         assert_eq!(gray.len(), width * height, "from_gray: one value per pixel");
+        let lut = occupancy_lut(&meta, 255);
         let mut data = vec![0i8; width * height];
         for py in 0..height {
             let row = height - 1 - py;
-            for px in 0..width {
-                data[row * width + px] = occupancy(&meta, gray[py * width + px]);
+            for (d, &g) in data[row * width..(row + 1) * width].iter_mut().zip(&gray[py * width..(py + 1) * width]) {
+                *d = lut[g as usize];
             }
         }
         StaticMap { meta, width, height, data }
@@ -129,6 +138,17 @@ fn occupancy(meta: &MapMeta, v: u8) -> i8 {
         let ratio = (occ - meta.free_thresh) / (meta.occupied_thresh - meta.free_thresh);
         (1.0 + 98.0 * ratio) as i8
     }
+}
+
+/// The occupancy of every raw pixel value 0..=maxval: scaled to 0..255 as `parse_pgm` does,
+/// then `occupancy`.
+fn occupancy_lut(meta: &MapMeta, maxval: u64) -> Vec<i8> {
+    (0..=maxval).map(|v| occupancy(meta, scale_to_u8(v, maxval))).collect()
+}
+
+#[inline]
+fn scale_to_u8(v: u64, maxval: u64) -> u8 {
+    ((v * 255 + maxval / 2) / maxval) as u8
 }
 
 fn yaml_err(path: &Path, key: &str, message: impl Into<String>) -> MapError {
@@ -222,22 +242,37 @@ pub fn parse_yaml(path: &Path, text: &str) -> Result<MapMeta, MapError> {
 /// PGM (P5 binary, P2 ASCII; 8 or 16 bit) is parsed here; PNG goes through `image`.
 pub fn read_image(path: &Path) -> Result<(usize, usize, Vec<u8>), MapError> {
     let bytes = std::fs::read(path).map_err(|e| MapError::io(path, e))?;
-    if bytes.starts_with(b"P5") || bytes.starts_with(b"P2") {
-        return parse_pgm(&bytes).map_err(|message| MapError::Image { path: path.display().to_string(), message });
+    let r = if bytes.starts_with(b"P5") || bytes.starts_with(b"P2") { parse_pgm(&bytes) } else { decode_other(&bytes) };
+    r.map_err(|message| MapError::Image { path: path.display().to_string(), message })
+}
+
+/// A PNG (or JPEG) as channel-averaged grey: map_server averages the colour channels (not a
+/// weighted luma) and ignores alpha. An 8-bit grey image is used as decoded.
+fn decode_other(bytes: &[u8]) -> Result<(usize, usize, Vec<u8>), String> {
+    let img = image::load_from_memory(bytes).map_err(|e| format!("not a PGM (P5/P2) and not a readable PNG/JPEG: {e}"))?;
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    if let image::DynamicImage::ImageLuma8(g) = img {
+        return Ok((w, h, g.into_raw()));
     }
-    let img = image::load_from_memory(&bytes).map_err(|e| MapError::Image {
-        path: path.display().to_string(),
-        message: format!("not a PGM (P5/P2) and not a readable PNG/JPEG: {e}"),
-    })?;
-    // map_server averages the colour channels (not a weighted luma) and ignores alpha here.
     let rgb = img.to_rgb8();
-    let (w, h) = (rgb.width() as usize, rgb.height() as usize);
     let gray = rgb.pixels().map(|p| ((p[0] as u16 + p[1] as u16 + p[2] as u16) / 3) as u8).collect();
     Ok((w, h, gray))
 }
 
-/// Parse a PGM (netpbm P5 or P2) into 8-bit grey, scaling maxval to 255.
-pub fn parse_pgm(bytes: &[u8]) -> Result<(usize, usize, Vec<u8>), String> {
+/// A parsed PGM header: where the raster starts and what it must hold.
+struct PgmHeader {
+    binary: bool,
+    width: usize,
+    height: usize,
+    maxval: u64,
+    /// Byte offset of the raster.
+    raster: usize,
+}
+
+/// Parse and check a PGM header against the file's length, before anything is allocated: a
+/// binary raster must hold width x height samples, an ASCII one at least one digit and one
+/// separator per pixel (so a 20-byte file claiming 100000 x 100000 pixels is refused at once).
+fn pgm_header(bytes: &[u8]) -> Result<PgmHeader, String> {
     let binary = match bytes.get(..2) {
         Some(b"P5") => true,
         Some(b"P2") => false,
@@ -267,8 +302,8 @@ pub fn parse_pgm(bytes: &[u8]) -> Result<(usize, usize, Vec<u8>), String> {
             .and_then(|s| s.parse().ok())
             .ok_or_else(|| format!("bad {what} in the header at byte {start}: expected a positive integer"))
     };
-    let width = token("width")? as usize;
-    let height = token("height")? as usize;
+    let width = token("width")?;
+    let height = token("height")?;
     let maxval = token("maxval")?;
     if width == 0 || height == 0 {
         return Err(format!("empty image {width}x{height}"));
@@ -276,9 +311,8 @@ pub fn parse_pgm(bytes: &[u8]) -> Result<(usize, usize, Vec<u8>), String> {
     if maxval == 0 || maxval > 65535 {
         return Err(format!("maxval {maxval}: expected 1..=65535"));
     }
-    let n = width.checked_mul(height).ok_or("image size overflows")?;
-    let scale = |v: u64| -> u8 { ((v * 255 + maxval / 2) / maxval) as u8 };
-    let mut out = Vec::with_capacity(n);
+    let n = width.checked_mul(height).filter(|&n| n <= usize::MAX as u64 / 2).ok_or_else(|| format!("image size {width}x{height} overflows"))?;
+    let (width, height, n) = (width as usize, height as usize, n as usize);
     if binary {
         // Exactly one whitespace byte separates maxval from the raster.
         if !bytes.get(pos).is_some_and(|b| b.is_ascii_whitespace()) {
@@ -286,38 +320,88 @@ pub fn parse_pgm(bytes: &[u8]) -> Result<(usize, usize, Vec<u8>), String> {
         }
         pos += 1;
         let bps = if maxval < 256 { 1 } else { 2 };
-        let raster = &bytes[pos..];
-        if raster.len() < n * bps {
-            return Err(format!(
-                "truncated raster: {width}x{height} at {bps} byte(s) per pixel needs {} bytes, found {}",
-                n * bps,
-                raster.len()
-            ));
+        let have = bytes.len() - pos;
+        if have < n * bps {
+            return Err(format!("truncated raster: {width}x{height} at {bps} byte(s) per pixel needs {} bytes, found {have}", n * bps));
         }
-        for i in 0..n {
-            let v = if bps == 1 { raster[i] as u64 } else { u16::from_be_bytes([raster[2 * i], raster[2 * i + 1]]) as u64 };
-            if v > maxval {
-                return Err(format!("pixel {i} = {v} exceeds maxval {maxval}"));
-            }
-            out.push(scale(v));
-        }
-    } else {
-        let text = std::str::from_utf8(&bytes[pos..]).map_err(|_| "P2 raster is not ASCII")?;
-        for (i, tok) in text.split_ascii_whitespace().enumerate() {
-            if i == n {
-                break;
-            }
-            let v: u64 = tok.parse().map_err(|_| format!("pixel {i}: '{tok}' is not an integer"))?;
-            if v > maxval {
-                return Err(format!("pixel {i} = {v} exceeds maxval {maxval}"));
-            }
-            out.push(scale(v));
-        }
-        if out.len() < n {
-            return Err(format!("truncated raster: expected {n} pixels, found {}", out.len()));
-        }
+    } else if bytes.len() - pos < 2 * n - 1 {
+        return Err(format!(
+            "truncated raster: {width}x{height} ASCII pixels need at least {} bytes, found {}",
+            2 * n - 1,
+            bytes.len() - pos
+        ));
     }
-    Ok((width, height, out))
+    Ok(PgmHeader { binary, width, height, maxval, raster: pos })
+}
+
+/// Visit the `n` raw samples of a checked PGM in image order, with their index.
+fn pgm_samples(h: &PgmHeader, bytes: &[u8], mut f: impl FnMut(usize, u64)) -> Result<(), String> {
+    let n = h.width * h.height;
+    let raster = &bytes[h.raster..];
+    if h.binary {
+        if h.maxval < 256 {
+            for (i, &v) in raster[..n].iter().enumerate() {
+                f(i, v as u64);
+            }
+        } else {
+            for (i, p) in raster[..2 * n].chunks_exact(2).enumerate() {
+                f(i, u16::from_be_bytes([p[0], p[1]]) as u64);
+            }
+        }
+        return Ok(());
+    }
+    let text = std::str::from_utf8(raster).map_err(|_| "P2 raster is not ASCII")?;
+    let mut count = 0;
+    for (i, tok) in text.split_ascii_whitespace().take(n).enumerate() {
+        let v: u64 = tok.parse().map_err(|_| format!("pixel {i}: '{tok}' is not an integer"))?;
+        f(i, v);
+        count += 1;
+    }
+    if count < n {
+        return Err(format!("truncated raster: expected {n} pixels, found {count}"));
+    }
+    Ok(())
+}
+
+/// Read a PGM straight into occupancy in grid order (row 0 = bottom): one pass, one table
+/// lookup per pixel.
+fn pgm_to_occupancy(meta: &MapMeta, bytes: &[u8]) -> Result<(usize, usize, Vec<i8>), String> {
+    let h = pgm_header(bytes)?;
+    let (w, ht, maxval) = (h.width, h.height, h.maxval);
+    let lut = occupancy_lut(meta, maxval);
+    let mut data = vec![0i8; w * ht];
+    let mut bad = None;
+    pgm_samples(&h, bytes, |i, v| {
+        if v > maxval {
+            bad.get_or_insert(format!("pixel {i} = {v} exceeds maxval {maxval}"));
+            return;
+        }
+        let (py, px) = (i / w, i % w);
+        data[(ht - 1 - py) * w + px] = lut[v as usize];
+    })?;
+    match bad {
+        Some(e) => Err(e),
+        None => Ok((w, ht, data)),
+    }
+}
+
+/// Parse a PGM (netpbm P5 or P2) into 8-bit grey, scaling maxval to 255.
+pub fn parse_pgm(bytes: &[u8]) -> Result<(usize, usize, Vec<u8>), String> {
+    let h = pgm_header(bytes)?;
+    let maxval = h.maxval;
+    let mut out = vec![0u8; h.width * h.height];
+    let mut bad = None;
+    pgm_samples(&h, bytes, |i, v| {
+        if v > maxval {
+            bad.get_or_insert(format!("pixel {i} = {v} exceeds maxval {maxval}"));
+            return;
+        }
+        out[i] = scale_to_u8(v, maxval);
+    })?;
+    match bad {
+        Some(e) => Err(e),
+        None => Ok((h.width, h.height, out)),
+    }
 }
 
 #[cfg(test)]
@@ -373,6 +457,12 @@ mod tests {
         assert!(parse_pgm(b"P5 3").unwrap_err().contains("height"));
         assert!(parse_pgm(b"P2 2 1 10 3 11").unwrap_err().contains("exceeds maxval"));
         assert!(parse_pgm(b"P5 0 2 255 ").unwrap_err().contains("empty"));
+        // A 20-byte file claiming 100000 x 100000 pixels: refused from the header, nothing allocated.
+        let huge = b"P5 100000 100000 255\n";
+        let e = parse_pgm(&huge[..]).unwrap_err();
+        assert!(e.contains("truncated raster") && e.contains("10000000000 bytes"), "{e}");
+        assert!(parse_pgm(b"P2 100000 100000 255 0 0").unwrap_err().contains("truncated raster"));
+        assert!(parse_pgm(b"P5 4294967296 4294967296 255 ").unwrap_err().contains("overflows"));
     }
 
     #[test]
@@ -408,6 +498,10 @@ mod tests {
             (ok.replace("[-10.0, -5.5, 0.0]", "[1, 2, 0.5]"), "origin", "rotated"),
             (ok.replace("negate: 0", "negate: 2"), "negate", "expected 0, 1"),
             (ok.replace("0.65", "1.5"), "occupied_thresh", "[0, 1]"),
+            (ok.replace("0.196", "-0.1"), "free_thresh", "[0, 1]"),
+            (ok.replace("0.65", "-0.65"), "occupied_thresh", "[0, 1]"),
+            (ok.replace("0.05", ".nan"), "resolution", "finite"),
+            (ok.replace("0.05", ".inf"), "resolution", "finite"),
             (format!("{ok}mode: fancy\n"), "mode", "trinary, scale or raw"),
             (ok.replace("image: map.pgm\n", ""), "image", "missing"),
         ];

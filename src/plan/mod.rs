@@ -4,15 +4,19 @@
 //! baseline (`replan`).
 //!
 //! petgraph's `algo::dijkstra` returns costs only (and keeps them in a HashMap); here the
-//! search runs over the graph's CSR arrays with `Vec` distances and predecessor edges.
+//! search runs over the graph's edges (derived on the fly on a lattice) with lazily zeroed `Vec`
+//! labels; `shared::SharedPlanner` is the thread-safe planner with a byte-bounded tree cache
+//! that the server uses.
 
 pub mod bench;
 pub mod replan;
+pub mod shared;
 
 pub use replan::{ReplanConfig, ReplanEvent, ReplanReason, Replanner};
+pub use shared::{PlanRoute, SharedPlanner};
 
 use crate::geometry::{Action, Pose};
-use crate::map::{Csr, MapError, NavGraph, StateId};
+use crate::map::{edge_key, MapError, NavGraph, StateId};
 use serde::Serialize;
 use std::sync::Arc;
 
@@ -43,7 +47,32 @@ impl Plan {
     }
 }
 
-const NONE: u32 = u32::MAX;
+/// Search buffers that cost nothing until touched: zero means "unreached" in both, so they are
+/// allocated zeroed (pages the OS maps on first write) and a search that settles a few hundred
+/// states of a 6-million-state lattice touches a few pages, not 80 MB.
+struct Labels {
+    /// Cost to reach each state, stored as `bits ^ INF_BITS` (so infinity is 0).
+    dist: Vec<u64>,
+    /// `edge_key + 1` of the edge that reached each state (0 = none).
+    via: Vec<u32>,
+}
+
+const INF_BITS: u64 = 0x7FF0_0000_0000_0000;
+
+impl Labels {
+    fn new(n: usize) -> Self {
+        Labels { dist: vec![0; n], via: vec![0; n] }
+    }
+    #[inline]
+    fn dist(&self, v: u32) -> f64 {
+        f64::from_bits(self.dist[v as usize] ^ INF_BITS)
+    }
+    #[inline]
+    fn set(&mut self, v: u32, d: f64, via: u32) {
+        self.dist[v as usize] = d.to_bits() ^ INF_BITS;
+        self.via[v as usize] = via;
+    }
+}
 
 /// A radix heap over the bit patterns of non-negative f64 keys (which order like the values):
 /// a monotone priority queue, as Dijkstra needs (no key below the last popped one), with O(1)
@@ -94,29 +123,74 @@ impl RadixHeap {
     }
 }
 
-/// Dijkstra over a CSR from `source`; stops when `target` is settled. `dist` must come in as
-/// all-infinity and `via` as all-NONE; on return they hold the costs and the CSR slot of the
-/// edge that reached each node (NONE for the source / unreached).
-fn dijkstra_csr(csr: &Csr, source: u32, target: Option<u32>, dist: &mut [f64], via: &mut [u32]) {
+/// Forward Dijkstra from `source`; stops when `target` is settled. `via` holds the key + 1 of
+/// the edge that reached each state.
+fn dijkstra_forward(graph: &NavGraph, source: u32, target: Option<u32>, lab: &mut Labels) {
     let mut heap = RadixHeap::new();
-    dist[source as usize] = 0.0;
+    lab.set(source, 0.0, 0);
     heap.push(0.0, source);
     while let Some((d, v)) = heap.pop() {
-        if d > dist[v as usize] {
+        if d > lab.dist(v) {
             continue; // stale entry
         }
         if Some(v) == target {
             break;
         }
-        for k in csr.range(v) {
-            let u = csr.nodes[k];
-            let nd = d + csr.costs[k];
-            if nd < dist[u as usize] {
-                dist[u as usize] = nd;
-                via[u as usize] = k as u32;
+        graph.for_each_out(v, |a, u, c| {
+            let nd = d + c;
+            if nd < lab.dist(u) {
+                lab.set(u, nd, edge_key(v, a) + 1);
                 heap.push(nd, u);
             }
+        });
+    }
+}
+
+/// Reverse Dijkstra toward `goal` over all states: `via` holds the action index + 1 of the
+/// first edge of a cheapest path from each state.
+fn dijkstra_reverse(graph: &NavGraph, goal: u32, lab: &mut Labels) {
+    let mut heap = RadixHeap::new();
+    lab.set(goal, 0.0, 0);
+    heap.push(0.0, goal);
+    while let Some((d, v)) = heap.pop() {
+        if d > lab.dist(v) {
+            continue;
         }
+        graph.for_each_in(v, |u, a, c| {
+            let nd = d + c;
+            if nd < lab.dist(u) {
+                lab.set(u, nd, a.index() as u32 + 1);
+                heap.push(nd, u);
+            }
+        });
+    }
+}
+
+/// A* with the graph's consistent heuristic. With a consistent heuristic the popped f values
+/// never decrease, so the radix heap serves here too (keys are clamped to the last popped f
+/// against rounding).
+fn astar(graph: &NavGraph, source: u32, target: u32, lab: &mut Labels) {
+    let mut closed = vec![0u64; graph.state_count().div_ceil(64)];
+    let mut heap = RadixHeap::new();
+    lab.set(source, 0.0, 0);
+    heap.push(graph.cost_lower_bound(source, target), source);
+    while let Some((f, v)) = heap.pop() {
+        let (w, bit) = (v as usize >> 6, 1u64 << (v & 63));
+        if closed[w] & bit != 0 {
+            continue;
+        }
+        if v == target {
+            break;
+        }
+        closed[w] |= bit;
+        let g = lab.dist(v);
+        graph.for_each_out(v, |a, u, c| {
+            let nd = g + c;
+            if nd < lab.dist(u) {
+                lab.set(u, nd, edge_key(v, a) + 1);
+                heap.push((nd + graph.cost_lower_bound(u, target)).max(f), u);
+            }
+        });
     }
 }
 
@@ -132,46 +206,18 @@ fn no_path(graph: &NavGraph, from: StateId, to: StateId) -> PlanError {
     PlanError::NoPath { from, to, from_pose: graph.state(from).pose, to_pose: graph.state(to).pose }
 }
 
-/// A* over the forward CSR with the graph's consistent heuristic. With a consistent heuristic
-/// the popped f values never decrease, so the radix heap serves here too (keys are clamped to
-/// the last popped f against rounding).
-fn astar_csr(graph: &NavGraph, source: u32, target: u32, dist: &mut [f64], via: &mut [u32]) {
-    let csr = graph.forward_csr();
-    let mut closed = vec![false; dist.len()];
-    let mut heap = RadixHeap::new();
-    dist[source as usize] = 0.0;
-    heap.push(graph.cost_lower_bound(source, target), source);
-    while let Some((f, v)) = heap.pop() {
-        if closed[v as usize] {
-            continue;
-        }
-        if v == target {
-            break;
-        }
-        closed[v as usize] = true;
-        let g = dist[v as usize];
-        for k in csr.range(v) {
-            let u = csr.nodes[k];
-            let nd = g + csr.costs[k];
-            if nd < dist[u as usize] {
-                dist[u as usize] = nd;
-                via[u as usize] = k as u32;
-                heap.push((nd + graph.cost_lower_bound(u, target)).max(f), u);
-            }
-        }
-    }
-}
-
 /// The search behind a point-to-point query.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
 pub enum Search {
     Dijkstra,
+    #[value(name = "astar")]
+    #[serde(rename = "astar")]
     AStar,
 }
 
 /// The cheapest path from `from` to `to` (start == goal gives a one-state path): point-to-
-/// point Dijkstra with predecessors. (A* is available through `shortest_path_with`; on grid
-/// maps with turn costs its heuristic leaves most states on the f-plateau, see the bench.)
+/// point Dijkstra with predecessors.
 pub fn shortest_path(graph: &NavGraph, from: StateId, to: StateId) -> Result<Plan, PlanError> {
     shortest_path_with(graph, from, to, Search::Dijkstra)
 }
@@ -181,7 +227,9 @@ pub fn dijkstra_path(graph: &NavGraph, from: StateId, to: StateId) -> Result<Pla
     shortest_path_with(graph, from, to, Search::Dijkstra)
 }
 
-/// The same query by A* with the graph's consistent heuristic.
+/// The same query by A* with the graph's consistent heuristic: the same cost as Dijkstra's
+/// path (among several cheapest paths it may pick another), after settling far fewer states
+/// on open maps.
 pub fn astar_path(graph: &NavGraph, from: StateId, to: StateId) -> Result<Plan, PlanError> {
     shortest_path_with(graph, from, to, Search::AStar)
 }
@@ -192,42 +240,33 @@ pub fn shortest_path_with(graph: &NavGraph, from: StateId, to: StateId, algo: Se
     if from == to {
         return Ok(Plan::single(from));
     }
-    let n = graph.state_count();
-    let (mut dist, mut via) = (vec![f64::INFINITY; n], vec![NONE; n]);
-    let csr = graph.forward_csr();
+    let mut lab = Labels::new(graph.state_count());
     match algo {
-        Search::Dijkstra => dijkstra_csr(csr, from, Some(to), &mut dist, &mut via),
-        Search::AStar => astar_csr(graph, from, to, &mut dist, &mut via),
+        Search::Dijkstra => dijkstra_forward(graph, from, Some(to), &mut lab),
+        Search::AStar => astar(graph, from, to, &mut lab),
     }
-    if !dist[to as usize].is_finite() {
+    if !lab.dist(to).is_finite() {
         return Err(no_path(graph, from, to));
     }
-    // Walk the predecessor edges back from the goal. In the forward CSR edge slot k belongs to
-    // the source whose range contains it; keep the sources by walking the path in reverse.
+    // Walk the predecessor edges back from the goal.
     let mut edges = Vec::new();
     let mut v = to;
     while v != from {
-        let k = via[v as usize];
-        edges.push(k);
-        v = source_of(csr, k);
+        let k = lab.via[v as usize] - 1;
+        let (s, a) = (k / 4, Action::ALL[(k % 4) as usize]);
+        edges.push((s, a));
+        v = s;
     }
     edges.reverse();
     Ok(plan_from_edges(graph, from, &edges))
 }
 
-/// The source node of forward-CSR slot `k` (binary search over the offsets).
-fn source_of(csr: &Csr, k: u32) -> u32 {
-    (csr.offsets.partition_point(|&o| o <= k) - 1) as u32
-}
-
-fn plan_from_edges(graph: &NavGraph, from: StateId, edges: &[u32]) -> Plan {
-    let csr = graph.forward_csr();
+fn plan_from_edges(graph: &NavGraph, from: StateId, edges: &[(StateId, Action)]) -> Plan {
     let mut p = Plan { states: Vec::with_capacity(edges.len() + 1), actions: Vec::with_capacity(edges.len()), cost: 0.0, length_m: 0.0 };
     p.states.push(from);
-    for &k in edges {
-        let a = graph.edge_action(k);
-        let c = csr.costs[k as usize];
-        p.states.push(csr.nodes[k as usize]);
+    for &(s, a) in edges {
+        let (t, c) = graph.edge(s, a).expect("a path edge exists");
+        p.states.push(t);
         p.actions.push(a);
         p.cost += c;
         if matches!(a, Action::Forward | Action::Backward) {
@@ -240,47 +279,54 @@ fn plan_from_edges(graph: &NavGraph, from: StateId, edges: &[u32]) -> Plan {
 /// Costs of the cheapest paths from `from` to every state (infinity when unreachable).
 pub fn distances_from(graph: &NavGraph, from: StateId) -> Result<Vec<f64>, PlanError> {
     check(graph, from)?;
-    let n = graph.state_count();
-    let (mut dist, mut via) = (vec![f64::INFINITY; n], vec![NONE; n]);
-    dijkstra_csr(graph.forward_csr(), from, None, &mut dist, &mut via);
-    Ok(dist)
+    let mut lab = Labels::new(graph.state_count());
+    dijkstra_forward(graph, from, None, &mut lab);
+    Ok((0..graph.state_count() as u32).map(|v| lab.dist(v)).collect())
 }
 
 /// The shortest-path tree rooted at a goal: for every state, its cost to the goal and the
-/// first edge of a cheapest path. Built by one Dijkstra on the reversed graph.
+/// first action of a cheapest path. Built by one Dijkstra on the reversed graph; 9 bytes per
+/// state.
 #[derive(Debug, Clone)]
 pub struct GoalTree {
     goal: StateId,
-    dist: Vec<f64>,
-    /// Forward-CSR edge slot leaving each state toward the goal (NONE at the goal/unreachable).
-    next: Vec<u32>,
+    /// Encoded as in `Labels` (0 = unreachable).
+    dist: Vec<u64>,
+    /// Action index + 1 of the first edge toward the goal (0 at the goal / unreachable).
+    next: Vec<u8>,
 }
 
 impl GoalTree {
     pub fn build(graph: &NavGraph, goal: StateId) -> Result<GoalTree, PlanError> {
         check(graph, goal)?;
-        let n = graph.state_count();
-        let (mut dist, mut via) = (vec![f64::INFINITY; n], vec![NONE; n]);
-        let rev = graph.reverse_csr();
-        dijkstra_csr(rev, goal, None, &mut dist, &mut via);
-        // `via[v]` is a reverse-CSR slot; its forward edge leaves v toward the goal.
-        let next = via.iter().map(|&k| if k == NONE { NONE } else { rev.edge[k as usize] }).collect();
-        Ok(GoalTree { goal, dist, next })
+        let mut lab = Labels::new(graph.state_count());
+        dijkstra_reverse(graph, goal, &mut lab);
+        let next = lab.via.iter().map(|&a| a as u8).collect();
+        Ok(GoalTree { goal, dist: lab.dist, next })
     }
 
     pub fn goal(&self) -> StateId {
         self.goal
     }
 
+    /// Heap bytes of the tree (what a cache bounded by bytes counts).
+    pub fn heap_bytes(&self) -> usize {
+        self.dist.capacity() * 8 + self.next.capacity()
+    }
+
     /// Cost from `s` to the goal, `None` when the goal cannot be reached from `s`.
     pub fn cost_to_goal(&self, s: StateId) -> Option<f64> {
-        self.dist.get(s as usize).copied().filter(|d| d.is_finite())
+        self.dist.get(s as usize).map(|&d| f64::from_bits(d ^ INF_BITS)).filter(|d| d.is_finite())
     }
 
     /// The first action of a cheapest path from `s` and the state it leads to.
     pub fn next(&self, graph: &NavGraph, s: StateId) -> Option<(Action, StateId)> {
-        let k = *self.next.get(s as usize)?;
-        (k != NONE).then(|| (graph.edge_action(k), graph.forward_csr().nodes[k as usize]))
+        let a = *self.next.get(s as usize)?;
+        if a == 0 {
+            return None;
+        }
+        let a = Action::ALL[a as usize - 1];
+        graph.next_state(s, a).map(|t| (a, t))
     }
 
     /// The whole path from `s` to the goal: a walk down the tree.
@@ -295,39 +341,70 @@ impl GoalTree {
         let mut edges = Vec::new();
         let mut v = s;
         while v != self.goal {
-            let k = self.next[v as usize];
-            edges.push(k);
-            v = graph.forward_csr().nodes[k as usize];
+            let (a, t) = self.next(graph, v).expect("a reachable state has a tree edge");
+            edges.push((v, a));
+            v = t;
         }
         Ok(plan_from_edges(graph, s, &edges))
     }
 }
 
-/// A small LRU cache of goal trees keyed by goal state.
+/// An LRU cache of goal trees keyed by goal state, bounded by a tree count and by bytes (a tree
+/// of a 6.6-million-state lattice takes ~60 MB). A tree larger than the byte budget is handed
+/// out without being kept.
 #[derive(Debug)]
 pub struct GoalTreeCache {
     capacity: usize,
+    max_bytes: usize,
+    bytes: usize,
     /// Most recently used last.
     trees: Vec<Arc<GoalTree>>,
 }
 
+/// The byte budget of `GoalTreeCache::new`.
+pub const DEFAULT_TREE_CACHE_BYTES: usize = 512 << 20;
+
 impl GoalTreeCache {
     pub fn new(capacity: usize) -> Self {
-        GoalTreeCache { capacity: capacity.max(1), trees: Vec::new() }
+        Self::with_budget(capacity, DEFAULT_TREE_CACHE_BYTES)
+    }
+
+    pub fn with_budget(capacity: usize, max_bytes: usize) -> Self {
+        GoalTreeCache { capacity: capacity.max(1), max_bytes, bytes: 0, trees: Vec::new() }
+    }
+
+    /// The cached tree toward `goal` (made most recent), without building one.
+    pub fn lookup(&mut self, goal: StateId) -> Option<Arc<GoalTree>> {
+        let i = self.trees.iter().position(|t| t.goal == goal)?;
+        let t = self.trees.remove(i);
+        self.trees.push(t.clone());
+        Some(t)
+    }
+
+    /// Keep `tree` (replacing one toward the same goal), evicting the least recently used
+    /// until both bounds hold.
+    pub fn insert(&mut self, tree: Arc<GoalTree>) {
+        if let Some(i) = self.trees.iter().position(|t| t.goal == tree.goal) {
+            self.bytes -= self.trees.remove(i).heap_bytes();
+        }
+        let b = tree.heap_bytes();
+        if b > self.max_bytes {
+            return;
+        }
+        while !self.trees.is_empty() && (self.trees.len() >= self.capacity || self.bytes + b > self.max_bytes) {
+            self.bytes -= self.trees.remove(0).heap_bytes();
+        }
+        self.bytes += b;
+        self.trees.push(tree);
     }
 
     /// The tree toward `goal`, built on first use.
     pub fn get(&mut self, graph: &NavGraph, goal: StateId) -> Result<Arc<GoalTree>, PlanError> {
-        if let Some(i) = self.trees.iter().position(|t| t.goal == goal) {
-            let t = self.trees.remove(i);
-            self.trees.push(t.clone());
+        if let Some(t) = self.lookup(goal) {
             return Ok(t);
         }
         let t = Arc::new(GoalTree::build(graph, goal)?);
-        if self.trees.len() == self.capacity {
-            self.trees.remove(0);
-        }
-        self.trees.push(t.clone());
+        self.insert(t.clone());
         Ok(t)
     }
 
@@ -336,6 +413,10 @@ impl GoalTreeCache {
     }
     pub fn is_empty(&self) -> bool {
         self.trees.is_empty()
+    }
+    /// Bytes of the trees held.
+    pub fn bytes(&self) -> usize {
+        self.bytes
     }
 }
 
@@ -417,9 +498,14 @@ pub fn start_state(graph: &NavGraph, from: &Pose) -> Result<StateId, MapError> {
 /// `NotNearGraph` otherwise); the start must be on the map, and a start in an occupied cell is
 /// snapped to the nearest free state (a robot's pose estimate can graze a wall).
 pub fn plan_between(graph: &NavGraph, from: &Pose, to: &Pose) -> Result<(Plan, PlanReport), PlanError> {
+    plan_between_with(graph, from, to, Search::Dijkstra)
+}
+
+/// `plan_between` with the search to use.
+pub fn plan_between_with(graph: &NavGraph, from: &Pose, to: &Pose, search: Search) -> Result<(Plan, PlanReport), PlanError> {
     let to_state = graph.state_at(to, "goal")?;
     let from_state = start_state(graph, from)?;
-    let plan = shortest_path(graph, from_state, to_state)?;
+    let plan = shortest_path_with(graph, from_state, to_state, search)?;
     let report = PlanReport::new(graph, &plan);
     Ok((plan, report))
 }

@@ -144,15 +144,7 @@ pub struct LoadConfig {
 
 /// Resident set size of this process in MiB (Linux `/proc/self/status`).
 pub fn rss_mib() -> f64 {
-    proc_status_field("VmRSS:").map_or(f64::NAN, |kib| kib / 1024.0)
-}
-
-fn proc_status_field(name: &str) -> Option<f64> {
-    std::fs::read_to_string("/proc/self/status")
-        .ok()?
-        .lines()
-        .find(|l| l.starts_with(name))
-        .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+    crate::util::rss_mib()
 }
 
 /// Minor page faults of the whole process so far (`getrusage`).
@@ -415,7 +407,7 @@ pub async fn run(state: Arc<AppState>, images: Vec<Vec<u8>>, cfg: &LoadConfig) -
     let mut threads = 0;
     for &c in &cfg.clients {
         rows.push(level(addr, images.clone(), c, cfg.requests, cfg.limit).await?);
-        threads = threads.max(proc_status_field("Threads:").unwrap_or(0.0) as usize);
+        threads = threads.max(crate::util::proc_status_kib("Threads:").unwrap_or(0.0) as usize);
     }
     let paired = if cfg.pairs > 0 { Some(paired(addr, state.clone(), images.clone(), cfg.pairs).await?) } else { None };
     let max_clients = cfg.clients.iter().copied().max().unwrap_or(1);

@@ -101,6 +101,7 @@ impl From<MapError> for ApiError {
             MapError::Io { .. }
             | MapError::Yaml { .. }
             | MapError::Image { .. }
+            | MapError::Mrpt { .. }
             | MapError::EmptyGraph
             | MapError::BadTable { .. }
             | MapError::BadOptions(_) => ApiError::Internal(e.to_string()),

@@ -58,6 +58,10 @@ pub struct ServeConfig {
     /// Default retrieval depth and estimator of `/localize`.
     pub k: usize,
     pub estimator: Estimator,
+    /// The search answering `/plan` for a goal without a cached tree.
+    pub plan_search: crate::plan::Search,
+    /// Bytes of goal trees `/plan` keeps (least recently used evicted first).
+    pub tree_cache_bytes: usize,
 }
 
 impl Default for ServeConfig {
@@ -77,6 +81,8 @@ impl Default for ServeConfig {
             episode_idle: Duration::from_secs(600),
             k: 10,
             estimator: Estimator::Consensus,
+            plan_search: crate::plan::Search::AStar,
+            tree_cache_bytes: crate::plan::DEFAULT_TREE_CACHE_BYTES,
         }
     }
 }
@@ -91,6 +97,8 @@ pub struct AppState {
     pub localizer: Arc<Localizer>,
     pub batcher: batcher::Batcher,
     pub graph: Option<Arc<NavGraph>>,
+    /// `/plan`'s planner over `graph` (searches, and goal trees for goals asked for again).
+    pub planner: Option<Arc<crate::plan::SharedPlanner>>,
     pub episodes: episodes::EpisodeStore,
     pub metrics: metrics_exporter_prometheus::PrometheusHandle,
 }
@@ -142,7 +150,9 @@ impl AppState {
         let localizer = Arc::new(localizer);
         let batcher = batcher::Batcher::start(localizer.clone() as Arc<dyn batcher::Embedder>, cfg.batch_max, cfg.batch_wait, cfg.queue, cfg.embed_workers);
         let episodes = episodes::EpisodeStore::new(cfg.max_episodes, cfg.episode_idle);
-        Arc::new(Self { localizer, batcher, graph: graph.map(Arc::new), episodes, metrics: metrics_handle(), cfg })
+        let graph = graph.map(Arc::new);
+        let planner = graph.as_ref().map(|g| crate::plan::SharedPlanner::new(g.clone(), cfg.plan_search, cfg.tree_cache_bytes));
+        Arc::new(Self { localizer, batcher, graph, planner, episodes, metrics: metrics_handle(), cfg })
     }
 }
 

@@ -262,10 +262,15 @@ pub struct PlanRequest {
 pub async fn plan(state: &Arc<AppState>, req: &PlanRequest) -> Result<PlanReport, ApiError> {
     let (from, _) = resolve_place(state, &req.from, Role::Start).await?;
     let (to, _) = resolve_place(state, &req.to, Role::Goal).await?;
-    let g = graph(state)?.clone();
+    let planner = state.planner.clone().ok_or_else(|| ApiError::Unavailable("no map is loaded: start the server with --map static-maps/NAME/map.yaml".into()))?;
     blocking(move || -> Result<PlanReport, ApiError> {
-        let p = crate::plan::shortest_path(&g, from, to)?;
-        Ok(PlanReport::new(&g, &p))
+        let (p, route) = planner.plan(from, to)?;
+        metrics::counter!("vloc_plan_total", "route" => match route {
+            crate::plan::PlanRoute::Tree => "tree",
+            crate::plan::PlanRoute::Search => "search",
+        })
+        .increment(1);
+        Ok(PlanReport::new(planner.graph(), &p))
     })
     .await?
 }
