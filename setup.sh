@@ -26,6 +26,18 @@ if [ ! -f "$FONT" ] && [ -z "${VLOC_FONT:-}" ]; then
   fi
 fi
 
+# Real laser-SLAM occupancy grids for the planner tests and benchmarks: MRPT's example datasets
+# (Debian: mrpt-common, BSD-3-Clause), converted with `vloc map import-mrpt`.
+MRPT_MAP=/usr/share/mrpt/datasets/uwb_ro-localization_demo_map.gridmap.gz
+if [ ! -f "$MRPT_MAP" ]; then
+  echo "setup.sh: installing mrpt-common (real robot maps for the planner tests)" >&2
+  SUDO=; [ "$(id -u)" -ne 0 ] && SUDO=sudo
+  if ! { $SUDO apt-get update -qq && $SUDO apt-get install -y -qq mrpt-common; } >&2; then
+    echo "setup.sh: could not install mrpt-common (Debian package with $MRPT_MAP)" >&2
+    exit 1
+  fi
+fi
+
 if [ ! -x .venv/bin/python ]; then
   echo "setup.sh: creating .venv" >&2
   "$PY" -m venv .venv

@@ -106,13 +106,14 @@ fn run_map(map: &std::path::Path, a: &BenchPlanArgs) -> anyhow::Result<()> {
     }
     let bfs_equal = r.pairs.iter().filter(|p| (p.length_m - p.bfs_length_m).abs() < 1e-6).count();
     println!("p50: dijkstra {}  A* {}  service cold {}  (length = BFS length on {}/{} pairs)", cell(r.dijkstra_p50, 1), cell(r.astar_p50, 1), cell(r.service_cold_p50, 1), bfs_equal, r.pairs.len());
+    println!("service set-up (A* landmarks) {} ({:.1} MiB)", cell(r.service_setup, 0), r.landmark_bytes as f64 / 1048576.0);
     println!("goal tree {} ({:.1} MiB); re-plan through it p50 {} (mean {:.0} actions), service cached p50 {}", cell(r.goal_tree_build, 0), r.goal_tree_bytes as f64 / 1048576.0, cell(r.replan_p50, 3), r.replan_path_len, cell(r.service_cached_p50, 3));
     println!("peak RSS {:.0} MiB", r.peak_rss_mib);
     if let Some(e) = &r.explicit {
         println!("materialised reference graph: build {} ({:.1}x), {:.0} MiB ({:.1}x), dijkstra p50 {}, same paths {}/{}, peak RSS {:.0} MiB",
             cell(e.build, 0), e.build.wall_ms / r.build.wall_ms, e.graph_bytes as f64 / 1048576.0, e.graph_bytes as f64 / r.graph_bytes as f64, cell(e.dijkstra_p50, 1), e.same_paths, r.pairs.len(), e.peak_rss_mib);
     }
-    println!("service = the /plan path without HTTP: tree lookup or A*, path, report and its JSON");
+    println!("A* = plain heading-aware bound; service = the /plan path without HTTP: tree lookup or A* with landmarks, path, report and its JSON");
     println!("targets: load + plan <= 1.5 s and <= 300 MB (vloc plan); service cold p50 <= 50 ms, cached <= 1 ms");
     Ok(())
 }

@@ -450,3 +450,49 @@ pub fn from_offline(
     }
     Ok(b.finish(None, Some(frame)))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The disk stamping `inflate_mask` replaced: every obstacle pixel (and the outside ring)
+    /// clears the free pixels within the radius.
+    fn stamped(free: &[bool], w: usize, h: usize, rc: f64) -> Vec<bool> {
+        let r = rc.floor() as i64;
+        let mut out = free.to_vec();
+        let is_free = |x: i64, y: i64| x >= 0 && y >= 0 && (x as usize) < w && (y as usize) < h && free[y as usize * w + x as usize];
+        for y in -(r + 1)..=h as i64 + r {
+            for x in -(r + 1)..=w as i64 + r {
+                if is_free(x, y) {
+                    continue;
+                }
+                for dy in -r..=r {
+                    for dx in -r..=r {
+                        let (px, py) = (x + dx, y + dy);
+                        if ((dx * dx + dy * dy) as f64) <= rc * rc + 1e-9 && px >= 0 && py >= 0 && (px as usize) < w && (py as usize) < h {
+                            out[py as usize * w + px as usize] = false;
+                        }
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn row_distance_inflation_equals_disk_stamping() {
+        let (w, h) = (23, 17);
+        let mut seed = 12345u64;
+        let free: Vec<bool> = (0..w * h)
+            .map(|_| {
+                seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                (seed >> 33) % 9 != 0
+            })
+            .collect();
+        for rc in [0.5, 1.0, 1.5, 2.0, 2.9, 4.2] {
+            let mut got = free.clone();
+            inflate_mask(&mut got, w, h, rc, |i| !free[i], true);
+            assert_eq!(got, stamped(&free, w, h, rc), "radius {rc}");
+        }
+    }
+}

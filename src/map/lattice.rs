@@ -173,12 +173,34 @@ impl Lattice {
     /// down by 1e-9 against rounding in the path sums.
     #[inline]
     pub(crate) fn lower_bound(&self, s: StateId, t: StateId) -> f64 {
+        let (cs, rs) = self.col_row(s / self.headings);
+        self.bound(cs, rs, s % self.headings, &self.goal(t))
+    }
+
+    /// `lower_bound` from `s` with the landmark bound of its cell.
+    pub(crate) fn lower_bound_alt(&self, s: StateId, g: &Goal, lm: Option<&Active<'_>>) -> f64 {
+        let (c, r) = self.col_row(s / self.headings);
+        self.bound_alt(c, r, s % self.headings, g, lm.map_or(0.0, |a| a.bound(s / self.headings)))
+    }
+
+    /// The goal's cell and heading, for `bound`.
+    pub(crate) fn goal(&self, t: StateId) -> Goal {
+        let (col, row) = self.col_row(t / self.headings);
+        Goal { col, row, heading: t % self.headings }
+    }
+
+    #[inline]
+    fn bound(&self, col: i64, row: i64, k: u32, g: &Goal) -> f64 {
+        self.bound_alt(col, row, k, g, 0.0)
+    }
+
+    /// `bound` with the translation part raised to `alt` (a landmark bound on the translation
+    /// cost): the translation and the turns bound separate parts of a path's cost, and a move
+    /// changes neither the turn count's lower bound downward nor `alt` by more than its cost.
+    #[inline]
+    fn bound_alt(&self, col: i64, row: i64, k: u32, g: &Goal, alt: f64) -> f64 {
         let n = self.headings;
-        let (rs, ks) = (s / n, s % n);
-        let (rt, kt) = (t / n, t % n);
-        let (cs, ss) = self.col_row(rs);
-        let (ct, st) = self.col_row(rt);
-        let (dx, dy) = (ct - cs, st - ss);
+        let (dx, dy) = (g.col - col, g.row - row);
         let (ax, ay) = (dx.unsigned_abs() as f64, dy.unsigned_abs() as f64);
         let straight = self.step_cost[0];
         let trans = if n == 8 {
@@ -187,14 +209,154 @@ impl Lattice {
         } else {
             straight * (ax + ay)
         };
-        let need = |d: i64| match d.signum() {
-            0 => 0,
-            1 => 1,
-            _ => 2,
-        };
-        let idx = ((ks * n + kt) as usize * 3 + need(dx)) * 3 + need(dy);
+        let trans = trans.max(alt);
+        let need = |d: i64| (d > 0) as usize + 2 * ((d < 0) as usize);
+        let idx = ((k * n + g.heading) as usize * 3 + need(dx)) * 3 + need(dy);
         (trans + self.turns[idx] as f64 * self.turn) * (1.0 - 1e-9)
     }
+
+    /// `for_each_out` with each target's `lower_bound` to `goal` (computed from the coordinates
+    /// the move already has, for A*), raised to the landmark bound when `lm` is given.
+    #[inline]
+    pub(crate) fn for_each_out_bounded(&self, s: StateId, goal: &Goal, lm: Option<&Active<'_>>, mut f: impl FnMut(Action, StateId, f64, f64)) {
+        let n = self.headings;
+        let (r, k) = (s / n, s % n);
+        let (col, row) = self.col_row(r);
+        let (dx, dy) = self.steps[k as usize];
+        let cost = self.step_cost[k as usize];
+        let alt = |rank: u32| lm.map_or(0.0, |a| a.bound(rank));
+        if let Some(t) = self.step_from(col, row, dx, dy) {
+            f(Action::Forward, t * n + k, cost, self.bound_alt(col + dx, row + dy, k, goal, alt(t)));
+        }
+        if self.backward {
+            if let Some(t) = self.step_from(col, row, -dx, -dy) {
+                f(Action::Backward, t * n + k, cost, self.bound_alt(col - dx, row - dy, k, goal, alt(t)));
+            }
+        }
+        let (kl, kr) = ((k + 1) % n, (k + n - 1) % n);
+        let here = alt(r);
+        f(Action::TurnLeft, r * n + kl, self.turn, self.bound_alt(col, row, kl, goal, here));
+        f(Action::TurnRight, r * n + kr, self.turn, self.bound_alt(col, row, kr, goal, here));
+    }
+
+    /// Landmark distances (ALT): `count` free cells spread by farthest-point selection over the
+    /// largest component, each with its step distance to every free cell by breadth-first
+    /// search over the moves of the lattice (4- or 8-connected without corner cutting). By the
+    /// triangle inequality `|d(L, t) - d(L, u)|` steps, at the straight step's cost, bound the
+    /// translation from `u` to `t`, and a move changes it by at most one step: a consistent A*
+    /// heuristic that sees walls the straight-line bound cannot.
+    pub(crate) fn landmarks(&self, count: usize) -> Landmarks {
+        let m = self.cells.len();
+        let mut dist: Vec<Vec<u16>> = Vec::new();
+        if m == 0 || count == 0 {
+            return Landmarks { dist, step: self.step_cost[0] };
+        }
+        // Start from the middle free cell; its farthest cell is the first landmark.
+        let mut far = self.bfs_steps((m / 2) as u32);
+        let mut min_d: Vec<u16> = vec![u16::MAX; m];
+        for _ in 0..count {
+            let next = (0..m).filter(|&i| far[i] != u16::MAX).max_by_key(|&i| (far[i], std::cmp::Reverse(i))).map(|i| i as u32);
+            let Some(l) = next else { break };
+            let d = self.bfs_steps(l);
+            for (md, &x) in min_d.iter_mut().zip(&d) {
+                *md = (*md).min(x);
+            }
+            dist.push(d);
+            // The next landmark is the reachable cell farthest from all chosen ones.
+            far = min_d.iter().zip(&dist[0]).map(|(&md, &d0)| if d0 == u16::MAX { u16::MAX } else { md }).collect();
+            if far.iter().all(|&x| x == 0 || x == u16::MAX) {
+                break;
+            }
+        }
+        Landmarks { dist, step: self.step_cost[0] }
+    }
+
+    /// Steps from free cell `rank` to every free cell (u16::MAX = unreachable or farther than
+    /// 65534 steps, which then bounds nothing).
+    fn bfs_steps(&self, from: u32) -> Vec<u16> {
+        let m = self.cells.len();
+        let mut d = vec![u16::MAX; m];
+        let mut q = std::collections::VecDeque::with_capacity(4096);
+        d[from as usize] = 0;
+        q.push_back(from);
+        let n = self.headings;
+        while let Some(r) = q.pop_front() {
+            let dr = d[r as usize];
+            if dr == u16::MAX - 1 {
+                continue;
+            }
+            let (col, row) = self.col_row(r);
+            // Moves are reversible (turn around, or move backward), so the step graph is
+            // symmetric and one search serves both directions.
+            for k in 0..n {
+                if let Some(t) = self.step_from(col, row, self.steps[k as usize].0, self.steps[k as usize].1) {
+                    if d[t as usize] == u16::MAX {
+                        d[t as usize] = dr + 1;
+                        q.push_back(t);
+                    }
+                }
+            }
+        }
+        d
+    }
+}
+
+/// Landmark step distances per free cell (by rank); see `Lattice::landmarks`.
+#[derive(Debug, Clone)]
+pub struct Landmarks {
+    dist: Vec<Vec<u16>>,
+    step: f64,
+}
+
+impl Landmarks {
+    pub fn count(&self) -> usize {
+        self.dist.len()
+    }
+    pub fn heap_bytes(&self) -> usize {
+        self.dist.iter().map(|d| d.capacity() * 2).sum()
+    }
+    /// The landmarks that bound most between the cells of ranks `s` and `t` (at most `k`).
+    pub(crate) fn active(&self, s: u32, t: u32, k: usize) -> Active<'_> {
+        let mut v: Vec<(u32, &[u16])> = self
+            .dist
+            .iter()
+            .filter(|d| d[t as usize] != u16::MAX)
+            .map(|d| ((d[t as usize] as i64 - d[s as usize] as i64).unsigned_abs() as u32, d.as_slice()))
+            .collect();
+        v.sort_by_key(|&(b, _)| std::cmp::Reverse(b));
+        v.truncate(k);
+        Active { to: v.iter().map(|&(_, d)| (d[t as usize], d)).collect(), step: self.step * (1.0 - 1e-9) }
+    }
+}
+
+/// The landmarks chosen for one query and their distances to its goal cell.
+pub(crate) struct Active<'a> {
+    to: Vec<(u16, &'a [u16])>,
+    step: f64,
+}
+
+impl Active<'_> {
+    /// Lower bound on the translation cost from the cell of rank `r` to the goal cell. A cell
+    /// a landmark cannot reach (another component) bounds nothing through it.
+    #[inline]
+    pub(crate) fn bound(&self, r: u32) -> f64 {
+        let mut best = 0u16;
+        for &(dt, d) in &self.to {
+            let du = d[r as usize];
+            if du != u16::MAX {
+                best = best.max(dt.abs_diff(du));
+            }
+        }
+        best as f64 * self.step
+    }
+}
+
+/// A goal cell and heading (see `Lattice::for_each_out_bounded`).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Goal {
+    col: i64,
+    row: i64,
+    heading: u32,
 }
 
 /// The turn table of `Lattice::turns`, by breadth-first search over (heading, x served, y served).

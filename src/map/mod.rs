@@ -34,6 +34,7 @@ pub use export::{from_export, from_export_offline, from_export_with};
 pub use ros::{MapMeta, MapMode, StaticMap};
 
 use crate::geometry::{angle_diff, heading_to_yaw, yaw_to_heading, Action, Cell, GridFrame, Pose};
+pub use lattice::Landmarks;
 use lattice::Lattice;
 use petgraph::graph::{DiGraph, NodeIndex};
 use std::collections::{HashMap, HashSet};
@@ -402,6 +403,13 @@ impl NavGraphBuilder {
     }
 }
 
+/// A* goal data: the goal state, its lattice cell and the active landmarks.
+pub struct AStarGoal<'a> {
+    state: StateId,
+    lattice: Option<lattice::Goal>,
+    landmarks: Option<lattice::Active<'a>>,
+}
+
 /// The out-edges of one state, at most one per action, in action order (no allocation).
 #[derive(Debug, Clone, Copy)]
 pub struct EdgeList {
@@ -587,6 +595,49 @@ impl NavGraph {
                 let (dx, dy) = ((a.x - b.x).abs(), (a.y - b.y).abs());
                 (e.h_scale[0] * dx.hypot(dy)).max(e.h_scale[1] * (dx + dy))
             }
+        }
+    }
+
+    /// `for_each_out` with each target's `cost_lower_bound` to `goal`, as A* needs it (on a plain
+    /// lattice the bound comes from the coordinates the move already has).
+    #[inline]
+    pub fn for_each_out_bounded(&self, s: StateId, goal: &AStarGoal<'_>, mut f: impl FnMut(Action, StateId, f64, f64)) {
+        if let (Base::Lattice(l), Some(g), true) = (&*self.base, &goal.lattice, self.overlay.over.is_empty()) {
+            return l.for_each_out_bounded(s, g, goal.landmarks.as_ref(), f);
+        }
+        // With an overlay the edges come from it; the lattice bound still holds when edges
+        // were only removed (`astar_goal` drops it when some were added).
+        self.for_each_out(s, |a, t, c| f(a, t, c, self.astar_bound(t, goal)));
+    }
+
+    /// Landmark distances for A* on a lattice (see `Landmarks`); `None` on an explicit graph.
+    /// Valid for this graph and any `without_edges` of it (removing edges only lengthens
+    /// paths), not for one with added edges.
+    pub fn landmarks(&self, count: usize) -> Option<Landmarks> {
+        match &*self.base {
+            Base::Lattice(l) if !self.overlay.has_added() => Some(l.landmarks(count)),
+            _ => None,
+        }
+    }
+
+    /// What A* needs of its goal, prepared once per search.
+    pub fn astar_goal<'a>(&self, from: StateId, goal: StateId, landmarks: Option<&'a Landmarks>) -> AStarGoal<'a> {
+        match (&*self.base, self.overlay.has_added()) {
+            (Base::Lattice(l), false) => AStarGoal {
+                state: goal,
+                lattice: Some(l.goal(goal)),
+                landmarks: landmarks.map(|lm| lm.active(from / self.headings, goal / self.headings, 4)),
+            },
+            _ => AStarGoal { state: goal, lattice: None, landmarks: None },
+        }
+    }
+
+    /// The lower bound A* uses at `s` toward `goal` (the same as the one `for_each_out_bounded`
+    /// passes for a target).
+    pub fn astar_bound(&self, s: StateId, goal: &AStarGoal<'_>) -> f64 {
+        match (&*self.base, &goal.lattice) {
+            (Base::Lattice(l), Some(g)) => l.lower_bound_alt(s, g, goal.landmarks.as_ref()),
+            _ => self.cost_lower_bound(s, goal.state),
         }
     }
 

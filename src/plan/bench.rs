@@ -195,6 +195,9 @@ pub struct MapBenchReport {
     pub dijkstra_p50: Timing,
     pub astar_p50: Timing,
     pub service_cold_p50: Timing,
+    /// The service planner's set-up (landmark distances for A*) and their bytes.
+    pub service_setup: Timing,
+    pub landmark_bytes: usize,
     pub goal_tree_build: Timing,
     pub goal_tree_bytes: usize,
     /// Re-plans through the cached tree: path walk, and the server's whole answer (lookup,
@@ -325,7 +328,8 @@ pub fn run_map(path: &std::path::Path, o: &MapBenchOptions, mut note: impl FnMut
             pairs_st.push((s, t));
         }
     }
-    let service = SharedPlanner::new(g.clone(), Search::AStar, super::DEFAULT_TREE_CACHE_BYTES);
+    let (service, landmarks) = time(|| SharedPlanner::new(g.clone(), Search::AStar, super::DEFAULT_TREE_CACHE_BYTES));
+    note(&format!("service planner with landmarks in {:.0} ms", landmarks.wall_ms));
     let mut pairs = Vec::new();
     for (i, &(s, t)) in pairs_st.iter().enumerate() {
         let (p, dijkstra) = time(|| shortest_path_with(&g, s, t, Search::Dijkstra));
@@ -389,6 +393,8 @@ pub fn run_map(path: &std::path::Path, o: &MapBenchOptions, mut note: impl FnMut
         astar_p50: median_of(&pairs, |r| r.astar),
         service_cold_p50: median_of(&pairs, |r| r.service_cold),
         pairs,
+        service_setup: landmarks,
+        landmark_bytes: service.landmark_bytes(),
         goal_tree_build,
         goal_tree_bytes: tree.heap_bytes(),
         replan_p50: median_t(&walk),

@@ -16,7 +16,7 @@ pub use replan::{ReplanConfig, ReplanEvent, ReplanReason, Replanner};
 pub use shared::{PlanRoute, SharedPlanner};
 
 use crate::geometry::{Action, Pose};
-use crate::map::{edge_key, MapError, NavGraph, StateId};
+use crate::map::{edge_key, Landmarks, MapError, NavGraph, StateId};
 use serde::Serialize;
 use std::sync::Arc;
 
@@ -166,29 +166,55 @@ fn dijkstra_reverse(graph: &NavGraph, goal: u32, lab: &mut Labels) {
     }
 }
 
+/// A*'s labels, one 16-byte slot per state holding what `Labels` keeps in two arrays plus the
+/// closed flag: a settled state's neighbours then cost one cache miss each, not three (A* on a
+/// large lattice is bound by memory latency). Zeroed lazily like `Labels`.
+struct AStarLabels {
+    /// [dist bits low, dist bits high (both ^ INF_BITS), edge key + 1, closed]
+    slots: Vec<[u32; 4]>,
+}
+
+impl AStarLabels {
+    fn new(n: usize) -> Self {
+        AStarLabels { slots: vec![[0u32; 4]; n] }
+    }
+    #[inline]
+    fn dist(&self, v: u32) -> f64 {
+        let s = &self.slots[v as usize];
+        f64::from_bits(((s[1] as u64) << 32 | s[0] as u64) ^ INF_BITS)
+    }
+    #[inline]
+    fn set(&mut self, v: u32, d: f64, via: u32) {
+        let b = d.to_bits() ^ INF_BITS;
+        let s = &mut self.slots[v as usize];
+        s[0] = b as u32;
+        s[1] = (b >> 32) as u32;
+        s[2] = via;
+    }
+}
+
 /// A* with the graph's consistent heuristic. With a consistent heuristic the popped f values
 /// never decrease, so the radix heap serves here too (keys are clamped to the last popped f
 /// against rounding).
-fn astar(graph: &NavGraph, source: u32, target: u32, lab: &mut Labels) {
-    let mut closed = vec![0u64; graph.state_count().div_ceil(64)];
+fn astar(graph: &NavGraph, source: u32, target: u32, landmarks: Option<&Landmarks>, lab: &mut AStarLabels) {
+    let goal = graph.astar_goal(source, target, landmarks);
     let mut heap = RadixHeap::new();
     lab.set(source, 0.0, 0);
-    heap.push(graph.cost_lower_bound(source, target), source);
+    heap.push(graph.astar_bound(source, &goal), source);
     while let Some((f, v)) = heap.pop() {
-        let (w, bit) = (v as usize >> 6, 1u64 << (v & 63));
-        if closed[w] & bit != 0 {
+        if lab.slots[v as usize][3] != 0 {
             continue;
         }
         if v == target {
             break;
         }
-        closed[w] |= bit;
+        lab.slots[v as usize][3] = 1;
         let g = lab.dist(v);
-        graph.for_each_out(v, |a, u, c| {
+        graph.for_each_out_bounded(v, &goal, |a, u, c, h| {
             let nd = g + c;
             if nd < lab.dist(u) {
                 lab.set(u, nd, edge_key(v, a) + 1);
-                heap.push((nd + graph.cost_lower_bound(u, target)).max(f), u);
+                heap.push((nd + h).max(f), u);
             }
         });
     }
@@ -235,24 +261,38 @@ pub fn astar_path(graph: &NavGraph, from: StateId, to: StateId) -> Result<Plan, 
 }
 
 pub fn shortest_path_with(graph: &NavGraph, from: StateId, to: StateId, algo: Search) -> Result<Plan, PlanError> {
+    shortest_path_landmarks(graph, from, to, algo, None)
+}
+
+/// `shortest_path_with`, A* raising its bound with landmark distances of this graph
+/// (`NavGraph::landmarks`; ignored by Dijkstra).
+pub fn shortest_path_landmarks(graph: &NavGraph, from: StateId, to: StateId, algo: Search, landmarks: Option<&Landmarks>) -> Result<Plan, PlanError> {
     check(graph, from)?;
     check(graph, to)?;
     if from == to {
         return Ok(Plan::single(from));
     }
-    let mut lab = Labels::new(graph.state_count());
-    match algo {
-        Search::Dijkstra => dijkstra_forward(graph, from, Some(to), &mut lab),
-        Search::AStar => astar(graph, from, to, &mut lab),
-    }
-    if !lab.dist(to).is_finite() {
+    // Both searches leave, per state, the key + 1 of the edge that reached it.
+    let (reached, via): (f64, Box<dyn Fn(u32) -> u32>) = match algo {
+        Search::Dijkstra => {
+            let mut lab = Labels::new(graph.state_count());
+            dijkstra_forward(graph, from, Some(to), &mut lab);
+            (lab.dist(to), Box::new(move |v| lab.via[v as usize]))
+        }
+        Search::AStar => {
+            let mut lab = AStarLabels::new(graph.state_count());
+            astar(graph, from, to, landmarks, &mut lab);
+            (lab.dist(to), Box::new(move |v| lab.slots[v as usize][2]))
+        }
+    };
+    if !reached.is_finite() {
         return Err(no_path(graph, from, to));
     }
     // Walk the predecessor edges back from the goal.
     let mut edges = Vec::new();
     let mut v = to;
     while v != from {
-        let k = lab.via[v as usize] - 1;
+        let k = via(v) - 1;
         let (s, a) = (k / 4, Action::ALL[(k % 4) as usize]);
         edges.push((s, a));
         v = s;

@@ -8,8 +8,8 @@
 //! tree built in the background, one build at a time, while its requests keep being searched
 //! until the tree is there.
 
-use super::{shortest_path_with, GoalTree, GoalTreeCache, Plan, PlanError, Search};
-use crate::map::{NavGraph, StateId};
+use super::{shortest_path_landmarks, GoalTree, GoalTreeCache, Plan, PlanError, Search};
+use crate::map::{Landmarks, NavGraph, StateId};
 use serde::Serialize;
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -28,10 +28,15 @@ pub enum PlanRoute {
 /// How many goals without a tree are remembered (a second request within them builds one).
 const RECENT_GOALS: usize = 64;
 
+/// Landmarks of the A* bound (see `NavGraph::landmarks`).
+pub const LANDMARKS: usize = 8;
+
 #[derive(Debug)]
 pub struct SharedPlanner {
     graph: Arc<NavGraph>,
     search: Search,
+    /// Landmark distances raising A*'s bound on a lattice (built with the planner).
+    landmarks: Option<Landmarks>,
     cache: Mutex<GoalTreeCache>,
     recent: Mutex<VecDeque<StateId>>,
     building: AtomicBool,
@@ -42,11 +47,15 @@ fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
 }
 
 impl SharedPlanner {
-    /// `max_tree_bytes` bounds the cached trees (least recently used evicted first).
+    /// `max_tree_bytes` bounds the cached trees (least recently used evicted first). With A*
+    /// on a lattice, `LANDMARKS` landmark distances are computed first (2 bytes per free cell
+    /// each; a few hundred milliseconds on a 1.6-million-cell map).
     pub fn new(graph: Arc<NavGraph>, search: Search, max_tree_bytes: usize) -> Arc<Self> {
+        let landmarks = if search == Search::AStar { graph.landmarks(LANDMARKS) } else { None };
         Arc::new(SharedPlanner {
             graph,
             search,
+            landmarks,
             cache: Mutex::new(GoalTreeCache::with_budget(usize::MAX, max_tree_bytes)),
             recent: Mutex::new(VecDeque::new()),
             building: AtomicBool::new(false),
@@ -63,7 +72,7 @@ impl SharedPlanner {
         if let Some(tree) = cached {
             return Ok((tree.path_from(&self.graph, from)?, PlanRoute::Tree));
         }
-        let plan = shortest_path_with(&self.graph, from, to, self.search)?;
+        let plan = shortest_path_landmarks(&self.graph, from, to, self.search, self.landmarks.as_ref())?;
         let again = {
             let mut recent = lock(&self.recent);
             let again = recent.contains(&to);
@@ -109,6 +118,11 @@ impl SharedPlanner {
     /// Whether a background tree build is running.
     pub fn is_building(&self) -> bool {
         self.building.load(Ordering::Acquire)
+    }
+
+    /// Heap bytes of the landmark distances.
+    pub fn landmark_bytes(&self) -> usize {
+        self.landmarks.as_ref().map_or(0, |l| l.heap_bytes())
     }
 
     /// Bytes and count of the cached trees.
