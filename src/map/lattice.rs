@@ -25,6 +25,18 @@ pub(crate) struct Lattice {
     turns: Vec<u8>,
 }
 
+/// A decoded state (see `Lattice::here`).
+struct Here {
+    n: u32,
+    r: u32,
+    k: u32,
+    col: i64,
+    row: i64,
+    dx: i64,
+    dy: i64,
+    cost: f64,
+}
+
 /// Unit step of heading `k` of `n` on the grid (8 headings include the diagonals).
 pub(crate) fn heading_step(k: u32, n: u32) -> (i64, i64) {
     let yaw = heading_to_yaw(k, n);
@@ -110,13 +122,19 @@ impl Lattice {
         (heading < self.headings && self.grid.is_free(c)).then(|| self.rank(c.col, c.row) * self.headings + heading)
     }
 
+    /// A state decoded: headings, cell rank, heading, cell, the heading's step and its cost.
     #[inline]
-    pub(crate) fn for_each_out(&self, s: StateId, mut f: impl FnMut(Action, StateId, f64)) {
+    fn here(&self, s: StateId) -> Here {
         let n = self.headings;
         let (r, k) = (s / n, s % n);
         let (col, row) = self.col_row(r);
         let (dx, dy) = self.steps[k as usize];
-        let cost = self.step_cost[k as usize];
+        Here { n, r, k, col, row, dx, dy, cost: self.step_cost[k as usize] }
+    }
+
+    #[inline]
+    pub(crate) fn for_each_out(&self, s: StateId, mut f: impl FnMut(Action, StateId, f64)) {
+        let Here { n, r, k, col, row, dx, dy, cost } = self.here(s);
         if let Some(t) = self.step_from(col, row, dx, dy) {
             f(Action::Forward, t * n + k, cost);
         }
@@ -133,11 +151,7 @@ impl Lattice {
     /// reverse index would hold them (so ties resolve as they did with materialised edges).
     #[inline]
     pub(crate) fn for_each_in(&self, t: StateId, mut f: impl FnMut(StateId, Action, f64)) {
-        let n = self.headings;
-        let (r, k) = (t / n, t % n);
-        let (col, row) = self.col_row(r);
-        let (dx, dy) = self.steps[k as usize];
-        let cost = self.step_cost[k as usize];
+        let Here { n, r, k, col, row, dx, dy, cost } = self.here(t);
         let mut v: [(StateId, Action, f64); 4] = [(0, Action::Forward, 0.0); 4];
         let mut len = 0;
         // Forward from (col - dx, row - dy) facing k, and backward from (col + dx, row + dy).
@@ -219,11 +233,7 @@ impl Lattice {
     /// the move already has, for A*), raised to the landmark bound when `lm` is given.
     #[inline]
     pub(crate) fn for_each_out_bounded(&self, s: StateId, goal: &Goal, lm: Option<&Active<'_>>, mut f: impl FnMut(Action, StateId, f64, f64)) {
-        let n = self.headings;
-        let (r, k) = (s / n, s % n);
-        let (col, row) = self.col_row(r);
-        let (dx, dy) = self.steps[k as usize];
-        let cost = self.step_cost[k as usize];
+        let Here { n, r, k, col, row, dx, dy, cost } = self.here(s);
         let alt = |rank: u32| lm.map_or(0.0, |a| a.bound(rank));
         if let Some(t) = self.step_from(col, row, dx, dy) {
             f(Action::Forward, t * n + k, cost, self.bound_alt(col + dx, row + dy, k, goal, alt(t)));
