@@ -14,6 +14,7 @@ mod doom;
 mod eval;
 mod features;
 mod index;
+mod map;
 mod plan;
 mod report;
 mod serve;
@@ -57,6 +58,9 @@ pub enum Command {
     /// Evaluations against ground truth.
     #[command(subcommand)]
     Eval(EvalCmd),
+    /// Static maps: import an MRPT grid map as a ROS map.
+    #[command(subcommand)]
+    Map(map::MapCmd),
     /// Plan the cheapest path between two poses on a ROS static map.
     Plan(plan::PlanArgs),
     /// The HTTP service: the map viewer at /, /localize, /plan, /episodes, /healthz, /readyz, /metrics, /openapi.json.
@@ -105,6 +109,7 @@ pub fn main() -> i32 {
         Command::Eval(EvalCmd::Localization(a)) => index::run_eval(a),
         Command::Eval(EvalCmd::Nav(a)) => eval::run_nav(a),
         Command::Eval(EvalCmd::Compare(a)) => eval::run_compare(a),
+        Command::Map(c) => map::run(c),
         Command::Plan(a) => plan::run(a),
         Command::Serve(a) => serve::run(a),
         Command::Report(c) => report::run(c),

@@ -54,6 +54,12 @@ pub struct ServeArgs {
     /// may play (its files are served read-only at `/report/{file}`).
     #[arg(long)]
     pub report: Option<PathBuf>,
+    /// The search answering /plan for a goal without a cached goal tree.
+    #[arg(long, value_enum, default_value = "astar")]
+    pub plan_search: crate::plan::Search,
+    /// MiB of goal trees /plan keeps for goals asked for again (a tree takes 9 bytes per state).
+    #[arg(long, default_value_t = 512)]
+    pub tree_cache_mib: usize,
 }
 
 pub fn run(a: ServeArgs) -> anyhow::Result<()> {
@@ -76,6 +82,8 @@ pub fn run(a: ServeArgs) -> anyhow::Result<()> {
         k: a.k,
         estimator: a.estimator,
         report: a.report,
+        plan_search: a.plan_search,
+        tree_cache_bytes: a.tree_cache_mib << 20,
     };
     if let Some(r) = &cfg.report {
         if !r.is_dir() {

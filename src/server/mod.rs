@@ -61,6 +61,10 @@ pub struct ServeConfig {
     pub estimator: Estimator,
     /// An evaluation report directory whose files the viewer may read (`/report/{file}`).
     pub report: Option<PathBuf>,
+    /// The search answering `/plan` for a goal without a cached tree.
+    pub plan_search: crate::plan::Search,
+    /// Bytes of goal trees `/plan` keeps (least recently used evicted first).
+    pub tree_cache_bytes: usize,
 }
 
 impl Default for ServeConfig {
@@ -81,6 +85,8 @@ impl Default for ServeConfig {
             k: 10,
             estimator: Estimator::Consensus,
             report: None,
+            plan_search: crate::plan::Search::AStar,
+            tree_cache_bytes: crate::plan::DEFAULT_TREE_CACHE_BYTES,
         }
     }
 }
@@ -95,6 +101,8 @@ pub struct AppState {
     pub localizer: Arc<Localizer>,
     pub batcher: batcher::Batcher,
     pub graph: Option<Arc<NavGraph>>,
+    /// `/plan`'s planner over `graph` (searches, and goal trees for goals asked for again).
+    pub planner: Option<Arc<crate::plan::SharedPlanner>>,
     pub episodes: episodes::EpisodeStore,
     pub metrics: metrics_exporter_prometheus::PrometheusHandle,
     /// The page's map image and report directory (`viewer`).
@@ -160,7 +168,8 @@ impl AppState {
         let viewer = Arc::new(viewer::ViewerState { mode: "service", map, report });
         let batcher = batcher::Batcher::start(localizer.clone() as Arc<dyn batcher::Embedder>, cfg.batch_max, cfg.batch_wait, cfg.queue, cfg.embed_workers);
         let episodes = episodes::EpisodeStore::new(cfg.max_episodes, cfg.episode_idle);
-        Ok(Arc::new(Self { localizer, batcher, graph, episodes, metrics: metrics_handle(), viewer, cfg }))
+        let planner = graph.as_ref().map(|g| crate::plan::SharedPlanner::new(g.clone(), cfg.plan_search, cfg.tree_cache_bytes));
+        Ok(Arc::new(Self { localizer, batcher, graph, planner, episodes, metrics: metrics_handle(), viewer, cfg }))
     }
 }
 

@@ -285,12 +285,17 @@ pub async fn plan(state: &Arc<AppState>, req: &PlanRequest) -> Result<PlanRespon
     let (from, _) = resolve_place(state, &req.from, Role::Start).await?;
     let (to, _) = resolve_place(state, &req.to, Role::Goal).await?;
     let resolve = t0.elapsed().as_secs_f64() * 1e3;
-    let g = graph(state)?.clone();
+    let planner = state.planner.clone().ok_or_else(|| ApiError::Unavailable("no map is loaded: start the server with --map static-maps/NAME/map.yaml".into()))?;
     let (report, plan) = blocking(move || -> Result<(PlanReport, f64), ApiError> {
         let t = Instant::now();
-        let p = crate::plan::shortest_path(&g, from, to)?;
+        let (p, route) = planner.plan(from, to)?;
         let ms = t.elapsed().as_secs_f64() * 1e3;
-        Ok((PlanReport::new(&g, &p), ms))
+        metrics::counter!("vloc_plan_total", "route" => match route {
+            crate::plan::PlanRoute::Tree => "tree",
+            crate::plan::PlanRoute::Search => "search",
+        })
+        .increment(1);
+        Ok((PlanReport::new(planner.graph(), &p), ms))
     })
     .await??;
     Ok(PlanResponse { report, timing_ms: PlanTiming { resolve, plan, total: t0.elapsed().as_secs_f64() * 1e3 } })
