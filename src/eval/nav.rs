@@ -415,7 +415,7 @@ impl<'a> AgentContext<'a> {
 }
 
 const USES_LB: &str = "Rosano et al.'s LB as printed: the nearest neighbour's pose (top-1) in the export's localization database (loc/), Dijkstra on the graph of the static map, re-plan every 5 steps, after a blocked move or on a loop";
-const USES_LB_MARKOV: &str = "our LB: the printed LB plus a Markov belief over the graph states, the goal image's top-10 as goal candidates, edges learned blocked, random escapes; static map + loc/ database";
+const USES_LB_MARKOV: &str = "our LB: the printed LB plus a Markov belief over the graph states, the goal image's top-10 as goal candidates, an arrival checked against the goal image with its own camera, edges learned blocked, random escapes; static map + loc/ database";
 const USES_LB_OFFLINE: &str = "the printed LB given only IG-Net's training data: graph of the offline trajectories and position samples, database of those same images and poses (no static map, no loc/)";
 const USES_LB_MARKOV_OFFLINE: &str = "lb-markov given only IG-Net's training data (offline graph and offline database, no static map, no loc/)";
 const USES_IGNET: &str = "IG-Net trained offline on the export's expert trajectories and position samples (offline/), with the auxiliary losses; sees only its views and the goal image";
