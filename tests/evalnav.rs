@@ -252,7 +252,15 @@ fn agents_act_the_same_whether_or_not_the_harness_would_end_the_episode() {
         .iter()
         .map(|ep| (export.state_of_pose(&ep.start_pose()).unwrap(), export.state_of_pose(&ep.goal_pose()).unwrap()))
         .collect();
-    for spec in ["lb", "lb-markov", "lb-offline", "lb-markov-offline", "random", "oracle"] {
+    // A small IG-Net checkpoint (one epoch on a copy of the export: training writes its
+    // embedding cache beside the data).
+    let d = tempfile::tempdir().unwrap();
+    crate::ignet::copy_dir(&env().export_dir, &d.path().join("export"));
+    let ck = d.path().join("ignet-tiny.safetensors");
+    let o = vloc_cmd(&["train", "ignet", "--data", d.path().join("export").to_str().unwrap(), "--out", ck.to_str().unwrap(), "--epochs", "1", "--seed", "4"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let ignet = format!("ignet:{}", ck.display());
+    for spec in ["lb", "lb-markov", "lb-offline", "lb-markov-offline", ignet.as_str(), "random", "oracle"] {
         let mut ends = build_agent(spec, &mut cx).unwrap();
         let mut runs_on = build_agent(spec, &mut cx).unwrap();
         let mut ended_early = 0;

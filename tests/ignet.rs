@@ -118,7 +118,7 @@ fn cache_round_trip_dedup_and_invalidation() {
     assert!(e.contains("nope.png"), "{e}");
 }
 
-fn copy_dir(from: &Path, to: &Path) {
+pub(crate) fn copy_dir(from: &Path, to: &Path) {
     std::fs::create_dir_all(to).unwrap();
     for e in std::fs::read_dir(from).unwrap() {
         let e = e.unwrap();
