@@ -40,22 +40,7 @@ fn write_report(dir: &Path, base: &str) -> (Vec<EpisodeResult>, String) {
         geodesic_distance: None,
         min_distance: traj.iter().map(|&s| dist(s)).fold(f64::INFINITY, f64::min),
     };
-    let blank = |agent: &str| EpisodeResult {
-        episode_id: "0".into(),
-        agent: agent.into(),
-        difficulty: Some(Difficulty::Easy),
-        outcome: outcome(&[start], false),
-        episode_steps: 0,
-        reached_step: None,
-        stop_step: None,
-        replans: Vec::new(),
-        goal_loc_error_m: None,
-        trajectory: Vec::new(),
-        actions: Vec::new(),
-        blocked: 0,
-        error: None,
-        wall_ms: 0.0,
-    };
+    let blank = |agent: &str| EpisodeResult::unstarted("0", agent, Some(Difficulty::Easy), outcome(&[start], false));
 
     // lb: the server's LB episode, observations = the views of the true states.
     let created: Value = c

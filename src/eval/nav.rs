@@ -609,10 +609,16 @@ pub const HELD_OUT_RULE: &str = "same map, new tasks: a start-goal pair is refus
 
 /// Sample the protocol's episodes on the export (goal images = the goal states' grid renders).
 /// IG-Net-protocol sets are held out from the export's training trajectories
-/// ([`HELD_OUT_RULE`]); the returned count is the pairs that rule refused.
-pub fn sample_episodes(export: &ExportDir, graph: &NavGraph, settings: &NavSettings, scene_id: &str) -> Result<(EpisodeSet, usize), EvalError> {
+/// ([`HELD_OUT_RULE`] over `coverage`, the export's [`TrainingCoverage`]); the returned count
+/// is the pairs that rule refused.
+pub fn sample_episodes(
+    export: &ExportDir,
+    graph: &NavGraph,
+    settings: &NavSettings,
+    scene_id: &str,
+    coverage: Option<&TrainingCoverage>,
+) -> Result<(EpisodeSet, usize), EvalError> {
     let candidates: Vec<Candidate> = export.states.iter().map(|s| Candidate { state: s.id as u32, pose: s.pose }).collect();
-    let coverage = TrainingCoverage::of(export)?;
     let excluded = std::cell::Cell::new(0usize);
     let mut set = match settings.protocol {
         Protocol::Ignet => {
@@ -626,7 +632,7 @@ pub fn sample_episodes(export: &ExportDir, graph: &NavGraph, settings: &NavSetti
                 bin_edges_m: settings.bin_edges_m,
             };
             let held_out = |a: &Candidate, b: &Candidate| {
-                let on = coverage.as_ref().is_some_and(|c| c.on_one_trajectory(export, a.state as usize, b.state as usize));
+                let on = coverage.is_some_and(|c| c.on_one_trajectory(export, a.state as usize, b.state as usize));
                 excluded.set(excluded.get() + usize::from(on));
                 !on
             };
@@ -715,6 +721,26 @@ pub struct EpisodeResult {
 }
 
 impl EpisodeResult {
+    /// The record of an episode before its first step: nothing executed, `outcome` as given.
+    pub fn unstarted(episode_id: &str, agent: &str, difficulty: Option<Difficulty>, outcome: EpisodeOutcome) -> Self {
+        EpisodeResult {
+            episode_id: episode_id.to_string(),
+            agent: agent.to_string(),
+            difficulty,
+            outcome,
+            episode_steps: 0,
+            reached_step: None,
+            stop_step: None,
+            replans: Vec::new(),
+            goal_loc_error_m: None,
+            trajectory: Vec::new(),
+            actions: Vec::new(),
+            blocked: 0,
+            error: None,
+            wall_ms: 0.0,
+        }
+    }
+
     /// Re-plans inside the protocol's episode.
     pub fn episode_replans(&self) -> impl Iterator<Item = &ReplanRecord> {
         self.replans.iter().filter(move |r| r.step <= self.episode_steps as usize)
@@ -844,30 +870,16 @@ pub fn run_episode(env: &mut GridEnv, a: &mut NavAgent, ep: &Episode, start: usi
 /// limit; its scores then count the first arrival and the first stop as usual).
 pub fn run_episode_with(env: &mut GridEnv, a: &mut NavAgent, ep: &Episode, start: usize, goal: usize, st: &NavSettings, end: EndRule) -> EpisodeResult {
     let t0 = Instant::now();
-    let mut r = EpisodeResult {
-        episode_id: ep.episode_id.clone(),
-        agent: a.spec.clone(),
-        difficulty: ep.info.difficulty,
-        outcome: EpisodeOutcome {
-            success: false,
-            success_stop: false,
-            steps: 0,
-            path_length_m: 0.0,
-            euclidean_distance: ep.info.euclidean_distance,
-            geodesic_distance: ep.info.geodesic_distance,
-            min_distance: ep.info.euclidean_distance,
-        },
-        episode_steps: 0,
-        reached_step: None,
-        stop_step: None,
-        replans: Vec::new(),
-        goal_loc_error_m: None,
-        trajectory: Vec::new(),
-        actions: Vec::new(),
-        blocked: 0,
-        error: None,
-        wall_ms: 0.0,
+    let outcome = EpisodeOutcome {
+        success: false,
+        success_stop: false,
+        steps: 0,
+        path_length_m: 0.0,
+        euclidean_distance: ep.info.euclidean_distance,
+        geodesic_distance: ep.info.geodesic_distance,
+        min_distance: ep.info.euclidean_distance,
     };
+    let mut r = EpisodeResult::unstarted(&ep.episode_id, &a.spec, ep.info.difficulty, outcome);
     let mut d = Drive { reached: None, stop: None, stop_at_goal: false };
     if let Err(e) = drive(env, a, ep, start, goal, st, end, &mut r, &mut d) {
         r.error = Some(format!("{e:#}"));
@@ -973,16 +985,18 @@ pub fn run(env: &PreparedEnv, cfg: &NavConfig) -> Result<NavRun, EvalError> {
     let mut cx = AgentContext::new(&export, &settings, env, &cfg.model, cfg.progress);
     let mut agents = cfg.agents.iter().map(|s| build_agent(s, &mut cx)).collect::<Result<Vec<_>, _>>()?;
     let t0 = Instant::now();
+    // Read once: the sampler's held-out rule and the report's overlap counts both use it.
+    let coverage = TrainingCoverage::of(&export)?;
     let (set, source, excluded) = match loaded {
         Some((set, f)) => (set, f, None),
         None => {
             let g = cx.true_graph()?;
-            let (set, excluded) = sample_episodes(&export, &g, &settings, &env.scene_id)?;
+            let (set, excluded) = sample_episodes(&export, &g, &settings, &env.scene_id, coverage.as_ref())?;
             (set, format!("sampled (seed {})", settings.seed), Some(excluded))
         }
     };
     let resolved = set.episodes.iter().map(|e| resolve(e, &export, &source)).collect::<Result<Vec<_>, _>>()?;
-    let overlap = match (settings.protocol, TrainingCoverage::of(&export)?) {
+    let overlap = match (settings.protocol, coverage) {
         (Protocol::Ignet, Some(c)) => {
             // A replayed file was sampled elsewhere: the refusals are not known, the overlap is.
             let rule = match excluded {
