@@ -1,0 +1,186 @@
+//! The comparison run: every agent on the same saved episodes of a pre-rendered Freedoom grid
+//! (`GridEnv`), under the IG-Net protocol (sec. 5: forward/turn left/turn right, success within a
+//! radius of the goal regardless of heading, at most 200 steps, difficulty bins by Euclidean
+//! start-goal distance) or the Rosano protocol (sec. 4: the four grid actions, success = the goal
+//! state reached within 100 steps, episodes run to the goal or 5000 steps).
+//!
+//! Per episode x agent the run records the trajectory (true poses), the actions, the re-plans
+//! with their reasons and the localization estimate behind each (against the true pose), the
+//! wall time, and the outcome that `metrics` scores. An agent error ends that episode as a
+//! failure with the error kept: failures are counted, never dropped.
+
+
+mod driver;
+mod memo;
+mod roster;
+mod sampling;
+mod settings;
+
+pub use driver::*;
+pub use memo::*;
+pub use roster::*;
+pub use sampling::*;
+pub use settings::*;
+
+use super::episodes::EpisodeSet;
+use super::prepare::PreparedEnv;
+use super::EvalError;
+use crate::env::GridEnv;
+use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
+use std::time::Instant;
+
+/// What a run needs beyond the prepared environment.
+#[derive(Debug, Clone)]
+pub struct NavConfig {
+    pub settings: NavSettings,
+    pub agents: Vec<String>,
+    /// Replay this episode set instead of sampling one.
+    pub episodes_file: Option<PathBuf>,
+    pub model: String,
+    pub progress: bool,
+}
+
+/// Throughput and localization figures of one agent over the run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AgentTiming {
+    pub agent: String,
+    pub episodes: usize,
+    pub steps: u64,
+    pub wall_s: f64,
+    pub episodes_per_s: f64,
+    /// Localizer calls answered by the memo / run (None for agents that do not localize).
+    pub memo: Option<MemoStats>,
+}
+
+/// A finished run: the episode set, every episode x agent result (agent-major, episodes in set
+/// order) and the figures of the run.
+#[derive(Debug, Clone, Serialize)]
+pub struct NavRun {
+    pub settings: NavSettings,
+    pub env_spec: String,
+    pub export_dir: String,
+    pub index_dir: Option<String>,
+    /// "sampled (seed S)" or the replayed file.
+    pub episodes_source: String,
+    pub set: EpisodeSet,
+    pub agents: Vec<String>,
+    pub results: Vec<EpisodeResult>,
+    pub timing: Vec<AgentTiming>,
+    /// The shared localizer memo over all LB agents.
+    pub memo: Option<MemoStats>,
+    pub sampling_s: f64,
+    pub notes: Vec<String>,
+    /// One line per agent: what it uses (map, database, data, ground truth).
+    pub descriptions: Vec<super::provenance::AgentDescription>,
+    /// How much of the episodes the learned agents' training data holds (IG-Net protocol).
+    pub overlap: Option<super::provenance::TrainingOverlap>,
+}
+
+/// Run every agent of `cfg` on the same episodes of the prepared environment.
+pub fn run(env: &PreparedEnv, cfg: &NavConfig) -> Result<NavRun, EvalError> {
+    let mut settings = cfg.settings.clone();
+    settings.validate()?;
+    let mut grid = GridEnv::open(&env.export_dir).map_err(|e| EvalError::BadEnv(format!("{}: {e}", env.spec)))?;
+    let export = grid.export().clone();
+    // A replayed set brings its own protocol settings (the file is the protocol's record).
+    let loaded = match &cfg.episodes_file {
+        Some(f) => {
+            let set = EpisodeSet::load(f)?;
+            if set.protocol != settings.protocol.as_str() {
+                return Err(EvalError::EpisodeFile {
+                    path: f.display().to_string(),
+                    message: format!("protocol '{}', but --protocol {}", set.protocol, settings.protocol.as_str()),
+                });
+            }
+            settings.max_steps = set.max_steps;
+            settings.seed = set.seed;
+            if let Some(e) = set.bin_edges_m {
+                settings.bin_edges_m = e;
+            }
+            if let Some(r) = set.episodes.first().map(|e| e.goals[0].radius) {
+                if settings.protocol == Protocol::Ignet {
+                    settings.success_radius = r;
+                }
+            }
+            Some((set, f.display().to_string()))
+        }
+        None => None,
+    };
+    // Agents first: a bad spec fails before any sampling.
+    let mut cx = AgentContext::new(&export, &settings, env, &cfg.model, cfg.progress);
+    let mut agents = cfg.agents.iter().map(|s| build_agent(s, &mut cx)).collect::<Result<Vec<_>, _>>()?;
+    let t0 = Instant::now();
+    // Read once: the sampler's held-out rule and the report's overlap counts both use it.
+    let coverage = TrainingCoverage::of(&export)?;
+    let (set, source, excluded) = match loaded {
+        Some((set, f)) => (set, f, None),
+        None => {
+            let g = cx.true_graph()?;
+            let (set, excluded) = sample_episodes(&export, &g, &settings, &env.scene_id, coverage.as_ref())?;
+            (set, format!("sampled (seed {})", settings.seed), Some(excluded))
+        }
+    };
+    let resolved = set.episodes.iter().map(|e| resolve(e, &export, &source)).collect::<Result<Vec<_>, _>>()?;
+    let overlap = match (settings.protocol, coverage) {
+        (Protocol::Ignet, Some(c)) => {
+            // A replayed file was sampled elsewhere: the refusals are not known, the overlap is.
+            let rule = match excluded {
+                Some(_) => HELD_OUT_RULE.to_string(),
+                None => format!("replayed from {source} (the rule of the sampler that wrote it applies)"),
+            };
+            Some(c.overlap(&export, &set, &resolved, excluded.unwrap_or(0), &rule))
+        }
+        _ => None,
+    };
+    let sampling_s = t0.elapsed().as_secs_f64();
+    let pb = crate::util::progress((set.episodes.len() * agents.len()) as u64, "episodes");
+    if !cfg.progress {
+        pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    let mut results = Vec::with_capacity(set.episodes.len() * agents.len());
+    let mut timing = Vec::new();
+    for a in agents.iter_mut() {
+        pb.set_message(a.spec.clone());
+        let t = Instant::now();
+        let first = results.len();
+        for (ep, &(s, g)) in set.episodes.iter().zip(&resolved) {
+            results.push(run_episode(&mut grid, a, ep, s, g, &settings));
+            pb.inc(1);
+        }
+        let wall_s = t.elapsed().as_secs_f64();
+        let steps = results[first..].iter().map(|r| r.actions.len() as u64).sum();
+        timing.push(AgentTiming {
+            agent: a.spec.clone(),
+            episodes: set.episodes.len(),
+            steps,
+            wall_s,
+            episodes_per_s: set.episodes.len() as f64 / wall_s.max(1e-9),
+            memo: a.probe.as_ref().map(|p| p.stats()),
+        });
+    }
+    pb.finish_and_clear();
+    let memo = (!cx.localizers.is_empty()).then(|| {
+        let (h, m) = cx.localizers.values().map(|l| l.stats()).fold((0, 0), |(h, m), s| (h + s.hits, m + s.misses));
+        MemoStats::new(h, m)
+    });
+    let descriptions = agents.iter().map(|a| a.description.clone()).collect();
+    let mut notes = env.notes.clone();
+    notes.extend(cx.notes.drain(..));
+    Ok(NavRun {
+        settings: settings.clone(),
+        env_spec: env.spec.clone(),
+        export_dir: env.export_dir.display().to_string(),
+        index_dir: cx.localizers.get("loc").and(env.index.as_ref()).map(|(d, _)| d.display().to_string()),
+        episodes_source: source,
+        set,
+        agents: cfg.agents.clone(),
+        results,
+        timing,
+        memo,
+        sampling_s,
+        notes,
+        descriptions,
+        overlap,
+    })
+}

@@ -1,0 +1,267 @@
+//! The agent roster: `--agents` specs -> agents, each with the description of what it uses.
+
+use crate::eval::prepare::{ensure_index, ensure_index_of, PreparedEnv};
+use crate::eval::provenance::AgentDescription;
+use crate::eval::EvalError;
+use crate::agents::{Agent, LbAgent, LbConfig, OracleAgent, PrivilegedAgent, RandomAgent};
+use crate::dataset::export::ExportDir;
+use crate::geometry::Action;
+use crate::localize::{Estimator, Localizer};
+use crate::map::{from_export, from_export_offline, from_static_map, MapGraphOptions, NavGraph, StaticMap};
+use super::memo::{LocProbe, MemoSource, ProbedSource};
+use super::settings::NavSettings;
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+/// How the harness drives an agent: a robot agent gets percepts only; a privileged reference
+/// (the oracle) gets the true pose. The split is the type-level guarantee that no robot agent
+/// reads the ground truth.
+pub enum Driven {
+    Robot(Box<dyn Agent>),
+    Privileged(Box<dyn PrivilegedAgent>),
+}
+
+impl Driven {
+    pub(super) fn declares_arrival(&self) -> bool {
+        match self {
+            Driven::Robot(a) => a.declares_arrival(),
+            Driven::Privileged(a) => a.declares_arrival(),
+        }
+    }
+    pub(super) fn replans(&self) -> &[crate::plan::ReplanEvent] {
+        match self {
+            Driven::Robot(a) => a.replans(),
+            Driven::Privileged(_) => &[],
+        }
+    }
+}
+
+/// An agent of the run: its spec (the report's row name), the agent, its one-line description,
+/// and its localization probe when it localizes.
+pub struct NavAgent {
+    pub spec: String,
+    pub agent: Driven,
+    pub description: AgentDescription,
+    pub probe: Option<Arc<LocProbe>>,
+}
+
+impl NavAgent {
+    fn robot(spec: &str, agent: impl Agent + 'static, uses: &str) -> NavAgent {
+        NavAgent { spec: spec.to_string(), agent: Driven::Robot(Box::new(agent)), description: describe(spec, uses, None, false), probe: None }
+    }
+}
+
+fn describe(spec: &str, uses: &str, estimator: Option<Estimator>, privileged: bool) -> AgentDescription {
+    AgentDescription { agent: spec.to_string(), uses: uses.to_string(), estimator: estimator.map(|e| e.as_str().to_string()), privileged }
+}
+
+/// Which localization database an LB agent localizes against.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Database {
+    /// The export's `loc/` set (random walks at 1 image/m2).
+    Loc,
+    /// IG-Net's training data only: the offline position samples and trajectory frames.
+    Offline,
+}
+
+/// The resources agents are built from, loaded on first use (a run of `oracle,random` needs
+/// neither the index nor the feature extractor).
+pub struct AgentContext<'a> {
+    pub export: &'a ExportDir,
+    pub settings: &'a NavSettings,
+    env: &'a PreparedEnv,
+    model: String,
+    progress: bool,
+    pub(super) localizers: HashMap<&'static str, Arc<MemoSource>>,
+    true_graph: Option<Arc<NavGraph>>,
+    pub notes: Vec<String>,
+}
+
+impl<'a> AgentContext<'a> {
+    pub fn new(export: &'a ExportDir, settings: &'a NavSettings, env: &'a PreparedEnv, model: &str, progress: bool) -> Self {
+        AgentContext { export, settings, env, model: model.to_string(), progress, localizers: HashMap::new(), true_graph: None, notes: Vec::new() }
+    }
+
+    /// The memoized Lite0 (or `--model`) localizer over a database, shared by every LB agent
+    /// of the run that uses it: the export's `loc/` index, or the index of IG-Net's offline
+    /// images (built beside it on first use, `<index>-offline`).
+    fn localizer(&mut self, db: Database) -> Result<Arc<MemoSource>, EvalError> {
+        let name = match db {
+            Database::Loc => "loc",
+            Database::Offline => "offline",
+        };
+        if let Some(l) = self.localizers.get(name) {
+            return Ok(l.clone());
+        }
+        let (dir, user) = self.env.index.clone().ok_or_else(|| EvalError::BadEnv(format!("{}: no index location", self.env.spec)))?;
+        let dir = match db {
+            Database::Loc => {
+                ensure_index(self.export, &dir, &self.model, user, self.progress, &mut self.notes)?;
+                dir
+            }
+            Database::Offline => {
+                let mut d = dir.into_os_string();
+                d.push("-offline");
+                let d = PathBuf::from(d);
+                let set = self.export.offline_database().map_err(|e| EvalError::BadEnv(format!("{}: {e}", self.export.root.display())))?;
+                ensure_index_of(&set, &d, &self.model, false, self.progress, &mut self.notes)?;
+                d
+            }
+        };
+        let index = crate::index::PlaceIndex::load(&dir)?;
+        let extractor = crate::features::load(&self.model, None)?;
+        let mut loc = Localizer::new(index, extractor)?;
+        // The refine estimator needs the database's depth; without it, agents asking for it are refused.
+        match crate::localize::refine::Refiner::open(&loc.index, None, crate::localize::refine::RefineParams::default()) {
+            Ok(r) => loc = loc.with_refiner(r),
+            Err(e) => self.notes.push(format!("{name} database: no refine estimator ({e})")),
+        }
+        let l = Arc::new(MemoSource::new(loc));
+        self.localizers.insert(name, l.clone());
+        Ok(l)
+    }
+
+    /// The export's true transition graph with the protocol's actions (state ids = the
+    /// export's): the oracle plans on it and the episode sampler measures with it.
+    pub fn true_graph(&mut self) -> Result<Arc<NavGraph>, EvalError> {
+        if let Some(g) = &self.true_graph {
+            return Ok(g.clone());
+        }
+        let g = Arc::new(from_export(self.export, self.settings.protocol.actions())?);
+        self.true_graph = Some(g.clone());
+        Ok(g)
+    }
+
+    /// The LB graph from the export's ROS static map (the LB of Rosano et al. with a map).
+    fn static_map_graph(&self) -> Result<NavGraph, EvalError> {
+        let yaml = self.export.root.join("static-map").join("map.yaml");
+        let map = StaticMap::load(&yaml)?;
+        let opts = MapGraphOptions {
+            headings: self.export.meta.headings,
+            backward: self.settings.protocol.actions().contains(&Action::Backward),
+            ..MapGraphOptions::default()
+        };
+        Ok(from_static_map(&map, &opts)?)
+    }
+
+    fn lb(&mut self, spec: &str, graph: NavGraph, base: LbConfig, db: Database, estimator: Estimator, uses: &str) -> Result<NavAgent, EvalError> {
+        let probe = Arc::new(LocProbe::default());
+        let memo = self.localizer(db)?;
+        if estimator == Estimator::Refine && !memo.can_refine() {
+            return Err(EvalError::BadAgent { spec: spec.into(), message: "the refine estimator needs a localization database with depth".into() });
+        }
+        let source = ProbedSource { memo, estimator, probe: probe.clone() };
+        // The LB's escape moves draw from their own stream: with the walker's seed an LB without
+        // a plan would replay the random walker's moves exactly (correlated rows).
+        let tag = u64::from_str_radix(&crate::util::sha256_bytes(spec.as_bytes())[..16], 16).expect("sha256 is hex");
+        let seed = self.settings.seed ^ tag;
+        let cfg = LbConfig { actions: self.settings.protocol.actions().to_vec(), seed, ..base };
+        let agent = LbAgent::new(Arc::new(graph), source, cfg).with_name(spec);
+        Ok(NavAgent { spec: spec.to_string(), agent: Driven::Robot(Box::new(agent)), description: describe(spec, uses, Some(estimator), false), probe: Some(probe) })
+    }
+}
+
+const USES_LB: &str = "Rosano et al.'s LB as printed: the nearest neighbour's pose (top-1) in the export's localization database (loc/), Dijkstra on the graph of the static map, re-plan every 5 steps, after a blocked move or on a loop";
+const USES_LB_MARKOV: &str = "our LB: the printed LB plus a Markov belief over the graph states, the goal image's top-10 as goal candidates, an arrival checked against the goal image with its own camera, edges learned blocked, random escapes; static map + loc/ database";
+const USES_LB_OFFLINE: &str = "the printed LB given only IG-Net's training data: graph of the offline trajectories and position samples, database of those same images and poses (no static map, no loc/)";
+const USES_LB_MARKOV_OFFLINE: &str = "lb-markov given only IG-Net's training data (offline graph and offline database, no static map, no loc/)";
+const USES_IGNET: &str = "IG-Net trained offline on the export's expert trajectories and position samples (offline/), with the auxiliary losses; sees only its views and the goal image";
+const USES_IGNET_NOAUX: &str = "IG-Net without the auxiliary losses, same data";
+const USES_ORACLE: &str = "plans on the true transition graph from the true state at every step (ground truth: a reference, not a competitor)";
+const USES_RANDOM: &str = "uniformly random actions of the protocol, seeded per episode";
+
+fn no_argument(spec: &str, arg: Option<&str>) -> Result<(), EvalError> {
+    match arg {
+        Some(a) => Err(EvalError::BadAgent { spec: spec.into(), message: format!("takes no argument (got '{a}')") }),
+        None => Ok(()),
+    }
+}
+
+/// The one place agent specs are parsed: `KIND` or `KIND:ARG`. Adding an agent kind is one arm.
+pub fn build_agent(spec: &str, cx: &mut AgentContext) -> Result<NavAgent, EvalError> {
+    let (kind, arg) = match spec.split_once(':') {
+        Some((k, a)) => (k, Some(a)),
+        None => (spec, None),
+    };
+    // The LB kinds take an estimator as their argument (`lb-markov:refine`); the defaults are
+    // the printed LB's top-1 and, for ours, the consensus of the top-k.
+    let estimator = |default: Estimator| -> Result<Estimator, EvalError> {
+        match arg {
+            None => Ok(default),
+            Some(a) => a.parse::<Estimator>().map_err(|_| EvalError::BadAgent { spec: spec.into(), message: format!("estimator '{a}': expected top1, consensus or refine") }),
+        }
+    };
+    match kind {
+        "lb" => {
+            let e = estimator(Estimator::Top1)?;
+            let g = cx.static_map_graph()?;
+            cx.lb(spec, g, LbConfig::printed(), Database::Loc, e, USES_LB)
+        }
+        "lb-markov" => {
+            let e = estimator(Estimator::Consensus)?;
+            let g = cx.static_map_graph()?;
+            cx.lb(spec, g, LbConfig::markov(), Database::Loc, e, USES_LB_MARKOV)
+        }
+        "lb-offline" => {
+            let e = estimator(Estimator::Top1)?;
+            let g = from_export_offline(cx.export)?;
+            cx.lb(spec, g, LbConfig::printed(), Database::Offline, e, USES_LB_OFFLINE)
+        }
+        "lb-markov-offline" => {
+            let e = estimator(Estimator::Consensus)?;
+            let g = from_export_offline(cx.export)?;
+            cx.lb(spec, g, LbConfig::markov(), Database::Offline, e, USES_LB_MARKOV_OFFLINE)
+        }
+        "lb-rosano" => Err(EvalError::BadAgent { spec: spec.into(), message: "no longer an agent: `lb` is now Rosano et al.'s LB as printed, and `lb-markov` the LB with our additions".into() }),
+        // IG-Net from a checkpoint (`vloc train ignet`): `ignet:PATH`, or `ignet` / `ignet-noaux`
+        // = models/ignet[-noaux]-<scene>.safetensors (the README's training commands).
+        "ignet" | "ignet-noaux" => {
+            let path = match arg {
+                Some(p) => std::path::PathBuf::from(p),
+                None => std::path::PathBuf::from(format!("models/{kind}-{}.safetensors", cx.env.scene_id)),
+            };
+            if !path.is_file() {
+                let ablate = if kind == "ignet-noaux" { " --ablate aux" } else { "" };
+                return Err(EvalError::BadAgent {
+                    spec: spec.into(),
+                    message: format!(
+                        "no IG-Net checkpoint at {}: train it with `vloc train ignet --data {}{ablate} --out {}`",
+                        path.display(),
+                        cx.export.root.display(),
+                        path.display()
+                    ),
+                });
+            }
+            let agent = crate::ignet::IgNetAgent::load(&path, crate::ignet::IgNetAgentOptions::default())
+                .map_err(|e| EvalError::BadAgent { spec: spec.into(), message: format!("{e:#}") })?
+                .with_name(spec);
+            let uses = if kind == "ignet" { USES_IGNET } else { USES_IGNET_NOAUX };
+            Ok(NavAgent::robot(spec, agent, &format!("{uses} (checkpoint {})", path.display())))
+        }
+        "oracle" => {
+            no_argument(spec, arg)?;
+            let agent = OracleAgent::new(cx.true_graph()?);
+            Ok(NavAgent { spec: spec.into(), agent: Driven::Privileged(Box::new(agent)), description: describe(spec, USES_ORACLE, None, true), probe: None })
+        }
+        "random" => no_argument(spec, arg).map(|_| NavAgent::robot(spec, RandomAgent::new(cx.settings.protocol.actions(), cx.settings.seed), USES_RANDOM)),
+        _ => Err(EvalError::BadAgent {
+            spec: spec.into(),
+            message: "unknown agent kind: expected lb, lb-markov, lb-offline, lb-markov-offline, oracle, random, ignet[:PATH] or ignet-noaux[:PATH]".into(),
+        }),
+    }
+}
+
+/// Split a comma-separated `--agents` list, refusing empty entries and duplicates.
+pub fn parse_agent_list(s: &str) -> Result<Vec<String>, EvalError> {
+    let specs: Vec<String> = s.split(',').map(|x| x.trim().to_string()).collect();
+    if specs.iter().any(|x| x.is_empty()) {
+        return Err(EvalError::BadAgent { spec: s.into(), message: "empty entry in the comma-separated list".into() });
+    }
+    for (i, a) in specs.iter().enumerate() {
+        if specs[..i].contains(a) {
+            return Err(EvalError::BadAgent { spec: a.clone(), message: "listed twice".into() });
+        }
+    }
+    Ok(specs)
+}
