@@ -77,12 +77,33 @@ pub fn loadavg() -> [f64; 3] {
     out
 }
 
-/// The `q`-quantile (0..=1, nearest rank) of an ascending slice; NaN when empty.
-pub fn percentile_sorted(sorted: &[f64], q: f64) -> f64 {
+/// The project's one quantile (and so its one median): linear interpolation between order
+/// statistics (Hyndman and Fan's type 7, the default of R and NumPy), of values in any order
+/// (total order, `f64::total_cmp`); NaN when empty. `q` is clamped to 0..=1.
+pub fn quantile(values: &[f64], q: f64) -> f64 {
+    let mut v = values.to_vec();
+    v.sort_by(f64::total_cmp);
+    quantile_sorted(&v, q)
+}
+
+/// [`quantile`] of an ascending slice (no copy).
+pub fn quantile_sorted(sorted: &[f64], q: f64) -> f64 {
     if sorted.is_empty() {
         return f64::NAN;
     }
-    sorted[((sorted.len() - 1) as f64 * q.clamp(0.0, 1.0)).round() as usize]
+    let h = (sorted.len() - 1) as f64 * q.clamp(0.0, 1.0);
+    let (i, frac) = (h.floor() as usize, h - h.floor());
+    match sorted.get(i + 1) {
+        // An exact order statistic stays itself (also when it is infinite: 0 * inf is NaN).
+        Some(&next) if frac > 0.0 && next != sorted[i] => sorted[i] + frac * (next - sorted[i]),
+        _ => sorted[i],
+    }
+}
+
+/// The median: [`quantile`] at 0.5 (the middle value, or the mean of the middle two; with an
+/// infinite value among those two it is infinite).
+pub fn median(values: &[f64]) -> f64 {
+    quantile(values, 0.5)
 }
 
 pub fn sha256_file(path: &Path) -> io::Result<String> {
@@ -135,13 +156,25 @@ mod tests {
     }
 
     #[test]
-    fn percentile_is_nearest_rank() {
-        let v = [1.0, 2.0, 3.0, 4.0, 10.0];
-        assert_eq!(percentile_sorted(&v, 0.0), 1.0);
-        assert_eq!(percentile_sorted(&v, 0.5), 3.0);
-        assert_eq!(percentile_sorted(&v, 0.99), 10.0);
-        assert_eq!(percentile_sorted(&v, 0.75), 4.0);
-        assert!(percentile_sorted(&[], 0.5).is_nan());
+    fn median_is_the_middle_or_the_mean_of_the_middle_two() {
+        assert_eq!(median(&[3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(&[4.0, 1.0, 3.0, 2.0]), 2.5);
+        assert_eq!(median(&[1.0, f64::INFINITY]), f64::INFINITY);
+        assert_eq!(median(&[1.0, 2.0, f64::INFINITY]), 2.0);
+        assert_eq!(median(&[f64::INFINITY; 3]), f64::INFINITY);
+        assert_eq!(median(&[f64::INFINITY; 2]), f64::INFINITY);
+        assert!(median(&[]).is_nan());
+    }
+
+    #[test]
+    fn quantiles_interpolate_like_numpy() {
+        // numpy.quantile([1, 2, 3, 4, 10], [0, .5, .75, .9, .99, 1]) (type 7, linear).
+        let v = [10.0, 1.0, 3.0, 2.0, 4.0];
+        for (q, want) in [(0.0, 1.0), (0.5, 3.0), (0.75, 4.0), (0.9, 7.6), (0.99, 9.76), (1.0, 10.0)] {
+            assert!((quantile(&v, q) - want).abs() < 1e-12, "q {q}: {} vs {want}", quantile(&v, q));
+        }
+        assert_eq!(quantile(&v, 0.5), median(&v));
+        assert!(quantile(&[], 0.5).is_nan());
     }
 }
 

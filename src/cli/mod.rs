@@ -5,9 +5,6 @@
 use clap::{Parser, Subcommand};
 
 mod bench;
-mod bench_ignet;
-mod bench_index;
-mod bench_plan;
 mod dataset;
 mod demo;
 mod doom;

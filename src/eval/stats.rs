@@ -64,16 +64,7 @@ pub fn wilson(k: usize, n: usize, z: f64) -> Option<Interval> {
     Some(Interval { lo, hi })
 }
 
-/// The `q` quantile of sorted values, linear interpolation between order statistics
-/// (Hyndman and Fan's type 7, the default of R and NumPy).
-fn quantile_sorted(sorted: &[f64], q: f64) -> f64 {
-    let h = (sorted.len() - 1) as f64 * q;
-    let (i, frac) = (h.floor() as usize, h - h.floor());
-    match sorted.get(i + 1) {
-        Some(next) => sorted[i] + frac * (next - sorted[i]),
-        None => sorted[i],
-    }
-}
+use crate::util::quantile_sorted;
 
 /// Means of `resamples` bootstrap resamples (with replacement, the size of `values`), sorted.
 fn bootstrap_means(values: &[f64], resamples: usize, seed: u64) -> Vec<f64> {

@@ -13,7 +13,6 @@ use image::RgbImage;
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
 
-pub mod bench;
 pub mod efficientnet_lite0;
 pub mod fused;
 pub mod layers;

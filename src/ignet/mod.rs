@@ -5,7 +5,6 @@
 //! `model`, target normalisation in `targets`, sampling and the epoch size in `train`.
 
 pub mod agent;
-pub mod bench;
 pub mod cache;
 pub mod data;
 pub mod losses;

@@ -12,7 +12,6 @@
 //! sees a complete index or none. Loading checks sizes, checksums and counts before trusting
 //! anything, and reports what is wrong with which file as an [`IndexError`].
 
-pub mod bench;
 mod build;
 pub mod exact;
 mod flat;

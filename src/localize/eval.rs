@@ -38,25 +38,12 @@ pub struct Accuracy {
     pub within: Vec<Band>,
 }
 
-/// Median of values that may contain +inf (sorted with total order; even count -> mean of the
-/// middle two). Empty -> NaN-free `inf`: there is nothing to be accurate about.
+/// Median error: [`crate::util::median`], with `inf` for no values (nothing to be accurate about).
 pub fn median(values: &[f64]) -> f64 {
     if values.is_empty() {
         return f64::INFINITY;
     }
-    let mut v = values.to_vec();
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        let (a, b) = (v[n / 2 - 1], v[n / 2]);
-        if a.is_infinite() || b.is_infinite() {
-            f64::INFINITY
-        } else {
-            0.5 * (a + b)
-        }
-    }
+    crate::util::median(values)
 }
 
 /// Summarise per-query errors `(translation m, yaw rad)`; `None` = failure (infinite error).

@@ -8,7 +8,6 @@
 //! labels; `shared::SharedPlanner` is the thread-safe planner with a byte-bounded tree cache
 //! that the server uses.
 
-pub mod bench;
 pub mod replan;
 pub mod shared;
 

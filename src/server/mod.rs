@@ -8,7 +8,6 @@
 //! the CPU-heavy work.
 
 pub mod batcher;
-pub mod bench;
 pub mod episodes;
 pub mod error;
 pub mod routes;

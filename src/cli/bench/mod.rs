@@ -1,7 +1,11 @@
 //! `vloc bench ...`: speed benchmarks that print their figures.
 
-use crate::features::bench::{self, BenchConfig};
+use crate::bench::features::{self as bench, BenchConfig};
 use clap::Subcommand;
+
+mod ignet;
+mod index;
+mod plan;
 
 #[derive(Debug, Subcommand)]
 pub enum BenchCmd {
@@ -34,11 +38,11 @@ pub enum BenchCmd {
         json: bool,
     },
     /// HNSW vs exact search latency/recall, exact scan vs memory bandwidth, build cost.
-    Index(super::bench_index::BenchIndexArgs),
+    Index(index::BenchIndexArgs),
     /// IG-Net training step: ms per phase (batch, forward, backward, optimizer) at batch 16.
-    Ignet(super::bench_ignet::BenchIgnetArgs),
+    Ignet(ignet::BenchIgnetArgs),
     /// Planner: cold Dijkstra at 10k/100k/1M states, goal trees, re-plans through a cached tree.
-    Plan(super::bench_plan::BenchPlanArgs),
+    Plan(plan::BenchPlanArgs),
     /// Feature extractors at 224x224: images/s, ms/image, GFLOP/s at each batch size, next to
     /// onnxruntime (the venv's python) on the same machine in the same run.
     Features {
@@ -62,12 +66,12 @@ pub enum BenchCmd {
 pub fn run(c: BenchCmd) -> anyhow::Result<()> {
     match c {
         BenchCmd::Serve { index, queries, clients, requests, seconds, soak_requests, pairs, embed_workers, json } => {
-            let cfg = crate::server::bench::LoadConfig { clients, requests, limit: std::time::Duration::from_secs(seconds), soak_requests, pairs };
+            let cfg = crate::bench::serve::LoadConfig { clients, requests, limit: std::time::Duration::from_secs(seconds), soak_requests, pairs };
             bench_serve(index, queries, embed_workers, &cfg, json)
         }
-        BenchCmd::Index(a) => super::bench_index::run(a),
-        BenchCmd::Plan(a) => super::bench_plan::run(a),
-        BenchCmd::Ignet(a) => super::bench_ignet::run(a),
+        BenchCmd::Index(a) => index::run(a),
+        BenchCmd::Plan(a) => plan::run(a),
+        BenchCmd::Ignet(a) => ignet::run(a),
         BenchCmd::Features { models, batch, iters, no_reference, json } => {
             let mut cfg = BenchConfig::default();
             if let Some(m) = models {
@@ -112,8 +116,8 @@ pub fn run(c: BenchCmd) -> anyhow::Result<()> {
     }
 }
 
-fn bench_serve(index: std::path::PathBuf, queries: std::path::PathBuf, embed_workers: usize, load: &crate::server::bench::LoadConfig, json: bool) -> anyhow::Result<()> {
-    use crate::server::bench::{TARGET_P50_OVER_FORWARD, TARGET_RSS_GROWTH_MIB, TARGET_SCALING};
+fn bench_serve(index: std::path::PathBuf, queries: std::path::PathBuf, embed_workers: usize, load: &crate::bench::serve::LoadConfig, json: bool) -> anyhow::Result<()> {
+    use crate::bench::serve::{TARGET_P50_OVER_FORWARD, TARGET_RSS_GROWTH_MIB, TARGET_SCALING};
     let set = crate::dataset::PosedImageSet::load(&queries)?;
     let images: Vec<Vec<u8>> = set
         .entries
@@ -126,7 +130,7 @@ fn bench_serve(index: std::path::PathBuf, queries: std::path::PathBuf, embed_wor
     crate::server::tune_process();
     let state = crate::server::AppState::load(cfg)?;
     let rt = crate::server::runtime()?;
-    let rep = rt.block_on(crate::server::bench::run(state, images, load))?;
+    let rep = rt.block_on(crate::bench::serve::run(state, images, load))?;
     if json {
         println!("{}", serde_json::to_string_pretty(&rep)?);
         return Ok(());

@@ -1,6 +1,6 @@
-//! `vloc bench index`: HNSW vs exact search figures (see `crate::index::bench`).
+//! `vloc bench index`: HNSW vs exact search figures (see `crate::bench::index`).
 
-use crate::index::bench::{self, BenchConfig, DataKind};
+use crate::bench::index::{self as bench, BenchConfig, DataKind};
 use crate::index::{HnswParams, Quantization};
 use clap::Args;
 
@@ -56,13 +56,13 @@ pub fn run(a: BenchIndexArgs) -> anyhow::Result<()> {
         cases.push((512, 1_000_000));
     }
     if cases.iter().any(|&(d, n)| d == 0 || n == 0) || a.ef.contains(&0) {
-        return Err(super::BadInput("--dims, --sizes and --ef must be positive".into()).into());
+        return Err(crate::cli::BadInput("--dims, --sizes and --ef must be positive".into()).into());
     }
     if a.quantization.is_empty() || a.scan8_rescore == 0 {
-        return Err(super::BadInput("--quantization needs at least one value and --scan8-rescore must be positive".into()).into());
+        return Err(crate::cli::BadInput("--quantization needs at least one value and --scan8-rescore must be positive".into()).into());
     }
     let params = HnswParams { max_nb_connection: a.m, ef_construction: a.ef_construction, ef_search: 64, ..HnswParams::default() };
-    params.validate().map_err(super::BadInput)?;
+    params.validate().map_err(crate::cli::BadInput)?;
     let cfg = BenchConfig {
         cases,
         data: a.data,

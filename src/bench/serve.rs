@@ -9,7 +9,7 @@
 //! interface, and every level stops after its request count or its time limit, whichever comes
 //! first.
 
-use super::AppState;
+use crate::server::AppState;
 use serde::Serialize;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
@@ -159,12 +159,12 @@ fn minor_faults() -> f64 {
     }
 }
 
-use crate::util::percentile_sorted as percentile;
+use crate::util::quantile_sorted as percentile;
 
+/// The median of the finite values (a failed request's time is not a time).
 fn median(mut v: Vec<f64>) -> f64 {
     v.retain(|x| x.is_finite());
-    v.sort_by(f64::total_cmp);
-    percentile(&v, 0.5)
+    crate::util::median(&v)
 }
 
 /// A keep-alive client connection (TCP_NODELAY, as HTTP clients set it).
@@ -399,7 +399,7 @@ pub async fn run(state: Arc<AppState>, images: Vec<Vec<u8>>, cfg: &LoadConfig) -
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
     let addr = listener.local_addr()?;
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(super::serve_on(listener, state.clone(), async move {
+    let server = tokio::spawn(crate::server::serve_on(listener, state.clone(), async move {
         let _ = stop_rx.await;
     }));
     let images = Arc::new(images);

@@ -2,10 +2,10 @@
 //! preparation, forward (model + losses), backward and optimizer step, each timed separately on
 //! synthetic data of the real shapes (default: 1280-d embeddings and the training default model).
 
-use super::losses::losses;
-use super::model::{seeded_init, IgNet, IgNetConfig};
-use super::train::{synthetic_data, Adam, Sampler, TrainConfig};
-use super::IgNetError;
+use crate::ignet::losses::losses;
+use crate::ignet::model::{seeded_init, IgNet, IgNetConfig};
+use crate::ignet::train::{synthetic_data, Adam, Sampler, TrainConfig};
+use crate::ignet::IgNetError;
 use candle_core::{DType, Device};
 use candle_nn::{VarBuilder, VarMap};
 use serde::Serialize;
@@ -28,18 +28,11 @@ pub struct StepTimes {
     pub parameters: usize,
 }
 
-fn median(v: &mut [f64]) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    if v.is_empty() {
-        f64::NAN
-    } else {
-        v[v.len() / 2]
-    }
-}
+use crate::util::median;
 
 /// Time `steps` training steps (after `warmup` untimed ones) at `batch_size`.
 pub fn bench_step(model_cfg: &IgNetConfig, batch_size: usize, steps: usize, warmup: usize) -> Result<StepTimes, IgNetError> {
-    super::ops::keep_freed_memory();
+    crate::ignet::ops::keep_freed_memory();
     let embed_dim = model_cfg.embed_dim;
     let dev = Device::Cpu;
     let data = synthetic_data(embed_dim, 200, 40, 7);

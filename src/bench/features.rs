@@ -5,7 +5,7 @@
 //! VGG16 and the ViT run on random weights (speed does not depend on the values); Lite0 on its
 //! real weights when present. Timing: one warm-up pass, then the median of `iters` passes.
 
-use super::{efficientnet_lite0, mae, open_weights, vgg16, FeatureError};
+use crate::features::{efficientnet_lite0, mae, open_weights, vgg16, FeatureError};
 use candle_core::{DType, Device, Module, Shape, Tensor};
 use candle_nn::{Init, VarBuilder};
 use serde::Serialize;
@@ -62,7 +62,7 @@ pub struct BenchRow {
     pub peak_fraction: Option<f64>,
     /// Per-layer spans of one extra pass (only with `profile`).
     #[serde(skip_serializing_if = "Vec::is_empty")]
-    pub profile: Vec<super::profile::Entry>,
+    pub profile: Vec<crate::features::profile::Entry>,
 }
 
 pub struct BenchConfig {
@@ -90,7 +90,7 @@ impl Default for BenchConfig {
             .filter(|p| p.is_file());
         let rd = Path::new("tests/reference");
         Self {
-            models: super::MODEL_NAMES.iter().map(|s| s.to_string()).collect(),
+            models: crate::features::MODEL_NAMES.iter().map(|s| s.to_string()).collect(),
             batches: vec![1, 8],
             iters: 3,
             python,
@@ -118,7 +118,7 @@ type Built = (Box<dyn Module>, String, Option<PathBuf>);
 fn build(model: &str) -> Result<Built, FeatureError> {
     Ok(match model {
         "efficientnet-lite0" => {
-            let path = super::default_weights_path(model)?;
+            let path = crate::features::default_weights_path(model)?;
             let (vb, label) = if path.is_file() {
                 (open_weights(&path, &Device::Cpu)?.0, "real".to_string())
             } else {
@@ -214,7 +214,7 @@ unsafe fn fma_chains(iters: u64) -> f32 {
 }
 
 /// Print one profiled pass: per layer (ms/img, share), then per kind.
-fn print_profile(model: &str, batch: usize, entries: &[super::profile::Entry]) {
+fn print_profile(model: &str, batch: usize, entries: &[crate::features::profile::Entry]) {
     let total: f64 = entries.iter().map(|e| e.seconds).sum();
     // Batches split into one group of images per pool thread run their spans concurrently, so
     // the sum is thread time there (it can exceed the wall time per image).
@@ -222,7 +222,7 @@ fn print_profile(model: &str, batch: usize, entries: &[super::profile::Entry]) {
     for e in entries {
         eprintln!("  {:<14} {:<34} {:>8.2} ms/img {:>5.1} %", e.kind, e.layer, 1e3 * e.seconds / batch as f64, 100.0 * e.seconds / total);
     }
-    let kinds: Vec<String> = super::profile::by_kind(entries)
+    let kinds: Vec<String> = crate::features::profile::by_kind(entries)
         .into_iter()
         .map(|(k, s)| format!("{k} {:.1} ms ({:.0} %)", 1e3 * s / batch as f64, 100.0 * s / total))
         .collect();
@@ -235,10 +235,7 @@ pub fn run(cfg: &BenchConfig) -> Result<Vec<BenchRow>, FeatureError> {
     let reps = cfg.repeats.max(1);
     let pb = crate::util::progress((cfg.models.len() * reps * (cfg.batches.len() + 1)) as u64, "bench");
     let mut rows = Vec::new();
-    let median = |v: &mut Vec<f64>| {
-        v.sort_by(|a, b| a.total_cmp(b));
-        v[v.len() / 2]
-    };
+    let median = |v: &mut Vec<f64>| crate::util::median(v);
     for model in &cfg.models {
         let flop = 2.0 * macs(model)? as f64;
         let (m, weights, wpath) = build(model)?;
@@ -249,7 +246,7 @@ pub fn run(cfg: &BenchConfig) -> Result<Vec<BenchRow>, FeatureError> {
         let mut cpu_ms: Vec<(f64, usize)> = vec![(0.0, 0); nb];
         let mut theirs: Vec<Vec<f64>> = vec![Vec::new(); nb];
         let mut ratios: Vec<Vec<f64>> = vec![Vec::new(); nb];
-        let mut profiles: Vec<Vec<super::profile::Entry>> = vec![Vec::new(); nb];
+        let mut profiles: Vec<Vec<crate::features::profile::Entry>> = vec![Vec::new(); nb];
         let mut ref_err = None;
         for rep in 0..reps {
             let mut this = Vec::with_capacity(nb);
@@ -268,11 +265,11 @@ pub fn run(cfg: &BenchConfig) -> Result<Vec<BenchRow>, FeatureError> {
                 ours[bi].extend(&t);
                 this.push(1e3 * median(&mut t) / b as f64);
                 if cfg.profile && rep == 0 {
-                    super::profile::set_enabled(true);
+                    crate::features::profile::set_enabled(true);
                     let r = m.forward(&x);
-                    super::profile::set_enabled(false);
+                    crate::features::profile::set_enabled(false);
                     r?;
-                    profiles[bi] = super::profile::take();
+                    profiles[bi] = crate::features::profile::take();
                     pb.suspend(|| print_profile(model, b, &profiles[bi]));
                 }
                 pb.inc(1);

@@ -20,15 +20,15 @@ pub struct BenchIgnetArgs {
     #[arg(long)]
     json: bool,
     #[command(flatten)]
-    size: super::train::ModelSizeArgs,
+    size: crate::cli::train::ModelSizeArgs,
 }
 
 pub fn run(a: BenchIgnetArgs) -> anyhow::Result<()> {
     if a.batch == 0 || a.steps == 0 || a.embed_dim == 0 {
-        return Err(super::BadInput("--batch, --steps and --embed-dim must be positive".into()).into());
+        return Err(crate::cli::BadInput("--batch, --steps and --embed-dim must be positive".into()).into());
     }
-    let t = crate::ignet::bench::bench_step(&a.size.config("bench", a.embed_dim)?, a.batch, a.steps, a.warmup)?;
-    let lin = if a.linear { crate::ignet::bench::bench_linear(a.steps.max(10))? } else { Vec::new() };
+    let t = crate::bench::ignet::bench_step(&a.size.config("bench", a.embed_dim)?, a.batch, a.steps, a.warmup)?;
+    let lin = if a.linear { crate::bench::ignet::bench_linear(a.steps.max(10))? } else { Vec::new() };
     if a.json {
         println!("{}", serde_json::to_string_pretty(&serde_json::json!({"step": t, "linear": lin}))?);
     } else {

@@ -3,22 +3,16 @@
 //! `algo::dijkstra` (costs only) on the same graph for reference; and `run_map`, the same on a
 //! real map file with memory, BFS checks and the server's cold and cached answers.
 
-use super::{astar_path, dijkstra_path, GoalTree};
+use crate::plan::{astar_path, dijkstra_path, GoalTree};
 use crate::geometry::Pose;
 use crate::map::{from_static_map, MapGraphOptions, MapMeta, MapMode, NavGraph, StaticMap};
 use petgraph::graph::NodeIndex;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
-use std::time::Instant;
 
-/// A measured time: wall clock and this thread's CPU time (the latter excludes the time the
-/// thread was descheduled, which on shared cores is the stable figure), in milliseconds.
-#[derive(Debug, Clone, Copy, Serialize)]
-pub struct Timing {
-    pub wall_ms: f64,
-    pub cpu_ms: f64,
-}
+pub use super::stats::Timing;
+use super::stats::{median_timing as median_t, timed as time};
 
 /// Figures for one graph size. Cold figures are medians over the repeats; re-plan and snap
 /// figures are means per call.
@@ -43,26 +37,8 @@ pub struct PlanBenchRow {
     pub snap: Timing,
 }
 
-use crate::util::thread_cpu_ms;
-
-/// Time `f` once.
-fn time<T>(f: impl FnOnce() -> T) -> (T, Timing) {
-    let (w, c) = (Instant::now(), thread_cpu_ms());
-    let out = f();
-    let t = Timing { wall_ms: w.elapsed().as_secs_f64() * 1e3, cpu_ms: thread_cpu_ms() - c };
-    (out, t)
-}
-
-fn median_t(v: &[Timing]) -> Timing {
-    let mut w: Vec<f64> = v.iter().map(|t| t.wall_ms).collect();
-    let mut c: Vec<f64> = v.iter().map(|t| t.cpu_ms).collect();
-    w.sort_by(f64::total_cmp);
-    c.sort_by(f64::total_cmp);
-    Timing { wall_ms: w[w.len() / 2], cpu_ms: c[c.len() / 2] }
-}
-
 fn per_call(t: Timing, n: usize) -> Timing {
-    Timing { wall_ms: t.wall_ms / n as f64, cpu_ms: t.cpu_ms / n as f64 }
+    t.per(n)
 }
 
 /// A square map with about `states / 4` free cells: random 3x3 obstacle blocks on ~10 % of it,
@@ -294,8 +270,8 @@ fn bfs_cells(grid: &crate::map::PlanningGrid, from: usize, to: usize) -> Option<
 
 /// Benchmark a real map: load, build, memory, cold searches between random far pairs (checked
 /// against a BFS), the server's cold and cached answers, a goal tree and re-plans through it.
-pub fn run_map(path: &std::path::Path, o: &MapBenchOptions, mut note: impl FnMut(&str)) -> Result<MapBenchReport, super::PlanError> {
-    use super::{shortest_path_with, PlanReport, Search, SharedPlanner};
+pub fn run_map(path: &std::path::Path, o: &MapBenchOptions, mut note: impl FnMut(&str)) -> Result<MapBenchReport, crate::plan::PlanError> {
+    use crate::plan::{shortest_path_with, PlanReport, Search, SharedPlanner};
     let (map, load) = time(|| StaticMap::load(path));
     let map = map?;
     let (g, build) = time(|| from_static_map(&map, &o.graph));
@@ -328,7 +304,7 @@ pub fn run_map(path: &std::path::Path, o: &MapBenchOptions, mut note: impl FnMut
             pairs_st.push((s, t));
         }
     }
-    let (service, landmarks) = time(|| SharedPlanner::new(g.clone(), Search::AStar, super::DEFAULT_TREE_CACHE_BYTES));
+    let (service, landmarks) = time(|| SharedPlanner::new(g.clone(), Search::AStar, crate::plan::DEFAULT_TREE_CACHE_BYTES));
     note(&format!("service planner with landmarks in {:.0} ms", landmarks.wall_ms));
     let mut pairs = Vec::new();
     for (i, &(s, t)) in pairs_st.iter().enumerate() {
@@ -340,7 +316,7 @@ pub fn run_map(path: &std::path::Path, o: &MapBenchOptions, mut note: impl FnMut
         let (r, service_cold) = time(|| {
             let (plan, _) = service.plan(s, t)?;
             let report = PlanReport::new(&g, &plan);
-            Ok::<_, super::PlanError>(serde_json::to_vec(&report).expect("report serialises").len())
+            Ok::<_, crate::plan::PlanError>(serde_json::to_vec(&report).expect("report serialises").len())
         });
         r?;
         let bfs = bfs_cells(&grid, cell_of(s), cell_of(t)).expect("same component") as f64 * g.cell_m();
@@ -370,8 +346,8 @@ pub fn run_map(path: &std::path::Path, o: &MapBenchOptions, mut note: impl FnMut
         walk.push(t);
         let (r, t) = time(|| {
             let (plan, route) = service.plan(s, goal)?;
-            debug_assert_eq!(route, super::PlanRoute::Tree);
-            Ok::<_, super::PlanError>(serde_json::to_vec(&PlanReport::new(&g, &plan)).expect("report serialises").len())
+            debug_assert_eq!(route, crate::plan::PlanRoute::Tree);
+            Ok::<_, crate::plan::PlanError>(serde_json::to_vec(&PlanReport::new(&g, &plan)).expect("report serialises").len())
         });
         r?;
         served.push(t);

@@ -13,9 +13,9 @@
 //! trivial reduction over (a) a 2 GiB buffer (beyond the L3) and (b) the very bytes of each
 //! scanned matrix; the exact-scan row compares its latency with (b).
 
-use super::exact;
-use super::graph::{HnswGraph, HnswParams, Quantization};
-use super::sq8::{self, Sq8};
+use crate::index::exact;
+use crate::index::graph::{HnswGraph, HnswParams, Quantization};
+use crate::index::sq8::{self, Sq8};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -221,11 +221,7 @@ pub fn dram_bandwidth() -> Bandwidth {
     Bandwidth { buffer_bytes: n as u64, gb_per_s: n as f64 / s / 1e9 }
 }
 
-/// Sorts `v` in place, then its `p`-quantile.
-fn percentile(v: &mut [f64], p: f64) -> f64 {
-    v.sort_by(f64::total_cmp);
-    crate::util::percentile_sorted(v, p)
-}
+
 
 pub fn run(cfg: &BenchConfig) -> BenchReport {
     let t0 = Instant::now();
@@ -264,7 +260,7 @@ pub fn run(cfg: &BenchConfig) -> BenchReport {
                 .collect();
             let neq = cfg.exact_queries.clamp(1, nq);
             let mut scores = vec![0f32; n];
-            let (mut lat, mut cpu): (Vec<f64>, Vec<f64>) = queries
+            let (lat, cpu): (Vec<f64>, Vec<f64>) = queries
                 .chunks_exact(dim)
                 .take(neq)
                 .map(|q| {
@@ -276,7 +272,7 @@ pub fn run(cfg: &BenchConfig) -> BenchReport {
                 .unzip();
             let bytes = (n * dim * 4) as u64;
             let read_ms = time_read(as_bytes(&data), 3) * 1e3;
-            let p50 = percentile(&mut lat, 0.5);
+            let p50 = crate::util::quantile(&lat, 0.5);
 
             // The 8-bit scan: codes made once (not timed, as the index makes them once), the
             // query encoded, every row scored, the best re-scored in f32, all timed.
@@ -309,11 +305,11 @@ pub fn run(cfg: &BenchConfig) -> BenchReport {
                 bytes,
                 queries: neq,
                 p50_ms: p50,
-                cpu_p50_ms: percentile(&mut cpu, 0.5),
+                cpu_p50_ms: crate::util::quantile(&cpu, 0.5),
                 dram_bound_ms: bytes as f64 / (rep.dram.gb_per_s * 1e9) * 1e3,
                 read_same_bytes_ms: read_ms,
                 ratio: p50 / read_ms,
-                scan8_p50_ms: percentile(&mut lat8, 0.5),
+                scan8_p50_ms: crate::util::quantile(&lat8, 0.5),
                 scan8_recall_at_1: r1_8 as f64 / n8 as f64,
                 scan8_recall_at_10: r10_8 as f64 / (10 * n8) as f64,
             });
@@ -359,8 +355,8 @@ pub fn run(cfg: &BenchConfig) -> BenchReport {
                         r1 += (res.first().map(|r| r.0) == t.first().copied()) as usize;
                         r10 += t.iter().filter(|id| res.iter().any(|r| r.0 == **id)).count();
                     }
-                    let p50 = percentile(&mut lat, 0.5);
-                    let p90 = percentile(&mut lat, 0.9);
+                    let l = super::stats::Latency::of(&lat);
+                    let (p50, p90) = (l.p50_ms, l.p90_ms);
                     rep.hnsw.push(HnswRow {
                         data: kind.as_str().into(),
                         dim,
@@ -369,7 +365,7 @@ pub fn run(cfg: &BenchConfig) -> BenchReport {
                         ef,
                         p50_ms: p50,
                         p90_ms: p90,
-                        cpu_p50_ms: percentile(&mut cpu, 0.5),
+                        cpu_p50_ms: crate::util::quantile(&cpu, 0.5),
                         recall_at_1: r1 as f64 / nq as f64,
                         recall_at_10: r10 as f64 / (10 * nq) as f64,
                     });

@@ -1,7 +1,7 @@
 //! `vloc bench plan`: planner timings (cold Dijkstra, goal trees, re-plans) on synthetic maps,
 //! or with `--map` on a real ROS map (load, graph memory, cold far pairs, cached re-plans).
 
-use crate::plan::bench;
+use crate::bench::plan as bench;
 
 #[derive(Debug, clap::Args)]
 pub struct BenchPlanArgs {

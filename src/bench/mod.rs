@@ -1,0 +1,16 @@
+//! Benchmarks: the measured figures behind the README's speed and memory claims. Each prints
+//! figures (ratios taken side by side in one run) and is a `vloc bench` subcommand; none of
+//! the library's rooms depends on this one.
+//!
+//! - `features`: forward passes of the extractors against onnxruntime;
+//! - `index`: exact, 8-bit and HNSW search on synthetic descriptors;
+//! - `serve`: a loopback load test of `POST /localize` beside the bare forward pass;
+//! - `plan`: planner timings on synthetic grids and real maps;
+//! - `ignet`: IG-Net training-step timings.
+
+pub mod features;
+pub mod ignet;
+pub mod index;
+pub mod plan;
+pub mod serve;
+pub mod stats;
