@@ -77,6 +77,22 @@ pub fn loadavg() -> [f64; 3] {
     out
 }
 
+/// What an error means for whoever called: the input was wrong (a file, a field, a parameter,
+/// a model choice; the CLI exits 2, the service answers 4xx) or the task failed (exit 1, 5xx).
+/// Every module error implements it, each with an exhaustive match over its variants, so a new
+/// variant cannot be left unclassified; the CLI's exit codes come from it alone.
+pub trait Classify {
+    fn is_bad_input(&self) -> bool;
+}
+
+impl Classify for ImageDecodeError {
+    fn is_bad_input(&self) -> bool {
+        match self {
+            ImageDecodeError::Empty | ImageDecodeError::UnsupportedFormat(_) | ImageDecodeError::TooLarge { .. } | ImageDecodeError::Undecodable(_) => true,
+        }
+    }
+}
+
 /// The project's one quantile (and so its one median): linear interpolation between order
 /// statistics (Hyndman and Fan's type 7, the default of R and NumPy), of values in any order
 /// (total order, `f64::total_cmp`); NaN when empty. `q` is clamped to 0..=1.

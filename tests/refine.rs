@@ -8,6 +8,7 @@ use vloc::geometry::Pose;
 use vloc::index::{ModelInfo, PlaceIndex};
 use vloc::localize::refine::{synthetic_room_view, Depth, Intrinsics, RefineError, RefineParams, Refiner};
 use vloc::localize::{Estimator, LocalizeError, Match};
+use vloc::util::Classify;
 
 fn intr() -> Intrinsics {
     Intrinsics::from_hfov(224, 224, 73.74f64.to_radians())

@@ -9,6 +9,7 @@ use vloc::eval::metrics::EpisodeOutcome;
 use vloc::eval::nav::{AgentTiming, EpisodeResult, NavRun, NavSettings, Protocol};
 use vloc::eval::provenance::{AgentDescription, OverlapBin, TrainingOverlap};
 use vloc::eval::report;
+use vloc::util::Classify;
 
 /// A 10 m x 10 m free static map (the trajectory plots draw over it).
 fn export_dir(dir: &Path) -> String {

@@ -136,47 +136,53 @@ fn init_tracing(default: &str) {
 pub struct BadInput(pub String);
 
 fn exit_code(e: &anyhow::Error) -> i32 {
-    for cause in e.chain() {
-        if cause.is::<BadInput>()
-            || cause.is::<crate::dataset::DatasetError>()
-            || cause.is::<crate::map::MapError>()
-            || is_bad_feature_input(cause)
-        {
-            return EXIT_BAD_INPUT;
-        }
-        if let Some(e) = cause.downcast_ref::<crate::eval::EvalError>() {
-            if e.is_bad_input() {
-                return EXIT_BAD_INPUT;
-            }
-        }
-        if let Some(e) = cause.downcast_ref::<crate::index::IndexError>() {
-            return if e.is_bad_input() { EXIT_BAD_INPUT } else { EXIT_FAILURE };
-        }
-        if let Some(e) = cause.downcast_ref::<crate::ignet::IgNetError>() {
-            return if e.is_bad_input() { EXIT_BAD_INPUT } else { EXIT_FAILURE };
-        }
-        if let Some(e) = cause.downcast_ref::<crate::localize::LocalizeError>() {
-            return if e.is_bad_input() { EXIT_BAD_INPUT } else { EXIT_FAILURE };
-        }
-        // No path is a failed task; off-map/occupied/unknown states are bad input.
-        if let Some(p) = cause.downcast_ref::<crate::plan::PlanError>() {
-            return match p {
-                crate::plan::PlanError::NoPath { .. } => EXIT_FAILURE,
-                _ => EXIT_BAD_INPUT,
-            };
-        }
-        if let Some(crate::env::EnvError::BadInput(_) | crate::env::EnvError::Export(_)) = cause.downcast_ref::<crate::env::EnvError>() {
-            return EXIT_BAD_INPUT;
-        }
-    }
-    EXIT_FAILURE
+    e.chain().find_map(classify).map_or(EXIT_FAILURE, |bad| if bad { EXIT_BAD_INPUT } else { EXIT_FAILURE })
 }
 
-/// Feature errors caused by the input (unknown model, missing/bad weights file, bad image) -> exit 2.
-fn is_bad_feature_input(cause: &(dyn std::error::Error + 'static)) -> bool {
-    use crate::features::FeatureError as F;
-    matches!(
-        cause.downcast_ref::<F>(),
-        Some(F::UnknownModel(_) | F::MissingWeights { .. } | F::BadWeights { .. } | F::BadImage { .. })
-    )
+/// The first module error of a chain decides (`Some(true)`: the input was wrong). Every module
+/// error type of the library is listed; each classifies its own variants exhaustively.
+fn classify(cause: &(dyn std::error::Error + 'static)) -> Option<bool> {
+    use crate::util::Classify;
+    fn is<T: Classify + std::error::Error + 'static>(cause: &(dyn std::error::Error + 'static)) -> Option<bool> {
+        cause.downcast_ref::<T>().map(Classify::is_bad_input)
+    }
+    if cause.is::<BadInput>() {
+        return Some(true);
+    }
+    None.or_else(|| is::<crate::dataset::DatasetError>(cause))
+        .or_else(|| is::<crate::dataset::export::ExportError>(cause))
+        .or_else(|| is::<crate::features::FeatureError>(cause))
+        .or_else(|| is::<crate::index::IndexError>(cause))
+        .or_else(|| is::<crate::localize::LocalizeError>(cause))
+        .or_else(|| is::<crate::localize::refine::RefineError>(cause))
+        .or_else(|| is::<crate::map::MapError>(cause))
+        .or_else(|| is::<crate::plan::PlanError>(cause))
+        .or_else(|| is::<crate::env::EnvError>(cause))
+        .or_else(|| is::<crate::ignet::IgNetError>(cause))
+        .or_else(|| is::<crate::eval::EvalError>(cause))
+        .or_else(|| is::<crate::util::ImageDecodeError>(cause))
+        .or_else(|| is::<crate::server::viewer::ViewerError>(cause))
+        .or_else(|| is::<crate::server::batcher::BatchError>(cause))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exit_codes_come_from_the_first_module_error_of_the_chain() {
+        use anyhow::Context;
+        let plan = |e: crate::plan::PlanError| exit_code(&Err::<(), _>(e).context("planning").unwrap_err());
+        let p = crate::geometry::Pose::new(0.0, 0.0, 0.0, 0.0);
+        assert_eq!(plan(crate::plan::PlanError::NoPath { from: 0, to: 1, from_pose: p, to_pose: p }), EXIT_FAILURE);
+        assert_eq!(plan(crate::plan::PlanError::UnknownState { id: 9, count: 3 }), EXIT_BAD_INPUT);
+        assert_eq!(plan(crate::plan::PlanError::Map(crate::map::MapError::EmptyGraph)), EXIT_BAD_INPUT);
+        let idx = crate::index::IndexError::NotAnIndex { path: "x".into() };
+        assert_eq!(exit_code(&crate::eval::EvalError::Index(idx).into()), EXIT_BAD_INPUT);
+        assert_eq!(exit_code(&crate::server::batcher::BatchError::Stopped.into()), EXIT_FAILURE);
+        assert_eq!(exit_code(&crate::features::FeatureError::UnknownModel("m".into()).into()), EXIT_BAD_INPUT);
+        assert_eq!(exit_code(&crate::env::EnvError::Sidecar("died".into()).into()), EXIT_FAILURE);
+        assert_eq!(exit_code(&BadInput("--k 0".into()).into()), EXIT_BAD_INPUT);
+        assert_eq!(exit_code(&anyhow::anyhow!("something else")), EXIT_FAILURE);
+    }
 }

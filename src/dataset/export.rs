@@ -45,6 +45,16 @@ pub enum ExportError {
     Dataset(#[from] DatasetError),
 }
 
+impl crate::util::Classify for ExportError {
+    /// An export directory is the caller's input, also when a file of it cannot be read.
+    fn is_bad_input(&self) -> bool {
+        match self {
+            ExportError::Io { .. } | ExportError::Meta { .. } | ExportError::Header { .. } | ExportError::Field { .. } | ExportError::Row { .. } | ExportError::Missing { .. } => true,
+            ExportError::Dataset(e) => crate::util::Classify::is_bad_input(e),
+        }
+    }
+}
+
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct GridMeta {
     pub origin_x: f64,

@@ -46,6 +46,20 @@ pub enum DatasetError {
     Invalid { path: String, message: String },
 }
 
+impl crate::util::Classify for DatasetError {
+    /// A posed-image set is always the caller's input, also when it cannot be read.
+    fn is_bad_input(&self) -> bool {
+        match self {
+            DatasetError::Io { .. }
+            | DatasetError::MissingColumn { .. }
+            | DatasetError::Row { .. }
+            | DatasetError::BadField { .. }
+            | DatasetError::BadImage { .. }
+            | DatasetError::Invalid { .. } => true,
+        }
+    }
+}
+
 impl DatasetError {
     pub fn io(path: &Path, source: std::io::Error) -> Self {
         DatasetError::Io { path: path.display().to_string(), source }

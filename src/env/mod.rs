@@ -29,6 +29,17 @@ pub enum EnvError {
     Io(#[from] std::io::Error),
 }
 
+impl crate::util::Classify for EnvError {
+    /// A missing engine or a crashed sidecar is the machine's; a bad map name or export the caller's.
+    fn is_bad_input(&self) -> bool {
+        match self {
+            EnvError::BadInput(_) => true,
+            EnvError::Export(e) => crate::util::Classify::is_bad_input(e),
+            EnvError::SetUp(_) | EnvError::Sidecar(_) | EnvError::Dataset { .. } | EnvError::Io(_) => false,
+        }
+    }
+}
+
 /// The outcome of one action.
 #[derive(Debug, Clone)]
 pub struct Step {

@@ -61,20 +61,22 @@ impl EvalError {
         EvalError::Io { path: path.display().to_string(), source }
     }
 
-    /// Errors caused by the input (exit code 2) rather than by the task failing (1). Wrapped
-    /// errors of other modules follow the CLI's rules for them (`transparent` hides them from
-    /// the error chain, so they are classified here).
-    pub fn is_bad_input(&self) -> bool {
-        use crate::features::FeatureError as F;
+}
+
+impl crate::util::Classify for EvalError {
+    /// Errors caused by the input (exit code 2) rather than by the task failing (1); wrapped
+    /// errors of other modules classify themselves.
+    fn is_bad_input(&self) -> bool {
+        use crate::util::Classify as C;
         match self {
             EvalError::EpisodeFile { .. } | EvalError::BadEnv(_) | EvalError::BadAgent { .. } | EvalError::BadSettings(_) | EvalError::Sampling(_) => true,
             EvalError::Io { .. } | EvalError::Plot { .. } => false,
-            EvalError::Env(e) => matches!(e, crate::env::EnvError::BadInput(_) | crate::env::EnvError::Export(_)),
-            EvalError::Map(_) => true,
-            EvalError::Plan(e) => !matches!(e, crate::plan::PlanError::NoPath { .. }),
-            EvalError::Index(e) => e.is_bad_input(),
-            EvalError::Localize(e) => e.is_bad_input(),
-            EvalError::Features(e) => matches!(e, F::UnknownModel(_) | F::MissingWeights { .. } | F::BadWeights { .. } | F::BadImage { .. }),
+            EvalError::Env(e) => e.is_bad_input(),
+            EvalError::Map(e) => e.is_bad_input(),
+            EvalError::Plan(e) => e.is_bad_input(),
+            EvalError::Index(e) => C::is_bad_input(e),
+            EvalError::Localize(e) => C::is_bad_input(e),
+            EvalError::Features(e) => e.is_bad_input(),
         }
     }
 }

@@ -86,6 +86,17 @@ pub enum FeatureError {
     Candle(#[from] candle_core::Error),
 }
 
+impl crate::util::Classify for FeatureError {
+    /// The model name, its weights file and the images are input; the manifest ships with
+    /// the program and a candle failure is the machine's.
+    fn is_bad_input(&self) -> bool {
+        match self {
+            FeatureError::MissingWeights { .. } | FeatureError::UnknownModel(_) | FeatureError::BadWeights { .. } | FeatureError::BadImage { .. } => true,
+            FeatureError::BadManifest { .. } | FeatureError::Candle(_) => false,
+        }
+    }
+}
+
 /// A global image descriptor extractor. Descriptors are L2-normalised f32 vectors of `dim()`.
 pub trait FeatureExtractor: Send + Sync {
     /// The model name used in the CLI, the manifest and index metadata (e.g. `efficientnet-lite0`).

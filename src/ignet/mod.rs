@@ -37,13 +37,13 @@ pub enum IgNetError {
     Candle(#[from] candle_core::Error),
 }
 
-impl IgNetError {
+impl crate::util::Classify for IgNetError {
     /// Errors caused by the input (bad dataset, checkpoint, weights, images) rather than the task.
-    pub fn is_bad_input(&self) -> bool {
-        use crate::features::FeatureError as F;
+    fn is_bad_input(&self) -> bool {
         match self {
-            IgNetError::Data(_) | IgNetError::Dataset { .. } | IgNetError::Checkpoint { .. } | IgNetError::Export(_) => true,
-            IgNetError::Features(f) => matches!(f, F::UnknownModel(_) | F::MissingWeights { .. } | F::BadWeights { .. } | F::BadImage { .. }),
+            IgNetError::Data(_) | IgNetError::Dataset { .. } | IgNetError::Checkpoint { .. } => true,
+            IgNetError::Export(e) => crate::util::Classify::is_bad_input(e),
+            IgNetError::Features(f) => crate::util::Classify::is_bad_input(f),
             IgNetError::Diverged { .. } | IgNetError::Candle(_) => false,
         }
     }

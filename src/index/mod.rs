@@ -86,22 +86,38 @@ pub enum IndexError {
     Dataset(#[from] DatasetError),
 }
 
+impl crate::util::Classify for IndexError {
+    /// True for errors caused by the caller's input (files, parameters, model choice) rather
+    /// than by the machine (I/O). The CLI maps these to exit code 2.
+    fn is_bad_input(&self) -> bool {
+        match self {
+            // A file missing from an index or a dataset is the input's fault; other I/O is not.
+            IndexError::Io { source, .. } => source.kind() == std::io::ErrorKind::NotFound,
+            IndexError::NotAnIndex { .. }
+            | IndexError::Exists { .. }
+            | IndexError::UnsupportedFormat { .. }
+            | IndexError::Corrupt { .. }
+            | IndexError::Truncated { .. }
+            | IndexError::ChecksumMismatch { .. }
+            | IndexError::ModelMismatch { .. }
+            | IndexError::Dimension { .. }
+            | IndexError::BadVector { .. }
+            | IndexError::Image { .. }
+            | IndexError::Hnsw { .. }
+            | IndexError::Param(_)
+            | IndexError::Empty => true,
+            IndexError::Feature(e) => crate::util::Classify::is_bad_input(e),
+            IndexError::Dataset(e) => crate::util::Classify::is_bad_input(e),
+        }
+    }
+}
+
 impl IndexError {
     fn io(path: &Path, source: std::io::Error) -> Self {
         IndexError::Io { path: path.display().to_string(), source }
     }
     fn corrupt(path: &Path, message: impl Into<String>) -> Self {
         IndexError::Corrupt { path: path.display().to_string(), message: message.into() }
-    }
-    /// True for errors caused by the caller's input (files, parameters, model choice) rather
-    /// than by the machine (I/O). The CLI maps these to exit code 2.
-    pub fn is_bad_input(&self) -> bool {
-        match self {
-            // A file missing from an index or a dataset is the input's fault; other I/O is not.
-            IndexError::Io { source, .. } => source.kind() == std::io::ErrorKind::NotFound,
-            IndexError::Feature(FeatureError::Candle(_)) => false,
-            _ => true,
-        }
     }
 }
 

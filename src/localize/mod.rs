@@ -41,19 +41,26 @@ pub enum LocalizeError {
     BatchSize { extractor: String, expected: usize, actual: usize },
 }
 
-impl LocalizeError {
+impl crate::util::Classify for LocalizeError {
     /// Input problems (files, parameters, model choice) rather than machine failures; the CLI
     /// maps them to exit code 2.
-    pub fn is_bad_input(&self) -> bool {
+    fn is_bad_input(&self) -> bool {
+        use crate::util::Classify as C;
         match self {
-            LocalizeError::Index(e) => e.is_bad_input(),
-            LocalizeError::Feature(FeatureError::Candle(_)) | LocalizeError::BatchSize { .. } => false,
-            LocalizeError::Feature(_) | LocalizeError::Param { .. } | LocalizeError::NeedsImage { .. } => true,
-            LocalizeError::Refine(e) => e.is_bad_input(),
+            LocalizeError::Index(e) => C::is_bad_input(e),
+            LocalizeError::Feature(e) => C::is_bad_input(e),
+            LocalizeError::BatchSize { .. } => false,
+            LocalizeError::Param { .. } | LocalizeError::NeedsImage { .. } => true,
+            LocalizeError::Refine(e) => C::is_bad_input(e),
         }
     }
 }
 
+impl crate::util::Classify for refine::RefineError {
+    fn is_bad_input(&self) -> bool {
+        refine::RefineError::is_bad_input(self)
+    }
+}
 /// How a pose is derived from the ranked matches.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]

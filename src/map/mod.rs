@@ -77,6 +77,25 @@ pub enum MapError {
     Mrpt { path: String, message: String },
 }
 
+impl crate::util::Classify for MapError {
+    /// Maps, poses and graph options all come from the caller.
+    fn is_bad_input(&self) -> bool {
+        match self {
+            MapError::Io { .. }
+            | MapError::Yaml { .. }
+            | MapError::Image { .. }
+            | MapError::OffMap { .. }
+            | MapError::Occupied { .. }
+            | MapError::NotNearGraph { .. }
+            | MapError::EmptyGraph
+            | MapError::NonFinite { .. }
+            | MapError::BadTable { .. }
+            | MapError::BadOptions(_)
+            | MapError::Mrpt { .. } => true,
+        }
+    }
+}
+
 impl MapError {
     pub fn io(path: &Path, source: std::io::Error) -> Self {
         MapError::Io { path: path.display().to_string(), source }

@@ -29,6 +29,17 @@ pub enum PlanError {
     Map(#[from] MapError),
 }
 
+impl crate::util::Classify for PlanError {
+    /// No path is a failed task; an unknown state or a bad map or pose is bad input.
+    fn is_bad_input(&self) -> bool {
+        match self {
+            PlanError::NoPath { .. } => false,
+            PlanError::UnknownState { .. } => true,
+            PlanError::Map(e) => e.is_bad_input(),
+        }
+    }
+}
+
 /// A planned path: `states[0]` is the start, `states[i + 1]` the result of `actions[i]`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Plan {

@@ -65,6 +65,15 @@ pub enum BatchError {
     Failed(String),
 }
 
+impl crate::util::Classify for BatchError {
+    /// A full queue, a stopped worker or a failed extraction is never the request's fault.
+    fn is_bad_input(&self) -> bool {
+        match self {
+            BatchError::Full(_) | BatchError::Stopped | BatchError::Failed(_) => false,
+        }
+    }
+}
+
 /// A counting semaphore over the forward passes in flight. Plain std: it is taken by the worker
 /// threads and by callers running a pass inline (a tokio worker inside `block_in_place`, or a
 /// blocking thread), never awaited.

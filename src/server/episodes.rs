@@ -229,7 +229,7 @@ pub async fn step(state: &Arc<AppState>, id: &str, image: axum::body::Bytes, las
             .agent
             .act(&Percept { image: &image, moved: last_action_ok })
             .map_err(|e| match e.downcast::<crate::server::batcher::BatchError>() {
-                Ok(b) => ApiError::Unavailable(b.to_string()),
+                Ok(b) => ApiError::from(b),
                 Err(e) => ApiError::Internal(format!("{e:#}")),
             })?;
         let log = ep.agent.replan_log();

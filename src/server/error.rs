@@ -109,6 +109,17 @@ impl From<MapError> for ApiError {
     }
 }
 
+impl From<super::batcher::BatchError> for ApiError {
+    fn from(e: super::batcher::BatchError) -> Self {
+        use super::batcher::BatchError as B;
+        match e {
+            // The client may retry: the queue drains, a stopped worker means the server is going down.
+            B::Full(_) | B::Stopped => ApiError::Unavailable(e.to_string()),
+            B::Failed(_) => ApiError::Internal(e.to_string()),
+        }
+    }
+}
+
 impl From<PlanError> for ApiError {
     fn from(e: PlanError) -> Self {
         match e {

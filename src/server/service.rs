@@ -135,10 +135,7 @@ pub async fn localize_bytes(state: &Arc<AppState>, bytes: axum::body::Bytes, par
     let decode = t0.elapsed().as_secs_f64() * 1e3;
     // The refine estimator aligns the image itself: keep a copy (224x224 RGB: 150 KB).
     let query = (estimator == Estimator::Refine).then(|| image.clone());
-    let emb = state.batcher.embed(image).await.map_err(|e| match e {
-        super::batcher::BatchError::Full(_) | super::batcher::BatchError::Stopped => ApiError::Unavailable(e.to_string()),
-        super::batcher::BatchError::Failed(m) => ApiError::Internal(m),
-    })?;
+    let emb = state.batcher.embed(image).await?;
     let t_search = Instant::now();
     let st = state.clone();
     let finish = move || -> Result<_, ApiError> {

@@ -51,6 +51,18 @@ pub enum ViewerError {
     Map(#[from] MapError),
 }
 
+impl crate::util::Classify for ViewerError {
+    /// What the page asked for does not exist (bad input); the files behind it failing to read
+    /// is the server's failure.
+    fn is_bad_input(&self) -> bool {
+        match self {
+            ViewerError::NoMap | ViewerError::NoReport | ViewerError::NotAReportFile { .. } | ViewerError::MissingReportFile { .. } | ViewerError::UnknownPlace { .. } | ViewerError::NoDatabase => true,
+            ViewerError::Io { .. } | ViewerError::DatabaseImage { .. } => false,
+            ViewerError::Map(e) => e.is_bad_input(),
+        }
+    }
+}
+
 /// The static map as the page draws it: an 8-bit grey PNG in image order (row 0 = top = max y)
 /// and the frame that places it in metres.
 #[derive(Debug, Clone, Serialize, ToSchema)]
