@@ -16,6 +16,7 @@ pub mod ignet;
 pub mod index;
 pub mod localize;
 pub mod map;
+pub mod pipeline;
 pub mod plan;
 pub mod server;
 pub mod util;

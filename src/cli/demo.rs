@@ -9,26 +9,22 @@
 //!
 //! After it, `vloc serve` (no arguments) serves that index and map.
 
-use crate::dataset::export::ExportDir;
 use crate::dataset::PosedImageSet;
-use crate::env::doom::ExportOptions;
-use crate::index::{BuildOptions, PlaceIndex};
-use crate::localize::Localizer;
-use rand::seq::SliceRandom;
-use rand::SeedableRng;
+use crate::localize::{Localizer, OpenOptions, Refinement};
+use crate::pipeline::{self, Made};
 use std::path::PathBuf;
 
 #[derive(Debug, clap::Args)]
 pub struct DemoArgs {
-    #[arg(long, default_value = "freedoom2")]
+    #[arg(long, default_value = pipeline::DEFAULT_WAD)]
     pub wad: String,
-    #[arg(long, default_value = "MAP01")]
+    #[arg(long, default_value = pipeline::DEFAULT_MAP)]
     pub map: String,
     /// Where exports go (`DATA/<wad>-<map>`).
-    #[arg(long, default_value = "data")]
+    #[arg(long, default_value = pipeline::DATA_DIR)]
     pub data: PathBuf,
     /// Where indexes go (`INDEX/<wad>-<map>`).
-    #[arg(long, default_value = "index")]
+    #[arg(long, default_value = pipeline::INDEX_DIR)]
     pub index_dir: PathBuf,
     /// Feature extractor for the index.
     #[arg(long, default_value = crate::features::DEFAULT_MODEL)]
@@ -50,49 +46,46 @@ pub struct DemoArgs {
 }
 
 pub fn run(a: DemoArgs) -> anyhow::Result<()> {
-    let name = format!("{}-{}", a.wad, a.map).to_lowercase();
+    let name = pipeline::scene_name(&a.wad, &a.map);
     let out = a.data.join(&name);
     eprintln!("[1/4] export {} {} -> {}", a.wad, a.map, out.display());
-    let export = match ExportDir::open(&out) {
-        Ok(e) if !a.force => {
-            println!("reusing the export {} ({} states; --force to redo)", out.display(), e.states.len());
-            e
-        }
-        _ => {
-            let o = ExportOptions { wad: a.wad.clone(), map: a.map.clone(), out: out.clone(), seed: a.seed, force: true, progress: true, ..ExportOptions::default() };
-            let s = crate::env::doom::export(&o)?;
-            super::doom::print_export_summary(&o, &s);
-            ExportDir::open(&out)?
-        }
+    let settings = pipeline::ExportSettings { seed: a.seed, ..Default::default() };
+    let req = pipeline::ExportRequest {
+        wad: a.wad.clone(),
+        map: a.map.clone(),
+        out: out.clone(),
+        settings,
+        static_maps: pipeline::STATIC_MAPS_DIR.into(),
+        force: a.force,
+        progress: true,
     };
+    let (export, _, summary) = pipeline::ensure_export(&req)?;
+    match summary {
+        None => println!("reusing the export {} ({} states; --force to redo)", out.display(), export.states.len()),
+        Some(s) => super::doom::print_export_summary(&req.wad, &req.map, &s),
+    }
 
     let index_path = a.index_dir.join(&name);
     eprintln!("[2/4] index {} -> {}", out.join("loc").display(), index_path.display());
-    let extractor = crate::features::load(&a.model, None)?;
-    let index = match PlaceIndex::load(&index_path) {
-        Ok(idx) if !a.force && idx.check_model(extractor.as_ref()).is_ok() => {
-            println!("reusing the index {} ({} images; --force to redo)", index_path.display(), idx.len());
-            idx
-        }
-        _ => {
-            let t = std::time::Instant::now();
-            let set = export.loc_set()?;
-            let mut idx = crate::index::build_from_set(&set, extractor.as_ref(), &BuildOptions { progress: true, ..BuildOptions::default() })?;
-            idx.save(&index_path, true)?;
-            let s = t.elapsed().as_secs_f64();
-            println!("indexed {} images ({}-d {}) into {} in {:.1} s ({:.1} images/s)", idx.len(), idx.dim(), idx.meta.model.name, index_path.display(), s, idx.len() as f64 / s);
-            idx
-        }
-    };
+    let set = export.loc_set()?;
+    let (index, made, _) = pipeline::ensure_index(&set, &index_path, &a.model, false, a.force, true)?;
+    match made {
+        Made::Reused => println!("reusing the index {} ({} images; --force to redo)", index_path.display(), index.len()),
+        Made::Built { seconds } => println!(
+            "indexed {} images ({}-d {}) into {} in {seconds:.1} s ({:.1} images/s)",
+            index.len(),
+            index.dim(),
+            index.meta.model.name,
+            index_path.display(),
+            index.len() as f64 / seconds
+        ),
+    }
 
     eprintln!("[3/4] localization of grid-state views against the index");
     let mut queries: PosedImageSet = export.grid_set()?;
-    if a.queries > 0 && a.queries < queries.entries.len() {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(a.seed);
-        queries.entries.shuffle(&mut rng);
-        queries.entries.truncate(a.queries);
-    }
-    let loc = Localizer::new(index, extractor)?;
+    pipeline::sample_queries(&mut queries, a.queries, a.seed);
+    let extractor = crate::features::load(&a.model, None)?;
+    let loc = Localizer::from_parts(index, extractor, &OpenOptions { refinement: Refinement::Off, ..Default::default() })?;
     let rep = crate::localize::eval::evaluate(&loc, &index_path.display().to_string(), &queries, 16, true)?;
     print!("{}", rep.to_markdown());
     println!();

@@ -45,7 +45,7 @@ pub enum DoomCmd {
         #[arg(long, default_value_t = 2000)]
         positions: usize,
         /// Where the ROS static map goes (`<dir>/<name>/map.yaml`).
-        #[arg(long, default_value = "static-maps")]
+        #[arg(long, default_value = crate::pipeline::STATIC_MAPS_DIR)]
         static_maps: PathBuf,
         /// Static map name (default WAD-map, e.g. freedoom2-map01).
         #[arg(long)]
@@ -83,7 +83,7 @@ pub fn run(c: DoomCmd) -> anyhow::Result<()> {
             if json {
                 println!("{}", serde_json::to_string_pretty(&s)?);
             } else {
-                print_export_summary(&o, &s);
+                print_export_summary(&o.wad, &o.map, &s);
             }
             Ok(())
         }
@@ -103,10 +103,10 @@ pub fn run(c: DoomCmd) -> anyhow::Result<()> {
 }
 
 /// The human summary of an export (also printed by `vloc demo`).
-pub(crate) fn print_export_summary(o: &ExportOptions, s: &crate::env::doom::ExportSummary) {
+pub(crate) fn print_export_summary(wad: &str, map: &str, s: &crate::env::doom::ExportSummary) {
     let c = |k: &str| s.counts.get(k).and_then(|v| v.as_u64()).unwrap_or(0);
     let secs = |k: &str| s.seconds.get(k).and_then(|v| v.as_f64()).unwrap_or(0.0);
-    println!("exported {} {} -> {}", o.wad, o.map, s.out);
+    println!("exported {wad} {map} -> {}", s.out);
     println!(
         "  cells {}  states {}  edges {}  walkable area {:.0} m2",
         c("cells"), c("states"), c("edges"), s.walkable_area_m2

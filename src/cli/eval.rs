@@ -2,7 +2,8 @@
 //! `vloc eval compare`: paired comparisons of two agents of a written report.
 
 use crate::eval::nav::{parse_agent_list, NavConfig, NavSettings, Protocol};
-use crate::eval::prepare::{prepare, EnvSpec, ExportSettings, PrepareOptions};
+use crate::eval::prepare::{prepare, EnvSpec, PrepareOptions};
+use crate::pipeline::ExportSettings;
 use std::path::PathBuf;
 
 #[derive(Debug, clap::Args)]
@@ -50,10 +51,10 @@ pub struct NavArgs {
     #[arg(long)]
     pub index: Option<PathBuf>,
     /// Root of exports for doom:... (the default settings use DATA/<wad>-<map>, the demo's).
-    #[arg(long, default_value = "data")]
+    #[arg(long, default_value = crate::pipeline::DATA_DIR)]
     pub data_dir: PathBuf,
     /// Root of indexes for doom:... with the default settings.
-    #[arg(long, default_value = "index")]
+    #[arg(long, default_value = crate::pipeline::INDEX_DIR)]
     pub index_dir: PathBuf,
     /// doom:... export setting: cell size in metres.
     #[arg(long, default_value_t = 1.0)]

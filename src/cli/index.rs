@@ -1,9 +1,9 @@
 //! `vloc index build|info`, `vloc localize`, `vloc eval localization`.
 
 use crate::dataset::PosedImageSet;
-use crate::index::{self, BuildOptions, HnswParams, PlaceIndex, SearchMode};
-use crate::localize::{eval, Estimator, Localizer};
-use clap::{Args, Subcommand, ValueEnum};
+use crate::index::{self, BuildOptions, HnswParams, PlaceIndex, SearchKind};
+use crate::localize::{eval, ConsensusParams, Estimator, Localizer, OpenOptions, Refinement};
+use clap::{Args, Subcommand};
 use rayon::prelude::*;
 use std::path::{Path, PathBuf};
 
@@ -56,16 +56,6 @@ pub enum IndexCmd {
     },
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum SearchKind {
-    /// 8-bit scan + f32 re-scoring below 8192 entries or without a graph, HNSW above.
-    Auto,
-    /// f32 scan of every descriptor.
-    Exact,
-    /// 8-bit scan of every descriptor, the best 64 (at least 4k) re-scored in f32.
-    Scan8,
-    Hnsw,
-}
 
 /// Search options shared by `localize` and `eval localization`.
 #[derive(Debug, Args)]
@@ -139,30 +129,20 @@ pub struct EvalLocalizationArgs {
     seed: u64,
 }
 
-fn open_localizer(a: &SearchArgs) -> anyhow::Result<Localizer> {
-    let idx = PlaceIndex::load(&a.index)?;
-    let extractor = crate::features::load(&idx.meta.model.name, a.weights.as_deref()).map_err(crate::localize::LocalizeError::Feature)?;
-    let ef = a.ef.or(idx.meta.hnsw.as_ref().map(|h| h.params.ef_search)).unwrap_or(64);
-    let mut loc = Localizer::new(idx, extractor)?.with_k(a.k)?;
-    loc.mode = match a.search {
-        SearchKind::Auto => SearchMode::Auto,
-        SearchKind::Exact => SearchMode::Exact,
-        SearchKind::Scan8 => SearchMode::Scan8 { rescore: index::AUTO_RESCORE.max(4 * a.k) },
-        SearchKind::Hnsw => SearchMode::Hnsw { ef },
-    };
-    if !(a.radius > 0.0 && a.radius.is_finite()) {
-        return Err(super::BadInput(format!("--radius {}: expected a positive number of metres", a.radius)).into());
+impl SearchArgs {
+    fn open_options(&self, estimator: Estimator, refinement: Refinement) -> OpenOptions {
+        OpenOptions {
+            weights: self.weights.clone(),
+            k: self.k,
+            search: self.search,
+            ef: self.ef,
+            estimator,
+            consensus: ConsensusParams { radius_m: self.radius, yaw_tolerance: self.yaw_tolerance.to_radians() },
+            refinement,
+            database: self.database.clone(),
+            refine: crate::localize::refine::RefineParams { candidates: self.refine_candidates, ..Default::default() },
+        }
     }
-    if !(a.yaw_tolerance > 0.0 && a.yaw_tolerance <= 180.0) {
-        return Err(super::BadInput(format!("--yaw-tolerance {}: expected degrees in (0, 180]", a.yaw_tolerance)).into());
-    }
-    loc.consensus.radius_m = a.radius;
-    loc.consensus.yaw_tolerance = a.yaw_tolerance.to_radians();
-    Ok(loc)
-}
-
-fn refine_params(a: &SearchArgs) -> crate::localize::refine::RefineParams {
-    crate::localize::refine::RefineParams { candidates: a.refine_candidates, ..Default::default() }
 }
 
 pub fn run(c: IndexCmd) -> anyhow::Result<()> {
@@ -234,11 +214,8 @@ fn print_info(dir: &Path, m: &index::IndexMeta, verified: bool) {
 }
 
 pub fn run_localize(a: LocalizeArgs) -> anyhow::Result<()> {
-    let mut loc = open_localizer(&a.search)?;
-    if a.estimator == Estimator::Refine {
-        loc = loc.open_refiner(a.search.database.as_deref(), refine_params(&a.search))?;
-    }
-    loc.estimator = a.estimator;
+    let refinement = if a.estimator == Estimator::Refine { Refinement::Required } else { Refinement::Off };
+    let loc = Localizer::open(&a.search.index, &a.search.open_options(a.estimator, refinement))?;
     for chunk in a.images.chunks(8) {
         let imgs: Vec<image::RgbImage> = chunk.par_iter().map(|p| index::load_rgb(p)).collect::<Result<_, _>>()?;
         for (p, e) in chunk.iter().zip(loc.localize_images(&imgs)?) {
@@ -263,23 +240,14 @@ pub fn run_localize(a: LocalizeArgs) -> anyhow::Result<()> {
 }
 
 pub fn run_eval(a: EvalLocalizationArgs) -> anyhow::Result<()> {
-    let mut loc = open_localizer(&a.search)?;
-    if !a.no_refine {
-        let params = refine_params(&a.search);
-        match crate::localize::refine::Refiner::open(&loc.index, a.search.database.as_deref(), params) {
-            Ok(r) => loc = loc.with_refiner(r),
-            // An export without depth is still evaluated with the retrieval estimators.
-            Err(e @ crate::localize::refine::RefineError::NoDepth { .. }) => eprintln!("note: refine estimator skipped: {e}"),
-            Err(e) => return Err(crate::localize::LocalizeError::Refine(e).into()),
-        }
+    // An export without depth is still evaluated with the retrieval estimators.
+    let refinement = if a.no_refine { Refinement::Off } else { Refinement::IfDepth };
+    let loc = Localizer::open(&a.search.index, &a.search.open_options(Estimator::Consensus, refinement))?;
+    if let Some(why) = &loc.refine_unavailable {
+        eprintln!("note: refine estimator skipped: {why}");
     }
     let mut queries = PosedImageSet::load(&a.queries)?;
-    if a.sample > 0 && a.sample < queries.entries.len() {
-        use rand::seq::SliceRandom;
-        let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(a.seed);
-        queries.entries.shuffle(&mut rng);
-        queries.entries.truncate(a.sample);
-    }
+    crate::pipeline::sample_queries(&mut queries, a.sample, a.seed);
     let name = a.search.index.display().to_string();
     let rep = eval::evaluate(&loc, &name, &queries, a.batch, true)?;
     let md = rep.to_markdown();

@@ -160,6 +160,7 @@ fn classify(cause: &(dyn std::error::Error + 'static)) -> Option<bool> {
         .or_else(|| is::<crate::env::EnvError>(cause))
         .or_else(|| is::<crate::ignet::IgNetError>(cause))
         .or_else(|| is::<crate::eval::EvalError>(cause))
+        .or_else(|| is::<crate::pipeline::PipelineError>(cause))
         .or_else(|| is::<crate::util::ImageDecodeError>(cause))
         .or_else(|| is::<crate::server::viewer::ViewerError>(cause))
         .or_else(|| is::<crate::server::batcher::BatchError>(cause))

@@ -79,9 +79,8 @@ pub fn run(a: PlanArgs) -> anyhow::Result<()> {
     // Image places are localized first (same extractor, index and estimator as `vloc localize`).
     let localizer = match &a.index {
         Some(dir) if a.from_image.is_some() || a.to_image.is_some() => {
-            let index = crate::index::PlaceIndex::load(dir)?;
-            let extractor = crate::features::load(&index.meta.model.name, a.weights.as_deref())?;
-            Some(crate::localize::Localizer::new(index, extractor)?)
+            let opts = crate::localize::OpenOptions { weights: a.weights.clone(), refinement: crate::localize::Refinement::Off, ..Default::default() };
+            Some(crate::localize::Localizer::open(dir, &opts)?)
         }
         _ => None,
     };

@@ -7,6 +7,7 @@
 
 pub mod colmap;
 pub mod export;
+pub mod layout;
 
 use crate::geometry::Pose;
 use serde::Serialize;

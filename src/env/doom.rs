@@ -10,6 +10,7 @@
 //! (optional `"image": false` skips the render); answers are `{"ok":true,"x","y","z","yaw_deg",
 //! "blocked","image":"<base64 PNG 224x224>"}` or `{"ok":false,"error":"..."}`.
 
+use crate::dataset::layout;
 use super::{Env, EnvError, Step};
 use crate::geometry::{Action, Pose};
 use base64::Engine as _;
@@ -132,9 +133,9 @@ pub struct ExportOptions {
 impl Default for ExportOptions {
     fn default() -> Self {
         Self {
-            wad: "freedoom2".into(),
-            map: "MAP01".into(),
-            out: PathBuf::from("data/freedoom2-map01"),
+            wad: layout::DEFAULT_WAD.into(),
+            map: layout::DEFAULT_MAP.into(),
+            out: PathBuf::from(layout::DATA_DIR).join(layout::DEFAULT_SCENE),
             cell_m: 1.0,
             seed: 0,
             max_cells: 0,
@@ -144,7 +145,7 @@ impl Default for ExportOptions {
             loc_density: 1.0,
             trajectories: 200,
             positions: 2000,
-            static_maps: PathBuf::from("static-maps"),
+            static_maps: PathBuf::from(layout::STATIC_MAPS_DIR),
             name: None,
             force: false,
             progress: true,

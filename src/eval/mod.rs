@@ -54,6 +54,8 @@ pub enum EvalError {
     Localize(#[from] crate::localize::LocalizeError),
     #[error(transparent)]
     Features(#[from] crate::features::FeatureError),
+    #[error(transparent)]
+    Pipeline(#[from] crate::pipeline::PipelineError),
 }
 
 impl EvalError {
@@ -77,6 +79,7 @@ impl crate::util::Classify for EvalError {
             EvalError::Index(e) => C::is_bad_input(e),
             EvalError::Localize(e) => C::is_bad_input(e),
             EvalError::Features(e) => e.is_bad_input(),
+            EvalError::Pipeline(e) => e.is_bad_input(),
         }
     }
 }

@@ -10,8 +10,7 @@
 
 use super::EvalError;
 use crate::dataset::export::ExportDir;
-use crate::env::doom::ExportOptions;
-use crate::index::{BuildOptions, PlaceIndex};
+use crate::pipeline::{ensure_export, ExportRequest, Made};
 use std::path::{Path, PathBuf};
 
 /// Where the environment comes from.
@@ -40,40 +39,7 @@ impl std::str::FromStr for EnvSpec {
     }
 }
 
-/// The export settings that define a cached Freedoom export (the rest are the exporter's defaults).
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
-pub struct ExportSettings {
-    pub cell_m: f64,
-    pub loc_density: f64,
-    pub seed: u64,
-    /// 0 = the whole map.
-    pub max_cells: usize,
-}
-
-impl Default for ExportSettings {
-    fn default() -> Self {
-        let d = ExportOptions::default();
-        ExportSettings { cell_m: d.cell_m, loc_density: d.loc_density, seed: d.seed, max_cells: d.max_cells }
-    }
-}
-
-impl ExportSettings {
-    /// A short stable key of the settings (cache directory names).
-    pub fn key(&self) -> String {
-        let json = serde_json::to_vec(self).expect("settings serialise");
-        crate::util::sha256_bytes(&json)[..12].to_string()
-    }
-
-    /// Does an existing export carry these settings?
-    fn matches(&self, e: &ExportDir) -> bool {
-        let opt = |k: &str| e.meta.options.get(k).and_then(|v| v.as_f64());
-        (e.meta.cell_m - self.cell_m).abs() < 1e-9
-            && e.meta.seed == self.seed
-            && opt("loc_density").is_some_and(|v| (v - self.loc_density).abs() < 1e-9)
-            && opt("max_cells").is_some_and(|v| v as usize == self.max_cells)
-            && e.has_grid_images()
-    }
-}
+pub use crate::pipeline::ExportSettings;
 
 #[derive(Debug, Clone)]
 pub struct PrepareOptions {
@@ -94,9 +60,9 @@ pub struct PrepareOptions {
 impl Default for PrepareOptions {
     fn default() -> Self {
         PrepareOptions {
-            data_dir: "data".into(),
-            index_dir: "index".into(),
-            static_maps: "static-maps".into(),
+            data_dir: crate::pipeline::DATA_DIR.into(),
+            index_dir: crate::pipeline::INDEX_DIR.into(),
+            static_maps: crate::pipeline::STATIC_MAPS_DIR.into(),
             export: ExportSettings::default(),
             model: crate::features::DEFAULT_MODEL.into(),
             index: None,
@@ -124,7 +90,7 @@ pub fn prepare(spec: &EnvSpec, o: &PrepareOptions) -> Result<PreparedEnv, EvalEr
     let mut notes = Vec::new();
     let (export_dir, index_dir, spec_s) = match spec {
         EnvSpec::Doom { wad, map } => {
-            let name = format!("{wad}-{map}").to_lowercase().replace(['/', '\\', '.'], "_");
+            let name = crate::pipeline::scene_name(wad, map);
             let default_dir = o.data_dir.join(&name);
             let keyed = o.data_dir.join("cache").join(format!("{name}-{}", o.export.key()));
             let usable = |d: &Path| ExportDir::open(d).ok().filter(|e| o.export.matches(e)).is_some();
@@ -138,25 +104,10 @@ pub fn prepare(spec: &EnvSpec, o: &PrepareOptions) -> Result<PreparedEnv, EvalEr
                 // overwrite it, use the keyed cache directory.
                 (keyed.clone(), keyed.join("index"), keyed.join("static-maps"))
             };
-            if usable(&dir) {
-                notes.push(format!("reusing the export {}", dir.display()));
-            } else {
-                let eo = ExportOptions {
-                    wad: wad.clone(),
-                    map: map.clone(),
-                    out: dir.clone(),
-                    cell_m: o.export.cell_m,
-                    seed: o.export.seed,
-                    max_cells: o.export.max_cells,
-                    loc_density: o.export.loc_density,
-                    static_maps: maps,
-                    force: true,
-                    progress: o.progress,
-                    ..ExportOptions::default()
-                };
-                let t = std::time::Instant::now();
-                crate::env::doom::export(&eo).map_err(EvalError::Env)?;
-                notes.push(format!("exported {wad} {map} into {} in {:.0} s", dir.display(), t.elapsed().as_secs_f64()));
+            let req = ExportRequest { wad: wad.clone(), map: map.clone(), out: dir.clone(), settings: o.export.clone(), static_maps: maps, force: false, progress: o.progress };
+            match ensure_export(&req)?.1 {
+                Made::Reused => notes.push(format!("reusing the export {}", dir.display())),
+                Made::Built { seconds } => notes.push(format!("exported {wad} {map} into {} in {seconds:.0} s", dir.display())),
             }
             (dir, index, format!("doom:{wad}:{map}"))
         }
@@ -182,8 +133,7 @@ pub fn prepare(spec: &EnvSpec, o: &PrepareOptions) -> Result<PreparedEnv, EvalEr
     Ok(PreparedEnv { spec: spec_s, export_dir, index, scene_id, notes })
 }
 
-/// Reuse the index at `dir` when it was built from this export's `loc/` with `model`, else build
-/// and save it (a user-given index is never overwritten: a mismatch is an error).
+/// The index of this export's `loc/` at `dir`, reused or built (see [`crate::pipeline::ensure_index`]).
 pub fn ensure_index(export: &ExportDir, dir: &Path, model: &str, user: bool, progress: bool, notes: &mut Vec<String>) -> Result<(), EvalError> {
     let set = export.loc_set().map_err(|e| EvalError::BadEnv(format!("{}: {e}", export.root.display())))?;
     ensure_index_of(&set, dir, model, user, progress, notes)
@@ -191,34 +141,7 @@ pub fn ensure_index(export: &ExportDir, dir: &Path, model: &str, user: bool, pro
 
 /// `ensure_index` for any posed-image set (e.g. the export's offline database).
 pub fn ensure_index_of(set: &crate::dataset::PosedImageSet, dir: &Path, model: &str, user: bool, progress: bool, notes: &mut Vec<String>) -> Result<(), EvalError> {
-    let want = crate::index::dataset_info(set)?;
-    let extractor = crate::features::load(model, None)?;
-    match PlaceIndex::load(dir) {
-        Ok(idx) => {
-            let same_data = idx.meta.dataset.as_ref().is_some_and(|d| d.poses_sha256 == want.poses_sha256);
-            match (idx.check_model(extractor.as_ref()), same_data) {
-                (Ok(()), true) => {
-                    notes.push(format!("reusing the index {} ({} images)", dir.display(), idx.len()));
-                    return Ok(());
-                }
-                (Err(e), _) if user => return Err(EvalError::BadEnv(format!("--index {}: {e}", dir.display()))),
-                (_, false) if user => {
-                    return Err(EvalError::BadEnv(format!(
-                        "--index {}: built from another database than {} (poses.csv sha256 differs)",
-                        dir.display(),
-                        set.root.display()
-                    )))
-                }
-                _ => notes.push(format!("the index {} is stale (other model or database): rebuilding", dir.display())),
-            }
-        }
-        Err(e) if user => return Err(EvalError::BadEnv(format!("--index {}: {e}", dir.display()))),
-        Err(_) => {}
-    }
-    let t = std::time::Instant::now();
-    let mut idx = crate::index::build_from_set(&set, extractor.as_ref(), &BuildOptions { progress, ..BuildOptions::default() })?;
-    idx.save(dir, true)?;
-    notes.push(format!("indexed {} images of {} into {} in {:.0} s", idx.len(), set.root.display(), dir.display(), t.elapsed().as_secs_f64()));
+    notes.push(crate::pipeline::ensure_index(set, dir, model, user, false, progress)?.2);
     Ok(())
 }
 
@@ -237,15 +160,5 @@ mod tests {
             let e = bad.parse::<EnvSpec>().unwrap_err().to_string();
             assert!(e.contains("expected doom:WAD:MAP"), "{bad}: {e}");
         }
-    }
-
-    #[test]
-    fn settings_keys_are_stable_and_distinct() {
-        let a = ExportSettings::default();
-        let mut b = a.clone();
-        b.loc_density = 4.0;
-        assert_eq!(a.key(), ExportSettings::default().key());
-        assert_ne!(a.key(), b.key());
-        assert_eq!(a.key().len(), 12);
     }
 }

@@ -211,6 +211,44 @@ pub enum SearchMode {
     Hnsw { ef: usize },
 }
 
+/// How many 8-bit-scan candidates are re-scored in f32 for `k` matches: [`AUTO_RESCORE`], at least 4k.
+pub fn scan8_rescore(k: usize) -> usize {
+    AUTO_RESCORE.max(4 * k)
+}
+
+impl SearchMode {
+    /// The 8-bit scan for `k` matches (see [`scan8_rescore`]).
+    pub fn scan8(k: usize) -> SearchMode {
+        SearchMode::Scan8 { rescore: scan8_rescore(k) }
+    }
+}
+
+/// The search a user picks (CLI `--search`, server settings); [`SearchKind::mode`] makes it a
+/// [`SearchMode`] for a given k and index.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum SearchKind {
+    /// 8-bit scan + f32 re-scoring below 8192 entries or without a graph, HNSW above.
+    #[default]
+    Auto,
+    /// f32 scan of every descriptor.
+    Exact,
+    /// 8-bit scan of every descriptor, the best 64 (at least 4k) re-scored in f32.
+    Scan8,
+    Hnsw,
+}
+
+impl SearchKind {
+    /// `ef`: the HNSW candidate list size (default: the index's `ef_search`, else 64).
+    pub fn mode(self, k: usize, ef: Option<usize>, index: &PlaceIndex) -> SearchMode {
+        match self {
+            SearchKind::Auto => SearchMode::Auto,
+            SearchKind::Exact => SearchMode::Exact,
+            SearchKind::Scan8 => SearchMode::scan8(k),
+            SearchKind::Hnsw => SearchMode::Hnsw { ef: ef.or(index.meta.hnsw.as_ref().map(|h| h.params.ef_search)).unwrap_or(64) },
+        }
+    }
+}
+
 /// One search result: the database row and its cosine similarity with the query.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Hit {
@@ -387,7 +425,7 @@ impl PlaceIndex {
     pub fn search_normalized(&self, q: &[f32], k: usize, mode: SearchMode) -> Vec<Hit> {
         let mode = match (mode, &self.graph) {
             (SearchMode::Auto, Some(g)) if self.len() > AUTO_EXACT_MAX => SearchMode::Hnsw { ef: g.params.ef_search },
-            (SearchMode::Auto, _) => SearchMode::Scan8 { rescore: AUTO_RESCORE.max(4 * k) },
+            (SearchMode::Auto, _) => SearchMode::scan8(k),
             (SearchMode::Hnsw { .. }, None) => SearchMode::Exact,
             (m, _) => m,
         };

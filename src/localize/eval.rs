@@ -290,7 +290,7 @@ pub fn evaluate(loc: &Localizer, index_name: &str, queries: &PosedImageSet, batc
         pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
     }
     let ann_ef = loc.index.meta.hnsw.as_ref().map(|h| h.params.ef_search);
-    let scan8_rescore = loc.index.auto_scans().then(|| crate::index::AUTO_RESCORE.max(4 * loc.k));
+    let scan8_rescore = loc.index.auto_scans().then(|| crate::index::scan8_rescore(loc.k));
     let mut results: Vec<Result<QueryResult, String>> = Vec::with_capacity(queries.entries.len());
     for chunk in queries.entries.chunks(batch) {
         let decoded: Vec<Result<image::RgbImage, String>> =

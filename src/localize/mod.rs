@@ -228,6 +228,69 @@ pub fn refine_or_prior(r: &refine::Refiner, image: &RgbImage, matches: &[Match])
     })
 }
 
+/// Whether [`Localizer::open`] attaches the refine estimator (it needs the database's depth).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Refinement {
+    /// Attach it when the database has depth; without depth (or without a readable database)
+    /// only the chosen estimator being `refine` is an error (the reason is kept in
+    /// [`Localizer::refine_unavailable`]).
+    #[default]
+    IfDepth,
+    /// Always attach it: a database without depth is an error naming the fix.
+    Required,
+    /// Never (retrieval estimators only; nothing of the database is read).
+    Off,
+}
+
+/// Everything that makes a localizer out of an index directory: the one way the CLI, the
+/// service, the evaluations and the agents open one.
+#[derive(Debug, Clone)]
+pub struct OpenOptions {
+    /// Weights file of the index's model (default: its manifest entry; checked by sha256).
+    pub weights: Option<std::path::PathBuf>,
+    /// Matches retrieved per query.
+    pub k: usize,
+    pub search: crate::index::SearchKind,
+    /// HNSW candidate list size (default: the index's `ef_search`).
+    pub ef: Option<usize>,
+    pub estimator: Estimator,
+    pub consensus: ConsensusParams,
+    pub refinement: Refinement,
+    /// The database with depth (default: the directory the index records it was built from).
+    pub database: Option<std::path::PathBuf>,
+    pub refine: refine::RefineParams,
+}
+
+impl Default for OpenOptions {
+    fn default() -> Self {
+        OpenOptions {
+            weights: None,
+            k: 10,
+            search: crate::index::SearchKind::Auto,
+            ef: None,
+            estimator: Estimator::Consensus,
+            consensus: ConsensusParams::default(),
+            refinement: Refinement::IfDepth,
+            database: None,
+            refine: refine::RefineParams::default(),
+        }
+    }
+}
+
+impl OpenOptions {
+    fn validate(&self) -> Result<(), LocalizeError> {
+        let bad = |name: &str, value: f64, expected: &str| LocalizeError::Param { name: name.into(), value: value.to_string(), expected: expected.into() };
+        let c = &self.consensus;
+        if !(c.radius_m > 0.0 && c.radius_m.is_finite()) {
+            return Err(bad("radius", c.radius_m, "a positive number of metres"));
+        }
+        if !(c.yaw_tolerance > 0.0 && c.yaw_tolerance <= std::f64::consts::PI) {
+            return Err(bad("yaw_tolerance", c.yaw_tolerance.to_degrees(), "degrees in (0, 180]"));
+        }
+        Ok(())
+    }
+}
+
 /// A place index plus the extractor that made it.
 pub struct Localizer {
     pub index: PlaceIndex,
@@ -238,6 +301,8 @@ pub struct Localizer {
     pub mode: SearchMode,
     /// Present when the database has depth (see [`Localizer::with_refiner`]).
     pub refiner: Option<refine::Refiner>,
+    /// Why [`Localizer::open`] attached no refiner, when it tried.
+    pub refine_unavailable: Option<String>,
 }
 
 impl Localizer {
@@ -248,7 +313,47 @@ impl Localizer {
             // Encode now rather than on the first query (a server's first request).
             index.scan8_codes();
         }
-        Ok(Self { index, extractor, k: 10, estimator: Estimator::Consensus, consensus: ConsensusParams::default(), mode: SearchMode::Auto, refiner: None })
+        Ok(Self {
+            index,
+            extractor,
+            k: 10,
+            estimator: Estimator::Consensus,
+            consensus: ConsensusParams::default(),
+            mode: SearchMode::Auto,
+            refiner: None,
+            refine_unavailable: None,
+        })
+    }
+
+    /// Open the index at `dir` with its model's extractor, configured by `o`.
+    pub fn open(dir: &std::path::Path, o: &OpenOptions) -> Result<Self, LocalizeError> {
+        let index = PlaceIndex::load(dir)?;
+        let extractor = crate::features::load(&index.meta.model.name, o.weights.as_deref())?;
+        Self::from_parts(index, extractor, o)
+    }
+
+    /// [`Localizer::open`] for an index and extractor already in memory.
+    pub fn from_parts(index: PlaceIndex, extractor: Box<dyn FeatureExtractor>, o: &OpenOptions) -> Result<Self, LocalizeError> {
+        o.validate()?;
+        let mut loc = Self::new(index, extractor)?.with_k(o.k)?;
+        loc.mode = o.search.mode(o.k, o.ef, &loc.index);
+        loc.consensus = o.consensus;
+        loc.estimator = o.estimator;
+        match o.refinement {
+            Refinement::Off => {}
+            Refinement::Required => loc = loc.open_refiner(o.database.as_deref(), o.refine.clone())?,
+            Refinement::IfDepth => match refine::Refiner::open(&loc.index, o.database.as_deref(), o.refine.clone()) {
+                Ok(r) => loc = loc.with_refiner(r),
+                Err(e) if o.estimator == Estimator::Refine => return Err(e.into()),
+                // No depth, or no database beside the index (e.g. an index copied alone): the
+                // retrieval estimators still work. A database that is there but broken is an error.
+                Err(e @ (refine::RefineError::NoDepth { .. } | refine::RefineError::NoDatabase | refine::RefineError::Read { .. })) => {
+                    loc.refine_unavailable = Some(e.to_string())
+                }
+                Err(e) => return Err(e.into()),
+            },
+        }
+        Ok(loc)
     }
 
     pub fn with_k(mut self, k: usize) -> Result<Self, LocalizeError> {

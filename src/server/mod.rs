@@ -91,8 +91,7 @@ impl Default for ServeConfig {
 }
 
 /// What the README's first command builds for the embedded default map (freedoom2 MAP01).
-pub const DEFAULT_INDEX: &str = "index/freedoom2-map01";
-pub const DEFAULT_MAP: &str = "static-maps/freedoom2-map01/map.yaml";
+pub use crate::dataset::layout::{DEFAULT_INDEX, DEFAULT_STATIC_MAP as DEFAULT_MAP};
 
 /// Shared state of all handlers.
 pub struct AppState {
@@ -127,18 +126,14 @@ pub fn metrics_handle() -> metrics_exporter_prometheus::PrometheusHandle {
 impl AppState {
     /// Load the index, its extractor and the map's graph (the slow part of start-up).
     pub fn load(cfg: ServeConfig) -> anyhow::Result<Arc<Self>> {
-        let index = crate::index::PlaceIndex::load(&cfg.index)
-            .with_context(|| format!("loading the place index {} (build it with `vloc index build`, or run the README's first command)", cfg.index.display()))?;
-        let extractor = crate::features::load(&index.meta.model.name, cfg.weights.as_deref())?;
-        let mut localizer = Localizer::new(index, extractor)?.with_k(cfg.k)?;
-        // `?estimator=refine` needs the database depth: attach the refiner when the index's
+        // `?estimator=refine` needs the database depth: the refiner is attached when the index's
         // database has it (an older export only loses that estimator, unless it is the default).
-        match crate::localize::refine::Refiner::open(&localizer.index, None, Default::default()) {
-            Ok(r) => localizer = localizer.with_refiner(r),
-            Err(e) if cfg.estimator == Estimator::Refine => return Err(crate::localize::LocalizeError::Refine(e).into()),
-            Err(e) => tracing::info!("estimator refine unavailable: {e}"),
+        let opts = crate::localize::OpenOptions { weights: cfg.weights.clone(), k: cfg.k, estimator: cfg.estimator, ..Default::default() };
+        let localizer = Localizer::open(&cfg.index, &opts)
+            .with_context(|| format!("loading the place index {} (build it with `vloc index build`, or run the README's first command)", cfg.index.display()))?;
+        if let Some(why) = &localizer.refine_unavailable {
+            tracing::info!("estimator refine unavailable: {why}");
         }
-        localizer.estimator = cfg.estimator;
         let graph = match &cfg.map {
             Some(yaml) => {
                 let map = crate::map::StaticMap::load(yaml)

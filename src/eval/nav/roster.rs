@@ -109,13 +109,10 @@ impl<'a> AgentContext<'a> {
                 d
             }
         };
-        let index = crate::index::PlaceIndex::load(&dir)?;
-        let extractor = crate::features::load(&self.model, None)?;
-        let mut loc = Localizer::new(index, extractor)?;
         // The refine estimator needs the database's depth; without it, agents asking for it are refused.
-        match crate::localize::refine::Refiner::open(&loc.index, None, crate::localize::refine::RefineParams::default()) {
-            Ok(r) => loc = loc.with_refiner(r),
-            Err(e) => self.notes.push(format!("{name} database: no refine estimator ({e})")),
+        let loc = Localizer::open(&dir, &crate::localize::OpenOptions::default())?;
+        if let Some(why) = &loc.refine_unavailable {
+            self.notes.push(format!("{name} database: no refine estimator ({why})"));
         }
         let l = Arc::new(MemoSource::new(loc));
         self.localizers.insert(name, l.clone());
