@@ -18,6 +18,7 @@ pub mod localize;
 pub mod map;
 pub mod pipeline;
 pub mod plan;
+pub mod plot;
 pub mod server;
 pub mod util;
 

@@ -61,7 +61,7 @@ mod tests {
         assert_eq!(median_timing(&t), Timing { wall_ms: 2.0, cpu_ms: 2.0 });
         assert_eq!(t[2].per(4), Timing { wall_ms: 0.5, cpu_ms: 2.25 });
         let l = Latency::of(&[4.0, 1.0, 3.0, 2.0, 10.0]);
-        assert_eq!((l.p50_ms, l.p90_ms), (3.0, 7.6));
+        assert!(l.p50_ms == 3.0 && (l.p90_ms - 7.6).abs() < 1e-12, "{l:?}");
         let ((), t) = timed(|| std::thread::sleep(std::time::Duration::from_millis(2)));
         assert!(t.wall_ms >= 2.0 && t.cpu_ms < t.wall_ms, "{t:?}");
     }

@@ -4,7 +4,7 @@
 //! sec. 4), and their aggregation per agent and difficulty bin. `episodes`: habitat-style episode
 //! sets, saved once and replayed by every agent. `prepare`: the `--env` artifacts (export,
 //! index), built on first use. `nav`: the comparison run (every agent on the same episodes in
-//! `GridEnv`). `report` / `plots`: results.md, episodes.jsonl, summary.json and PNG plots.
+//! `GridEnv`). `summary`: the per-agent figures; `report` / `plots`: results.md, episodes.jsonl, summary.json and PNG plots.
 //! `stats`: the intervals beside every rate and the paired tests; `compare`: paired comparisons
 //! of two agents on the same episodes (of a run, or read back from a report's episodes.jsonl).
 
@@ -17,6 +17,7 @@ pub mod prepare;
 pub mod provenance;
 pub mod report;
 pub mod stats;
+pub mod summary;
 
 #[derive(Debug, thiserror::Error)]
 pub enum EvalError {

@@ -1,59 +1,28 @@
 //! PNG plots of a comparison run (plotters, bitmap backend, PNG encoded with the `image` crate):
 //! per agent its trajectories over the export's static map (start, goal, path, re-plan points),
 //! and a bar chart of SR and SPL per difficulty bin for every agent with 95 % interval whiskers.
-//!
-//! Text needs a TrueType font: `VLOC_FONT`, else /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf
-//! (Debian's fonts-dejavu-core), loaded once at run time.
+//! Drawn through `crate::plot` (the font, PNG encoding, atomic writes).
 
 use super::episodes::Difficulty;
 use super::nav::{NavRun, Protocol};
-use super::report::{file_stem, AgentSummary};
+use super::summary::{file_stem, AgentSummary};
 use super::stats::Interval;
 use super::EvalError;
 use crate::map::StaticMap;
 use plotters::prelude::*;
-use std::path::{Path, PathBuf};
-use std::sync::OnceLock;
+use std::path::Path;
 
-pub const DEFAULT_FONT: &str = "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf";
-
-/// Register the plot font once (plotters' ab_glyph backend keeps `'static` font bytes). Every
-/// PNG plot of vloc (evaluation reports, IG-Net loss curves) goes through this.
-pub fn ensure_font() -> Result<(), EvalError> {
-    static FONT: OnceLock<Result<(), String>> = OnceLock::new();
-    FONT.get_or_init(|| {
-        let path = std::env::var_os("VLOC_FONT").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(DEFAULT_FONT));
-        let bytes = std::fs::read(&path).map_err(|e| {
-            format!("cannot read the plot font {}: {e} (install fonts-dejavu-core, or set VLOC_FONT to a .ttf file)", path.display())
-        })?;
-        let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
-        plotters::style::register_font("sans-serif", FontStyle::Normal, bytes)
-            .map_err(|_| format!("{}: not a TrueType/OpenType font", path.display()))
-    })
-    .clone()
-    .map_err(|message| EvalError::Plot { path: "font".into(), message })
+fn plot_err(e: crate::plot::PlotError) -> EvalError {
+    EvalError::Plot { path: e.path, message: e.message }
 }
 
-fn plot_err(path: &Path, e: impl std::fmt::Display) -> EvalError {
-    EvalError::Plot { path: path.display().to_string(), message: e.to_string() }
-}
-
-/// Draw into an RGB buffer with `f`, then encode it as PNG at `path`.
-fn render(path: &Path, (w, h): (u32, u32), f: impl FnOnce(DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>) -> Result<(), String>) -> Result<(), EvalError> {
-    let mut buf = vec![255u8; (w * h * 3) as usize];
-    {
-        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| plot_err(path, e))?;
-        f(root.clone()).map_err(|e| plot_err(path, e))?;
-        root.present().map_err(|e| plot_err(path, e))?;
-    }
-    let img = image::RgbImage::from_raw(w, h, buf).expect("buffer size matches");
-    img.save_with_format(path, image::ImageFormat::Png).map_err(|e| plot_err(path, e))
+/// Draw into an RGB buffer with `f`, then encode it as PNG at `path` (see [`crate::plot`]).
+fn render(path: &Path, size: (u32, u32), f: impl FnOnce(DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>) -> Result<(), String>) -> Result<(), EvalError> {
+    crate::plot::render_png(path, size, f).map_err(plot_err)
 }
 
 /// Every plot of the run into `dir`.
 pub fn write_all(run: &NavRun, sums: &[AgentSummary], dir: &Path) -> Result<(), EvalError> {
-    ensure_font()?;
     let yaml = Path::new(&run.export_dir).join("static-map").join("map.yaml");
     let map = StaticMap::load(&yaml)?;
     for agent in &run.agents {

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 pub const LOSSES_HEADER: &str = "epoch,total,action,relative,absolute,distance,local_path,global_path";
 const TERMS: [&str; 7] = ["total", "action", "relative", "absolute", "distance", "local_path", "global_path"];
 /// The font the plot's text is drawn with (read at run time: Debian's `fonts-dejavu-core`).
-pub use crate::eval::plots::DEFAULT_FONT as FONT;
+pub use crate::plot::DEFAULT_FONT as FONT;
 
 /// `<stem>.losses.csv` and `<stem>.losses.png` beside the checkpoint `<dir>/<stem>.safetensors`.
 pub fn loss_paths(checkpoint: &Path) -> (PathBuf, PathBuf) {
@@ -38,21 +38,12 @@ pub fn write_losses_csv(path: &Path, history: &[[f64; 7]]) -> Result<(), IgNetEr
         .map_err(|e| IgNetError::Checkpoint { path: path.display().to_string(), message: format!("cannot write: {e}") })
 }
 
-fn register_font() -> Result<(), String> {
-    crate::eval::plots::ensure_font().map_err(|e| e.to_string())
-}
-
 /// Draw the loss curves (log y; non-positive values, e.g. terms an ablation does not train on
 /// position-only epochs, are clamped to the plot's floor) and write the PNG atomically.
 pub fn plot_losses(path: &Path, history: &[[f64; 7]], title: &str) -> Result<(), IgNetError> {
     use plotters::prelude::*;
     let bad = |message: String| IgNetError::Checkpoint { path: path.display().to_string(), message };
-    register_font().map_err(bad)?;
-    let (w, h) = (1000u32, 620u32);
-    let mut buf = vec![255u8; (w * h * 3) as usize];
-    {
-        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| bad(e.to_string()))?;
+    crate::plot::render_png(path, (1000, 620), |root| {
         let positive = history.iter().flatten().copied().filter(|v| v.is_finite() && *v > 0.0);
         let lo = positive.clone().fold(f64::INFINITY, f64::min);
         let hi = positive.fold(0.0, f64::max);
@@ -64,21 +55,21 @@ pub fn plot_losses(path: &Path, history: &[[f64; 7]], title: &str) -> Result<(),
             .x_label_area_size(40)
             .y_label_area_size(70)
             .build_cartesian_2d(1f64..epochs, (lo..hi).log_scale())
-            .map_err(|e| bad(e.to_string()))?;
+            .map_err(|e| e.to_string())?;
         chart
             .configure_mesh()
             .x_desc("epoch")
             .y_desc("mean loss per epoch")
             .label_style(("sans-serif", 14))
             .draw()
-            .map_err(|e| bad(e.to_string()))?;
+            .map_err(|e| e.to_string())?;
         for (k, name) in TERMS.iter().enumerate() {
             let color = Palette99::pick(k).to_rgba();
             let pts: Vec<(f64, f64)> = history.iter().enumerate().map(|(e, r)| ((e + 1) as f64, r[k].max(lo))).collect();
             let style = if k == 0 { color.stroke_width(3) } else { color.stroke_width(2) };
             chart
                 .draw_series(LineSeries::new(pts, style))
-                .map_err(|e| bad(e.to_string()))?
+                .map_err(|e| e.to_string())?
                 .label(*name)
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(3)));
         }
@@ -89,13 +80,10 @@ pub fn plot_losses(path: &Path, history: &[[f64; 7]], title: &str) -> Result<(),
             .label_font(("sans-serif", 14))
             .position(SeriesLabelPosition::UpperRight)
             .draw()
-            .map_err(|e| bad(e.to_string()))?;
-        root.present().map_err(|e| bad(e.to_string()))?;
-    }
-    let img = image::RgbImage::from_raw(w, h, buf).ok_or_else(|| bad("plot buffer size".into()))?;
-    let mut png = std::io::Cursor::new(Vec::new());
-    img.write_to(&mut png, image::ImageFormat::Png).map_err(|e| bad(e.to_string()))?;
-    crate::util::write_atomic(path, png.get_ref()).map_err(|e| bad(format!("cannot write: {e}")))
+            .map_err(|e| e.to_string())?;
+        Ok(())
+    })
+    .map_err(|e| bad(e.message))
 }
 
 #[cfg(test)]
