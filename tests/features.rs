@@ -182,7 +182,7 @@ fn lite0_batched_and_single_embeddings_agree_and_are_unit() {
     let x = features::preprocess_for("efficientnet-lite0").unwrap().tensor(&imgs[..1], &Device::Cpu).unwrap();
     let m = efficientnet_lite0::EfficientNetLite::new(vb(&w), efficientnet_lite0::Config::lite0()).unwrap();
     let raw: Vec<f32> = m.forward(&x).unwrap().flatten_all().unwrap().to_vec1().unwrap();
-    let raw = features::layers::l2_normalise(raw);
+    let raw = features::kernels::layers::l2_normalise(raw);
     let diff = raw.iter().zip(&batch[0]).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
     assert!(diff < 1e-6, "embed vs preprocess+forward: {diff}");
 }

@@ -63,9 +63,6 @@ impl LoadRow {
     pub fn rss_end(&self) -> f64 {
         self.rss_mib.last().copied().unwrap_or(f64::NAN)
     }
-    pub fn rss_max(&self) -> f64 {
-        self.rss_mib.iter().copied().fold(f64::NAN, f64::max)
-    }
 }
 
 /// The bare extractor (no HTTP, no queue) on the bench's images.

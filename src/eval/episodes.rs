@@ -28,11 +28,6 @@ impl Difficulty {
     /// The paper's bin edges in metres: easy (15, 40), medium (40, 80), hard (80, inf).
     pub const PAPER_EDGES_M: [f64; 3] = [15.0, 40.0, 80.0];
 
-    /// Open distance interval (metres) of the bin.
-    pub fn range_m(self) -> (f64, f64) {
-        self.range_in(Self::PAPER_EDGES_M)
-    }
-
     /// Open distance interval of the bin with other edges `[easy_lo, medium_lo, hard_lo]`
     /// (small test maps cannot hold 80 m pairs; the paper's edges are the default).
     pub fn range_in(self, edges: [f64; 3]) -> (f64, f64) {

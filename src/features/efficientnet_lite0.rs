@@ -7,8 +7,8 @@
 //! BatchNorm (eps 1e-3), which is folded into the convolution at load. The descriptor is the
 //! global-average-pooled 1280-d output of the head; `_fc` gives the 1000 ImageNet logits.
 
-use super::layers::{fold_bn, Act};
-use super::nhwc::{for_items, mean_rows, with_f32, AlignedBuf, Depthwise, Pointwise, SendPtr, Stem};
+use super::kernels::layers::{fold_bn, Act};
+use super::kernels::{for_items, mean_rows, with_f32, AlignedBuf, Depthwise, Pointwise, SendPtr, Stem};
 use super::profile;
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};

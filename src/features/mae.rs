@@ -7,13 +7,13 @@
 //! At inference there is no random masking: every patch is kept (the order of kept patches does not
 //! matter for either pooling). The fixed sin-cos `position_embeddings` (1, 1 + patches, hidden) are
 //! read from the checkpoint, or computed as MAE defines them when a checkpoint leaves them out. Pre-LN blocks, exact (erf) GELU, LayerNorm eps 1e-12 as in the HF config.
-//! The encoder layers run on the fused kernels of [`super::fused`] (one qkv gemm, strided
+//! The encoder layers run on the fused kernels of [`super::kernels::fused`] (one qkv gemm, strided
 //! attention without head copies, bias/GELU/residual fused into the gemms).
 
 use rayon::prelude::*;
 use super::profile;
 use candle_core::{Module, Result, Tensor, D};
-use super::fused::{LayerNorm, LinAct, Linear, VitBlock, VitScratch};
+use super::kernels::fused::{LayerNorm, LinAct, Linear, VitBlock, VitScratch};
 use candle_nn::{layer_norm, LayerNormConfig, VarBuilder};
 
 /// Which token(s) make the descriptor.
@@ -176,7 +176,7 @@ impl MaeEncoder {
         let g = h / p;
         let (np, k) = (g * g, 3 * p * p);
         let mut cols = vec![0f32; n * np * k];
-        super::nhwc::with_f32(x, |data| {
+        super::kernels::with_f32(x, |data| {
             for (b, img) in data.chunks_exact(3 * h * w).enumerate() {
                 for m in 0..np {
                     let (py, px) = (m / g, m % g);
@@ -212,7 +212,7 @@ impl MaeEncoder {
         // group's layers single-threaded (see `fused::serial`); other batches (1 image, or 3 on
         // 2 threads) share every kernel across the pool, which keeps all threads busy.
         if let Some(per) = super::images_per_thread(n) {
-            buf.par_chunks_mut(per * nt * d).for_each(|g| super::fused::serial(|| run(g, per)));
+            buf.par_chunks_mut(per * nt * d).for_each(|g| super::kernels::fused::serial(|| run(g, per)));
         } else {
             run(&mut buf, n);
         }

@@ -14,14 +14,11 @@ use serde::Deserialize;
 use std::path::{Path, PathBuf};
 
 pub mod efficientnet_lite0;
-pub mod fused;
-pub mod layers;
+pub mod kernels;
 pub mod mae;
-pub mod nhwc;
 pub mod preprocess;
 pub mod profile;
 pub mod vgg16;
-pub mod winograd;
 
 /// Reusable scratch buffers for concurrent forward passes (one set per pass in flight): a fresh
 /// set of activation buffers per pass cost page faults and zeroing comparable to a small layer.
@@ -335,7 +332,7 @@ impl FeatureExtractor for CandleExtractor {
         let mut out = Vec::with_capacity(images.len());
         for chunk in images.chunks(self.batch) {
             let x = self.preprocess.tensor(chunk, &self.device)?;
-            out.extend(layers::l2_rows(&self.forward(&x)?)?);
+            out.extend(kernels::layers::l2_rows(&self.forward(&x)?)?);
         }
         Ok(out)
     }

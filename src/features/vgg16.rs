@@ -8,9 +8,9 @@
 //!   i.e. classifier.0 reshaped in the same C,H,W order as torchvision's flatten), `pre_logits.fc2`
 //!   (1x1 conv), `head.fc` (unused).
 
-use super::layers::{Act, Dense};
+use super::kernels::layers::{Act, Dense};
 use super::profile;
-use super::winograd::{self, Conv3x3};
+use super::kernels::winograd::{self, Conv3x3};
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 

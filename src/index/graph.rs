@@ -220,14 +220,6 @@ impl HnswGraph {
         }
     }
 
-    /// Stored bytes per vector inside the graph.
-    pub fn vector_bytes(&self, dim: usize) -> usize {
-        match self.store {
-            Store::F32(_) => dim * 4,
-            Store::Sq8 { .. } => dim,
-        }
-    }
-
     /// Hnsw file names for a basename (graph, data).
     pub fn file_names(basename: &str) -> (String, String) {
         (format!("{basename}.hnsw.graph"), format!("{basename}.hnsw.data"))

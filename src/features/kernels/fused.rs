@@ -8,26 +8,12 @@
 //! element, the heads split/merge two copies, and softmax and the residual adds one pass each;
 //! together 19 % of the ViT-B/16 forward pass (profile in models/README.md).
 
+use super::{avx512, SendPtr};
 use rayon::prelude::*;
 
-use super::profile;
+use crate::features::profile;
 
-#[derive(Clone, Copy)]
-struct SendPtr(*mut f32);
-// SAFETY: only used to give rayon workers disjoint regions of one buffer.
-unsafe impl Send for SendPtr {}
-unsafe impl Sync for SendPtr {}
 
-fn avx512() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512vl") && is_x86_feature_detected!("fma")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
 
 thread_local! {
     /// Set while this thread runs its own share of a batch (see [`serial`]): every kernel here

@@ -2,7 +2,7 @@
 //! the streaming fully connected layer, and descriptor post-processing. (Lite0's convolutions
 //! are in `nhwc`.)
 
-use candle_core::{DType, Result, Tensor, D};
+use candle_core::{DType, Result, Tensor};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
@@ -165,11 +165,6 @@ pub fn l2_normalise(mut v: Vec<f32>) -> Vec<f32> {
         v.iter_mut().for_each(|x| *x *= inv);
     }
     v
-}
-
-/// Global average pool over the spatial dims: `(n, c, h, w) -> (n, c)`.
-pub fn global_avg_pool(x: &Tensor) -> Result<Tensor> {
-    x.flatten_from(2)?.mean(D::Minus1)
 }
 
 #[cfg(test)]

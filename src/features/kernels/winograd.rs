@@ -13,10 +13,11 @@
 //! rounding error is several times that of a direct convolution; the agreement test against
 //! onnxruntime measures it on the full VGG16 (see models/README.md).
 
+use super::{avx512, SendPtr};
 use rayon::prelude::*;
 
 use super::layers::Act;
-use super::profile;
+use crate::features::profile;
 
 /// Input transform B^T (6x6) of F(4, 3), interpolation points 0, +-1, +-2, inf.
 /// Rows: [4,0,-5,0,1,0], [0,-4,-4,1,1,0], [0,4,-4,-1,1,0], [0,-2,-1,2,1,0], [0,2,-1,-2,1,0], [0,4,0,-5,0,1].
@@ -73,11 +74,6 @@ unsafe fn rows_mut<'a, const R: usize>(base: *mut f32, idx: [usize; R], len: usi
     idx.map(|i| std::slice::from_raw_parts_mut(base.add(i * len), len))
 }
 
-#[derive(Clone, Copy)]
-struct SendPtr(*mut f32);
-// SAFETY: used only to hand disjoint regions of one buffer to rayon workers.
-unsafe impl Send for SendPtr {}
-unsafe impl Sync for SendPtr {}
 
 /// A 3x3, stride-1, padding-1 convolution + bias + activation (+ optional fused 2x2 max pool).
 #[derive(Debug, Clone)]
@@ -290,16 +286,6 @@ impl Conv3x3 {
     }
 }
 
-fn avx512() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512vl") && is_x86_feature_detected!("fma")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
 
 #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
 #[allow(clippy::too_many_arguments)]

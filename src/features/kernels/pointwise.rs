@@ -1,0 +1,242 @@
+//! [`Pointwise`]: the 1x1 convolution `[P, cin] x [cin, cout]` on NHWC rows (see the room's docs).
+
+#![allow(clippy::needless_range_loop)]
+
+use super::layers::Act;
+use super::{avx512, for_items, to_vec, AlignedBuf, SendConst, SendPtr, LANES, PANEL_V, PW_ROWS};
+use candle_core::{Result, Tensor};
+
+#[cfg(target_arch = "x86_64")]
+use std::arch::x86_64::*;
+
+/// 1x1 convolution `act(x W + b) (+ residual)` on `[P, cin]` rows.
+#[derive(Clone)]
+pub struct Pointwise {
+    cin: usize,
+    cout: usize,
+    /// Panels of output columns: (first column, vectors, offset into `packed`).
+    panels: Vec<(usize, usize, usize)>,
+    /// Per panel `[cin][vectors * 16]`, zero columns past `cout`.
+    packed: AlignedBuf,
+    /// `[cin, cout]` row-major for the portable path, made on first use (an AVX-512 machine never
+    /// needs this second copy of the weights).
+    wt: std::sync::OnceLock<Vec<f32>>,
+    /// `cout` rounded up to 16, zero padded.
+    bias: AlignedBuf,
+    act: Act,
+}
+
+impl std::fmt::Debug for Pointwise {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Pointwise({} -> {}, {:?})", self.cin, self.cout, self.act)
+    }
+}
+
+impl Pointwise {
+    /// `weight` `(cout, cin, 1, 1)` or `(cout, cin)` (PyTorch layout), `bias` `(cout,)`.
+    pub fn new(weight: &Tensor, bias: &Tensor, act: Act) -> Result<Self> {
+        let cout = weight.dim(0)?;
+        let cin = weight.elem_count() / cout;
+        let w = to_vec(weight)?;
+        let mut b = to_vec(bias)?;
+        if b.len() != cout {
+            candle_core::bail!("pointwise: bias of {} for {cout} outputs", b.len());
+        }
+        let mut panels = Vec::new();
+        let mut packed = Vec::new();
+        for c0 in (0..cout).step_by(PANEL_V * LANES) {
+            let nv = (cout - c0).min(PANEL_V * LANES).div_ceil(LANES);
+            panels.push((c0, nv, packed.len()));
+            for ci in 0..cin {
+                for j in 0..nv * LANES {
+                    packed.push(if c0 + j < cout { w[(c0 + j) * cin + ci] } else { 0.0 });
+                }
+            }
+        }
+        b.resize(cout.next_multiple_of(LANES), 0.0);
+        let (packed, bias) = (AlignedBuf::from_slice(&packed), AlignedBuf::from_slice(&b));
+        Ok(Self { cin, cout, panels, packed, wt: std::sync::OnceLock::new(), bias, act })
+    }
+
+    /// `[cin, cout]` row-major, from the panels.
+    fn wt(&self) -> &[f32] {
+        self.wt.get_or_init(|| {
+            let mut wt = vec![0f32; self.cin * self.cout];
+            for &(c0, nv, off) in &self.panels {
+                for ci in 0..self.cin {
+                    for j in 0..(nv * LANES).min(self.cout - c0) {
+                        wt[ci * self.cout + c0 + j] = self.packed[off + ci * nv * LANES + j];
+                    }
+                }
+            }
+            wt
+        })
+    }
+
+    pub fn cin(&self) -> usize {
+        self.cin
+    }
+
+    pub fn cout(&self) -> usize {
+        self.cout
+    }
+
+    /// `out[P, cout] = act(x[P, cin] W + b) + residual[P, cout]`.
+    pub fn run(&self, x: &[f32], p: usize, out: &mut [f32], residual: Option<&[f32]>, par: bool) {
+        self.run_with(x, p, out, residual, par, avx512())
+    }
+
+    pub(super) fn run_with(&self, x: &[f32], p: usize, out: &mut [f32], residual: Option<&[f32]>, par: bool, fast: bool) {
+        assert!(x.len() >= p * self.cin && out.len() >= p * self.cout, "pointwise buffers too small");
+        if let Some(r) = residual {
+            assert!(r.len() >= p * self.cout, "pointwise residual too small");
+        }
+        if p == 0 {
+            return;
+        }
+        #[cfg(target_arch = "x86_64")]
+        if fast {
+            let chunks = p.div_ceil(PW_ROWS);
+            let np = self.panels.len();
+            let (xp, op) = (SendConst(x.as_ptr()), SendPtr(out.as_mut_ptr()));
+            let rp = SendConst(residual.map_or(std::ptr::null(), |r| r.as_ptr()));
+            // Items run panel-minor so consecutive items of one thread reuse the same input rows.
+            for_items(chunks * np, par, |i| {
+                let (ch, pi) = (i / np, i % np);
+                let (r0, r1) = (ch * PW_ROWS, ((ch + 1) * PW_ROWS).min(p));
+                let _ = (&xp, &op, &rp);
+                // SAFETY: AVX-512 was detected; item (ch, pi) writes only rows r0..r1 x the panel's
+                // columns of `out`, disjoint from every other item; sizes were checked above.
+                unsafe { self.panel_rows(xp.0, r0, r1, self.panels[pi], op.0, rp.0) }
+            });
+            return;
+        }
+        let _ = fast;
+        self.run_portable(x, p, out, residual, par);
+    }
+
+    fn run_portable(&self, x: &[f32], p: usize, out: &mut [f32], residual: Option<&[f32]>, par: bool) {
+        let (cin, cout) = (self.cin, self.cout);
+        for row in out[..p * cout].chunks_mut(cout) {
+            row.copy_from_slice(&self.bias[..cout]);
+        }
+        let threads = rayon::current_num_threads();
+        let parallelism = if par && threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
+        // SAFETY: out is p x cout (row stride cout), x p x cin (row stride cin), wt cin x cout.
+        unsafe {
+            gemm::gemm(
+                p, cout, cin,
+                out.as_mut_ptr(), 1, cout as isize, true,
+                x.as_ptr(), 1, cin as isize,
+                self.wt().as_ptr(), 1, cout as isize,
+                1.0f32, 1.0f32, false, false, false, parallelism,
+            );
+        }
+        let out = &mut out[..p * cout];
+        self.act.apply_slice(out);
+        if let Some(r) = residual {
+            out.iter_mut().zip(&r[..p * cout]).for_each(|(o, r)| *o += r);
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,fma")]
+    unsafe fn panel_rows(&self, x: *const f32, r0: usize, r1: usize, panel: (usize, usize, usize), out: *mut f32, res: *const f32) {
+        let (c0, nv, off) = panel;
+        let w = self.packed.as_ptr().add(off);
+        let b = self.bias.as_ptr().add(c0);
+        let ncols = (self.cout - c0).min(nv * LANES);
+        let a = PwArgs { x, cin: self.cin, w, b, out, cout: self.cout, c0, ncols, res, act: self.act };
+        match nv {
+            4 => pw_rows::<6, 4>(&a, r0, r1),
+            3 => pw_rows::<8, 3>(&a, r0, r1),
+            2 => pw_rows::<12, 2>(&a, r0, r1),
+            _ => pw_rows::<16, 1>(&a, r0, r1),
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+struct PwArgs {
+    x: *const f32,
+    cin: usize,
+    /// The panel's packed weights `[cin][NV * 16]`.
+    w: *const f32,
+    /// Bias at the panel's first column.
+    b: *const f32,
+    out: *mut f32,
+    cout: usize,
+    c0: usize,
+    ncols: usize,
+    res: *const f32,
+    act: Act,
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+unsafe fn pw_rows<const MR: usize, const NV: usize>(a: &PwArgs, r0: usize, r1: usize) {
+    let mut t = r0;
+    while t < r1 {
+        let m = (r1 - t).min(MR);
+        pw_tile::<MR, NV>(a, t, m);
+        t += m;
+    }
+}
+
+/// One `MR x (NV*16)` register tile over the whole `cin`; rows past `m` re-read row `m-1` and are
+/// not stored (no separate remainder kernel).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+#[inline]
+unsafe fn pw_tile<const MR: usize, const NV: usize>(a: &PwArgs, row0: usize, m: usize) {
+    let mut acc = [[_mm512_setzero_ps(); NV]; MR];
+    for v in 0..NV {
+        let b = _mm512_loadu_ps(a.b.add(v * LANES));
+        for r in 0..MR {
+            acc[r][v] = b;
+        }
+    }
+    let mut xr = [a.x; MR];
+    for r in 0..MR {
+        xr[r] = a.x.add((row0 + r.min(m - 1)) * a.cin);
+    }
+    for k in 0..a.cin {
+        let wp = a.w.add(k * NV * LANES);
+        let mut wv = [_mm512_setzero_ps(); NV];
+        for v in 0..NV {
+            wv[v] = _mm512_loadu_ps(wp.add(v * LANES));
+        }
+        for r in 0..MR {
+            let x = _mm512_set1_ps(*xr[r].add(k));
+            for v in 0..NV {
+                acc[r][v] = _mm512_fmadd_ps(x, wv[v], acc[r][v]);
+            }
+        }
+    }
+    // Constant trip counts with the tails as conditions: the loops unroll fully and `acc` stays
+    // in registers (an iterator with a runtime bound made LLVM keep it on the stack and store every
+    // accumulator after every FMA).
+    let (zero, six) = (_mm512_setzero_ps(), _mm512_set1_ps(6.0));
+    for r in 0..MR {
+        if r < m {
+            let at = (row0 + r) * a.cout + a.c0;
+            for v in 0..NV {
+                let col = v * LANES;
+                if col < a.ncols {
+                    let left = a.ncols - col;
+                    let mask: __mmask16 = if left >= LANES { 0xffff } else { ((1u32 << left) - 1) as u16 };
+                    let y = acc[r][v];
+                    let mut y = match a.act {
+                        Act::None => y,
+                        Act::Relu => _mm512_max_ps(y, zero),
+                        Act::Relu6 => _mm512_min_ps(_mm512_max_ps(y, zero), six),
+                    };
+                    if !a.res.is_null() {
+                        y = _mm512_add_ps(y, _mm512_maskz_loadu_ps(mask, a.res.add(at + col)));
+                    }
+                    _mm512_mask_storeu_ps(a.out.add(at + col), mask, y);
+                }
+            }
+        }
+    }
+}
