@@ -1,11 +1,8 @@
 //! The `vloc` binary end to end: exit codes and messages of the dataset commands.
 
 use std::path::Path;
-use std::process::Command;
 
-fn vloc(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_vloc")).args(args).output().expect("run vloc")
-}
+use crate::fixtures::vloc;
 
 fn posed_set(dir: &Path, rows: &str) {
     std::fs::create_dir_all(dir).unwrap();

@@ -6,7 +6,6 @@
 
 use crate::fixtures::{have_venv, have_weights, shared};
 use std::path::{Path, PathBuf};
-use std::process::Command;
 use std::sync::OnceLock;
 use vloc::eval::nav::{run, EpisodeResult, NavConfig, NavSettings, Protocol};
 use vloc::eval::prepare::{ensure_index, prepare, EnvSpec, PrepareOptions, PreparedEnv};
@@ -107,9 +106,7 @@ fn rosano_protocol_oracle_reaches_every_goal_state_and_the_walker_is_seeded() {
     assert!(a.results.iter().any(|r| r.agent == "random" && r.actions.contains(&vloc::Action::Backward)), "Rosano's walker uses backward");
 }
 
-fn vloc_cmd(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_vloc")).args(args).output().expect("run vloc")
-}
+use crate::fixtures::vloc as vloc_cmd;
 
 fn grid_arg() -> String {
     format!("grid:{}", env().export_dir.display())

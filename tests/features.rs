@@ -6,40 +6,12 @@
 
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::VarBuilder;
-use std::path::{Path, PathBuf};
+use crate::fixtures::{lite0_weights, python, repo};
+use std::path::Path;
 use std::process::Command;
 use vloc::features::{self, efficientnet_lite0, mae, vgg16};
 
 const REL_TOL: f32 = 1e-4;
-
-fn repo() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-/// The venv's python, or None (skip) when absent outside CI.
-fn python() -> Option<PathBuf> {
-    let py = repo().join(".venv/bin/python");
-    if py.is_file() {
-        return Some(py);
-    }
-    if std::env::var_os("CI").is_some() {
-        panic!("{} missing under CI: run ./setup.sh", py.display());
-    }
-    eprintln!("note: skipping reference check: {} missing (run ./setup.sh)", py.display());
-    None
-}
-
-fn lite0_weights() -> Option<PathBuf> {
-    let p = repo().join("models/efficientnet-lite0.safetensors");
-    if p.is_file() {
-        return Some(p);
-    }
-    if std::env::var_os("CI").is_some() {
-        panic!("{} missing under CI: run ./setup.sh", p.display());
-    }
-    eprintln!("note: skipping: {} missing (run ./setup.sh)", p.display());
-    None
-}
 
 /// Run `reference.py <cmd> --out DIR [extra]`; returns the temp dir holding its outputs.
 fn reference(py: &Path, cmd: &str, extra: &[&str]) -> tempfile::TempDir {

@@ -5,29 +5,94 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 use vloc::env::ExportOptions;
 
-pub fn have_venv() -> bool {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
-    if p.exists() || std::env::var_os("VLOC_PYTHON").is_some() {
-        return true;
-    }
-    if std::env::var_os("CI").is_some() {
-        panic!("{} is missing under CI: python3 -m venv .venv && .venv/bin/pip install -r envs/doom/requirements.txt", p.display());
-    }
-    eprintln!("note: skipping a Freedoom test: {} is missing (run ./setup.sh)", p.display());
-    false
+/// The repository root (the tests' fixtures and the set-up's venv and weights live there).
+pub fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
-/// The EfficientNet-Lite0 weights of `./setup.sh` are present (a hard failure under CI).
+/// Run the `vloc` binary of this build.
+pub fn vloc(args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_vloc")).args(args).output().expect("run vloc")
+}
+
+/// [`vloc`] as (exit code, stdout, stderr).
+pub fn vloc_text(args: &[&str]) -> (i32, String, String) {
+    let out = vloc(args);
+    (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stdout).into(), String::from_utf8_lossy(&out.stderr).into())
+}
+
+/// The Python of the Freedoom sidecar and the reference checks: `VLOC_PYTHON` (as the library
+/// reads it), else the set-up's `.venv/bin/python`. Missing: a hard failure under CI, else the
+/// calling test is skipped and counted in the summary printed at the end of the run.
+pub fn python() -> Option<PathBuf> {
+    if let Some(p) = std::env::var_os("VLOC_PYTHON") {
+        return Some(PathBuf::from(p));
+    }
+    let p = repo().join(".venv/bin/python");
+    if p.is_file() {
+        return Some(p);
+    }
+    missing(&format!("{} (run ./setup.sh)", p.display()));
+    None
+}
+
+pub fn have_venv() -> bool {
+    python().is_some()
+}
+
+/// The EfficientNet-Lite0 weights of `./setup.sh` (same rules as [`python`]).
+pub fn lite0_weights() -> Option<PathBuf> {
+    let p = repo().join("models/efficientnet-lite0.safetensors");
+    if p.is_file() {
+        return Some(p);
+    }
+    missing(&format!("{} (run ./setup.sh)", p.display()));
+    None
+}
+
 pub fn have_weights() -> bool {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/efficientnet-lite0.safetensors");
-    if p.exists() {
-        return true;
-    }
+    lite0_weights().is_some()
+}
+
+/// Tests skipped for a missing prerequisite: (prerequisite, test name).
+static SKIPPED: std::sync::Mutex<Vec<(String, String)>> = std::sync::Mutex::new(Vec::new());
+
+/// A test cannot run without `what`: fail under CI, else record it for the end-of-run summary.
+fn missing(what: &str) {
     if std::env::var_os("CI").is_some() {
-        panic!("{} is missing under CI: run ./setup.sh", p.display());
+        panic!("{what} is missing under CI");
     }
-    eprintln!("note: skipping: {} missing (run ./setup.sh)", p.display());
-    false
+    let test = std::thread::current().name().unwrap_or("?").to_string();
+    let mut s = SKIPPED.lock().unwrap_or_else(|e| e.into_inner());
+    if s.is_empty() {
+        // SAFETY: registers a plain extern "C" function with no captured state.
+        unsafe {
+            libc::atexit(print_skipped);
+        }
+    }
+    s.push((what.to_string(), test));
+}
+
+/// At process exit (after libtest's own summary): one line per missing prerequisite, so a run
+/// without the set-up cannot pass for a full one. Written straight to fd 1: the test harness's
+/// output capture and Rust's stdout handle are gone by then.
+extern "C" fn print_skipped() {
+    let s = SKIPPED.lock().unwrap_or_else(|e| e.into_inner());
+    let mut by_what: std::collections::BTreeMap<&str, Vec<&str>> = Default::default();
+    for (what, test) in s.iter() {
+        by_what.entry(what).or_default().push(test);
+    }
+    let mut text = String::new();
+    for (what, tests) in by_what {
+        let mut tests = tests.clone();
+        tests.sort();
+        tests.dedup();
+        text.push_str(&format!("\nSKIPPED: {} tests did not run their checks: missing {what}: {}\n", tests.len(), tests.join(", ")));
+    }
+    // SAFETY: writes an initialised buffer of the given length to stdout.
+    unsafe {
+        libc::write(1, text.as_ptr().cast(), text.len());
+    }
 }
 
 pub fn small_export(dir: &Path, seed: u64, max_cells: usize, grid: bool) -> ExportOptions {

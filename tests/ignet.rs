@@ -4,7 +4,6 @@
 use crate::fixtures::{have_venv, shared};
 use image::RgbImage;
 use std::path::Path;
-use std::process::Command;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use vloc::agents::{Agent, Goal, Percept};
 use vloc::features::{FeatureError, FeatureExtractor};
@@ -131,9 +130,7 @@ pub(crate) fn copy_dir(from: &Path, to: &Path) {
     }
 }
 
-fn vloc(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_vloc")).args(args).output().expect("run vloc")
-}
+use crate::fixtures::vloc;
 
 /// `vloc train ignet` on the small shared export (4 trajectories, 10 posed images, the real
 /// EfficientNet-Lite0 encoder, 3 epochs): the checkpoint and its losses.csv / losses.png are written;

@@ -379,10 +379,7 @@ fn building_from_a_set_with_a_broken_image_names_it() {
     }
 }
 
-fn vloc(args: &[&str]) -> (i32, String, String) {
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_vloc")).args(args).output().unwrap();
-    (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stdout).into(), String::from_utf8_lossy(&out.stderr).into())
-}
+use crate::fixtures::vloc_text as vloc;
 
 #[test]
 fn cli_index_info_verify_and_errors() {

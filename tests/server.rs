@@ -19,17 +19,7 @@ const H: usize = 4;
 /// The occupied cell (col, row) in grid coordinates (row 0 = bottom).
 pub(crate) const WALL: (usize, usize) = (2, 1);
 
-pub(crate) fn weights_present() -> bool {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/efficientnet-lite0.safetensors");
-    if p.exists() {
-        return true;
-    }
-    if std::env::var_os("CI").is_some() {
-        panic!("{} is missing under CI: run ./setup.sh", p.display());
-    }
-    eprintln!("note: skipping a server test: {} is missing (run ./setup.sh)", p.display());
-    false
-}
+pub(crate) use crate::fixtures::have_weights as weights_present;
 
 /// A view unique to a state: smooth colour blobs placed from a per-state seed.
 pub(crate) fn view(seed: u64) -> image::RgbImage {

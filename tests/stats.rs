@@ -3,7 +3,6 @@
 //! comparisons of `--compare` / `vloc eval compare` with their McNemar p-values.
 
 use std::path::Path;
-use std::process::Command;
 use vloc::eval::episodes::{yaw_to_quat, Difficulty, Episode, EpisodeInfo, EpisodeSet, Goal};
 use vloc::eval::metrics::EpisodeOutcome;
 use vloc::eval::nav::{AgentTiming, EpisodeResult, NavRun, NavSettings, Protocol};
@@ -247,9 +246,7 @@ fn rosano_table_names_both_step_means() {
     assert!(t.contains("| lb | 0.05 [0.01, 0.24] | 4510.0 | 100.0 (2 / 20) | 50.0 (1 / 20) |"), "{t}");
 }
 
-fn vloc(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_vloc")).args(args).output().expect("run vloc")
-}
+use crate::fixtures::vloc;
 
 #[test]
 fn eval_compare_reads_a_written_report() {

@@ -1,4 +1,5 @@
 //! One integration-test binary; each topic is a module (ripgrep's layout).
+mod agents;
 mod bigmap;
 mod cli;
 mod env;

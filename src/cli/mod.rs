@@ -95,6 +95,12 @@ pub fn main() -> i32 {
         }
     };
     init_tracing(&cli.log);
+    if !matches!(cli.command, Command::Serve(_) | Command::Report(_) | Command::Bench(_)) {
+        // A one-shot command piped into `head` ends quietly when the pipe closes, as Unix
+        // tools do (Rust ignores SIGPIPE, so println! would panic instead). Not for the
+        // servers: a client closing its socket must not end the process.
+        restore_sigpipe();
+    }
     let result = match cli.command {
         Command::Dataset(c) => dataset::run(c),
         Command::Demo(a) => demo::run(a),
@@ -119,6 +125,14 @@ pub fn main() -> i32 {
             eprintln!("error: {e:#}");
             exit_code(&e)
         }
+    }
+}
+
+fn restore_sigpipe() {
+    #[cfg(unix)]
+    // SAFETY: resets one signal's disposition to the default before any thread is started.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
 }
 

@@ -139,60 +139,18 @@ fn run_ignet(a: TrainIgnetArgs) -> anyhow::Result<()> {
     };
     let model_cfg = a.size.config(enc.name(), emb.dim())?;
     let steps = ignet::train::steps_per_epoch(&data, cfg.batch_size);
-    let pb = indicatif::ProgressBar::new((steps * cfg.epochs) as u64);
-    pb.set_style(
-        indicatif::ProgressStyle::with_template("{msg} [{bar:30}] step {pos}/{len} ({per_sec}, ETA {eta}) {elapsed_precise}")
-            .expect("static template")
-            .progress_chars("=> "),
-    );
-    pb.set_message(format!("epoch 1/{}", cfg.epochs));
-    let (csv_path, png_path) = ignet::report::loss_paths(&a.out);
     let t1 = Instant::now();
-    let epochs = cfg.epochs;
-    let sha = enc.weights_sha256().to_string();
+    let (csv_path, png_path) = ignet::report::loss_paths(&a.out);
     let title = format!("IG-Net losses: {} (ablate {:?})", a.data.display(), a.ablate);
-    let mut trained = ignet::train::train_with_snapshots(
-        &data,
-        &model_cfg,
-        &cfg,
-        |e, m, view| {
-            pb.set_message(format!("epoch {}/{epochs} loss {:.4} (action {:.4})", (e + 2).min(epochs), m[0], m[1]));
-            let line = format!(
-                "epoch {:3}: total {:.4} action {:.4} relative {:.4} absolute {:.4} distance {:.4} local {:.4} global {:.4}",
-                e + 1,
-                m[0],
-                m[1],
-                m[2],
-                m[3],
-                m[4],
-                m[5],
-                m[6]
-            );
-            // Without a terminal (a background run) the bar is hidden: print the line instead.
-            if pb.is_hidden() {
-                eprintln!("{line}");
-            } else {
-                pb.println(line);
-            }
-            // A snapshot every SNAPSHOT_EVERY epochs (atomic; its config says how many epochs it
-            // holds), so a run stopped early leaves its last complete epochs usable.
-            if (e + 1) % SNAPSHOT_EVERY == 0 && e + 1 < epochs {
-                let done = TrainConfig { epochs: e + 1, ..view.train.clone() };
-                ignet::train::save_checkpoint(&a.out, view.varmap, view.config, view.normalizer, &done, Some(&sha))?;
-                ignet::report::write_losses_csv(&csv_path, view.history)?;
-                ignet::report::plot_losses(&png_path, view.history, &title)?;
-            }
-            Ok(())
-        },
-        &pb,
-    )?;
-    pb.finish_and_clear();
+    let mut log = ignet::report::TrainLog::new(&a.out, &title, enc.weights_sha256(), SNAPSHOT_EVERY);
+    let mut trained = ignet::train::train(&data, &model_cfg, &cfg, &mut log)?;
+    log.finish();
     let secs = t1.elapsed().as_secs_f64();
     trained.encoder_sha256 = Some(enc.weights_sha256().to_string());
     trained.save(&a.out)?;
     ignet::report::write_losses_csv(&csv_path, &trained.history)?;
     ignet::report::plot_losses(&png_path, &trained.history, &title)?;
-    let last = trained.history.last().copied().unwrap_or([f64::NAN; 7]);
+    let last = trained.history.last().copied().unwrap_or_default();
     println!(
         "trained {} epochs x {} steps (batch {}) in {:.1} s ({:.2} ms/step); final total {:.4} action {:.4}",
         cfg.epochs,
@@ -200,8 +158,8 @@ fn run_ignet(a: TrainIgnetArgs) -> anyhow::Result<()> {
         cfg.batch_size,
         secs,
         secs * 1e3 / (steps * cfg.epochs) as f64,
-        last[0],
-        last[1]
+        last.total,
+        last.action
     );
     println!("wrote {}, {}, {}", a.out.display(), csv_path.display(), png_path.display());
     Ok(())

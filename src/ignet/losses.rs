@@ -63,20 +63,54 @@ pub struct LossTerms {
     pub global_path: Tensor,
 }
 
+/// One value per loss term (a batch's, or an epoch's mean), named as in `losses.csv`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct LossRow {
+    pub total: f64,
+    pub action: f64,
+    pub relative: f64,
+    pub absolute: f64,
+    pub distance: f64,
+    pub local_path: f64,
+    pub global_path: f64,
+}
+
+impl LossRow {
+    /// The terms' names, in the column order of `losses.csv` and of [`LossRow::values`].
+    pub const NAMES: [&'static str; 7] = ["total", "action", "relative", "absolute", "distance", "local_path", "global_path"];
+
+    pub fn values(&self) -> [f64; 7] {
+        [self.total, self.action, self.relative, self.absolute, self.distance, self.local_path, self.global_path]
+    }
+
+    pub fn from_values(v: [f64; 7]) -> Self {
+        let [total, action, relative, absolute, distance, local_path, global_path] = v;
+        LossRow { total, action, relative, absolute, distance, local_path, global_path }
+    }
+
+    pub fn add(&self, o: &LossRow) -> LossRow {
+        let (a, b) = (self.values(), o.values());
+        LossRow::from_values(std::array::from_fn(|i| a[i] + b[i]))
+    }
+
+    pub fn scale(&self, k: f64) -> LossRow {
+        LossRow::from_values(self.values().map(|v| v * k))
+    }
+}
+
 impl LossTerms {
-    /// (total, action, relative, absolute, distance, local_path, global_path) as f64, the column
-    /// order of `losses.csv`.
-    pub fn values(&self) -> Result<[f64; 7]> {
+    /// The terms as f64.
+    pub fn row(&self) -> Result<LossRow> {
         let v = |t: &Tensor| -> Result<f64> { Ok(t.to_scalar::<f32>()? as f64) };
-        Ok([
-            v(&self.total)?,
-            v(&self.action)?,
-            v(&self.relative)?,
-            v(&self.absolute)?,
-            v(&self.distance)?,
-            v(&self.local_path)?,
-            v(&self.global_path)?,
-        ])
+        Ok(LossRow {
+            total: v(&self.total)?,
+            action: v(&self.action)?,
+            relative: v(&self.relative)?,
+            absolute: v(&self.absolute)?,
+            distance: v(&self.distance)?,
+            local_path: v(&self.local_path)?,
+            global_path: v(&self.global_path)?,
+        })
     }
 }
 
@@ -140,7 +174,7 @@ mod tests {
             action: Tensor::new(&[2u32, 0], &dev).unwrap(),
             nav_mask: Tensor::new(&[1f32, 0.0], &dev).unwrap(),
         };
-        let l = losses(&out, &t, Ablation::None).unwrap().values().unwrap();
+        let l = losses(&out, &t, Ablation::None).unwrap().row().unwrap().values();
         let [total, action, relative, absolute, distance, local, global] = l;
         // relative: sample 0 -> 1, sample 1 -> 4; mean over both = 2.5
         assert!((relative - 2.5).abs() < 1e-6, "{relative}");
@@ -154,11 +188,11 @@ mod tests {
         assert!((action - 3f64.ln()).abs() < 1e-6, "{action}");
         assert!((total - (action + 2.5 + 1.0 + 4.0 + 5.0 + 25.0)).abs() < 1e-5);
         // Ablations drop exactly their terms from the total.
-        let aux = losses(&out, &t, Ablation::Aux).unwrap().values().unwrap();
+        let aux = losses(&out, &t, Ablation::Aux).unwrap().row().unwrap().values();
         assert!((aux[0] - action).abs() < 1e-6);
-        let pd = losses(&out, &t, Ablation::PathDist).unwrap().values().unwrap();
+        let pd = losses(&out, &t, Ablation::PathDist).unwrap().row().unwrap().values();
         assert!((pd[0] - (action + 2.5 + 1.0)).abs() < 1e-5);
-        let pos = losses(&out, &t, Ablation::Position).unwrap().values().unwrap();
+        let pos = losses(&out, &t, Ablation::Position).unwrap().row().unwrap().values();
         assert!((pos[0] - (action + 4.0 + 5.0 + 25.0)).abs() < 1e-5);
     }
 
@@ -182,7 +216,7 @@ mod tests {
             action: Tensor::new(&[0u32], &dev).unwrap(),
             nav_mask: Tensor::zeros(1, candle_core::DType::F32, &dev).unwrap(),
         };
-        let v = losses(&out, &t, Ablation::None).unwrap().values().unwrap();
+        let v = losses(&out, &t, Ablation::None).unwrap().row().unwrap().values();
         assert!(v.iter().all(|x| x.is_finite()));
         assert_eq!(v[4], 0.0);
         assert_eq!(v[1], 0.0);

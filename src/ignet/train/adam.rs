@@ -1,0 +1,115 @@
+//! Adam (candle's AdamW update without weight decay) fused in place over the parameters.
+
+use candle_core::DType;
+
+/// Adam as in A.1: candle's `AdamW` update without weight decay (default betas 0.9 / 0.999,
+/// eps 1e-8), fused into one pass per parameter.
+///
+/// candle's `AdamW::step` runs ~12 tensor ops per parameter, each allocating and streaming the
+/// whole tensor (4M parameters: ~200 MB of memory traffic per step, the optimizer was a quarter
+/// of the step). This applies the same f32 operations in the same order to each element in
+/// place (so results are bit-identical to candle's; a test checks it), reading the parameter,
+/// gradient and moments once.
+pub(crate) struct Adam {
+    vars: Vec<(candle_core::Var, AdamMoments)>,
+    lr: f64,
+    beta1: f64,
+    beta2: f64,
+    eps: f64,
+    step_t: i32,
+}
+
+struct AdamMoments {
+    m: std::sync::Mutex<Vec<f32>>,
+    v: std::sync::Mutex<Vec<f32>>,
+}
+
+/// One fused update; f32 constants as candle's `affine` casts them (`T::from_f64`).
+struct AdamUpdate<'a> {
+    mom: &'a AdamMoments,
+    beta1: f32,
+    one_minus_beta1: f32,
+    beta2: f32,
+    one_minus_beta2: f32,
+    scale_m: f32,
+    scale_v: f32,
+    eps: f32,
+    lr: f32,
+}
+
+impl candle_core::InplaceOp2 for AdamUpdate<'_> {
+    fn name(&self) -> &'static str {
+        "ignet-adam"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+    ) -> candle_core::Result<()> {
+        use candle_core::CpuStorage as S;
+        let (S::F32(theta), S::F32(g)) = (s1, s2) else { candle_core::bail!("ignet-adam: f32 parameters only") };
+        let (Some((t0, t1)), Some((g0, g1))) = (l1.contiguous_offsets(), l2.contiguous_offsets()) else {
+            candle_core::bail!("ignet-adam: contiguous parameter and gradient expected")
+        };
+        let (theta, g) = (&mut theta[t0..t1], &g[g0..g1]);
+        let mut m = self.mom.m.lock().expect("adam moments");
+        let mut v = self.mom.v.lock().expect("adam moments");
+        if theta.len() != g.len() || m.len() != g.len() {
+            candle_core::bail!("ignet-adam: {} parameters, {} gradients, {} moments", theta.len(), g.len(), m.len());
+        }
+        let c = crate::ignet::ops::AdamConsts {
+            beta1: self.beta1,
+            one_minus_beta1: self.one_minus_beta1,
+            beta2: self.beta2,
+            one_minus_beta2: self.one_minus_beta2,
+            scale_m: self.scale_m,
+            scale_v: self.scale_v,
+            eps: self.eps,
+            lr: self.lr,
+        };
+        crate::ignet::ops::adam_update(theta, g, &mut m, &mut v, c);
+        Ok(())
+    }
+}
+
+impl Adam {
+    pub(crate) fn new(vars: Vec<candle_core::Var>, lr: f64) -> candle_core::Result<Self> {
+        let d = candle_nn::ParamsAdamW::default();
+        let vars = vars
+            .into_iter()
+            .filter(|v| v.dtype() == DType::F32)
+            .map(|v| {
+                let n = v.elem_count();
+                (v, AdamMoments { m: std::sync::Mutex::new(vec![0.0; n]), v: std::sync::Mutex::new(vec![0.0; n]) })
+            })
+            .collect();
+        Ok(Self { vars, lr, beta1: d.beta1, beta2: d.beta2, eps: d.eps, step_t: 0 })
+    }
+
+    pub(crate) fn step(&mut self, grads: &candle_core::backprop::GradStore) -> candle_core::Result<()> {
+        self.step_t += 1;
+        let scale_m = 1f64 / (1f64 - self.beta1.powi(self.step_t));
+        let scale_v = 1f64 / (1f64 - self.beta2.powi(self.step_t));
+        for (var, mom) in &self.vars {
+            if let Some(g) = grads.get(var.as_tensor()) {
+                let g = g.contiguous()?;
+                let op = AdamUpdate {
+                    mom,
+                    beta1: self.beta1 as f32,
+                    one_minus_beta1: (1.0 - self.beta1) as f32,
+                    beta2: self.beta2 as f32,
+                    one_minus_beta2: (1.0 - self.beta2) as f32,
+                    scale_m: scale_m as f32,
+                    scale_v: scale_v as f32,
+                    eps: self.eps as f32,
+                    lr: self.lr as f32,
+                };
+                var.as_tensor().inplace_op2(&g, &op)?;
+            }
+        }
+        Ok(())
+    }
+}
