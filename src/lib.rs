@@ -3,6 +3,14 @@
 //! Data flows one way:
 //! `image -> features -> index -> pose (localize) -> graph state (map) -> plan -> action`.
 //! The CLI (`cli`) and the HTTP service (`server`) are thin callers of these modules.
+//!
+//! Floors, each using only the ones below it (no module reaches up, none in a loop):
+//! 1. `geometry`, `util` (incl. the error classification and the one quantile), `plot`;
+//! 2. `dataset` (posed-image sets, the Freedoom export's files, the artifact layout);
+//! 3. `features` (extractors and their kernels); 4. `index`; 5. `localize`;
+//! 6. `map`, `env` (the live bridge and the pre-rendered grid); 7. `plan`; 8. `agents`;
+//! 9. `ignet` (learned agents); 10. `pipeline` (ensure export / index, sample queries);
+//! 11. `eval` (protocols, runs, reports); 12. `server`; 13. `cli` and `bench` (benchmarks).
 
 pub mod agents;
 pub mod bench;

@@ -138,39 +138,23 @@ pub fn hypotheses_of(e: &crate::localize::PoseEstimate) -> Vec<Hypothesis> {
         .collect()
 }
 
-impl<T: PoseSource + ?Sized> PoseSource for &T {
-    fn localize(&self, image: &RgbImage) -> anyhow::Result<Pose> {
-        (**self).localize(image)
-    }
-    fn hypotheses(&self, image: &RgbImage) -> anyhow::Result<Vec<Hypothesis>> {
-        (**self).hypotheses(image)
-    }
-    fn view_similarity(&self, a: &RgbImage, b: &RgbImage) -> anyhow::Result<Option<f64>> {
-        (**self).view_similarity(a, b)
-    }
+/// A shared or boxed pose source is one (the agents hold theirs in any of these).
+macro_rules! forward_pose_source {
+    ($($ptr:ty),*) => {$(
+        impl<T: PoseSource + ?Sized> PoseSource for $ptr {
+            fn localize(&self, image: &RgbImage) -> anyhow::Result<Pose> {
+                (**self).localize(image)
+            }
+            fn hypotheses(&self, image: &RgbImage) -> anyhow::Result<Vec<Hypothesis>> {
+                (**self).hypotheses(image)
+            }
+            fn view_similarity(&self, a: &RgbImage, b: &RgbImage) -> anyhow::Result<Option<f64>> {
+                (**self).view_similarity(a, b)
+            }
+        }
+    )*};
 }
-impl<T: PoseSource + ?Sized> PoseSource for Box<T> {
-    fn localize(&self, image: &RgbImage) -> anyhow::Result<Pose> {
-        (**self).localize(image)
-    }
-    fn hypotheses(&self, image: &RgbImage) -> anyhow::Result<Vec<Hypothesis>> {
-        (**self).hypotheses(image)
-    }
-    fn view_similarity(&self, a: &RgbImage, b: &RgbImage) -> anyhow::Result<Option<f64>> {
-        (**self).view_similarity(a, b)
-    }
-}
-impl<T: PoseSource + ?Sized> PoseSource for Arc<T> {
-    fn localize(&self, image: &RgbImage) -> anyhow::Result<Pose> {
-        (**self).localize(image)
-    }
-    fn hypotheses(&self, image: &RgbImage) -> anyhow::Result<Vec<Hypothesis>> {
-        (**self).hypotheses(image)
-    }
-    fn view_similarity(&self, a: &RgbImage, b: &RgbImage) -> anyhow::Result<Option<f64>> {
-        (**self).view_similarity(a, b)
-    }
-}
+forward_pose_source!(&T, Box<T>, Arc<T>);
 
 /// A fast 64-bit fingerprint of an image (size + pixels): equal renders give equal keys.
 pub fn image_fingerprint(img: &RgbImage) -> u64 {
