@@ -122,7 +122,7 @@ pub(crate) fn start(tweak: impl FnOnce(&mut ServeConfig)) -> Server {
     let mut cfg = ServeConfig {
         index: w.dir.clone(),
         map: Some(w.dir.join("map.yaml")),
-        estimator: vloc::localize::Estimator::Top1,
+        estimator: Some(vloc::localize::Estimator::Top1),
         ..ServeConfig::default()
     };
     tweak(&mut cfg);

@@ -10,7 +10,7 @@
 //! After it, `vloc serve` (no arguments) serves that index and map.
 
 use crate::dataset::PosedImageSet;
-use crate::localize::{Localizer, OpenOptions, Refinement};
+use crate::localize::{Localizer, OpenOptions};
 use crate::pipeline::{self, Made};
 use std::path::PathBuf;
 
@@ -85,7 +85,8 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
     let mut queries: PosedImageSet = export.grid_set()?;
     pipeline::sample_queries(&mut queries, a.queries, a.seed);
     let extractor = crate::features::load(&a.model, None)?;
-    let loc = Localizer::from_parts(index, extractor, &OpenOptions { refinement: Refinement::Off, ..Default::default() })?;
+    // The refine row too when the export has depth (every export since depth maps were added).
+    let loc = Localizer::from_parts(index, extractor, &OpenOptions::default())?;
     let rep = crate::localize::eval::evaluate(&loc, &index_path.display().to_string(), &queries, 16, true)?;
     print!("{}", rep.to_markdown());
     println!();

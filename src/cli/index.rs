@@ -94,8 +94,9 @@ pub struct SearchArgs {
 pub struct LocalizeArgs {
     #[command(flatten)]
     search: SearchArgs,
-    #[arg(long, value_enum, default_value = "consensus")]
-    estimator: Estimator,
+    /// Default: refine when the database has depth, else top1.
+    #[arg(long, value_enum)]
+    estimator: Option<Estimator>,
     /// One JSON object per image (JSON Lines) instead of text.
     #[arg(long)]
     json: bool,
@@ -130,7 +131,7 @@ pub struct EvalLocalizationArgs {
 }
 
 impl SearchArgs {
-    fn open_options(&self, estimator: Estimator, refinement: Refinement) -> OpenOptions {
+    fn open_options(&self, estimator: Option<Estimator>, refinement: Refinement) -> OpenOptions {
         OpenOptions {
             weights: self.weights.clone(),
             k: self.k,
@@ -214,7 +215,12 @@ fn print_info(dir: &Path, m: &index::IndexMeta, verified: bool) {
 }
 
 pub fn run_localize(a: LocalizeArgs) -> anyhow::Result<()> {
-    let refinement = if a.estimator == Estimator::Refine { Refinement::Required } else { Refinement::Off };
+    let refinement = match a.estimator {
+        Some(Estimator::Refine) => Refinement::Required,
+        // The best available: refine when the database has depth.
+        None => Refinement::IfDepth,
+        Some(_) => Refinement::Off,
+    };
     let loc = Localizer::open(&a.search.index, &a.search.open_options(a.estimator, refinement))?;
     for chunk in a.images.chunks(8) {
         let imgs: Vec<image::RgbImage> = chunk.par_iter().map(|p| index::load_rgb(p)).collect::<Result<_, _>>()?;
@@ -242,7 +248,7 @@ pub fn run_localize(a: LocalizeArgs) -> anyhow::Result<()> {
 pub fn run_eval(a: EvalLocalizationArgs) -> anyhow::Result<()> {
     // An export without depth is still evaluated with the retrieval estimators.
     let refinement = if a.no_refine { Refinement::Off } else { Refinement::IfDepth };
-    let loc = Localizer::open(&a.search.index, &a.search.open_options(Estimator::Consensus, refinement))?;
+    let loc = Localizer::open(&a.search.index, &a.search.open_options(None, refinement))?;
     if let Some(why) = &loc.refine_unavailable {
         eprintln!("note: refine estimator skipped: {why}");
     }

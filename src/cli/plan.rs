@@ -79,7 +79,7 @@ pub fn run(a: PlanArgs) -> anyhow::Result<()> {
     // Image places are localized first (same extractor, index and estimator as `vloc localize`).
     let localizer = match &a.index {
         Some(dir) if a.from_image.is_some() || a.to_image.is_some() => {
-            let opts = crate::localize::OpenOptions { weights: a.weights.clone(), refinement: crate::localize::Refinement::Off, ..Default::default() };
+            let opts = crate::localize::OpenOptions { weights: a.weights.clone(), ..Default::default() };
             Some(crate::localize::Localizer::open(dir, &opts)?)
         }
         _ => None,

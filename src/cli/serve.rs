@@ -23,8 +23,9 @@ pub struct ServeArgs {
     /// Matches retrieved per query (default of /localize's `k`).
     #[arg(long, default_value_t = 10)]
     pub k: usize,
-    #[arg(long, value_enum, default_value = "consensus")]
-    pub estimator: Estimator,
+    /// Default estimator of /localize: refine when the index's database has depth, else top1.
+    #[arg(long, value_enum)]
+    pub estimator: Option<Estimator>,
     /// Maximum request body in MiB.
     #[arg(long, default_value_t = 16)]
     pub body_limit_mib: usize,

@@ -2,14 +2,17 @@
 //!
 //! Three estimators:
 //! - `top1`: the pose of the most similar database image (Rosano et al.'s localization baseline);
-//! - `consensus` (default): the top-k poses are grouped by proximity (position and heading:
-//!   views of the same spot facing away from each other share nothing), the group with the
-//!   largest similarity mass wins, and its similarity-weighted mean position and circular-mean
-//!   yaw are the estimate. One wrong but very similar image (perceptual aliasing: two identical
-//!   corridors) then loses against several agreeing ones;
+//! - `consensus`: the top-k poses are grouped by proximity (position and heading: views of the
+//!   same spot facing away from each other share nothing), the group with the largest
+//!   similarity mass wins, and its similarity-weighted mean position and circular-mean yaw are
+//!   the estimate. One wrong but very similar image (perceptual aliasing: two identical
+//!   corridors) then loses against several agreeing ones; on the maps measured it does not beat
+//!   top1's median, so it is never the default;
 //! - `refine`: direct 3-DOF alignment of the query with each of its top-k images using the
 //!   database depth (`refine.rs`): the answer is a pose computed from the images, not a
 //!   database pose. Needs the query image and a database exported with depth.
+//!
+//! The default ([`Estimator::best_for`]): `refine` when the database has depth, else `top1`.
 //!
 //! Confidence score (both estimators, in [0, 1]): the best similarity inside the chosen group
 //! times the share of the top-k similarity mass that supports it. A clear, unambiguous match
@@ -74,6 +77,19 @@ pub enum Estimator {
 }
 
 impl Estimator {
+    /// The default estimator of a localizer: `refine` when it has a refiner (the database has
+    /// depth), else `top1`. Measured on every map we have (all 7,976 grid views of freedoom2
+    /// MAP01 against its 1 image/m2 database: median 0.32 m refine, 3.66 m top1, 4.12 m
+    /// consensus; a held-out Freedoom map: 2.6 m top1, 3.3 m consensus), consensus never beats
+    /// top1 on the median, so it is available but never the default.
+    pub fn best_for(has_refiner: bool) -> Estimator {
+        if has_refiner {
+            Estimator::Refine
+        } else {
+            Estimator::Top1
+        }
+    }
+
     /// The retrieval-only estimators (a pose from the matches alone, see [`estimate`]).
     pub const ALL: [Estimator; 2] = [Estimator::Top1, Estimator::Consensus];
     pub fn as_str(&self) -> &'static str {
@@ -253,7 +269,8 @@ pub struct OpenOptions {
     pub search: crate::index::SearchKind,
     /// HNSW candidate list size (default: the index's `ef_search`).
     pub ef: Option<usize>,
-    pub estimator: Estimator,
+    /// `None`: the best available ([`Estimator::best_for`]).
+    pub estimator: Option<Estimator>,
     pub consensus: ConsensusParams,
     pub refinement: Refinement,
     /// The database with depth (default: the directory the index records it was built from).
@@ -268,7 +285,7 @@ impl Default for OpenOptions {
             k: 10,
             search: crate::index::SearchKind::Auto,
             ef: None,
-            estimator: Estimator::Consensus,
+            estimator: None,
             consensus: ConsensusParams::default(),
             refinement: Refinement::IfDepth,
             database: None,
@@ -317,7 +334,7 @@ impl Localizer {
             index,
             extractor,
             k: 10,
-            estimator: Estimator::Consensus,
+            estimator: Estimator::best_for(false),
             consensus: ConsensusParams::default(),
             mode: SearchMode::Auto,
             refiner: None,
@@ -338,13 +355,12 @@ impl Localizer {
         let mut loc = Self::new(index, extractor)?.with_k(o.k)?;
         loc.mode = o.search.mode(o.k, o.ef, &loc.index);
         loc.consensus = o.consensus;
-        loc.estimator = o.estimator;
         match o.refinement {
             Refinement::Off => {}
             Refinement::Required => loc = loc.open_refiner(o.database.as_deref(), o.refine.clone())?,
             Refinement::IfDepth => match refine::Refiner::open(&loc.index, o.database.as_deref(), o.refine.clone()) {
                 Ok(r) => loc = loc.with_refiner(r),
-                Err(e) if o.estimator == Estimator::Refine => return Err(e.into()),
+                Err(e) if o.estimator == Some(Estimator::Refine) => return Err(e.into()),
                 // No depth, or no database beside the index (e.g. an index copied alone): the
                 // retrieval estimators still work. A database that is there but broken is an error.
                 Err(e @ (refine::RefineError::NoDepth { .. } | refine::RefineError::NoDatabase | refine::RefineError::Read { .. })) => {
@@ -352,6 +368,10 @@ impl Localizer {
                 }
                 Err(e) => return Err(e.into()),
             },
+        }
+        loc.estimator = o.estimator.unwrap_or(Estimator::best_for(loc.refiner.is_some()));
+        if loc.estimator == Estimator::Refine && loc.refiner.is_none() {
+            return Err(LocalizeError::NeedsImage { what: "no refiner (opened with refinement off)".into() });
         }
         Ok(loc)
     }

@@ -57,7 +57,8 @@ pub struct ServeConfig {
     pub episode_idle: Duration,
     /// Default retrieval depth and estimator of `/localize`.
     pub k: usize,
-    pub estimator: Estimator,
+    /// `None`: refine when the database has depth, else top1.
+    pub estimator: Option<Estimator>,
     /// An evaluation report directory whose files the viewer may read (`/report/{file}`).
     pub report: Option<PathBuf>,
     /// The search answering `/plan` for a goal without a cached tree.
@@ -82,7 +83,7 @@ impl Default for ServeConfig {
             max_episodes: 256,
             episode_idle: Duration::from_secs(600),
             k: 10,
-            estimator: Estimator::Consensus,
+            estimator: None,
             report: None,
             plan_search: crate::plan::Search::AStar,
             tree_cache_bytes: crate::plan::DEFAULT_TREE_CACHE_BYTES,

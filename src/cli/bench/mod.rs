@@ -126,7 +126,10 @@ fn bench_serve(index: std::path::PathBuf, queries: std::path::PathBuf, embed_wor
         .map(|e| std::fs::read(set.image_path(e)).map_err(|err| anyhow::anyhow!("{}: {err}", set.image_path(e).display())))
         .collect::<Result<_, _>>()?;
     let bytes = images.iter().map(Vec::len).sum::<usize>() / images.len().max(1);
-    let cfg = crate::server::ServeConfig { index, map: None, embed_workers, ..Default::default() };
+    // The retrieval service's figures: top1 (the default without depth). Refinement is measured
+    // on its own (`vloc bench refine`); it would dominate every request here.
+    let estimator = Some(crate::localize::Estimator::Top1);
+    let cfg = crate::server::ServeConfig { index, map: None, embed_workers, estimator, ..Default::default() };
     crate::server::tune_process();
     let state = crate::server::AppState::load(cfg)?;
     let rt = crate::server::runtime()?;
