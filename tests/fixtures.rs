@@ -87,7 +87,9 @@ extern "C" fn print_skipped() {
         let mut tests = tests.clone();
         tests.sort();
         tests.dedup();
-        text.push_str(&format!("\nSKIPPED: {} tests did not run their checks: missing {what}: {}\n", tests.len(), tests.join(", ")));
+        let n = tests.len();
+        let plural = if n == 1 { "" } else { "s" };
+        text.push_str(&format!("\nSKIPPED: missing {what}; checks skipped in {n} test{plural}: {}\n", tests.join(", ")));
     }
     // SAFETY: writes an initialised buffer of the given length to stdout.
     unsafe {
