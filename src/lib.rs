@@ -5,6 +5,7 @@
 //! The CLI (`cli`) and the HTTP service (`server`) are thin callers of these modules.
 
 pub mod agents;
+pub mod bench;
 pub mod cli;
 pub mod dataset;
 pub mod env;

@@ -37,7 +37,7 @@ fn synthetic_warp_round_trip_recovers_the_camera_shift() {
         save_depth(&dep, &d.path().join(format!("{i}.depth.png")));
         files.push((format!("{i}.png"), format!("{i}.depth.png")));
     }
-    let r = Refiner::with_files(d.path().to_path_buf(), files, db.to_vec(), k, RefineParams::default());
+    let r = Refiner::with_files(d.path().to_path_buf(), files, db.to_vec(), k, 0.001, RefineParams::default());
     let cases = [
         (0, Pose::from_degrees(2.8, 3.4, 0.0, 12.0)),
         (0, Pose::from_degrees(1.3, 2.5, 0.0, -25.0)),

@@ -39,6 +39,8 @@ pub enum BenchCmd {
     Ignet(super::bench_ignet::BenchIgnetArgs),
     /// Planner: cold Dijkstra at 10k/100k/1M states, goal trees, re-plans through a cached tree.
     Plan(super::bench_plan::BenchPlanArgs),
+    /// Refine estimator: CPU ms per query (p50/p90, one thread) and accuracy of each configuration, same queries, one run.
+    Refine(crate::bench::refine::BenchRefineArgs),
     /// Feature extractors at 224x224: images/s, ms/image, GFLOP/s at each batch size, next to
     /// onnxruntime (the venv's python) on the same machine in the same run.
     Features {
@@ -67,6 +69,7 @@ pub fn run(c: BenchCmd) -> anyhow::Result<()> {
         }
         BenchCmd::Index(a) => super::bench_index::run(a),
         BenchCmd::Plan(a) => super::bench_plan::run(a),
+        BenchCmd::Refine(a) => crate::bench::refine::run(a),
         BenchCmd::Ignet(a) => super::bench_ignet::run(a),
         BenchCmd::Features { models, batch, iters, no_reference, json } => {
             let mut cfg = BenchConfig::default();

@@ -325,7 +325,42 @@ impl ExportDir {
                 message: format!("{} rows for {} states", transitions.len(), states.len()),
             });
         }
-        Ok(Self { root: dir.to_path_buf(), meta, states, transitions, by_cell })
+        let export = Self { root: dir.to_path_buf(), meta, states, transitions, by_cell };
+        // Exports written before the camera file existed get it on their first opening; a
+        // read-only copy still opens (the refine estimator then names the missing file).
+        if let Err(e) = export.write_loc_camera() {
+            tracing::warn!("{e}");
+        }
+        Ok(export)
+    }
+
+    /// The localization database's camera file (`loc/camera.json`, the RGB-D set's own
+    /// description of its images and depth), derived from `meta.json`'s `image` section
+    /// (`width`, `height`, `hfov_deg`; depth in millimetres) and written atomically when
+    /// `loc/poses.csv` has a depth column and the file is absent or different.
+    pub fn write_loc_camera(&self) -> Result<(), ExportError> {
+        let loc = self.root.join("loc");
+        let poses = loc.join(crate::dataset::POSES_FILE);
+        let Ok(header) = std::fs::read_to_string(&poses).map(|t| t.lines().next().unwrap_or("").to_string()) else {
+            return Ok(());
+        };
+        if !header.split(',').any(|h| h.trim() == "depth") {
+            return Ok(());
+        }
+        let mp = self.root.join("meta.json").display().to_string();
+        let im = self.meta.extra.get("image").ok_or_else(|| ExportError::Meta { path: mp.clone(), message: "no 'image' section (width, height, hfov_deg) for loc/camera.json".into() })?;
+        let num = |k: &str| im.get(k).and_then(|v| v.as_f64()).ok_or_else(|| ExportError::Meta { path: mp.clone(), message: format!("image.{k}: expected a number") });
+        let (w, h, hfov) = (num("width")?, num("height")?, num("hfov_deg")?);
+        if !(w >= 2.0 && h >= 2.0 && w <= 65_535.0 && h <= 65_535.0 && hfov > 1.0 && hfov < 179.0) {
+            return Err(ExportError::Meta { path: mp, message: format!("image {w}x{h}, hfov_deg {hfov}: expected 2..65535 px and (1, 179) deg") });
+        }
+        // The sidecar's depth PNGs are in millimetres (meta.json image.depth.format).
+        let cam = crate::dataset::camera::Camera::from_hfov(w as u32, h as u32, hfov, 0.001);
+        let path = loc.join(crate::dataset::camera::CAMERA_FILE);
+        if crate::dataset::camera::Camera::load(&path).ok().as_ref() == Some(&cam) {
+            return Ok(());
+        }
+        Ok(cam.write(&loc)?)
     }
 
     pub fn frame(&self) -> GridFrame {

@@ -4,12 +4,19 @@
 //! `image,x,y,z,yaw_deg`; `image` is a path relative to the directory; x, y, z in metres; yaw in
 //! degrees counter-clockwise from +x with z up. Extra columns are allowed and ignored. Images are
 //! PNG or JPEG of any size.
+//!
+//! RGB-D sets add a `depth` column (a 16-bit greyscale PNG per image, relative to the directory,
+//! planar depth, 0 = unknown) and the camera file `camera.json` beside `poses.csv` (image size,
+//! intrinsics, depth unit: see [`camera`]).
 
+pub mod camera;
 pub mod colmap;
 pub mod export;
+pub mod sevenscenes;
 
 use crate::geometry::Pose;
 use serde::Serialize;
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 pub const POSES_FILE: &str = "poses.csv";
@@ -44,6 +51,10 @@ pub enum DatasetError {
     },
     #[error("{path}: {message}")]
     Invalid { path: String, message: String },
+    #[error("{path}: field '{field}' = {value}: expected {expected}")]
+    CameraField { path: String, field: String, value: String, expected: String },
+    #[error("{path}: missing: a set with a depth column needs this camera file beside poses.csv (JSON: width, height, fx, fy, cx, cy or hfov_deg, depth_scale)")]
+    NoCamera { path: String },
 }
 
 impl DatasetError {
@@ -67,6 +78,17 @@ pub struct PosedImage {
 pub struct PosedImageSet {
     pub root: PathBuf,
     pub entries: Vec<PosedImage>,
+    /// RGB-D sets: the `depth` column and the camera file.
+    pub rgbd: Option<Rgbd>,
+}
+
+/// The RGB-D part of a posed-image set.
+#[derive(Debug, Clone)]
+pub struct Rgbd {
+    /// The depth image of each image (both relative to the set's directory), by image path.
+    pub depth: HashMap<String, String>,
+    /// `camera.json`; `None` when absent (a present but invalid file fails the load).
+    pub camera: Option<camera::Camera>,
 }
 
 /// What `check` found, for `vloc dataset check`.
@@ -80,6 +102,8 @@ pub struct CheckReport {
     pub max_height: u32,
     /// Bounding box of the positions: [min_x, min_y, min_z, max_x, max_y, max_z].
     pub bounds: [f64; 6],
+    /// RGB-D sets: the camera file (every image and depth image has its size).
+    pub camera: Option<camera::Camera>,
 }
 
 fn parse_f64(path: &Path, line: u64, field: &str, value: &str) -> Result<f64, DatasetError> {
@@ -119,6 +143,13 @@ impl PosedImageSet {
                 DatasetError::MissingColumn { path: p.clone(), column: col.to_string() }
             })?;
         }
+        // RGB-D: a depth column; the camera file is read (and validated) whenever it exists.
+        let depth_col = headers.iter().position(|h| h.trim() == "depth");
+        let camera_path = dir.join(camera::CAMERA_FILE);
+        let mut rgbd = match depth_col {
+            Some(_) => Some(Rgbd { depth: HashMap::new(), camera: camera_path.is_file().then(|| camera::Camera::load(&camera_path)).transpose()? }),
+            None => None,
+        };
         let mut entries = Vec::new();
         for rec in rdr.records() {
             let rec = rec.map_err(|e| {
@@ -126,24 +157,10 @@ impl PosedImageSet {
                 DatasetError::Row { path: p.clone(), line, message: csv_message(&e) }
             })?;
             let line = rec.position().map(|pos| pos.line()).unwrap_or(0);
-            let image = rec[idx[0]].trim().to_string();
-            if image.is_empty() {
-                return Err(DatasetError::BadField {
-                    path: p.clone(),
-                    line,
-                    field: "image".into(),
-                    value: String::new(),
-                    expected: "a path relative to the dataset directory".into(),
-                });
-            }
-            if Path::new(&image).is_absolute() || image.split(['/', '\\']).any(|c| c == "..") {
-                return Err(DatasetError::BadField {
-                    path: p.clone(),
-                    line,
-                    field: "image".into(),
-                    value: image,
-                    expected: "a path relative to the dataset directory, inside it".into(),
-                });
+            let image = relative_path(&p, line, "image", &rec[idx[0]])?;
+            if let (Some(c), Some(r)) = (depth_col, rgbd.as_mut()) {
+                let d = relative_path(&p, line, "depth", &rec[c])?;
+                r.depth.insert(image.clone(), d);
             }
             let x = parse_f64(&csv_path, line, "x", &rec[idx[1]])?;
             let y = parse_f64(&csv_path, line, "y", &rec[idx[2]])?;
@@ -154,7 +171,22 @@ impl PosedImageSet {
         if entries.is_empty() {
             return Err(DatasetError::Invalid { path: p, message: "no rows: a posed-image set needs at least one image".into() });
         }
-        Ok(Self { root: dir.to_path_buf(), entries })
+        Ok(Self { root: dir.to_path_buf(), entries, rgbd })
+    }
+
+    /// Absolute path of an entry's depth image (RGB-D sets).
+    pub fn depth_path(&self, e: &PosedImage) -> Option<PathBuf> {
+        Some(self.root.join(self.rgbd.as_ref()?.depth.get(&e.image)?))
+    }
+
+    /// The camera of an RGB-D set: an error naming the missing file when the set has a depth
+    /// column but no `camera.json`; `None` for a set without depth.
+    pub fn camera(&self) -> Result<Option<&camera::Camera>, DatasetError> {
+        match &self.rgbd {
+            None => Ok(None),
+            Some(Rgbd { camera: Some(c), .. }) => Ok(Some(c)),
+            Some(Rgbd { camera: None, .. }) => Err(DatasetError::NoCamera { path: self.root.join(camera::CAMERA_FILE).display().to_string() }),
+        }
     }
 
     /// Absolute path of an entry's image.
@@ -175,6 +207,7 @@ impl PosedImageSet {
             min_height: u32::MAX,
             max_height: 0,
             bounds: [f64::INFINITY, f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY],
+            camera: set.camera()?.cloned(),
         };
         for e in &set.entries {
             let ip = set.image_path(e);
@@ -195,6 +228,12 @@ impl PosedImageSet {
                 other => return Err(bad(format!("is not PNG or JPEG (detected {other:?})"))),
             }
             let (w, h) = reader.into_dimensions().map_err(|err| bad(format!("is not a decodable image: {err}")))?;
+            if let Some(c) = &rep.camera {
+                if (w, h) != (c.width, c.height) {
+                    return Err(bad(format!("is {w}x{h}, the camera file says {}x{}", c.width, c.height)));
+                }
+                check_depth(&set, e, c, &csv_path)?;
+            }
             rep.min_width = rep.min_width.min(w);
             rep.max_width = rep.max_width.max(w);
             rep.min_height = rep.min_height.min(h);
@@ -232,6 +271,44 @@ impl PosedImageSet {
         let path = dir.join(POSES_FILE);
         crate::util::write_atomic(&path, &bytes).map_err(|e| DatasetError::io(&path, e))
     }
+}
+
+/// A path field of `poses.csv`: non-empty, relative, inside the set's directory.
+fn relative_path(path: &str, line: u64, field: &str, value: &str) -> Result<String, DatasetError> {
+    let v = value.trim();
+    let bad = |expected: &str| DatasetError::BadField { path: path.into(), line, field: field.into(), value: v.into(), expected: expected.into() };
+    if v.is_empty() {
+        return Err(bad("a path relative to the dataset directory"));
+    }
+    if Path::new(v).is_absolute() || v.split(['/', '\\']).any(|c| c == "..") {
+        return Err(bad("a path relative to the dataset directory, inside it"));
+    }
+    Ok(v.to_string())
+}
+
+/// An entry's depth image: exists, a 16-bit greyscale PNG of the camera's size (header only).
+fn check_depth(set: &PosedImageSet, e: &PosedImage, c: &camera::Camera, csv_path: &str) -> Result<(), DatasetError> {
+    use image::ImageDecoder;
+    let dp = set.depth_path(e).expect("every row of a set with a depth column has one");
+    let bad = |problem: String| DatasetError::BadImage { path: csv_path.into(), line: e.line, image: e.image.clone(), problem };
+    if !dp.is_file() {
+        return Err(bad(format!("has no depth image (looked for {})", dp.display())));
+    }
+    let dec = image::ImageReader::open(&dp)
+        .and_then(|r| r.with_guessed_format())
+        .map_err(|err| bad(format!("depth {}: cannot be opened: {err}", dp.display())))?;
+    if dec.format() != Some(image::ImageFormat::Png) {
+        return Err(bad(format!("depth {}: not a PNG", dp.display())));
+    }
+    let dec = dec.into_decoder().map_err(|err| bad(format!("depth {}: not a decodable PNG: {err}", dp.display())))?;
+    if dec.color_type() != image::ColorType::L16 {
+        return Err(bad(format!("depth {}: {:?}, expected 16-bit greyscale (L16)", dp.display(), dec.color_type())));
+    }
+    let (w, h) = dec.dimensions();
+    if (w, h) != (c.width, c.height) {
+        return Err(bad(format!("depth {}: {w}x{h}, the camera file says {}x{}", dp.display(), c.width, c.height)));
+    }
+    Ok(())
 }
 
 /// Shortest text that parses back to the same f64 (Rust's `Display` is round-trip exact).

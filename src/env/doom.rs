@@ -234,7 +234,10 @@ pub fn export(o: &ExportOptions) -> Result<ExportSummary, EnvError> {
     std::io::Read::read_to_string(&mut sc.child.stdout.take().expect("piped"), &mut out)?;
     sc.finish()?;
     let last = out.lines().rev().find(|l| !l.trim().is_empty()).unwrap_or("");
-    serde_json::from_str(last).map_err(|e| EnvError::Sidecar(format!("export summary '{last}': {e}")))
+    let summary = serde_json::from_str(last).map_err(|e| EnvError::Sidecar(format!("export summary '{last}': {e}")))?;
+    // The localization database is an RGB-D set: its camera file comes from meta.json.
+    crate::dataset::export::ExportDir::open(&o.out)?.write_loc_camera()?;
+    Ok(summary)
 }
 
 /// Options of the live bridge.
