@@ -198,6 +198,7 @@ mod tests {
             entries: (0..n)
                 .map(|i| crate::dataset::PosedImage { image: format!("{i}.png"), pose: crate::geometry::Pose::new(i as f64, 0.0, 0.0, 0.0), line: i as u64 + 2 })
                 .collect(),
+            rgbd: None,
         };
         let (mut a, mut b, mut c) = (set(50), set(50), set(50));
         sample_queries(&mut a, 10, 7);

@@ -6,11 +6,13 @@
 //! - `index`: exact, 8-bit and HNSW search on synthetic descriptors;
 //! - `serve`: a loopback load test of `POST /localize` beside the bare forward pass;
 //! - `plan`: planner timings on synthetic grids and real maps;
-//! - `ignet`: IG-Net training-step timings.
+//! - `ignet`: IG-Net training-step timings;
+//! - `refine`: the refine estimator's CPU per query and accuracy, configurations side by side.
 
 pub mod features;
 pub mod ignet;
 pub mod index;
 pub mod plan;
+pub mod refine;
 pub mod serve;
 pub mod stats;
