@@ -13,6 +13,7 @@ pub mod camera;
 pub mod colmap;
 pub mod export;
 pub mod sevenscenes;
+pub mod synthetic;
 
 use crate::geometry::Pose;
 use serde::Serialize;
@@ -249,26 +250,29 @@ impl PosedImageSet {
 
     /// Write `DIR/poses.csv` atomically (the images are the caller's business).
     pub fn write_poses(dir: &Path, entries: &[PosedImage]) -> Result<(), DatasetError> {
+        Self::write_poses_with(dir, entries, &[])
+    }
+
+    /// [`Self::write_poses`] with extra columns after the required ones (`depth` for an RGB-D
+    /// set; one value per entry).
+    pub fn write_poses_with(dir: &Path, entries: &[PosedImage], extra: &[(&str, Vec<String>)]) -> Result<(), DatasetError> {
+        let path = dir.join(POSES_FILE);
+        if let Some((name, v)) = extra.iter().find(|(_, v)| v.len() != entries.len()) {
+            return Err(DatasetError::Invalid { path: path.display().to_string(), message: format!("column '{name}' has {} values for {} entries", v.len(), entries.len()) });
+        }
         let mut w = csv::Writer::from_writer(Vec::new());
-        w.write_record(REQUIRED_COLUMNS).expect("in-memory write");
-        for e in entries {
+        w.write_record(REQUIRED_COLUMNS.iter().copied().chain(extra.iter().map(|(n, _)| *n))).expect("in-memory write");
+        for (i, e) in entries.iter().enumerate() {
             if !e.pose.is_finite() {
                 return Err(DatasetError::Invalid {
                     path: dir.join(POSES_FILE).display().to_string(),
                     message: format!("refusing to write a non-finite pose for '{}'", e.image),
                 });
             }
-            w.write_record([
-                e.image.clone(),
-                fmt_num(e.pose.x),
-                fmt_num(e.pose.y),
-                fmt_num(e.pose.z),
-                fmt_num(e.pose.yaw_deg()),
-            ])
-            .expect("in-memory write");
+            let required = [e.image.clone(), fmt_num(e.pose.x), fmt_num(e.pose.y), fmt_num(e.pose.z), fmt_num(e.pose.yaw_deg())];
+            w.write_record(required.into_iter().chain(extra.iter().map(|(_, v)| v[i].clone()))).expect("in-memory write");
         }
         let bytes = w.into_inner().expect("in-memory flush");
-        let path = dir.join(POSES_FILE);
         crate::util::write_atomic(&path, &bytes).map_err(|e| DatasetError::io(&path, e))
     }
 }

@@ -459,7 +459,7 @@ unsafe fn accumulate_avx512(cells: &[f32], pw: usize, (ta, tb): (&[i32], &[i32])
 #[cfg(test)]
 mod tests {
     use super::super::kernels::score;
-    use super::super::synthetic::synthetic_room_view;
+    use super::super::test_view;
     use super::super::LEVELS;
     use super::*;
     use crate::geometry::{relative, Pose};
@@ -471,8 +471,8 @@ mod tests {
         let k = Intrinsics::from_hfov(224, 224, 73.74f64.to_radians());
         let db = Pose::from_degrees(2.0, 3.0, 0.0, 10.0);
         let truth = Pose::from_degrees(3.0, 3.5, 0.0, 30.0);
-        let (im, d) = synthetic_room_view(&db, &k);
-        let (qi, _) = synthetic_room_view(&truth, &k);
+        let (im, d) = test_view(&db, &k);
+        let (qi, _) = test_view(&truth, &k);
         let p = RefineParams::default();
         let kf = Keyframe::new(&im, &d, &k, &p.max_points);
         let q = QueryPyramid::new(&qi);

@@ -230,7 +230,7 @@ pub(super) fn fast_atan2(y: f32, x: f32) -> f32 {
 
 #[cfg(test)]
 mod tests {
-    use super::super::synthetic::synthetic_room_view;
+    use super::super::test_view;
     use super::super::RefineParams;
     use super::*;
     use crate::geometry::Pose;
@@ -239,7 +239,7 @@ mod tests {
     fn the_true_pose_scores_best_and_ncc_is_one_for_itself() {
         let k = Intrinsics::from_hfov(224, 224, 73.74f64.to_radians());
         let db = Pose::from_degrees(2.0, 3.0, 0.0, 0.0);
-        let (im, d) = synthetic_room_view(&db, &k);
+        let (im, d) = test_view(&db, &k);
         let kf = Keyframe::new(&im, &d, &k, &RefineParams::default().max_points);
         let q = QueryPyramid::new(&im);
         let s0 = score(&kf, &q, &k.level(1), 0, [0.0, 0.0, 0.0, 0.0], 0.3, true).unwrap();

@@ -45,12 +45,10 @@ mod cylinder;
 mod pyramid;
 mod kernels;
 mod search;
-mod synthetic;
 
 pub use pyramid::{Depth, Grey, Intrinsics, Keyframe, QueryPyramid};
 pub use cylinder::Cylinder;
 pub use search::StageCpu;
-pub use synthetic::synthetic_room_view;
 
 use super::Match;
 use crate::dataset::{DatasetError, PosedImageSet};
@@ -322,6 +320,14 @@ pub fn choose(alignments: Vec<(usize, Pose, f64)>, cpu: StageCpu) -> Option<Refi
     let &(candidate, pose, s) = alignments.iter().max_by(|a, b| a.2.total_cmp(&b.2))?;
     let support = alignments.iter().filter(|(_, p, _)| p.planar_distance(&pose) <= 0.5 && p.yaw_error(&pose) <= 10f64.to_radians()).count();
     Some(Refined { pose, score: s.clamp(0.0, 1.0), candidate, support, alignments, cpu })
+}
+
+/// The synthetic room's view through `k` (level camera) with its depth, for the unit tests.
+#[cfg(test)]
+pub(crate) fn test_view(pose: &Pose, k: &Intrinsics) -> (RgbImage, Depth) {
+    let cam = crate::dataset::camera::Camera { width: k.width as u32, height: k.height as u32, fx: k.fx, fy: k.fy, cx: k.cx - 0.5, cy: k.cy - 0.5, depth_scale: 0.001 };
+    let (img, m) = crate::dataset::synthetic::render(pose, 0.0, 0.0, &cam);
+    (img, Depth { w: k.width, h: k.height, m })
 }
 
 #[cfg(test)]
