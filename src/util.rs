@@ -141,7 +141,9 @@ pub fn sha256_bytes(bytes: &[u8]) -> String {
     hex::encode(Sha256::digest(bytes))
 }
 
-/// The progress bar every long job uses (hidden when stderr is not a terminal, e.g. in CI).
+/// The progress bar every long job uses: a bar with its ETA on a terminal; when stderr is a log
+/// (a file, a pipe, CI), one plain line every `VLOC_PROGRESS_SECS` seconds (default 5) and a
+/// last one when a stage that printed any ends, so a long run's log shows how far it got.
 pub fn progress(len: u64, what: &str) -> ProgressBar {
     let pb = ProgressBar::new(len);
     pb.set_style(
@@ -152,12 +154,182 @@ pub fn progress(len: u64, what: &str) -> ProgressBar {
         .progress_chars("=> "),
     );
     pb.set_message(what.to_string());
+    if !io::IsTerminal::is_terminal(&io::stderr()) {
+        let every = std::env::var("VLOC_PROGRESS_SECS").ok().and_then(|v| v.parse::<f64>().ok()).filter(|s| *s > 0.0).unwrap_or(5.0);
+        pb.set_draw_target(indicatif::ProgressDrawTarget::term_like(Box::new(LogLines::new(
+            std::time::Duration::from_secs_f64(every),
+            Box::new(io::stderr()),
+        ))));
+    }
     pb
+}
+
+/// An indicatif target for logs: keeps the latest drawn line, writes it out at most once per
+/// interval (cursor moves and clears are dropped), and the latest one when the bar goes away
+/// if anything was written (the stage's end state).
+struct LogLines {
+    state: std::sync::Mutex<LogState>,
+}
+
+struct LogState {
+    every: std::time::Duration,
+    out: Box<dyn Write + Send>,
+    /// The line being drawn and the last complete one.
+    drawing: String,
+    latest: String,
+    written: Option<std::time::Instant>,
+    latest_written: bool,
+    started: std::time::Instant,
+}
+
+impl std::fmt::Debug for LogLines {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("LogLines")
+    }
+}
+
+impl LogLines {
+    fn new(every: std::time::Duration, out: Box<dyn Write + Send>) -> Self {
+        let now = std::time::Instant::now();
+        LogLines {
+            state: std::sync::Mutex::new(LogState {
+                every,
+                out,
+                drawing: String::new(),
+                latest: String::new(),
+                written: None,
+                latest_written: false,
+                started: now,
+            }),
+        }
+    }
+    fn with<R>(&self, f: impl FnOnce(&mut LogState) -> R) -> R {
+        f(&mut self.state.lock().unwrap_or_else(|e| e.into_inner()))
+    }
+}
+
+impl LogState {
+    fn end_line(&mut self) {
+        let line = std::mem::take(&mut self.drawing);
+        if !line.trim().is_empty() {
+            if line != self.latest {
+                self.latest_written = false;
+            }
+            self.latest = line;
+        }
+    }
+    fn emit(&mut self) -> io::Result<()> {
+        writeln!(self.out, "{}", self.latest.trim_end())?;
+        self.out.flush()?;
+        self.written = Some(std::time::Instant::now());
+        self.latest_written = true;
+        Ok(())
+    }
+}
+
+impl indicatif::TermLike for LogLines {
+    fn width(&self) -> u16 {
+        100
+    }
+    fn move_cursor_up(&self, _: usize) -> io::Result<()> {
+        Ok(())
+    }
+    fn move_cursor_down(&self, _: usize) -> io::Result<()> {
+        Ok(())
+    }
+    fn move_cursor_right(&self, _: usize) -> io::Result<()> {
+        Ok(())
+    }
+    fn move_cursor_left(&self, _: usize) -> io::Result<()> {
+        Ok(())
+    }
+    fn write_line(&self, s: &str) -> io::Result<()> {
+        self.with(|st| {
+            st.drawing.push_str(s);
+            st.end_line();
+            Ok(())
+        })
+    }
+    fn write_str(&self, s: &str) -> io::Result<()> {
+        self.with(|st| {
+            st.drawing.push_str(s);
+            Ok(())
+        })
+    }
+    fn clear_line(&self) -> io::Result<()> {
+        self.with(|st| {
+            st.drawing.clear();
+            Ok(())
+        })
+    }
+    fn flush(&self) -> io::Result<()> {
+        self.with(|st| {
+            st.end_line();
+            let since = st.written.unwrap_or(st.started).elapsed();
+            if !st.latest_written && !st.latest.is_empty() && since >= st.every {
+                st.emit()?;
+            }
+            Ok(())
+        })
+    }
+}
+
+impl Drop for LogLines {
+    fn drop(&mut self) {
+        self.with(|st| {
+            st.end_line();
+            if st.written.is_some() && !st.latest_written && !st.latest.is_empty() {
+                let _ = st.emit();
+            }
+        });
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A shared buffer standing in for stderr.
+    #[derive(Clone, Default)]
+    struct Sink(std::sync::Arc<std::sync::Mutex<Vec<u8>>>);
+    impl Write for Sink {
+        fn write(&mut self, b: &[u8]) -> io::Result<usize> {
+            self.0.lock().unwrap().extend_from_slice(b);
+            Ok(b.len())
+        }
+        fn flush(&mut self) -> io::Result<()> {
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn progress_in_a_log_is_a_line_per_interval_and_the_end_state() {
+        use indicatif::TermLike;
+        let sink = Sink::default();
+        let t = LogLines::new(std::time::Duration::from_millis(40), Box::new(sink.clone()));
+        let draw = |s: &str| {
+            t.clear_line().unwrap();
+            t.write_str(s).unwrap();
+            t.flush().unwrap();
+        };
+        draw("stage 1/10"); // before the first interval: nothing
+        std::thread::sleep(std::time::Duration::from_millis(60));
+        draw("stage 2/10"); // an interval passed: written
+        draw("stage 3/10"); // too soon after it: kept, not written
+        std::thread::sleep(std::time::Duration::from_millis(60));
+        draw("stage 4/10");
+        draw("stage 10/10");
+        drop(t); // the end state, once
+        let text = String::from_utf8(sink.0.lock().unwrap().clone()).unwrap();
+        assert_eq!(text, "stage 2/10\nstage 4/10\nstage 10/10\n");
+        // A stage shorter than the interval prints nothing at all.
+        let sink = Sink::default();
+        let t = LogLines::new(std::time::Duration::from_secs(60), Box::new(sink.clone()));
+        t.write_str("quick 5/5").unwrap();
+        t.flush().unwrap();
+        drop(t);
+        assert!(sink.0.lock().unwrap().is_empty());
+    }
 
     #[test]
     fn atomic_write_replaces_whole_file() {

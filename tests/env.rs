@@ -120,16 +120,24 @@ fn export_is_deterministic_under_a_fixed_seed() {
         return;
     }
     let d = tempfile::tempdir().unwrap();
-    let run = |sub: &str, seed| {
-        let o = small_export(&d.path().join(sub), seed, 20, false);
+    // One seed, one engine or three (the transitions' probes split over three games): the
+    // same export, byte for byte.
+    let run = |sub: &str, seed, engines| {
+        let mut o = small_export(&d.path().join(sub), seed, 40, false);
+        o.engines = engines;
         vloc::env::doom::export(&o).unwrap();
         o.out
     };
-    let (a, b, c) = (run("a", 5), run("b", 5), run("c", 6));
-    let files = ["states.csv", "transitions.csv", "loc/poses.csv", "offline/trajectories.csv", "offline/positions/poses.csv"];
+    let (a, b, c) = (run("a", 5, 1), run("b", 5, 3), run("c", 6, 1));
+    let files = ["states.csv", "transitions.csv", "loc/poses.csv", "offline/trajectories.csv", "offline/positions/poses.csv", "static-map/map.pgm"];
     for f in files {
         assert_eq!(std::fs::read(a.join(f)).unwrap(), std::fs::read(b.join(f)).unwrap(), "{f} differs under one seed");
     }
+    let engines = |dir: &std::path::Path| -> serde_json::Value {
+        let m: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("meta.json")).unwrap()).unwrap();
+        m["engines"]["transitions"].clone()
+    };
+    assert_eq!((engines(&a), engines(&b)), (serde_json::json!(1), serde_json::json!(3)));
     // The seed matters (so the comparison above can fail).
     assert_ne!(std::fs::read(a.join("loc/poses.csv")).unwrap(), std::fs::read(c.join("loc/poses.csv")).unwrap());
     assert!(!a.join("grid").exists(), "--no-grid-images");

@@ -257,6 +257,11 @@ fn agents_act_the_same_whether_or_not_the_harness_would_end_the_episode() {
     let o = vloc_cmd(&["train", "ignet", "--data", d.path().join("export").to_str().unwrap(), "--out", ck.to_str().unwrap(), "--epochs", "1", "--seed", "4"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let ignet = format!("ignet:{}", ck.display());
+    // The estimators by default: the printed LB's top-1; ours the best measured for the
+    // database: refine where it has depth (loc/), consensus where not (the offline images).
+    for (spec, want) in [("lb", "top1"), ("lb-markov", "refine"), ("lb-offline", "top1"), ("lb-markov-offline", "consensus"), ("lb-markov:top1", "top1")] {
+        assert_eq!(build_agent(spec, &mut cx).unwrap().description.estimator.as_deref(), Some(want), "{spec}");
+    }
     for spec in ["lb", "lb-markov", "lb-offline", "lb-markov-offline", ignet.as_str(), "random", "oracle"] {
         let mut ends = build_agent(spec, &mut cx).unwrap();
         let mut runs_on = build_agent(spec, &mut cx).unwrap();

@@ -473,6 +473,103 @@ class Engine:
         shutil.rmtree(self.cfgdir, ignore_errors=True)
 
 
+# ----------------------------------------------------------------------------------------------
+# probing on several engines
+# ----------------------------------------------------------------------------------------------
+
+def probe_cells(eng, cmd, points, tics):
+    """The engine readings behind exploration, for a list of cell centres (map units):
+    `valid`: z after a warp to each; `probe`: for each, 8 tuples (z at rest after the warp, x, y, z
+    after the press) for heading 0..3 x (forward, backward)."""
+    out = []
+    for x, y in points:
+        if cmd == "valid":
+            eng.teleport(x, y, 0.0, wait_view=False)
+            out.append(eng.var(GV.POSITION_Z))
+        else:
+            cell = []
+            for h in range(4):
+                for backward in (False, True):
+                    eng.teleport(x, y, 90.0 * h, wait_view=False)
+                    z0 = eng.var(GV.POSITION_Z)
+                    px, py, pz, _ = eng.press(backward, tics)
+                    cell.append((z0, px, py, pz))
+            out.append(cell)
+    return out
+
+
+def probe_worker(conn, spec):
+    """A worker process: its own game on the static map, answering probe_cells requests."""
+    try:
+        eng = Engine(*spec)
+    except BaseException as e:  # reported to the parent, which raises it
+        conn.send(("error", f"engine start: {e}"))
+        return
+    conn.send(("ready", None))
+    try:
+        while True:
+            msg = conn.recv()
+            if msg is None:
+                break
+            try:
+                conn.send(("ok", probe_cells(eng, *msg)))
+            except BaseException as e:
+                conn.send(("error", f"{type(e).__name__}: {e}"))
+    finally:
+        eng.close()
+
+
+class ProbePool:
+    """The exporter's own engine plus `engines - 1` worker processes with one game each; a request
+    is cut into contiguous parts, one per engine, and the answers are joined in order."""
+
+    MIN_PER_ENGINE = 4
+
+    def __init__(self, eng, engines, spec):
+        self.eng, self.workers = eng, []
+        if engines > 1:
+            import multiprocessing as mp
+            ctx = mp.get_context("spawn")  # a forked child would share the parent's game
+            for _ in range(engines - 1):
+                parent, child = ctx.Pipe()
+                p = ctx.Process(target=probe_worker, args=(child, spec), daemon=True)
+                p.start()
+                child.close()
+                self.workers.append((p, parent))
+            for p, conn in self.workers:
+                kind, val = conn.recv()
+                if kind != "ready":
+                    self.close()
+                    raise SidecarError(f"probe worker: {val}")
+
+    def run(self, cmd, points, tics=0):
+        n = min(1 + len(self.workers), max(1, len(points) // self.MIN_PER_ENGINE))
+        if n == 1:
+            return probe_cells(self.eng, cmd, points, tics)
+        bounds = [len(points) * i // n for i in range(n + 1)]
+        for w, (p, conn) in enumerate(self.workers[:n - 1]):
+            conn.send((cmd, points[bounds[w + 1]:bounds[w + 2]], tics))
+        out = probe_cells(self.eng, cmd, points[bounds[0]:bounds[1]], tics)
+        for p, conn in self.workers[:n - 1]:
+            kind, val = conn.recv()
+            if kind != "ok":
+                raise SidecarError(f"probe worker: {val}")
+            out.extend(val)
+        return out
+
+    def close(self):
+        for p, conn in self.workers:
+            try:
+                conn.send(None)
+            except OSError:
+                pass
+        for p, conn in self.workers:
+            p.join(timeout=10)
+            if p.is_alive():
+                p.kill()
+        self.workers = []
+
+
 def setup_map(wad, map_name, original, workdir):
     """Return (iwad path, pwad path or None, geometry, doors opened)."""
     iwad = resolve_wad(wad)
@@ -564,67 +661,84 @@ class Exporter:
             raise SidecarError(f"no standable cell near the player start ({sx / 32:.2f}, {sy / 32:.2f}) m")
         return best[1], best[2]
 
-    def explore(self, eng, geom):
+    def explore(self, eng, geom, engines=1, spec=None):
         """BFS over cells from the start; every (cell, heading, forward/backward) probed in the engine.
-        Returns cells (list of (c, r) in BFS order), z per cell, and raw moves {(cell_idx, h, act): (c, r)}."""
+        Returns cells (list of (c, r) in BFS order), z per cell, and raw moves {(cell_idx, h, act): (c, r)}.
+
+        Level-synchronous: a BFS level's probes (and then the validation of the cells they reach)
+        are independent of each other in the static map (every probe starts at rest from a warp),
+        so they are spread over `engines` game processes; the cells are then numbered in exactly
+        the order of a one-engine, cell-by-cell BFS, whatever the number of engines."""
         tol = self.a.tol * self.cu
         k = tics_for(self.cu)
         bad = set()
+        pool = ProbePool(eng, engines, spec)
+        try:
+            def in_grid(c, r):
+                return 0 <= c < self.cols and 0 <= r < self.rows and self.candidate[r, c] and (c, r) not in bad
 
-        def valid(c, r):
-            # Solid things (columns, lamps, barrels) are not in the line geometry: a warp into one
-            # leaves z at -32768 or on the thing's top. Validate every new cell in the engine.
-            if not (0 <= c < self.cols and 0 <= r < self.rows and self.candidate[r, c]) or (c, r) in bad:
-                return False
-            x, y = self.centre(c, r)
-            eng.teleport(x, y, 0.0, wait_view=False)
-            zz = eng.var(GV.POSITION_Z)
-            if zz < -30000 or abs(zz - geom.stand_z(x, y)) > 0.5:
-                bad.add((c, r))
-                return False
-            return True
+            def validate(cells):
+                # Solid things (columns, lamps, barrels) are not in the line geometry: a warp into
+                # one leaves z at -32768 or on the thing's top. Validate every new cell in the engine.
+                zs = pool.run("valid", [self.centre(c, r) for c, r in cells])
+                for (c, r), zz in zip(cells, zs):
+                    x, y = self.centre(c, r)
+                    if zz < -30000 or abs(zz - geom.stand_z(x, y)) > 0.5:
+                        bad.add((c, r))
 
-        start = self.start_cell(geom)
-        if not valid(*start):
-            raise SidecarError(f"the start cell {start} is not a valid standing position in the engine")
-        order, index, z = [start], {start: 0}, {}
-        moves = {}
-        max_cells = self.a.max_cells or 10 ** 9
-        q = collections.deque([start])
-        prog = Progress("transitions", self.candidate.sum() * 8)
-        probes = 0
-        while q:
-            c, r = q.popleft()
-            x, y = self.centre(c, r)
-            for h in range(4):
-                for backward in (False, True):
-                    yaw = 90.0 * h
-                    eng.teleport(x, y, yaw, wait_view=False)
-                    z0 = eng.var(GV.POSITION_Z)
-                    if h == 0 and not backward:
-                        z[(c, r)] = z0
-                    px, py, pz, _ = eng.press(backward, k)
-                    probes += 1
-                    dx, dy = HEADING_DIRS[h]
-                    if backward:
-                        dx, dy = -dx, -dy
-                    m = landing_steps(px - x, py - y, dx, dy, self.cu, tol, pz < z0 - 0.5)
-                    if m is None:
-                        continue  # blocked, slid sideways, or overshot
-                    nc, nr = c + m * dx, r + m * dy
-                    if (nc, nr) not in index:
-                        if not valid(nc, nr):
+            start = self.start_cell(geom)
+            if in_grid(*start):
+                validate([start])
+            if not in_grid(*start):
+                raise SidecarError(f"the start cell {start} is not a valid standing position in the engine")
+            order, index, z = [start], {start: 0}, {}
+            moves = {}
+            max_cells = self.a.max_cells or 10 ** 9
+            frontier = [start]
+            prog = Progress("transitions", self.candidate.sum() * 8)
+            probes = 0
+            while frontier:
+                readings = pool.run("probe", [self.centre(c, r) for c, r in frontier], k)
+                probes += 8 * len(frontier)
+                # Where each probe landed (None: blocked, slid sideways or overshot).
+                landed = []
+                for (c, r), cell_readings in zip(frontier, readings):
+                    x, y = self.centre(c, r)
+                    row = []
+                    for j, (z0, px, py, pz) in enumerate(cell_readings):
+                        h, backward = j // 2, j % 2 == 1
+                        if h == 0 and not backward:
+                            z[(c, r)] = z0
+                        dx, dy = HEADING_DIRS[h]
+                        if backward:
+                            dx, dy = -dx, -dy
+                        m = landing_steps(px - x, py - y, dx, dy, self.cu, tol, pz < z0 - 0.5)
+                        row.append(None if m is None else (c + m * dx, r + m * dy))
+                    landed.append(row)
+                fresh = sorted({t for row in landed for t in row if t is not None and t not in index and in_grid(*t)})
+                if fresh:
+                    validate(fresh)
+                nxt = []
+                for (c, r), row in zip(frontier, landed):
+                    for j, t in enumerate(row):
+                        if t is None:
                             continue
-                        if len(order) >= max_cells:
-                            continue  # outside the exported region: stays -1
-                        index[(nc, nr)] = len(order)
-                        order.append((nc, nr))
-                        q.append((nc, nr))
-                    moves[(index[(c, r)], h, 1 if backward else 0)] = index[(nc, nr)]
-            prog.update(probes, total=max(probes + len(q) * 8, probes))
-        prog.finish(probes)
-        self.probes = probes
-        return order, z, moves
+                        if t not in index:
+                            if not in_grid(*t):
+                                continue
+                            if len(order) >= max_cells:
+                                continue  # outside the exported region: stays -1
+                            index[t] = len(order)
+                            order.append(t)
+                            nxt.append(t)
+                        moves[(index[(c, r)], j // 2, j % 2)] = index[t]
+                frontier = nxt
+                prog.update(probes, total=max(probes + len(frontier) * 8, probes))
+            prog.finish(probes)
+            self.probes = probes
+            return order, z, moves
+        finally:
+            pool.close()
 
     # -- rendering ------------------------------------------------------------------------------
     def random_standable(self, geom, cells, n, cell_choice=None):
@@ -684,7 +798,11 @@ class Exporter:
         self.seconds["setup"] = round(time.monotonic() - t0, 3)
 
         t0 = time.monotonic()
-        cells, zc, moves = self.explore(eng, geom)
+        # Probes run on several games only in the static copy: in the original map a probe can
+        # trigger a lift or a door, and what later probes meet would depend on the order.
+        self.engines = 1 if a.original else a.engines
+        spec = (iwad, pwad, a.map, False, a.seed)
+        cells, zc, moves = self.explore(eng, geom, self.engines, spec)
         self.cellset = set(cells)
         self.seconds["transitions"] = round(time.monotonic() - t0, 3)
         n_cells = len(cells)
@@ -885,6 +1003,7 @@ class Exporter:
                         "grid_images": not a.no_grid_images, "loc_density": a.loc_density,
                         "loc_spacing_m": a.loc_spacing, "walk_max": a.walk_max, "tolerance_cells": a.tol,
                         "tics_per_cell": tics_for(self.cu)},
+            "engines": {"transitions": self.engines},
             "start": {"x": geom.start[0] / UNITS_PER_M, "y": geom.start[1] / UNITS_PER_M, "yaw_deg": geom.start[2]},
             "vizdoom_version": vzd.__version__,
         }
@@ -1036,6 +1155,8 @@ def main(argv=None):
     e.add_argument("--name", default=None, help="static map name (default WAD-map, e.g. freedoom2-map01)")
     e.add_argument("--static-maps", default="static-maps")
     e.add_argument("--force", action="store_true", help="replace --out if it exists")
+    e.add_argument("--engines", type=int, default=len(os.sched_getaffinity(0)),
+                   help="game processes for the probes of the transitions stage (default: the CPUs this process may use)")
     s = sub.add_parser("serve", help="live bridge over stdin/stdout (JSON lines)")
     s.add_argument("--wad", default="freedoom2")
     s.add_argument("--map", default="MAP01")
@@ -1049,6 +1170,8 @@ def main(argv=None):
     a = p.parse_args(argv)
     try:
         if a.role == "export":
+            if a.engines < 1:
+                raise SidecarError("--engines must be >= 1")
             for name in ("trajectories", "positions", "max_cells"):
                 if getattr(a, name) < 0:
                     raise SidecarError(f"--{name.replace('_', '-')} must be >= 0")

@@ -53,6 +53,10 @@ pub enum DoomCmd {
         /// Replace --out if it exists.
         #[arg(long)]
         force: bool,
+        /// Game processes probing the transitions (0 = one per CPU); the export is the same for
+        /// any number (the original map, with its triggers, is always probed on one).
+        #[arg(long, default_value_t = 0)]
+        engines: usize,
         /// Print the summary as JSON.
         #[arg(long)]
         json: bool,
@@ -73,11 +77,11 @@ pub fn run(c: DoomCmd) -> anyhow::Result<()> {
     match c {
         DoomCmd::Export {
             wad, map, out, cell, seed, max_cells, monsters, original, no_grid_images, loc_density,
-            trajectories, positions, static_maps, name, force, json,
+            trajectories, positions, static_maps, name, force, engines, json,
         } => {
             let o = ExportOptions {
                 wad, map, out, cell_m: cell, seed, max_cells, monsters, original, no_grid_images, loc_density,
-                trajectories, positions, static_maps, name, force, progress: true,
+                trajectories, positions, static_maps, name, force, engines, progress: true,
             };
             let s = export(&o)?;
             if json {

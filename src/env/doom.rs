@@ -126,6 +126,9 @@ pub struct ExportOptions {
     pub static_maps: PathBuf,
     pub name: Option<String>,
     pub force: bool,
+    /// Game processes for the transitions stage's probes (0 = one per CPU this process may use).
+    /// The export is the same for every value; only the static copy is probed in parallel.
+    pub engines: usize,
     /// Show indicatif progress bars (else the sidecar's progress lines are dropped).
     pub progress: bool,
 }
@@ -148,6 +151,7 @@ impl Default for ExportOptions {
             static_maps: PathBuf::from(layout::STATIC_MAPS_DIR),
             name: None,
             force: false,
+            engines: 0,
             progress: true,
         }
     }
@@ -169,6 +173,15 @@ impl ExportSummary {
             .iter()
             .filter_map(|k| self.counts.get(*k).and_then(|v| v.as_u64()))
             .sum()
+    }
+}
+
+/// `n` engines, or one per CPU this process may use for 0.
+pub fn engines(n: usize) -> usize {
+    if n > 0 {
+        n
+    } else {
+        std::thread::available_parallelism().map_or(1, |c| c.get())
     }
 }
 
@@ -195,6 +208,8 @@ pub fn export(o: &ExportOptions) -> Result<ExportSummary, EnvError> {
         o.positions.to_string(),
         "--static-maps".into(),
         o.static_maps.display().to_string(),
+        "--engines".into(),
+        engines(o.engines).to_string(),
     ];
     for (flag, on) in [("--monsters", o.monsters), ("--original", o.original), ("--no-grid-images", o.no_grid_images), ("--force", o.force)] {
         if on {

@@ -142,9 +142,14 @@ impl<'a> AgentContext<'a> {
         Ok(from_static_map(&map, &opts)?)
     }
 
-    fn lb(&mut self, spec: &str, graph: NavGraph, base: LbConfig, db: Database, estimator: Estimator, uses: &str) -> Result<NavAgent, EvalError> {
+    /// An LB agent; `estimator` None = the best measured for our agents on its database:
+    /// `refine` where the database has depth, else `consensus` (the estimators-in-the-loop runs
+    /// in docs/measurements.md: highest SR and SR-stop in every bin, though no difference among
+    /// them was significant).
+    fn lb(&mut self, spec: &str, graph: NavGraph, base: LbConfig, db: Database, estimator: Option<Estimator>, uses: &str) -> Result<NavAgent, EvalError> {
         let probe = Arc::new(LocProbe::default());
         let memo = self.localizer(db)?;
+        let estimator = estimator.unwrap_or(if memo.can_refine() { Estimator::Refine } else { Estimator::Consensus });
         if estimator == Estimator::Refine && !memo.can_refine() {
             return Err(EvalError::BadAgent { spec: spec.into(), message: "the refine estimator needs a localization database with depth".into() });
         }
@@ -182,31 +187,31 @@ pub fn build_agent(spec: &str, cx: &mut AgentContext) -> Result<NavAgent, EvalEr
         None => (spec, None),
     };
     // The LB kinds take an estimator as their argument (`lb-markov:refine`); the defaults are
-    // the printed LB's top-1 and, for ours, the consensus of the top-k.
-    let estimator = |default: Estimator| -> Result<Estimator, EvalError> {
+    // the printed LB's top-1 and, for ours (None), the best measured on the database.
+    let estimator = |default: Option<Estimator>| -> Result<Option<Estimator>, EvalError> {
         match arg {
             None => Ok(default),
-            Some(a) => a.parse::<Estimator>().map_err(|_| EvalError::BadAgent { spec: spec.into(), message: format!("estimator '{a}': expected top1, consensus or refine") }),
+            Some(a) => a.parse::<Estimator>().map(Some).map_err(|_| EvalError::BadAgent { spec: spec.into(), message: format!("estimator '{a}': expected top1, consensus or refine") }),
         }
     };
     match kind {
         "lb" => {
-            let e = estimator(Estimator::Top1)?;
+            let e = estimator(Some(Estimator::Top1))?;
             let g = cx.static_map_graph()?;
             cx.lb(spec, g, LbConfig::printed(), Database::Loc, e, USES_LB)
         }
         "lb-markov" => {
-            let e = estimator(Estimator::Consensus)?;
+            let e = estimator(None)?;
             let g = cx.static_map_graph()?;
             cx.lb(spec, g, LbConfig::markov(), Database::Loc, e, USES_LB_MARKOV)
         }
         "lb-offline" => {
-            let e = estimator(Estimator::Top1)?;
+            let e = estimator(Some(Estimator::Top1))?;
             let g = from_export_offline(cx.export)?;
             cx.lb(spec, g, LbConfig::printed(), Database::Offline, e, USES_LB_OFFLINE)
         }
         "lb-markov-offline" => {
-            let e = estimator(Estimator::Consensus)?;
+            let e = estimator(None)?;
             let g = from_export_offline(cx.export)?;
             cx.lb(spec, g, LbConfig::markov(), Database::Offline, e, USES_LB_MARKOV_OFFLINE)
         }

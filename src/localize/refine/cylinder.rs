@@ -173,7 +173,7 @@ type Sums = [Vec<f32>; 6];
 /// (NCC x sqrt(overlap), `min_overlap`) up to the cylinder's resampling. Pushes (score,
 /// hypothesis) of the valid cells; returns the cells evaluated.
 ///
-/// The kernel: `simd` = AVX-512 (only where the CPU has it), else
+/// The kernel: `simd` = AVX-512 where the CPU has it, else AVX2 where it has that, else
 /// the portable kernel (compiled for AVX2 + FMA where the CPU has them: the kernel before the
 /// AVX-512 one, kept as the fallback and as the `baseline` of `vloc bench refine`); both
 /// compute the same sums up to rounding.
@@ -187,6 +187,11 @@ pub(super) fn coarse_grid_with(kf: &Keyframe, cyl: &Cylinder, k: &Intrinsics, p:
         // SAFETY: the CPU has AVX-512F and FMA (checked above).
         return unsafe { coarse_grid_avx512(&Grid::new(cyl, k, p), pts, out) };
     }
+    #[cfg(target_arch = "x86_64")]
+    if simd && super::kernels::avx2() {
+        // SAFETY: the CPU has AVX2 and FMA (checked above).
+        return unsafe { coarse_grid_avx2_taps(&Grid::new(cyl, k, p), pts, out) };
+    }
     let _ = simd;
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
@@ -194,6 +199,108 @@ pub(super) fn coarse_grid_with(kf: &Keyframe, cyl: &Cylinder, k: &Intrinsics, p:
         return unsafe { coarse_grid_avx2(pts, cyl, k, p, out) };
     }
     coarse_grid_portable(pts, cyl, k, p, out)
+}
+
+/// The coarse grid for CPUs with AVX2 but not AVX-512, organised as the AVX-512 kernel: the
+/// visible points' taps compacted once per (translation, dz), then every 8-yaw block summed
+/// over all taps in registers (the portable kernel instead streams six accumulator arrays
+/// through memory for every point).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn coarse_grid_avx2_taps(g: &Grid, pts: &Points, out: &mut Vec<(f64, Hyp)>) -> usize {
+    let cyl = g.cyl;
+    let total = pts.len();
+    let mut evals = 0;
+    let (mut inv, mut fxs) = (vec![0f32; total], vec![0f32; total]);
+    let (mut ca, mut cb) = (vec![0i32; total], vec![0i32; total]);
+    let (mut ta, mut tb) = (vec![0i32; total], vec![0i32; total]);
+    let mut tw: [Vec<f32>; 5] = std::array::from_fn(|_| vec![0f32; total]);
+    let mut sums: Sums = std::array::from_fn(|_| vec![0f32; g.npad]);
+    let lim = g.xmax - g.span_hi - 1.0;
+    let ny_sub = (cyl.ny * cyl.sub) as i64;
+    let ylim = g.ymax - 1e-3;
+    for ix in -g.nt..=g.nt {
+        for iy in -g.nt..=g.nt {
+            let (dx, dy) = g.translation(ix, iy);
+            for i in 0..total {
+                let (ox, oy) = (pts.ahead[i] - dx, pts.left[i] - dy);
+                let rho = (ox * ox + oy * oy).sqrt();
+                let x = (fast_atan2(oy, ox) - g.phi0) * g.inv_dphi;
+                if rho >= g.near && x >= g.span && x < lim {
+                    let xf = x.floor();
+                    let c0 = (xf as i64 - ny_sub) as usize;
+                    inv[i] = 1.0 / rho;
+                    fxs[i] = x - xf;
+                    ca[i] = g.col_at[c0] as i32;
+                    cb[i] = g.col_at[c0 + 1] as i32;
+                } else {
+                    inv[i] = 0.0;
+                }
+            }
+            for iz in -g.nz..=g.nz {
+                let fdz = g.fdz(iz);
+                let mut nt = 0usize;
+                for i in 0..total {
+                    let vi = inv[i];
+                    if vi == 0.0 {
+                        continue;
+                    }
+                    let yf = ((pts.hz[i] + fdz) * vi - g.s0) * g.inv_ds;
+                    if !(yf >= 0.0 && yf < ylim) {
+                        continue;
+                    }
+                    let yfl = yf.floor();
+                    let (fx, fy) = (fxs[i], yf - yfl);
+                    let (gx, gy) = (1.0 - fx, 1.0 - fy);
+                    let row = yfl as i32 * cyl.pw as i32;
+                    ta[nt] = ca[i] + row;
+                    tb[nt] = cb[i] + row;
+                    for (dst, v) in tw.iter_mut().zip([gx * gy, fx * gy, gx * fy, fx * fy, pts.val[i]]) {
+                        dst[nt] = v;
+                    }
+                    nt += 1;
+                }
+                accumulate_avx2(&cyl.cells, cyl.pw, (&ta[..nt], &tb[..nt]), &tw, &mut sums);
+                evals += g.push_cells(&sums, (dx, dy), iz, total, out);
+            }
+        }
+    }
+    evals
+}
+
+/// The sums of every yaw lane over the compacted taps, 8 yaws per step (overwrites `sums`).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn accumulate_avx2(cells: &[f32], pw: usize, (ta, tb): (&[i32], &[i32]), tw: &[Vec<f32>; 5], sums: &mut Sums) {
+    use std::arch::x86_64::*;
+    let npad = sums[0].len();
+    assert!(ta.iter().chain(tb).all(|&o| o >= 0 && o as usize + pw + npad <= cells.len()), "taps inside the cylinder");
+    let c = cells.as_ptr();
+    let one = _mm256_set1_ps(1.0);
+    for j0 in (0..npad).step_by(8) {
+        let z = _mm256_setzero_ps();
+        let (mut n, mut sa, mut saa, mut sb, mut sab, mut sbb) = (z, z, z, z, z, z);
+        for t in 0..ta.len() {
+            let (a0, b0) = (c.add(ta[t] as usize + j0), c.add(tb[t] as usize + j0));
+            let w = |k: usize| _mm256_set1_ps(*tw[k].get_unchecked(t));
+            let v = _mm256_mul_ps(w(0), _mm256_loadu_ps(a0));
+            let v = _mm256_fmadd_ps(w(1), _mm256_loadu_ps(b0), v);
+            let v = _mm256_fmadd_ps(w(2), _mm256_loadu_ps(a0.add(pw)), v);
+            let b = _mm256_fmadd_ps(w(3), _mm256_loadu_ps(b0.add(pw)), v);
+            // Ordered (not NaN) lanes: the yaws that see the point; the others add zero.
+            let m = _mm256_cmp_ps::<_CMP_ORD_Q>(b, b);
+            let (am, bm) = (_mm256_and_ps(m, w(4)), _mm256_and_ps(m, b));
+            n = _mm256_add_ps(n, _mm256_and_ps(m, one));
+            sa = _mm256_add_ps(sa, am);
+            saa = _mm256_fmadd_ps(am, am, saa);
+            sb = _mm256_add_ps(sb, bm);
+            sab = _mm256_fmadd_ps(am, bm, sab);
+            sbb = _mm256_fmadd_ps(bm, bm, sbb);
+        }
+        for (s, v) in sums.iter_mut().zip([n, sa, saa, sb, sab, sbb]) {
+            _mm256_storeu_ps(s.as_mut_ptr().add(j0), v);
+        }
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -463,6 +570,41 @@ mod tests {
     use super::super::LEVELS;
     use super::*;
     use crate::geometry::{relative, Pose};
+
+    #[test]
+    fn vector_coarse_grids_equal_the_portable_one() {
+        // The tap-compacting kernels (AVX-512, AVX2: whichever this CPU runs) against the
+        // portable kernel: the same valid cells in the same order, scores equal up to rounding.
+        let k = Intrinsics::from_hfov(224, 224, 73.74f64.to_radians());
+        let db = Pose::from_degrees(2.0, 3.0, 0.0, 10.0);
+        let (im, d) = test_view(&db, &k);
+        let (qi, _) = test_view(&Pose::from_degrees(3.0, 3.5, 0.0, 30.0), &k);
+        let p = RefineParams::default();
+        let kf = Keyframe::new(&im, &d, &k, &p.max_points);
+        let q = QueryPyramid::new(&qi);
+        let kc = k.level(LEVELS[COARSE]);
+        let cyl = Cylinder::new(&q, &kc, &p);
+        let mut want = Vec::new();
+        let evals = coarse_grid_portable(&kf.levels[COARSE], &cyl, &kc, &p, &mut want);
+        let mut runs = Vec::new();
+        let mut simd = Vec::new();
+        runs.push(("simd", coarse_grid_with(&kf, &cyl, &kc, &p, &mut simd, true), simd));
+        #[cfg(target_arch = "x86_64")]
+        if super::super::kernels::avx2() {
+            let mut v = Vec::new();
+            let n = unsafe { coarse_grid_avx2_taps(&Grid::new(&cyl, &kc, &p), &kf.levels[COARSE], &mut v) };
+            runs.push(("avx2", n, v));
+        }
+        assert!(want.len() > evals / 4, "{} valid cells of {evals}", want.len());
+        for (name, n, got) in runs {
+            assert_eq!(n, evals, "{name}");
+            assert_eq!(got.len(), want.len(), "{name}: valid cells");
+            for ((a, ha), (b, hb)) in want.iter().zip(&got) {
+                assert_eq!(ha, hb, "{name}");
+                assert!((a - b).abs() < 1e-3, "{name} {ha:?}: {b} vs {a}");
+            }
+        }
+    }
 
     #[test]
     fn cylinder_coarse_grid_agrees_with_the_direct_score() {

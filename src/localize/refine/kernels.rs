@@ -18,14 +18,31 @@ pub(super) fn avx512() -> bool {
 /// A hypothesis: the query relative to the database camera, (dx ahead, dy left, dyaw, dz up).
 pub(super) type Hyp = [f64; 4];
 
+/// Whether the AVX2 + FMA kernels can run (checked once): the vector kernels of CPUs without
+/// AVX-512.
+pub(super) fn avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        static HAS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+        *HAS.get_or_init(|| std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma"))
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
 /// Score of one hypothesis `(dx, dy, dyaw, dz)` (the query in the database camera's frame) at
 /// pyramid index `li`: NCC x sqrt(overlap), `None` below the minimum overlap. `simd`: the
-/// AVX-512 kernel where the CPU has it, else [`score_scalar`].
+/// AVX-512 kernel where the CPU has it, else the 8-lane AVX2 one, else [`score_scalar`].
 pub(super) fn score(kf: &Keyframe, q: &QueryPyramid, k: &Intrinsics, li: usize, h: Hyp, min_overlap: f64, simd: bool) -> Option<f64> {
     #[cfg(target_arch = "x86_64")]
     if simd && avx512() {
         // SAFETY: the CPU has the features the function is compiled for (checked above).
         return unsafe { score_avx512(kf, q, k, li, h, min_overlap) };
+    }
+    #[cfg(target_arch = "x86_64")]
+    if simd && avx2() {
+        // SAFETY: as above.
+        return unsafe { score_avx2_simd(kf, q, k, li, h, min_overlap) };
     }
     let _ = simd;
     score_scalar(kf, q, k, li, h, min_overlap)
@@ -202,6 +219,86 @@ unsafe fn score_avx512(kf: &Keyframe, q: &QueryPyramid, k: &Intrinsics, li: usiz
     finish(n, total, [r(sa), r(sb), r(sab), r(saa), r(sbb)], min_overlap)
 }
 
+/// [`score_impl`] 8 points at a time for CPUs with AVX2 and FMA but not AVX-512: the same warp
+/// and bilinear sample, masked gathers, and lanes outside the view zeroed before the sums.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+pub(super) unsafe fn score_avx2_simd(kf: &Keyframe, q: &QueryPyramid, k: &Intrinsics, li: usize, h: Hyp, min_overlap: f64) -> Option<f64> {
+    use std::arch::x86_64::*;
+    let pts = &kf.levels[li];
+    let img = &q.levels[li];
+    let (w, hh) = (img.w, img.h);
+    let total = pts.len();
+    if total == 0 || w < 2 || hh < 2 {
+        return None;
+    }
+    let wp = Warp::new(k, h);
+    let set = _mm256_set1_ps;
+    let (s, c, dx, dy, fdz, f, cxo, cyo) = (set(wp.s), set(wp.c), set(wp.dx), set(wp.dy), set(wp.fdz), set(wp.f), set(wp.cxo), set(wp.cyo));
+    let (zero, near, one) = (_mm256_setzero_ps(), set(NEAR_M as f32), set(1.0));
+    let (xmax, ymax) = (set((w - 1) as f32), set((hh - 1) as f32));
+    let (x0max, y0max) = (set((w - 2) as f32), set((hh - 2) as f32));
+    let wi = _mm256_set1_epi32(w as i32);
+    let (one_i, w1_i) = (_mm256_set1_epi32(1), _mm256_set1_epi32(w as i32 + 1));
+    let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    let base = img.v.as_ptr();
+    let (mut sa, mut sb, mut sab, mut saa, mut sbb) = (zero, zero, zero, zero, zero);
+    let mut n = 0u32;
+    let mut i = 0;
+    while i < total {
+        let rem = (total - i).min(8) as i32;
+        // Lanes past the end are neither loaded (masked loads do not touch them) nor counted.
+        let tail_i = _mm256_cmpgt_epi32(_mm256_set1_epi32(rem), lane);
+        let tail = _mm256_castsi256_ps(tail_i);
+        let ld = |v: &[f32]| _mm256_maskload_ps(v.as_ptr().add(i), tail_i);
+        let (ahead, left, hz, val) = (ld(&pts.ahead), ld(&pts.left), ld(&pts.hz), ld(&pts.val));
+        let (ox, oy) = (_mm256_sub_ps(ahead, dx), _mm256_sub_ps(left, dy));
+        let a2 = _mm256_add_ps(_mm256_mul_ps(c, ox), _mm256_mul_ps(s, oy));
+        let l2 = _mm256_sub_ps(_mm256_mul_ps(c, oy), _mm256_mul_ps(s, ox));
+        let inv = _mm256_div_ps(one, a2);
+        let x = _mm256_sub_ps(cxo, _mm256_mul_ps(_mm256_mul_ps(f, l2), inv));
+        let y = _mm256_add_ps(cyo, _mm256_mul_ps(_mm256_add_ps(hz, fdz), inv));
+        // Ordered compares: NaN lanes fail, as in the scalar test.
+        let mut m = _mm256_and_ps(tail, _mm256_cmp_ps::<_CMP_GE_OQ>(a2, near));
+        m = _mm256_and_ps(m, _mm256_and_ps(_mm256_cmp_ps::<_CMP_GE_OQ>(x, zero), _mm256_cmp_ps::<_CMP_GE_OQ>(y, zero)));
+        m = _mm256_and_ps(m, _mm256_and_ps(_mm256_cmp_ps::<_CMP_LE_OQ>(x, xmax), _mm256_cmp_ps::<_CMP_LE_OQ>(y, ymax)));
+        let bits = _mm256_movemask_ps(m);
+        if bits != 0 {
+            let x0 = _mm256_min_ps(_mm256_floor_ps(x), x0max);
+            let y0 = _mm256_min_ps(_mm256_floor_ps(y), y0max);
+            let (fx, fy) = (_mm256_sub_ps(x, x0), _mm256_sub_ps(y, y0));
+            let idx = _mm256_add_epi32(_mm256_mullo_epi32(_mm256_cvttps_epi32(y0), wi), _mm256_cvttps_epi32(x0));
+            // Masked-off lanes are not read (their indices may be garbage).
+            let g = |o: __m256i| _mm256_mask_i32gather_ps::<4>(zero, base, o, m);
+            let (p00, p01) = (g(idx), g(_mm256_add_epi32(idx, one_i)));
+            let (p10, p11) = (g(_mm256_add_epi32(idx, wi)), g(_mm256_add_epi32(idx, w1_i)));
+            let top = _mm256_fmadd_ps(fx, _mm256_sub_ps(p01, p00), p00);
+            let bot = _mm256_fmadd_ps(fx, _mm256_sub_ps(p11, p10), p10);
+            let b = _mm256_fmadd_ps(fy, _mm256_sub_ps(bot, top), top);
+            // Zero the lanes out of view (a NaN there becomes 0 too).
+            let (am, bm) = (_mm256_and_ps(m, val), _mm256_and_ps(m, b));
+            sa = _mm256_add_ps(sa, am);
+            sb = _mm256_add_ps(sb, bm);
+            sab = _mm256_fmadd_ps(am, bm, sab);
+            saa = _mm256_fmadd_ps(am, am, saa);
+            sbb = _mm256_fmadd_ps(bm, bm, sbb);
+            n += bits.count_ones();
+        }
+        i += 8;
+    }
+    finish(n, total, [hsum256(sa), hsum256(sb), hsum256(sab), hsum256(saa), hsum256(sbb)], min_overlap)
+}
+
+/// The sum of an 8-lane vector's lanes.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+pub(super) unsafe fn hsum256(v: std::arch::x86_64::__m256) -> f32 {
+    use std::arch::x86_64::*;
+    let q = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
+    let d = _mm_add_ps(q, _mm_movehl_ps(q, q));
+    _mm_cvtss_f32(_mm_add_ss(d, _mm_shuffle_ps::<1>(d, d)))
+}
+
 /// atan2 with |error| < 1e-5 rad (the coarse grid's columns are ~2 deg wide): a minimax
 /// polynomial on [0, 1] and the octant symmetries.
 #[inline]
@@ -248,6 +345,43 @@ mod tests {
             let s = score(&kf, &q, &k.level(1), 0, h, 0.3, true).unwrap();
             assert!(s < s0 - 0.05, "{h:?}: {s} vs {s0}");
         }
+    }
+
+    #[test]
+    fn vector_kernels_score_as_the_point_by_point_one() {
+        // Every kernel this CPU can run (AVX-512, AVX2, portable) on hypotheses around and far
+        // from the truth, at every level: the same validity and the same score up to rounding.
+        let k = Intrinsics::from_hfov(224, 224, 73.74f64.to_radians());
+        let db = Pose::from_degrees(2.0, 3.0, 0.0, 10.0);
+        let (im, d) = test_view(&db, &k);
+        let (qi, _) = test_view(&Pose::from_degrees(2.6, 3.3, 0.0, 22.0), &k);
+        let kf = Keyframe::new(&im, &d, &k, &RefineParams::default().max_points);
+        let q = QueryPyramid::new(&qi);
+        let mut compared = 0;
+        for li in 0..kf.levels.len() {
+            let kl = k.level(super::super::LEVELS[li]);
+            for i in 0..60 {
+                let t = i as f64;
+                let h = [(t * 0.37).sin() * 1.5, (t * 0.23).cos() * 1.5, (t * 0.11).sin() * 0.6, (t * 0.31).cos() * 0.3];
+                let want = score_impl(&kf, &q, &kl, li, h, 0.2);
+                let mut got = vec![("simd", score(&kf, &q, &kl, li, h, 0.2, true))];
+                #[cfg(target_arch = "x86_64")]
+                if avx2() {
+                    got.push(("avx2", unsafe { score_avx2_simd(&kf, &q, &kl, li, h, 0.2) }));
+                }
+                for (name, g) in got {
+                    match (want, g) {
+                        (Some(a), Some(b)) => {
+                            assert!((a - b).abs() < 1e-4, "{name} level {li} {h:?}: {b} vs {a}");
+                            compared += 1;
+                        }
+                        (None, None) => {}
+                        (a, b) => panic!("{name} level {li} {h:?}: {b:?} vs {a:?}"),
+                    }
+                }
+            }
+        }
+        assert!(compared > 100, "{compared} scores compared");
     }
 
     #[test]
