@@ -18,6 +18,7 @@ import json
 import math
 import os
 import shutil
+import signal
 import struct
 import sys
 import tempfile
@@ -1168,6 +1169,9 @@ def main(argv=None):
                    help="blocked unless the rest point is within this of the nominal target (default step/2)")
     s.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
+    # SIGTERM (a stopped job, a killed parent) unwinds like an error: the export's temp dir is
+    # removed and the games, this process's and the probe workers', are closed.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     try:
         if a.role == "export":
             if a.engines < 1:
