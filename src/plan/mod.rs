@@ -203,9 +203,18 @@ impl AStarLabels {
     }
 }
 
-/// A* with the graph's consistent heuristic. With a consistent heuristic the popped f values
-/// never decrease, so the radix heap serves here too (keys are clamped to the last popped f
-/// against rounding).
+/// How much A*'s key favours depth among states of (nearly) equal f: key = g (1 - TIE) + h. On
+/// an open lattice many states share the optimal f (every staircase of the same moves costs the
+/// same), and with the heuristic's own down-scaling (1 - 1e-9) the shallowest of them would go
+/// first, a breadth-first sweep of the whole plateau; this goes deep first. The key equals A*
+/// with the heuristic raised by a factor of at most 1 + TIE, so a path is at most TIE (1e-7)
+/// relatively dearer than the cheapest; path costs here are sums of a few step and turn costs,
+/// whose distinct totals lie much farther apart, so the cost found is the least.
+const TIE: f64 = 1e-7;
+
+/// A* with the graph's consistent heuristic, ties toward depth (`TIE`). The popped keys never
+/// decrease (up to the tie term), so the radix heap serves here too (keys are clamped to the
+/// last popped one).
 fn astar(graph: &NavGraph, source: u32, target: u32, landmarks: Option<&Landmarks>, lab: &mut AStarLabels) {
     let goal = graph.astar_goal(source, target, landmarks);
     let mut heap = RadixHeap::new();
@@ -224,7 +233,7 @@ fn astar(graph: &NavGraph, source: u32, target: u32, landmarks: Option<&Landmark
             let nd = g + c;
             if nd < lab.dist(u) {
                 lab.set(u, nd, edge_key(v, a) + 1);
-                heap.push((nd + h).max(f), u);
+                heap.push((nd * (1.0 - TIE) + h).max(f), u);
             }
         });
     }
