@@ -163,3 +163,90 @@ fn bad_export_input_is_a_clear_error() {
     let e = env.reset(vloc::Pose::from_degrees(-500.0, -500.0, 0.0, 0.0)).unwrap_err();
     assert!(e.to_string().contains("not a standing position"), "{e}");
 }
+
+#[test]
+fn an_interrupted_export_resumes_to_the_same_export() {
+    use std::os::unix::process::CommandExt;
+    use std::path::{Path, PathBuf};
+    let Some(py) = crate::fixtures::python() else { return };
+    let d = tempfile::tempdir().unwrap();
+    let script = crate::fixtures::repo().join("envs/doom/vloc_doom.py");
+    let cmd = |out: &Path| {
+        let mut c = std::process::Command::new(&py);
+        c.arg("-u").arg(&script).arg("export").arg("--out").arg(out);
+        for a in ["--max-cells", "40", "--seed", "3", "--loc-density", "0.5", "--trajectories", "12", "--positions", "200", "--engines", "2"] {
+            c.arg(a);
+        }
+        c.arg("--static-maps").arg(d.path().join("static-maps"));
+        c.stdout(std::process::Stdio::null()).stderr(std::process::Stdio::piped());
+        c
+    };
+    let a = d.path().join("a");
+    let o = cmd(&a).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // Killed with SIGKILL (the sidecar with its games, as a crash would) once its transitions
+    // checkpoint says `done` (b: between stages) or not (c: in the middle of the transitions,
+    // a checkpoint after every BFS level); the finished part stays in the hidden directory.
+    let interrupt = |name: &str, done: bool| -> PathBuf {
+        let out = d.path().join(name);
+        let partial = d.path().join(format!(".vloc-export-{name}.partial"));
+        let mut c = cmd(&out);
+        c.env("VLOC_EXPORT_CHECKPOINT_SECS", "0");
+        let mut child = c.process_group(0).spawn().unwrap();
+        let t0 = std::time::Instant::now();
+        loop {
+            let ck = std::fs::read(partial.join("transitions.json")).ok().and_then(|v| serde_json::from_slice::<serde_json::Value>(&v).ok());
+            if ck.is_some_and(|v| v["done"] == done) {
+                break;
+            }
+            assert!(t0.elapsed().as_secs() < 300 && child.try_wait().unwrap().is_none(), "{name}: no checkpoint with done = {done}");
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+        unsafe {
+            libc::kill(-(child.id() as i32), libc::SIGKILL);
+        }
+        child.wait().unwrap();
+        assert!(!out.exists() && partial.is_dir(), "{name}: the kill left the partial export, and no export");
+        // The same command resumes.
+        let o = cmd(&out).output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        let said = if done { "resuming MAP01: the transitions of" } else { "resuming MAP01: the transitions from" };
+        assert!(o.status.success() && err.contains(said), "{name}: {err}");
+        assert!(!partial.exists());
+        out
+    };
+    let (b, c) = (interrupt("b", true), interrupt("c", false));
+    fn files(root: &Path) -> Vec<PathBuf> {
+        let mut v = Vec::new();
+        let mut stack = vec![root.to_path_buf()];
+        while let Some(p) = stack.pop() {
+            for e in std::fs::read_dir(&p).unwrap() {
+                let e = e.unwrap().path();
+                if e.is_dir() {
+                    stack.push(e);
+                } else {
+                    v.push(e.strip_prefix(root).unwrap().to_path_buf());
+                }
+            }
+        }
+        v.sort();
+        v
+    }
+    let fa = files(&a);
+    assert!(fa.iter().filter(|f| f.extension().is_some_and(|x| x == "jpg")).count() > 160, "grid, walk and trajectory images");
+    for (f, other) in fa.iter().flat_map(|f| [(f, &b), (f, &c)]) {
+        assert_eq!(files(other), fa);
+        let (x, y) = (std::fs::read(a.join(f)).unwrap(), std::fs::read(other.join(f)).unwrap());
+        if f == Path::new("meta.json") {
+            // The same but for the stage times.
+            let strip = |v: &[u8]| {
+                let mut m: serde_json::Value = serde_json::from_slice(v).unwrap();
+                m.as_object_mut().unwrap().remove("seconds");
+                m
+            };
+            assert_eq!(strip(&x), strip(&y));
+        } else {
+            assert!(x == y, "{} differs after the resume in {}", f.display(), other.display());
+        }
+    }
+}

@@ -13,6 +13,7 @@ The Rust side (src/env/doom.rs) embeds this file and runs it with the repo's .ve
 import argparse
 import base64
 import collections
+import hashlib
 import io
 import json
 import math
@@ -597,6 +598,15 @@ def fmt(v):
     return repr(v)
 
 
+def write_json_atomic(path, obj):
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w") as f:
+        json.dump(obj, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
 def write_csv(path, header, rows):
     with open(path, "w", newline="") as f:
         f.write(",".join(header) + "\n")
@@ -662,17 +672,23 @@ class Exporter:
             raise SidecarError(f"no standable cell near the player start ({sx / 32:.2f}, {sy / 32:.2f}) m")
         return best[1], best[2]
 
-    def explore(self, eng, geom, engines=1, spec=None):
+    def explore(self, eng, geom, engines=1, spec=None, ck=None, saved=None):
         """BFS over cells from the start; every (cell, heading, forward/backward) probed in the engine.
         Returns cells (list of (c, r) in BFS order), z per cell, and raw moves {(cell_idx, h, act): (c, r)}.
 
         Level-synchronous: a BFS level's probes (and then the validation of the cells they reach)
         are independent of each other in the static map (every probe starts at rest from a warp),
         so they are spread over `engines` game processes; the cells are then numbered in exactly
-        the order of a one-engine, cell-by-cell BFS, whatever the number of engines."""
+        the order of a one-engine, cell-by-cell BFS, whatever the number of engines.
+
+        Between levels the whole search state is a few lists; it is written to `ck` at most every
+        VLOC_EXPORT_CHECKPOINT_SECS seconds (default 30), and `saved` (that state, read back)
+        continues the search where it stopped, with the same result."""
         tol = self.a.tol * self.cu
         k = tics_for(self.cu)
         bad = set()
+        every = float(os.environ.get("VLOC_EXPORT_CHECKPOINT_SECS", "30"))
+        last_ck = time.monotonic()
         pool = ProbePool(eng, engines, spec)
         try:
             def in_grid(c, r):
@@ -687,17 +703,26 @@ class Exporter:
                     if zz < -30000 or abs(zz - geom.stand_z(x, y)) > 0.5:
                         bad.add((c, r))
 
-            start = self.start_cell(geom)
-            if in_grid(*start):
-                validate([start])
-            if not in_grid(*start):
-                raise SidecarError(f"the start cell {start} is not a valid standing position in the engine")
-            order, index, z = [start], {start: 0}, {}
-            moves = {}
+            if saved is None:
+                start = self.start_cell(geom)
+                if in_grid(*start):
+                    validate([start])
+                if not in_grid(*start):
+                    raise SidecarError(f"the start cell {start} is not a valid standing position in the engine")
+                order, index, z = [start], {start: 0}, {}
+                moves = {}
+                frontier = [start]
+                probes = 0
+            else:
+                order = [tuple(c) for c in saved["cells"]]
+                index = {c: i for i, c in enumerate(order)}
+                z = {tuple(c): v for c, v in saved["z"]}
+                moves = {(i, h, b): j for i, h, b, j in saved["moves"]}
+                bad.update(tuple(c) for c in saved["bad"])
+                frontier = [tuple(c) for c in saved["frontier"]]
+                probes = saved["probes"]
             max_cells = self.a.max_cells or 10 ** 9
-            frontier = [start]
             prog = Progress("transitions", self.candidate.sum() * 8)
-            probes = 0
             while frontier:
                 readings = pool.run("probe", [self.centre(c, r) for c, r in frontier], k)
                 probes += 8 * len(frontier)
@@ -735,6 +760,13 @@ class Exporter:
                         moves[(index[(c, r)], j // 2, j % 2)] = index[t]
                 frontier = nxt
                 prog.update(probes, total=max(probes + len(frontier) * 8, probes))
+                if ck and frontier and time.monotonic() - last_ck >= every:
+                    write_json_atomic(ck, {"done": False, "cells": [list(c) for c in order],
+                                           "z": [[list(c), v] for c, v in z.items()],
+                                           "moves": [[i, h, b, j] for (i, h, b), j in moves.items()],
+                                           "bad": [list(c) for c in bad], "frontier": [list(c) for c in frontier],
+                                           "probes": probes, "engines": engines})
+                    last_ck = time.monotonic()
             prog.finish(probes)
             self.probes = probes
             return order, z, moves
@@ -772,14 +804,40 @@ class Exporter:
                 raise SidecarError(f"--out {a.out}: already exists (use --force to replace it)")
         parent = os.path.dirname(final) or "."
         os.makedirs(parent, exist_ok=True)
-        work = tempfile.mkdtemp(prefix=".vloc-export-", dir=parent)
+        # The export is built in a hidden directory beside --out and renamed at the end. An
+        # interrupted run (SIGTERM, Ctrl-C, a crash, SIGKILL) leaves it there with what it has
+        # finished; the same command later resumes from it (today: from the transitions, the
+        # engine-bound stage), any other command's settings replace it. A bad-input error
+        # removes it.
+        work = os.path.join(parent, f".vloc-export-{os.path.basename(final)}.partial")
+        key = self.resume_key()
+        resume = False
+        if os.path.isdir(work):
+            try:
+                with open(os.path.join(work, "resume.json")) as f:
+                    resume = json.load(f).get("key") == key and os.path.isfile(os.path.join(work, "transitions.json"))
+            except (OSError, ValueError):
+                resume = False
+            if not resume:
+                shutil.rmtree(work)
+        if not resume:
+            os.makedirs(work)
+            write_json_atomic(os.path.join(work, "resume.json"), {"key": key})
         try:
-            summary = self._run(work, final)
+            summary = self._run(work, final, resume)
             if os.path.exists(final):
                 shutil.rmtree(final)
             os.rename(work, final)
-        except BaseException:
+            os.remove(os.path.join(final, "resume.json"))
+            os.remove(os.path.join(final, "transitions.json"))
+        except SidecarError:
             shutil.rmtree(work, ignore_errors=True)
+            raise
+        except BaseException:
+            if os.path.isfile(os.path.join(work, "transitions.json")):
+                log(f"interrupted: the finished stages are kept in {work}; the same command resumes from them")
+            else:
+                shutil.rmtree(work, ignore_errors=True)
             raise
         summary["seconds"]["total"] = round(time.monotonic() - t_all, 3)
         meta_path = os.path.join(final, "meta.json")
@@ -790,7 +848,17 @@ class Exporter:
             f.write("\n")
         return summary
 
-    def _run(self, work, final):
+    def resume_key(self):
+        """What an export's content depends on: a partial export resumes only under the same."""
+        a = self.a
+        return {"format": FORMAT, "sidecar": hashlib.sha256(open(__file__, "rb").read()).hexdigest(),
+                "vizdoom": vzd.__version__, "wad": a.wad, "map": a.map.upper(), "cell": a.cell, "seed": a.seed,
+                "max_cells": a.max_cells, "monsters": a.monsters, "original": a.original,
+                "no_grid_images": a.no_grid_images, "loc_density": a.loc_density, "loc_spacing": a.loc_spacing,
+                "walk_max": a.walk_max, "trajectories": a.trajectories, "positions": a.positions, "tol": a.tol,
+                "name": a.name}
+
+    def _run(self, work, final, resume=False):
         a = self.a
         t0 = time.monotonic()
         iwad, pwad, geom, opened = setup_map(a.wad, a.map, a.original, work)
@@ -799,13 +867,35 @@ class Exporter:
         self.seconds["setup"] = round(time.monotonic() - t0, 3)
 
         t0 = time.monotonic()
-        # Probes run on several games only in the static copy: in the original map a probe can
-        # trigger a lift or a door, and what later probes meet would depend on the order.
-        self.engines = 1 if a.original else a.engines
-        spec = (iwad, pwad, a.map, False, a.seed)
-        cells, zc, moves = self.explore(eng, geom, self.engines, spec)
+        ck = os.path.join(work, "transitions.json")
+        saved = None
+        if resume:
+            with open(ck) as f:
+                saved = json.load(f)
+            if not saved.get("done"):
+                log(f"resuming {a.map.upper()}: the transitions from {len(saved['cells'])} cells found "
+                    f"({saved['probes']} probes) by an interrupted run")
+                resume = False
+        if resume:
+            d = saved
+            cells = [tuple(c) for c in d["cells"]]
+            zc = dict(zip(cells, d["z"]))
+            moves = {(i, h, b): j for i, h, b, j in d["moves"]}
+            self.probes, self.engines = d["probes"], d["engines"]
+            self.seconds["transitions"] = d["seconds"]
+            log(f"resuming {a.map.upper()}: the transitions of {len(cells)} cells from an interrupted run")
+        else:
+            # Probes run on several games only in the static copy: in the original map a probe
+            # can trigger a lift or a door, and what later probes meet would depend on the order.
+            self.engines = 1 if a.original else a.engines
+            spec = (iwad, pwad, a.map, False, a.seed)
+            cells, zc, moves = self.explore(eng, geom, self.engines, spec, ck, saved)
+            self.seconds["transitions"] = round(time.monotonic() - t0, 3)
+            write_json_atomic(ck, {"done": True, "cells": [list(c) for c in cells], "z": [zc[c] for c in cells],
+                                   "moves": [[i, h, b, j] for (i, h, b), j in sorted(moves.items())],
+                                   "probes": self.probes, "engines": self.engines,
+                                   "seconds": self.seconds["transitions"]})
         self.cellset = set(cells)
-        self.seconds["transitions"] = round(time.monotonic() - t0, 3)
         n_cells = len(cells)
         states = []  # (col, row, h, x, y, z, yaw)
         for i, (c, r) in enumerate(cells):

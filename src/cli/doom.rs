@@ -15,7 +15,8 @@ pub enum DoomCmd {
         wad: String,
         #[arg(long, default_value = "MAP01")]
         map: String,
-        /// Output directory (built in a temp dir beside it, then renamed).
+        /// Output directory (built in `.vloc-export-NAME.partial` beside it, then renamed; an
+        /// interrupted export keeps its transitions search there and the same command resumes).
         #[arg(long)]
         out: PathBuf,
         /// Cell size in metres (an even number of map units at 32 units per metre).
