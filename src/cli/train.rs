@@ -143,7 +143,10 @@ fn run_ignet(a: TrainIgnetArgs) -> anyhow::Result<()> {
     let (csv_path, png_path) = ignet::report::loss_paths(&a.out);
     let title = format!("IG-Net losses: {} (ablate {:?})", a.data.display(), a.ablate);
     let mut log = ignet::report::TrainLog::new(&a.out, &title, enc.weights_sha256(), SNAPSHOT_EVERY);
-    let mut trained = ignet::train::train(&data, &model_cfg, &cfg, &mut log)?;
+    // Resumable: the run's state after every epoch goes to `<out>.resume`; the same command
+    // after an interruption continues from it (same weights as a run never stopped).
+    let resume = ignet::train::resume_path(&a.out);
+    let mut trained = ignet::train::train_resumable(&data, &model_cfg, &cfg, &mut log, Some(&resume))?;
     log.finish();
     let secs = t1.elapsed().as_secs_f64();
     trained.encoder_sha256 = Some(enc.weights_sha256().to_string());

@@ -89,6 +89,31 @@ impl Adam {
         Ok(Self { vars, lr, beta1: d.beta1, beta2: d.beta2, eps: d.eps, step_t: 0 })
     }
 
+    /// The optimizer's state for a resumable run: the step count and each parameter's
+    /// moments (m, v), keyed by the parameter's tensor id.
+    pub(crate) fn state(&self) -> (i32, Vec<(candle_core::TensorId, Vec<f32>, Vec<f32>)>) {
+        let moments = self
+            .vars
+            .iter()
+            .map(|(var, mom)| (var.as_tensor().id(), mom.m.lock().expect("moments").clone(), mom.v.lock().expect("moments").clone()))
+            .collect();
+        (self.step_t, moments)
+    }
+
+    /// Restore what [`Adam::state`] returned (for the same parameters, by tensor id).
+    pub(crate) fn restore(&mut self, step_t: i32, mut moment: impl FnMut(candle_core::TensorId) -> Option<(Vec<f32>, Vec<f32>)>) -> Result<(), String> {
+        for (var, mom) in &self.vars {
+            let (m, v) = moment(var.as_tensor().id()).ok_or("a parameter has no saved moments")?;
+            if m.len() != var.elem_count() || v.len() != var.elem_count() {
+                return Err(format!("saved moments of {} values for a parameter of {}", m.len(), var.elem_count()));
+            }
+            *mom.m.lock().expect("moments") = m;
+            *mom.v.lock().expect("moments") = v;
+        }
+        self.step_t = step_t;
+        Ok(())
+    }
+
     pub(crate) fn step(&mut self, grads: &candle_core::backprop::GradStore) -> candle_core::Result<()> {
         self.step_t += 1;
         let scale_m = 1f64 / (1f64 - self.beta1.powi(self.step_t));

@@ -14,12 +14,14 @@
 mod adam;
 mod checkpoint;
 mod policy;
+mod resume;
 mod sampler;
 mod synthetic;
 
 pub(crate) use adam::Adam;
 pub use checkpoint::save_checkpoint;
 pub use policy::{IgNetPolicy, PolicyOutput};
+pub use resume::resume_path;
 pub(crate) use sampler::Sampler;
 pub use synthetic::synthetic_data;
 
@@ -180,6 +182,14 @@ pub struct EpochView<'a> {
 
 /// Train from scratch, reporting to `hooks`.
 pub fn train(data: &TrainData, model_cfg: &IgNetConfig, cfg: &TrainConfig, hooks: &mut dyn TrainHooks) -> Result<TrainedIgNet, IgNetError> {
+    train_resumable(data, model_cfg, cfg, hooks, None)
+}
+
+/// [`train`], resumable: with `resume` = Some(file), the run's state is written to the file
+/// after every epoch, and a run that finds a file written for the same settings, model and
+/// data continues from it (bit-identical to a run never stopped). The file is removed when
+/// the run ends; one for other settings is replaced.
+pub fn train_resumable(data: &TrainData, model_cfg: &IgNetConfig, cfg: &TrainConfig, hooks: &mut dyn TrainHooks, resume: Option<&std::path::Path>) -> Result<TrainedIgNet, IgNetError> {
     data.validate()?;
     if model_cfg.embed_dim != data.dim {
         return Err(IgNetError::Data(format!("model expects {}-d embeddings, data has {}", model_cfg.embed_dim, data.dim)));
@@ -196,9 +206,21 @@ pub fn train(data: &TrainData, model_cfg: &IgNetConfig, cfg: &TrainConfig, hooks
     let mut opt = Adam::new(varmap.all_vars(), cfg.lr)?;
     let mut sampler = Sampler::new(data, cfg, &dev)?;
     let batches = steps_per_epoch(data, cfg.batch_size);
-    hooks.start(batches * cfg.epochs);
+    let fp = resume.map(|_| resume::fingerprint(data));
     let mut history = Vec::with_capacity(cfg.epochs);
-    for epoch in 0..cfg.epochs {
+    if let (Some(path), Some(fp)) = (resume, &fp) {
+        if let Some(h) = resume::load(path, &varmap, &mut opt, &mut sampler, cfg, &model.config, fp)? {
+            tracing::info!("resuming training from {} after epoch {}", path.display(), h.len());
+            eprintln!("resuming the training from {} after epoch {} of {}", path.display(), h.len(), cfg.epochs);
+            history = h;
+        }
+    }
+    let first = history.len();
+    hooks.start(batches * cfg.epochs);
+    for _ in 0..first * batches {
+        hooks.step();
+    }
+    for epoch in first..cfg.epochs {
         let mut sums = LossRow::default();
         for _ in 0..batches {
             let (cur, goal, t) = sampler.batch(cfg.batch_size)?;
@@ -213,8 +235,16 @@ pub fn train(data: &TrainData, model_cfg: &IgNetConfig, cfg: &TrainConfig, hooks
             return Err(IgNetError::Diverged { epoch });
         }
         history.push(means);
+        if let (Some(path), Some(fp)) = (resume, &fp) {
+            if epoch + 1 < cfg.epochs {
+                resume::save(path, &varmap, &opt, &sampler, cfg, &model.config, fp, &history)?;
+            }
+        }
         let view = EpochView { varmap: &varmap, config: &model.config, normalizer: &sampler.norm, train: cfg, history: &history };
         hooks.epoch(epoch, &means, &view)?;
+    }
+    if let Some(path) = resume {
+        let _ = std::fs::remove_file(path);
     }
     Ok(TrainedIgNet { varmap, model, normalizer: sampler.norm, train: cfg.clone(), history, encoder_sha256: None })
 }
@@ -303,6 +333,44 @@ mod tests {
             let yb: Vec<u32> = y.iter().map(|v| v.to_bits()).collect();
             assert_eq!(xb, yb);
         }
+    }
+
+    /// A run stopped after some epochs (a hook failing, as an interrupted process would
+    /// leave it) and started again ends with the same weights, bit for bit, as one never
+    /// stopped; a resume file for other settings is not used.
+    #[test]
+    fn a_stopped_run_resumes_to_the_same_weights() {
+        struct StopAt(usize);
+        impl TrainHooks for StopAt {
+            fn epoch(&mut self, e: usize, _: &LossRow, _: &EpochView) -> Result<(), IgNetError> {
+                if e + 1 == self.0 {
+                    return Err(IgNetError::Data("stopped".into()));
+                }
+                Ok(())
+            }
+        }
+        let data = synthetic(16);
+        let cfg = TrainConfig { epochs: 5, lr: 3e-3, seed: 2, pos_noise: 0.1, ..TrainConfig::paper() };
+        let weights = |t: &TrainedIgNet| -> Vec<(String, Vec<u32>)> {
+            let d = t.varmap.data().lock().unwrap();
+            let mut v: Vec<_> = d.iter().map(|(n, x)| (n.clone(), x.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|f| f.to_bits()).collect())).collect();
+            v.sort();
+            v
+        };
+        let straight = train(&data, &IgNetConfig::tiny(16), &cfg, &mut ()).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let rp = resume_path(&dir.path().join("ig.safetensors"));
+        assert!(train_resumable(&data, &IgNetConfig::tiny(16), &cfg, &mut StopAt(3), Some(&rp)).is_err());
+        assert!(rp.is_file(), "the state after epoch 3 is kept");
+        let resumed = train_resumable(&data, &IgNetConfig::tiny(16), &cfg, &mut (), Some(&rp)).unwrap();
+        assert_eq!(resumed.history, straight.history);
+        assert_eq!(weights(&resumed), weights(&straight));
+        assert!(!rp.exists(), "removed at the end");
+        // Other settings: the file is not resumed from (the run starts at epoch 1).
+        assert!(train_resumable(&data, &IgNetConfig::tiny(16), &cfg, &mut StopAt(2), Some(&rp)).is_err());
+        let other = TrainConfig { seed: 9, ..cfg.clone() };
+        let fresh = train_resumable(&data, &IgNetConfig::tiny(16), &other, &mut (), Some(&rp)).unwrap();
+        assert_eq!(fresh.history, train(&data, &IgNetConfig::tiny(16), &other, &mut ()).unwrap().history);
     }
 
     #[test]

@@ -41,6 +41,15 @@ impl<'a> Sampler<'a> {
         })
     }
 
+    /// Where the sampler's random stream stands (a resumed run continues from it).
+    pub(crate) fn stream_pos(&self) -> u128 {
+        self.rng.get_word_pos()
+    }
+
+    pub(crate) fn set_stream_pos(&mut self, pos: u128) {
+        self.rng.set_word_pos(pos);
+    }
+
     fn noisy(&mut self, mut v: [f64; 5]) -> [f64; 5] {
         if self.cfg.pos_noise > 0.0 {
             for x in v.iter_mut().take(3) {

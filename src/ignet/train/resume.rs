@@ -1,0 +1,140 @@
+//! Resumable training: after every epoch the whole state of the run (weights, Adam's moments
+//! and step count, where the sampler's random stream stands, the loss history) goes to one
+//! safetensors file beside the checkpoint, written atomically; a run started again with the
+//! same data and settings continues from it and ends with bit-identical weights.
+
+use super::adam::Adam;
+use super::sampler::Sampler;
+use super::{LossRow, TrainConfig, TrainData};
+use crate::ignet::model::IgNetConfig;
+use crate::ignet::IgNetError;
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarMap;
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+const META: &str = "vloc.ignet.resume";
+
+/// The resume file of a checkpoint path: `<out>.resume`.
+pub fn resume_path(out: &Path) -> PathBuf {
+    let mut p = out.as_os_str().to_owned();
+    p.push(".resume");
+    PathBuf::from(p)
+}
+
+#[derive(Serialize, Deserialize)]
+struct Meta {
+    /// What the state is valid for: settings, model and data.
+    train: TrainConfig,
+    model: IgNetConfig,
+    data: String,
+    epochs_done: usize,
+    adam_step: i32,
+    /// The sampler's stream position (u128 as text).
+    stream: String,
+    /// Epoch means as f64 bit patterns (JSON text would not give every value back exactly).
+    history: Vec<[u64; 7]>,
+}
+
+/// sha256 over the data a run trains on (embeddings, trajectories, posed images).
+pub(super) fn fingerprint(data: &TrainData) -> String {
+    use sha2::{Digest, Sha256};
+    let mut h = Sha256::new();
+    h.update(data.dim.to_le_bytes());
+    for v in &data.embeddings {
+        h.update(v.to_le_bytes());
+    }
+    h.update(format!("{:?}", data.positions).as_bytes());
+    h.update(format!("{:?}", data.trajectories).as_bytes());
+    hex::encode(h.finalize())
+}
+
+fn err(path: &Path, message: impl ToString) -> IgNetError {
+    IgNetError::Checkpoint { path: path.display().to_string(), message: message.to_string() }
+}
+
+fn f32_view(dims: Vec<usize>, v: &[f32]) -> (Vec<usize>, Vec<u8>) {
+    (dims, v.iter().flat_map(|x| x.to_le_bytes()).collect())
+}
+
+/// Write the run's state after `history.len()` epochs.
+pub(super) fn save(path: &Path, varmap: &VarMap, opt: &Adam, sampler: &Sampler, cfg: &TrainConfig, model: &IgNetConfig, data_fp: &str, history: &[LossRow]) -> Result<(), IgNetError> {
+    let data = varmap.data().lock().expect("varmap lock");
+    let (adam_step, moments) = opt.state();
+    let by_id: HashMap<_, _> = moments.into_iter().map(|(id, m, v)| (id, (m, v))).collect();
+    let mut buffers: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    for n in names {
+        let t = data[n].as_tensor();
+        let (d, b) = f32_view(t.dims().to_vec(), &t.flatten_all()?.to_vec1::<f32>()?);
+        buffers.push((format!("w.{n}"), d, b));
+        if let Some((m, v)) = by_id.get(&t.id()) {
+            let (d, b) = f32_view(vec![m.len()], m);
+            buffers.push((format!("m.{n}"), d, b));
+            let (d, b) = f32_view(vec![v.len()], v);
+            buffers.push((format!("v.{n}"), d, b));
+        }
+    }
+    let views: Vec<(String, safetensors::tensor::TensorView)> = buffers
+        .iter()
+        .map(|(n, s, b)| (n.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).expect("consistent view")))
+        .collect();
+    let meta = Meta {
+        train: cfg.clone(),
+        model: model.clone(),
+        data: data_fp.to_string(),
+        epochs_done: history.len(),
+        adam_step,
+        stream: sampler.stream_pos().to_string(),
+        history: history.iter().map(|r| r.values().map(f64::to_bits)).collect(),
+    };
+    let meta = HashMap::from([(META.to_string(), serde_json::to_string(&meta).expect("json"))]);
+    let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| err(path, e))?;
+    crate::util::write_atomic(path, &bytes).map_err(|e| err(path, e))
+}
+
+/// Restore a run's state from `path` when it was written for these settings, model and data:
+/// Some(history so far), or None when there is nothing (valid) to resume (a file for other
+/// settings is left alone and reported by the caller's `None`).
+pub(super) fn load(path: &Path, varmap: &VarMap, opt: &mut Adam, sampler: &mut Sampler, cfg: &TrainConfig, model: &IgNetConfig, data_fp: &str) -> Result<Option<Vec<LossRow>>, IgNetError> {
+    let bytes = match std::fs::read(path) {
+        Ok(b) => b,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(err(path, e)),
+    };
+    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| err(path, e))?;
+    let meta: Meta = header
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get(META))
+        .ok_or_else(|| err(path, "not a training resume file (no vloc.ignet.resume metadata)"))
+        .and_then(|s| serde_json::from_str(s).map_err(|e| err(path, e)))?;
+    if meta.train != *cfg || meta.model != *model || meta.data != data_fp || meta.epochs_done != meta.history.len() || meta.epochs_done >= cfg.epochs {
+        return Ok(None);
+    }
+    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| err(path, e))?;
+    let read = |name: &str| -> Result<Vec<f32>, IgNetError> {
+        let t = st.tensor(name).map_err(|e| err(path, format!("{name}: {e}")))?;
+        if t.dtype() != safetensors::Dtype::F32 {
+            return Err(err(path, format!("{name}: expected f32")));
+        }
+        Ok(t.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+    };
+    let data = varmap.data().lock().expect("varmap lock");
+    let mut moments = HashMap::new();
+    for (n, var) in data.iter() {
+        let w = read(&format!("w.{n}"))?;
+        if w.len() != var.elem_count() {
+            return Err(err(path, format!("w.{n}: {} values for a parameter of {}", w.len(), var.elem_count())));
+        }
+        var.set(&Tensor::from_vec(w, var.shape(), &Device::Cpu)?.to_dtype(DType::F32)?)?;
+        if var.dtype() == DType::F32 {
+            moments.insert(var.as_tensor().id(), (read(&format!("m.{n}"))?, read(&format!("v.{n}"))?));
+        }
+    }
+    opt.restore(meta.adam_step, |id| moments.remove(&id)).map_err(|e| err(path, e))?;
+    sampler.set_stream_pos(meta.stream.parse::<u128>().map_err(|e| err(path, format!("stream position: {e}")))?);
+    Ok(Some(meta.history.iter().map(|r| LossRow::from_values(r.map(f64::from_bits))).collect()))
+}
