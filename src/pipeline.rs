@@ -157,7 +157,7 @@ pub fn ensure_index(set: &PosedImageSet, dir: &Path, model: &str, user: bool, fo
         Err(_) => {}
     }
     let t = std::time::Instant::now();
-    let mut idx = crate::index::build_from_set(set, extractor.as_ref(), &BuildOptions { progress, ..BuildOptions::default() })?;
+    let mut idx = crate::index::build_from_set(set, extractor.as_ref(), &BuildOptions { progress, resume: Some(crate::index::resume_file(dir)), ..BuildOptions::default() })?;
     idx.save(dir, true)?;
     let seconds = t.elapsed().as_secs_f64();
     let note = format!("{}indexed {} images of {} into {} in {seconds:.0} s", stale.unwrap_or_default(), idx.len(), set.root.display(), dir.display());

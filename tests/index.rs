@@ -90,7 +90,7 @@ fn database_poses() -> Vec<Pose> {
 }
 
 fn quick_opts() -> BuildOptions {
-    BuildOptions { batch: 32, hnsw: Some(HnswParams { max_nb_connection: 16, ef_construction: 100, ef_search: 64, ..HnswParams::default() }), progress: false }
+    BuildOptions { batch: 32, hnsw: Some(HnswParams { max_nb_connection: 16, ef_construction: 100, ef_search: 64, ..HnswParams::default() }), progress: false, resume: None }
 }
 
 fn build_small(dir: &Path) -> (PosedImageSet, PlaceIndex) {
@@ -452,4 +452,60 @@ fn the_8bit_scan_equals_its_per_row_definition() {
             }
         }
     }
+}
+
+/// An index build stopped in the middle of the embedding (the extractor failing, as an
+/// interrupted process would leave it) resumes from the rows it kept: only the rest is
+/// embedded, and the descriptors equal a build never stopped.
+#[test]
+fn an_interrupted_build_resumes_with_the_same_descriptors() {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    struct Counting {
+        inner: PixelExtractor,
+        calls: AtomicUsize,
+        fail_after: usize,
+    }
+    impl FeatureExtractor for Counting {
+        fn name(&self) -> &str {
+            self.inner.name()
+        }
+        fn dim(&self) -> usize {
+            self.inner.dim()
+        }
+        fn preprocessing(&self) -> String {
+            self.inner.preprocessing()
+        }
+        fn weights_sha256(&self) -> &str {
+            self.inner.weights_sha256()
+        }
+        fn embed(&self, images: &[RgbImage]) -> Result<Vec<Vec<f32>>, FeatureError> {
+            if self.calls.fetch_add(1, Ordering::SeqCst) >= self.fail_after {
+                return Err(FeatureError::BadImage { what: "test".into(), message: "stopped".into() });
+            }
+            self.inner.embed(images)
+        }
+    }
+    let d = tempfile::tempdir().unwrap();
+    let set = write_set(&d.path().join("db"), &database_poses());
+    let plain = BuildOptions { batch: 8, hnsw: None, progress: false, resume: None };
+    let straight = index::build_from_set(&set, &PixelExtractor::new(), &plain).unwrap();
+    // Sync after every batch here (the default is every 5 s).
+    std::env::set_var("VLOC_RESUME_SYNC_SECS", "0");
+    let rf = index::resume_file(&d.path().join("idx"));
+    let opts = BuildOptions { resume: Some(rf.clone()), ..plain.clone() };
+    let batches = set.entries.len().div_ceil(8);
+    assert!(batches >= 4, "{batches}");
+    let stop = Counting { inner: PixelExtractor::new(), calls: AtomicUsize::new(0), fail_after: 3 };
+    assert!(index::build_from_set(&set, &stop, &opts).is_err());
+    assert!(rf.is_file(), "the rows so far are kept");
+    let rest = Counting { inner: PixelExtractor::new(), calls: AtomicUsize::new(0), fail_after: usize::MAX };
+    let resumed = index::build_from_set(&set, &rest, &opts).unwrap();
+    assert_eq!(rest.calls.load(Ordering::SeqCst), batches - 3, "only the batches not kept are embedded");
+    assert_eq!(resumed.descriptors(), straight.descriptors());
+    assert!(!rf.exists(), "removed when the embedding is done");
+    // Another model's rows are not resumed from.
+    assert!(index::build_from_set(&set, &Counting { inner: PixelExtractor::new(), calls: AtomicUsize::new(0), fail_after: 2 }, &opts).is_err());
+    let other = Counting { inner: PixelExtractor { name: "other".into(), sha: "1".repeat(64) }, calls: AtomicUsize::new(0), fail_after: usize::MAX };
+    index::build_from_set(&set, &other, &opts).unwrap();
+    assert_eq!(other.calls.load(Ordering::SeqCst), batches);
 }

@@ -155,7 +155,8 @@ pub fn run(c: IndexCmd) -> anyhow::Result<()> {
             let set = PosedImageSet::load(&images)?;
             let extractor = crate::features::load(&model, weights.as_deref()).map_err(index::IndexError::Feature)?;
             let hnsw = (!no_hnsw).then_some(HnswParams { max_nb_connection: hnsw_m, ef_construction, ef_search, quantization });
-            let opts = BuildOptions { batch, hnsw, progress: true };
+            // Resumable: an interrupted build's descriptors stay beside --out and the same command continues.
+            let opts = BuildOptions { batch, hnsw, progress: true, resume: Some(index::resume_file(&out)) };
             let t = std::time::Instant::now();
             let mut idx = index::build_from_set(&set, extractor.as_ref(), &opts)?;
             idx.save(&out, force)?;

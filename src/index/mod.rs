@@ -18,7 +18,7 @@ mod flat;
 pub mod graph;
 pub mod sq8;
 
-pub use build::{build_from_set, load_rgb, BuildOptions};
+pub use build::{build_from_set, load_rgb, resume_file, BuildOptions};
 pub use graph::{HnswGraph, HnswParams, Quantization};
 pub use sq8::Sq8;
 
