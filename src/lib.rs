@@ -5,7 +5,8 @@
 //! The CLI (`cli`) and the HTTP service (`server`) are thin callers of these modules.
 //!
 //! Floors, each using only the ones below it (no module reaches up, none in a loop):
-//! 1. `geometry`, `util` (incl. the error classification and the one quantile), `plot`;
+//! 1. `geometry`, `util` (incl. the error classification and the one quantile), `imageio` (the one
+//!    image decoder, strict), `plot`;
 //! 2. `dataset` (posed-image sets, the Freedoom export's files, the artifact layout);
 //! 3. `features` (extractors and their kernels); 4. `index`; 5. `localize`;
 //! 6. `map`, `env` (the live bridge and the pre-rendered grid); 7. `plan`; 8. `agents`;
@@ -21,6 +22,7 @@ pub mod eval;
 pub mod features;
 pub mod geometry;
 pub mod ignet;
+pub mod imageio;
 pub mod index;
 pub mod localize;
 pub mod map;

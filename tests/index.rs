@@ -453,3 +453,12 @@ fn the_8bit_scan_equals_its_per_row_definition() {
         }
     }
 }
+
+/// A saved 10-image index of the test extractor (the fuzz targets' seed).
+pub(crate) fn saved_tiny_index(d: &Path) -> std::path::PathBuf {
+    let set = write_set(&d.join("db"), &database_poses()[..10]);
+    let mut idx = index::build_from_set(&set, &PixelExtractor::new(), &quick_opts()).unwrap();
+    let out = d.join("index/t");
+    idx.save(&out, false).unwrap();
+    out
+}

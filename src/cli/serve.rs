@@ -61,9 +61,22 @@ pub struct ServeArgs {
     /// MiB of goal trees /plan keeps for goals asked for again (a tree takes 9 bytes per state).
     #[arg(long, default_value_t = 512)]
     pub tree_cache_mib: usize,
+    /// Open connections at most; a new one beyond is answered 503 and closed.
+    #[arg(long, default_value_t = 512)]
+    pub max_connections: usize,
+    /// Seconds a request's head may take to arrive (an idle keep-alive connection is closed
+    /// after as long), and its body again (else 408).
+    #[arg(long, default_value_t = 30.0)]
+    pub read_timeout_s: f64,
 }
 
 pub fn run(a: ServeArgs) -> anyhow::Result<()> {
+    if !(a.read_timeout_s > 0.0 && a.read_timeout_s.is_finite()) {
+        return Err(super::BadInput(format!("--read-timeout-s {}: expected a positive number of seconds", a.read_timeout_s)).into());
+    }
+    if a.max_connections == 0 {
+        return Err(super::BadInput("--max-connections 0: expected at least 1".into()).into());
+    }
     if !(a.max_megapixels > 0.0) {
         return Err(super::BadInput(format!("--max-megapixels {}: expected a positive number", a.max_megapixels)).into());
     }
@@ -85,6 +98,8 @@ pub fn run(a: ServeArgs) -> anyhow::Result<()> {
         report: a.report,
         plan_search: a.plan_search,
         tree_cache_bytes: a.tree_cache_mib << 20,
+        max_connections: a.max_connections,
+        read_timeout: Duration::from_secs_f64(a.read_timeout_s),
     };
     if let Some(r) = &cfg.report {
         if !r.is_dir() {

@@ -238,14 +238,13 @@ impl PosedImageSet {
             if !ip.is_file() {
                 return Err(bad(format!("does not exist (looked for {})", ip.display())));
             }
-            let reader = image::ImageReader::open(&ip)
-                .and_then(|r| r.with_guessed_format())
-                .map_err(|err| bad(format!("cannot be opened: {err}")))?;
-            match reader.format() {
-                Some(image::ImageFormat::Png) | Some(image::ImageFormat::Jpeg) => {}
-                other => return Err(bad(format!("is not PNG or JPEG (detected {other:?})"))),
-            }
-            let (w, h) = reader.into_dimensions().map_err(|err| bad(format!("is not a decodable image: {err}")))?;
+            // The whole container is checked (truncation, CRCs), not only the header: a cut
+            // image would otherwise pass here and be decoded with its missing part filled in.
+            let ((w, h), _) = crate::imageio::check_image_file(&ip).map_err(|err| match err {
+                crate::imageio::ImageDecodeError::Io(err) => bad(format!("cannot be opened: {err}")),
+                crate::imageio::ImageDecodeError::UnsupportedFormat(f) => bad(format!("is not a decodable image: not PNG or JPEG ({f})")),
+                err => bad(format!("is not a decodable image: {err}")),
+            })?;
             if let Some(c) = &rep.camera {
                 if (w, h) != (c.width, c.height) {
                     return Err(bad(format!("is {w}x{h}, the camera file says {}x{}", c.width, c.height)));
@@ -309,19 +308,17 @@ fn relative_path(path: &str, line: u64, field: &str, value: &str) -> Result<Stri
 
 /// An entry's depth image: exists, a 16-bit greyscale PNG of the camera's size (header only).
 fn check_depth(set: &PosedImageSet, e: &PosedImage, c: &camera::Camera, csv_path: &str) -> Result<(), DatasetError> {
-    use image::ImageDecoder;
     let dp = set.depth_path(e).expect("every row of a set with a depth column has one");
     let bad = |problem: String| DatasetError::BadImage { path: csv_path.into(), line: e.line, image: e.image.clone(), problem };
     if !dp.is_file() {
         return Err(bad(format!("has no depth image (looked for {})", dp.display())));
     }
-    let dec = image::ImageReader::open(&dp)
-        .and_then(|r| r.with_guessed_format())
-        .map_err(|err| bad(format!("depth {}: cannot be opened: {err}", dp.display())))?;
-    if dec.format() != Some(image::ImageFormat::Png) {
+    let bytes = std::fs::read(&dp).map_err(|err| bad(format!("depth {}: cannot be opened: {err}", dp.display())))?;
+    if image::guess_format(&bytes).ok() != Some(image::ImageFormat::Png) {
         return Err(bad(format!("depth {}: not a PNG", dp.display())));
     }
-    let dec = dec.into_decoder().map_err(|err| bad(format!("depth {}: not a decodable PNG: {err}", dp.display())))?;
+    let dec = crate::imageio::read_image_header(&bytes, crate::imageio::FILE_MAX_PIXELS)
+        .map_err(|err| bad(format!("depth {}: not a decodable PNG: {err}", dp.display())))?;
     if dec.color_type() != image::ColorType::L16 {
         return Err(bad(format!("depth {}: {:?}, expected 16-bit greyscale (L16)", dp.display(), dec.color_type())));
     }

@@ -326,12 +326,11 @@ pub fn import(scene: &Path, out: &Path, o: &ImportOptions) -> Result<ImportRepor
 /// Copy a 7-Scenes depth PNG with 65535 (invalid) written as 0 (unknown); checks its size.
 fn rewrite_depth(src: &Path, dst: &Path, size: (u32, u32)) -> Result<(), DatasetError> {
     let bad = |message: String| DatasetError::Invalid { path: src.display().to_string(), message };
-    let img = image::ImageReader::open(src)
-        .map_err(|e| DatasetError::io(src, e))?
-        .with_guessed_format()
-        .map_err(|e| DatasetError::io(src, e))?
-        .decode()
-        .map_err(|e| bad(e.to_string()))?;
+    let img = match crate::imageio::read_image_file_dynamic(src) {
+        Ok(img) => img,
+        Err(crate::imageio::ImageDecodeError::Io(e)) => return Err(DatasetError::io(src, e)),
+        Err(e) => return Err(bad(e.to_string())),
+    };
     let image::DynamicImage::ImageLuma16(mut d) = img else {
         return Err(bad(format!("{:?}, expected a 16-bit greyscale depth PNG (millimetres)", img.color())));
     };

@@ -359,9 +359,8 @@ impl DoomEnv {
             let png = base64::engine::general_purpose::STANDARD
                 .decode(b64.as_bytes())
                 .map_err(|e| EnvError::Sidecar(format!("sidecar image: bad base64: {e}")))?;
-            self.obs = image::load_from_memory_with_format(&png, image::ImageFormat::Png)
-                .map_err(|e| EnvError::Sidecar(format!("sidecar image: {e}")))?
-                .to_rgb8();
+            self.obs = crate::imageio::decode_image(&png, crate::imageio::FILE_MAX_PIXELS)
+                .map_err(|e| EnvError::Sidecar(format!("sidecar image: {e}")))?;
         }
         Ok(Step { observation: self.obs.clone(), pose: self.pose, blocked: r.blocked })
     }

@@ -72,9 +72,8 @@ impl GridEnv {
             return Ok(());
         }
         let p = self.export.root.join("grid").join(&self.images[s]);
-        let img = image::open(&p)
-            .map_err(|e| EnvError::Dataset { path: p.display().to_string(), message: format!("cannot decode: {e}") })?
-            .to_rgb8();
+        let img = crate::imageio::read_image_file(&p)
+            .map_err(|e| EnvError::Dataset { path: p.display().to_string(), message: format!("cannot decode: {e}") })?;
         self.misses += 1;
         let img = Arc::new(img);
         if self.cache.len() >= self.capacity {

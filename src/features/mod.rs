@@ -176,9 +176,7 @@ pub fn default_weights_path(name: &str) -> Result<PathBuf, FeatureError> {
 
 /// Decode an image file to RGB; the error names the file.
 pub fn read_image(path: &Path) -> Result<RgbImage, FeatureError> {
-    image::open(path)
-        .map(|i| i.to_rgb8())
-        .map_err(|e| FeatureError::BadImage { what: path.display().to_string(), message: e.to_string() })
+    crate::imageio::read_image_file(path).map_err(|e| FeatureError::BadImage { what: path.display().to_string(), message: e.to_string() })
 }
 
 /// One model of the manifest and whether its default weights file is present.

@@ -26,12 +26,7 @@ impl Default for BuildOptions {
 
 /// Decode an image file (PNG/JPEG) to RGB8, naming the file on failure.
 pub fn load_rgb(path: &Path) -> Result<RgbImage, IndexError> {
-    let img = image::ImageReader::open(path)
-        .and_then(|r| r.with_guessed_format())
-        .map_err(|e| IndexError::Image { path: path.display().to_string(), message: e.to_string() })?
-        .decode()
-        .map_err(|e| IndexError::Image { path: path.display().to_string(), message: e.to_string() })?;
-    Ok(img.to_rgb8())
+    crate::imageio::read_image_file(path).map_err(|e| IndexError::Image { path: path.display().to_string(), message: e.to_string() })
 }
 
 /// Embed every image of `set` with `extractor` and build the index (not yet saved).

@@ -249,7 +249,8 @@ pub fn read_image(path: &Path) -> Result<(usize, usize, Vec<u8>), MapError> {
 /// A PNG (or JPEG) as channel-averaged grey: map_server averages the colour channels (not a
 /// weighted luma) and ignores alpha. An 8-bit grey image is used as decoded.
 fn decode_other(bytes: &[u8]) -> Result<(usize, usize, Vec<u8>), String> {
-    let img = image::load_from_memory(bytes).map_err(|e| format!("not a PGM (P5/P2) and not a readable PNG/JPEG: {e}"))?;
+    let img = crate::imageio::decode_image_dynamic(bytes, crate::imageio::FILE_MAX_PIXELS)
+        .map_err(|e| format!("not a PGM (P5/P2) and not a readable PNG/JPEG: {e}"))?;
     let (w, h) = (img.width() as usize, img.height() as usize);
     if let image::DynamicImage::ImageLuma8(g) = img {
         return Ok((w, h, g.into_raw()));

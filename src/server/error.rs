@@ -19,6 +19,9 @@ pub enum ApiError {
     NotFound(String),
     #[error("{0}")]
     MethodNotAllowed(String),
+    /// The request body did not arrive within the read timeout.
+    #[error("{0}")]
+    RequestTimeout(String),
     /// Body over the byte limit or image over the pixel limit.
     #[error("{0}")]
     PayloadTooLarge(String),
@@ -58,6 +61,7 @@ impl ApiError {
             ApiError::BadRequest(_) => (StatusCode::BAD_REQUEST, "bad_request"),
             ApiError::NotFound(_) => (StatusCode::NOT_FOUND, "not_found"),
             ApiError::MethodNotAllowed(_) => (StatusCode::METHOD_NOT_ALLOWED, "method_not_allowed"),
+            ApiError::RequestTimeout(_) => (StatusCode::REQUEST_TIMEOUT, "request_timeout"),
             ApiError::PayloadTooLarge(_) => (StatusCode::PAYLOAD_TOO_LARGE, "payload_too_large"),
             ApiError::UnsupportedMedia(_) => (StatusCode::UNSUPPORTED_MEDIA_TYPE, "unsupported_media_type"),
             ApiError::Unprocessable(_) => (StatusCode::UNPROCESSABLE_ENTITY, "unprocessable"),
@@ -83,9 +87,12 @@ impl From<ImageDecodeError> for ApiError {
     fn from(e: ImageDecodeError) -> Self {
         match e {
             ImageDecodeError::TooLarge { .. } => ApiError::PayloadTooLarge(e.to_string()),
-            ImageDecodeError::Empty | ImageDecodeError::UnsupportedFormat(_) | ImageDecodeError::Undecodable(_) => {
-                ApiError::UnsupportedMedia(e.to_string())
-            }
+            ImageDecodeError::Empty
+            | ImageDecodeError::UnsupportedFormat(_)
+            | ImageDecodeError::Corrupt { .. }
+            | ImageDecodeError::Undecodable(_) => ApiError::UnsupportedMedia(e.to_string()),
+            // Only files are read (the server's own database images): not the client's doing.
+            ImageDecodeError::Io(_) => ApiError::Internal(e.to_string()),
         }
     }
 }

@@ -8,6 +8,7 @@
 //! the CPU-heavy work.
 
 pub mod batcher;
+pub mod conn;
 pub mod episodes;
 pub mod error;
 pub mod routes;
@@ -65,6 +66,11 @@ pub struct ServeConfig {
     pub plan_search: crate::plan::Search,
     /// Bytes of goal trees `/plan` keeps (least recently used evicted first).
     pub tree_cache_bytes: usize,
+    /// Open connections at most; a new one beyond is answered 503 and closed (`conn`).
+    pub max_connections: usize,
+    /// A request's head must arrive within this (else the connection is closed; an idle
+    /// keep-alive connection is closed after it too), and its body within this again (else 408).
+    pub read_timeout: Duration,
 }
 
 impl Default for ServeConfig {
@@ -87,6 +93,8 @@ impl Default for ServeConfig {
             report: None,
             plan_search: crate::plan::Search::AStar,
             tree_cache_bytes: crate::plan::DEFAULT_TREE_CACHE_BYTES,
+            max_connections: 512,
+            read_timeout: Duration::from_secs(30),
         }
     }
 }
@@ -215,19 +223,11 @@ pub async fn serve_on(
     state: Arc<AppState>,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
-    use axum::serve::ListenerExt;
     let sweeper = episodes::spawn_sweeper(state.clone());
     let upkeep = spawn_metrics_upkeep(state.metrics.clone());
+    let limits = conn::ConnLimits { max_connections: state.cfg.max_connections.max(1), read_timeout: state.cfg.read_timeout };
     let app = routes::router(state);
-    // TCP_NODELAY: a response (or a client's request) written in more than one segment must not
-    // wait for the peer's delayed ACK (Nagle + delayed ACK = a ~40 ms stall per request; that was
-    // half of the single-client latency once measured).
-    let listener = listener.tap_io(|tcp| {
-        if let Err(e) = tcp.set_nodelay(true) {
-            tracing::debug!("cannot set TCP_NODELAY on an accepted connection: {e}");
-        }
-    });
-    let r = axum::serve(listener, app).with_graceful_shutdown(shutdown).await;
+    let r = conn::serve_connections(listener, app, limits, shutdown).await;
     sweeper.abort();
     upkeep.abort();
     r.context("server error")

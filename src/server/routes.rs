@@ -15,6 +15,7 @@ use axum::routing::{get, post};
 use axum::{Json, Router};
 use serde::de::DeserializeOwned;
 use std::collections::HashMap;
+use std::future::Future;
 use std::pin::Pin;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -49,8 +50,10 @@ pub fn router(state: Arc<AppState>) -> Router {
         .route("/database/{id}/image", get(database_image))
         .merge(viewer::router(state.viewer.clone()))
         .route_layer(middleware::from_fn(track));
+    let read_timeout = state.cfg.read_timeout;
     envelope_fallbacks(app)
         .layer(DefaultBodyLimit::max(limit))
+        .layer(middleware::from_fn(move |req, next| read_deadline(read_timeout, req, next)))
         .layer(middleware::from_fn(close_if_body_unread))
         .layer(tower_http::catch_panic::CatchPanicLayer::custom(|_| {
             ApiError::Internal("the request handler panicked (a bug: please report it)".into()).into_response()
@@ -124,6 +127,57 @@ async fn close_if_body_unread(req: Request, next: Next) -> Response {
     if !done.load(Ordering::Relaxed) {
         resp.headers_mut().insert(header::CONNECTION, header::HeaderValue::from_static("close"));
     }
+    resp
+}
+
+/// A request body that fails once its deadline passes (and says so in `expired`).
+struct Deadline {
+    inner: Body,
+    sleep: Pin<Box<tokio::time::Sleep>>,
+    expired: Arc<AtomicBool>,
+}
+
+impl HttpBody for Deadline {
+    type Data = Bytes;
+    type Error = axum::Error;
+
+    fn poll_frame(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<Option<Result<http_body::Frame<Bytes>, axum::Error>>> {
+        if let Poll::Ready(r) = Pin::new(&mut self.inner).poll_frame(cx) {
+            return Poll::Ready(r);
+        }
+        if self.sleep.as_mut().poll(cx).is_ready() {
+            self.expired.store(true, Ordering::Relaxed);
+            return Poll::Ready(Some(Err(axum::Error::new("request body not received within the read timeout"))));
+        }
+        Poll::Pending
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.inner.is_end_stream()
+    }
+
+    fn size_hint(&self) -> http_body::SizeHint {
+        self.inner.size_hint()
+    }
+}
+
+/// A body dribbled slower than the read timeout (counted from when the head arrived) answers
+/// 408 whatever the handler made of the failed read, and the connection is closed (the rest of
+/// the body is still on it): the slot is freed for other clients.
+async fn read_deadline(timeout: Duration, req: Request, next: Next) -> Response {
+    let (parts, body) = req.into_parts();
+    if body.is_end_stream() {
+        return next.run(Request::from_parts(parts, body)).await;
+    }
+    let expired = Arc::new(AtomicBool::new(false));
+    let body = Body::new(Deadline { inner: body, sleep: Box::pin(tokio::time::sleep(timeout)), expired: expired.clone() });
+    let resp = next.run(Request::from_parts(parts, body)).await;
+    if !expired.load(Ordering::Relaxed) {
+        return resp;
+    }
+    metrics::counter!("vloc_http_body_timeouts_total").increment(1);
+    let mut resp = ApiError::RequestTimeout(format!("the request body did not arrive within {} s", timeout.as_secs_f64())).into_response();
+    resp.headers_mut().insert(header::CONNECTION, header::HeaderValue::from_static("close"));
     resp
 }
 

@@ -266,7 +266,7 @@ pub fn database_file(index: &crate::index::PlaceIndex, id: usize) -> Result<(Vec
 pub fn database_thumbnail(index: &crate::index::PlaceIndex, id: usize, max_side: u32) -> Result<Vec<u8>, ViewerError> {
     let path = database_path(index, id)?;
     let bad = |m: String| ViewerError::DatabaseImage { path: path.display().to_string(), message: m };
-    let img = image::open(&path).map_err(|e| bad(e.to_string()))?.to_rgb8();
+    let img = crate::imageio::read_image_file(&path).map_err(|e| bad(e.to_string()))?;
     let (w, h) = img.dimensions();
     let img = if w.max(h) > max_side {
         let s = max_side as f64 / w.max(h) as f64;

@@ -136,11 +136,7 @@ impl Depth {
     /// `depth_scale`; 0.001 for millimetres); 0 = unknown.
     pub fn load_png(path: &Path, scale: f64) -> Result<Self, RefineError> {
         let read = |e: String| RefineError::Read { path: path.display().to_string(), message: e };
-        let img = image::ImageReader::open(path)
-            .and_then(|r| r.with_guessed_format())
-            .map_err(|e| read(e.to_string()))?
-            .decode()
-            .map_err(|e| read(e.to_string()))?;
+        let img = crate::imageio::read_image_file_dynamic(path).map_err(|e| read(e.to_string()))?;
         let (w, h) = (img.width() as usize, img.height() as usize);
         match img {
             image::DynamicImage::ImageLuma16(b) => Ok(Self { w, h, m: b.into_raw().into_iter().map(|u| (u as f64 * scale) as f32).collect() }),
