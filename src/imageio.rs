@@ -15,7 +15,7 @@
 //!
 //! Decompression bombs are refused before decoding: the declared pixel count against a limit,
 //! the declared raw size against the compressed data (deflate cannot inflate more than ~1032:1,
-//! so less data than that is a truncated or forged stream; much more than the raw size is
+//! so less data than that is a truncated or forged stream; more than twice the raw size is
 //! garbage to inflate for nothing), and a PNG's compressed colour profile (`iCCP`, which the
 //! decoder would inflate up to its 512 MiB allocation cap) against a small bound.
 
@@ -297,8 +297,10 @@ pub fn check_png(b: &[u8], max_pixels: u64) -> Result<(), ImageDecodeError> {
                         h.width, h.height
                     )));
                 }
-                // Stored (uncompressed) deflate blocks cost 5 bytes per 65535, zlib 6 more.
-                if idat > raw + raw / 8192 + 1024 {
+                // Deflate expands incompressible data by at most 5 bytes per 65535 (stored
+                // blocks) or 1/8 (a naive encoder's fixed Huffman codes, 9 bits for some
+                // literals); twice the raw size is beyond any encoder.
+                if idat > 2 * raw + 4096 {
                     return Err(png_err(format!("{idat} bytes of image data, far more than the {raw} bytes the header declares ({}x{}) can need", h.width, h.height)));
                 }
                 return Ok(());
@@ -655,9 +657,20 @@ mod tests {
         // A real (constant) image at the best ratio deflate reaches still passes.
         let flat = chunks(&[(b"IHDR", ihdr(2000, 2000, 8, 0)), (b"IDAT", zlib(&vec![0; 2001 * 2000])), (b"IEND", vec![])]);
         assert_eq!(decode_image(&flat, u64::MAX).unwrap().dimensions(), (2000, 2000));
+        // Noise at the fastest compression (deflate expands it a little) passes.
+        let mut seed = 12345u32;
+        let noise = image::RgbImage::from_fn(300, 200, |_, _| {
+            seed = seed.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            Rgb([(seed >> 24) as u8, (seed >> 16) as u8, (seed >> 8) as u8])
+        });
+        let mut fast = Vec::new();
+        let enc = image::codecs::png::PngEncoder::new_with_quality(&mut fast, image::codecs::png::CompressionType::Fast, image::codecs::png::FilterType::NoFilter);
+        image::ImageEncoder::write_image(enc, noise.as_raw(), 300, 200, image::ExtendedColorType::Rgb8).unwrap();
+        assert_eq!(decode_image(&fast, u64::MAX).unwrap(), noise);
         // Far more data than the image can need.
         let fat = chunks(&[(b"IHDR", ihdr(4, 4, 8, 0)), (b"IDAT", vec![7; 5000]), (b"IEND", vec![])]);
-        assert!(corrupt(decode_image(&fat, u64::MAX)).contains("far more than the 20 bytes"));
+        // (the limit is 2 x 20 + 4096 bytes)
+        assert!(corrupt(decode_image(&fat, u64::MAX)).contains("far more than the 20 bytes"), "{fat:?}");
         // A colour profile that inflates to 64 MiB.
         let mut iccp = b"bomb\0\0".to_vec();
         iccp.extend(zlib(&vec![0; 64 << 20]));

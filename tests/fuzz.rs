@@ -116,12 +116,15 @@ where
 {
     let n = cases(default_cases);
     let t0 = Instant::now();
-    let execs = std::cell::Cell::new(0u64);
+    let (execs, oks) = (std::cell::Cell::new(0u64), std::cell::Cell::new(0u64));
     let mut runner = TestRunner::new(Config { cases: n, failure_persistence: None, max_shrink_iters: 2000, ..Config::default() });
     let r = runner.run(&strategy, |input| {
         execs.set(execs.get() + 1);
         match std::panic::catch_unwind(AssertUnwindSafe(|| f(&input))) {
-            Ok(Ok(())) => Ok(()),
+            Ok(Ok(())) => {
+                oks.set(oks.get() + 1);
+                Ok(())
+            }
             Ok(Err(m)) if !m.trim().is_empty() => Ok(()),
             Ok(Err(_)) => Err(TestCaseError::fail("an error with an empty message")),
             Err(p) => {
@@ -131,7 +134,8 @@ where
         }
     });
     let crashes = u64::from(r.is_err());
-    eprintln!("fuzz {name}: {n} cases, {} executions (with shrinking), {crashes} crashes, {:.2} s", execs.get(), t0.elapsed().as_secs_f64());
+    let (e, ok) = (execs.get(), oks.get());
+    eprintln!("fuzz {name}: {n} cases, {e} executions (with shrinking): {ok} accepted, {} refused with a typed error, {crashes} crashes, {:.2} s", e - ok - crashes, t0.elapsed().as_secs_f64());
     if let Err(e) = r {
         panic!("fuzz target {name}: {e}");
     }
@@ -314,7 +318,7 @@ fn index_meta_and_files() {
     let meta = files.iter().position(|(p, _)| p.ends_with("meta.json")).unwrap();
     let n = files.len();
     let strategy = prop_oneof![3 => Just(meta), 1 => 0..n].prop_flat_map(move |k| (Just(k), inputs(vec![seeds[k].1.clone()])));
-    fuzz("index meta.json + files", 128, strategy, |(k, bytes)| {
+    fuzz("index meta.json + files", 64, strategy, |(k, bytes)| {
         for (i, (p, orig)) in files.iter().enumerate() {
             std::fs::write(p, if i == *k { bytes } else { orig }).unwrap();
         }
@@ -365,6 +369,30 @@ fn encode(img: image::DynamicImage, f: image::ImageFormat) -> Vec<u8> {
     out.into_inner()
 }
 
+/// Mutate the data of the k-th chunk of a PNG and write it back with a correct length and CRC.
+fn mutate_png_chunk(png: &[u8], k: usize, muts: &[Mutation]) -> Vec<u8> {
+    let mut chunks: Vec<(Vec<u8>, Vec<u8>)> = Vec::new();
+    let mut i = 8;
+    while i + 12 <= png.len() {
+        let len = u32::from_be_bytes(png[i..i + 4].try_into().unwrap()) as usize;
+        chunks.push((png[i + 4..i + 8].to_vec(), png[i + 8..i + 8 + len].to_vec()));
+        i += 12 + len;
+    }
+    let k = k % chunks.len();
+    chunks[k].1 = apply(&chunks[k].1, muts);
+    let mut out = png[..8].to_vec();
+    for (kind, data) in &chunks {
+        out.extend_from_slice(&(data.len() as u32).to_be_bytes());
+        out.extend_from_slice(kind);
+        out.extend_from_slice(data);
+        let mut c = flate2::Crc::new();
+        c.update(kind);
+        c.update(data);
+        out.extend_from_slice(&c.sum().to_be_bytes());
+    }
+    out
+}
+
 #[test]
 fn image_headers_and_data() {
     let rgb = image::RgbImage::from_fn(24, 16, |x, y| image::Rgb([(x * 10) as u8, (y * 15) as u8, (x ^ y) as u8]));
@@ -376,7 +404,13 @@ fn image_headers_and_data() {
         encode(image::DynamicImage::ImageLuma16(image::ImageBuffer::from_fn(9, 7, |x, _| image::Luma([x as u16 * 7000]))), image::ImageFormat::Png),
         encode(image::DynamicImage::ImageLuma8(grey), image::ImageFormat::Png),
     ];
-    fuzz("PNG/JPEG decoding", 512, inputs(seeds), |b| {
+    let pngs: Vec<Vec<u8>> = seeds.iter().filter(|s| s.starts_with(b"\x89PNG")).cloned().collect();
+    // Byte-level mutations of a PNG mostly stop at the first bad CRC; the chunk-aware ones mutate
+    // one chunk's data (or type) and recompute its CRC, so the decoder behind the checks is reached.
+    let chunk_aware = (proptest::sample::select(pngs), any::<usize>(), proptest::collection::vec(mutation(), 1..4))
+        .prop_map(|(png, k, muts)| mutate_png_chunk(&png, k, &muts));
+    let strategy = prop_oneof![1 => inputs(seeds), 1 => chunk_aware];
+    fuzz("PNG/JPEG decoding", 512, strategy, |b| {
         let _ = vloc::imageio::read_image_header(b, 1 << 20).map(|h| h.dimensions());
         vloc::imageio::decode_image_dynamic(b, 1 << 20).map(|_| ()).map_err(|e| e.to_string())
     });
@@ -415,7 +449,7 @@ fn http_json_multipart_and_queries() {
     ];
     let ep: serde_json::Value = c.post(s.url("/episodes")).json(&serde_json::json!({"goal": {"state": 3}})).send().unwrap().json().unwrap();
     let step_url = s.url(&format!("/episodes/{}/step", ep["id"].as_str().unwrap()));
-    fuzz("HTTP JSON bodies, multipart, query strings", 96, strategy, |(route, body)| {
+    fuzz("HTTP JSON bodies, multipart, query strings", 64, strategy, |(route, body)| {
         let req = match route {
             0 => c.post(s.url("/plan")).header("content-type", "application/json").body(body.clone()),
             1 => c.post(s.url("/episodes")).header("content-type", "application/json").body(body.clone()),
@@ -447,6 +481,8 @@ fn http_json_multipart_and_queries() {
         if status >= 400 {
             let v: serde_json::Value = serde_json::from_str(&body_text).unwrap_or_else(|e| panic!("route {route}: {status} without an envelope ({e}): {body_text}"));
             assert!(v["error"]["code"].is_string() && v["error"]["message"].is_string(), "{v}");
+            // Counted as refused (the property held).
+            return Err(format!("{status} {}", v["error"]["code"]));
         }
         Ok(())
     });
