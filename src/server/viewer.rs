@@ -423,6 +423,9 @@ pub async fn serve_report_on(
     v: Arc<ViewerState>,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
-    axum::serve(listener, report_router(v)).with_graceful_shutdown(shutdown).await?;
+    // The service's accept loop and its default limits (read timeout, connection cap).
+    let d = super::ServeConfig::default();
+    let limits = super::conn::ConnLimits { max_connections: d.max_connections, read_timeout: d.read_timeout };
+    super::conn::serve_connections(listener, report_router(v), limits, shutdown).await?;
     Ok(())
 }
