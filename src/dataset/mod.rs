@@ -409,6 +409,12 @@ mod tests {
         write(d.path(), "image,x,y,z,yaw_deg\nc.png,1,2,3,4\n");
         let e = PosedImageSet::check(d.path()).unwrap_err().to_string();
         assert!(e.contains("c.png") && e.contains("not a decodable image"), "{e}");
+        // A cut image is found by the check, though its header alone reads fine.
+        let whole = std::fs::read(d.path().join("a.png")).unwrap();
+        std::fs::write(d.path().join("cut.png"), &whole[..whole.len() - 20]).unwrap();
+        write(d.path(), "image,x,y,z,yaw_deg\ncut.png,1,2,3,4\n");
+        let e = PosedImageSet::check(d.path()).unwrap_err().to_string();
+        assert!(e.contains("cut.png") && e.contains("corrupt PNG: premature end"), "{e}");
         // A real image of another format is refused by name.
         image::GrayImage::new(2, 2).save_with_format(d.path().join("d.png"), image::ImageFormat::Png).unwrap();
         let mut gif = Vec::new();
