@@ -491,3 +491,27 @@ fn http_json_multipart_and_queries() {
     let v: serde_json::Value = c.post(s.url("/localize")).header("content-type", "image/png").body(good).send().unwrap().json().unwrap();
     assert_eq!(v["state"], 2, "{v}");
 }
+
+#[test]
+fn mrpt_gridmap() {
+    let d = tempfile::tempdir().unwrap();
+    let mut plain = vec![0x80 | 19u8];
+    plain.extend_from_slice(b"COccupancyGridMap2D");
+    plain.extend([3u8, 8]);
+    plain.extend(3u32.to_le_bytes());
+    plain.extend(2u32.to_le_bytes());
+    for v in [-1.0f32, 1.0, 2.0, 4.0, 0.5] {
+        plain.extend(v.to_le_bytes());
+    }
+    plain.extend([100u8, 156, 0, 30, 7, 200]);
+    let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
+    std::io::Write::write_all(&mut gz, &plain).unwrap();
+    let seeds = vec![plain, gz.finish().unwrap()];
+    let p = d.path().join("m.gridmap");
+    fuzz("MRPT .gridmap (plain and gzipped) -> ROS map", 256, inputs(seeds), |b| {
+        std::fs::write(&p, b).unwrap();
+        let g = vloc::map::mrpt::read_gridmap(&p).map_err(|e| e.to_string())?;
+        let _ = (g.to_pgm(), g.yaml("m.pgm"));
+        Ok(())
+    });
+}
