@@ -190,3 +190,30 @@ fn concurrent_steps_of_one_episode_are_serialised() {
     let info: serde_json::Value = c.get(s.url(&format!("/episodes/{}", ep["id"].as_str().unwrap()))).send().unwrap().json().unwrap();
     assert_eq!(info["steps"], threads * per, "every step counted once: {info}");
 }
+
+#[test]
+fn episode_churn_frees_every_slot() {
+    if !weights_present() {
+        return;
+    }
+    let s = start(|cfg| cfg.max_episodes = 4);
+    let c = client();
+    let img = crate::server::png(&view(2));
+    let create = || c.post(s.url("/episodes")).json(&serde_json::json!({"goal": {"state": 7}})).send().unwrap();
+    for i in 0..300 {
+        let r = create();
+        assert_eq!(r.status(), 201, "cycle {i}");
+        let id = r.json::<serde_json::Value>().unwrap()["id"].as_str().unwrap().to_string();
+        if i % 100 == 0 {
+            let r = c.post(s.url(&format!("/episodes/{id}/step"))).header("content-type", "image/png").body(img.clone()).send().unwrap();
+            assert_eq!(r.status(), 200, "cycle {i}");
+        }
+        assert_eq!(c.delete(s.url(&format!("/episodes/{id}"))).send().unwrap().status(), 204, "cycle {i}");
+        assert_eq!(c.delete(s.url(&format!("/episodes/{id}"))).send().unwrap().status(), 404, "cycle {i}: deleted twice");
+    }
+    // Every slot was freed: the cap is reached only by the episodes open now.
+    for _ in 0..4 {
+        assert_eq!(create().status(), 201);
+    }
+    assert_eq!(crate::server::error_of(create()), (429, "too_many_requests".into()));
+}
