@@ -509,3 +509,12 @@ fn an_interrupted_build_resumes_with_the_same_descriptors() {
     index::build_from_set(&set, &other, &opts).unwrap();
     assert_eq!(other.calls.load(Ordering::SeqCst), batches);
 }
+
+/// A saved 10-image index of the test extractor (the fuzz targets' seed).
+pub(crate) fn saved_tiny_index(d: &Path) -> std::path::PathBuf {
+    let set = write_set(&d.join("db"), &database_poses()[..10]);
+    let mut idx = index::build_from_set(&set, &PixelExtractor::new(), &quick_opts()).unwrap();
+    let out = d.join("index/t");
+    idx.save(&out, false).unwrap();
+    out
+}
