@@ -184,10 +184,10 @@ fn an_interrupted_export_resumes_to_the_same_export() {
     let a = d.path().join("a");
     let o = cmd(&a).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    // Killed with SIGKILL (the sidecar with its games, as a crash would) once its transitions
-    // checkpoint says `done` (b: between stages) or not (c: in the middle of the transitions,
-    // a checkpoint after every BFS level); the finished part stays in the hidden directory.
-    let interrupt = |name: &str, done: bool| -> PathBuf {
+    // Killed with SIGKILL (the sidecar with its games, as a crash would) at a point given by its
+    // transitions checkpoint (written after every BFS level here) and what the partial export
+    // holds; the finished part stays in the hidden directory.
+    let interrupt = |name: &str, done: bool, rendering: bool| -> PathBuf {
         let out = d.path().join(name);
         let partial = d.path().join(format!(".vloc-export-{name}.partial"));
         let mut c = cmd(&out);
@@ -196,7 +196,7 @@ fn an_interrupted_export_resumes_to_the_same_export() {
         let t0 = std::time::Instant::now();
         loop {
             let ck = std::fs::read(partial.join("transitions.json")).ok().and_then(|v| serde_json::from_slice::<serde_json::Value>(&v).ok());
-            if ck.is_some_and(|v| v["done"] == done) {
+            if ck.is_some_and(|v| v["done"] == done) && (!rendering || partial.join("grid").is_dir()) {
                 break;
             }
             assert!(t0.elapsed().as_secs() < 300 && child.try_wait().unwrap().is_none(), "{name}: no checkpoint with done = {done}");
@@ -215,7 +215,9 @@ fn an_interrupted_export_resumes_to_the_same_export() {
         assert!(!partial.exists());
         out
     };
-    let (b, c) = (interrupt("b", true), interrupt("c", false));
+    // b: between the transitions and what follows; c: in the middle of the transitions; d: once
+    // the grid images are being rendered (the resumed run redoes everything after the checkpoint).
+    let (b, c, dd) = (interrupt("b", true, false), interrupt("c", false, false), interrupt("d", true, true));
     fn files(root: &Path) -> Vec<PathBuf> {
         let mut v = Vec::new();
         let mut stack = vec![root.to_path_buf()];
@@ -234,7 +236,7 @@ fn an_interrupted_export_resumes_to_the_same_export() {
     }
     let fa = files(&a);
     assert!(fa.iter().filter(|f| f.extension().is_some_and(|x| x == "jpg")).count() > 160, "grid, walk and trajectory images");
-    for (f, other) in fa.iter().flat_map(|f| [(f, &b), (f, &c)]) {
+    for (f, other) in fa.iter().flat_map(|f| [(f, &b), (f, &c), (f, &dd)]) {
         assert_eq!(files(other), fa);
         let (x, y) = (std::fs::read(a.join(f)).unwrap(), std::fs::read(other.join(f)).unwrap());
         if f == Path::new("meta.json") {

@@ -820,7 +820,13 @@ class Exporter:
                 resume = False
             if not resume:
                 shutil.rmtree(work)
-        if not resume:
+        if resume:
+            # Only the checkpoint is kept: whatever the stages after it had written is redone.
+            for e in os.listdir(work):
+                if e not in ("resume.json", "transitions.json"):
+                    p = os.path.join(work, e)
+                    shutil.rmtree(p) if os.path.isdir(p) and not os.path.islink(p) else os.remove(p)
+        else:
             os.makedirs(work)
             write_json_atomic(os.path.join(work, "resume.json"), {"key": key})
         try:
