@@ -94,6 +94,14 @@ impl Warp {
     }
 }
 
+/// A level's keyframe points and query image, or None when either is empty or the image is
+/// too small to sample bilinearly (the vector kernels' common prologue).
+#[inline(always)]
+fn level<'a>(kf: &'a Keyframe, q: &'a QueryPyramid, li: usize) -> Option<(&'a super::pyramid::Points, &'a super::pyramid::Grey)> {
+    let (pts, img) = (&kf.levels[li], &q.levels[li]);
+    (!pts.is_empty() && img.w >= 2 && img.h >= 2).then_some((pts, img))
+}
+
 /// NCC x sqrt(overlap) from the sums over the `n` points in view of `total`.
 fn finish(n: u32, total: usize, sums: [f32; 5], min_overlap: f64) -> Option<f64> {
     if n < 8 || (n as f64) < min_overlap * total as f64 {
@@ -160,13 +168,8 @@ fn score_impl(kf: &Keyframe, q: &QueryPyramid, k: &Intrinsics, li: usize, h: Hyp
 #[target_feature(enable = "avx512f,fma")]
 unsafe fn score_avx512(kf: &Keyframe, q: &QueryPyramid, k: &Intrinsics, li: usize, h: Hyp, min_overlap: f64) -> Option<f64> {
     use std::arch::x86_64::*;
-    let pts = &kf.levels[li];
-    let img = &q.levels[li];
-    let (w, hh) = (img.w, img.h);
-    let total = pts.len();
-    if total == 0 || w < 2 || hh < 2 {
-        return None;
-    }
+    let (pts, img) = level(kf, q, li)?;
+    let (w, hh, total) = (img.w, img.h, pts.len());
     let wp = Warp::new(k, h);
     let set = _mm512_set1_ps;
     let (s, c, dx, dy, fdz, f, cxo, cyo) = (set(wp.s), set(wp.c), set(wp.dx), set(wp.dy), set(wp.fdz), set(wp.f), set(wp.cxo), set(wp.cyo));
@@ -225,13 +228,8 @@ unsafe fn score_avx512(kf: &Keyframe, q: &QueryPyramid, k: &Intrinsics, li: usiz
 #[target_feature(enable = "avx2,fma")]
 pub(super) unsafe fn score_avx2_simd(kf: &Keyframe, q: &QueryPyramid, k: &Intrinsics, li: usize, h: Hyp, min_overlap: f64) -> Option<f64> {
     use std::arch::x86_64::*;
-    let pts = &kf.levels[li];
-    let img = &q.levels[li];
-    let (w, hh) = (img.w, img.h);
-    let total = pts.len();
-    if total == 0 || w < 2 || hh < 2 {
-        return None;
-    }
+    let (pts, img) = level(kf, q, li)?;
+    let (w, hh, total) = (img.w, img.h, pts.len());
     let wp = Warp::new(k, h);
     let set = _mm256_set1_ps;
     let (s, c, dx, dy, fdz, f, cxo, cyo) = (set(wp.s), set(wp.c), set(wp.dx), set(wp.dy), set(wp.fdz), set(wp.f), set(wp.cxo), set(wp.cyo));
