@@ -9,7 +9,7 @@
 //! 2. `dataset` (posed-image sets, the Freedoom export's files, the artifact layout);
 //! 3. `features` (extractors and their kernels); 4. `index`; 5. `localize`;
 //! 6. `map`, `env` (the live bridge and the pre-rendered grid); 7. `plan`; 8. `agents`;
-//! 9. `ignet` (learned agents); 10. `pipeline` (ensure export / index, sample queries);
+//! 9. `ignet`, `rl` (learned agents); 10. `pipeline` (ensure export / index, sample queries);
 //! 11. `eval` (protocols, runs, reports); 12. `server`; 13. `cli` and `bench` (benchmarks).
 
 pub mod agents;
@@ -27,6 +27,7 @@ pub mod map;
 pub mod pipeline;
 pub mod plan;
 pub mod plot;
+pub mod rl;
 pub mod server;
 pub mod util;
 

@@ -38,6 +38,8 @@ fn config(settings: NavSettings, agents: &[&str]) -> NavConfig {
         episodes_file: None,
         model: vloc::features::DEFAULT_MODEL.into(),
         progress: false,
+        targets_from: None,
+        trials: 10,
     }
 }
 

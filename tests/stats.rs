@@ -30,7 +30,7 @@ fn episode(id: &str, d: Difficulty, dist: f64) -> Episode {
         start_position: [1.0, 1.0, 0.0],
         start_rotation: yaw_to_quat(0.0),
         goals: vec![Goal { position: [1.0 + dist, 1.0, 0.0], radius: 1.0 }],
-        info: EpisodeInfo { geodesic_distance: Some(dist * 1.2), euclidean_distance: dist, difficulty: Some(d) },
+        info: EpisodeInfo { geodesic_distance: Some(dist * 1.2), euclidean_distance: dist, difficulty: Some(d), target_distance: None },
         goal_yaw_deg: 0.0,
         goal_image: None,
         start_state: None,

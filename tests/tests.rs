@@ -10,6 +10,7 @@ mod ignet;
 mod index;
 mod nav;
 mod plan;
+mod rl;
 mod refine;
 mod server;
 mod stats;

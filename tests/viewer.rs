@@ -115,7 +115,7 @@ fn write_report(dir: &Path, base: &str) -> (Vec<EpisodeResult>, String) {
             start_position: [sp.x, sp.y, 0.0],
             start_rotation: vloc::eval::episodes::yaw_to_quat(sp.yaw),
             goals: vec![Goal { position: [goal_xy.x, goal_xy.y, 0.0], radius: RADIUS_M }],
-            info: EpisodeInfo { geodesic_distance: None, euclidean_distance: dist(start), difficulty: Some(Difficulty::Easy) },
+            info: EpisodeInfo { geodesic_distance: None, euclidean_distance: dist(start), difficulty: Some(Difficulty::Easy), target_distance: None },
             goal_yaw_deg: goal_xy.yaw_deg(),
             goal_image: None,
             start_state: Some(start),

@@ -1,5 +1,5 @@
 //! `vloc dataset ...`: validate posed-image sets, import COLMAP models and 7-Scenes
-//! sequences, render a synthetic RGB-D set.
+//! sequences, render a synthetic RGB-D set, cut a region out of a Freedoom export.
 
 use crate::dataset::{camera::Camera, colmap, sevenscenes, synthetic, PosedImageSet};
 use clap::Subcommand;
@@ -96,6 +96,22 @@ pub enum DatasetCmd {
         #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
         query_roll_deg: f64,
     },
+    /// Cut a region of about N grid states around a point out of a Freedoom export, as an export
+    /// of its own (moves leaving it closed, images linked): the RL agents' environments.
+    Region {
+        /// The export directory (vloc doom export) with grid images.
+        #[arg(long)]
+        data: PathBuf,
+        /// The point the region grows from, "X,Y" in metres.
+        #[arg(long, allow_hyphen_values = true)]
+        at: String,
+        /// States wanted (whole cells are added until at least this many).
+        #[arg(long, default_value_t = 1000)]
+        states: usize,
+        /// Output directory (must not exist).
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 pub fn run(c: DatasetCmd) -> anyhow::Result<()> {
@@ -152,6 +168,26 @@ pub fn run(c: DatasetCmd) -> anyhow::Result<()> {
             let rep = synthetic::write_set(&out, &spec)?;
             println!("wrote {} ({} RGB-D images) and {} ({} queries)", rep.database, rep.database_images, rep.queries, rep.query_images);
             print_camera(&rep.camera);
+            Ok(())
+        }
+        DatasetCmd::Region { data, at, states, out } => {
+            let xy: Vec<f64> = at.split(',').map(|v| v.trim().parse::<f64>()).collect::<Result<_, _>>().unwrap_or_default();
+            if xy.len() != 2 || !xy.iter().all(|v| v.is_finite()) {
+                return Err(super::BadInput(format!("--at '{at}': expected X,Y in metres (e.g. 12.5,-3)")).into());
+            }
+            let e = crate::dataset::export::ExportDir::open(&data)?;
+            let r = crate::dataset::region::select(&e, xy[0], xy[1], states)?;
+            crate::dataset::region::write(&e, &r, (xy[0], xy[1]), &out)?;
+            println!(
+                "wrote {}: {} states in {} cells around ({}, {}) (grown from state {} of {})",
+                out.display(),
+                r.states.len(),
+                r.cells,
+                xy[0],
+                xy[1],
+                r.seed_state,
+                data.display()
+            );
             Ok(())
         }
     }

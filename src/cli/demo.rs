@@ -102,6 +102,8 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
             episodes: Some(a.compare_episodes),
             seed: Some(a.seed),
             episodes_file: None,
+            targets_from: None,
+            trials: 10,
             max_steps: None,
             success_radius: None,
             success_steps: None,

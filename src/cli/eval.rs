@@ -17,7 +17,7 @@ pub struct NavArgs {
     pub protocol: String,
     /// Comma-separated agent specs: lb (Rosano et al.'s LB as printed), lb-markov (ours),
     /// lb-offline and lb-markov-offline (IG-Net's data only), ignet[:PATH], ignet-noaux[:PATH],
-    /// oracle, random.
+    /// a2c[:PATH], a2c-multi[:PATH] (Rosano protocol), oracle, random.
     #[arg(long, default_value = "lb,lb-markov,oracle,random")]
     pub agents: String,
     /// Episodes per difficulty bin (ignet, default 50) or in total (rosano, default 100).
@@ -29,6 +29,13 @@ pub struct NavArgs {
     /// Replay a saved episode set (episodes.json of an earlier run) instead of sampling.
     #[arg(long)]
     pub episodes_file: Option<PathBuf>,
+    /// Rosano et al.'s multi-target test: goals at 0, 1, 2, 4 and 8 steps from the training
+    /// targets of this A2C or A2C-multi checkpoint (rosano protocol; replaces --episodes).
+    #[arg(long)]
+    pub targets_from: Option<PathBuf>,
+    /// With --targets-from: start states per test target (Rosano et al. Table 2: 10 on RBE).
+    #[arg(long, default_value_t = 10)]
+    pub trials: usize,
     /// Step limit (default: ignet 200, rosano 5000).
     #[arg(long)]
     pub max_steps: Option<u32>,
@@ -128,7 +135,15 @@ pub fn run_nav_quiet(a: &NavArgs, progress: bool) -> anyhow::Result<(crate::eval
     for n in &env.notes {
         eprintln!("{n}");
     }
-    let cfg = NavConfig { settings, agents, episodes_file: a.episodes_file.clone(), model: a.model.clone(), progress };
+    let cfg = NavConfig {
+        settings,
+        agents,
+        episodes_file: a.episodes_file.clone(),
+        model: a.model.clone(),
+        progress,
+        targets_from: a.targets_from.clone(),
+        trials: a.trials,
+    };
     let run = crate::eval::nav::run(&env, &cfg)?;
     crate::eval::report::write_with_comparisons(&run, &a.out, &pairs)?;
     let mut tables = crate::eval::report::tables_markdown(&run, &crate::eval::report::summarize(&run));

@@ -14,6 +14,7 @@ mod index;
 mod map;
 mod plan;
 mod report;
+mod rl;
 mod serve;
 mod train;
 
@@ -65,7 +66,7 @@ pub enum Command {
     /// Evaluation reports: play a report's episodes in the map viewer.
     #[command(subcommand)]
     Report(report::ReportCmd),
-    /// Train learned agents offline (IG-Net).
+    /// Train learned agents: IG-Net offline, the RL agents (A2C, A2C-multi) in the grid environment.
     #[command(subcommand)]
     Train(train::TrainCmd),
     /// Benchmarks printing measured figures.
@@ -173,6 +174,7 @@ fn classify(cause: &(dyn std::error::Error + 'static)) -> Option<bool> {
         .or_else(|| is::<crate::plan::PlanError>(cause))
         .or_else(|| is::<crate::env::EnvError>(cause))
         .or_else(|| is::<crate::ignet::IgNetError>(cause))
+        .or_else(|| is::<crate::rl::RlError>(cause))
         .or_else(|| is::<crate::eval::EvalError>(cause))
         .or_else(|| is::<crate::pipeline::PipelineError>(cause))
         .or_else(|| is::<crate::util::ImageDecodeError>(cause))

@@ -1,5 +1,6 @@
 //! `vloc train ignet`: offline IG-Net training on a Freedoom export (embeddings cached beside
-//! the data), the checkpoint plus `<stem>.losses.csv` / `<stem>.losses.png` beside it.
+//! the data), the checkpoint plus `<stem>.losses.csv` / `<stem>.losses.png` beside it. The RL
+//! agents' `vloc train a2c` / `a2c-multi` are in `cli::rl`.
 
 use crate::ignet::{self, targets::NavDistance, Ablation, IgNetConfig, TrainConfig};
 use clap::{Args, Subcommand, ValueEnum};
@@ -13,6 +14,16 @@ const SNAPSHOT_EVERY: usize = 5;
 pub enum TrainCmd {
     /// Train IG-Net (paper A.1: Adam, lr 5e-5, batch 16, 100 epochs, p_pos 0.4, all weights 1).
     Ignet(TrainIgnetArgs),
+    /// Train A2C (Rosano et al. sec. 4.2): one model per target state, 512-128 ReLU, 50000
+    /// episodes or until optimal from every start.
+    A2c(super::rl::TrainRlArgs),
+    /// Train Zhu et al.'s multi-target model (4-state history, siamese target branch) with
+    /// synchronous batched actors: A2C-multi.
+    #[command(name = "a2c-multi")]
+    A2cMulti(super::rl::TrainRlArgs),
+    /// Not available under this name: the multi-target model is trained synchronously (a2c-multi).
+    #[command(hide = true)]
+    A3c(super::rl::TrainRlArgs),
 }
 
 /// Eq. (5): path length (sum of step lengths, default) or the printed sum of squared lengths.
@@ -92,6 +103,12 @@ impl ModelSizeArgs {
 pub fn run(c: TrainCmd) -> anyhow::Result<()> {
     match c {
         TrainCmd::Ignet(a) => run_ignet(a),
+        TrainCmd::A2c(a) => super::rl::run_a2c(a),
+        TrainCmd::A2cMulti(a) => super::rl::run_multi(a),
+        TrainCmd::A3c(_) => Err(super::BadInput(
+            "vloc trains Zhu et al.'s multi-target model with synchronous actors, not asynchronous workers, so it is named A2C-multi: `vloc train a2c-multi` (README: the RL rows)".into(),
+        )
+        .into()),
     }
 }
 

@@ -13,6 +13,7 @@ pub mod camera;
 pub mod colmap;
 pub mod export;
 pub mod layout;
+pub mod region;
 pub mod sevenscenes;
 pub mod synthetic;
 

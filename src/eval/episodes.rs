@@ -77,6 +77,10 @@ pub struct EpisodeInfo {
     pub euclidean_distance: f64,
     /// IG-Net bin, or absent under the Rosano protocol.
     pub difficulty: Option<Difficulty>,
+    /// Rosano et al.'s multi-target test (sec. 4.2): the goal's distance in steps from the
+    /// nearest training target of the learned agents (0 = a training target).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub target_distance: Option<u32>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -336,6 +340,23 @@ pub fn sample_rosano(
     Ok(EpisodeSet { protocol: "rosano".into(), seed: s.seed, max_steps: s.max_steps, episodes, rejected_by_oracle: rejected, bin_edges_m: None, impossible_bins: Default::default() })
 }
 
+/// A Rosano-protocol episode from `a` to `b` (`geo`: the shortest path in metres), tagged with
+/// the goal's distance from the training targets.
+pub fn rosano_episode(id: String, scene_id: &str, a: &Candidate, b: &Candidate, geo: f64, goal_radius: f64, max_steps: u32, target_distance: u32) -> Episode {
+    let s = IgnetSampling {
+        per_bin: 1,
+        seed: 0,
+        max_steps,
+        success_radius: goal_radius,
+        scene_id: scene_id.to_string(),
+        max_draws_per_episode: 1,
+        bin_edges_m: Difficulty::PAPER_EDGES_M,
+    };
+    let mut e = make_episode(id, &s, a, b, a.pose.planar_distance(&b.pose), Some(geo), None);
+    e.info.target_distance = Some(target_distance);
+    e
+}
+
 fn make_episode(
     id: String,
     s: &IgnetSampling,
@@ -351,7 +372,7 @@ fn make_episode(
         start_position: [a.pose.x, a.pose.y, a.pose.z],
         start_rotation: yaw_to_quat(a.pose.yaw),
         goals: vec![Goal { position: [b.pose.x, b.pose.y, b.pose.z], radius: s.success_radius }],
-        info: EpisodeInfo { geodesic_distance: geo, euclidean_distance: d, difficulty: bin },
+        info: EpisodeInfo { geodesic_distance: geo, euclidean_distance: d, difficulty: bin, target_distance: None },
         goal_yaw_deg: b.pose.yaw_deg(),
         goal_image: None,
         start_state: Some(a.state),

@@ -39,6 +39,11 @@ pub struct NavConfig {
     pub episodes_file: Option<PathBuf>,
     pub model: String,
     pub progress: bool,
+    /// Rosano et al.'s multi-target test: sample the goals at 0/1/2/4/8 steps from the
+    /// training targets of this A2C or A2C-multi checkpoint (Rosano protocol only).
+    pub targets_from: Option<PathBuf>,
+    /// Start states per test target with `targets_from` (Rosano et al. Table 2: 10 on RBE).
+    pub trials: usize,
 }
 
 /// Throughput and localization figures of one agent over the run.
@@ -115,11 +120,37 @@ pub fn run(env: &PreparedEnv, cfg: &NavConfig) -> Result<NavRun, EvalError> {
     let coverage = TrainingCoverage::of(&export)?;
     let (set, source, excluded) = match loaded {
         Some((set, f)) => (set, f, None),
-        None => {
-            let g = cx.true_graph()?;
-            let (set, excluded) = sample_episodes(&export, &g, &settings, &env.scene_id, coverage.as_ref())?;
-            (set, format!("sampled (seed {})", settings.seed), Some(excluded))
-        }
+        None => match &cfg.targets_from {
+            Some(ck) => {
+                if settings.protocol != Protocol::Rosano {
+                    return Err(EvalError::BadSettings("--targets-from: the test at distances from training targets is Rosano et al.'s (--protocol rosano)".into()));
+                }
+                let targets = crate::rl::training_targets(ck).map_err(|e| EvalError::BadSettings(format!("--targets-from: {e}")))?;
+                for (s, p) in &targets {
+                    let here = export.states.get(*s as usize).map(|g| g.pose);
+                    let same = here.is_some_and(|h| (h.x - p[0]).abs() < 1e-6 && (h.y - p[1]).abs() < 1e-6 && crate::geometry::wrap_degrees(h.yaw_deg() - p[2]).abs() < 1e-6);
+                    if !same {
+                        return Err(EvalError::BadSettings(format!(
+                            "--targets-from {}: training target {s} at ({:.2}, {:.2}, {:.0} deg) is not that state of {}: the checkpoint was trained on another environment",
+                            ck.display(),
+                            p[0],
+                            p[1],
+                            p[2],
+                            export.root.display()
+                        )));
+                    }
+                }
+                let ids: Vec<u32> = targets.iter().map(|t| t.0).collect();
+                let g = cx.true_graph()?;
+                let set = sample_target_distances(&export, &g, &ids, cfg.trials, &settings, &env.scene_id)?;
+                (set, format!("sampled at distances {TARGET_DISTANCES:?} from the training targets of {} (seed {})", ck.display(), settings.seed), None)
+            }
+            None => {
+                let g = cx.true_graph()?;
+                let (set, excluded) = sample_episodes(&export, &g, &settings, &env.scene_id, coverage.as_ref())?;
+                (set, format!("sampled (seed {})", settings.seed), Some(excluded))
+            }
+        },
     };
     let resolved = set.episodes.iter().map(|e| resolve(e, &export, &source)).collect::<Result<Vec<_>, _>>()?;
     let overlap = match (settings.protocol, coverage) {

@@ -165,6 +165,8 @@ const USES_LB_OFFLINE: &str = "the printed LB given only IG-Net's training data:
 const USES_LB_MARKOV_OFFLINE: &str = "lb-markov given only IG-Net's training data (offline graph and offline database, no static map, no loc/)";
 const USES_IGNET: &str = "IG-Net trained offline on the export's expert trajectories and position samples (offline/), with the auxiliary losses; sees only its views and the goal image";
 const USES_IGNET_NOAUX: &str = "IG-Net without the auxiliary losses, same data";
+const USES_A2C: &str = "Rosano et al.'s A2C: one policy per training target state over the current view's EfficientNet-Lite0 features (the paper: ResNet-50), trained in the grid environment; picks the model of the given target state, none for other targets";
+const USES_A2C_MULTI: &str = "Zhu et al.'s multi-target model (last 4 views + goal image, siamese layer) trained by synchronous actors (A2C-multi, Rosano et al.'s A3C row) in the grid environment on the training targets; sees only its views and the goal image";
 const USES_ORACLE: &str = "plans on the true transition graph from the true state at every step (ground truth: a reference, not a competitor)";
 const USES_RANDOM: &str = "uniformly random actions of the protocol, seeded per episode";
 
@@ -236,6 +238,35 @@ pub fn build_agent(spec: &str, cx: &mut AgentContext) -> Result<NavAgent, EvalEr
             let uses = if kind == "ignet" { USES_IGNET } else { USES_IGNET_NOAUX };
             Ok(NavAgent::robot(spec, agent, &format!("{uses} (checkpoint {})", path.display())))
         }
+        // The RL agents from their checkpoints (`vloc train a2c|a2c-multi`): `KIND:PATH`, or
+        // models/KIND-<scene>.safetensors.
+        "a2c" | "a2c-multi" => {
+            let path = match arg {
+                Some(p) => PathBuf::from(p),
+                None => PathBuf::from(format!("models/{kind}-{}.safetensors", cx.env.scene_id)),
+            };
+            if !path.is_file() {
+                return Err(EvalError::BadAgent {
+                    spec: spec.into(),
+                    message: format!("no checkpoint at {}: train it with `vloc train {kind} --data {} --out {}`", path.display(), cx.export.root.display(), path.display()),
+                });
+            }
+            // Their own sampling stream, as the LB's escapes (uncorrelated with the walker's).
+            let tag = u64::from_str_radix(&crate::util::sha256_bytes(spec.as_bytes())[..16], 16).expect("sha256 is hex");
+            let seed = cx.settings.seed ^ tag;
+            let bad = |e: anyhow::Error| EvalError::BadAgent { spec: spec.into(), message: format!("{e:#}") };
+            if kind == "a2c" {
+                let agent = crate::rl::A2cAgent::load(&path, seed, false).map_err(bad)?.with_name(spec);
+                Ok(NavAgent::robot(spec, agent, &format!("{USES_A2C} (checkpoint {})", path.display())))
+            } else {
+                let agent = crate::rl::MultiAgent::load(&path, seed, false).map_err(bad)?.with_name(spec);
+                Ok(NavAgent::robot(spec, agent, &format!("{USES_A2C_MULTI} (checkpoint {})", path.display())))
+            }
+        }
+        "a3c" => Err(EvalError::BadAgent {
+            spec: spec.into(),
+            message: "vloc trains Zhu et al.'s multi-target model with synchronous actors, not asynchronous workers: the agent is a2c-multi[:PATH]".into(),
+        }),
         "oracle" => {
             no_argument(spec, arg)?;
             let agent = OracleAgent::new(cx.true_graph()?);
@@ -244,7 +275,7 @@ pub fn build_agent(spec: &str, cx: &mut AgentContext) -> Result<NavAgent, EvalEr
         "random" => no_argument(spec, arg).map(|_| NavAgent::robot(spec, RandomAgent::new(cx.settings.protocol.actions(), cx.settings.seed), USES_RANDOM)),
         _ => Err(EvalError::BadAgent {
             spec: spec.into(),
-            message: "unknown agent kind: expected lb, lb-markov, lb-offline, lb-markov-offline, oracle, random, ignet[:PATH] or ignet-noaux[:PATH]".into(),
+            message: "unknown agent kind: expected lb, lb-markov, lb-offline, lb-markov-offline, oracle, random, ignet[:PATH], ignet-noaux[:PATH], a2c[:PATH] or a2c-multi[:PATH]".into(),
         }),
     }
 }

@@ -174,3 +174,78 @@ pub(super) fn resolve(ep: &Episode, export: &ExportDir, file: &str) -> Result<(u
     };
     Ok((state(ep.start_pose(), ep.start_state, "start")?, state(ep.goal_pose(), ep.goal_state, "goal")?))
 }
+
+/// Rosano et al.'s test distances of multi-target methods (sec. 4.2): goals 0, 1, 2, 4 and 8
+/// steps from the training targets.
+pub const TARGET_DISTANCES: [u32; 5] = [0, 1, 2, 4, 8];
+
+/// Rosano et al.'s multi-target test set (sec. 4.2, Table 2): for every distance and training
+/// target, a test target drawn uniformly among the states exactly that many steps from it (in
+/// the transition graph: a turn is a step), and `trials` start states drawn uniformly among the
+/// states that can reach it. A training target with no state at some distance is skipped there
+/// (counted in `rejected_by_oracle` under `d<k>: no state at that distance`).
+pub fn sample_target_distances(
+    export: &ExportDir,
+    graph: &NavGraph,
+    training: &[u32],
+    trials: usize,
+    settings: &NavSettings,
+    scene_id: &str,
+) -> Result<EpisodeSet, EvalError> {
+    use rand::{Rng, SeedableRng};
+    let table = crate::rl::TableEnv::from_export(export);
+    let n = table.len() as u32;
+    if let Some(&t) = training.iter().find(|&&t| t >= n) {
+        return Err(EvalError::BadSettings(format!("training target {t} is not a state of {} (0..{})", export.root.display(), n - 1)));
+    }
+    if trials == 0 {
+        return Err(EvalError::BadSettings("--trials 0: expected at least 1".into()));
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(settings.seed);
+    let cand = |s: u32| Candidate { state: s, pose: export.states[s as usize].pose };
+    let mut episodes = Vec::new();
+    let mut skipped = std::collections::BTreeMap::new();
+    let from: Vec<Vec<u32>> = training.iter().map(|&t| table.steps_from(t)).collect();
+    for &d in &TARGET_DISTANCES {
+        for (i, &t) in training.iter().enumerate() {
+            // Exactly d steps from this training target, and no closer to another one.
+            let at: Vec<u32> = (0..n).filter(|&s| from[i][s as usize] == d && from.iter().all(|f| f[s as usize] >= d)).collect();
+            if at.is_empty() {
+                *skipped.entry(format!("d{d}: no state at that distance")).or_insert(0u64) += 1;
+                continue;
+            }
+            let goal = at[rng.random_range(0..at.len())];
+            let starts = table.starts_for(goal);
+            if starts.is_empty() {
+                *skipped.entry(format!("d{d}: goal unreachable")).or_insert(0u64) += 1;
+                continue;
+            }
+            let tree = GoalTree::build(graph, goal)?;
+            for k in 0..trials {
+                let s = starts[rng.random_range(0..starts.len())];
+                let geo = tree.path_from(graph, s).map(|p| p.length_m).unwrap_or(f64::NAN);
+                episodes.push(crate::eval::episodes::rosano_episode(
+                    format!("d{d}-t{t}-{k:02}"),
+                    scene_id,
+                    &cand(s),
+                    &cand(goal),
+                    geo,
+                    export.meta.cell_m / 2.0,
+                    settings.max_steps,
+                    d,
+                ));
+            }
+        }
+    }
+    if episodes.is_empty() {
+        return Err(EvalError::BadSettings(format!("no test targets at distances {TARGET_DISTANCES:?} from the training targets {training:?}")));
+    }
+    let images = export.grid_images().map_err(|e| EvalError::BadEnv(e.to_string()))?;
+    let grid = std::fs::canonicalize(export.root.join("grid")).unwrap_or_else(|_| export.root.join("grid"));
+    for ep in &mut episodes {
+        if let Some(g) = ep.goal_state {
+            ep.goal_image = Some(grid.join(&images[g as usize]).display().to_string());
+        }
+    }
+    Ok(EpisodeSet { protocol: "rosano".into(), seed: settings.seed, max_steps: settings.max_steps, episodes, rejected_by_oracle: skipped, bin_edges_m: None, impossible_bins: Default::default() })
+}

@@ -1,0 +1,530 @@
+//! The multi-target row of Rosano et al.'s Table 3: Zhu et al. 2017's target-driven model,
+//! trained by synchronous batched actors. We call it A2C-multi, not A3C: Zhu et al. train it
+//! with asynchronous workers (A3C); on two shared cores, asynchronous threads would add lock or
+//! Hogwild contention on a 3.7M-parameter model for at most two workers, while one learner
+//! stepping 16 actors in lockstep batches the matrix products (one gemm per layer per update
+//! instead of one per actor-step) and stays reproducible bit for bit. The model and the loss
+//! are Zhu et al.'s; only the way gradients are gathered differs.
+//!
+//! Architecture (Rosano et al. sec. 4.2 after Zhu et al.): the features of the last 4 visited
+//! states concatenated -> 512 (ReLU); the target's features replicated 4 times -> 512 through
+//! the same layer (Zhu et al.'s siamese layer: the replication exists so that one layer reads
+//! both); the two concatenated -> 512 -> 512 (ReLU) -> 4 action logits + 1 value. Zhu et al.'s
+//! scene-specific heads are one here: one model per environment.
+
+use super::features::{PerceptFeatures, Standardizer, StateFeatures};
+use super::nn::{self, Adam, Linear, Mlp, Trace};
+use super::{greedy_steps, train_loop, ActorCritic, LoopConfig, Obs, RewardSpec, RlError, TableEnv, TrainSummary};
+use crate::agents::{Agent, Goal, Percept};
+use crate::geometry::{Action, Pose};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::path::Path;
+use std::sync::Arc;
+
+const FORMAT: &str = "vloc-rl-a2c-multi/1";
+const META: &str = "vloc.rl.a2c_multi";
+/// Visited states fed to the model (Zhu et al.: 4).
+pub const HISTORY: usize = 4;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MultiConfig {
+    /// Width of the siamese layer (512).
+    pub siamese: usize,
+    /// Widths of the two layers after the fusion (512, 512).
+    pub hidden: [usize; 2],
+    /// Random starts per target of the optimality check (greedy rollouts with the history).
+    pub check_starts: usize,
+    /// Steps over the shortest path a checked rollout may take (2: one turn the wrong way).
+    /// Zero demands shortest paths; the history model rarely sees the all-start history
+    /// `[s, s, s, s]` of a rollout's first step (once per episode), and its greedy choice there
+    /// stays a coin toss between the two turns long after the rest of the policy is optimal.
+    pub check_slack: u32,
+    pub train: LoopConfig,
+}
+
+impl MultiConfig {
+    /// The paper's architecture with our loop settings (Zhu et al.'s t_max 5 and clip 40).
+    pub fn paper(seed: u64) -> Self {
+        MultiConfig {
+            siamese: 512,
+            hidden: [512, 512],
+            check_starts: 20,
+            check_slack: 2,
+            train: LoopConfig {
+                envs: 16,
+                t_max: 5,
+                gamma: 0.99,
+                entropy: 0.01,
+                value_coef: 0.5,
+                lr: 7e-4,
+                clip: 40.0,
+                max_episodes: 1_000_000,
+                max_frames: 0,
+                check_every: 1000,
+                reward: RewardSpec::PAPER,
+                seed,
+            },
+        }
+    }
+
+    fn trunk_sizes(&self) -> [usize; 4] {
+        [2 * self.siamese, self.hidden[0], self.hidden[1], 5]
+    }
+}
+
+/// The network (weights only).
+#[derive(Debug, Clone, PartialEq)]
+pub struct MultiNet {
+    pub siamese: Linear,
+    pub trunk: Mlp,
+}
+
+impl MultiNet {
+    pub fn new(dim: usize, cfg: &MultiConfig, rng: &mut ChaCha8Rng) -> Self {
+        MultiNet { siamese: Linear::new(HISTORY * dim, cfg.siamese, 1.0, rng), trunk: Mlp::new(&cfg.trunk_sizes(), 0.1, rng) }
+    }
+
+    fn params_mut(&mut self) -> Vec<&mut Vec<f32>> {
+        let mut v = vec![&mut self.siamese.w, &mut self.siamese.b];
+        v.extend(self.trunk.params_mut());
+        v
+    }
+
+    fn params(&self) -> Vec<&[f32]> {
+        let mut v = vec![self.siamese.w.as_slice(), self.siamese.b.as_slice()];
+        v.extend(self.trunk.params());
+        v
+    }
+
+    fn zeros_like(&self) -> Self {
+        MultiNet { siamese: self.siamese.zeros_like(), trunk: self.trunk.zeros_like() }
+    }
+
+    /// The siamese embedding of a target's features (replicated `HISTORY` times).
+    pub fn target_embedding(&self, f: &[f32]) -> Vec<f32> {
+        let x: Vec<f32> = (0..HISTORY).flat_map(|_| f.iter().copied()).collect();
+        let mut y = Vec::new();
+        self.siamese.forward(&x, 1, &mut y);
+        nn::relu(&mut y);
+        y
+    }
+}
+
+/// Buffers of one forward pass, kept for the backward.
+#[derive(Default)]
+struct Pass {
+    xh: Vec<f32>,
+    xt: Vec<f32>,
+    hs: Vec<f32>,
+    ht: Vec<f32>,
+    slot: Vec<usize>,
+    z: Vec<f32>,
+    trace: Trace,
+}
+
+/// The network with its training state.
+pub struct MultiTrainer {
+    pub net: MultiNet,
+    grad: MultiNet,
+    opt: Adam,
+    clip: f32,
+    pass: Pass,
+}
+
+impl MultiTrainer {
+    pub fn new(net: MultiNet, lr: f32, clip: f32) -> Self {
+        let shapes: Vec<usize> = net.params().iter().map(|p| p.len()).collect();
+        MultiTrainer { grad: net.zeros_like(), opt: Adam::new(lr, &shapes), net, clip, pass: Pass::default() }
+    }
+
+    fn run(&mut self, feats: &StateFeatures, obs: &[Obs]) {
+        let p = &mut self.pass;
+        let (d, w) = (feats.dim, self.net.siamese.out);
+        p.xh.clear();
+        p.xt.clear();
+        p.slot.clear();
+        let mut targets: Vec<u32> = Vec::new();
+        for o in obs {
+            for &s in &o.hist.states {
+                p.xh.extend_from_slice(feats.row(s));
+            }
+            // Actors share targets: the target branch runs once per distinct target.
+            let u = match targets.iter().position(|&t| t == o.target) {
+                Some(u) => u,
+                None => {
+                    targets.push(o.target);
+                    for _ in 0..HISTORY {
+                        p.xt.extend_from_slice(feats.row(o.target));
+                    }
+                    targets.len() - 1
+                }
+            };
+            p.slot.push(u);
+        }
+        debug_assert_eq!(p.xh.len(), obs.len() * HISTORY * d);
+        self.net.siamese.forward(&p.xh, obs.len(), &mut p.hs);
+        nn::relu(&mut p.hs);
+        self.net.siamese.forward(&p.xt, targets.len(), &mut p.ht);
+        nn::relu(&mut p.ht);
+        p.z.clear();
+        for (i, &u) in p.slot.iter().enumerate() {
+            p.z.extend_from_slice(&p.hs[i * w..(i + 1) * w]);
+            p.z.extend_from_slice(&p.ht[u * w..(u + 1) * w]);
+        }
+        self.net.trunk.forward(&p.z, obs.len(), &mut p.trace);
+    }
+}
+
+impl MultiTrainer {
+    /// The gradient of `sum(d * outputs)` of the last `run`, into `self.grad` (zeroed first):
+    /// the trunk, then the two siamese branches (the target branch once per distinct target,
+    /// its gradient summed over the samples that share it).
+    fn backward(&mut self, d: &[f32]) {
+        for g in self.grad.params_mut() {
+            g.fill(0.0);
+        }
+        let p = &self.pass;
+        let n = p.slot.len();
+        let w = self.net.siamese.out;
+        let mut dz = Vec::new();
+        self.net.trunk.backward(&p.trace, d, &mut self.grad.trunk, Some(&mut dz));
+        let u = p.ht.len() / w;
+        let mut dhs = vec![0f32; n * w];
+        let mut dht = vec![0f32; u * w];
+        for (i, &s) in p.slot.iter().enumerate() {
+            dhs[i * w..(i + 1) * w].copy_from_slice(&dz[i * 2 * w..i * 2 * w + w]);
+            for (a, b) in dht[s * w..(s + 1) * w].iter_mut().zip(&dz[i * 2 * w + w..(i + 1) * 2 * w]) {
+                *a += b;
+            }
+        }
+        nn::relu_backward(&p.hs, &mut dhs);
+        nn::relu_backward(&p.ht, &mut dht);
+        self.net.siamese.backward(&p.xh, &dhs, n, &mut self.grad.siamese, None);
+        self.net.siamese.backward(&p.xt, &dht, u, &mut self.grad.siamese, None);
+    }
+}
+
+impl ActorCritic for MultiTrainer {
+    fn forward(&mut self, feats: &StateFeatures, obs: &[Obs], out: &mut Vec<f32>) {
+        self.run(feats, obs);
+        out.clear();
+        out.extend_from_slice(self.pass.trace.output());
+    }
+
+    fn update(&mut self, feats: &StateFeatures, obs: &[Obs], grad: &mut dyn FnMut(&[f32], &mut [f32])) {
+        self.run(feats, obs);
+        let mut d = vec![0f32; obs.len() * 5];
+        grad(self.pass.trace.output(), &mut d);
+        self.backward(&d);
+        nn::clip_global_norm(&mut self.grad.params_mut(), self.clip);
+        let gs: Vec<&[f32]> = self.grad.params();
+        self.opt.step(self.net.params_mut(), &gs);
+    }
+}
+
+/// The optimality check: greedy rollouts (with the 4-state history) from `starts` random states
+/// per target, each arriving within `slack` steps of the fewest possible. Returns the fraction
+/// that did.
+pub fn optimal_fraction(env: &TableEnv, t: &mut MultiTrainer, feats: &StateFeatures, targets: &[u32], starts: usize, slack: u32, seed: u64) -> f64 {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let (mut ok, mut all) = (0usize, 0usize);
+    let mut out = Vec::new();
+    for &target in targets {
+        let best = env.steps_to(target);
+        let cand: Vec<u32> = env.starts_for(target);
+        for _ in 0..starts.min(cand.len()) {
+            let s = cand[rng.random_range(0..cand.len())];
+            let b = best[s as usize];
+            let steps = greedy_steps(env, s, target, b + slack, &mut |o| {
+                t.forward(feats, std::slice::from_ref(o), &mut out);
+                nn::argmax(&out[..4])
+            });
+            ok += usize::from(steps.is_some());
+            all += 1;
+        }
+    }
+    ok as f64 / all.max(1) as f64
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct MultiMeta {
+    format: String,
+    config: MultiConfig,
+    encoder: String,
+    encoder_sha256: String,
+    dim: usize,
+    data: String,
+    /// (state id, [x, y, yaw_deg]) of the training targets.
+    targets: Vec<(u32, [f64; 3])>,
+    summary: TrainSummary,
+    /// The last optimality check's fraction of optimal greedy rollouts.
+    optimal_fraction: f64,
+}
+
+/// A trained multi-target model and what it needs at test time.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MultiModel {
+    pub config: MultiConfig,
+    pub encoder: String,
+    pub encoder_sha256: String,
+    pub standardizer: Standardizer,
+    pub data: String,
+    pub targets: Vec<(u32, [f64; 3])>,
+    pub summary: TrainSummary,
+    pub optimal_fraction: f64,
+    pub net: MultiNet,
+}
+
+/// Train one model on all `targets` of the environment; `tick` gets the finished episodes.
+pub fn train(env: &TableEnv, feats: &StateFeatures, targets: &[(u32, Pose)], cfg: &MultiConfig, data: &str, tick: &mut dyn FnMut(u64)) -> Result<MultiModel, RlError> {
+    if cfg.siamese == 0 || cfg.hidden.contains(&0) {
+        return Err(RlError::Settings(format!("layer widths {} {:?}: expected positive", cfg.siamese, cfg.hidden)));
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.train.seed);
+    let mut t = MultiTrainer::new(MultiNet::new(feats.dim, cfg, &mut rng), cfg.train.lr, cfg.train.clip);
+    let ids: Vec<u32> = targets.iter().map(|t| t.0).collect();
+    let mut last = 0.0;
+    let check_seed = cfg.train.seed ^ 0xC0FFEE;
+    let summary = train_loop(env, feats, &ids, &mut t, &cfg.train, &mut |m: &mut MultiTrainer| {
+        last = optimal_fraction(env, m, feats, &ids, cfg.check_starts, cfg.check_slack, check_seed);
+        last >= 1.0
+    }, tick)?;
+    if cfg.train.check_every == 0 || summary.stop != super::StopReason::Optimal {
+        last = optimal_fraction(env, &mut t, feats, &ids, cfg.check_starts, cfg.check_slack, check_seed);
+    }
+    Ok(MultiModel {
+        config: cfg.clone(),
+        encoder: feats.encoder.clone(),
+        encoder_sha256: feats.encoder_sha256.clone(),
+        standardizer: feats.standardizer.clone(),
+        data: data.to_string(),
+        targets: targets.iter().map(|(s, p)| (*s, [p.x, p.y, p.yaw_deg()])).collect(),
+        summary,
+        optimal_fraction: last,
+        net: t.net,
+    })
+}
+
+fn ck(path: &Path, message: impl Into<String>) -> RlError {
+    RlError::Checkpoint { path: path.display().to_string(), message: message.into() }
+}
+
+impl MultiModel {
+    pub fn dim(&self) -> usize {
+        self.standardizer.dim()
+    }
+
+    pub fn save(&self, path: &Path) -> Result<(), RlError> {
+        let b = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+        let s = &self.net.siamese;
+        let mut t = vec![
+            ("norm.mean".to_string(), vec![self.dim()], b(&self.standardizer.mean)),
+            ("norm.std".to_string(), vec![self.dim()], b(&self.standardizer.std)),
+            ("siamese.weight".to_string(), vec![s.out, s.inp], b(&s.w)),
+            ("siamese.bias".to_string(), vec![s.out], b(&s.b)),
+        ];
+        nn::mlp_tensors("trunk", &self.net.trunk, &mut t);
+        let meta = MultiMeta {
+            format: FORMAT.into(),
+            config: self.config.clone(),
+            encoder: self.encoder.clone(),
+            encoder_sha256: self.encoder_sha256.clone(),
+            dim: self.dim(),
+            data: self.data.clone(),
+            targets: self.targets.clone(),
+            summary: self.summary.clone(),
+            optimal_fraction: self.optimal_fraction,
+        };
+        let bytes = nn::serialize(&t, HashMap::from([(META.to_string(), serde_json::to_string(&meta).expect("json"))])).map_err(|m| ck(path, m))?;
+        crate::util::write_atomic(path, &bytes).map_err(|e| ck(path, format!("cannot write: {e}")))
+    }
+
+    pub fn load(path: &Path) -> Result<Self, RlError> {
+        let bytes = std::fs::read(path).map_err(|e| ck(path, format!("cannot read: {e}")))?;
+        let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| ck(path, format!("not a safetensors file: {e}")))?;
+        let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| ck(path, e.to_string()))?;
+        let raw = header.metadata().as_ref().and_then(|m| m.get(META)).ok_or_else(|| ck(path, format!("no '{META}' metadata: not an A2C-multi checkpoint (vloc train a2c-multi)")))?;
+        let meta: MultiMeta = serde_json::from_str(raw).map_err(|e| ck(path, format!("metadata '{META}': {e}")))?;
+        if meta.format != FORMAT {
+            return Err(ck(path, format!("format '{}', expected '{FORMAT}'", meta.format)));
+        }
+        let dim = meta.dim;
+        let r = |name: &str, shape: &[usize]| nn::read_f32(&st, name, shape).map_err(|m| ck(path, m));
+        let standardizer = Standardizer { mean: r("norm.mean", &[dim])?, std: r("norm.std", &[dim])? };
+        let (w, inp) = (meta.config.siamese, HISTORY * dim);
+        let siamese = Linear { inp, out: w, w: r("siamese.weight", &[w, inp])?, b: r("siamese.bias", &[w])? };
+        let trunk = nn::read_mlp(&st, "trunk", &meta.config.trunk_sizes()).map_err(|m| ck(path, m))?;
+        Ok(MultiModel {
+            config: meta.config,
+            encoder: meta.encoder,
+            encoder_sha256: meta.encoder_sha256,
+            standardizer,
+            data: meta.data,
+            targets: meta.targets,
+            summary: meta.summary,
+            optimal_fraction: meta.optimal_fraction,
+            net: MultiNet { siamese, trunk },
+        })
+    }
+}
+
+/// The A2C-multi agent: the target is the goal image (its features through the siamese layer,
+/// once per episode); each step it appends the view's features to its 4-state history and
+/// samples the action from the policy (seeded per episode).
+pub struct MultiAgent {
+    name: String,
+    model: MultiModel,
+    feats: PerceptFeatures,
+    target: Option<Vec<f32>>,
+    hist: Vec<Arc<Vec<f32>>>,
+    greedy: bool,
+    seed: u64,
+    episode: u64,
+    rng: ChaCha8Rng,
+    trace: Trace,
+}
+
+impl MultiAgent {
+    pub fn load(path: &Path, seed: u64, greedy: bool) -> anyhow::Result<Self> {
+        let model = MultiModel::load(path)?;
+        let enc = crate::features::load(&model.encoder, None)?;
+        Self::with_encoder(model, enc, seed, greedy)
+    }
+
+    pub fn with_encoder(model: MultiModel, enc: Box<dyn crate::features::FeatureExtractor>, seed: u64, greedy: bool) -> anyhow::Result<Self> {
+        let feats = PerceptFeatures::new(enc, model.standardizer.clone(), &model.encoder)?;
+        if feats.encoder_sha256() != model.encoder_sha256 {
+            tracing::warn!(want = %model.encoder_sha256, got = feats.encoder_sha256(), "encoder weights differ from the ones the model was trained on");
+        }
+        Ok(MultiAgent { name: "a2c-multi".into(), model, feats, target: None, hist: Vec::new(), greedy, seed, episode: 0, rng: ChaCha8Rng::seed_from_u64(seed), trace: Trace::default() })
+    }
+
+    pub fn with_name(mut self, name: &str) -> Self {
+        self.name = name.to_string();
+        self
+    }
+
+    pub fn model(&self) -> &MultiModel {
+        &self.model
+    }
+}
+
+impl Agent for MultiAgent {
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn reset(&mut self, goal: &Goal<'_>) -> anyhow::Result<()> {
+        self.episode += 1;
+        self.rng = ChaCha8Rng::seed_from_u64(self.seed ^ self.episode.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        let g = self.feats.of(goal.image)?;
+        self.target = Some(self.model.net.target_embedding(&g));
+        self.hist.clear();
+        Ok(())
+    }
+
+    fn act(&mut self, percept: &Percept<'_>) -> anyhow::Result<Action> {
+        let ht = self.target.as_ref().ok_or_else(|| anyhow::anyhow!("MultiAgent::act before reset"))?;
+        let f = self.feats.of(percept.image)?;
+        if self.hist.is_empty() {
+            self.hist = vec![f; HISTORY];
+        } else {
+            self.hist.remove(0);
+            self.hist.push(f);
+        }
+        let x: Vec<f32> = self.hist.iter().flat_map(|v| v.iter().copied()).collect();
+        let mut hs = Vec::new();
+        self.model.net.siamese.forward(&x, 1, &mut hs);
+        nn::relu(&mut hs);
+        hs.extend_from_slice(ht);
+        self.model.net.trunk.forward(&hs, 1, &mut self.trace);
+        let mut logp = [0f32; 4];
+        nn::log_softmax(&self.trace.output()[..4], &mut logp);
+        let a = if self.greedy { nn::argmax(&logp) } else { nn::sample(&logp, &mut self.rng) };
+        Ok(Action::ALL[a])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rl::features::synthetic;
+
+    fn small(seed: u64) -> MultiConfig {
+        let mut c = MultiConfig::paper(seed);
+        c.siamese = 64;
+        c.hidden = [64, 64];
+        c.train.max_episodes = 150_000;
+        c.train.check_every = 200;
+        c.train.reward.max_steps = 200;
+        c.check_starts = 12;
+        c
+    }
+
+    #[test]
+    fn the_backward_through_the_siamese_branches_matches_finite_differences() {
+        let env = TableEnv::corridor(3);
+        let feats = synthetic(env.len(), 5, 2);
+        let cfg = small(1);
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let net = MultiNet::new(5, &cfg, &mut rng);
+        let mut h = crate::rl::History::start(0);
+        h.push(4);
+        let obs = [Obs { hist: h, target: 8 }, Obs { hist: crate::rl::History::start(3), target: 8 }, Obs { hist: h, target: 1 }];
+        // A linear functional of the outputs: its gradient through the net is what update() applies.
+        let c: Vec<f32> = (0..15).map(|i| ((i * 7) % 5) as f32 * 0.1 - 0.2).collect();
+        let f = |net: &MultiNet| -> f64 {
+            let mut t = MultiTrainer::new(net.clone(), 1e-3, 1e9);
+            let mut out = Vec::new();
+            t.forward(&feats, &obs, &mut out);
+            out.iter().zip(&c).map(|(a, b)| (*a * *b) as f64).sum()
+        };
+        let mut t = MultiTrainer::new(net.clone(), 1e-3, 1e9);
+        t.run(&feats, &obs);
+        t.backward(&c);
+        let g = &t.grad;
+        let eps = 1e-3;
+        let mut worst = 0.0f64;
+        for j in (0..net.siamese.w.len()).step_by(7) {
+            let mut a = net.clone();
+            a.siamese.w[j] += eps;
+            let up = f(&a);
+            a.siamese.w[j] -= 2.0 * eps;
+            let fd = (up - f(&a)) / (2.0 * eps as f64);
+            worst = worst.max((fd - g.siamese.w[j] as f64).abs() / (1e-2 + fd.abs()));
+        }
+        for j in (0..net.trunk.layers[0].w.len()).step_by(5) {
+            let mut a = net.clone();
+            a.trunk.layers[0].w[j] += eps;
+            let up = f(&a);
+            a.trunk.layers[0].w[j] -= 2.0 * eps;
+            let fd = (up - f(&a)) / (2.0 * eps as f64);
+            worst = worst.max((fd - g.trunk.layers[0].w[j] as f64).abs() / (1e-2 + fd.abs()));
+        }
+        assert!(worst < 2e-2, "gradient off by {worst}");
+    }
+
+    #[test]
+    fn a_corridor_with_two_targets_is_solved_and_the_checkpoint_round_trips() {
+        let env = TableEnv::corridor(5);
+        let feats = synthetic(env.len(), 12, 3);
+        let cfg = small(7);
+        let targets = [(16u32, Pose::from_degrees(4.5, 0.5, 0.0, 0.0)), (2u32, Pose::from_degrees(0.5, 0.5, 0.0, 180.0))];
+        let t0 = std::time::Instant::now();
+        let m = train(&env, &feats, &targets, &cfg, "corridor", &mut |_| {}).unwrap();
+        assert_eq!(m.summary.stop, crate::rl::StopReason::Optimal, "{:?} optimal {}", m.summary.stop, m.optimal_fraction);
+        assert!(t0.elapsed().as_secs() < 90);
+        let again = train(&env, &feats, &targets, &cfg, "corridor", &mut |_| {}).unwrap();
+        assert_eq!(again.net, m.net, "seeded");
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("multi.safetensors");
+        m.save(&p).unwrap();
+        let back = MultiModel::load(&p).unwrap();
+        assert_eq!((&back.net, &back.standardizer, &back.config), (&m.net, &m.standardizer, &m.config));
+        assert_eq!(back.targets.iter().map(|t| t.0).collect::<Vec<_>>(), vec![16, 2]);
+        assert!(crate::rl::A2cSet::load(&p).unwrap_err().to_string().contains("not an A2C checkpoint"));
+    }
+}
