@@ -291,7 +291,8 @@ pub fn train_loop<M: ActorCritic>(
         losses.1 += vl / m;
         losses.2 += en / m;
         losses.3 += 1;
-        if window.0 >= CURVE_WINDOW {
+        if window.0 >= CURVE_WINDOW || (stop_now(cfg, episodes, frames) && window.0 > 0) {
+            // The last, partial window too: a run of fewer than 100 episodes still has a curve.
             let w = window.0 as f64;
             let u = losses.3.max(1) as f64;
             curve.push(CurvePoint {
@@ -321,7 +322,26 @@ pub fn train_loop<M: ActorCritic>(
             break StopReason::MaxFrames;
         }
     };
+    if stop == StopReason::Optimal && window.0 > 0 {
+        let w = window.0 as f64;
+        let u = losses.3.max(1) as f64;
+        curve.push(CurvePoint {
+            episodes,
+            frames,
+            mean_return: window.1 / w,
+            mean_length: window.2 / w,
+            success: window.3 as f64 / w,
+            policy_loss: losses.0 / u,
+            value_loss: losses.1 / u,
+            entropy: losses.2 / u,
+        });
+    }
     Ok(TrainSummary { episodes, frames, updates, stop, seconds: t0.elapsed().as_secs_f64(), curve })
+}
+
+/// True when the episode or step budget is spent (the loop stops after this update).
+fn stop_now(c: &LoopConfig, episodes: u64, frames: u64) -> bool {
+    episodes >= c.max_episodes || (c.max_frames > 0 && frames >= c.max_frames)
 }
 
 fn validate_loop(c: &LoopConfig) -> Result<(), RlError> {

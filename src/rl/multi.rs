@@ -1,7 +1,7 @@
 //! The multi-target row of Rosano et al.'s Table 3: Zhu et al. 2017's target-driven model,
 //! trained by synchronous batched actors. We call it A2C-multi, not A3C: Zhu et al. train it
 //! with asynchronous workers (A3C); on two shared cores, asynchronous threads would add lock or
-//! Hogwild contention on a 3.7M-parameter model for at most two workers, while one learner
+//! Hogwild contention on a 3.4M-parameter model for at most two workers, while one learner
 //! stepping 16 actors in lockstep batches the matrix products (one gemm per layer per update
 //! instead of one per actor-step) and stays reproducible bit for bit. The model and the loss
 //! are Zhu et al.'s; only the way gradients are gathered differs.
