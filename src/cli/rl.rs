@@ -37,9 +37,9 @@ pub struct TrainRlArgs {
     /// Synchronous actors.
     #[arg(long, default_value_t = 16)]
     envs: usize,
-    /// Adam learning rate.
-    #[arg(long, default_value_t = 7e-4)]
-    lr: f32,
+    /// Adam learning rate (default: a2c 7e-4, a2c-multi 3e-5).
+    #[arg(long)]
+    lr: Option<f32>,
     /// Frozen image encoder of the state features.
     #[arg(long, default_value = crate::features::DEFAULT_MODEL)]
     encoder: String,
@@ -110,7 +110,9 @@ fn setup(a: &TrainRlArgs) -> anyhow::Result<Setup> {
 fn apply(a: &TrainRlArgs, c: &mut rl::LoopConfig) {
     c.seed = a.seed;
     c.envs = a.envs;
-    c.lr = a.lr;
+    if let Some(lr) = a.lr {
+        c.lr = lr;
+    }
     c.max_frames = a.max_frames;
     if let Some(e) = a.episodes {
         c.max_episodes = e;

@@ -47,6 +47,10 @@ pub struct MultiConfig {
 
 impl MultiConfig {
     /// The paper's architecture with our loop settings (Zhu et al.'s t_max 5 and clip 40).
+    /// The rate is 3e-5, not A2C's 7e-4: Adam moves every weight by about the rate per step, so
+    /// a unit of the siamese layer, which sums 4 x 1280 inputs, moves ~fan-in times as much;
+    /// at 7e-4 the policy collapsed within the first updates on a 148-state region (50 episodes
+    /// in 300,000 steps), at 3e-5 it learned (docs/measurements.md).
     pub fn paper(seed: u64) -> Self {
         MultiConfig {
             siamese: 512,
@@ -59,7 +63,7 @@ impl MultiConfig {
                 gamma: 0.99,
                 entropy: 0.01,
                 value_coef: 0.5,
-                lr: 7e-4,
+                lr: 3e-5,
                 clip: 40.0,
                 max_episodes: 1_000_000,
                 max_frames: 0,
@@ -457,6 +461,8 @@ mod tests {
         let mut c = MultiConfig::paper(seed);
         c.siamese = 64;
         c.hidden = [64, 64];
+        // 48-d inputs: the small rate of the 5,120-d model would only slow the test down.
+        c.train.lr = 7e-4;
         c.train.max_episodes = 150_000;
         c.train.check_every = 200;
         c.train.reward.max_steps = 200;
