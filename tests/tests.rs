@@ -11,6 +11,7 @@ mod ignet;
 mod index;
 mod nav;
 mod plan;
+mod rl;
 mod refine;
 mod reliability;
 mod server;
