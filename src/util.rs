@@ -1,4 +1,4 @@
-//! Small shared helpers: atomic writes, hashing, progress bars.
+//! Small shared utilities: atomic writes, hashing, progress bars.
 
 use indicatif::{ProgressBar, ProgressStyle};
 use sha2::{Digest, Sha256};

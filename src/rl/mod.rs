@@ -293,18 +293,7 @@ pub fn train_loop<M: ActorCritic>(
         losses.3 += 1;
         if window.0 >= CURVE_WINDOW || (stop_now(cfg, episodes, frames) && window.0 > 0) {
             // The last, partial window too: a run of fewer than 100 episodes still has a curve.
-            let w = window.0 as f64;
-            let u = losses.3.max(1) as f64;
-            curve.push(CurvePoint {
-                episodes,
-                frames,
-                mean_return: window.1 / w,
-                mean_length: window.2 / w,
-                success: window.3 as f64 / w,
-                policy_loss: losses.0 / u,
-                value_loss: losses.1 / u,
-                entropy: losses.2 / u,
-            });
+            curve.push(curve_point(episodes, frames, window, losses));
             window = (0, 0.0, 0.0, 0);
             losses = (0.0, 0.0, 0.0, 0);
         }
@@ -323,20 +312,26 @@ pub fn train_loop<M: ActorCritic>(
         }
     };
     if stop == StopReason::Optimal && window.0 > 0 {
-        let w = window.0 as f64;
-        let u = losses.3.max(1) as f64;
-        curve.push(CurvePoint {
-            episodes,
-            frames,
-            mean_return: window.1 / w,
-            mean_length: window.2 / w,
-            success: window.3 as f64 / w,
-            policy_loss: losses.0 / u,
-            value_loss: losses.1 / u,
-            entropy: losses.2 / u,
-        });
+        curve.push(curve_point(episodes, frames, window, losses));
     }
     Ok(TrainSummary { episodes, frames, updates, stop, seconds: t0.elapsed().as_secs_f64(), curve })
+}
+
+/// One point of the training curve: the means over a window of episodes (count, return,
+/// length, successes) and over its updates (policy loss, value loss, entropy, count).
+fn curve_point(episodes: u64, frames: u64, window: (u64, f64, f64, u64), losses: (f64, f64, f64, u64)) -> CurvePoint {
+    let w = window.0 as f64;
+    let u = losses.3.max(1) as f64;
+    CurvePoint {
+        episodes,
+        frames,
+        mean_return: window.1 / w,
+        mean_length: window.2 / w,
+        success: window.3 as f64 / w,
+        policy_loss: losses.0 / u,
+        value_loss: losses.1 / u,
+        entropy: losses.2 / u,
+    }
 }
 
 /// True when the episode or step budget is spent (the loop stops after this update).

@@ -423,7 +423,7 @@ mod tests {
             worst = worst.max((fd - dx[j] as f64).abs() / (1e-2 + fd.abs()));
         }
         assert!(worst < 2e-2, "worst relative gradient error {worst}");
-        // And the loss helper agrees with the surrogate at the current point.
+        // And the loss function agrees with the surrogate at the current point.
         assert!((loss_of(&m, &x, n, &action, &ret) - surrogate(&m, &x)).abs() < 1e-4);
     }
 
