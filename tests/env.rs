@@ -120,27 +120,45 @@ fn export_is_deterministic_under_a_fixed_seed() {
         return;
     }
     let d = tempfile::tempdir().unwrap();
-    // One seed, one engine or three (the transitions' probes split over three games): the
-    // same export, byte for byte.
-    let run = |sub: &str, seed, engines| {
-        let mut o = small_export(&d.path().join(sub), seed, 40, false);
+    // One seed, one engine or three (the transitions' probes and the renders at known poses
+    // split over three games): the same export, byte for byte, images included.
+    let run = |sub: &str, seed, engines, grid| {
+        let mut o = small_export(&d.path().join(sub), seed, 40, grid);
         o.engines = engines;
         vloc::env::doom::export(&o).unwrap();
         o.out
     };
-    let (a, b, c) = (run("a", 5, 1), run("b", 5, 3), run("c", 6, 1));
-    let files = ["states.csv", "transitions.csv", "loc/poses.csv", "offline/trajectories.csv", "offline/positions/poses.csv", "static-map/map.pgm"];
-    for f in files {
-        assert_eq!(std::fs::read(a.join(f)).unwrap(), std::fs::read(b.join(f)).unwrap(), "{f} differs under one seed");
+    let (a, b, c) = (run("a", 5, 1, true), run("b", 5, 3, true), run("c", 6, 1, false));
+    fn files(root: &std::path::Path, dir: &std::path::Path, out: &mut Vec<std::path::PathBuf>) {
+        for e in std::fs::read_dir(dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                files(root, &p, out);
+            } else if p.file_name().unwrap() != "meta.json" {
+                out.push(p.strip_prefix(root).unwrap().to_path_buf());
+            }
+        }
+    }
+    let (mut fa, mut fb) = (Vec::new(), Vec::new());
+    files(&a, &a, &mut fa);
+    files(&b, &b, &mut fb);
+    fa.sort();
+    fb.sort();
+    assert_eq!(fa, fb, "the same files");
+    let jpegs = fa.iter().filter(|f| f.extension().is_some_and(|e| e == "jpg")).count();
+    assert!(jpegs >= 160 + 10, "grid, trajectory and position images compared: {jpegs}");
+    for f in &fa {
+        assert_eq!(std::fs::read(a.join(f)).unwrap(), std::fs::read(b.join(f)).unwrap(), "{} differs under one seed", f.display());
     }
     let engines = |dir: &std::path::Path| -> serde_json::Value {
         let m: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("meta.json")).unwrap()).unwrap();
-        m["engines"]["transitions"].clone()
+        m["engines"].clone()
     };
-    assert_eq!((engines(&a), engines(&b)), (serde_json::json!(1), serde_json::json!(3)));
+    assert_eq!(engines(&a), serde_json::json!({"transitions": 1, "rendering": 1}));
+    assert_eq!(engines(&b), serde_json::json!({"transitions": 3, "rendering": 3}));
     // The seed matters (so the comparison above can fail).
     assert_ne!(std::fs::read(a.join("loc/poses.csv")).unwrap(), std::fs::read(c.join("loc/poses.csv")).unwrap());
-    assert!(!a.join("grid").exists(), "--no-grid-images");
+    assert!(!c.join("grid").exists(), "--no-grid-images");
 }
 
 #[test]

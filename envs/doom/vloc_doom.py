@@ -363,9 +363,13 @@ class Engine:
         g.set_doom_config_path(os.path.join(self.cfgdir, "_vizdoom.ini"))
         g.init()
         self.g = g
+        self.seed = seed
         self.new_episode()
 
     def new_episode(self):
+        # The seed again before every episode: ViZDoom otherwise draws each episode's seed from
+        # the previous one, and the level's random effects (flickering lights) with it.
+        self.g.set_seed(self.seed)
         self.g.new_episode()
         self.g.send_game_command("god")
         # Turn input is ignored for the first ~7 tics of an episode.
@@ -500,8 +504,29 @@ def probe_cells(eng, cmd, points, tics):
     return out
 
 
+# Renders per fresh episode. Every chunk of renders starts with a new episode (a level reload,
+# ~45 ms), so what a render shows (animated flats, flickering lights, pickups already walked over)
+# depends on the chunk alone, not on which game rendered it or what that game did before: the
+# images are the same bytes for any number of engines. 256 renders (~1.5 s) make the reloads ~3 %.
+RENDER_CHUNK = 256
+
+
+def render_chunk(eng, jobs):
+    """One chunk of renders on `eng`: a fresh episode, then for each (path, x, y, yaw) in map
+    units / degrees a warp, the view saved as JPEG at `path`; returns the engine's poses (m, deg)."""
+    eng.new_episode()
+    out = []
+    for path, xu, yu, yaw in jobs:
+        eng.teleport(xu, yu, yaw)
+        px, py, pz, pa = eng.pose_units()
+        save_jpeg(eng.image(), path)
+        out.append((px / UNITS_PER_M, py / UNITS_PER_M, pz / UNITS_PER_M, wrap_deg(pa)))
+    return out
+
+
 def probe_worker(conn, spec):
-    """A worker process: its own game on the static map, answering probe_cells requests."""
+    """A worker process: its own game on the static map, answering probe_cells and render_chunk
+    requests."""
     try:
         eng = Engine(*spec)
     except BaseException as e:  # reported to the parent, which raises it
@@ -514,7 +539,7 @@ def probe_worker(conn, spec):
             if msg is None:
                 break
             try:
-                conn.send(("ok", probe_cells(eng, *msg)))
+                conn.send(("ok", render_chunk(eng, msg[1]) if msg[0] == "render" else probe_cells(eng, *msg)))
             except BaseException as e:
                 conn.send(("error", f"{type(e).__name__}: {e}"))
     finally:
@@ -558,6 +583,48 @@ class ProbePool:
                 raise SidecarError(f"probe worker: {val}")
             out.extend(val)
         return out
+
+    def render(self, jobs, prog=None, done0=0):
+        """render_chunk over `jobs` in chunks of RENDER_CHUNK, handed to whichever game is free
+        (the workers and this process's own); the poses in the order of `jobs`."""
+        chunks = [jobs[i:i + RENDER_CHUNK] for i in range(0, len(jobs), RENDER_CHUNK)]
+        out = [None] * len(chunks)
+        busy = {}  # worker -> chunk
+        nxt = 0
+        done = done0
+
+        def collect(w):
+            nonlocal done
+            kind, val = self.workers[w][1].recv()
+            if kind != "ok":
+                raise SidecarError(f"render worker: {val}")
+            out[busy.pop(w)] = val
+            done += len(val)
+
+        def hand_out(w):
+            nonlocal nxt
+            busy[w] = nxt
+            self.workers[w][1].send(("render", chunks[nxt]))
+            nxt += 1
+
+        for w in range(len(self.workers)):
+            if nxt < len(chunks):
+                hand_out(w)
+        while nxt < len(chunks) or busy:
+            if nxt < len(chunks):
+                i = nxt
+                nxt += 1
+                out[i] = render_chunk(self.eng, chunks[i])
+                done += len(out[i])
+            for w in list(busy):
+                # Wait only when this process has nothing left to render itself.
+                if nxt >= len(chunks) or self.workers[w][1].poll(0):
+                    collect(w)
+                    if nxt < len(chunks):
+                        hand_out(w)
+            if prog:
+                prog.update(done)
+        return [p for c in out for p in c]
 
     def close(self):
         for p, conn in self.workers:
@@ -790,11 +857,6 @@ class Exporter:
                     out.append((cx[i], cy[i]))
         return out[:n]
 
-    def render_at(self, eng, xu, yu, yaw):
-        eng.teleport(xu, yu, yaw)
-        px, py, pz, pa = eng.pose_units()
-        return eng.image(), (px / UNITS_PER_M, py / UNITS_PER_M, pz / UNITS_PER_M, wrap_deg(pa))
-
     def run(self):
         a = self.a
         t_all = time.monotonic()
@@ -936,37 +998,53 @@ class Exporter:
         yaml = (f"image: map.pgm\nresolution: {fmt(cell_m)}\norigin: [{fmt(ox_m)}, {fmt(oy_m)}, 0]\n"
                 f"negate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\nmode: trinary\n")
         sm = os.path.join(work, "static-map")
+        cell_m, ox_m, oy_m = self.cu / UNITS_PER_M, self.ox / UNITS_PER_M, self.oy / UNITS_PER_M
         os.makedirs(sm)
         open(os.path.join(sm, "map.pgm"), "wb").write(pgm)
         open(os.path.join(sm, "map.yaml"), "w").write(yaml)
         self.seconds["static_map"] = round(time.monotonic() - t0, 3)
 
-        # Rendering: a fresh episode (probing walked over pickups), monsters only if asked.
+        # Rendering: fresh episodes (probing walked over pickups), monsters only if asked. The
+        # stages that render at poses known in advance (grid states, trajectory steps, sampled
+        # positions) run in chunks on `render_engines` games; the localization walks, whose
+        # course depends on the engine (a walk ends at a wall), on this process's game. Monsters
+        # move, so with them (and in the original map, where a warp can trigger a lift) one game
+        # renders everything.
+        self.render_engines = 1 if (a.monsters or a.original) else a.engines
         if a.monsters:
             eng.close()
             eng = Engine(iwad, pwad, a.map, True, a.seed)
-        else:
-            eng.new_episode()
+        t0 = time.monotonic()
+        pool = ProbePool(eng, self.render_engines, (iwad, pwad, a.map, False, a.seed))
+        self.seconds["render_engines_start"] = round(time.monotonic() - t0, 3)
+        try:
+            return self._render(a, work, final, eng, pool, geom, name, states, trans, cells, n_cells, area, edges, opened, iwad)
+        finally:
+            pool.close()
 
+    def _render(self, a, work, final, eng, pool, geom, name, states, trans, cells, n_cells, area, edges, opened, iwad):
         # grid-state images
         n_grid = 0
         if not a.no_grid_images:
             t0 = time.monotonic()
             rows = []
-            prog = Progress("grid_images", len(states))
+            jobs = []
             for s, st in enumerate(states):
-                im, _ = self.render_at(eng, self.centre(st[0], st[1])[0], self.centre(st[0], st[1])[1], st[6])
                 rel = f"{s // 1000:03d}/{s:06d}.jpg"
-                save_jpeg(im, os.path.join(work, "grid", rel))
+                x, y = self.centre(st[0], st[1])
+                jobs.append((os.path.join(work, "grid", rel), x, y, st[6]))
                 rows.append([rel, st[3], st[4], st[5], st[6], s])
-                prog.update(s + 1)
+            prog = Progress("grid_images", len(states))
+            pool.render(jobs, prog)
             prog.finish(len(states))
             write_csv(os.path.join(work, "grid", "poses.csv"), ["image", "x", "y", "z", "yaw_deg", "state"], rows)
             n_grid = len(rows)
             self.seconds["grid_images"] = round(time.monotonic() - t0, 3)
 
-        # localization database: random straight walks, least-covered cells first
+        # localization database: random straight walks, least-covered cells first (from a fresh
+        # episode: what this game rendered before depends on the number of engines)
         t0 = time.monotonic()
+        eng.new_episode()
         n_loc = max(1, int(round(a.loc_density * area)))
         cover = np.zeros(n_cells, np.int64)
         cidx = {c: i for i, c in enumerate(cells)}
@@ -1028,9 +1106,9 @@ class Exporter:
         t0 = time.monotonic()
         traj_rows = []
         n_traj = 0
-        prog = Progress("trajectories", a.trajectories)
         ig = [("forward", 0), ("turn_left", 2), ("turn_right", 3)]
         attempts = 0
+        jobs = []
         while n_traj < a.trajectories and n_cells > 1:
             attempts += 1
             if attempts > 50 * a.trajectories + 100:
@@ -1045,13 +1123,13 @@ class Exporter:
             for step, (s, act) in enumerate(path):
                 st = states[s]
                 x, y = self.centre(st[0], st[1])
-                im, _ = self.render_at(eng, x, y, st[6])
                 rel = f"traj/{n_traj:04d}/{step:04d}.jpg"
-                save_jpeg(im, os.path.join(work, "offline", rel))
+                jobs.append((os.path.join(work, "offline", rel), x, y, st[6]))
                 traj_rows.append([n_traj, step, rel, st[3], st[4], st[5], st[6], s, act or ""])
             n_traj += 1
-            prog.update(n_traj)
-        prog.finish(n_traj)
+        prog = Progress("trajectories", len(jobs))
+        pool.render(jobs, prog)
+        prog.finish(len(jobs))
         os.makedirs(os.path.join(work, "offline"), exist_ok=True)
         write_csv(os.path.join(work, "offline", "trajectories.csv"),
                   ["trajectory", "step", "image", "x", "y", "z", "yaw_deg", "state", "action"], traj_rows)
@@ -1059,23 +1137,25 @@ class Exporter:
 
         # uniformly sampled posed images
         t0 = time.monotonic()
-        pos_rows = []
-        prog = Progress("positions", a.positions)
         pts = self.random_standable(geom, cells, a.positions)
+        jobs, rels = [], []
         for i, (x, y) in enumerate(pts):
             yaw = float(self.rng.uniform(0.0, 360.0))
-            im, (px, py, pz, pa) = self.render_at(eng, x, y, yaw)
             rel = f"{i // 1000:03d}/{i:06d}.jpg"
-            save_jpeg(im, os.path.join(work, "offline", "positions", rel))
-            pos_rows.append([rel, px, py, pz, pa])
-            prog.update(i + 1)
-        prog.finish(len(pos_rows))
+            jobs.append((os.path.join(work, "offline", "positions", rel), x, y, yaw))
+            rels.append(rel)
+        prog = Progress("positions", len(jobs))
+        poses = pool.render(jobs, prog)
+        prog.finish(len(jobs))
+        pos_rows = [[rel, px, py, pz, pa] for rel, (px, py, pz, pa) in zip(rels, poses)]
         os.makedirs(os.path.join(work, "offline", "positions"), exist_ok=True)
         write_csv(os.path.join(work, "offline", "positions", "poses.csv"), ["image", "x", "y", "z", "yaw_deg"], pos_rows)
         self.seconds["positions"] = round(time.monotonic() - t0, 3)
         eng.close()
 
         # the static map also goes to static-maps/<name>/ (written atomically per file)
+        sm = os.path.join(work, "static-map")
+        cell_m, ox_m, oy_m = self.cu / UNITS_PER_M, self.ox / UNITS_PER_M, self.oy / UNITS_PER_M
         smdir = os.path.join(a.static_maps, name)
         os.makedirs(smdir, exist_ok=True)
         for fn in ("map.pgm", "map.yaml"):
@@ -1100,7 +1180,7 @@ class Exporter:
                         "grid_images": not a.no_grid_images, "loc_density": a.loc_density,
                         "loc_spacing_m": a.loc_spacing, "walk_max": a.walk_max, "tolerance_cells": a.tol,
                         "tics_per_cell": tics_for(self.cu)},
-            "engines": {"transitions": self.engines},
+            "engines": {"transitions": self.engines, "rendering": self.render_engines},
             "start": {"x": geom.start[0] / UNITS_PER_M, "y": geom.start[1] / UNITS_PER_M, "yaw_deg": geom.start[2]},
             "vizdoom_version": vzd.__version__,
         }
