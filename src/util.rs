@@ -23,6 +23,26 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> io::Result<()> {
     Ok(())
 }
 
+/// `safetensors::serialize` with a reproducible header. The crate takes the header metadata as a
+/// `HashMap`, whose order changes from process to process, so the same weights and settings gave
+/// different bytes on every run (and a different sha256 for the same checkpoint). The header is
+/// re-serialised with its keys sorted (`serde_json`'s map is ordered) and padded with spaces to its
+/// former length, as the format pads it; the tensors' offsets are unchanged.
+pub fn safetensors_bytes<V: safetensors::View>(
+    views: impl IntoIterator<Item = (String, V)>,
+    meta: Option<std::collections::HashMap<String, String>>,
+) -> Result<Vec<u8>, safetensors::SafeTensorError> {
+    let mut bytes = safetensors::serialize(views, meta)?;
+    let n = u64::from_le_bytes(bytes[..8].try_into().expect("8-byte length")) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).expect("safetensors writes JSON");
+    let canon = serde_json::to_vec(&header).expect("JSON value serialises");
+    if canon.len() <= n {
+        bytes[8..8 + canon.len()].copy_from_slice(&canon);
+        bytes[8 + canon.len()..8 + n].fill(b' ');
+    }
+    Ok(bytes)
+}
+
 /// Hex sha256 of a file's contents, streamed.
 /// A CPU-time clock in milliseconds (NaN if unavailable).
 fn clock_ms(clock: libc::clockid_t) -> f64 {
@@ -321,6 +341,25 @@ mod tests {
         t.flush().unwrap();
         drop(t);
         assert!(sink.0.lock().unwrap().is_empty());
+    }
+
+    #[test]
+    fn safetensors_headers_are_reproducible() {
+        // Many metadata keys: two HashMaps with different seeds iterate them in different orders.
+        let data = [1.0f32, 2.0, 3.0].iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+        let write = || {
+            let meta: std::collections::HashMap<String, String> = (0..32).map(|i| (format!("key{i}"), format!("v{i}"))).collect();
+            let view = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![3], &data).unwrap();
+            safetensors_bytes([("w".to_string(), view)], Some(meta)).unwrap()
+        };
+        let first = write();
+        for _ in 0..8 {
+            assert_eq!(write(), first);
+        }
+        let st = safetensors::SafeTensors::deserialize(&first).unwrap();
+        assert_eq!(st.tensor("w").unwrap().data(), &data[..]);
+        let (_, meta) = safetensors::SafeTensors::read_metadata(&first).unwrap();
+        assert_eq!(meta.metadata().as_ref().unwrap()["key7"], "v7");
     }
 
     #[test]

@@ -2,6 +2,7 @@
 mod agents;
 mod bigmap;
 mod cli;
+mod crash;
 mod env;
 mod evalnav;
 mod features;

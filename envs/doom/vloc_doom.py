@@ -893,11 +893,18 @@ class Exporter:
             write_json_atomic(os.path.join(work, "resume.json"), {"key": key})
         try:
             summary = self._run(work, final, resume)
+            os.remove(os.path.join(work, "resume.json"))
+            os.remove(os.path.join(work, "transitions.json"))
+            # The old export (--force) is moved aside, not deleted, before the new one takes its
+            # place: a kill at any point leaves the old export whole, or the new one, or (between
+            # the two renames) none, never a half-deleted directory a later command would read.
+            old = os.path.join(parent, f".vloc-export-{os.path.basename(final)}.old")
+            if os.path.exists(old):
+                shutil.rmtree(old)
             if os.path.exists(final):
-                shutil.rmtree(final)
+                os.rename(final, old)
             os.rename(work, final)
-            os.remove(os.path.join(final, "resume.json"))
-            os.remove(os.path.join(final, "transitions.json"))
+            shutil.rmtree(old, ignore_errors=True)
         except SidecarError:
             shutil.rmtree(work, ignore_errors=True)
             raise

@@ -121,7 +121,7 @@ fn write(path: &Path, key: &CacheKey, data: &[f32]) -> Result<(), IgNetError> {
     let view = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![key.images.len(), key.dim], &bytes)
         .map_err(|e| bad(e.to_string()))?;
     let meta = HashMap::from([(META_KEY.to_string(), serde_json::to_string(key).expect("json"))]);
-    let out = safetensors::serialize([("embeddings".to_string(), view)], Some(meta)).map_err(|e| bad(e.to_string()))?;
+    let out = crate::util::safetensors_bytes([("embeddings".to_string(), view)], Some(meta)).map_err(|e| bad(e.to_string()))?;
     crate::util::write_atomic(path, &out).map_err(|e| bad(format!("cannot write: {e}")))
 }
 

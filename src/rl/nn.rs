@@ -336,7 +336,7 @@ pub fn serialize(tensors: &[(String, Vec<usize>, Vec<u8>)], meta: std::collectio
         .iter()
         .map(|(n, s, b)| Ok((n.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).map_err(|e| e.to_string())?)))
         .collect::<Result<_, String>>()?;
-    safetensors::serialize(views, Some(meta)).map_err(|e| e.to_string())
+    crate::util::safetensors_bytes(views, Some(meta)).map_err(|e| e.to_string())
 }
 
 #[cfg(test)]

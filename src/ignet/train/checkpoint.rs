@@ -52,7 +52,7 @@ pub fn save_checkpoint(
         if let Some(sha) = encoder_sha256 {
             meta.insert(META_ENCODER_SHA.to_string(), sha.to_string());
         }
-        let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| IgNetError::Checkpoint { path: path.display().to_string(), message: e.to_string() })?;
+        let bytes = crate::util::safetensors_bytes(views, Some(meta)).map_err(|e| IgNetError::Checkpoint { path: path.display().to_string(), message: e.to_string() })?;
         crate::util::write_atomic(path, &bytes).map_err(|e| IgNetError::Checkpoint { path: path.display().to_string(), message: e.to_string() })
     }
 }

@@ -91,7 +91,7 @@ pub(super) fn save(path: &Path, varmap: &VarMap, opt: &Adam, sampler: &Sampler, 
         history: history.iter().map(|r| r.values().map(f64::to_bits)).collect(),
     };
     let meta = HashMap::from([(META.to_string(), serde_json::to_string(&meta).expect("json"))]);
-    let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| err(path, e))?;
+    let bytes = crate::util::safetensors_bytes(views, Some(meta)).map_err(|e| err(path, e))?;
     crate::util::write_atomic(path, &bytes).map_err(|e| err(path, e))
 }
 
