@@ -32,5 +32,6 @@ pub mod plot;
 pub mod rl;
 pub mod server;
 pub mod util;
+pub mod vgm;
 
 pub use geometry::{Action, Pose};

@@ -57,6 +57,31 @@ pub trait Agent {
     fn replans(&self) -> &[ReplanEvent] {
         &[]
     }
+    /// The topological memory the agent built this episode (VGM), for the report's plot; the
+    /// harness places the nodes at the true poses of the steps that made them.
+    fn memory_graph(&self) -> Option<MemoryGraph> {
+        None
+    }
+}
+
+/// Where a node of an agent's graph memory came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum NodeOrigin {
+    /// Created by the view of this step of the episode.
+    Step(u32),
+    /// Pre-loaded: the view of this step of a training trajectory.
+    Loaded(u32),
+}
+
+/// An agent's graph memory at the end of an episode: the nodes in creation order, the edges
+/// between them, and the recorded poses (x, y, yaw_deg) of the pre-loaded training views.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MemoryGraph {
+    pub th: f32,
+    pub nodes: Vec<NodeOrigin>,
+    pub edges: Vec<(u32, u32)>,
+    pub loaded_poses: Vec<[f64; 3]>,
 }
 
 /// A reference agent that reads the ground truth (the oracle): the true goal pose at reset and

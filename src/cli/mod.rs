@@ -17,6 +17,7 @@ mod report;
 mod rl;
 mod serve;
 mod train;
+mod vgm;
 
 pub const EXIT_OK: i32 = 0;
 pub const EXIT_FAILURE: i32 = 1;
@@ -175,6 +176,7 @@ fn classify(cause: &(dyn std::error::Error + 'static)) -> Option<bool> {
         .or_else(|| is::<crate::env::EnvError>(cause))
         .or_else(|| is::<crate::ignet::IgNetError>(cause))
         .or_else(|| is::<crate::rl::RlError>(cause))
+        .or_else(|| is::<crate::vgm::VgmError>(cause))
         .or_else(|| is::<crate::eval::EvalError>(cause))
         .or_else(|| is::<crate::pipeline::PipelineError>(cause))
         .or_else(|| is::<crate::util::ImageDecodeError>(cause))

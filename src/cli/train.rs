@@ -1,6 +1,7 @@
 //! `vloc train ignet`: offline IG-Net training on a Freedoom export (embeddings cached beside
-//! the data), the checkpoint plus `<stem>.losses.csv` / `<stem>.losses.png` beside it. The RL
-//! agents' `vloc train a2c` / `a2c-multi` are in `cli::rl`.
+//! the data), the checkpoint plus `<stem>.losses.csv` / `<stem>.losses.png` beside it; `vloc
+//! train vgm` on the same data and cache (`cli::vgm`). The RL agents' `vloc train a2c` /
+//! `a2c-multi` are in `cli::rl`.
 
 use crate::ignet::{self, targets::NavDistance, Ablation, IgNetConfig, TrainConfig};
 use clap::{Args, Subcommand, ValueEnum};
@@ -14,6 +15,9 @@ const SNAPSHOT_EVERY: usize = 5;
 pub enum TrainCmd {
     /// Train IG-Net (paper A.1: Adam, lr 5e-5, batch 16, 100 epochs, p_pos 0.4, all weights 1).
     Ignet(TrainIgnetArgs),
+    /// Train VGM (IG-Net A.2: imitation of the expert trajectories, lr 1e-4, batch 4
+    /// trajectories, at most 250 epochs, the checkpoint of the lowest validation loss).
+    Vgm(super::vgm::TrainVgmArgs),
     /// Train A2C (Rosano et al. sec. 4.2): one model per target state, 512-128 ReLU, 50000
     /// episodes or until optimal from every start.
     A2c(super::rl::TrainRlArgs),
@@ -103,6 +107,7 @@ impl ModelSizeArgs {
 pub fn run(c: TrainCmd) -> anyhow::Result<()> {
     match c {
         TrainCmd::Ignet(a) => run_ignet(a),
+        TrainCmd::Vgm(a) => super::vgm::run_train(a),
         TrainCmd::A2c(a) => super::rl::run_a2c(a),
         TrainCmd::A2cMulti(a) => super::rl::run_multi(a),
         TrainCmd::A3c(_) => Err(super::BadInput(
