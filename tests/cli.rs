@@ -74,3 +74,18 @@ fn import_colmap_via_cli() {
     assert_eq!(again.status.code(), Some(2));
     assert_eq!(std::fs::read_to_string(out_dir.join("poses.csv")).unwrap(), csv);
 }
+
+#[test]
+fn train_vgm_refuses_bad_settings_before_reading_anything() {
+    let d = tempfile::tempdir().unwrap();
+    let data = d.path().to_str().unwrap();
+    let out = vloc(&["train", "vgm", "--data", data, "--out", "m.safetensors", "--th", "1.5"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--th 1.5"), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = vloc(&["train", "vgm", "--data", data, "--out", "m.pt"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--out m.pt"));
+    let out = vloc(&["train", "vgm", "--data", data, "--out", "m.safetensors", "--width", "30", "--heads", "4"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--width 30"));
+}

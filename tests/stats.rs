@@ -64,6 +64,7 @@ fn result(ep: &Episode, agent: &str, success: bool) -> EpisodeResult {
         blocked: 0,
         error: None,
         wall_ms: 1.0,
+        graph: None,
     }
 }
 

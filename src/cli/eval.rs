@@ -17,6 +17,7 @@ pub struct NavArgs {
     pub protocol: String,
     /// Comma-separated agent specs: lb (Rosano et al.'s LB as printed), lb-markov (ours),
     /// lb-offline and lb-markov-offline (IG-Net's data only), ignet[:PATH], ignet-noaux[:PATH],
+    /// vgm[:PATH], vgm-tuned[:PATH], vgm-loaded[:PATH], vgm-tuned-loaded[:PATH],
     /// a2c[:PATH], a2c-multi[:PATH] (Rosano protocol), oracle, random.
     #[arg(long, default_value = "lb,lb-markov,oracle,random")]
     pub agents: String,

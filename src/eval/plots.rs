@@ -27,6 +27,9 @@ pub fn write_all(run: &NavRun, sums: &[AgentSummary], dir: &Path) -> Result<(), 
     let map = StaticMap::load(&yaml)?;
     for agent in &run.agents {
         trajectories(run, agent, &map, &dir.join(format!("trajectories-{}.png", file_stem(agent))))?;
+        if let Some(r) = median_graph_episode(run, agent) {
+            episode_graph(run, r, &map, &dir.join(format!("graph-{}.png", file_stem(agent))))?;
+        }
     }
     bars(run, sums, &dir.join("sr_spl.png"))
 }
@@ -63,20 +66,7 @@ fn trajectories(run: &NavRun, agent: &str, map: &StaticMap, path: &Path) -> Resu
             .build_cartesian_2d(x0..x1, y0..y1)
             .map_err(|e| e.to_string())?;
         chart.configure_mesh().disable_mesh().x_desc("x (m)").y_desc("y (m)").label_style(("sans-serif", 12)).draw().map_err(|e| e.to_string())?;
-        let res = map.meta.resolution;
-        let cells = (0..map.height).flat_map(|r| (0..map.width).map(move |c| (c, r)));
-        chart
-            .draw_series(cells.filter_map(|(c, r)| {
-                let v = map.data[r * map.width + c];
-                let color = match v {
-                    0 => return None,
-                    v if v < 0 => RGBColor(215, 215, 215),
-                    _ => RGBColor(90, 90, 90),
-                };
-                let (cx, cy) = (x0 + c as f64 * res, y0 + r as f64 * res);
-                Some(Rectangle::new([(cx, cy), (cx + res, cy + res)], color.filled()))
-            }))
-            .map_err(|e| e.to_string())?;
+        draw_map(&mut chart, map)?;
         for (i, r) in rows.iter().enumerate() {
             let color = PALETTE[i % PALETTE.len()];
             let style = if r.outcome.success { color.stroke_width(2) } else { color.mix(0.35).stroke_width(1) };
@@ -94,6 +84,101 @@ fn trajectories(run: &NavRun, agent: &str, map: &StaticMap, path: &Path) -> Resu
         root.draw(&Text::new(
             "green = start, red cross = goal, black dots = re-plans, faint path = failure",
             (10, h as i32 - 16),
+            ("sans-serif", 13),
+        ))
+        .map_err(|e| e.to_string())?;
+        Ok(())
+    })
+}
+
+type MapChart<'a, 'b> = ChartContext<'a, BitMapBackend<'b>, Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>>;
+
+/// The static map's occupied (dark) and unknown (light) cells.
+fn draw_map(chart: &mut MapChart, map: &StaticMap) -> Result<(), String> {
+    let [x0, y0, _, _] = map.bounds();
+    let res = map.meta.resolution;
+    let cells = (0..map.height).flat_map(|r| (0..map.width).map(move |c| (c, r)));
+    chart
+        .draw_series(cells.filter_map(|(c, r)| {
+            let v = map.data[r * map.width + c];
+            let color = match v {
+                0 => return None,
+                v if v < 0 => RGBColor(215, 215, 215),
+                _ => RGBColor(90, 90, 90),
+            };
+            let (cx, cy) = (x0 + c as f64 * res, y0 + r as f64 * res);
+            Some(Rectangle::new([(cx, cy), (cx + res, cy + res)], color.filled()))
+        }))
+        .map_err(|e| e.to_string())?;
+    Ok(())
+}
+
+/// The agent's episode whose graph memory has the median count of nodes made by its own views
+/// (the first such in the set's order): a representative graph, not the emptiest or fullest.
+fn median_graph_episode<'a>(run: &'a NavRun, agent: &str) -> Option<&'a super::nav::EpisodeResult> {
+    let made = |r: &super::nav::EpisodeResult| r.graph.as_ref().map(|g| g.loaded.iter().filter(|l| !**l).count());
+    let mut counts: Vec<usize> = run.results.iter().filter(|r| r.agent == agent).filter_map(made).collect();
+    if counts.is_empty() {
+        return None;
+    }
+    counts.sort_unstable();
+    let m = counts[(counts.len() - 1) / 2];
+    run.results.iter().find(|r| r.agent == agent && made(r) == Some(m))
+}
+
+/// One episode of an agent with a graph memory (`median_graph_episode`), two panels over the static map: the trajectory (left), and the graph's nodes at
+/// the true poses of the views that made them, pre-loaded ones at their training poses, with
+/// the edges (right).
+fn episode_graph(run: &NavRun, r: &super::nav::EpisodeResult, map: &StaticMap, path: &Path) -> Result<(), EvalError> {
+    let g = r.graph.as_ref().expect("caller checked");
+    let [x0, y0, x1, y1] = map.bounds();
+    let (wm, hm) = (x1 - x0, y1 - y0);
+    let scale = 600.0 / wm.max(hm).max(1.0);
+    let (pw, ph) = ((wm * scale) as u32 + 70, (hm * scale) as u32 + 100);
+    let ep = run.set.episodes.iter().find(|e| e.episode_id == r.episode_id);
+    let made = g.loaded.iter().filter(|l| !**l).count();
+    let pre = g.loaded.len() - made;
+    render(path, (2 * pw, ph + 30), |root| {
+        let (left, right) = root.split_horizontally(pw);
+        let outcome = if r.outcome.success { "success" } else { "failure" };
+        let titles = [
+            format!("{}: episode {} ({outcome}, {} steps)", r.agent, r.episode_id, r.actions.len()),
+            format!("graph memory, th {:.2}: {made} nodes from its views{}, {} edges", g.th, if pre > 0 { format!(" + {pre} pre-loaded") } else { String::new() }, g.edges.len()),
+        ];
+        for (k, (area, title)) in [left, right].into_iter().zip(titles).enumerate() {
+            let mut chart = ChartBuilder::on(&area)
+                .caption(title, ("sans-serif", 15))
+                .margin(8)
+                .margin_bottom(30)
+                .x_label_area_size(28)
+                .y_label_area_size(36)
+                .build_cartesian_2d(x0..x1, y0..y1)
+                .map_err(|e| e.to_string())?;
+            chart.configure_mesh().disable_mesh().x_desc("x (m)").y_desc("y (m)").label_style(("sans-serif", 11)).draw().map_err(|e| e.to_string())?;
+            draw_map(&mut chart, map)?;
+            let traj_style = if k == 0 { PALETTE[0].stroke_width(2) } else { PALETTE[0].mix(0.25).stroke_width(1) };
+            chart.draw_series(LineSeries::new(r.trajectory.iter().map(|p| (p[0], p[1])), traj_style)).map_err(|e| e.to_string())?;
+            if k == 1 {
+                let at = |i: u32| g.nodes.get(i as usize).copied().filter(|p| p[0].is_finite());
+                chart
+                    .draw_series(g.edges.iter().filter_map(|&(a, b)| Some(PathElement::new(vec![(at(a)?[0], at(a)?[1]), (at(b)?[0], at(b)?[1])], BLACK.mix(0.6).stroke_width(1)))))
+                    .map_err(|e| e.to_string())?;
+                chart
+                    .draw_series(g.nodes.iter().zip(&g.loaded).filter(|(p, _)| p[0].is_finite()).map(|(p, l)| {
+                        let c = if *l { PALETTE[4] } else { PALETTE[1] };
+                        Circle::new((p[0], p[1]), 4, c.filled())
+                    }))
+                    .map_err(|e| e.to_string())?;
+            }
+            if let Some(ep) = ep {
+                let (gx, gy) = (ep.goals[0].position[0], ep.goals[0].position[1]);
+                chart.draw_series([Circle::new((ep.start_position[0], ep.start_position[1]), 5, GREEN.filled())]).map_err(|e| e.to_string())?;
+                chart.draw_series([Cross::new((gx, gy), 6, RED.stroke_width(2))]).map_err(|e| e.to_string())?;
+            }
+        }
+        root.draw(&Text::new(
+            "green = start, red cross = goal, blue = path; orange = nodes made by the episode's views (at their true poses), purple = pre-loaded training views, black = edges",
+            (10, ph as i32 + 8),
             ("sans-serif", 13),
         ))
         .map_err(|e| e.to_string())?;

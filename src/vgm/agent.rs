@@ -17,7 +17,11 @@ use crate::ignet::train::IGNET_ACTIONS;
 use anyhow::Context;
 use std::collections::HashMap;
 use std::path::Path;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
+
+/// Embeddings by image fingerprint, shared by the agents of one checkpoint (the four variants
+/// and the tuning see the same grid views).
+pub type EmbeddingMemo = Arc<Mutex<HashMap<u64, Vec<f32>>>>;
 
 const MEMO_MAX: usize = 16_384;
 
@@ -27,7 +31,7 @@ pub struct VgmAgent {
     encoder: Arc<dyn FeatureExtractor>,
     th: f32,
     loaded: bool,
-    memo: HashMap<u64, Vec<f32>>,
+    memo: EmbeddingMemo,
     graph: GraphMemory,
     goal: Option<Vec<f32>>,
     step: u32,
@@ -54,7 +58,13 @@ impl VgmAgent {
     /// trajectory's nodes when `loaded`.
     pub fn new(name: &str, policy: Arc<VgmPolicy>, encoder: Arc<dyn FeatureExtractor>, th: f32, loaded: bool) -> Self {
         let (dim, cap) = (policy.config().embed_dim, policy.config().max_nodes);
-        VgmAgent { name: name.into(), policy, encoder, th, loaded, memo: HashMap::new(), graph: GraphMemory::new(th, dim, cap), goal: None, step: 0 }
+        VgmAgent { name: name.into(), policy, encoder, th, loaded, memo: EmbeddingMemo::default(), graph: GraphMemory::new(th, dim, cap), goal: None, step: 0 }
+    }
+
+    /// Share an embedding memo with other agents of the same encoder.
+    pub fn with_memo(mut self, memo: EmbeddingMemo) -> Self {
+        self.memo = memo;
+        self
     }
 
     pub fn threshold(&self) -> f32 {
@@ -67,15 +77,16 @@ impl VgmAgent {
 
     fn embed(&mut self, img: &image::RgbImage) -> anyhow::Result<Vec<f32>> {
         let key = image_fingerprint(img);
-        if let Some(e) = self.memo.get(&key) {
+        if let Some(e) = self.memo.lock().expect("memo lock").get(&key) {
             return Ok(e.clone());
         }
         let e = self.encoder.embed(std::slice::from_ref(img))?.pop().context("encoder returned no embedding")?;
         let e = super::graph::normalized(&e);
-        if self.memo.len() >= MEMO_MAX {
-            self.memo.clear();
+        let mut memo = self.memo.lock().expect("memo lock");
+        if memo.len() >= MEMO_MAX {
+            memo.clear();
         }
-        self.memo.insert(key, e.clone());
+        memo.insert(key, e.clone());
         Ok(e)
     }
 

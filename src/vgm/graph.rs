@@ -195,9 +195,10 @@ mod tests {
         tight.observe(&[2.0, 0.0], 0, NodeOrigin::Step(0));
         assert!(tight.observe(&[0.5 * at(30.0)[0], 0.5 * at(30.0)[1]], 1, NodeOrigin::Step(1)).created);
         // Exactly at th: localized (a new node needs a similarity below th).
-        let mut eq = GraphMemory::new(0.5, 2, 100);
-        eq.observe(&at(0.0), 0, NodeOrigin::Step(0));
-        assert!(!eq.observe(&at(60.0), 1, NodeOrigin::Step(1)).created);
+        let th = normalized(&[3.0, 4.0])[0];
+        let mut eq = GraphMemory::new(th, 2, 100);
+        eq.observe(&[1.0, 0.0], 0, NodeOrigin::Step(0));
+        assert!(!eq.observe(&[3.0, 4.0], 1, NodeOrigin::Step(1)).created);
         // The node cap: past it every view is localized.
         let mut capped = GraphMemory::new(0.99, 2, 2);
         for (i, d) in [0.0, 90.0, 180.0].iter().enumerate() {

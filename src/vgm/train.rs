@@ -379,3 +379,164 @@ pub fn save_checkpoint(path: &Path, varmap: &VarMap, config: &VgmConfig, record:
         crate::util::write_atomic(path, &bytes).map_err(|e| bad(format!("cannot write: {e}")))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::{Action, Pose};
+    use crate::ignet::train::NavTrajectory;
+    use crate::vgm::policy::VgmPolicy;
+    use rand::Rng;
+
+    /// A 3 x 3 grid of cells with 4 headings (36 states), each state's view a random 16-d
+    /// embedding; forward moves one cell unless it would leave the grid.
+    struct Tiny {
+        emb: Vec<f32>,
+    }
+
+    const DIM: usize = 16;
+    fn id(c: i32, r: i32, h: i32) -> usize {
+        ((r * 3 + c) * 4 + h) as usize
+    }
+    fn parts(s: usize) -> (i32, i32, i32) {
+        let s = s as i32;
+        ((s / 4) % 3, s / 12, s % 4)
+    }
+    fn next(s: usize, a: Action) -> usize {
+        let (c, r, h) = parts(s);
+        match a {
+            Action::TurnLeft => id(c, r, (h + 1) % 4),
+            Action::TurnRight => id(c, r, (h + 3) % 4),
+            _ => {
+                let (dc, dr) = [(1, 0), (0, 1), (-1, 0), (0, -1)][h as usize];
+                let (nc, nr) = (c + dc, r + dr);
+                if (0..3).contains(&nc) && (0..3).contains(&nr) {
+                    id(nc, nr, h)
+                } else {
+                    s
+                }
+            }
+        }
+    }
+    /// The expert: a shortest action sequence from `s` to state `g` (breadth-first).
+    fn expert(s: usize, g: usize) -> Vec<Action> {
+        let acts = crate::ignet::train::IGNET_ACTIONS;
+        let mut prev: Vec<Option<(usize, Action)>> = vec![None; 36];
+        let mut queue = std::collections::VecDeque::from([s]);
+        let mut seen = vec![false; 36];
+        seen[s] = true;
+        while let Some(x) = queue.pop_front() {
+            for a in acts {
+                let y = next(x, a);
+                if !seen[y] {
+                    seen[y] = true;
+                    prev[y] = Some((x, a));
+                    queue.push_back(y);
+                }
+            }
+        }
+        let mut out = Vec::new();
+        let mut y = g;
+        while y != s {
+            let (x, a) = prev[y].expect("grid is connected");
+            out.push(a);
+            y = x;
+        }
+        out.reverse();
+        out
+    }
+    fn pose(s: usize) -> Pose {
+        let (c, r, h) = parts(s);
+        Pose::new(c as f64, r as f64, 0.0, h as f64 * std::f64::consts::FRAC_PI_2)
+    }
+
+    impl Tiny {
+        fn new(seed: u64) -> Self {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            Tiny { emb: (0..36 * DIM).map(|_| rng.random_range(-1.0f32..1.0)).collect() }
+        }
+        fn data(&self, goals: &[usize], per_goal: usize, seed: u64) -> TrainData {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let mut trajectories = Vec::new();
+            for &g in goals {
+                for _ in 0..per_goal {
+                    let s = loop {
+                        let s = rng.random_range(0..36);
+                        if parts(s).0 != parts(g).0 || parts(s).1 != parts(g).1 {
+                            break s;
+                        }
+                    };
+                    let actions = expert(s, g);
+                    let mut states = vec![s];
+                    for a in &actions {
+                        states.push(next(*states.last().unwrap(), *a));
+                    }
+                    trajectories.push(NavTrajectory { emb: states.clone(), poses: states.iter().map(|&x| pose(x)).collect(), actions });
+                }
+            }
+            TrainData { embeddings: self.emb.clone(), dim: DIM, positions: vec![(0, pose(0)), (1, pose(1))], trajectories }
+        }
+        fn row(&self, s: usize) -> Vec<f32> {
+            crate::vgm::graph::normalized(&self.emb[s * DIM..(s + 1) * DIM])
+        }
+    }
+
+    /// VGM learns the tiny environment: trained on expert trajectories to 3 goal states, the
+    /// loaded checkpoint reaches the goal cell from at least 80 % of all start states with its
+    /// graph memory built online, and the validation loss falls.
+    #[test]
+    fn a_tiny_environment_is_learned() {
+        let env = Tiny::new(3);
+        let goals = [id(2, 2, 0), id(0, 2, 1), id(2, 0, 3)];
+        let data = env.data(&goals, 24, 5);
+        let cfg = VgmTrainConfig { epochs: 60, lr: 3e-3, seed: 1, ..VgmTrainConfig::paper() };
+        let trained = train(&data, &VgmConfig::tiny(DIM, 0.9), &cfg, &mut ()).unwrap();
+        let h = &trained.record.history;
+        assert!(h[trained.record.best_epoch - 1].validation < 0.5 * h[0].validation, "{h:?}");
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("vgm.safetensors");
+        trained.save(&p).unwrap();
+        let policy = VgmPolicy::load(&p).unwrap();
+        // The record survives the round trip (floats through JSON to within rounding).
+        let (a, b) = (&policy.record, &trained.record);
+        assert_eq!((a.best_epoch, &a.validation_trajectories, a.preload_trajectory, a.history.len()), (b.best_epoch, &b.validation_trajectories, b.preload_trajectory, b.history.len()));
+        assert_eq!(policy.preload.len(), data.trajectories[b.preload_trajectory].emb.len());
+        let (mut ok, mut total) = (0, 0);
+        for &g in &goals {
+            for s in 0..36 {
+                if parts(s).0 == parts(g).0 && parts(s).1 == parts(g).1 {
+                    continue;
+                }
+                let mut mem = GraphMemory::new(0.9, DIM, 64);
+                let mut x = s;
+                for t in 0..12u32 {
+                    let cur = env.row(x);
+                    mem.observe(&cur, t, NodeOrigin::Step(t));
+                    let probs = policy.action_probs(&mem, t, &cur, &env.row(g)).unwrap();
+                    let k = (0..3).max_by(|a, b| probs[*a].partial_cmp(&probs[*b]).unwrap()).unwrap();
+                    x = next(x, crate::ignet::train::IGNET_ACTIONS[k]);
+                    if parts(x).0 == parts(g).0 && parts(x).1 == parts(g).1 {
+                        ok += 1;
+                        break;
+                    }
+                }
+                total += 1;
+            }
+        }
+        assert!(ok as f64 >= 0.8 * total as f64, "reached {ok} of {total}");
+        // A corrupt checkpoint is refused with its path.
+        std::fs::write(&p, b"garbage").unwrap();
+        let e = VgmPolicy::load(&p).err().unwrap().to_string();
+        assert!(e.contains("vgm.safetensors"), "{e}");
+    }
+
+    #[test]
+    fn bad_settings_are_refused() {
+        let env = Tiny::new(1);
+        let data = env.data(&[id(2, 2, 0)], 4, 1);
+        let e = train(&data, &VgmConfig::tiny(8, 0.9), &VgmTrainConfig::paper(), &mut ()).err().unwrap().to_string();
+        assert!(e.contains("8-d"), "{e}");
+        let e = train(&data, &VgmConfig { th: 1.5, ..VgmConfig::tiny(DIM, 0.9) }, &VgmTrainConfig::paper(), &mut ()).err().unwrap().to_string();
+        assert!(e.contains("th 1.5"), "{e}");
+    }
+}

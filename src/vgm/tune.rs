@@ -47,6 +47,7 @@ pub fn tune_threshold(
     policy: &Arc<VgmPolicy>,
     encoder: &Arc<dyn FeatureExtractor>,
     export: &ExportDir,
+    memo: &super::agent::EmbeddingMemo,
     candidates: &[f32],
     max_steps: usize,
     radius: f64,
@@ -67,7 +68,7 @@ pub fn tune_threshold(
     let mut env = GridEnv::open(&export.root)?;
     let mut scores = Vec::new();
     for &th in candidates {
-        let mut agent = VgmAgent::new("tune", policy.clone(), encoder.clone(), th, false);
+        let mut agent = VgmAgent::new("tune", policy.clone(), encoder.clone(), th, false).with_memo(memo.clone());
         let (mut ok, mut ddr, mut nodes) = (0usize, 0.0, 0usize);
         for &(s, g) in &episodes {
             let goal_step = env.reset_state(g)?;

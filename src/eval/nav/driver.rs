@@ -48,6 +48,53 @@ pub struct EpisodeResult {
     pub blocked: u32,
     pub error: Option<String>,
     pub wall_ms: f64,
+    /// The agent's graph memory at the end of the run (VGM), nodes placed at the true poses of
+    /// the steps whose views made them (pre-loaded ones at their recorded training poses).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub graph: Option<GraphRecord>,
+}
+
+/// An agent's graph memory as the report stores it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GraphRecord {
+    pub th: f32,
+    /// (x, y) of each node, in creation order.
+    pub nodes: Vec<[f64; 2]>,
+    /// Whether each node was pre-loaded (a training trajectory's view) rather than made here.
+    pub loaded: Vec<bool>,
+    pub edges: Vec<(u32, u32)>,
+}
+
+impl GraphRecord {
+    /// Place the nodes of `g`: episode nodes at `trajectory[step]`, loaded ones at their poses.
+    pub fn place(g: &crate::agents::MemoryGraph, trajectory: &[[f64; 3]]) -> GraphRecord {
+        use crate::agents::NodeOrigin;
+        let (mut nodes, mut loaded) = (Vec::with_capacity(g.nodes.len()), Vec::with_capacity(g.nodes.len()));
+        for o in &g.nodes {
+            let (p, l) = match *o {
+                NodeOrigin::Step(t) => (trajectory.get(t as usize), false),
+                NodeOrigin::Loaded(i) => (g.loaded_poses.get(i as usize), true),
+            };
+            let p = p.copied().unwrap_or([f64::NAN; 3]);
+            nodes.push([p[0], p[1]]);
+            loaded.push(l);
+        }
+        GraphRecord { th: g.th, nodes, loaded, edges: g.edges.clone() }
+    }
+
+    /// Distinct `cell`-sized squares holding an episode node (not a pre-loaded one).
+    pub fn episode_cells(&self, cell: f64) -> usize {
+        let mut c: Vec<(i64, i64)> = self
+            .nodes
+            .iter()
+            .zip(&self.loaded)
+            .filter(|(p, l)| !**l && p[0].is_finite())
+            .map(|(p, _)| ((p[0] / cell).floor() as i64, (p[1] / cell).floor() as i64))
+            .collect();
+        c.sort_unstable();
+        c.dedup();
+        c.len()
+    }
 }
 
 impl EpisodeResult {
@@ -68,6 +115,7 @@ impl EpisodeResult {
             blocked: 0,
             error: None,
             wall_ms: 0.0,
+            graph: None,
         }
     }
 
@@ -213,6 +261,9 @@ pub fn run_episode_with(env: &mut GridEnv, a: &mut NavAgent, ep: &Episode, start
     let mut d = Drive { reached: None, stop: None, stop_at_goal: false };
     if let Err(e) = drive(env, a, ep, start, goal, st, end, &mut r, &mut d) {
         r.error = Some(format!("{e:#}"));
+    }
+    if let Driven::Robot(agent) = &a.agent {
+        r.graph = agent.memory_graph().map(|g| GraphRecord::place(&g, &r.trajectory));
     }
     let executed = r.actions.len() as u32;
     let end = d.reached.unwrap_or(executed);

@@ -82,6 +82,39 @@ pub struct NavRun {
     pub overlap: Option<super::provenance::TrainingOverlap>,
 }
 
+/// One line per agent with a graph memory (VGM): how many nodes its episodes made and how much
+/// of the map they cover (distinct cells holding a node the episode made, against the export's
+/// walkable cells), so a report says whether the graphs are sparse.
+fn graph_notes(agents: &[String], results: &[EpisodeResult], export: &crate::dataset::export::ExportDir) -> Vec<String> {
+    let cell = export.meta.grid.resolution;
+    let total = export.meta.counts.cells.max(1);
+    agents
+        .iter()
+        .filter_map(|a| {
+            let gs: Vec<&GraphRecord> = results.iter().filter(|r| &r.agent == a).filter_map(|r| r.graph.as_ref()).collect();
+            if gs.is_empty() {
+                return None;
+            }
+            let n = gs.len() as f64;
+            let made: Vec<usize> = gs.iter().map(|g| g.loaded.iter().filter(|l| !**l).count()).collect();
+            let loaded = gs.iter().map(|g| g.loaded.iter().filter(|l| **l).count()).max().unwrap_or(0);
+            let cells: Vec<usize> = gs.iter().map(|g| g.episode_cells(cell)).collect();
+            let mean_cells = cells.iter().sum::<usize>() as f64 / n;
+            let steps = results.iter().filter(|r| &r.agent == a && r.graph.is_some()).map(|r| r.actions.len()).sum::<usize>() as f64 / n;
+            Some(format!(
+                "{a}: graph memory (th {:.2}) of {:.1} nodes per episode made by its views (max {}, over {:.0} steps on average){}; they sit in {:.1} distinct {cell} m cells per episode, {:.1} % of the map's {total} walkable cells",
+                gs[0].th,
+                made.iter().sum::<usize>() as f64 / n,
+                made.iter().max().unwrap_or(&0),
+                steps,
+                if loaded > 0 { format!(", plus {loaded} pre-loaded") } else { String::new() },
+                mean_cells,
+                100.0 * mean_cells / total as f64
+            ))
+        })
+        .collect()
+}
+
 /// Run every agent of `cfg` on the same episodes of the prepared environment.
 pub fn run(env: &PreparedEnv, cfg: &NavConfig) -> Result<NavRun, EvalError> {
     let mut settings = cfg.settings.clone();
@@ -198,6 +231,7 @@ pub fn run(env: &PreparedEnv, cfg: &NavConfig) -> Result<NavRun, EvalError> {
     let descriptions = agents.iter().map(|a| a.description.clone()).collect();
     let mut notes = env.notes.clone();
     notes.extend(cx.notes.drain(..));
+    notes.extend(graph_notes(&cfg.agents, &results, &export));
     Ok(NavRun {
         settings: settings.clone(),
         env_spec: env.spec.clone(),

@@ -75,12 +75,21 @@ pub struct AgentContext<'a> {
     progress: bool,
     pub(super) localizers: HashMap<&'static str, Arc<MemoSource>>,
     true_graph: Option<Arc<NavGraph>>,
+    /// VGM checkpoints loaded so far, with the `th` tuned for each (shared by the four variants).
+    vgm: HashMap<PathBuf, VgmLoaded>,
     pub notes: Vec<String>,
+}
+
+struct VgmLoaded {
+    policy: Arc<crate::vgm::VgmPolicy>,
+    encoder: Arc<dyn crate::features::FeatureExtractor>,
+    tuned: Option<crate::vgm::tune::TuneResult>,
+    memo: crate::vgm::agent::EmbeddingMemo,
 }
 
 impl<'a> AgentContext<'a> {
     pub fn new(export: &'a ExportDir, settings: &'a NavSettings, env: &'a PreparedEnv, model: &str, progress: bool) -> Self {
-        AgentContext { export, settings, env, model: model.to_string(), progress, localizers: HashMap::new(), true_graph: None, notes: Vec::new() }
+        AgentContext { export, settings, env, model: model.to_string(), progress, localizers: HashMap::new(), true_graph: None, vgm: HashMap::new(), notes: Vec::new() }
     }
 
     /// The memoized Lite0 (or `--model`) localizer over a database, shared by every LB agent
@@ -162,6 +171,43 @@ impl<'a> AgentContext<'a> {
         let agent = LbAgent::new(Arc::new(graph), source, cfg).with_name(spec);
         Ok(NavAgent { spec: spec.to_string(), agent: Driven::Robot(Box::new(agent)), description: describe(spec, uses, Some(estimator), false), probe: Some(probe) })
     }
+
+    /// A VGM agent from `path`: `tuned` picks `th` on the checkpoint's validation episodes (once
+    /// per checkpoint and run), `loaded` pre-loads the training trajectory's nodes.
+    fn vgm(&mut self, spec: &str, path: PathBuf, tuned: bool, loaded: bool) -> Result<NavAgent, EvalError> {
+        let bad = |e: anyhow::Error| EvalError::BadAgent { spec: spec.into(), message: format!("{e:#}") };
+        if !self.vgm.contains_key(&path) {
+            let (policy, encoder) = crate::vgm::VgmAgent::load(&path).map_err(bad)?;
+            self.vgm.insert(path.clone(), VgmLoaded { policy, encoder, tuned: None, memo: Default::default() });
+        }
+        let (max_steps, radius) = (self.settings.max_steps, self.settings.success_radius);
+        let export = self.export;
+        let v = self.vgm.get_mut(&path).expect("inserted above");
+        let train_th = v.policy.config().th;
+        let th = if tuned {
+            if v.tuned.is_none() {
+                let r = crate::vgm::tune::tune_threshold(&v.policy, &v.encoder, export, &v.memo, &crate::vgm::tune::DEFAULT_CANDIDATES, max_steps as usize, radius).map_err(bad)?;
+                self.notes.push(format!("{}: {}", path.display(), r.summary()));
+                v.tuned = Some(r);
+            }
+            v.tuned.as_ref().expect("tuned above").chosen
+        } else {
+            train_th
+        };
+        let rec = &v.policy.record;
+        let mut uses = format!("{USES_VGM}; trained at th {train_th:.2}");
+        if tuned {
+            uses.push_str(&format!(", run at th {th:.2} chosen on the {} validation trajectories run as episodes (not the evaluation episodes)", rec.validation_trajectories.len()));
+        } else {
+            uses.push_str(", run at the same th");
+        }
+        if loaded {
+            uses.push_str(&format!("; every episode starts with the nodes of training trajectory {} ({} views)", rec.preload_trajectory, v.policy.preload.len()));
+        }
+        uses.push_str(&format!(" (checkpoint {})", path.display()));
+        let agent = crate::vgm::VgmAgent::new(spec, v.policy.clone(), v.encoder.clone(), th, loaded).with_memo(v.memo.clone());
+        Ok(NavAgent::robot(spec, agent, &uses))
+    }
 }
 
 const USES_LB: &str = "Rosano et al.'s LB as printed: the nearest neighbour's pose (top-1) in the export's localization database (loc/), Dijkstra on the graph of the static map, re-plan every 5 steps, after a blocked move or on a loop";
@@ -170,6 +216,7 @@ const USES_LB_OFFLINE: &str = "the printed LB given only IG-Net's training data:
 const USES_LB_MARKOV_OFFLINE: &str = "lb-markov given only IG-Net's training data (offline graph and offline database, no static map, no loc/)";
 const USES_IGNET: &str = "IG-Net trained offline on the export's expert trajectories and position samples (offline/), with the auxiliary losses; sees only its views and the goal image";
 const USES_IGNET_NOAUX: &str = "IG-Net without the auxiliary losses, same data";
+const USES_VGM: &str = "VGM (Kwon et al. 2021): a graph of visual nodes built from its own views (a new node when the view's cosine to every node is below th), graph convolutions and attention of the view and the goal image over it, trained by imitation of the export's expert trajectories (offline/); no stop action";
 const USES_A2C: &str = "Rosano et al.'s A2C: one policy per training target state over the current view's EfficientNet-Lite0 features (the paper: ResNet-50), trained in the grid environment; picks the model of the given target state, none for other targets";
 const USES_A2C_MULTI: &str = "Zhu et al.'s multi-target model (last 4 views + goal image, siamese layer) trained by synchronous actors (A2C-multi, Rosano et al.'s A3C row) in the grid environment on the training targets; sees only its views and the goal image";
 const USES_ORACLE: &str = "plans on the true transition graph from the true state at every step (ground truth: a reference, not a competitor)";
@@ -243,6 +290,21 @@ pub fn build_agent(spec: &str, cx: &mut AgentContext) -> Result<NavAgent, EvalEr
             let uses = if kind == "ignet" { USES_IGNET } else { USES_IGNET_NOAUX };
             Ok(NavAgent::robot(spec, agent, &format!("{uses} (checkpoint {})", path.display())))
         }
+        // VGM from a `vloc train vgm` checkpoint: `KIND:PATH`, or models/vgm-<scene>.safetensors
+        // for all four variants (they differ in th and pre-loading, not in weights).
+        "vgm" | "vgm-tuned" | "vgm-loaded" | "vgm-tuned-loaded" => {
+            let path = match arg {
+                Some(p) => PathBuf::from(p),
+                None => PathBuf::from(format!("models/vgm-{}.safetensors", cx.env.scene_id)),
+            };
+            if !path.is_file() {
+                return Err(EvalError::BadAgent {
+                    spec: spec.into(),
+                    message: format!("no VGM checkpoint at {}: train it with `vloc train vgm --data {} --out {}`", path.display(), cx.export.root.display(), path.display()),
+                });
+            }
+            cx.vgm(spec, path, kind.contains("tuned"), kind.ends_with("loaded"))
+        }
         // The RL agents from their checkpoints (`vloc train a2c|a2c-multi`): `KIND:PATH`, or
         // models/KIND-<scene>.safetensors.
         "a2c" | "a2c-multi" => {
@@ -280,7 +342,7 @@ pub fn build_agent(spec: &str, cx: &mut AgentContext) -> Result<NavAgent, EvalEr
         "random" => no_argument(spec, arg).map(|_| NavAgent::robot(spec, RandomAgent::new(cx.settings.protocol.actions(), cx.settings.seed), USES_RANDOM)),
         _ => Err(EvalError::BadAgent {
             spec: spec.into(),
-            message: "unknown agent kind: expected lb, lb-markov, lb-offline, lb-markov-offline, oracle, random, ignet[:PATH], ignet-noaux[:PATH], a2c[:PATH] or a2c-multi[:PATH]".into(),
+            message: "unknown agent kind: expected lb, lb-markov, lb-offline, lb-markov-offline, oracle, random, ignet[:PATH], ignet-noaux[:PATH], vgm[:PATH], vgm-tuned[:PATH], vgm-loaded[:PATH], vgm-tuned-loaded[:PATH], a2c[:PATH] or a2c-multi[:PATH]".into(),
         }),
     }
 }
