@@ -197,7 +197,8 @@ impl<'a> AgentContext<'a> {
         let rec = &v.policy.record;
         let mut uses = format!("{USES_VGM}; trained at th {train_th:.2}");
         if tuned {
-            uses.push_str(&format!(", run at th {th:.2} chosen on the {} validation trajectories run as episodes (not the evaluation episodes)", rec.validation_trajectories.len()));
+            let n = v.tuned.as_ref().map_or(0, |t| t.episodes);
+            uses.push_str(&format!(", run at th {th:.2} chosen on {n} of the checkpoint's {} validation trajectories run as episodes (those starting outside the success radius; not the evaluation episodes)", rec.validation_trajectories.len()));
         } else {
             uses.push_str(", run at the same th");
         }
