@@ -37,6 +37,19 @@ if ! command -v chromium >/dev/null || ! command -v chromedriver >/dev/null; the
   fi
 fi
 
+# The replicas' failover test runs the service behind HAProxy with its episodes in Redis
+# (Debian: haproxy, redis-server; see deploy/README.md). Only the binaries are used: the test
+# starts its own redis-server and haproxy on loopback ports (the packages' system services are
+# not needed).
+if ! command -v redis-server >/dev/null || { ! command -v haproxy >/dev/null && [ ! -x /usr/sbin/haproxy ]; }; then
+  echo "setup.sh: installing redis-server and haproxy (the replicas' failover test)" >&2
+  SUDO=; [ "$(id -u)" -ne 0 ] && SUDO=sudo
+  if ! { $SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq redis-server haproxy; } >&2; then
+    echo "setup.sh: could not install redis-server and haproxy (apt-get install redis-server haproxy)" >&2
+    exit 1
+  fi
+fi
+
 # Real laser-SLAM occupancy grids for the planner tests and benchmarks: MRPT's example datasets
 # (Debian: mrpt-common, BSD-3-Clause), converted with `vloc map import-mrpt`.
 MRPT_MAP=/usr/share/mrpt/datasets/uwb_ro-localization_demo_map.gridmap.gz

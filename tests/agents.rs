@@ -383,3 +383,65 @@ fn the_lb_removes_map_edges_the_world_blocks() {
     run_to(&mut env, &mut lb, goal, start, 100);
     assert!(!lb.learned_blocked().contains(&(ledge_from as u32, Action::Forward)));
 }
+
+/// A pose source used through a reference, so that one source (and its noise stream) outlives
+/// the agents built on it.
+struct ByRef<'a>(&'a NoisyLookup);
+
+impl PoseSource for ByRef<'_> {
+    fn localize(&self, image: &RgbImage) -> anyhow::Result<Pose> {
+        self.0.localize(image)
+    }
+}
+
+/// What a service does between the steps of an episode kept outside the process: the agent's
+/// state is taken after every action, written as JSON, read back and a new agent built from it.
+/// That chain of agents takes exactly the actions of one agent kept alive, through aliasing
+/// (Markov belief, goal hypotheses), blocked moves (learned edges) and escape moves (random
+/// draws), over several episodes.
+#[test]
+fn an_agent_rebuilt_from_its_state_at_every_step_acts_as_the_one_kept_alive() {
+    let (states, table) = world_table(&unit_frame());
+    let graph = Arc::new(from_transitions(&states, &table, 4, &Action::ALL, ActionCosts::for_cell(1.0), Some(unit_frame()), "world").unwrap());
+    let mut env = TableEnv::new(states.clone(), table.clone());
+    let lookup = |seed| NoisyLookup {
+        table: env.images.iter().cloned().zip(states.iter().map(|s| s.pose)).collect(),
+        sigma_m: 0.45,
+        aliased: alias_every_3rd,
+        rng: Mutex::new(ChaCha8Rng::seed_from_u64(seed)),
+    };
+    let (a, b) = (lookup(5), lookup(5));
+    let cfg = || LbConfig { seed: 7, ..LbConfig::markov() };
+    let mut alive = LbAgent::new(graph.clone(), ByRef(&a), cfg());
+    let mut rebuilt = LbAgent::new(graph.clone(), ByRef(&b), cfg());
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let (mut actions, mut blocked_moves, mut learned) = (0, 0, 0);
+    for _ in 0..6 {
+        let (start, goal) = (rng.random_range(0..states.len()), rng.random_range(0..states.len()));
+        let goal_img = env.images[goal].clone();
+        alive.reset(&Goal { image: &goal_img, state_pose: None }).unwrap();
+        rebuilt.reset(&Goal { image: &goal_img, state_pose: None }).unwrap();
+        let mut step = env.reset(env.states[start].pose).unwrap();
+        let mut moved = true;
+        for _ in 0..80 {
+            let want = alive.act(&Percept { image: &step.observation, moved }).unwrap();
+            let got = rebuilt.act(&Percept { image: &step.observation, moved }).unwrap();
+            assert_eq!(got, want, "action {actions}");
+            let json = serde_json::to_string(&rebuilt.state()).unwrap();
+            let st: vloc::agents::LbState = serde_json::from_str(&json).unwrap();
+            assert_eq!(st, alive.state(), "the state reads back as it was written");
+            rebuilt = LbAgent::restore(graph.clone(), ByRef(&b), cfg(), st).unwrap();
+            actions += 1;
+            step = env.step(want).unwrap();
+            moved = !step.blocked;
+            blocked_moves += step.blocked as usize;
+        }
+        learned += alive.learned_blocked().len();
+    }
+    assert!(blocked_moves > 0 && learned > 0, "the episodes must exercise blocked moves ({blocked_moves}) and learned edges ({learned})");
+    // A state that does not fit the graph is refused with the field named.
+    let mut st = alive.state();
+    st.goal = Some(10_000);
+    let e = LbAgent::restore(graph.clone(), ByRef(&b), cfg(), st).err().expect("an out-of-graph goal is refused");
+    assert!(e.to_string().contains("goal = 10000"), "{e}");
+}

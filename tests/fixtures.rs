@@ -54,6 +54,17 @@ pub fn have_weights() -> bool {
     lite0_weights().is_some()
 }
 
+/// An executable on PATH (or in /usr/sbin, where Debian puts haproxy): same rules as
+/// [`python`] (`.ci/run` installs the packages, so under CI a missing one fails the test).
+pub fn binary(name: &str) -> Option<PathBuf> {
+    let path = std::env::var_os("PATH").unwrap_or_default();
+    let found = std::env::split_paths(&path).chain([PathBuf::from("/usr/sbin"), PathBuf::from("/usr/bin")]).map(|d| d.join(name)).find(|p| p.is_file());
+    if found.is_none() {
+        missing(&format!("the {name} binary (./setup.sh installs it)"));
+    }
+    found
+}
+
 /// Tests skipped for a missing prerequisite: (prerequisite, test name).
 static SKIPPED: std::sync::Mutex<Vec<(String, String)>> = std::sync::Mutex::new(Vec::new());
 

@@ -349,7 +349,7 @@ fn bad_input_corpus_gets_4xx_envelopes_and_the_server_keeps_answering() {
     assert_eq!(c.get(s.url("/healthz")).send().unwrap().status(), 200);
     let v: serde_json::Value = post_image(&c, &s.url("/localize"), good, "image/png").json().unwrap();
     assert_eq!(v["state"], 3);
-    assert_eq!(s.state.episodes.len(), 1);
+    assert_eq!(s.state.episodes.live().unwrap(), 1);
 }
 
 // Concurrent /localize requests mix passes run inline (an idle extractor) with queued, batched

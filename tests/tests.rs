@@ -5,6 +5,7 @@ mod cli;
 mod env;
 mod evalnav;
 mod features;
+mod fleet;
 mod fuzz;
 mod fixtures;
 mod ignet;

@@ -52,6 +52,12 @@ impl MarkovBelief {
         &self.p
     }
 
+    /// A belief with these probabilities over the states of `graph` (one saved with
+    /// [`probabilities`](Self::probabilities)); `None` when the count does not match the graph.
+    pub fn from_probabilities(graph: &NavGraph, params: MarkovParams, p: Vec<f64>) -> Option<Self> {
+        (p.len() == graph.state_count()).then(|| MarkovBelief { scratch: vec![0.0; p.len()], p, params })
+    }
+
     /// Motion update: `action` was executed and `moved` says whether it changed the view.
     pub fn predict(&mut self, graph: &NavGraph, action: crate::geometry::Action, moved: bool) {
         let m = self.params.mismatch;

@@ -31,7 +31,7 @@ use crate::plan::{PlanError, Planner, ReplanConfig, ReplanEvent, ReplanReason, R
 use image::RgbImage;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::collections::{HashMap, HashSet, VecDeque};
 use std::sync::Arc;
 
@@ -185,7 +185,200 @@ pub struct LbAgent<P: PoseSource> {
     goal_checks_failed: usize,
 }
 
+/// Everything an [`LbAgent`] carries from one action to the next, apart from what it is built
+/// with (graph, pose source, configuration): what a service keeps outside the process between
+/// the steps of an episode, so that another process goes on exactly where this one stopped
+/// (same belief, plan, random draws). Every f64 is stored exactly: the Markov belief as the
+/// bytes of its f64s (base64), the others as their bit patterns (a decimal rendering reads back
+/// within an ulp, not always to the same bits, and the agent compares weights).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LbState {
+    pub name: String,
+    /// Sorted, so one state always serialises the same way.
+    pub learned_blocked: Vec<(StateId, Action)>,
+    pub replanner: crate::plan::ReplannerState,
+    /// The escape-move generator: its seed (hex), stream and position in the stream (decimal:
+    /// a u128).
+    pub rng_seed: String,
+    pub rng_stream: u64,
+    pub rng_word_pos: String,
+    pub goal: Option<StateId>,
+    pub goal_estimate: Option<PoseBits>,
+    pub goals: Vec<(StateId, u64)>,
+    pub plan: Vec<Action>,
+    pub belief: Option<StateId>,
+    pub last_action: Option<Action>,
+    pub blocked: Option<(StateId, Action)>,
+    pub arrived: bool,
+    pub log: Vec<LbReplanState>,
+    pub episode: u64,
+    #[serde(with = "f64_bytes")]
+    pub markov: Option<Vec<f64>>,
+    /// Sorted by fingerprint.
+    pub replan_visits: Vec<(u64, usize)>,
+    /// The goal image as (width, height, RGB bytes in base64).
+    pub goal_image: Option<(u32, u32, String)>,
+    pub goal_checks_failed: usize,
+}
+
+/// A pose as the bit patterns of x, y, z, yaw.
+pub type PoseBits = [u64; 4];
+
+fn pose_bits(p: &Pose) -> PoseBits {
+    [p.x.to_bits(), p.y.to_bits(), p.z.to_bits(), p.yaw.to_bits()]
+}
+
+fn bits_pose(b: &PoseBits) -> Pose {
+    Pose::new(f64::from_bits(b[0]), f64::from_bits(b[1]), f64::from_bits(b[2]), f64::from_bits(b[3]))
+}
+
+/// An [`LbReplan`] with its estimate stored exactly.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct LbReplanState {
+    pub step: usize,
+    pub reason: ReplanReason,
+    pub estimate: PoseBits,
+    pub state: StateId,
+    pub plan_len: usize,
+}
+
+/// `Option<Vec<f64>>` as base64 of the little-endian bytes (exact, and a third of the text).
+mod f64_bytes {
+    use base64::Engine;
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &Option<Vec<f64>>, s: S) -> Result<S::Ok, S::Error> {
+        match v {
+            None => s.serialize_none(),
+            Some(v) => {
+                let bytes: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+                s.serialize_some(&base64::engine::general_purpose::STANDARD.encode(bytes))
+            }
+        }
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<Vec<f64>>, D::Error> {
+        let Some(text) = Option::<String>::deserialize(d)? else { return Ok(None) };
+        let bytes = base64::engine::general_purpose::STANDARD.decode(text).map_err(serde::de::Error::custom)?;
+        if bytes.len() % 8 != 0 {
+            return Err(serde::de::Error::custom(format!("belief of {} bytes: expected a multiple of 8", bytes.len())));
+        }
+        Ok(Some(bytes.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes"))).collect()))
+    }
+}
+
 impl<P: PoseSource> LbAgent<P> {
+    /// The agent's state between two actions (see [`LbState`]).
+    pub fn state(&self) -> LbState {
+        use base64::Engine;
+        let mut learned_blocked: Vec<(StateId, Action)> = self.learned_blocked.iter().copied().collect();
+        learned_blocked.sort();
+        let mut replan_visits: Vec<(u64, usize)> = self.replan_visits.iter().map(|(&k, &v)| (k, v)).collect();
+        replan_visits.sort();
+        LbState {
+            name: self.name.clone(),
+            learned_blocked,
+            replanner: self.replanner.state(),
+            rng_seed: hex::encode(self.rng.get_seed()),
+            rng_stream: self.rng.get_stream(),
+            rng_word_pos: self.rng.get_word_pos().to_string(),
+            goal: self.goal,
+            goal_estimate: self.goal_estimate.as_ref().map(pose_bits),
+            goals: self.goals.iter().map(|&(g, w)| (g, w.to_bits())).collect(),
+            plan: self.plan.iter().copied().collect(),
+            belief: self.belief,
+            last_action: self.last_action,
+            blocked: self.blocked,
+            arrived: self.arrived,
+            log: self
+                .log
+                .iter()
+                .map(|r| LbReplanState { step: r.step, reason: r.reason, estimate: pose_bits(&r.estimate), state: r.state, plan_len: r.plan_len })
+                .collect(),
+            episode: self.episode,
+            markov: self.markov.as_ref().map(|b| b.probabilities().to_vec()),
+            replan_visits,
+            goal_image: self.goal_image.as_ref().map(|im| (im.width(), im.height(), base64::engine::general_purpose::STANDARD.encode(im.as_raw()))),
+            goal_checks_failed: self.goal_checks_failed,
+        }
+    }
+
+    /// The agent that [`state`](Self::state) was taken from, built again on the same graph,
+    /// pose source and configuration: it takes the same actions from here on. A state that does
+    /// not fit the graph or configuration is an error naming the field.
+    pub fn restore(graph: Arc<NavGraph>, source: P, cfg: LbConfig, st: LbState) -> anyhow::Result<Self> {
+        use base64::Engine;
+        let n = graph.state_count();
+        let check = |what: &str, s: StateId| -> anyhow::Result<()> {
+            anyhow::ensure!((s as usize) < n, "agent state: {what} = {s}: the graph has {n} states");
+            Ok(())
+        };
+        for &(s, _) in &st.learned_blocked {
+            check("learned_blocked", s)?;
+        }
+        for (what, s) in [("goal", st.goal), ("belief", st.belief), ("blocked", st.blocked.map(|b| b.0))] {
+            if let Some(s) = s {
+                check(what, s)?;
+            }
+        }
+        for &(s, _) in &st.goals {
+            check("goals", s)?;
+        }
+        let seed: [u8; 32] = hex::decode(&st.rng_seed)
+            .ok()
+            .and_then(|b| b.try_into().ok())
+            .ok_or_else(|| anyhow::anyhow!("agent state: rng_seed {:?}: expected 64 hex digits", st.rng_seed))?;
+        let word_pos: u128 = st.rng_word_pos.parse().map_err(|_| anyhow::anyhow!("agent state: rng_word_pos {:?}: expected a non-negative integer", st.rng_word_pos))?;
+        let mut rng = ChaCha8Rng::from_seed(seed);
+        rng.set_stream(st.rng_stream);
+        rng.set_word_pos(word_pos);
+        let markov = match (st.markov, cfg.belief) {
+            (None, _) => None,
+            (Some(p), BeliefMode::Markov(params)) => {
+                let len = p.len();
+                Some(MarkovBelief::from_probabilities(&graph, params, p).ok_or_else(|| anyhow::anyhow!("agent state: markov holds {len} probabilities: the graph has {n} states"))?)
+            }
+            (Some(_), BeliefMode::Nearest) => anyhow::bail!("agent state: markov: a belief for an agent configured without one"),
+        };
+        let goal_image = match st.goal_image {
+            None => None,
+            Some((w, h, b64)) => {
+                let raw = base64::engine::general_purpose::STANDARD.decode(b64).map_err(|e| anyhow::anyhow!("agent state: goal_image: {e}"))?;
+                Some(RgbImage::from_raw(w, h, raw).ok_or_else(|| anyhow::anyhow!("agent state: goal_image: not {w} x {h} RGB bytes"))?)
+            }
+        };
+        let learned_blocked: HashSet<(StateId, Action)> = st.learned_blocked.into_iter().collect();
+        let planner = if learned_blocked.is_empty() { Planner::new(graph.clone()) } else { Planner::new(Arc::new(graph.without_edges(&learned_blocked))) };
+        Ok(LbAgent {
+            name: st.name,
+            planner,
+            map_graph: graph,
+            learned_blocked,
+            source,
+            replanner: Replanner::restore(cfg.replan, st.replanner),
+            cfg,
+            rng,
+            goal: st.goal,
+            goal_estimate: st.goal_estimate.as_ref().map(bits_pose),
+            goals: st.goals.into_iter().map(|(g, w)| (g, f64::from_bits(w))).collect(),
+            plan: st.plan.into(),
+            belief: st.belief,
+            last_action: st.last_action,
+            blocked: st.blocked,
+            arrived: st.arrived,
+            log: st
+                .log
+                .into_iter()
+                .map(|r| LbReplan { step: r.step, reason: r.reason, estimate: bits_pose(&r.estimate), state: r.state, plan_len: r.plan_len })
+                .collect(),
+            episode: st.episode,
+            markov,
+            replan_visits: st.replan_visits.into_iter().collect(),
+            goal_image,
+            goal_checks_failed: st.goal_checks_failed,
+        })
+    }
+
     pub fn new(graph: Arc<NavGraph>, source: P, cfg: LbConfig) -> Self {
         let replanner = Replanner::new(cfg.replan);
         let name = match cfg.belief {

@@ -17,7 +17,7 @@ pub mod lb;
 
 pub use baselines::{OracleAgent, RandomAgent};
 pub use belief::{MarkovBelief, MarkovParams};
-pub use lb::{BeliefMode, LbAgent, LbConfig, LbReplan, NoPathPolicy};
+pub use lb::{BeliefMode, LbAgent, LbConfig, LbReplan, LbState, NoPathPolicy};
 
 use crate::geometry::{Action, Pose};
 use crate::plan::ReplanEvent;

@@ -5,10 +5,12 @@
 //! - `features`: forward passes of the extractors against onnxruntime;
 //! - `index`: exact, 8-bit and HNSW search on synthetic descriptors;
 //! - `serve`: a loopback load test of `POST /localize` beside the bare forward pass;
+//! - `episodes`: a step with episodes in Redis next to the in-process store;
 //! - `plan`: planner timings on synthetic grids and real maps;
 //! - `ignet`: IG-Net training-step timings;
 //! - `refine`: the refine estimator's CPU per query and accuracy, configurations side by side.
 
+pub mod episodes;
 pub mod features;
 pub mod ignet;
 pub mod index;

@@ -374,6 +374,24 @@ async fn paired(addr: std::net::SocketAddr, state: Arc<AppState>, images: Arc<Ve
     Ok(Paired { pairs: n, forward_p50_ms: median(fwd), request_p50_ms: median(req), stages: stages(&timings), ratio_p50: median(ratio) })
 }
 
+/// The load levels against servers already running elsewhere (a replica, or the balancer in
+/// front of replicas), each target in turn with the same images: `(name, rows)` per target.
+/// The RSS columns are this client's, not the servers'.
+pub async fn run_remote(targets: &[(String, std::net::SocketAddr)], images: Vec<Vec<u8>>, cfg: &LoadConfig) -> anyhow::Result<Vec<(String, Vec<LoadRow>)>> {
+    anyhow::ensure!(!images.is_empty(), "no query images");
+    let images = Arc::new(images);
+    let mut out = Vec::new();
+    for (name, addr) in targets {
+        connect(*addr).await.map_err(|e| anyhow::anyhow!("--target {name} ({addr}): cannot connect: {e}"))?;
+        let mut rows = Vec::new();
+        for &c in &cfg.clients {
+            rows.push(level(*addr, images.clone(), c, cfg.requests, cfg.limit).await?);
+        }
+        out.push((name.clone(), rows));
+    }
+    Ok(out)
+}
+
 /// Run the load levels against a server on `state`. `images` are encoded JPEG/PNG bodies.
 pub async fn run(state: Arc<AppState>, images: Vec<Vec<u8>>, cfg: &LoadConfig) -> anyhow::Result<LoadReport> {
     anyhow::ensure!(!images.is_empty(), "no query images");

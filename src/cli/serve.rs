@@ -45,7 +45,12 @@ pub struct ServeArgs {
     /// Extraction worker threads: batches in flight at once.
     #[arg(long, default_value_t = 2)]
     pub embed_workers: usize,
-    /// Open episodes at most (429 beyond).
+    /// Where episodes live between steps: `memory` (this process) or `redis://HOST:PORT[/DB]`,
+    /// shared by every replica pointed at it (any replica then serves any step, and a restart
+    /// loses nothing).
+    #[arg(long, default_value = "memory")]
+    pub episodes: String,
+    /// Open episodes at most (429 beyond); with Redis, across all replicas.
     #[arg(long, default_value_t = 256)]
     pub max_episodes: usize,
     /// Seconds after which an untouched episode is dropped.
@@ -68,11 +73,21 @@ pub struct ServeArgs {
     /// after as long), and its body again (else 408).
     #[arg(long, default_value_t = 30.0)]
     pub read_timeout_s: f64,
+    /// Seconds /readyz fails after SIGTERM before the listener closes (for a balancer's health
+    /// checks to notice; requests keep being served meanwhile); then requests in flight finish.
+    #[arg(long, default_value_t = 5.0)]
+    pub drain_s: f64,
 }
 
 pub fn run(a: ServeArgs) -> anyhow::Result<()> {
     if !(a.read_timeout_s > 0.0 && a.read_timeout_s.is_finite()) {
         return Err(super::BadInput(format!("--read-timeout-s {}: expected a positive number of seconds", a.read_timeout_s)).into());
+    }
+    if !(a.drain_s >= 0.0 && a.drain_s.is_finite()) {
+        return Err(super::BadInput(format!("--drain-s {}: expected a non-negative number of seconds", a.drain_s)).into());
+    }
+    if a.episodes != "memory" && !a.episodes.starts_with("redis://") && !a.episodes.starts_with("unix://") && !a.episodes.starts_with("redis+unix://") {
+        return Err(super::BadInput(format!("--episodes {}: expected `memory` or a redis://HOST:PORT URL", a.episodes)).into());
     }
     if a.max_connections == 0 {
         return Err(super::BadInput("--max-connections 0: expected at least 1".into()).into());
@@ -91,6 +106,7 @@ pub fn run(a: ServeArgs) -> anyhow::Result<()> {
         batch_wait: Duration::from_millis(a.batch_wait_ms),
         queue: a.queue,
         embed_workers: a.embed_workers,
+        episodes: (a.episodes != "memory").then_some(a.episodes),
         max_episodes: a.max_episodes,
         episode_idle: Duration::from_secs(a.episode_idle_s),
         k: a.k,
@@ -100,6 +116,7 @@ pub fn run(a: ServeArgs) -> anyhow::Result<()> {
         tree_cache_bytes: a.tree_cache_mib << 20,
         max_connections: a.max_connections,
         read_timeout: Duration::from_secs_f64(a.read_timeout_s),
+        drain: Duration::from_secs_f64(a.drain_s),
     };
     if let Some(r) = &cfg.report {
         if !r.is_dir() {

@@ -11,7 +11,7 @@
 pub mod replan;
 pub mod shared;
 
-pub use replan::{ReplanConfig, ReplanEvent, ReplanReason, Replanner};
+pub use replan::{ReplanConfig, ReplanEvent, ReplanReason, Replanner, ReplannerState};
 pub use shared::{PlanRoute, SharedPlanner};
 
 use crate::geometry::{Action, Pose};

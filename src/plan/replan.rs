@@ -18,11 +18,11 @@
 //! agent back the same way) is exactly the loop the paper's rule is for.
 
 use crate::geometry::Action;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
 
 /// Why a re-plan happened.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum ReplanReason {
     /// The first plan of an episode.
@@ -77,7 +77,7 @@ impl Default for ReplanConfig {
 }
 
 /// One re-plan: the number of actions executed before it, and why.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct ReplanEvent {
     pub step: usize,
     pub reason: ReplanReason,
@@ -106,7 +106,45 @@ fn inverse(a: Action) -> Action {
     }
 }
 
+/// Everything a [`Replanner`] carries from one decision to the next but its configuration (an
+/// episode's state kept outside the process between steps).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ReplannerState {
+    pub started: bool,
+    pub step: usize,
+    pub steps_since: usize,
+    pub recent_keys: Vec<u64>,
+    pub recent: Vec<Action>,
+    pub events: Vec<ReplanEvent>,
+}
+
 impl Replanner {
+    /// The trigger state (see [`ReplannerState`]).
+    pub fn state(&self) -> ReplannerState {
+        ReplannerState {
+            started: self.started,
+            step: self.step,
+            steps_since: self.steps_since,
+            recent_keys: self.recent_keys.iter().copied().collect(),
+            recent: self.recent.iter().copied().collect(),
+            events: self.events.clone(),
+        }
+    }
+
+    /// A replanner that goes on from `state` as the one that produced it would.
+    pub fn restore(cfg: ReplanConfig, state: ReplannerState) -> Self {
+        assert!(cfg.every >= 1, "re-plan period must be >= 1");
+        Replanner {
+            cfg,
+            started: state.started,
+            step: state.step,
+            steps_since: state.steps_since,
+            recent_keys: state.recent_keys.into(),
+            recent: state.recent.into(),
+            events: state.events,
+        }
+    }
+
     pub fn new(cfg: ReplanConfig) -> Self {
         assert!(cfg.every >= 1, "re-plan period must be >= 1");
         Replanner { cfg, started: false, step: 0, steps_since: 0, recent_keys: VecDeque::new(), recent: VecDeque::new(), events: Vec::new() }

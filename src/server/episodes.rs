@@ -1,17 +1,19 @@
 //! Navigation episodes on the server: the LB re-planning policy driven step by step by a
-//! client that owns the environment (e.g. IG-Net's evaluation code driving a game).
+//! client that owns the environment (e.g. IG-Net's evaluation code driving a game). Between
+//! steps an episode lives in the server's [`EpisodeStore`](super::store::EpisodeStore): this
+//! process's memory, or Redis shared by replicas (the agent's whole state as an
+//! [`EpisodeRecord`]).
 
 use super::service::{self, Place, Role};
+use super::store::{StoreTime, Stepped};
 use super::{ApiError, AppState};
-use crate::agents::{Agent, LbAgent, LbConfig, Percept, PoseSource};
+use crate::agents::{Agent, LbAgent, LbConfig, LbState, Percept, PoseSource};
 use crate::geometry::Pose;
 use crate::map::StateId;
 use crate::plan::ReplanConfig;
 use serde::{Deserialize, Serialize};
-use std::collections::HashMap;
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant};
+use std::sync::Arc;
+use std::time::Duration;
 use utoipa::ToSchema;
 
 /// The agent's localizer on the server: the shared batcher and index, with the episode's
@@ -73,7 +75,7 @@ pub struct EpisodeCreated {
     pub goal_state: StateId,
 }
 
-#[derive(Debug, Clone, Copy, Serialize, ToSchema)]
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, ToSchema)]
 pub struct EstimateOut {
     pub x: f64,
     pub y: f64,
@@ -82,7 +84,7 @@ pub struct EstimateOut {
 }
 
 /// One step's answer (also one row of the episode's history).
-#[derive(Debug, Clone, Serialize, ToSchema)]
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
 pub struct StepOut {
     pub step: usize,
     pub action: String,
@@ -106,71 +108,67 @@ pub struct EpisodeInfo {
     pub history: Vec<StepOut>,
 }
 
-struct Episode {
+/// What an episode was created with: enough to build its agent's configuration again.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeSpec {
+    pub goal_state: StateId,
+    pub replan_every: usize,
+    /// `markov` or `nearest`.
+    pub belief: String,
+    /// The agent's estimator (`top1`, `consensus`, `refine`).
+    pub estimator: String,
+}
+
+impl EpisodeSpec {
+    /// The agent's configuration and localization estimator.
+    fn agent_config(&self) -> Result<(LbConfig, crate::localize::Estimator), ApiError> {
+        let base = match self.belief.as_str() {
+            "markov" => LbConfig::markov(),
+            "nearest" => LbConfig::printed(),
+            other => return Err(ApiError::BadRequest(format!("belief = {other:?}: expected \"markov\" or \"nearest\""))),
+        };
+        let estimator = self
+            .estimator
+            .parse::<crate::localize::Estimator>()
+            .map_err(|_| ApiError::BadRequest(format!("estimator = {:?}: expected \"top1\", \"consensus\" or \"refine\"", self.estimator)))?;
+        Ok((LbConfig { replan: ReplanConfig { every: self.replan_every, ..ReplanConfig::default() }, ..base }, estimator))
+    }
+}
+
+/// An episode's whole state as a shared store keeps it between steps (JSON).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct EpisodeRecord {
+    /// 1: this layout. A replica of another layout refuses the record instead of misreading it.
+    pub format: u32,
+    pub spec: EpisodeSpec,
+    pub agent: LbState,
+    pub history: Vec<StepOut>,
+}
+
+const RECORD_FORMAT: u32 = 1;
+
+/// An open episode: the live agent, its creation parameters and its history.
+pub struct Episode {
     agent: LbAgent<ServerPoseSource>,
-    goal_state: StateId,
-    replan_every: usize,
-    history: Vec<StepOut>,
-    last_used: Instant,
+    pub spec: EpisodeSpec,
+    pub history: Vec<StepOut>,
 }
 
-/// Open episodes with a count cap and idle expiry.
-pub struct EpisodeStore {
-    max: usize,
-    idle: Duration,
-    next: AtomicU64,
-    salt: u64,
-    map: Mutex<HashMap<String, Arc<Mutex<Episode>>>>,
-}
-
-impl EpisodeStore {
-    pub fn new(max: usize, idle: Duration) -> Self {
-        let salt = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0);
-        Self { max, idle, next: AtomicU64::new(1), salt, map: Mutex::new(HashMap::new()) }
+impl Episode {
+    pub fn record(&self) -> EpisodeRecord {
+        EpisodeRecord { format: RECORD_FORMAT, spec: self.spec.clone(), agent: self.agent.state(), history: self.history.clone() }
     }
 
-    pub fn len(&self) -> usize {
-        self.map.lock().expect("episode map").len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-
-    /// Drop episodes idle longer than the limit; returns how many.
-    pub fn sweep(&self) -> usize {
-        let mut m = self.map.lock().expect("episode map");
-        let before = m.len();
-        let idle = self.idle;
-        m.retain(|_, e| e.lock().map(|e| e.last_used.elapsed() < idle).unwrap_or(false));
-        let n = before - m.len();
-        metrics::gauge!("vloc_episodes_open").set(m.len() as f64);
-        n
-    }
-
-    fn get(&self, id: &str) -> Result<Arc<Mutex<Episode>>, ApiError> {
-        self.sweep();
-        self.map.lock().expect("episode map").get(id).cloned().ok_or_else(|| ApiError::NotFound(format!("no episode '{id}' (finished, deleted or expired)")))
-    }
-
-    fn insert(&self, ep: Episode) -> Result<String, ApiError> {
-        self.sweep();
-        let mut m = self.map.lock().expect("episode map");
-        if m.len() >= self.max {
-            return Err(ApiError::TooManyRequests(format!("{} episodes are open (the maximum): delete one or wait for idle ones to expire", self.max)));
+    /// The episode a record was taken from, on this server's graph and localizer.
+    pub fn from_record(state: &Arc<AppState>, rec: EpisodeRecord) -> Result<Self, ApiError> {
+        if rec.format != RECORD_FORMAT {
+            return Err(ApiError::Internal(format!("a stored episode has format {} (this server reads {RECORD_FORMAT}): replicas of different versions share the store", rec.format)));
         }
-        let n = self.next.fetch_add(1, Ordering::Relaxed);
-        let id = format!("ep-{n}-{:08x}", (self.salt ^ n.wrapping_mul(0x9E37_79B9_7F4A_7C15)) as u32);
-        m.insert(id.clone(), Arc::new(Mutex::new(ep)));
-        metrics::gauge!("vloc_episodes_open").set(m.len() as f64);
-        Ok(id)
-    }
-
-    pub fn remove(&self, id: &str) -> Result<(), ApiError> {
-        let mut m = self.map.lock().expect("episode map");
-        let r = m.remove(id).map(|_| ()).ok_or_else(|| ApiError::NotFound(format!("no episode '{id}'")));
-        metrics::gauge!("vloc_episodes_open").set(m.len() as f64);
-        r
+        let graph = service::graph(state)?.clone();
+        let (cfg, estimator) = rec.spec.agent_config()?;
+        let agent = LbAgent::restore(graph, ServerPoseSource { state: state.clone(), estimator }, cfg, rec.agent)
+            .map_err(|e| ApiError::Internal(format!("a stored episode does not fit this server's map: {e:#}")))?;
+        Ok(Episode { agent, spec: rec.spec, history: rec.history })
     }
 }
 
@@ -180,7 +178,10 @@ pub fn spawn_sweeper(state: Arc<AppState>) -> tokio::task::JoinHandle<()> {
         let mut tick = tokio::time::interval(Duration::from_secs(5));
         loop {
             tick.tick().await;
-            state.episodes.sweep();
+            let st = state.clone();
+            if let Ok(Err(e)) = tokio::task::spawn_blocking(move || st.episodes.sweep()).await {
+                tracing::warn!("expiring idle episodes: {e}");
+            }
         }
     })
 }
@@ -191,12 +192,11 @@ pub async fn create(state: &Arc<AppState>, req: CreateEpisode) -> Result<Episode
         return Err(ApiError::BadRequest(format!("replan_every = {}: expected 1..=10000", req.replan_every)));
     }
     let graph = service::graph(state)?.clone();
-    let (goal_state, _) = service::resolve_place(state, &req.goal, Role::Goal).await?;
     use crate::localize::Estimator;
     let own = state.localizer.estimator;
-    let (base, default_estimator) = match req.belief.as_deref() {
-        None | Some("markov") => (LbConfig::markov(), own),
-        Some("nearest") => (LbConfig::printed(), Estimator::Top1),
+    let (belief, default_estimator) = match req.belief.as_deref() {
+        None | Some("markov") => ("markov", own),
+        Some("nearest") => ("nearest", Estimator::Top1),
         Some(other) => return Err(ApiError::BadRequest(format!("belief = {other:?}: expected \"markov\" or \"nearest\""))),
     };
     let estimator = match req.estimator.as_deref() {
@@ -206,62 +206,87 @@ pub async fn create(state: &Arc<AppState>, req: CreateEpisode) -> Result<Episode
     if estimator == Estimator::Refine && state.localizer.refiner.is_none() {
         return Err(ApiError::BadRequest("estimator = \"refine\": this server's database has no depth (start it with a database that has a depth column)".into()));
     }
-    let cfg = LbConfig { replan: ReplanConfig { every: req.replan_every, ..ReplanConfig::default() }, ..base };
+    let (goal_state, _) = service::resolve_place(state, &req.goal, Role::Goal).await?;
+    let spec = EpisodeSpec { goal_state, replan_every: req.replan_every, belief: belief.into(), estimator: estimator.as_str().into() };
+    let (cfg, _) = spec.agent_config()?;
     let mut agent = LbAgent::new(graph, ServerPoseSource { state: state.clone(), estimator }, cfg);
     agent.reset_to_state(goal_state);
-    let id = state.episodes.insert(Episode { agent, goal_state, replan_every: req.replan_every, history: Vec::new(), last_used: Instant::now() })?;
+    let ep = Episode { agent, spec, history: Vec::new() };
+    let st = state.clone();
+    let id = tokio::task::spawn_blocking(move || st.episodes.insert(ep)).await.map_err(|e| ApiError::Internal(e.to_string()))??;
     Ok(EpisodeCreated { id, goal_state })
 }
 
-/// `POST /episodes/{id}/step`: one observation in, one action out.
-pub async fn step(state: &Arc<AppState>, id: &str, image: axum::body::Bytes, last_action_ok: bool) -> Result<StepOut, ApiError> {
-    let ep = state.episodes.get(id)?;
+/// `POST /episodes/{id}/step`: one observation in, one action out. With `seq` (the step's
+/// number, 0 for the first) a step already taken is answered from the history instead of
+/// taken again, so a client or balancer may retry a step whose answer it did not get.
+pub async fn step(state: &Arc<AppState>, id: &str, image: axum::body::Bytes, last_action_ok: bool, seq: Option<usize>) -> Result<(StepOut, StoreTime), ApiError> {
     let max_pixels = state.cfg.max_pixels;
     let image = tokio::task::spawn_blocking(move || crate::util::decode_image(&image, max_pixels))
         .await
         .map_err(|e| ApiError::Internal(e.to_string()))??;
-    // The agent localizes synchronously through the batcher: run it on the blocking pool.
-    tokio::task::spawn_blocking(move || -> Result<StepOut, ApiError> {
-        let mut ep = ep.lock().map_err(|_| ApiError::Internal("episode state poisoned by an earlier failure".into()))?;
-        ep.last_used = Instant::now();
-        let before = ep.agent.replan_log().len();
-        let action = ep
-            .agent
-            .act(&Percept { image: &image, moved: last_action_ok })
-            .map_err(|e| match e.downcast::<crate::server::batcher::BatchError>() {
-                Ok(b) => ApiError::from(b),
-                Err(e) => ApiError::Internal(format!("{e:#}")),
-            })?;
-        let log = ep.agent.replan_log();
-        let replan = (log.len() > before).then(|| log[log.len() - 1]);
-        let out = StepOut {
-            step: ep.history.len(),
-            action: action.as_str().into(),
-            replanned: replan.is_some(),
-            reason: replan.map(|r| r.reason.as_str().to_string()),
-            estimate: replan.map(|r| EstimateOut { x: r.estimate.x, y: r.estimate.y, yaw_deg: r.estimate.yaw_deg(), state: r.state }),
-            remaining_actions: ep.agent.remaining_actions(),
-            arrived: ep.agent.declares_arrival(),
-        };
-        ep.history.push(out.clone());
-        Ok(out)
+    // The agent localizes synchronously through the batcher (and a shared store is a blocking
+    // client): run it on the blocking pool.
+    let (st, id) = (state.clone(), id.to_string());
+    tokio::task::spawn_blocking(move || -> Result<(StepOut, StoreTime), ApiError> {
+        let rebuild = |rec: EpisodeRecord| Episode::from_record(&st, rec);
+        st.episodes.update(&id, &rebuild, &mut |ep: &mut Episode| {
+            if let Some(seq) = seq {
+                if let Some(done) = ep.history.get(seq) {
+                    metrics::counter!("vloc_episode_steps_replayed_total").increment(1);
+                    return Ok(Stepped::Replayed(done.clone()));
+                }
+                if seq > ep.history.len() {
+                    return Err(ApiError::Conflict(format!("seq = {seq}: episode '{id}' has taken {} steps, so the next is seq = {}", ep.history.len(), ep.history.len())));
+                }
+            }
+            let before = ep.agent.replan_log().len();
+            let action = ep
+                .agent
+                .act(&Percept { image: &image, moved: last_action_ok })
+                .map_err(|e| match e.downcast::<crate::server::batcher::BatchError>() {
+                    Ok(b) => ApiError::from(b),
+                    Err(e) => ApiError::Internal(format!("{e:#}")),
+                })?;
+            let log = ep.agent.replan_log();
+            let replan = (log.len() > before).then(|| log[log.len() - 1]);
+            let out = StepOut {
+                step: ep.history.len(),
+                action: action.as_str().into(),
+                replanned: replan.is_some(),
+                reason: replan.map(|r| r.reason.as_str().to_string()),
+                estimate: replan.map(|r| EstimateOut { x: r.estimate.x, y: r.estimate.y, yaw_deg: r.estimate.yaw_deg(), state: r.state }),
+                remaining_actions: ep.agent.remaining_actions(),
+                arrived: ep.agent.declares_arrival(),
+            };
+            ep.history.push(out.clone());
+            Ok(Stepped::Advanced(out))
+        })
     })
     .await
     .map_err(|e| ApiError::Internal(e.to_string()))?
 }
 
 /// `GET /episodes/{id}`.
-pub fn info(state: &AppState, id: &str) -> Result<EpisodeInfo, ApiError> {
-    let ep = state.episodes.get(id)?;
-    let ep = ep.lock().map_err(|_| ApiError::Internal("episode state poisoned".into()))?;
+pub async fn info(state: &Arc<AppState>, id: &str) -> Result<EpisodeInfo, ApiError> {
+    let (st, key) = (state.clone(), id.to_string());
+    let (spec, history) = tokio::task::spawn_blocking(move || st.episodes.read(&key)).await.map_err(|e| ApiError::Internal(e.to_string()))??;
     Ok(EpisodeInfo {
         id: id.to_string(),
-        goal_state: ep.goal_state,
-        replan_every: ep.replan_every,
-        steps: ep.history.len(),
-        arrived: ep.agent.declares_arrival(),
-        history: ep.history.clone(),
+        goal_state: spec.goal_state,
+        replan_every: spec.replan_every,
+        steps: history.len(),
+        // What the agent said at its last step (a new episode has not arrived).
+        arrived: history.last().is_some_and(|s| s.arrived),
+        history,
     })
+}
+
+/// `DELETE /episodes/{id}`.
+pub async fn remove(state: &Arc<AppState>, id: &str) -> Result<(), ApiError> {
+    let (st, key) = (state.clone(), id.to_string());
+    tokio::task::spawn_blocking(move || st.episodes.remove(&key)).await.map_err(|e| ApiError::Internal(e.to_string()))??;
+    Ok(())
 }
 
 /// Only for documentation: `last_action_ok` as a query parameter of the step route.
@@ -269,5 +294,8 @@ pub fn info(state: &AppState, id: &str) -> Result<EpisodeInfo, ApiError> {
 pub struct StepParams {
     /// Whether the previous action moved the agent (false = blocked). Default true.
     pub last_action_ok: Option<bool>,
+    /// The step's number (0 = the first): a step already taken is answered from the history,
+    /// not taken again, so a retried request is safe; a number ahead of the episode is 409.
+    pub seq: Option<usize>,
 }
 

@@ -31,6 +31,10 @@ pub enum ApiError {
     /// Well-formed but impossible: off the map, in an occupied cell, unreachable.
     #[error("{0}")]
     Unprocessable(String),
+    /// A step numbered ahead of its episode, or one that kept losing the race against
+    /// concurrent steps of the same episode.
+    #[error("{0}")]
+    Conflict(String),
     /// Too many open episodes.
     #[error("{0}")]
     TooManyRequests(String),
@@ -65,6 +69,7 @@ impl ApiError {
             ApiError::PayloadTooLarge(_) => (StatusCode::PAYLOAD_TOO_LARGE, "payload_too_large"),
             ApiError::UnsupportedMedia(_) => (StatusCode::UNSUPPORTED_MEDIA_TYPE, "unsupported_media_type"),
             ApiError::Unprocessable(_) => (StatusCode::UNPROCESSABLE_ENTITY, "unprocessable"),
+            ApiError::Conflict(_) => (StatusCode::CONFLICT, "conflict"),
             ApiError::TooManyRequests(_) => (StatusCode::TOO_MANY_REQUESTS, "too_many_requests"),
             ApiError::Unavailable(_) => (StatusCode::SERVICE_UNAVAILABLE, "unavailable"),
             ApiError::Internal(_) => (StatusCode::INTERNAL_SERVER_ERROR, "internal"),
@@ -167,6 +172,21 @@ impl From<super::viewer::ViewerError> for ApiError {
             V::NoDatabase | V::DatabaseImage { .. } => ApiError::NotFound(e.to_string()),
             V::Io { .. } => ApiError::Internal(e.to_string()),
             V::Map(m) => m.into(),
+        }
+    }
+}
+
+impl From<super::store::StoreError> for ApiError {
+    fn from(e: super::store::StoreError) -> Self {
+        use super::store::StoreError as S;
+        match e {
+            S::NotFound { .. } => ApiError::NotFound(e.to_string()),
+            S::Full { .. } => ApiError::TooManyRequests(e.to_string()),
+            S::Conflict { .. } => ApiError::Conflict(e.to_string()),
+            // The client may retry: another replica, or this one once the store is back.
+            S::Unreachable { .. } => ApiError::Unavailable(e.to_string()),
+            // The store and its URL are the server's own.
+            S::Corrupt { .. } | S::BadUrl { .. } => ApiError::Internal(e.to_string()),
         }
     }
 }

@@ -13,6 +13,7 @@ pub mod episodes;
 pub mod error;
 pub mod routes;
 pub mod service;
+pub mod store;
 pub mod viewer;
 
 pub use error::ApiError;
@@ -52,7 +53,10 @@ pub struct ServeConfig {
     /// forward pass keeps ~1.1 of 2 cores busy (CPU 42 ms for 38 ms wall), so a second batch in
     /// flight fills the gaps at no extra CPU per request (`vloc bench serve --embed-workers 1/2`).
     pub embed_workers: usize,
-    /// Open episodes at most (429 beyond).
+    /// Where episodes live between steps: `None` (or `memory`) this process, or a
+    /// `redis://HOST:PORT` URL shared by replicas (`store`).
+    pub episodes: Option<String>,
+    /// Open episodes at most (429 beyond); with a shared store, across all replicas.
     pub max_episodes: usize,
     /// Episodes untouched this long are dropped.
     pub episode_idle: Duration,
@@ -71,6 +75,10 @@ pub struct ServeConfig {
     /// A request's head must arrive within this (else the connection is closed; an idle
     /// keep-alive connection is closed after it too), and its body within this again (else 408).
     pub read_timeout: Duration,
+    /// On SIGTERM/SIGINT, `/readyz` answers 503 for this long before the listener closes (the
+    /// balancer's health checks take the replica out meanwhile, new requests still served);
+    /// then requests in flight finish and the process exits.
+    pub drain: Duration,
 }
 
 impl Default for ServeConfig {
@@ -86,6 +94,7 @@ impl Default for ServeConfig {
             batch_wait: Duration::ZERO,
             queue: 64,
             embed_workers: 2,
+            episodes: None,
             max_episodes: 256,
             episode_idle: Duration::from_secs(600),
             k: 10,
@@ -95,6 +104,7 @@ impl Default for ServeConfig {
             tree_cache_bytes: crate::plan::DEFAULT_TREE_CACHE_BYTES,
             max_connections: 512,
             read_timeout: Duration::from_secs(30),
+            drain: Duration::from_secs(5),
         }
     }
 }
@@ -110,7 +120,11 @@ pub struct AppState {
     pub graph: Option<Arc<NavGraph>>,
     /// `/plan`'s planner over `graph` (searches, and goal trees for goals asked for again).
     pub planner: Option<Arc<crate::plan::SharedPlanner>>,
-    pub episodes: episodes::EpisodeStore,
+    pub episodes: Arc<dyn store::EpisodeStore>,
+    /// Set when a shutdown began: `/readyz` fails from then on.
+    pub draining: std::sync::atomic::AtomicBool,
+    /// This process among replicas (`x-vloc-instance` on every response): address and pid.
+    pub instance: String,
     pub metrics: metrics_exporter_prometheus::PrometheusHandle,
     /// The page's map image and report directory (`viewer`).
     pub viewer: Arc<viewer::ViewerState>,
@@ -170,9 +184,9 @@ impl AppState {
         };
         let viewer = Arc::new(viewer::ViewerState { mode: "service", map, report });
         let batcher = batcher::Batcher::start(localizer.clone() as Arc<dyn batcher::Embedder>, cfg.batch_max, cfg.batch_wait, cfg.queue, cfg.embed_workers);
-        let episodes = episodes::EpisodeStore::new(cfg.max_episodes, cfg.episode_idle);
+        let episodes = store::open(cfg.episodes.as_deref(), cfg.max_episodes, cfg.episode_idle).context("opening the episode store (--episodes)")?;
         let planner = graph.as_ref().map(|g| crate::plan::SharedPlanner::new(g.clone(), cfg.plan_search, cfg.tree_cache_bytes));
-        Ok(Arc::new(Self { localizer, batcher, graph, planner, episodes, metrics: metrics_handle(), viewer, cfg }))
+        Ok(Arc::new(Self { localizer, batcher, graph, planner, episodes, draining: Default::default(), instance: format!("{}/{}", cfg.addr, std::process::id()), metrics: metrics_handle(), viewer, cfg }))
     }
 }
 
@@ -202,8 +216,22 @@ pub async fn serve(state: Arc<AppState>) -> anyhow::Result<()> {
         .await
         .with_context(|| format!("cannot bind {}", state.cfg.addr))?;
     tracing::info!(addr = %listener.local_addr()?, "vloc serving");
-    eprintln!("vloc: serving on http://{}", listener.local_addr()?);
-    serve_on(listener, state, shutdown_signal()).await
+    eprintln!("vloc: serving on http://{} (episodes: {})", listener.local_addr()?, state.episodes.kind());
+    let st = state.clone();
+    serve_on(listener, state, async move {
+        shutdown_signal().await;
+        drain(&st).await;
+    })
+    .await
+}
+
+/// The first half of a graceful stop: fail `/readyz` and keep serving for `cfg.drain`, so the
+/// balancer stops sending before the listener closes. (The second half, letting requests in
+/// flight finish, is `conn::serve_connections`'s.)
+pub async fn drain(state: &AppState) {
+    state.draining.store(true, std::sync::atomic::Ordering::SeqCst);
+    eprintln!("vloc: draining: /readyz fails for {:.1} s, then requests in flight finish and the server exits", state.cfg.drain.as_secs_f64());
+    tokio::time::sleep(state.cfg.drain).await;
 }
 
 /// `vloc report serve`: the viewer over a report directory until SIGINT/SIGTERM.

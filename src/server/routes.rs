@@ -50,6 +50,7 @@ pub fn router(state: Arc<AppState>) -> Router {
         .route("/database/{id}/image", get(database_image))
         .merge(viewer::router(state.viewer.clone()))
         .route_layer(middleware::from_fn(track));
+    let instance = header::HeaderValue::from_str(&state.instance).unwrap_or_else(|_| header::HeaderValue::from_static("vloc"));
     let read_timeout = state.cfg.read_timeout;
     envelope_fallbacks(app)
         .layer(DefaultBodyLimit::max(limit))
@@ -59,6 +60,14 @@ pub fn router(state: Arc<AppState>) -> Router {
             ApiError::Internal("the request handler panicked (a bug: please report it)".into()).into_response()
         }))
         .layer(tower_http::timeout::TimeoutLayer::with_status_code(StatusCode::SERVICE_UNAVAILABLE, Duration::from_secs(120)))
+        // Which replica answered (behind a balancer): its address and process id.
+        .layer(middleware::map_response(move |mut r: Response| {
+            let v = instance.clone();
+            async move {
+                r.headers_mut().insert(header::HeaderName::from_static("x-vloc-instance"), v);
+                r
+            }
+        }))
         .with_state(state)
 }
 
@@ -258,15 +267,23 @@ pub(crate) async fn healthz() -> Json<serde_json::Value> {
     Json(serde_json::json!({ "status": "ok" }))
 }
 
-#[utoipa::path(get, path = "/readyz", responses((status = 200, description = "Index (and map) loaded")))]
-async fn readyz(State(s): St) -> Json<serde_json::Value> {
+#[utoipa::path(get, path = "/readyz", responses((status = 200, description = "Index (and map) loaded, episode store reachable"),
+    (status = 503, description = "Shutting down (draining), or the episode store cannot be reached")))]
+async fn readyz(State(s): St) -> (StatusCode, Json<serde_json::Value>) {
     let l = &s.localizer;
-    Json(serde_json::json!({
-        "ready": true,
+    let st = s.clone();
+    let live = tokio::task::spawn_blocking(move || st.episodes.live()).await.map_err(|e| e.to_string()).and_then(|r| r.map_err(|e| e.to_string()));
+    let draining = s.draining.load(Ordering::SeqCst);
+    let ready = !draining && live.is_ok();
+    let status = if ready { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE };
+    (status, Json(serde_json::json!({
+        "ready": ready,
+        "draining": draining,
         "index": { "images": l.index.len(), "model": l.index.meta.model.name, "dim": l.index.dim() },
         "map": s.graph.as_ref().map(|g| serde_json::json!({ "states": g.state_count(), "edges": g.edge_count() })),
-        "episodes_open": s.episodes.len(),
-    }))
+        "episodes_open": live.as_ref().ok(),
+        "episodes": { "store": s.episodes.kind(), "live": live.as_ref().ok(), "error": live.as_ref().err() },
+    })))
 }
 
 #[utoipa::path(get, path = "/metrics", responses((status = 200, description = "Prometheus text format")))]
@@ -352,8 +369,8 @@ async fn create_episode(State(s): St, req: Request) -> Result<(StatusCode, Json<
 
 #[utoipa::path(post, path = "/episodes/{id}/step", params(("id" = String, Path), StepParams),
     request_body(content = Vec<u8>, description = "the current observation: image/png, image/jpeg, or multipart/form-data with `image` (and optionally `last_action_ok`)", content_type = "image/jpeg"),
-    responses((status = 200, body = StepOut), (status = 404, body = ErrorEnvelope), (status = 415, body = ErrorEnvelope)))]
-async fn step_episode(State(s): St, Path(id): Path<String>, req: Request) -> Result<Json<StepOut>, ApiError> {
+    responses((status = 200, body = StepOut), (status = 404, body = ErrorEnvelope), (status = 409, body = ErrorEnvelope), (status = 415, body = ErrorEnvelope)))]
+async fn step_episode(State(s): St, Path(id): Path<String>, req: Request) -> Result<Response, ApiError> {
     let params: StepParams = query(req.uri())?;
     let (bytes, fields) = image_body(&s, req).await?;
     let ok = match (params.last_action_ok, fields.get("last_action_ok")) {
@@ -364,18 +381,22 @@ async fn step_episode(State(s): St, Path(id): Path<String>, req: Request) -> Res
             .map_err(|_| ApiError::BadRequest(format!("last_action_ok = '{f}': expected true or false")))?,
         (None, None) => true,
     };
-    Ok(Json(episodes::step(&s, &id, bytes, ok).await?))
+    let (out, t) = episodes::step(&s, &id, bytes, ok, params.seq).await?;
+    // The store's share of the step, in the standard Server-Timing header (what `vloc bench
+    // episodes` reads).
+    let timing = format!("store-load;dur={:.3}, store-save;dur={:.3}", t.load_ms, t.save_ms);
+    Ok(([(header::HeaderName::from_static("server-timing"), timing)], Json(out)).into_response())
 }
 
 #[utoipa::path(get, path = "/episodes/{id}", params(("id" = String, Path)),
     responses((status = 200, body = EpisodeInfo), (status = 404, body = ErrorEnvelope)))]
 async fn get_episode(State(s): St, Path(id): Path<String>) -> Result<Json<EpisodeInfo>, ApiError> {
-    Ok(Json(episodes::info(&s, &id)?))
+    Ok(Json(episodes::info(&s, &id).await?))
 }
 
 #[utoipa::path(delete, path = "/episodes/{id}", params(("id" = String, Path)),
     responses((status = 204), (status = 404, body = ErrorEnvelope)))]
 async fn delete_episode(State(s): St, Path(id): Path<String>) -> Result<StatusCode, ApiError> {
-    s.episodes.remove(&id)?;
+    episodes::remove(&s, &id).await?;
     Ok(StatusCode::NO_CONTENT)
 }

@@ -34,6 +34,36 @@ pub enum BenchCmd {
         /// (bare forward, single request) pairs taken in turn for the single-client ratio (0: none).
         #[arg(long, default_value_t = 60)]
         pairs: usize,
+        /// Load servers already running instead of an in-process one: `NAME=HOST:PORT` (or
+        /// `HOST:PORT`), repeated, e.g. `--target direct=127.0.0.1:8081 --target
+        /// balancer=127.0.0.1:8080`; each gets the same levels, printed side by side (no soak,
+        /// no bare forward pass: the servers are not in this process).
+        #[arg(long)]
+        target: Vec<String>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Episode steps with the episodes in Redis next to the in-process store: p50/p99 per step,
+    /// the store's share, memory per live episode (needs a running redis-server).
+    Episodes {
+        /// The Redis to compare with (a scratch one: the bench creates and deletes episodes).
+        #[arg(long, default_value = "redis://127.0.0.1:6379")]
+        redis: String,
+        #[arg(long, default_value = crate::server::DEFAULT_INDEX)]
+        index: std::path::PathBuf,
+        #[arg(long, default_value = crate::server::DEFAULT_MAP)]
+        map: std::path::PathBuf,
+        /// The export whose grid images and transitions are the environment.
+        #[arg(long, default_value = "data/freedoom2-map01")]
+        export: std::path::PathBuf,
+        /// Episodes driven in round-robin order.
+        #[arg(long, default_value_t = 8)]
+        episodes: usize,
+        /// Steps per episode.
+        #[arg(long, default_value_t = 40)]
+        steps: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
         #[arg(long)]
         json: bool,
     },
@@ -67,9 +97,37 @@ pub enum BenchCmd {
 
 pub fn run(c: BenchCmd) -> anyhow::Result<()> {
     match c {
-        BenchCmd::Serve { index, queries, clients, requests, seconds, soak_requests, pairs, embed_workers, json } => {
+        BenchCmd::Serve { index, queries, clients, requests, seconds, soak_requests, pairs, embed_workers, target, json } => {
             let cfg = crate::bench::serve::LoadConfig { clients, requests, limit: std::time::Duration::from_secs(seconds), soak_requests, pairs };
+            if !target.is_empty() {
+                return bench_remote(&target, queries, &cfg, json);
+            }
             bench_serve(index, queries, embed_workers, &cfg, json)
+        }
+        BenchCmd::Episodes { redis, index, map, export, episodes, steps, seed, json } => {
+            let cfg = crate::bench::episodes::EpisodesBenchConfig { index, map, export, redis, episodes, steps, seed };
+            crate::server::tune_process();
+            let rep = crate::bench::episodes::run(&cfg)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&rep)?);
+                return Ok(());
+            }
+            println!("{} episodes x {} steps on a map of {} states (round-robin; every step a real localization-and-plan step)", cfg.episodes, cfg.steps, rep.map_states);
+            println!("{:>7} {:>6} {:>8} {:>8} {:>8} {:>10} {:>10} {:>11} {:>12}", "store", "steps", "p50 ms", "p90 ms", "p99 ms", "store p50", "store p99", "RSS MiB/ep", "stored bytes");
+            for r in &rep.rows {
+                println!(
+                    "{:>7} {:>6} {:>8.3} {:>8.3} {:>8.2} {:>10.3} {:>10.3} {:>11.3} {:>12}",
+                    r.store, r.steps, r.p50_ms, r.p90_ms, r.p99_ms, r.store_p50_ms, r.store_p99_ms, r.rss_mib_per_episode,
+                    r.stored_bytes.map_or("-".into(), |b| b.to_string())
+                );
+            }
+            let ok = if rep.target_ok { "met" } else { "NOT met" };
+            println!(
+                "Redis adds {:.3} ms to the p50 step (store share {:.3} ms) (target <= {} ms): {ok}; same actions in both stores: {}",
+                rep.added_p50_ms, rep.added_store_p50_ms, crate::bench::episodes::TARGET_ADDED_P50_MS, rep.same_actions
+            );
+            println!("load average (1 min): {:.2}", rep.loadavg);
+            Ok(())
         }
         BenchCmd::Index(a) => index::run(a),
         BenchCmd::Plan(a) => plan::run(a),
@@ -117,6 +175,45 @@ pub fn run(c: BenchCmd) -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+/// `vloc bench serve --target ...`: the load levels against running servers, side by side.
+fn bench_remote(targets: &[String], queries: std::path::PathBuf, load: &crate::bench::serve::LoadConfig, json: bool) -> anyhow::Result<()> {
+    let mut parsed = Vec::new();
+    for t in targets {
+        let (name, addr) = match t.split_once('=') {
+            Some((n, a)) => (n.to_string(), a),
+            None => (t.clone(), t.as_str()),
+        };
+        let addr: std::net::SocketAddr = addr.parse().map_err(|_| crate::cli::BadInput(format!("--target {t}: expected NAME=HOST:PORT or HOST:PORT (an IP address and a port)")))?;
+        parsed.push((name, addr));
+    }
+    let set = crate::dataset::PosedImageSet::load(&queries)?;
+    let images: Vec<Vec<u8>> = set
+        .entries
+        .iter()
+        .take(32)
+        .map(|e| std::fs::read(set.image_path(e)).map_err(|err| anyhow::anyhow!("{}: {err}", set.image_path(e).display())))
+        .collect::<Result<_, _>>()?;
+    let rt = crate::server::runtime()?;
+    let load0 = crate::util::loadavg()[0];
+    let rep = rt.block_on(crate::bench::serve::run_remote(&parsed, images, load))?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&rep)?);
+        return Ok(());
+    }
+    println!("{:>10} {:>7} {:>8} {:>6} {:>8} {:>8} {:>8} | {:>6} {:>7} {:>6} {:>6}", "target", "clients", "requests", "errors", "p50 ms", "p99 ms", "req/s", "decode", "forward", "search", "batch");
+    for (name, rows) in &rep {
+        for r in rows {
+            let s = &r.stages;
+            println!(
+                "{:>10} {:>7} {:>8} {:>6} {:>8.1} {:>8.1} {:>8.2} | {:>6.2} {:>7.1} {:>6.2} {:>5.2}",
+                name, r.clients, r.requests, r.errors, r.p50_ms, r.p99_ms, r.throughput_rps, s.decode, s.forward, s.search, s.batch_size
+            );
+        }
+    }
+    println!("(stage columns: the serving replica's own medians in ms; load average (1 min) {load0:.2} at the start, {:.2} at the end)", crate::util::loadavg()[0]);
+    Ok(())
 }
 
 fn bench_serve(index: std::path::PathBuf, queries: std::path::PathBuf, embed_workers: usize, load: &crate::bench::serve::LoadConfig, json: bool) -> anyhow::Result<()> {

@@ -1,0 +1,405 @@
+//! Where open episodes live between their steps: [`EpisodeStore`], with the in-process store
+//! (the default: one replica, nothing outside it) and the Redis store (`--episodes
+//! redis://HOST:PORT`), which replicas share so that any of them serves any step.
+//!
+//! The Redis store keeps each episode as one hash, `vloc:ep:{id}` = {`v`: version, `r`: the
+//! episode's whole state as JSON, see [`EpisodeRecord`]}, expiring after the idle time, and the
+//! live episodes in one sorted set, `vloc:live` (member id, score the expiry time in ms by
+//! Redis's clock). Concurrent steps of one episode are serialised by optimistic versioning: a
+//! step reads the state and its version, computes, and writes back with a Lua compare-and-set
+//! that succeeds only if the version is still the one read; a step that lost the race is run
+//! again on the newer state (a few times, then 409). No lock is held while a step computes, so
+//! a replica killed mid-step leaves nothing to expire: its step simply never happened. The cap
+//! on live episodes is checked and the episode created in one Lua script, so it holds across
+//! replicas.
+
+use super::episodes::{Episode, EpisodeRecord, EpisodeSpec, StepOut};
+use super::ApiError;
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("no episode '{id}' (finished, deleted or expired)")]
+    NotFound { id: String },
+    #[error("{max} episodes are open (the maximum): delete one or wait for idle ones to expire")]
+    Full { max: usize },
+    #[error("episode '{id}': {attempts} concurrent steps won the race against this one: retry it")]
+    Conflict { id: String, attempts: usize },
+    #[error("the episode store {url} cannot be reached: {message}")]
+    Unreachable { url: String, message: String },
+    #[error("episode '{id}': its stored state does not read back: {message}")]
+    Corrupt { id: String, message: String },
+    #[error("--episodes {url}: {message}")]
+    BadUrl { url: String, message: String },
+}
+
+/// Time a step spent in the store, in milliseconds: reading (and rebuilding) the episode, and
+/// writing it back.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct StoreTime {
+    pub load_ms: f64,
+    pub save_ms: f64,
+}
+
+/// What a step did to its episode.
+pub enum Stepped {
+    /// It took one more action: the new state is kept.
+    Advanced(StepOut),
+    /// It answered from the history (a retried step): nothing to write.
+    Replayed(StepOut),
+}
+
+/// Builds an episode from a stored record (the server's graph and localizer attached).
+pub type Rebuild<'a> = dyn Fn(EpisodeRecord) -> Result<Episode, ApiError> + 'a;
+/// One step on an episode.
+pub type StepFn<'a> = dyn FnMut(&mut Episode) -> Result<Stepped, ApiError> + 'a;
+
+/// Open episodes, their cap and their idle expiry.
+pub trait EpisodeStore: Send + Sync {
+    /// `memory` or `redis` (reported in `/readyz`).
+    fn kind(&self) -> &'static str;
+    /// Add an episode (429 beyond the cap); returns its id.
+    fn insert(&self, ep: Episode) -> Result<String, StoreError>;
+    /// Run `step` on the episode, serialised with every other step of it (across replicas for
+    /// a shared store), and keep the result.
+    fn update(&self, id: &str, rebuild: &Rebuild<'_>, step: &mut StepFn<'_>) -> Result<(StepOut, StoreTime), ApiError>;
+    /// The episode's creation parameters and history.
+    fn read(&self, id: &str) -> Result<(EpisodeSpec, Vec<StepOut>), StoreError>;
+    fn remove(&self, id: &str) -> Result<(), StoreError>;
+    /// Live episodes (after dropping expired ones).
+    fn live(&self) -> Result<usize, StoreError>;
+    /// Drop expired episodes; returns how many went.
+    fn sweep(&self) -> Result<usize, StoreError>;
+    /// Bytes the store itself reports for one episode (Redis's `MEMORY USAGE`), if it can.
+    fn stored_bytes(&self, _id: &str) -> Result<Option<u64>, StoreError> {
+        Ok(None)
+    }
+}
+
+/// The store `--episodes` names: `memory` (or nothing) or `redis://HOST:PORT[/DB]`.
+pub fn open(spec: Option<&str>, max: usize, idle: Duration) -> Result<Arc<dyn EpisodeStore>, StoreError> {
+    match spec {
+        None | Some("memory") => Ok(Arc::new(MemoryStore::new(max, idle))),
+        Some(url) if url.starts_with("redis://") || url.starts_with("redis+unix://") || url.starts_with("unix://") => {
+            Ok(Arc::new(RedisStore::connect(url, max, idle)?))
+        }
+        Some(other) => Err(StoreError::BadUrl { url: other.into(), message: "expected `memory` or a redis://HOST:PORT URL".into() }),
+    }
+}
+
+// ---------------------------------------------------------------------------------- memory
+
+struct Slot {
+    ep: Episode,
+    last_used: Instant,
+}
+
+/// Episodes in this process's memory, the live agents themselves (nothing is serialised).
+pub struct MemoryStore {
+    max: usize,
+    idle: Duration,
+    next: AtomicU64,
+    salt: u64,
+    map: Mutex<HashMap<String, Arc<Mutex<Slot>>>>,
+}
+
+impl MemoryStore {
+    pub fn new(max: usize, idle: Duration) -> Self {
+        let salt = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0);
+        Self { max, idle, next: AtomicU64::new(1), salt, map: Mutex::new(HashMap::new()) }
+    }
+
+    fn get(&self, id: &str) -> Result<Arc<Mutex<Slot>>, StoreError> {
+        self.sweep_now();
+        self.map.lock().expect("episode map").get(id).cloned().ok_or_else(|| StoreError::NotFound { id: id.into() })
+    }
+
+    fn sweep_now(&self) -> usize {
+        let mut m = self.map.lock().expect("episode map");
+        let before = m.len();
+        let idle = self.idle;
+        // An episode whose lock is held is being stepped: not idle.
+        m.retain(|_, e| e.try_lock().map(|e| e.last_used.elapsed() < idle).unwrap_or(true));
+        metrics::gauge!("vloc_episodes_open").set(m.len() as f64);
+        before - m.len()
+    }
+}
+
+impl EpisodeStore for MemoryStore {
+    fn kind(&self) -> &'static str {
+        "memory"
+    }
+
+    fn insert(&self, ep: Episode) -> Result<String, StoreError> {
+        self.sweep_now();
+        let mut m = self.map.lock().expect("episode map");
+        if m.len() >= self.max {
+            return Err(StoreError::Full { max: self.max });
+        }
+        let n = self.next.fetch_add(1, Ordering::Relaxed);
+        let id = format!("ep-{n}-{:08x}", (self.salt ^ n.wrapping_mul(0x9E37_79B9_7F4A_7C15)) as u32);
+        m.insert(id.clone(), Arc::new(Mutex::new(Slot { ep, last_used: Instant::now() })));
+        metrics::gauge!("vloc_episodes_open").set(m.len() as f64);
+        Ok(id)
+    }
+
+    fn update(&self, id: &str, _rebuild: &Rebuild<'_>, step: &mut StepFn<'_>) -> Result<(StepOut, StoreTime), ApiError> {
+        let t = Instant::now();
+        let slot = self.get(id)?;
+        let mut slot = slot.lock().map_err(|_| ApiError::Internal("episode state poisoned by an earlier failure".into()))?;
+        slot.last_used = Instant::now();
+        let load_ms = t.elapsed().as_secs_f64() * 1e3;
+        let out = match step(&mut slot.ep)? {
+            Stepped::Advanced(o) | Stepped::Replayed(o) => o,
+        };
+        Ok((out, StoreTime { load_ms, save_ms: 0.0 }))
+    }
+
+    fn read(&self, id: &str) -> Result<(EpisodeSpec, Vec<StepOut>), StoreError> {
+        let slot = self.get(id)?;
+        let slot = slot.lock().map_err(|_| StoreError::Corrupt { id: id.into(), message: "poisoned by an earlier failure".into() })?;
+        Ok((slot.ep.spec.clone(), slot.ep.history.clone()))
+    }
+
+    fn remove(&self, id: &str) -> Result<(), StoreError> {
+        let mut m = self.map.lock().expect("episode map");
+        let r = m.remove(id).map(|_| ()).ok_or_else(|| StoreError::NotFound { id: id.into() });
+        metrics::gauge!("vloc_episodes_open").set(m.len() as f64);
+        r
+    }
+
+    fn live(&self) -> Result<usize, StoreError> {
+        self.sweep_now();
+        Ok(self.map.lock().expect("episode map").len())
+    }
+
+    fn sweep(&self) -> Result<usize, StoreError> {
+        Ok(self.sweep_now())
+    }
+}
+
+// ----------------------------------------------------------------------------------- redis
+
+const LIVE_KEY: &str = "vloc:live";
+
+fn episode_key(id: &str) -> String {
+    format!("vloc:ep:{id}")
+}
+
+/// Redis's own clock in ms (one clock for every replica).
+const NOW_MS: &str = "local t = redis.call('TIME') local now = tonumber(t[1]) * 1000 + math.floor(tonumber(t[2]) / 1000) ";
+
+/// KEYS: live set, episode. ARGV: cap, idle ms, record, id. 1 created, 0 full, -1 id taken.
+const CREATE: &str = "redis.call('ZREMRANGEBYSCORE', KEYS[1], '-inf', now) \
+    if redis.call('ZCARD', KEYS[1]) >= tonumber(ARGV[1]) then return 0 end \
+    if redis.call('EXISTS', KEYS[2]) == 1 then return -1 end \
+    redis.call('HSET', KEYS[2], 'v', 1, 'r', ARGV[3]) \
+    redis.call('PEXPIRE', KEYS[2], ARGV[2]) \
+    redis.call('ZADD', KEYS[1], now + tonumber(ARGV[2]), ARGV[4]) \
+    return 1";
+
+/// KEYS: episode, live set. ARGV: version read, record, idle ms, id. 1 written, 0 the version
+/// moved on (another step won), -1 the episode is gone.
+const SAVE: &str = "local v = redis.call('HGET', KEYS[1], 'v') \
+    if not v then return -1 end \
+    if v ~= ARGV[1] then return 0 end \
+    redis.call('HSET', KEYS[1], 'v', tonumber(v) + 1, 'r', ARGV[2]) \
+    redis.call('PEXPIRE', KEYS[1], ARGV[3]) \
+    redis.call('ZADD', KEYS[2], now + tonumber(ARGV[3]), ARGV[4]) \
+    return 1";
+
+/// KEYS: episode, live set. ARGV: id. Keys deleted (0: there was none).
+const REMOVE: &str = "local n = redis.call('DEL', KEYS[1]) redis.call('ZREM', KEYS[2], ARGV[1]) return n";
+
+/// KEYS: live set. {expired entries dropped, live entries}.
+const SWEEP: &str = "local gone = redis.call('ZREMRANGEBYSCORE', KEYS[1], '-inf', now) return {gone, redis.call('ZCARD', KEYS[1])}";
+
+/// How many times a step that lost the compare-and-set is run again on the newer state.
+const CAS_ATTEMPTS: usize = 5;
+
+/// Episodes in Redis, shared by every replica pointed at the same server.
+pub struct RedisStore {
+    client: redis::Client,
+    /// The URL without a password, for messages.
+    shown: String,
+    max: usize,
+    idle: Duration,
+    /// Idle connections (each step takes one, so steps on different episodes do not queue on
+    /// one socket).
+    pool: Mutex<Vec<redis::Connection>>,
+}
+
+impl RedisStore {
+    /// Connect and check the server answers (a wrong URL fails at start-up, not at the first
+    /// episode).
+    pub fn connect(url: &str, max: usize, idle: Duration) -> Result<Self, StoreError> {
+        let shown = match url.split_once('@') {
+            Some((_, host)) => format!("redis://…@{host}"),
+            None => url.to_string(),
+        };
+        let client = redis::Client::open(url).map_err(|e| StoreError::BadUrl { url: shown.clone(), message: e.to_string() })?;
+        let s = RedisStore { client, shown, max, idle: idle.max(Duration::from_millis(1)), pool: Mutex::new(Vec::new()) };
+        s.with_conn(|c| redis::cmd("PING").query::<String>(c))?;
+        Ok(s)
+    }
+
+    fn unreachable(&self, e: impl std::fmt::Display) -> StoreError {
+        StoreError::Unreachable { url: self.shown.clone(), message: e.to_string() }
+    }
+
+    fn fresh(&self) -> Result<redis::Connection, StoreError> {
+        let c = self.client.get_connection_with_timeout(Duration::from_secs(2)).map_err(|e| self.unreachable(e))?;
+        // A Redis that stops answering must not hang a step for ever.
+        c.set_read_timeout(Some(Duration::from_secs(5))).map_err(|e| self.unreachable(e))?;
+        c.set_write_timeout(Some(Duration::from_secs(5))).map_err(|e| self.unreachable(e))?;
+        Ok(c)
+    }
+
+    /// Run `f` on a pooled connection. A pooled connection found broken (Redis restarted since)
+    /// is replaced once; only commands safe to send twice go through here, or ones whose
+    /// second run is decided by the version (the compare-and-set).
+    fn with_conn<T>(&self, mut f: impl FnMut(&mut redis::Connection) -> redis::RedisResult<T>) -> Result<T, StoreError> {
+        let pooled = self.pool.lock().expect("redis pool").pop();
+        let was_pooled = pooled.is_some();
+        let mut c = match pooled {
+            Some(c) => c,
+            None => self.fresh()?,
+        };
+        let r = match f(&mut c) {
+            Err(e) if was_pooled && (e.is_io_error() || e.is_connection_dropped() || e.is_connection_refusal()) => {
+                c = self.fresh()?;
+                f(&mut c)
+            }
+            r => r,
+        };
+        match r {
+            Ok(v) => {
+                self.pool.lock().expect("redis pool").push(c);
+                Ok(v)
+            }
+            Err(e) if e.is_io_error() || e.is_connection_dropped() || e.is_connection_refusal() || e.is_timeout() => Err(self.unreachable(e)),
+            Err(e) => {
+                // A reply error (a script error, a wrong type): the connection itself is fine.
+                self.pool.lock().expect("redis pool").push(c);
+                Err(self.unreachable(e))
+            }
+        }
+    }
+
+    fn script<T: redis::FromRedisValue>(&self, body: &str, keys: &[&str], args: &[&[u8]]) -> Result<T, StoreError> {
+        let text = format!("{NOW_MS}{body}");
+        self.with_conn(|c| {
+            let mut cmd = redis::cmd("EVAL");
+            cmd.arg(&text).arg(keys.len());
+            for k in keys {
+                cmd.arg(*k);
+            }
+            for a in args {
+                cmd.arg(*a);
+            }
+            cmd.query::<T>(c)
+        })
+    }
+
+    fn idle_ms(&self) -> String {
+        self.idle.as_millis().max(1).to_string()
+    }
+
+    /// (version, record) of an episode.
+    fn load(&self, id: &str) -> Result<(String, EpisodeRecord), StoreError> {
+        let key = episode_key(id);
+        let (v, r): (Option<String>, Option<Vec<u8>>) = self.with_conn(|c| redis::cmd("HMGET").arg(&key).arg("v").arg("r").query(c))?;
+        let (Some(v), Some(r)) = (v, r) else { return Err(StoreError::NotFound { id: id.into() }) };
+        let rec = serde_json::from_slice(&r).map_err(|e| StoreError::Corrupt { id: id.into(), message: e.to_string() })?;
+        Ok((v, rec))
+    }
+
+}
+
+impl EpisodeStore for RedisStore {
+    fn kind(&self) -> &'static str {
+        "redis"
+    }
+
+    fn insert(&self, ep: Episode) -> Result<String, StoreError> {
+        let rec = serde_json::to_vec(&ep.record()).map_err(|e| StoreError::Corrupt { id: "(new)".into(), message: e.to_string() })?;
+        let (cap, idle) = (self.max.to_string(), self.idle_ms());
+        // Random ids: replicas create episodes independently and must never pick the same one.
+        for _ in 0..4 {
+            let id = format!("ep-{:016x}", rand::random::<u64>());
+            let key = episode_key(&id);
+            let r: i64 = self.script(CREATE, &[LIVE_KEY, &key], &[cap.as_bytes(), idle.as_bytes(), &rec, id.as_bytes()])?;
+            match r {
+                1 => {
+                    metrics::gauge!("vloc_episodes_open").increment(1.0);
+                    return Ok(id);
+                }
+                0 => return Err(StoreError::Full { max: self.max }),
+                _ => continue,
+            }
+        }
+        Err(self.unreachable("four random episode ids in a row were taken (a broken random source?)"))
+    }
+
+    fn update(&self, id: &str, rebuild: &Rebuild<'_>, step: &mut StepFn<'_>) -> Result<(StepOut, StoreTime), ApiError> {
+        let key = episode_key(id);
+        let idle = self.idle_ms();
+        let mut time = StoreTime::default();
+        for _ in 0..CAS_ATTEMPTS {
+            let t = Instant::now();
+            let (version, rec) = self.load(id)?;
+            let mut ep = rebuild(rec)?;
+            time.load_ms += t.elapsed().as_secs_f64() * 1e3;
+            let out = match step(&mut ep)? {
+                Stepped::Replayed(o) => return Ok((o, time)),
+                Stepped::Advanced(o) => o,
+            };
+            let t = Instant::now();
+            let bytes = serde_json::to_vec(&ep.record()).map_err(|e| ApiError::Internal(format!("episode '{id}': cannot serialise its state: {e}")))?;
+            let r: i64 = self.script(SAVE, &[&key, LIVE_KEY], &[version.as_bytes(), &bytes, idle.as_bytes(), id.as_bytes()])?;
+            time.save_ms += t.elapsed().as_secs_f64() * 1e3;
+            match r {
+                1 => return Ok((out, time)),
+                -1 => return Err(StoreError::NotFound { id: id.into() }.into()),
+                // Another step of this episode was written since we read it: run this one again
+                // on the newer state (with a step number, the retry finds itself in the history).
+                _ => metrics::counter!("vloc_episode_step_conflicts_total").increment(1),
+            }
+        }
+        Err(StoreError::Conflict { id: id.into(), attempts: CAS_ATTEMPTS }.into())
+    }
+
+    fn read(&self, id: &str) -> Result<(EpisodeSpec, Vec<StepOut>), StoreError> {
+        let (_, rec) = self.load(id)?;
+        Ok((rec.spec, rec.history))
+    }
+
+    fn remove(&self, id: &str) -> Result<(), StoreError> {
+        let key = episode_key(id);
+        let n: i64 = self.script(REMOVE, &[&key, LIVE_KEY], &[id.as_bytes()])?;
+        if n == 0 {
+            return Err(StoreError::NotFound { id: id.into() });
+        }
+        Ok(())
+    }
+
+    fn live(&self) -> Result<usize, StoreError> {
+        let (_, live): (i64, i64) = self.script(SWEEP, &[LIVE_KEY], &[])?;
+        metrics::gauge!("vloc_episodes_open").set(live as f64);
+        Ok(live as usize)
+    }
+
+    fn sweep(&self) -> Result<usize, StoreError> {
+        let (gone, live): (i64, i64) = self.script(SWEEP, &[LIVE_KEY], &[])?;
+        metrics::gauge!("vloc_episodes_open").set(live as f64);
+        Ok(gone as usize)
+    }
+
+    fn stored_bytes(&self, id: &str) -> Result<Option<u64>, StoreError> {
+        let key = episode_key(id);
+        self.with_conn(|c| redis::cmd("MEMORY").arg("USAGE").arg(&key).arg("SAMPLES").arg(0).query(c))
+    }
+}

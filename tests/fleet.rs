@@ -1,0 +1,359 @@
+//! Replicas of `vloc serve` behind HAProxy, episodes in Redis, all on loopback: the
+//! repository's `deploy/haproxy.cfg` in front of two replicas sharing one `redis-server`; steps
+//! of 20 episodes alternate replicas, one replica is killed with SIGKILL mid-run and restarted,
+//! then the other is stopped with SIGTERM (the first half of a rolling restart); every episode must take
+//! the actions it takes in a single process, no episode may be lost, and no request may fail
+//! beyond those in flight at the kill.
+//!
+//! The world is the server tests' small static map and synthetic views, indexed on disk once;
+//! the environment is the graph's own transition table.
+
+use crate::fixtures::{binary, repo};
+use crate::server::{png, step_env, view, world};
+use std::net::TcpListener;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+use vloc::geometry::Action;
+
+/// A child process killed (SIGKILL) when dropped.
+struct Proc {
+    child: Child,
+    name: String,
+}
+
+impl Proc {
+    fn pid(&self) -> i32 {
+        self.child.id() as i32
+    }
+    fn signal(&self, sig: i32) {
+        // SAFETY: kill(2) on our own child's pid.
+        unsafe {
+            libc::kill(self.pid(), sig);
+        }
+    }
+    /// Wait for the exit (at most `limit`); the exit code (`None`: killed by a signal).
+    fn wait(&mut self, limit: Duration) -> Option<i32> {
+        let t = Instant::now();
+        loop {
+            if let Some(s) = self.child.try_wait().unwrap() {
+                return s.code();
+            }
+            assert!(t.elapsed() < limit, "{} did not exit within {limit:?}", self.name);
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+fn spawn(name: &str, cmd: &mut Command, log: &Path) -> Proc {
+    let out = std::fs::File::create(log).unwrap();
+    let err = out.try_clone().unwrap();
+    let child = cmd.stdin(Stdio::null()).stdout(out).stderr(err).spawn().unwrap_or_else(|e| panic!("cannot start {name}: {e}"));
+    Proc { child, name: name.into() }
+}
+
+/// The world's index on disk (`vloc serve` opens a directory), built once.
+fn index_dir() -> PathBuf {
+    static DIR: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    DIR.get_or_init(|| {
+        let w = world();
+        let out = Path::new(env!("CARGO_TARGET_TMPDIR")).join("fleet-index");
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_vloc"))
+            .args(["index", "build", "--images", w.dir.to_str().unwrap(), "--out", out.to_str().unwrap(), "--force", "--no-hnsw"])
+            .current_dir(repo())
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "index build: {}", String::from_utf8_lossy(&o.stderr));
+        out
+    })
+    .clone()
+}
+
+fn replica(port: u16, episodes: &str, log: &Path) -> Proc {
+    let w = world();
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_vloc"));
+    cmd.current_dir(repo()).args([
+        "serve",
+        "--index",
+        index_dir().to_str().unwrap(),
+        "--map",
+        w.dir.join("map.yaml").to_str().unwrap(),
+        "--addr",
+        &format!("127.0.0.1:{port}"),
+        // The synthetic views alias under an ImageNet CNN: Rosano's top-1 is exact on them.
+        "--estimator",
+        "top1",
+        "--k",
+        "5",
+        "--episodes",
+        episodes,
+        "--drain-s",
+        "1.5",
+        // One extraction worker: a lone client's images are embedded one at a time, as in the
+        // single-process run.
+        "--embed-workers",
+        "1",
+    ]);
+    spawn(&format!("replica :{port}"), &mut cmd, log)
+}
+
+fn client() -> reqwest::blocking::Client {
+    reqwest::blocking::Client::builder().timeout(Duration::from_secs(30)).build().unwrap()
+}
+
+fn wait_ready(c: &reqwest::blocking::Client, base: &str, what: &str, limit: Duration) {
+    let t = Instant::now();
+    loop {
+        if let Ok(r) = c.get(format!("{base}/readyz")).send() {
+            if r.status() == 200 {
+                return;
+            }
+        }
+        assert!(t.elapsed() < limit, "{what} at {base} not ready within {limit:?}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// The 20 episodes: (start state, goal state), spread over the map.
+fn episodes() -> Vec<(u32, u32)> {
+    let n = world().graph.state_count() as u32;
+    (0..20u32).map(|i| ((i * 7) % n, (i * 13 + 5) % n)).filter(|(a, b)| a != b).collect()
+}
+
+const MAX_STEPS: usize = 24;
+
+/// What one request saw: the answer, 5xx answers and transport errors before it, the instance.
+struct Sent {
+    body: serde_json::Value,
+    failures: usize,
+    instance: String,
+}
+
+/// POST a step; transport errors and 5xx are retried (the same `seq`: the server answers a
+/// step already taken from the history), up to 10 s.
+fn post_step(c: &reqwest::blocking::Client, base: &str, id: &str, seq: usize, ok: bool, img: &[u8]) -> Sent {
+    let t = Instant::now();
+    let mut failures = 0;
+    loop {
+        let url = format!("{base}/episodes/{id}/step?seq={seq}&last_action_ok={ok}");
+        match c.post(&url).header("content-type", "image/png").body(img.to_vec()).send() {
+            Ok(r) if r.status().is_success() => {
+                let instance = r.headers().get("x-vloc-instance").and_then(|v| v.to_str().ok()).unwrap_or("").to_string();
+                return Sent { body: r.json().unwrap(), failures, instance };
+            }
+            Ok(r) if r.status().is_server_error() => failures += 1,
+            Ok(r) => panic!("step {seq} of {id}: HTTP {} {}", r.status(), r.text().unwrap_or_default()),
+            Err(_) => failures += 1,
+        }
+        assert!(t.elapsed() < Duration::from_secs(10), "step {seq} of {id}: no answer within 10 s ({failures} failures)");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+fn create(c: &reqwest::blocking::Client, base: &str, goal: u32) -> String {
+    let r = c.post(format!("{base}/episodes")).json(&serde_json::json!({"goal": {"state": goal}})).send().unwrap();
+    assert_eq!(r.status(), 201, "create: {}", r.text().unwrap_or_default());
+    r.json::<serde_json::Value>().unwrap()["id"].as_str().unwrap().to_string()
+}
+
+/// Drive every episode to its end in a single process: each episode's actions.
+fn reference(base: &str) -> Vec<Vec<String>> {
+    let c = client();
+    let g = &world().graph;
+    let mut all = Vec::new();
+    for (start, goal) in episodes() {
+        let id = create(&c, base, goal);
+        let (mut at, mut ok) = (start, true);
+        let mut actions = Vec::new();
+        for seq in 0..MAX_STEPS {
+            let s = post_step(&c, base, &id, seq, ok, &png(&view(at as u64)));
+            assert_eq!(s.failures, 0, "the single process failed a request");
+            let a: Action = s.body["action"].as_str().unwrap().parse().unwrap();
+            actions.push(a.as_str().to_string());
+            (at, ok) = step_env(g, at, a);
+            if s.body["arrived"] == true && at == goal {
+                break;
+            }
+        }
+        all.push(actions);
+    }
+    all
+}
+
+/// An instance's name as the response header gives it.
+fn instance_of(c: &reqwest::blocking::Client, base: &str) -> String {
+    let r = c.get(format!("{base}/healthz")).send().unwrap();
+    r.headers().get("x-vloc-instance").unwrap().to_str().unwrap().to_string()
+}
+
+#[test]
+fn replicas_behind_haproxy_survive_a_kill_and_a_graceful_stop_with_the_actions_of_one_process() {
+    if !crate::server::weights_present() {
+        return;
+    }
+    let (Some(redis_bin), Some(haproxy_bin)) = (binary("redis-server"), binary("haproxy")) else { return };
+    let t0 = Instant::now();
+    let tmp = tempfile::tempdir().unwrap();
+    let logs = tmp.path();
+    let c = client();
+
+    // The single-process run.
+    let solo_port = free_port();
+    let want = {
+        let _solo = replica(solo_port, "memory", &logs.join("solo.log"));
+        let base = format!("http://127.0.0.1:{solo_port}");
+        wait_ready(&c, &base, "the single replica", Duration::from_secs(60));
+        reference(&base)
+    };
+
+    // Redis (no persistence: the replicas' shared memory), two replicas, the balancer.
+    let redis_port = free_port();
+    let _redis = spawn(
+        "redis-server",
+        Command::new(&redis_bin).args(["--port", &redis_port.to_string(), "--bind", "127.0.0.1", "--save", "", "--appendonly", "no"]),
+        &logs.join("redis.log"),
+    );
+    let redis_url = format!("redis://127.0.0.1:{redis_port}");
+    let t = Instant::now();
+    while std::net::TcpStream::connect(("127.0.0.1", redis_port)).is_err() {
+        assert!(t.elapsed() < Duration::from_secs(10), "redis-server did not listen");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let ports = [free_port(), free_port()];
+    let mut replicas: Vec<Proc> = ports.iter().enumerate().map(|(i, &p)| replica(p, &redis_url, &logs.join(format!("replica{i}.log")))).collect();
+    for &p in &ports {
+        wait_ready(&c, &format!("http://127.0.0.1:{p}"), "a replica", Duration::from_secs(60));
+    }
+    let lb_port = free_port();
+    let _haproxy = spawn(
+        "haproxy",
+        Command::new(&haproxy_bin)
+            .args(["-db", "-f", repo().join("deploy/haproxy.cfg").to_str().unwrap()])
+            .env("VLOC_LISTEN", format!("127.0.0.1:{lb_port}"))
+            .env("VLOC_REPLICA_1", format!("127.0.0.1:{}", ports[0]))
+            .env("VLOC_REPLICA_2", format!("127.0.0.1:{}", ports[1])),
+        &logs.join("haproxy.log"),
+    );
+    let lb = format!("http://127.0.0.1:{lb_port}");
+    wait_ready(&c, &lb, "the balancer", Duration::from_secs(20));
+    let names: Vec<String> = ports.iter().map(|p| instance_of(&c, &format!("http://127.0.0.1:{p}"))).collect();
+
+    // Round-robin over the episodes, one step each per round, all through the balancer.
+    let g = &world().graph;
+    let eps = episodes();
+    let ids: Vec<String> = eps.iter().map(|&(_, goal)| create(&c, &lb, goal)).collect();
+    let mut at: Vec<(u32, bool)> = eps.iter().map(|&(s, _)| (s, true)).collect();
+    let mut got: Vec<Vec<String>> = vec![Vec::new(); eps.len()];
+    let mut served: Vec<Vec<String>> = vec![Vec::new(); eps.len()];
+    let total: usize = want.iter().map(Vec::len).sum();
+    let (kill_at, restart_at, term_at) = (total / 4, total / 2, 3 * total / 4);
+    let (mut sent, mut failures) = (0usize, 0usize);
+    let mut restarted_name = None;
+    for seq in 0..MAX_STEPS {
+        for e in 0..eps.len() {
+            if seq >= want[e].len() {
+                continue;
+            }
+            if sent == kill_at {
+                // SIGKILL a few milliseconds into the next request (often in flight on that
+                // replica): what it held is lost, the balancer retries it on the other one.
+                let pid = replicas[0].pid();
+                std::thread::spawn(move || {
+                    std::thread::sleep(Duration::from_millis(8));
+                    // SAFETY: kill(2) on our own child's pid (reaped by the main thread later).
+                    unsafe {
+                        libc::kill(pid, libc::SIGKILL);
+                    }
+                });
+            }
+            if sent == restart_at {
+                assert_eq!(replicas[0].wait(Duration::from_secs(5)), None, "the replica died of the SIGKILL");
+                replicas[0] = replica(ports[0], &redis_url, &logs.join("replica0-again.log"));
+                let base = format!("http://127.0.0.1:{}", ports[0]);
+                wait_ready(&c, &base, "the restarted replica", Duration::from_secs(60));
+                restarted_name = Some(instance_of(&c, &base));
+                // Back in the balancer's rotation after its health checks pass (rise 2 x 500 ms).
+                std::thread::sleep(Duration::from_millis(1500));
+            }
+            if sent == term_at {
+                // SIGTERM: /readyz fails, the balancer stops sending, then the replica exits.
+                replicas[1].signal(libc::SIGTERM);
+            }
+            let (cur, ok) = at[e];
+            let s = post_step(&c, &lb, &ids[e], seq, ok, &png(&view(cur as u64)));
+            failures += s.failures;
+            sent += 1;
+            let a: Action = s.body["action"].as_str().unwrap().parse().unwrap();
+            assert_eq!(s.body["step"], seq, "{}", s.body);
+            got[e].push(a.as_str().to_string());
+            served[e].push(s.instance);
+            at[e] = step_env(g, cur, a);
+        }
+    }
+    assert_eq!(replicas[1].wait(Duration::from_secs(10)), Some(0), "SIGTERM: the replica exits 0 after draining");
+
+    for e in 0..eps.len() {
+        assert_eq!(got[e], want[e], "episode {e} ({}): actions differ from the single process", ids[e]);
+        // No episode lost: the shared store holds every step.
+        let info: serde_json::Value = c.get(format!("{lb}/episodes/{}", ids[e])).send().unwrap().json().unwrap();
+        assert_eq!(info["steps"], want[e].len(), "episode {e}: {info}");
+    }
+    // The single client has one request in flight at the kill: at most that one may fail, and
+    // the balancer's retries should hide even it.
+    assert!(failures <= 1, "{failures} requests failed (5xx or transport) across the kill and the graceful stop");
+    let all: Vec<&String> = served.iter().flatten().collect();
+    for n in &names {
+        assert!(all.iter().any(|s| *s == n), "replica {n} served no step: {:?}", &all[..all.len().min(10)]);
+    }
+    let restarted = restarted_name.expect("the replica was restarted");
+    assert!(!names.contains(&restarted), "a restarted replica is a new instance");
+    assert!(all.iter().any(|s| **s == restarted), "the restarted replica served no step after rejoining");
+    // Steps of one episode went to both replicas (the state is not tied to one).
+    let mixed = served.iter().filter(|s| names.iter().all(|n| s.contains(n))).count();
+    assert!(mixed >= eps.len() / 2, "only {mixed} episodes had steps on both replicas");
+    eprintln!("fleet: {sent} steps, {failures} failed requests, {:.1} s", t0.elapsed().as_secs_f64());
+    assert!(t0.elapsed() < Duration::from_secs(180), "the failover test must run within 3 minutes");
+}
+
+/// SIGTERM on a lone replica: `/readyz` fails at once while requests are still served during
+/// the drain, then the process exits 0.
+#[test]
+fn sigterm_fails_readyz_first_then_drains_and_exits() {
+    if !crate::server::weights_present() {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let mut r = replica(port, "memory", &tmp.path().join("r.log"));
+    let base = format!("http://127.0.0.1:{port}");
+    let c = client();
+    wait_ready(&c, &base, "the replica", Duration::from_secs(60));
+    let id = create(&c, &base, 3);
+    r.signal(libc::SIGTERM);
+    let t = Instant::now();
+    let ready = loop {
+        let v = c.get(format!("{base}/readyz")).send().unwrap();
+        if v.status() == 503 {
+            break v.json::<serde_json::Value>().unwrap();
+        }
+        assert!(t.elapsed() < Duration::from_secs(1), "/readyz still 200 a second after SIGTERM");
+    };
+    assert_eq!(ready["draining"], true, "{ready}");
+    // Still serving meanwhile (the balancer has not noticed yet).
+    let s = post_step(&c, &base, &id, 0, true, &png(&view(0)));
+    assert_eq!(s.failures, 0);
+    assert_eq!(c.get(format!("{base}/healthz")).send().unwrap().status(), 200);
+    assert_eq!(r.wait(Duration::from_secs(10)), Some(0), "exit code after the drain");
+    assert!(t.elapsed() >= Duration::from_millis(1400), "exited before the drain time");
+}
