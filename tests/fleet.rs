@@ -131,7 +131,9 @@ fn episodes() -> Vec<(u32, u32)> {
     (0..20u32).map(|i| ((i * 7) % n, (i * 13 + 5) % n)).filter(|(a, b)| a != b).collect()
 }
 
-const MAX_STEPS: usize = 24;
+/// Steps per episode: every episode takes all of them (an agent at its goal turns in place), so
+/// the kill and the stop fall in the middle of the run.
+const STEPS: usize = 16;
 
 /// What one request saw: the answer, 5xx answers and transport errors before it, the instance.
 struct Sent {
@@ -176,15 +178,12 @@ fn reference(base: &str) -> Vec<Vec<String>> {
         let id = create(&c, base, goal);
         let (mut at, mut ok) = (start, true);
         let mut actions = Vec::new();
-        for seq in 0..MAX_STEPS {
+        for seq in 0..STEPS {
             let s = post_step(&c, base, &id, seq, ok, &png(&view(at as u64)));
             assert_eq!(s.failures, 0, "the single process failed a request");
             let a: Action = s.body["action"].as_str().unwrap().parse().unwrap();
             actions.push(a.as_str().to_string());
             (at, ok) = step_env(g, at, a);
-            if s.body["arrived"] == true && at == goal {
-                break;
-            }
         }
         all.push(actions);
     }
@@ -260,7 +259,7 @@ fn replicas_behind_haproxy_survive_a_kill_and_a_graceful_stop_with_the_actions_o
     let (kill_at, restart_at, term_at) = (total / 4, total / 2, 3 * total / 4);
     let (mut sent, mut failures) = (0usize, 0usize);
     let mut restarted_name = None;
-    for seq in 0..MAX_STEPS {
+    for seq in 0..STEPS {
         for e in 0..eps.len() {
             if seq >= want[e].len() {
                 continue;
@@ -356,4 +355,77 @@ fn sigterm_fails_readyz_first_then_drains_and_exits() {
     assert_eq!(c.get(format!("{base}/healthz")).send().unwrap().status(), 200);
     assert_eq!(r.wait(Duration::from_secs(10)), Some(0), "exit code after the drain");
     assert!(t.elapsed() >= Duration::from_millis(1400), "exited before the drain time");
+}
+
+/// `vloc serve --maps FILE`: two maps in one process, each at `/maps/{name}/...`, the default
+/// one also at the root routes; memory per map in `/maps`, `/readyz` and `/metrics`; a bad
+/// maps file is exit 2 naming the field.
+#[test]
+fn several_maps_in_one_service_each_at_its_own_routes() {
+    if !crate::server::weights_present() {
+        return;
+    }
+    let w = world();
+    let tmp = tempfile::tempdir().unwrap();
+    let file = tmp.path().join("maps.toml");
+    std::fs::write(
+        &file,
+        format!(
+            "default = \"alpha\"\n\n[[map]]\nname = \"alpha\"\nindex = \"{}\"\nmap = \"{}\"\n\n[[map]]\nname = \"beta\"\nindex = \"{}\"\n",
+            index_dir().display(),
+            w.dir.join("map.yaml").display(),
+            index_dir().display()
+        ),
+    )
+    .unwrap();
+    let port = free_port();
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_vloc"));
+    cmd.current_dir(repo()).args(["serve", "--maps", file.to_str().unwrap(), "--addr", &format!("127.0.0.1:{port}"), "--estimator", "top1", "--k", "5", "--embed-workers", "1"]);
+    let _p = spawn("vloc serve --maps", &mut cmd, &tmp.path().join("maps.log"));
+    let base = format!("http://127.0.0.1:{port}");
+    let c = client();
+    wait_ready(&c, &base, "the two-map service", Duration::from_secs(90));
+
+    let maps: serde_json::Value = c.get(format!("{base}/maps")).send().unwrap().json().unwrap();
+    let list = maps["maps"].as_array().unwrap();
+    assert_eq!(list.iter().map(|m| m["name"].as_str().unwrap()).collect::<Vec<_>>(), ["alpha", "beta"], "{maps}");
+    assert_eq!(list[0]["default"], true);
+    assert!(list.iter().all(|m| m["memory_bytes"].as_u64().unwrap() > 0), "every map's memory is measured: {maps}");
+    assert!(list[1]["map"].is_null(), "beta has no static map: {maps}");
+    let ready: serde_json::Value = c.get(format!("{base}/readyz")).send().unwrap().json().unwrap();
+    assert_eq!(ready["ready"], true);
+    assert!(ready["maps"].as_array().unwrap().iter().all(|m| m["memory_bytes"].as_u64().unwrap() > 0), "{ready}");
+    let metrics = c.get(format!("{base}/metrics")).send().unwrap().text().unwrap();
+    assert!(metrics.contains("vloc_map_memory_bytes{map=\"alpha\"}") && metrics.contains("vloc_map_memory_bytes{map=\"beta\"}"), "{metrics}");
+
+    // Localization on either map; planning and episodes only where there is a static map.
+    let img = png(&view(5));
+    for m in ["alpha", "beta"] {
+        let r = c.post(format!("{base}/maps/{m}/localize")).header("content-type", "image/png").body(img.clone()).send().unwrap();
+        assert_eq!(r.status(), 200, "{m}");
+        let v: serde_json::Value = r.json().unwrap();
+        assert_eq!(v["state"].is_null(), m == "beta", "{m}: {v}");
+    }
+    let id = create(&c, &format!("{base}/maps/alpha"), 3);
+    let s = post_step(&c, &format!("{base}/maps/alpha"), &id, 0, true, &png(&view(0)));
+    assert_eq!(s.body["step"], 0);
+    // The root routes are the default map's: the same episode.
+    let info: serde_json::Value = c.get(format!("{base}/episodes/{id}")).send().unwrap().json().unwrap();
+    assert_eq!(info["steps"], 1, "{info}");
+    assert_eq!(c.get(format!("{base}/maps/beta/episodes/{id}")).send().unwrap().status(), 404, "episodes belong to their map");
+    let r = c.post(format!("{base}/maps/beta/episodes")).json(&serde_json::json!({"goal": {"state": 3}})).send().unwrap();
+    assert_eq!(r.status(), 503, "no static map: no episodes");
+    assert_eq!(c.post(format!("{base}/maps/gamma/localize")).header("content-type", "image/png").body(img).send().unwrap().status(), 404);
+
+    // A bad maps file: exit 2, the file and the field named.
+    std::fs::write(&file, format!("[[map]]\nname = \"a\"\nindex = \"{0}\"\n\n[[map]]\nname = \"a\"\nindex = \"{0}\"\n", index_dir().display())).unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_vloc")).current_dir(repo()).args(["serve", "--maps", file.to_str().unwrap(), "--addr", "127.0.0.1:0"]).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("maps.toml") && err.contains("map[1].name") && err.contains("named twice"), "{err}");
+    std::fs::write(&file, "default = \"x\"\n[[map]]\nname = \"a b\"\nindex = \"i\"\n").unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_vloc")).current_dir(repo()).args(["serve", "--maps", file.to_str().unwrap()]).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("map[0].name"), "{err}");
 }

@@ -44,7 +44,8 @@ pub struct StoreRow {
     /// The store's share of a step (read + rebuild + write), p50.
     pub store_p50_ms: f64,
     pub store_p99_ms: f64,
-    /// Process RSS growth per live episode (MiB), after every episode took its steps.
+    /// Process RSS growth per live episode (MiB) at its first step (0 for Redis: the process
+    /// keeps nothing between steps).
     pub rss_mib_per_episode: f64,
     /// Redis's own count for one episode's key (bytes), `None` in memory.
     pub stored_bytes: Option<u64>,
@@ -69,8 +70,18 @@ fn quantile(mut v: Vec<f64>, q: f64) -> f64 {
     crate::util::quantile_sorted(&v, q)
 }
 
-/// One store's run over the seeded episodes.
-fn run_store(cfg: &EpisodesBenchConfig, store: Option<&str>, export: &crate::dataset::export::ExportDir, images: &[String]) -> anyhow::Result<(usize, StoreRow)> {
+/// One store's server state and its episodes.
+struct Side {
+    state: std::sync::Arc<AppState>,
+    /// (episode id, env state, last action moved)
+    open: Vec<(String, usize, bool)>,
+    wall: Vec<f64>,
+    in_store: Vec<f64>,
+    actions: Vec<Vec<String>>,
+    rss_mib_per_episode: f64,
+}
+
+fn side(cfg: &EpisodesBenchConfig, store: Option<&str>, export: &crate::dataset::export::ExportDir, rt: &tokio::runtime::Runtime) -> anyhow::Result<Side> {
     let serve = ServeConfig {
         index: cfg.index.clone(),
         map: Some(cfg.map.clone()),
@@ -79,11 +90,7 @@ fn run_store(cfg: &EpisodesBenchConfig, store: Option<&str>, export: &crate::dat
         ..ServeConfig::default()
     };
     let state = AppState::load(serve)?;
-    let map_states = state.graph.as_ref().map_or(0, |g| g.state_count());
-    let rt = crate::server::runtime()?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed);
-    let rss0 = crate::util::rss_mib();
-    // (episode id, env state)
     let mut open = Vec::new();
     for _ in 0..cfg.episodes {
         let (start, goal) = (rng.random_range(0..export.states.len()), rng.random_range(0..export.states.len()));
@@ -97,61 +104,87 @@ fn run_store(cfg: &EpisodesBenchConfig, store: Option<&str>, export: &crate::dat
         let created = rt.block_on(episodes::create(&state, req)).map_err(|e| anyhow::anyhow!("creating an episode: {e}"))?;
         open.push((created.id, start, true));
     }
-    let mut cache: HashMap<usize, axum::body::Bytes> = HashMap::new();
-    let mut wall = Vec::new();
-    let mut in_store = Vec::new();
-    let mut actions = vec![Vec::new(); open.len()];
-    for step in 0..cfg.steps {
-        for (e, (id, at, moved)) in open.iter_mut().enumerate() {
-            let bytes = match cache.get(at) {
-                Some(b) => b.clone(),
-                None => {
-                    let p = export.root.join("grid").join(&images[*at]);
-                    let b = axum::body::Bytes::from(std::fs::read(&p).map_err(|err| anyhow::anyhow!("{}: {err}", p.display()))?);
-                    cache.insert(*at, b.clone());
-                    b
-                }
-            };
-            let t = Instant::now();
-            let (out, st) = rt.block_on(episodes::step(&state, id, bytes, *moved, Some(step))).map_err(|e| anyhow::anyhow!("step {step} of {id}: {e}"))?;
-            wall.push(t.elapsed().as_secs_f64() * 1e3);
-            in_store.push(st.load_ms + st.save_ms);
-            let action: crate::geometry::Action = out.action.parse().map_err(|_| anyhow::anyhow!("the server answered action {:?}", out.action))?;
-            match export.next(*at, action) {
-                Some(n) => (*at, *moved) = (n, true),
-                None => *moved = false,
-            }
-            actions[e].push(out.action);
-        }
-    }
-    let rss_mib_per_episode = (crate::util::rss_mib() - rss0) / open.len().max(1) as f64;
-    let stored_bytes = match open.first() {
-        Some((id, _, _)) => state.episodes.stored_bytes(id)?,
-        None => None,
-    };
-    for (id, _, _) in &open {
-        rt.block_on(episodes::remove(&state, id)).map_err(|e| anyhow::anyhow!("deleting {id}: {e}"))?;
-    }
-    let row = StoreRow {
-        store: state.episodes.kind().into(),
-        steps: wall.len(),
-        p50_ms: quantile(wall.clone(), 0.5),
-        p90_ms: quantile(wall.clone(), 0.9),
-        p99_ms: quantile(wall, 0.99),
-        store_p50_ms: quantile(in_store.clone(), 0.5),
-        store_p99_ms: quantile(in_store, 0.99),
-        rss_mib_per_episode,
-        stored_bytes,
-        actions,
-    };
-    Ok((map_states, row))
+    let n = open.len();
+    Ok(Side { state, open, wall: Vec::new(), in_store: Vec::new(), actions: vec![Vec::new(); n], rss_mib_per_episode: 0.0 })
 }
 
+/// One step of episode `e` of a side.
+fn step_one(side: &mut Side, e: usize, seq: usize, export: &crate::dataset::export::ExportDir, images: &[String], cache: &mut HashMap<usize, axum::body::Bytes>, rt: &tokio::runtime::Runtime) -> anyhow::Result<()> {
+    let (id, at, moved) = side.open[e].clone();
+    let bytes = match cache.get(&at) {
+        Some(b) => b.clone(),
+        None => {
+            let p = export.root.join("grid").join(&images[at]);
+            let b = axum::body::Bytes::from(std::fs::read(&p).map_err(|err| anyhow::anyhow!("{}: {err}", p.display()))?);
+            cache.insert(at, b.clone());
+            b
+        }
+    };
+    let t = Instant::now();
+    let (out, st) = rt.block_on(episodes::step(&side.state, &id, bytes, moved, Some(seq))).map_err(|err| anyhow::anyhow!("step {seq} of {id}: {err}"))?;
+    side.wall.push(t.elapsed().as_secs_f64() * 1e3);
+    side.in_store.push(st.load_ms + st.save_ms);
+    let action: crate::geometry::Action = out.action.parse().map_err(|_| anyhow::anyhow!("the server answered action {:?}", out.action))?;
+    side.open[e] = match export.next(at, action) {
+        Some(n) => (id, n, true),
+        None => (id, at, false),
+    };
+    side.actions[e].push(out.action);
+    Ok(())
+}
+
+fn row(side: Side, rt: &tokio::runtime::Runtime) -> anyhow::Result<StoreRow> {
+    let stored_bytes = match side.open.first() {
+        Some((id, _, _)) => side.state.episodes.stored_bytes(id)?,
+        None => None,
+    };
+    for (id, _, _) in &side.open {
+        rt.block_on(episodes::remove(&side.state, id)).map_err(|e| anyhow::anyhow!("deleting {id}: {e}"))?;
+    }
+    Ok(StoreRow {
+        store: side.state.episodes.kind().into(),
+        steps: side.wall.len(),
+        p50_ms: quantile(side.wall.clone(), 0.5),
+        p90_ms: quantile(side.wall.clone(), 0.9),
+        p99_ms: quantile(side.wall, 0.99),
+        store_p50_ms: quantile(side.in_store.clone(), 0.5),
+        store_p99_ms: quantile(side.in_store, 0.99),
+        rss_mib_per_episode: side.rss_mib_per_episode,
+        stored_bytes,
+        actions: side.actions,
+    })
+}
+
+/// Both stores side by side: each its own server state over the same index and map, the same
+/// seeded episodes, every step taken in one store then in the other (the two see the same
+/// machine load).
 pub fn run(cfg: &EpisodesBenchConfig) -> anyhow::Result<EpisodesReport> {
     let export = crate::dataset::export::ExportDir::open(&cfg.export)?;
     let images = export.grid_images()?;
-    let (map_states, mem) = run_store(cfg, None, &export, &images)?;
-    let (_, redis) = run_store(cfg, Some(&cfg.redis), &export, &images)?;
+    let rt = crate::server::runtime()?;
+    let mut mem = side(cfg, None, &export, &rt)?;
+    let mut redis = side(cfg, Some(&cfg.redis), &export, &rt)?;
+    let map_states = mem.state.graph.as_ref().map_or(0, |g| g.state_count());
+    let mut cache: HashMap<usize, axum::body::Bytes> = HashMap::new();
+    // Memory per live episode in the process: the first step (the initial re-plan, which makes
+    // the Markov belief) of every in-process episode, after the Redis side's first steps have
+    // warmed the extractor's buffers; the Redis side keeps nothing between steps.
+    for e in 0..redis.open.len() {
+        step_one(&mut redis, e, 0, &export, &images, &mut cache, &rt)?;
+    }
+    let rss0 = crate::util::rss_mib();
+    for e in 0..mem.open.len() {
+        step_one(&mut mem, e, 0, &export, &images, &mut cache, &rt)?;
+    }
+    mem.rss_mib_per_episode = (crate::util::rss_mib() - rss0) / mem.open.len().max(1) as f64;
+    redis.rss_mib_per_episode = 0.0;
+    for seq in 1..cfg.steps {
+        for e in 0..mem.open.len() {
+            step_one(&mut mem, e, seq, &export, &images, &mut cache, &rt)?;
+            step_one(&mut redis, e, seq, &export, &images, &mut cache, &rt)?;
+        }
+    }
+    let (mem, redis) = (row(mem, &rt)?, row(redis, &rt)?);
     let added_p50_ms = redis.p50_ms - mem.p50_ms;
     let added_store_p50_ms = redis.store_p50_ms - mem.store_p50_ms;
     let same_actions = mem.actions == redis.actions;

@@ -173,6 +173,8 @@ fn classify(cause: &(dyn std::error::Error + 'static)) -> Option<bool> {
         .or_else(|| is::<crate::map::MapError>(cause))
         .or_else(|| is::<crate::plan::PlanError>(cause))
         .or_else(|| is::<crate::env::EnvError>(cause))
+        .or_else(|| is::<crate::server::maps::MapsFileError>(cause))
+        .or_else(|| is::<crate::server::store::StoreError>(cause))
         .or_else(|| is::<crate::ignet::IgNetError>(cause))
         .or_else(|| is::<crate::rl::RlError>(cause))
         .or_else(|| is::<crate::eval::EvalError>(cause))

@@ -14,6 +14,11 @@ pub struct ServeArgs {
     /// ROS static map for /plan and episodes (`none` to serve localization only).
     #[arg(long, default_value = DEFAULT_MAP)]
     pub map: String,
+    /// Several maps in one service: a TOML file of `[[map]]` tables (`name`, `index`, optional
+    /// `map`) and an optional `default = NAME` (also served at the root routes); each map is
+    /// served at `/maps/{name}/...`, `GET /maps` lists them. Replaces --index and --map.
+    #[arg(long, conflicts_with_all = ["index", "map"])]
+    pub maps: Option<PathBuf>,
     /// Address to bind (loopback by default).
     #[arg(long, default_value = "127.0.0.1:8080")]
     pub addr: SocketAddr,
@@ -96,6 +101,7 @@ pub fn run(a: ServeArgs) -> anyhow::Result<()> {
         return Err(super::BadInput(format!("--max-megapixels {}: expected a positive number", a.max_megapixels)).into());
     }
     let cfg = ServeConfig {
+        name: None,
         addr: a.addr,
         index: a.index,
         map: (a.map != "none").then(|| PathBuf::from(&a.map)),
@@ -124,6 +130,12 @@ pub fn run(a: ServeArgs) -> anyhow::Result<()> {
         }
     }
     crate::server::tune_process();
+    if let Some(file) = &a.maps {
+        let file = crate::server::maps::MapsFile::load(file)?;
+        let maps = crate::server::maps::Maps::load(&cfg, &file)?;
+        let rt = crate::server::runtime()?;
+        return rt.block_on(crate::server::serve_maps(maps, cfg.addr));
+    }
     let state = AppState::load(cfg)?;
     let rt = crate::server::runtime()?;
     rt.block_on(crate::server::serve(state))

@@ -11,6 +11,7 @@ pub mod batcher;
 pub mod conn;
 pub mod episodes;
 pub mod error;
+pub mod maps;
 pub mod routes;
 pub mod service;
 pub mod store;
@@ -53,6 +54,9 @@ pub struct ServeConfig {
     /// forward pass keeps ~1.1 of 2 cores busy (CPU 42 ms for 38 ms wall), so a second batch in
     /// flight fills the gaps at no extra CPU per request (`vloc bench serve --embed-workers 1/2`).
     pub embed_workers: usize,
+    /// The map's name in a service of several maps (`maps`): its routes are `/maps/{name}/...`
+    /// and its episodes a namespace of their own in a shared store. `None`: the single map.
+    pub name: Option<String>,
     /// Where episodes live between steps: `None` (or `memory`) this process, or a
     /// `redis://HOST:PORT` URL shared by replicas (`store`).
     pub episodes: Option<String>,
@@ -94,6 +98,7 @@ impl Default for ServeConfig {
             batch_wait: Duration::ZERO,
             queue: 64,
             embed_workers: 2,
+            name: None,
             episodes: None,
             max_episodes: 256,
             episode_idle: Duration::from_secs(600),
@@ -125,6 +130,9 @@ pub struct AppState {
     pub draining: std::sync::atomic::AtomicBool,
     /// This process among replicas (`x-vloc-instance` on every response): address and pid.
     pub instance: String,
+    /// Resident memory the map took to load (index, extractor, graph), measured by `load`;
+    /// 0 when assembled from parts.
+    memory: std::sync::atomic::AtomicU64,
     pub metrics: metrics_exporter_prometheus::PrometheusHandle,
     /// The page's map image and report directory (`viewer`).
     pub viewer: Arc<viewer::ViewerState>,
@@ -149,6 +157,20 @@ pub fn metrics_handle() -> metrics_exporter_prometheus::PrometheusHandle {
 impl AppState {
     /// Load the index, its extractor and the map's graph (the slow part of start-up).
     pub fn load(cfg: ServeConfig) -> anyhow::Result<Arc<Self>> {
+        let rss0 = crate::util::rss_mib();
+        let state = Self::load_parts(cfg)?;
+        let bytes = ((crate::util::rss_mib() - rss0).max(0.0) * 1048576.0) as u64;
+        state.memory.store(bytes, std::sync::atomic::Ordering::Relaxed);
+        metrics::gauge!("vloc_map_memory_bytes", "map" => state.cfg.name.clone().unwrap_or_else(|| "default".into())).set(bytes as f64);
+        Ok(state)
+    }
+
+    /// The resident memory this map took to load, in bytes (see `load`).
+    pub fn memory_bytes(&self) -> u64 {
+        self.memory.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    fn load_parts(cfg: ServeConfig) -> anyhow::Result<Arc<Self>> {
         // `?estimator=refine` needs the database depth: the refiner is attached when the index's
         // database has it (an older export only loses that estimator, unless it is the default).
         let opts = crate::localize::OpenOptions { weights: cfg.weights.clone(), k: cfg.k, estimator: cfg.estimator, ..Default::default() };
@@ -184,9 +206,9 @@ impl AppState {
         };
         let viewer = Arc::new(viewer::ViewerState { mode: "service", map, report });
         let batcher = batcher::Batcher::start(localizer.clone() as Arc<dyn batcher::Embedder>, cfg.batch_max, cfg.batch_wait, cfg.queue, cfg.embed_workers);
-        let episodes = store::open(cfg.episodes.as_deref(), cfg.max_episodes, cfg.episode_idle).context("opening the episode store (--episodes)")?;
+        let episodes = store::open(cfg.episodes.as_deref(), cfg.name.as_deref().unwrap_or(""), cfg.max_episodes, cfg.episode_idle).context("opening the episode store (--episodes)")?;
         let planner = graph.as_ref().map(|g| crate::plan::SharedPlanner::new(g.clone(), cfg.plan_search, cfg.tree_cache_bytes));
-        Ok(Arc::new(Self { localizer, batcher, graph, planner, episodes, draining: Default::default(), instance: format!("{}/{}", cfg.addr, std::process::id()), metrics: metrics_handle(), viewer, cfg }))
+        Ok(Arc::new(Self { localizer, batcher, graph, planner, episodes, draining: Default::default(), instance: format!("{}/{}", cfg.addr, std::process::id()), memory: Default::default(), metrics: metrics_handle(), viewer, cfg }))
     }
 }
 
@@ -223,6 +245,42 @@ pub async fn serve(state: Arc<AppState>) -> anyhow::Result<()> {
         drain(&st).await;
     })
     .await
+}
+
+/// `vloc serve --maps FILE`: every map behind `/maps/{name}/...` (the default one also at the
+/// root routes) until SIGINT/SIGTERM, stopped as `serve` stops.
+pub async fn serve_maps(maps: Arc<maps::Maps>, addr: SocketAddr) -> anyhow::Result<()> {
+    let listener = tokio::net::TcpListener::bind(addr).await.with_context(|| format!("cannot bind {addr}"))?;
+    let names: Vec<&str> = maps.entries.iter().map(|m| m.name.as_str()).collect();
+    eprintln!("vloc: serving {} maps ({}) on http://{}", names.len(), names.join(", "), listener.local_addr()?);
+    let m = maps.clone();
+    serve_maps_on(listener, maps, async move {
+        shutdown_signal().await;
+        let drain = m.entries.iter().map(|e| e.state.cfg.drain).max().unwrap_or_default();
+        for e in &m.entries {
+            e.state.draining.store(true, std::sync::atomic::Ordering::SeqCst);
+        }
+        eprintln!("vloc: draining: /readyz fails for {:.1} s, then requests in flight finish and the server exits", drain.as_secs_f64());
+        tokio::time::sleep(drain).await;
+    })
+    .await
+}
+
+/// [`serve_maps`] on an already-bound listener until `shutdown` resolves.
+pub async fn serve_maps_on(
+    listener: tokio::net::TcpListener,
+    maps: Arc<maps::Maps>,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    let first = maps.entries.first().map(|e| e.state.clone()).context("no map to serve")?;
+    let sweepers: Vec<_> = maps.entries.iter().map(|e| episodes::spawn_sweeper(e.state.clone())).collect();
+    let upkeep = spawn_metrics_upkeep(first.metrics.clone());
+    let limits = conn::ConnLimits { max_connections: first.cfg.max_connections.max(1), read_timeout: first.cfg.read_timeout };
+    let app = routes::maps_router(maps);
+    let r = conn::serve_connections(listener, app, limits, shutdown).await;
+    sweepers.iter().for_each(|s| s.abort());
+    upkeep.abort();
+    r.context("server error")
 }
 
 /// The first half of a graceful stop: fail `/readyz` and keep serving for `cfg.drain`, so the

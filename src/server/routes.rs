@@ -34,22 +34,62 @@ type St = State<Arc<AppState>>;
 )]
 pub struct ApiDoc;
 
-pub fn router(state: Arc<AppState>) -> Router {
-    let limit = state.cfg.body_limit;
-    let app = Router::new()
-        .route("/healthz", get(healthz))
-        .route("/readyz", get(readyz))
-        .route("/metrics", get(metrics_route))
-        .route("/openapi.json", get(openapi_json))
+/// One map's API routes, its state applied (`/readyz` too unless the caller serves its own).
+fn map_routes(state: Arc<AppState>, with_readyz: bool) -> Router {
+    let mut r = Router::new()
         .route("/localize", post(localize))
         .route("/plan", post(plan))
         .route("/episodes", post(create_episode))
         .route("/episodes/{id}", get(get_episode).delete(delete_episode))
         .route("/episodes/{id}/step", post(step_episode))
         .route("/database", get(database))
-        .route("/database/{id}/image", get(database_image))
-        .merge(viewer::router(state.viewer.clone()))
-        .route_layer(middleware::from_fn(track));
+        .route("/database/{id}/image", get(database_image));
+    if with_readyz {
+        r = r.route("/readyz", get(readyz));
+    }
+    r.route_layer(middleware::from_fn(track)).with_state(state)
+}
+
+/// The service of one map: its routes at the root, health, metrics, OpenAPI, the viewer.
+pub fn router(state: Arc<AppState>) -> Router {
+    let app = map_routes(state.clone(), true)
+        .merge(
+            Router::new()
+                .route("/healthz", get(healthz))
+                .route("/metrics", get(metrics_route))
+                .route("/openapi.json", get(openapi_json))
+                .route_layer(middleware::from_fn(track))
+                .with_state(state.clone()),
+        )
+        .merge(viewer::router::<()>(state.viewer.clone()).route_layer(middleware::from_fn(track)));
+    outer_layers(app, &state)
+}
+
+/// The service of several maps (`maps`): each map's routes under `/maps/{name}`, the default
+/// map's also at the root (with the viewer), `GET /maps`, and one `/readyz` over all maps.
+pub fn maps_router(maps: Arc<super::maps::Maps>) -> Router {
+    let first = maps.entries[0].state.clone();
+    let mut app = Router::new()
+        .route("/healthz", get(healthz))
+        .route("/readyz", get(maps_readyz))
+        .route("/maps", get(list_maps))
+        .route("/metrics", get(maps_metrics))
+        .route("/openapi.json", get(openapi_json))
+        .route_layer(middleware::from_fn(track))
+        .with_state(maps.clone());
+    for m in &maps.entries {
+        app = app.nest(&format!("/maps/{}", m.name), map_routes(m.state.clone(), true));
+    }
+    if let Some(d) = maps.default_state() {
+        app = app.merge(map_routes(d.clone(), false)).merge(viewer::router::<()>(d.viewer.clone()).route_layer(middleware::from_fn(track)));
+    }
+    outer_layers(app, &first)
+}
+
+/// What every request goes through, whatever the routes: body limit, read deadline, the
+/// unread-body close, panics as 500, the request timeout, the instance header.
+fn outer_layers(app: Router, state: &AppState) -> Router {
+    let limit = state.cfg.body_limit;
     let instance = header::HeaderValue::from_str(&state.instance).unwrap_or_else(|_| header::HeaderValue::from_static("vloc"));
     let read_timeout = state.cfg.read_timeout;
     envelope_fallbacks(app)
@@ -68,7 +108,6 @@ pub fn router(state: Arc<AppState>) -> Router {
                 r
             }
         }))
-        .with_state(state)
 }
 
 /// Unknown routes and methods answer in the error envelope too.
@@ -267,23 +306,75 @@ pub(crate) async fn healthz() -> Json<serde_json::Value> {
     Json(serde_json::json!({ "status": "ok" }))
 }
 
-#[utoipa::path(get, path = "/readyz", responses((status = 200, description = "Index (and map) loaded, episode store reachable"),
-    (status = 503, description = "Shutting down (draining), or the episode store cannot be reached")))]
-async fn readyz(State(s): St) -> (StatusCode, Json<serde_json::Value>) {
+/// A map's readiness: not draining and its episode store answering; the JSON of `/readyz`.
+async fn readiness(s: &Arc<AppState>) -> (bool, serde_json::Value) {
     let l = &s.localizer;
     let st = s.clone();
     let live = tokio::task::spawn_blocking(move || st.episodes.live()).await.map_err(|e| e.to_string()).and_then(|r| r.map_err(|e| e.to_string()));
     let draining = s.draining.load(Ordering::SeqCst);
     let ready = !draining && live.is_ok();
-    let status = if ready { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE };
-    (status, Json(serde_json::json!({
-        "ready": ready,
-        "draining": draining,
-        "index": { "images": l.index.len(), "model": l.index.meta.model.name, "dim": l.index.dim() },
-        "map": s.graph.as_ref().map(|g| serde_json::json!({ "states": g.state_count(), "edges": g.edge_count() })),
-        "episodes_open": live.as_ref().ok(),
-        "episodes": { "store": s.episodes.kind(), "live": live.as_ref().ok(), "error": live.as_ref().err() },
-    })))
+    (
+        ready,
+        serde_json::json!({
+            "ready": ready,
+            "draining": draining,
+            "index": { "images": l.index.len(), "model": l.index.meta.model.name, "dim": l.index.dim() },
+            "map": s.graph.as_ref().map(|g| serde_json::json!({ "states": g.state_count(), "edges": g.edge_count() })),
+            "memory_bytes": s.memory_bytes(),
+            "episodes_open": live.as_ref().ok(),
+            "episodes": { "store": s.episodes.kind(), "live": live.as_ref().ok(), "error": live.as_ref().err() },
+        }),
+    )
+}
+
+#[utoipa::path(get, path = "/readyz", responses((status = 200, description = "Index (and map) loaded, episode store reachable"),
+    (status = 503, description = "Shutting down (draining), or the episode store cannot be reached")))]
+async fn readyz(State(s): St) -> (StatusCode, Json<serde_json::Value>) {
+    let (ready, body) = readiness(&s).await;
+    (if ready { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE }, Json(body))
+}
+
+type MapsState = State<Arc<super::maps::Maps>>;
+
+/// Every map's readiness (and memory): 200 when all are ready.
+async fn maps_readyz(State(m): MapsState) -> (StatusCode, Json<serde_json::Value>) {
+    let mut all = true;
+    let mut maps = Vec::new();
+    for e in &m.entries {
+        let (ready, mut body) = readiness(&e.state).await;
+        all &= ready;
+        body["name"] = e.name.clone().into();
+        maps.push(body);
+    }
+    let status = if all { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE };
+    let draining = m.entries.iter().any(|e| e.state.draining.load(Ordering::SeqCst));
+    let default = m.default.map(|i| m.entries[i].name.clone());
+    (status, Json(serde_json::json!({ "ready": all, "draining": draining, "default": default, "maps": maps })))
+}
+
+/// `GET /maps`: the maps this service holds.
+async fn list_maps(State(m): MapsState) -> Json<serde_json::Value> {
+    let maps: Vec<serde_json::Value> = m
+        .entries
+        .iter()
+        .enumerate()
+        .map(|(i, e)| {
+            let s = &e.state;
+            serde_json::json!({
+                "name": e.name,
+                "default": m.default == Some(i),
+                "routes": format!("/maps/{}/", e.name),
+                "index": { "images": s.localizer.index.len(), "model": s.localizer.index.meta.model.name },
+                "map": s.graph.as_ref().map(|g| serde_json::json!({ "states": g.state_count(), "edges": g.edge_count() })),
+                "memory_bytes": s.memory_bytes(),
+            })
+        })
+        .collect();
+    Json(serde_json::json!({ "maps": maps }))
+}
+
+async fn maps_metrics(State(m): MapsState) -> impl IntoResponse {
+    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], m.entries[0].state.metrics.render())
 }
 
 #[utoipa::path(get, path = "/metrics", responses((status = 200, description = "Prometheus text format")))]

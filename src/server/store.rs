@@ -2,9 +2,10 @@
 //! (the default: one replica, nothing outside it) and the Redis store (`--episodes
 //! redis://HOST:PORT`), which replicas share so that any of them serves any step.
 //!
-//! The Redis store keeps each episode as one hash, `vloc:ep:{id}` = {`v`: version, `r`: the
-//! episode's whole state as JSON, see [`EpisodeRecord`]}, expiring after the idle time, and the
-//! live episodes in one sorted set, `vloc:live` (member id, score the expiry time in ms by
+//! The Redis store keeps each episode as one hash, `vloc:ep:{id}` (`vloc:{map}:ep:{id}` for a
+//! map of a service of several) = {`v`: version, `r`: the episode's whole state as JSON (see
+//! [`EpisodeRecord`]) but its Markov belief, `b`: the belief as raw f64 bytes}, expiring after the idle time, and the
+//! live episodes in one sorted set, `vloc:live` (`vloc:{map}:live`) (member id, score the expiry time in ms by
 //! Redis's clock). Concurrent steps of one episode are serialised by optimistic versioning: a
 //! step reads the state and its version, computes, and writes back with a Lua compare-and-set
 //! that succeeds only if the version is still the one read; a step that lost the race is run
@@ -79,12 +80,14 @@ pub trait EpisodeStore: Send + Sync {
     }
 }
 
-/// The store `--episodes` names: `memory` (or nothing) or `redis://HOST:PORT[/DB]`.
-pub fn open(spec: Option<&str>, max: usize, idle: Duration) -> Result<Arc<dyn EpisodeStore>, StoreError> {
+/// The store `--episodes` names: `memory` (or nothing) or `redis://HOST:PORT[/DB]`. A
+/// non-empty `namespace` (a map's name in a service of several) keeps that map's episodes, and
+/// its cap, apart from the others' in a shared store.
+pub fn open(spec: Option<&str>, namespace: &str, max: usize, idle: Duration) -> Result<Arc<dyn EpisodeStore>, StoreError> {
     match spec {
         None | Some("memory") => Ok(Arc::new(MemoryStore::new(max, idle))),
         Some(url) if url.starts_with("redis://") || url.starts_with("redis+unix://") || url.starts_with("unix://") => {
-            Ok(Arc::new(RedisStore::connect(url, max, idle)?))
+            Ok(Arc::new(RedisStore::connect(url, namespace, max, idle)?))
         }
         Some(other) => Err(StoreError::BadUrl { url: other.into(), message: "expected `memory` or a redis://HOST:PORT URL".into() }),
     }
@@ -183,30 +186,25 @@ impl EpisodeStore for MemoryStore {
 
 // ----------------------------------------------------------------------------------- redis
 
-const LIVE_KEY: &str = "vloc:live";
-
-fn episode_key(id: &str) -> String {
-    format!("vloc:ep:{id}")
-}
 
 /// Redis's own clock in ms (one clock for every replica).
 const NOW_MS: &str = "local t = redis.call('TIME') local now = tonumber(t[1]) * 1000 + math.floor(tonumber(t[2]) / 1000) ";
 
-/// KEYS: live set, episode. ARGV: cap, idle ms, record, id. 1 created, 0 full, -1 id taken.
+/// KEYS: live set, episode. ARGV: cap, idle ms, record, id, belief. 1 created, 0 full, -1 id taken.
 const CREATE: &str = "redis.call('ZREMRANGEBYSCORE', KEYS[1], '-inf', now) \
     if redis.call('ZCARD', KEYS[1]) >= tonumber(ARGV[1]) then return 0 end \
     if redis.call('EXISTS', KEYS[2]) == 1 then return -1 end \
-    redis.call('HSET', KEYS[2], 'v', 1, 'r', ARGV[3]) \
+    redis.call('HSET', KEYS[2], 'v', 1, 'r', ARGV[3], 'b', ARGV[5]) \
     redis.call('PEXPIRE', KEYS[2], ARGV[2]) \
     redis.call('ZADD', KEYS[1], now + tonumber(ARGV[2]), ARGV[4]) \
     return 1";
 
-/// KEYS: episode, live set. ARGV: version read, record, idle ms, id. 1 written, 0 the version
+/// KEYS: episode, live set. ARGV: version read, record, idle ms, id, belief. 1 written, 0 the version
 /// moved on (another step won), -1 the episode is gone.
 const SAVE: &str = "local v = redis.call('HGET', KEYS[1], 'v') \
     if not v then return -1 end \
     if v ~= ARGV[1] then return 0 end \
-    redis.call('HSET', KEYS[1], 'v', tonumber(v) + 1, 'r', ARGV[2]) \
+    redis.call('HSET', KEYS[1], 'v', tonumber(v) + 1, 'r', ARGV[2], 'b', ARGV[5]) \
     redis.call('PEXPIRE', KEYS[1], ARGV[3]) \
     redis.call('ZADD', KEYS[2], now + tonumber(ARGV[3]), ARGV[4]) \
     return 1";
@@ -230,20 +228,30 @@ pub struct RedisStore {
     /// Idle connections (each step takes one, so steps on different episodes do not queue on
     /// one socket).
     pool: Mutex<Vec<redis::Connection>>,
+    /// `vloc:` or `vloc:{map}:`: the first part of every key.
+    prefix: String,
+    /// The live set's key.
+    live_key: String,
 }
 
 impl RedisStore {
     /// Connect and check the server answers (a wrong URL fails at start-up, not at the first
     /// episode).
-    pub fn connect(url: &str, max: usize, idle: Duration) -> Result<Self, StoreError> {
+    pub fn connect(url: &str, namespace: &str, max: usize, idle: Duration) -> Result<Self, StoreError> {
         let shown = match url.split_once('@') {
             Some((_, host)) => format!("redis://…@{host}"),
             None => url.to_string(),
         };
         let client = redis::Client::open(url).map_err(|e| StoreError::BadUrl { url: shown.clone(), message: e.to_string() })?;
-        let s = RedisStore { client, shown, max, idle: idle.max(Duration::from_millis(1)), pool: Mutex::new(Vec::new()) };
+        let prefix = if namespace.is_empty() { "vloc:".to_string() } else { format!("vloc:{namespace}:") };
+        let live_key = format!("{prefix}live");
+        let s = RedisStore { client, shown, max, idle: idle.max(Duration::from_millis(1)), pool: Mutex::new(Vec::new()), prefix, live_key };
         s.with_conn(|c| redis::cmd("PING").query::<String>(c))?;
         Ok(s)
+    }
+
+    fn episode_key(&self, id: &str) -> String {
+        format!("{}ep:{id}", self.prefix)
     }
 
     fn unreachable(&self, e: impl std::fmt::Display) -> StoreError {
@@ -310,13 +318,27 @@ impl RedisStore {
 
     /// (version, record) of an episode.
     fn load(&self, id: &str) -> Result<(String, EpisodeRecord), StoreError> {
-        let key = episode_key(id);
-        let (v, r): (Option<String>, Option<Vec<u8>>) = self.with_conn(|c| redis::cmd("HMGET").arg(&key).arg("v").arg("r").query(c))?;
+        let key = self.episode_key(id);
+        let (v, r, b): (Option<String>, Option<Vec<u8>>, Option<Vec<u8>>) = self.with_conn(|c| redis::cmd("HMGET").arg(&key).arg("v").arg("r").arg("b").query(c))?;
         let (Some(v), Some(r)) = (v, r) else { return Err(StoreError::NotFound { id: id.into() }) };
-        let rec = serde_json::from_slice(&r).map_err(|e| StoreError::Corrupt { id: id.into(), message: e.to_string() })?;
+        let corrupt = |message: String| StoreError::Corrupt { id: id.into(), message };
+        let mut rec: EpisodeRecord = serde_json::from_slice(&r).map_err(|e| corrupt(e.to_string()))?;
+        if let Some(b) = b.filter(|b| !b.is_empty()) {
+            if b.len() % 8 != 0 {
+                return Err(corrupt(format!("belief of {} bytes: expected a multiple of 8", b.len())));
+            }
+            rec.agent.markov = Some(b.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes"))).collect());
+        }
         Ok((v, rec))
     }
+}
 
+/// A record as the hash's fields: `r` the JSON without the Markov belief, `b` the belief's f64s
+/// as raw little-endian bytes (empty: none). The belief is most of an episode (8 bytes per map
+/// state): as raw bytes it is neither base64-encoded nor scanned by the JSON parser.
+fn encode(mut rec: EpisodeRecord) -> Result<(Vec<u8>, Vec<u8>), serde_json::Error> {
+    let belief: Vec<u8> = rec.agent.markov.take().map(|p| p.iter().flat_map(|x| x.to_le_bytes()).collect()).unwrap_or_default();
+    Ok((serde_json::to_vec(&rec)?, belief))
 }
 
 impl EpisodeStore for RedisStore {
@@ -325,13 +347,13 @@ impl EpisodeStore for RedisStore {
     }
 
     fn insert(&self, ep: Episode) -> Result<String, StoreError> {
-        let rec = serde_json::to_vec(&ep.record()).map_err(|e| StoreError::Corrupt { id: "(new)".into(), message: e.to_string() })?;
+        let (rec, belief) = encode(ep.record()).map_err(|e| StoreError::Corrupt { id: "(new)".into(), message: e.to_string() })?;
         let (cap, idle) = (self.max.to_string(), self.idle_ms());
         // Random ids: replicas create episodes independently and must never pick the same one.
         for _ in 0..4 {
             let id = format!("ep-{:016x}", rand::random::<u64>());
-            let key = episode_key(&id);
-            let r: i64 = self.script(CREATE, &[LIVE_KEY, &key], &[cap.as_bytes(), idle.as_bytes(), &rec, id.as_bytes()])?;
+            let key = self.episode_key(&id);
+            let r: i64 = self.script(CREATE, &[&self.live_key, &key], &[cap.as_bytes(), idle.as_bytes(), &rec, id.as_bytes(), &belief])?;
             match r {
                 1 => {
                     metrics::gauge!("vloc_episodes_open").increment(1.0);
@@ -345,7 +367,7 @@ impl EpisodeStore for RedisStore {
     }
 
     fn update(&self, id: &str, rebuild: &Rebuild<'_>, step: &mut StepFn<'_>) -> Result<(StepOut, StoreTime), ApiError> {
-        let key = episode_key(id);
+        let key = self.episode_key(id);
         let idle = self.idle_ms();
         let mut time = StoreTime::default();
         for _ in 0..CAS_ATTEMPTS {
@@ -358,8 +380,8 @@ impl EpisodeStore for RedisStore {
                 Stepped::Advanced(o) => o,
             };
             let t = Instant::now();
-            let bytes = serde_json::to_vec(&ep.record()).map_err(|e| ApiError::Internal(format!("episode '{id}': cannot serialise its state: {e}")))?;
-            let r: i64 = self.script(SAVE, &[&key, LIVE_KEY], &[version.as_bytes(), &bytes, idle.as_bytes(), id.as_bytes()])?;
+            let (bytes, belief) = encode(ep.record()).map_err(|e| ApiError::Internal(format!("episode '{id}': cannot serialise its state: {e}")))?;
+            let r: i64 = self.script(SAVE, &[&key, &self.live_key], &[version.as_bytes(), &bytes, idle.as_bytes(), id.as_bytes(), &belief])?;
             time.save_ms += t.elapsed().as_secs_f64() * 1e3;
             match r {
                 1 => return Ok((out, time)),
@@ -378,8 +400,8 @@ impl EpisodeStore for RedisStore {
     }
 
     fn remove(&self, id: &str) -> Result<(), StoreError> {
-        let key = episode_key(id);
-        let n: i64 = self.script(REMOVE, &[&key, LIVE_KEY], &[id.as_bytes()])?;
+        let key = self.episode_key(id);
+        let n: i64 = self.script(REMOVE, &[&key, &self.live_key], &[id.as_bytes()])?;
         if n == 0 {
             return Err(StoreError::NotFound { id: id.into() });
         }
@@ -387,19 +409,28 @@ impl EpisodeStore for RedisStore {
     }
 
     fn live(&self) -> Result<usize, StoreError> {
-        let (_, live): (i64, i64) = self.script(SWEEP, &[LIVE_KEY], &[])?;
+        let (_, live): (i64, i64) = self.script(SWEEP, &[&self.live_key], &[])?;
         metrics::gauge!("vloc_episodes_open").set(live as f64);
         Ok(live as usize)
     }
 
     fn sweep(&self) -> Result<usize, StoreError> {
-        let (gone, live): (i64, i64) = self.script(SWEEP, &[LIVE_KEY], &[])?;
+        let (gone, live): (i64, i64) = self.script(SWEEP, &[&self.live_key], &[])?;
         metrics::gauge!("vloc_episodes_open").set(live as f64);
         Ok(gone as usize)
     }
 
     fn stored_bytes(&self, id: &str) -> Result<Option<u64>, StoreError> {
-        let key = episode_key(id);
+        let key = self.episode_key(id);
         self.with_conn(|c| redis::cmd("MEMORY").arg("USAGE").arg(&key).arg("SAMPLES").arg(0).query(c))
+    }
+}
+
+impl crate::util::Classify for StoreError {
+    fn is_bad_input(&self) -> bool {
+        match self {
+            StoreError::BadUrl { .. } => true,
+            StoreError::NotFound { .. } | StoreError::Full { .. } | StoreError::Conflict { .. } | StoreError::Unreachable { .. } | StoreError::Corrupt { .. } => false,
+        }
     }
 }
