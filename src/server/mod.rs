@@ -238,7 +238,9 @@ pub async fn serve(state: Arc<AppState>) -> anyhow::Result<()> {
         .await
         .with_context(|| format!("cannot bind {}", state.cfg.addr))?;
     tracing::info!(addr = %listener.local_addr()?, "vloc serving");
-    eprintln!("vloc: serving on http://{} (episodes: {})", listener.local_addr()?, state.episodes.kind());
+    // The address line alone: scripts and tests read the URL from it.
+    eprintln!("vloc: serving on http://{}", listener.local_addr()?);
+    eprintln!("vloc: episodes kept in {}", state.episodes.kind());
     let st = state.clone();
     serve_on(listener, state, async move {
         shutdown_signal().await;
@@ -252,7 +254,8 @@ pub async fn serve(state: Arc<AppState>) -> anyhow::Result<()> {
 pub async fn serve_maps(maps: Arc<maps::Maps>, addr: SocketAddr) -> anyhow::Result<()> {
     let listener = tokio::net::TcpListener::bind(addr).await.with_context(|| format!("cannot bind {addr}"))?;
     let names: Vec<&str> = maps.entries.iter().map(|m| m.name.as_str()).collect();
-    eprintln!("vloc: serving {} maps ({}) on http://{}", names.len(), names.join(", "), listener.local_addr()?);
+    eprintln!("vloc: serving on http://{}", listener.local_addr()?);
+    eprintln!("vloc: {} maps: {} (each at /maps/NAME/)", names.len(), names.join(", "));
     let m = maps.clone();
     serve_maps_on(listener, maps, async move {
         shutdown_signal().await;
