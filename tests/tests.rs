@@ -6,6 +6,7 @@ mod crash;
 mod env;
 mod evalnav;
 mod features;
+mod fleet;
 mod fuzz;
 mod fixtures;
 mod ignet;

@@ -17,6 +17,7 @@ mod report;
 mod rl;
 mod serve;
 mod train;
+mod vgm;
 
 pub const EXIT_OK: i32 = 0;
 pub const EXIT_FAILURE: i32 = 1;
@@ -173,8 +174,11 @@ fn classify(cause: &(dyn std::error::Error + 'static)) -> Option<bool> {
         .or_else(|| is::<crate::map::MapError>(cause))
         .or_else(|| is::<crate::plan::PlanError>(cause))
         .or_else(|| is::<crate::env::EnvError>(cause))
+        .or_else(|| is::<crate::server::maps::MapsFileError>(cause))
+        .or_else(|| is::<crate::server::store::StoreError>(cause))
         .or_else(|| is::<crate::ignet::IgNetError>(cause))
         .or_else(|| is::<crate::rl::RlError>(cause))
+        .or_else(|| is::<crate::vgm::VgmError>(cause))
         .or_else(|| is::<crate::eval::EvalError>(cause))
         .or_else(|| is::<crate::pipeline::PipelineError>(cause))
         .or_else(|| is::<crate::util::ImageDecodeError>(cause))
