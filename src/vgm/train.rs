@@ -375,7 +375,7 @@ pub fn save_checkpoint(path: &Path, varmap: &VarMap, config: &VgmConfig, record:
         meta.insert(META_CONFIG.to_string(), serde_json::to_string(config).expect("json"));
         meta.insert(META_RECORD.to_string(), serde_json::to_string(record).expect("json"));
         meta.insert(META_PRELOAD_POSES.to_string(), serde_json::to_string(preload_poses).expect("json"));
-        let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| bad(e.to_string()))?;
+        let bytes = crate::util::safetensors_bytes(views, Some(meta)).map_err(|e| bad(e.to_string()))?;
         crate::util::write_atomic(path, &bytes).map_err(|e| bad(format!("cannot write: {e}")))
     }
 }
