@@ -31,6 +31,10 @@ pub struct TrainRlArgs {
     /// Stop a model after this many environment steps (a compute budget; 0 = none).
     #[arg(long, default_value_t = 0)]
     max_frames: u64,
+    /// Stop a model after this many minutes of training (a wall-clock budget, checked after
+    /// every update; the stopping point then depends on the machine's load; 0 = none).
+    #[arg(long, default_value_t = 0.0)]
+    max_minutes: f64,
     /// Episodes between optimality checks (default: a2c 500, a2c-multi 1000; 0 = never).
     #[arg(long)]
     check_every: Option<u64>,
@@ -114,6 +118,7 @@ fn apply(a: &TrainRlArgs, c: &mut rl::LoopConfig) {
         c.lr = lr;
     }
     c.max_frames = a.max_frames;
+    c.max_seconds = a.max_minutes * 60.0;
     if let Some(e) = a.episodes {
         c.max_episodes = e;
     }

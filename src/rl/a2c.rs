@@ -45,6 +45,7 @@ impl A2cConfig {
                 clip: 40.0,
                 max_episodes: 50_000,
                 max_frames: 0,
+                max_seconds: 0.0,
                 check_every: 500,
                 reward: RewardSpec::PAPER,
                 seed,
@@ -391,6 +392,30 @@ mod tests {
         }
         let after = { let mut o = Vec::new(); net.forward(&feats, &[Obs { hist: crate::rl::History::start(0), target: 1 }], &mut o); o[0] - o[1] };
         assert!(after > before + 0.1, "forward preferred after positive-advantage updates: {before} -> {after}");
+    }
+
+    /// A time budget stops the loop with its own reason (not mistaken for the step budget), and
+    /// settings stored before the budget existed still read (it defaults to none).
+    #[test]
+    fn a_time_budget_stops_training_and_old_settings_read_without_it() {
+        let env = TableEnv::corridor(6);
+        let feats = synthetic(env.len(), 16, 4);
+        let mut cfg = A2cConfig::paper(9);
+        cfg.hidden = [8, 8];
+        cfg.train.check_every = 0;
+        cfg.train.max_seconds = 0.2;
+        let t0 = std::time::Instant::now();
+        let set = train(&env, &feats, &[(20, Pose::from_degrees(5.5, 0.5, 0.0, 0.0))], &cfg, "corridor", &mut |_, _| {}).unwrap();
+        let s = &set.targets[0].summary;
+        assert_eq!(s.stop, crate::rl::StopReason::MaxSeconds, "{s:?}");
+        assert!(s.seconds >= 0.2 && t0.elapsed().as_secs() < 30, "{s:?}");
+        cfg.train.max_seconds = -1.0;
+        let e = train(&env, &feats, &[(20, Pose::from_degrees(5.5, 0.5, 0.0, 0.0))], &cfg, "corridor", &mut |_, _| {}).unwrap_err();
+        assert!(e.to_string().contains("time budget -1 s"), "{e}");
+        let mut old = serde_json::to_value(&A2cConfig::paper(1).train).unwrap();
+        old.as_object_mut().unwrap().remove("max_seconds");
+        let back: LoopConfig = serde_json::from_value(old).unwrap();
+        assert_eq!(back, A2cConfig::paper(1).train);
     }
 
     #[test]

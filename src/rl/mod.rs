@@ -99,6 +99,10 @@ pub struct LoopConfig {
     pub max_episodes: u64,
     /// Stop after this many environment steps (a compute budget; 0 = none).
     pub max_frames: u64,
+    /// Stop after this many seconds of training (a wall-clock budget; 0 = none). Unlike the
+    /// other budgets it makes the stopping point depend on the machine's speed and load.
+    #[serde(default)]
+    pub max_seconds: f64,
     /// Episodes between optimality checks (0 = never).
     pub check_every: u64,
     pub reward: RewardSpec,
@@ -113,6 +117,7 @@ pub enum StopReason {
     Optimal,
     MaxEpisodes,
     MaxFrames,
+    MaxSeconds,
 }
 
 impl StopReason {
@@ -121,6 +126,7 @@ impl StopReason {
             StopReason::Optimal => "optimal",
             StopReason::MaxEpisodes => "max-episodes",
             StopReason::MaxFrames => "max-frames",
+            StopReason::MaxSeconds => "max-seconds",
         }
     }
 }
@@ -291,7 +297,8 @@ pub fn train_loop<M: ActorCritic>(
         losses.1 += vl / m;
         losses.2 += en / m;
         losses.3 += 1;
-        if window.0 >= CURVE_WINDOW || (stop_now(cfg, episodes, frames) && window.0 > 0) {
+        let out_of_time = cfg.max_seconds > 0.0 && t0.elapsed().as_secs_f64() >= cfg.max_seconds;
+        if window.0 >= CURVE_WINDOW || ((out_of_time || stop_now(cfg, episodes, frames)) && window.0 > 0) {
             // The last, partial window too: a run of fewer than 100 episodes still has a curve.
             curve.push(curve_point(episodes, frames, window, losses));
             window = (0, 0.0, 0.0, 0);
@@ -309,6 +316,9 @@ pub fn train_loop<M: ActorCritic>(
         }
         if cfg.max_frames > 0 && frames >= cfg.max_frames {
             break StopReason::MaxFrames;
+        }
+        if out_of_time {
+            break StopReason::MaxSeconds;
         }
     };
     if stop == StopReason::Optimal && window.0 > 0 {
@@ -349,6 +359,9 @@ fn validate_loop(c: &LoopConfig) -> Result<(), RlError> {
     }
     if !(c.lr > 0.0 && c.lr.is_finite()) || !(c.entropy >= 0.0) || !(c.value_coef >= 0.0) || !(c.clip > 0.0) {
         return bad(format!("lr {} entropy {} value_coef {} clip {}: expected a positive rate and clip, non-negative weights", c.lr, c.entropy, c.value_coef, c.clip));
+    }
+    if !(c.max_seconds >= 0.0 && c.max_seconds.is_finite()) {
+        return bad(format!("time budget {} s: expected a finite number of seconds, 0 for none", c.max_seconds));
     }
     if c.max_episodes == 0 {
         return bad("max episodes 0: expected at least 1".into());

@@ -67,6 +67,7 @@ impl MultiConfig {
                 clip: 40.0,
                 max_episodes: 1_000_000,
                 max_frames: 0,
+                max_seconds: 0.0,
                 check_every: 1000,
                 reward: RewardSpec::PAPER,
                 seed,

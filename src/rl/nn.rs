@@ -38,6 +38,103 @@ fn mm(m: usize, n: usize, k: usize, dst: &mut [f32], acc: bool, a: &[f32], a_rs:
     }
 }
 
+/// `y[i][o] = b[o] + x[i] · w[o]` for `n` rows of width `inp` and `out` rows of `w`.
+/// With AVX2 and FMA (checked at run time) an FMA kernel; otherwise plain loops. Each path
+/// gives the same result run after run (training stays reproducible on one CPU); the two paths
+/// round differently from each other.
+fn dense_rows(x: &[f32], n: usize, inp: usize, w: &[f32], b: &[f32], out: usize, y: &mut [f32]) {
+    assert!(x.len() >= n * inp && w.len() >= out * inp && b.len() >= out && y.len() >= n * out, "dense layer buffers too small");
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU has AVX2 and FMA (checked just above); the assert bounds every access.
+        unsafe { dense_rows_fma(x, n, inp, w, b, out, y) };
+        return;
+    }
+    for i in 0..n {
+        let xr = &x[i * inp..(i + 1) * inp];
+        for o in 0..out {
+            let s: f32 = xr.iter().zip(&w[o * inp..(o + 1) * inp]).map(|(a, c)| a * c).sum();
+            y[i * out + o] = b[o] + s;
+        }
+    }
+}
+
+/// Input columns per tile: a tile of four rows of `w` (4 x 2 KB) stays in L1 while every row of
+/// `x` passes it, and a tile of `x` (at most 100 x 2 KB) stays in L2 while all of `w` passes.
+#[cfg(target_arch = "x86_64")]
+const K_TILE: usize = 512;
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn dense_rows_fma(x: &[f32], n: usize, inp: usize, w: &[f32], b: &[f32], out: usize, y: &mut [f32]) {
+    use std::arch::x86_64::*;
+    #[inline(always)]
+    unsafe fn hsum(a: __m256, c: __m256) -> f32 {
+        let s = _mm256_add_ps(a, c);
+        let q = _mm_add_ps(_mm256_castps256_ps128(s), _mm256_extractf128_ps(s, 1));
+        let q = _mm_hadd_ps(q, q);
+        _mm_cvtss_f32(_mm_hadd_ps(q, q))
+    }
+    for i in 0..n {
+        y[i * out..(i + 1) * out].copy_from_slice(&b[..out]);
+    }
+    let (xp, wp, yp) = (x.as_ptr(), w.as_ptr(), y.as_mut_ptr());
+    let full = inp / 16 * 16;
+    for k0 in (0..full).step_by(K_TILE) {
+        let k1 = (k0 + K_TILE).min(full);
+        let mut o = 0;
+        // Four rows of w at a time: each vector of x is loaded once for four sums; two
+        // accumulators per row hide the FMA latency.
+        while o + 4 <= out {
+            for i in 0..n {
+                let xr = xp.add(i * inp);
+                let mut acc = [_mm256_setzero_ps(); 8];
+                let mut k = k0;
+                while k < k1 {
+                    let x0 = _mm256_loadu_ps(xr.add(k));
+                    let x1 = _mm256_loadu_ps(xr.add(k + 8));
+                    for r in 0..4 {
+                        let wr = wp.add((o + r) * inp + k);
+                        acc[2 * r] = _mm256_fmadd_ps(_mm256_loadu_ps(wr), x0, acc[2 * r]);
+                        acc[2 * r + 1] = _mm256_fmadd_ps(_mm256_loadu_ps(wr.add(8)), x1, acc[2 * r + 1]);
+                    }
+                    k += 16;
+                }
+                for r in 0..4 {
+                    *yp.add(i * out + o + r) += hsum(acc[2 * r], acc[2 * r + 1]);
+                }
+            }
+            o += 4;
+        }
+        for o in o..out {
+            for i in 0..n {
+                let xr = xp.add(i * inp);
+                let wr = wp.add(o * inp);
+                let (mut a0, mut a1) = (_mm256_setzero_ps(), _mm256_setzero_ps());
+                let mut k = k0;
+                while k < k1 {
+                    a0 = _mm256_fmadd_ps(_mm256_loadu_ps(wr.add(k)), _mm256_loadu_ps(xr.add(k)), a0);
+                    a1 = _mm256_fmadd_ps(_mm256_loadu_ps(wr.add(k + 8)), _mm256_loadu_ps(xr.add(k + 8)), a1);
+                    k += 16;
+                }
+                *yp.add(i * out + o) += hsum(a0, a1);
+            }
+        }
+    }
+    // The columns past the last multiple of 16.
+    if full < inp {
+        for i in 0..n {
+            for o in 0..out {
+                let mut s = 0f32;
+                for k in full..inp {
+                    s += x[i * inp + k] * w[o * inp + k];
+                }
+                y[i * out + o] += s;
+            }
+        }
+    }
+}
+
 /// A dense layer `y = x W^T + b`, `W` row-major `(out, inp)` (PyTorch's layout).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Linear {
@@ -61,14 +158,13 @@ impl Linear {
     }
 
     /// `y (n x out) = x (n x inp) W^T + b`.
+    ///
+    /// Dot products of `x`'s rows with `W`'s rows, not a `gemm` call: at the RL batch sizes (16 to
+    /// 100 rows) `gemm` repacks all of `W` on every call, which for A2C-multi's 5120 x 512
+    /// siamese layer (10 MB) cost more than the multiply-adds (docs/measurements.md).
     pub fn forward(&self, x: &[f32], n: usize, y: &mut Vec<f32>) {
         y.resize(n * self.out, 0.0);
-        mm(n, self.out, self.inp, y, false, x, self.inp, 1, &self.w, 1, self.inp);
-        for row in y.chunks_exact_mut(self.out) {
-            for (v, b) in row.iter_mut().zip(&self.b) {
-                *v += b;
-            }
-        }
+        dense_rows(x, n, self.inp, &self.w, &self.b, self.out, &mut y[..n * self.out]);
     }
 
     /// Accumulate the gradients of `W` and `b` into `g` from the input `x` and `dy`, and write
@@ -219,10 +315,14 @@ impl Adam {
         let c2 = 1.0 - self.beta2.powi(self.t);
         for (i, p) in params.into_iter().enumerate() {
             let (m, v, g) = (&mut self.m[i], &mut self.v[i], grads[i]);
-            for j in 0..p.len() {
-                m[j] = self.beta1 * m[j] + (1.0 - self.beta1) * g[j];
-                v[j] = self.beta2 * v[j] + (1.0 - self.beta2) * g[j] * g[j];
-                p[j] -= self.lr * (m[j] / c1) / ((v[j] / c2).sqrt() + self.eps);
+            assert!(m.len() == p.len() && v.len() == p.len() && g.len() == p.len(), "Adam: parameter {i} changed shape");
+            // Zipped iterators, no indexing: without bounds checks the loop vectorizes (the
+            // indexed form was a fifth of A2C-multi's update time over its 3.4 M parameters).
+            let (b1, b2, lr, eps) = (self.beta1, self.beta2, self.lr, self.eps);
+            for (((p, m), v), &g) in p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g) {
+                *m = b1 * *m + (1.0 - b1) * g;
+                *v = b2 * *v + (1.0 - b2) * g * g;
+                *p -= lr * (*m / c1) / ((*v / c2).sqrt() + eps);
             }
         }
     }
@@ -425,6 +525,32 @@ mod tests {
         assert!(worst < 2e-2, "worst relative gradient error {worst}");
         // And the loss function agrees with the surrogate at the current point.
         assert!((loss_of(&m, &x, n, &action, &ret) - surrogate(&m, &x)).abs() < 1e-4);
+    }
+
+    /// The dense kernel against a sum in f64, at shapes that exercise every edge: more rows
+    /// than one block, outputs not a multiple of 4, inputs over one column tile and not a
+    /// multiple of 16 (and one shorter than a vector).
+    #[test]
+    fn the_dense_layer_forward_matches_a_direct_sum_at_ragged_shapes() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        for &(n, inp, out) in &[(1, 5, 3), (17, 1300, 7), (3, 16, 4), (40, 530, 9)] {
+            let l = Linear { inp, out, w: (0..inp * out).map(|_| rng.random_range(-1.0..1.0)).collect(), b: (0..out).map(|_| rng.random_range(-1.0..1.0)).collect() };
+            let x: Vec<f32> = (0..n * inp).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let mut y = vec![f32::NAN; 3];
+            l.forward(&x, n, &mut y);
+            assert_eq!(y.len(), n * out);
+            for i in 0..n {
+                for o in 0..out {
+                    let want = l.b[o] as f64 + (0..inp).map(|k| x[i * inp + k] as f64 * l.w[o * inp + k] as f64).sum::<f64>();
+                    let got = y[i * out + o] as f64;
+                    assert!((got - want).abs() < 1e-4 * (1.0 + (inp as f64).sqrt()), "n {n} inp {inp} out {out} at ({i}, {o}): {got} vs {want}");
+                }
+            }
+            // The same input gives the same bits.
+            let mut again = Vec::new();
+            l.forward(&x, n, &mut again);
+            assert!(y.iter().zip(&again).all(|(a, b)| a.to_bits() == b.to_bits()));
+        }
     }
 
     #[test]
