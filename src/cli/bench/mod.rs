@@ -188,13 +188,7 @@ fn bench_remote(targets: &[String], queries: std::path::PathBuf, load: &crate::b
         let addr: std::net::SocketAddr = addr.parse().map_err(|_| crate::cli::BadInput(format!("--target {t}: expected NAME=HOST:PORT or HOST:PORT (an IP address and a port)")))?;
         parsed.push((name, addr));
     }
-    let set = crate::dataset::PosedImageSet::load(&queries)?;
-    let images: Vec<Vec<u8>> = set
-        .entries
-        .iter()
-        .take(32)
-        .map(|e| std::fs::read(set.image_path(e)).map_err(|err| anyhow::anyhow!("{}: {err}", set.image_path(e).display())))
-        .collect::<Result<_, _>>()?;
+    let images = query_images(&queries)?;
     let rt = crate::server::runtime()?;
     let load0 = crate::util::loadavg()[0];
     let rep = rt.block_on(crate::bench::serve::run_remote(&parsed, images, load))?;
@@ -216,16 +210,20 @@ fn bench_remote(targets: &[String], queries: std::path::PathBuf, load: &crate::b
     Ok(())
 }
 
-fn bench_serve(index: std::path::PathBuf, queries: std::path::PathBuf, embed_workers: usize, load: &crate::bench::serve::LoadConfig, json: bool) -> anyhow::Result<()> {
-    use crate::bench::serve::{TARGET_P50_OVER_FORWARD, TARGET_RSS_GROWTH_MIB, TARGET_SCALING};
-    let set = crate::dataset::PosedImageSet::load(&queries)?;
-    let images: Vec<Vec<u8>> = set
-        .entries
+/// The first 32 images of the query set, as the encoded bytes a client sends.
+fn query_images(queries: &std::path::Path) -> anyhow::Result<Vec<Vec<u8>>> {
+    let set = crate::dataset::PosedImageSet::load(queries)?;
+    set.entries
         .iter()
         .take(32)
         .map(|e| std::fs::read(set.image_path(e)).map_err(|err| anyhow::anyhow!("{}: {err}", set.image_path(e).display())))
-        .collect::<Result<_, _>>()?;
-    let bytes = images.iter().map(Vec::len).sum::<usize>() / images.len().max(1);
+        .collect()
+}
+
+fn bench_serve(index: std::path::PathBuf, queries: std::path::PathBuf, embed_workers: usize, load: &crate::bench::serve::LoadConfig, json: bool) -> anyhow::Result<()> {
+    use crate::bench::serve::{TARGET_P50_OVER_FORWARD, TARGET_RSS_GROWTH_MIB, TARGET_SCALING};
+    let images = query_images(&queries)?;
+    let (count, bytes) = (images.len(), images.iter().map(Vec::len).sum::<usize>() / images.len().max(1));
     // The retrieval service's figures: top1 (the default without depth). Refinement is measured
     // on its own (`vloc bench refine`); it would dominate every request here.
     let estimator = Some(crate::localize::Estimator::Top1);
@@ -239,7 +237,7 @@ fn bench_serve(index: std::path::PathBuf, queries: std::path::PathBuf, embed_wor
         return Ok(());
     }
     let f = &rep.forward;
-    println!("queries: {} ({} images, {bytes} bytes on average)", queries.display(), set.entries.len().min(32));
+    println!("queries: {} ({} images, {bytes} bytes on average)", queries.display(), count);
     println!(
         "bare forward pass, batch 1: {:.1} ms (before the load {:.1}, after {:.1}; {:.1} ms CPU, {:.0} page faults); batch {}: {:.1} ms/image",
         f.ms, f.ms_before, f.ms_after, f.cpu_ms, f.faults, f.batch, f.batch_ms_per_image
