@@ -196,6 +196,8 @@ fn an_interrupted_export_resumes_to_the_same_export() {
             c.arg(a);
         }
         c.arg("--static-maps").arg(d.path().join("static-maps"));
+        // Small render chunks, so that a kill can fall between two of them (160 grid renders in 5).
+        c.env("VLOC_EXPORT_RENDER_CHUNK", "32");
         c.stdout(std::process::Stdio::null()).stderr(std::process::Stdio::piped());
         c
     };
@@ -203,8 +205,9 @@ fn an_interrupted_export_resumes_to_the_same_export() {
     let o = cmd(&a).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     // Killed with SIGKILL (the sidecar with its games, as a crash would) at a point given by its
-    // transitions checkpoint (written after every BFS level here) and what the partial export
-    // holds; the finished part stays in the hidden directory.
+    // transitions checkpoint (written after every BFS level here) and the journal of finished
+    // render chunks; the finished part stays in the hidden directory.
+    let chunks_done = |partial: &Path| std::fs::read_to_string(partial.join("rendered.jsonl")).map(|t| t.lines().filter(|l| l.contains("grid_images")).count()).unwrap_or(0);
     let interrupt = |name: &str, done: bool, rendering: bool| -> PathBuf {
         let out = d.path().join(name);
         let partial = d.path().join(format!(".vloc-export-{name}.partial"));
@@ -214,7 +217,7 @@ fn an_interrupted_export_resumes_to_the_same_export() {
         let t0 = std::time::Instant::now();
         loop {
             let ck = std::fs::read(partial.join("transitions.json")).ok().and_then(|v| serde_json::from_slice::<serde_json::Value>(&v).ok());
-            if ck.is_some_and(|v| v["done"] == done) && (!rendering || partial.join("grid").is_dir()) {
+            if ck.is_some_and(|v| v["done"] == done) && (!rendering || chunks_done(&partial) >= 2) {
                 break;
             }
             assert!(t0.elapsed().as_secs() < 300 && child.try_wait().unwrap().is_none(), "{name}: no checkpoint with done = {done}");
@@ -225,16 +228,30 @@ fn an_interrupted_export_resumes_to_the_same_export() {
         }
         child.wait().unwrap();
         assert!(!out.exists() && partial.is_dir(), "{name}: the kill left the partial export, and no export");
+        if rendering {
+            // Other settings do not discard it unasked.
+            let mut other = cmd(&out);
+            other.arg("--trajectories").arg("13");
+            let o = other.output().unwrap();
+            let err = String::from_utf8_lossy(&o.stderr);
+            assert!(!o.status.success() && err.contains("an interrupted export with other settings (trajectories)") && err.contains("--force"), "{name}: {err}");
+            assert!(partial.join("transitions.json").is_file() && chunks_done(&partial) >= 2, "{name}: the refused run left the partial export as it was");
+        }
         // The same command resumes.
+        let kept = chunks_done(&partial);
         let o = cmd(&out).output().unwrap();
         let err = String::from_utf8_lossy(&o.stderr);
         let said = if done { "resuming MAP01: the transitions of" } else { "resuming MAP01: the transitions from" };
         assert!(o.status.success() && err.contains(said), "{name}: {err}");
+        if rendering {
+            let said = format!("resuming grid_images: {kept} of 5 chunks of 32 renders kept");
+            assert!(err.contains(&said), "{name}: no '{said}' in {err}");
+        }
         assert!(!partial.exists());
         out
     };
     // b: between the transitions and what follows; c: in the middle of the transitions; d: once
-    // the grid images are being rendered (the resumed run redoes everything after the checkpoint).
+    // some grid images are rendered (the resumed run keeps the finished chunks).
     let (b, c, dd) = (interrupt("b", true, false), interrupt("c", false, false), interrupt("d", true, true));
     fn files(root: &Path) -> Vec<PathBuf> {
         let mut v = Vec::new();

@@ -123,11 +123,20 @@ fn slow_idle_and_surplus_connections_are_cut_and_the_server_keeps_serving() {
     assert!(took < Duration::from_secs(5), "{took:?}");
 
     // Idle connections up to the cap, then one more: 503 with the envelope.
+    // The kernel completes a connect before the server's accept loop has counted it, so on a
+    // loaded machine the extra connection may still find a free slot: ask again (each answered
+    // one frees its slot) until the six idle ones are all counted, well before their timeout.
     let idle: Vec<TcpStream> = (0..6).map(|_| TcpStream::connect(s.addr).unwrap()).collect();
-    std::thread::sleep(Duration::from_millis(100));
-    let mut extra = TcpStream::connect(s.addr).unwrap();
-    extra.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
-    let (got, _) = read_all(&mut extra, Duration::from_secs(5));
+    let asked = Instant::now();
+    let got = loop {
+        let mut extra = TcpStream::connect(s.addr).unwrap();
+        extra.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n").unwrap();
+        let (got, _) = read_all(&mut extra, Duration::from_secs(5));
+        if got.starts_with("HTTP/1.1 503") || asked.elapsed() > Duration::from_millis(500) {
+            break got;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
     assert!(got.starts_with("HTTP/1.1 503"), "{got:?}");
     assert_eq!(envelope_code(&got), "unavailable");
     // The idle ones are closed by the read timeout, freeing their slots.

@@ -508,7 +508,46 @@ def probe_cells(eng, cmd, points, tics):
 # ~45 ms), so what a render shows (animated flats, flickering lights, pickups already walked over)
 # depends on the chunk alone, not on which game rendered it or what that game did before: the
 # images are the same bytes for any number of engines. 256 renders (~1.5 s) make the reloads ~3 %.
-RENDER_CHUNK = 256
+RENDER_CHUNK = int(os.environ.get("VLOC_EXPORT_RENDER_CHUNK", "256"))
+
+
+class RenderJournal:
+    """The render chunks already finished, one JSON line per chunk appended once its images are
+    written (`rendered.jsonl` in the partial export): a resumed export renders only the others.
+    A line cut by a kill, and any after it, are dropped on reading."""
+
+    def __init__(self, path, resume):
+        self.path, self.done = path, {}
+        lines = []
+        if resume and os.path.isfile(path):
+            with open(path) as f:
+                for line in f:
+                    try:
+                        d = json.loads(line)
+                        self.done[(d["stage"], d["chunk"])] = d
+                    except (ValueError, KeyError, TypeError):
+                        break
+                    lines.append(line if line.endswith("\n") else line + "\n")
+        tmp = path + ".tmp"
+        with open(tmp, "w") as f:
+            f.writelines(lines)
+        os.replace(tmp, path)
+        self.f = open(path, "a")
+
+    def kept(self, stage, i, chunk):
+        """The poses of chunk `i` of `stage` if it was finished with these same jobs."""
+        d = self.done.get((stage, i))
+        if d and d["n"] == len(chunk) and d["first"] == os.path.basename(chunk[0][0]) and len(d["poses"]) == len(chunk):
+            return [tuple(p) for p in d["poses"]]
+        return None
+
+    def add(self, stage, i, chunk, poses):
+        self.f.write(json.dumps({"stage": stage, "chunk": i, "n": len(chunk), "first": os.path.basename(chunk[0][0]),
+                                 "poses": [list(p) for p in poses]}) + "\n")
+        self.f.flush()
+
+    def close(self):
+        self.f.close()
 
 
 def render_chunk(eng, jobs):
@@ -584,43 +623,55 @@ class ProbePool:
             out.extend(val)
         return out
 
-    def render(self, jobs, prog=None, done0=0):
+    def render(self, jobs, prog=None, journal=None, stage=None):
         """render_chunk over `jobs` in chunks of RENDER_CHUNK, handed to whichever game is free
-        (the workers and this process's own); the poses in the order of `jobs`."""
+        (the workers and this process's own); the poses in the order of `jobs`. With a journal,
+        the chunks it holds are kept, not rendered again, and each finished one is added to it."""
         chunks = [jobs[i:i + RENDER_CHUNK] for i in range(0, len(jobs), RENDER_CHUNK)]
         out = [None] * len(chunks)
+        if journal is not None:
+            for i, c in enumerate(chunks):
+                out[i] = journal.kept(stage, i, c)
+            kept = sum(1 for o in out if o is not None)
+            if kept:
+                log(f"resuming {stage}: {kept} of {len(chunks)} chunks of {RENDER_CHUNK} renders kept from an interrupted run")
+        todo = [i for i in range(len(chunks)) if out[i] is None]
         busy = {}  # worker -> chunk
-        nxt = 0
-        done = done0
+        nxt = 0  # index into todo
+        done = sum(len(o) for o in out if o is not None)
+
+        def finished(i, poses):
+            nonlocal done
+            out[i] = poses
+            done += len(poses)
+            if journal is not None:
+                journal.add(stage, i, chunks[i], poses)
 
         def collect(w):
-            nonlocal done
             kind, val = self.workers[w][1].recv()
             if kind != "ok":
                 raise SidecarError(f"render worker: {val}")
-            out[busy.pop(w)] = val
-            done += len(val)
+            finished(busy.pop(w), val)
 
         def hand_out(w):
             nonlocal nxt
-            busy[w] = nxt
-            self.workers[w][1].send(("render", chunks[nxt]))
+            busy[w] = todo[nxt]
+            self.workers[w][1].send(("render", chunks[todo[nxt]]))
             nxt += 1
 
         for w in range(len(self.workers)):
-            if nxt < len(chunks):
+            if nxt < len(todo):
                 hand_out(w)
-        while nxt < len(chunks) or busy:
-            if nxt < len(chunks):
-                i = nxt
+        while nxt < len(todo) or busy:
+            if nxt < len(todo):
+                i = todo[nxt]
                 nxt += 1
-                out[i] = render_chunk(self.eng, chunks[i])
-                done += len(out[i])
+                finished(i, render_chunk(self.eng, chunks[i]))
             for w in list(busy):
                 # Wait only when this process has nothing left to render itself.
-                if nxt >= len(chunks) or self.workers[w][1].poll(0):
+                if nxt >= len(todo) or self.workers[w][1].poll(0):
                     collect(w)
-                    if nxt < len(chunks):
+                    if nxt < len(todo):
                         hand_out(w)
             if prog:
                 prog.update(done)
@@ -868,24 +919,34 @@ class Exporter:
         os.makedirs(parent, exist_ok=True)
         # The export is built in a hidden directory beside --out and renamed at the end. An
         # interrupted run (SIGTERM, Ctrl-C, a crash, SIGKILL) leaves it there with what it has
-        # finished; the same command later resumes from it (today: from the transitions, the
-        # engine-bound stage), any other command's settings replace it. A bad-input error
-        # removes it.
+        # finished; the same command later resumes from it: from the transitions (the BFS
+        # checkpoint) and the finished chunks of the stages that render at known poses. A partial
+        # export with a checkpoint made by other settings (or another version of this sidecar) is
+        # not thrown away unasked: that takes --force. A bad-input error removes it.
         work = os.path.join(parent, f".vloc-export-{os.path.basename(final)}.partial")
         key = self.resume_key()
         resume = False
         if os.path.isdir(work):
             try:
                 with open(os.path.join(work, "resume.json")) as f:
-                    resume = json.load(f).get("key") == key and os.path.isfile(os.path.join(work, "transitions.json"))
+                    saved_key = json.load(f).get("key")
             except (OSError, ValueError):
-                resume = False
+                saved_key = None
+            has_ck = os.path.isfile(os.path.join(work, "transitions.json"))
+            resume = saved_key == key and has_ck
+            if has_ck and not resume and not a.force:
+                old = saved_key if isinstance(saved_key, dict) else {}
+                differ = sorted(k for k in set(key) | set(old) if old.get(k) != key.get(k))
+                raise SidecarError(f"--out {a.out}: an interrupted export with other settings ({', '.join(differ)}) is "
+                                   f"kept in {work}; rerun it with the same settings and version to resume it, "
+                                   f"or pass --force to discard it")
             if not resume:
                 shutil.rmtree(work)
         if resume:
-            # Only the checkpoint is kept: whatever the stages after it had written is redone.
+            # The checkpoint and the journal of finished render chunks (with their images) are
+            # kept; everything else the stages after the checkpoint had written is redone.
             for e in os.listdir(work):
-                if e not in ("resume.json", "transitions.json"):
+                if e not in ("resume.json", "transitions.json", "rendered.jsonl", "grid", "offline"):
                     p = os.path.join(work, e)
                     shutil.rmtree(p) if os.path.isdir(p) and not os.path.islink(p) else os.remove(p)
         else:
@@ -895,6 +956,7 @@ class Exporter:
             summary = self._run(work, final, resume)
             os.remove(os.path.join(work, "resume.json"))
             os.remove(os.path.join(work, "transitions.json"))
+            os.remove(os.path.join(work, "rendered.jsonl"))
             # The old export (--force) is moved aside, not deleted, before the new one takes its
             # place: a kill at any point leaves the old export whole, or the new one, or (between
             # the two renames) none, never a half-deleted directory a later command would read.
@@ -931,7 +993,7 @@ class Exporter:
                 "max_cells": a.max_cells, "monsters": a.monsters, "original": a.original,
                 "no_grid_images": a.no_grid_images, "loc_density": a.loc_density, "loc_spacing": a.loc_spacing,
                 "walk_max": a.walk_max, "trajectories": a.trajectories, "positions": a.positions, "tol": a.tol,
-                "name": a.name}
+                "name": a.name, "render_chunk": RENDER_CHUNK}
 
     def _run(self, work, final, resume=False):
         a = self.a
@@ -1018,6 +1080,7 @@ class Exporter:
         # move, so with them (and in the original map, where a warp can trigger a lift) one game
         # renders everything.
         self.render_engines = 1 if (a.monsters or a.original) else a.engines
+        self.journal = RenderJournal(os.path.join(work, "rendered.jsonl"), resume)
         if a.monsters:
             eng.close()
             eng = Engine(iwad, pwad, a.map, True, a.seed)
@@ -1028,6 +1091,7 @@ class Exporter:
             return self._render(a, work, final, eng, pool, geom, name, states, trans, cells, n_cells, area, edges, opened, iwad)
         finally:
             pool.close()
+            self.journal.close()
 
     def _render(self, a, work, final, eng, pool, geom, name, states, trans, cells, n_cells, area, edges, opened, iwad):
         # grid-state images
@@ -1042,7 +1106,7 @@ class Exporter:
                 jobs.append((os.path.join(work, "grid", rel), x, y, st[6]))
                 rows.append([rel, st[3], st[4], st[5], st[6], s])
             prog = Progress("grid_images", len(states))
-            pool.render(jobs, prog)
+            pool.render(jobs, prog, self.journal, "grid_images")
             prog.finish(len(states))
             write_csv(os.path.join(work, "grid", "poses.csv"), ["image", "x", "y", "z", "yaw_deg", "state"], rows)
             n_grid = len(rows)
@@ -1135,7 +1199,7 @@ class Exporter:
                 traj_rows.append([n_traj, step, rel, st[3], st[4], st[5], st[6], s, act or ""])
             n_traj += 1
         prog = Progress("trajectories", len(jobs))
-        pool.render(jobs, prog)
+        pool.render(jobs, prog, self.journal, "trajectories")
         prog.finish(len(jobs))
         os.makedirs(os.path.join(work, "offline"), exist_ok=True)
         write_csv(os.path.join(work, "offline", "trajectories.csv"),
@@ -1152,7 +1216,7 @@ class Exporter:
             jobs.append((os.path.join(work, "offline", "positions", rel), x, y, yaw))
             rels.append(rel)
         prog = Progress("positions", len(jobs))
-        poses = pool.render(jobs, prog)
+        poses = pool.render(jobs, prog, self.journal, "positions")
         prog.finish(len(jobs))
         pos_rows = [[rel, px, py, pz, pa] for rel, (px, py, pz, pa) in zip(rels, poses)]
         os.makedirs(os.path.join(work, "offline", "positions"), exist_ok=True)
@@ -1338,7 +1402,7 @@ def main(argv=None):
                    help="edge tolerance (Chebyshev distance of the rest point to the neighbour centre) in cells")
     e.add_argument("--name", default=None, help="static map name (default WAD-map, e.g. freedoom2-map01)")
     e.add_argument("--static-maps", default="static-maps")
-    e.add_argument("--force", action="store_true", help="replace --out if it exists")
+    e.add_argument("--force", action="store_true", help="replace --out if it exists, and discard an interrupted export made with other settings")
     e.add_argument("--engines", type=int, default=len(os.sched_getaffinity(0)),
                    help="game processes for the probes of the transitions stage (default: the CPUs this process may use)")
     s = sub.add_parser("serve", help="live bridge over stdin/stdout (JSON lines)")

@@ -51,7 +51,8 @@ pub enum DoomCmd {
         /// Static map name (default WAD-map, e.g. freedoom2-map01).
         #[arg(long)]
         name: Option<String>,
-        /// Replace --out if it exists.
+        /// Replace --out if it exists, and discard an interrupted export made with other settings
+        /// (kept otherwise: the same command resumes it).
         #[arg(long)]
         force: bool,
         /// Game processes probing the transitions (0 = one per CPU); the export is the same for

@@ -404,6 +404,9 @@ mod tests {
         cfg.hidden = [8, 8];
         cfg.train.check_every = 0;
         cfg.train.max_seconds = 0.2;
+        // The step budget must not be reachable first: a fast machine runs the paper's 50,000
+        // corridor episodes in well under 0.2 s.
+        cfg.train.max_episodes = u64::MAX;
         let t0 = std::time::Instant::now();
         let set = train(&env, &feats, &[(20, Pose::from_degrees(5.5, 0.5, 0.0, 0.0))], &cfg, "corridor", &mut |_, _| {}).unwrap();
         let s = &set.targets[0].summary;
