@@ -43,6 +43,44 @@ pub fn safetensors_bytes<V: safetensors::View>(
     Ok(bytes)
 }
 
+/// Named f32 tensors on their way to a safetensors file: the one writer of the checkpoints,
+/// caches and resume states, whose bytes are reproducible (see [`safetensors_bytes`]).
+#[derive(Default)]
+pub struct F32Tensors(Vec<(String, Vec<usize>, Vec<u8>)>);
+
+impl F32Tensors {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// One tensor (a shape that does not hold `values` is refused by [`F32Tensors::to_bytes`]).
+    pub fn push(&mut self, name: impl Into<String>, dims: Vec<usize>, values: &[f32]) {
+        self.0.push((name.into(), dims, values.iter().flat_map(|x| x.to_le_bytes()).collect()));
+    }
+
+    /// Every variable of `varmap` under its own name, in name order.
+    pub fn push_varmap(&mut self, varmap: &candle_nn::VarMap) -> candle_core::Result<()> {
+        let data = varmap.data().lock().expect("varmap lock");
+        let mut names: Vec<&String> = data.keys().collect();
+        names.sort();
+        for n in names {
+            let t = data[n].as_tensor();
+            self.push(n.clone(), t.dims().to_vec(), &t.flatten_all()?.to_vec1::<f32>()?);
+        }
+        Ok(())
+    }
+
+    /// The safetensors file with `meta` in its header.
+    pub fn to_bytes(&self, meta: std::collections::HashMap<String, String>) -> Result<Vec<u8>, String> {
+        let views: Vec<(String, safetensors::tensor::TensorView)> = self
+            .0
+            .iter()
+            .map(|(n, s, b)| Ok((n.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).map_err(|e| format!("tensor '{n}': {e}"))?)))
+            .collect::<Result<_, String>>()?;
+        safetensors_bytes(views, Some(meta)).map_err(|e| e.to_string())
+    }
+}
+
 /// Hex sha256 of a file's contents, streamed.
 /// A CPU-time clock in milliseconds (NaN if unavailable).
 fn clock_ms(clock: libc::clockid_t) -> f64 {

@@ -129,20 +129,7 @@ fn run_ignet(a: TrainIgnetArgs) -> anyhow::Result<()> {
         return Err(bad(format!("--out {}: expected a .safetensors path", a.out.display())));
     }
     a.size.config("check", 1)?;
-    let t0 = Instant::now();
-    let enc = crate::features::load(&a.encoder, a.encoder_weights.as_deref())?;
-    let (data, emb) = ignet::data::load_export(&a.data, enc.as_ref(), true)?;
-    eprintln!(
-        "{} images embedded by {} ({}-d) {} {} in {:.1} s; {} trajectories, {} posed images",
-        emb.key.images.len(),
-        enc.name(),
-        emb.dim(),
-        if emb.from_cache { "read from" } else { "and cached in" },
-        emb.path.display(),
-        t0.elapsed().as_secs_f64(),
-        data.trajectories.len(),
-        data.positions.len()
-    );
+    let (enc, data, emb) = embedded_export(&a.data, &a.encoder, a.encoder_weights.as_deref())?;
     if a.cache_only {
         return Ok(());
     }
@@ -188,4 +175,28 @@ fn run_ignet(a: TrainIgnetArgs) -> anyhow::Result<()> {
     );
     println!("wrote {}, {}, {}", a.out.display(), csv_path.display(), png_path.display());
     Ok(())
+}
+
+/// An export's offline data and its embeddings under the encoder (read from the embedding cache,
+/// or computed and cached), with a line saying which: what every offline training starts from.
+pub(super) fn embedded_export(
+    data: &std::path::Path,
+    encoder: &str,
+    weights: Option<&std::path::Path>,
+) -> anyhow::Result<(Box<dyn crate::features::FeatureExtractor>, ignet::train::TrainData, ignet::cache::Embeddings)> {
+    let t0 = Instant::now();
+    let enc = crate::features::load(encoder, weights)?;
+    let (d, emb) = ignet::data::load_export(data, enc.as_ref(), true)?;
+    eprintln!(
+        "{} images embedded by {} ({}-d) {} {} in {:.1} s; {} trajectories, {} posed images",
+        emb.key.images.len(),
+        enc.name(),
+        emb.dim(),
+        if emb.from_cache { "read from" } else { "and cached in" },
+        emb.path.display(),
+        t0.elapsed().as_secs_f64(),
+        d.trajectories.len(),
+        d.positions.len()
+    );
+    Ok((enc, d, emb))
 }

@@ -95,19 +95,7 @@ pub fn run_train(a: TrainVgmArgs) -> anyhow::Result<()> {
     }
     let probe = VgmConfig { width: a.width, heads: a.heads, ..VgmConfig::vloc_default("check", 1, a.th) };
     probe.validate().map_err(|m| bad(format!("--width {} --heads {}: {m}", a.width, a.heads)))?;
-    let t0 = Instant::now();
-    let enc = crate::features::load(&a.encoder, a.encoder_weights.as_deref())?;
-    let (data, emb) = crate::ignet::data::load_export(&a.data, enc.as_ref(), true)?;
-    eprintln!(
-        "{} images embedded by {} ({}-d) {} {} in {:.1} s; {} trajectories",
-        emb.key.images.len(),
-        enc.name(),
-        emb.dim(),
-        if emb.from_cache { "read from" } else { "and cached in" },
-        emb.path.display(),
-        t0.elapsed().as_secs_f64(),
-        data.trajectories.len()
-    );
+    let (enc, data, emb) = super::train::embedded_export(&a.data, &a.encoder, a.encoder_weights.as_deref())?;
     let model_cfg = VgmConfig { width: a.width, heads: a.heads, ..VgmConfig::vloc_default(enc.name(), emb.dim(), a.th) };
     let cfg = VgmTrainConfig { epochs: a.epochs, batch_size: a.batch, lr: a.lr, seed: a.seed, val_fraction: a.val_fraction };
     let counts = vgm::train::node_counts(&data, a.th, model_cfg.max_nodes);

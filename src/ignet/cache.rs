@@ -117,11 +117,10 @@ fn read(path: &Path, want: &CacheKey) -> Result<Option<Vec<f32>>, IgNetError> {
 
 fn write(path: &Path, key: &CacheKey, data: &[f32]) -> Result<(), IgNetError> {
     let bad = |message: String| IgNetError::Checkpoint { path: path.display().to_string(), message };
-    let bytes: Vec<u8> = data.iter().flat_map(|x| x.to_le_bytes()).collect();
-    let view = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![key.images.len(), key.dim], &bytes)
-        .map_err(|e| bad(e.to_string()))?;
+    let mut tensors = crate::util::F32Tensors::new();
+    tensors.push("embeddings", vec![key.images.len(), key.dim], data);
     let meta = HashMap::from([(META_KEY.to_string(), serde_json::to_string(key).expect("json"))]);
-    let out = crate::util::safetensors_bytes([("embeddings".to_string(), view)], Some(meta)).map_err(|e| bad(e.to_string()))?;
+    let out = tensors.to_bytes(meta).map_err(bad)?;
     crate::util::write_atomic(path, &out).map_err(|e| bad(format!("cannot write: {e}")))
 }
 

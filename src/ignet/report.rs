@@ -115,49 +115,13 @@ pub fn write_losses_csv(path: &Path, history: &[LossRow]) -> Result<(), IgNetErr
 /// Draw the loss curves (log y; non-positive values, e.g. terms an ablation does not train on
 /// position-only epochs, are clamped to the plot's floor) and write the PNG atomically.
 pub fn plot_losses(path: &Path, history: &[LossRow], title: &str) -> Result<(), IgNetError> {
-    use plotters::prelude::*;
-    let bad = |message: String| IgNetError::Checkpoint { path: path.display().to_string(), message };
-    crate::plot::render_png(path, (1000, 620), |root| {
-        let positive = history.iter().flat_map(|r| r.values()).filter(|v| v.is_finite() && *v > 0.0);
-        let lo = positive.clone().fold(f64::INFINITY, f64::min);
-        let hi = positive.fold(0.0, f64::max);
-        let (lo, hi) = if lo.is_finite() && hi > 0.0 { (lo / 1.5, hi * 1.5) } else { (1e-3, 1.0) };
-        let epochs = history.len().max(2) as f64;
-        let mut chart = ChartBuilder::on(&root)
-            .caption(title, ("sans-serif", 22))
-            .margin(12)
-            .x_label_area_size(40)
-            .y_label_area_size(70)
-            .build_cartesian_2d(1f64..epochs, (lo..hi).log_scale())
-            .map_err(|e| e.to_string())?;
-        chart
-            .configure_mesh()
-            .x_desc("epoch")
-            .y_desc("mean loss per epoch")
-            .label_style(("sans-serif", 14))
-            .draw()
-            .map_err(|e| e.to_string())?;
-        for (k, name) in TERMS.iter().enumerate() {
-            let color = Palette99::pick(k).to_rgba();
-            let pts: Vec<(f64, f64)> = history.iter().enumerate().map(|(e, r)| ((e + 1) as f64, r.values()[k].max(lo))).collect();
-            let style = if k == 0 { color.stroke_width(3) } else { color.stroke_width(2) };
-            chart
-                .draw_series(LineSeries::new(pts, style))
-                .map_err(|e| e.to_string())?
-                .label(*name)
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(3)));
-        }
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 14))
-            .position(SeriesLabelPosition::UpperRight)
-            .draw()
-            .map_err(|e| e.to_string())?;
-        Ok(())
-    })
-    .map_err(|e| bad(e.message))
+    use plotters::style::{Color, Palette, Palette99};
+    let curves: Vec<crate::plot::Curve<'_>> = TERMS
+        .iter()
+        .enumerate()
+        .map(|(k, name)| crate::plot::Curve { name, color: Palette99::pick(k).to_rgba(), width: if k == 0 { 3 } else { 2 }, values: history.iter().map(|r| r.values()[k]).collect() })
+        .collect();
+    crate::plot::loss_chart(path, title, "mean loss per epoch", &curves, None).map_err(|e| IgNetError::Checkpoint { path: e.path, message: e.message })
 }
 
 #[cfg(test)]

@@ -23,46 +23,9 @@ pub fn write_losses_csv(path: &Path, history: &[EpochLoss]) -> Result<(), VgmErr
 
 /// Training and validation loss per epoch (log y), the kept (lowest-validation) epoch marked.
 pub fn plot_losses(path: &Path, history: &[EpochLoss], best_epoch: usize, title: &str) -> Result<(), VgmError> {
-    use plotters::prelude::*;
-    crate::plot::render_png(path, (1000, 620), |root| {
-        let vals = history.iter().flat_map(|r| [r.train, r.validation]).filter(|v| v.is_finite() && *v > 0.0);
-        let lo = vals.clone().fold(f64::INFINITY, f64::min);
-        let hi = vals.fold(0.0, f64::max);
-        let (lo, hi) = if lo.is_finite() && hi > 0.0 { (lo / 1.3, hi * 1.3) } else { (1e-2, 10.0) };
-        let epochs = history.len().max(2) as f64;
-        let mut chart = ChartBuilder::on(&root)
-            .caption(title, ("sans-serif", 22))
-            .margin(12)
-            .x_label_area_size(40)
-            .y_label_area_size(70)
-            .build_cartesian_2d(1f64..epochs, (lo..hi).log_scale())
-            .map_err(|e| e.to_string())?;
-        chart.configure_mesh().x_desc("epoch").y_desc("mean cross-entropy").label_style(("sans-serif", 14)).draw().map_err(|e| e.to_string())?;
-        let series: [(&str, RGBColor, fn(&EpochLoss) -> f64); 2] = [("train", RGBColor(31, 119, 180), |r| r.train), ("validation", RGBColor(214, 39, 40), |r| r.validation)];
-        for (name, color, f) in series {
-            let pts: Vec<(f64, f64)> = history.iter().enumerate().map(|(e, r)| ((e + 1) as f64, f(r).max(lo))).collect();
-            chart
-                .draw_series(LineSeries::new(pts, color.stroke_width(2)))
-                .map_err(|e| e.to_string())?
-                .label(name)
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(3)));
-        }
-        if let Some(b) = history.get(best_epoch.wrapping_sub(1)) {
-            chart
-                .draw_series([Circle::new((best_epoch as f64, b.validation.max(lo)), 6, BLACK.stroke_width(2))])
-                .map_err(|e| e.to_string())?
-                .label(format!("kept: epoch {best_epoch}"))
-                .legend(|(x, y)| Circle::new((x + 10, y), 5, BLACK.stroke_width(2)));
-        }
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 14))
-            .position(SeriesLabelPosition::UpperRight)
-            .draw()
-            .map_err(|e| e.to_string())?;
-        Ok(())
-    })
-    .map_err(|e| VgmError::Checkpoint { path: e.path, message: e.message })
+    use plotters::style::{Color, RGBColor};
+    let curve = |name, color: RGBColor, f: fn(&EpochLoss) -> f64| crate::plot::Curve { name, color: color.to_rgba(), width: 2, values: history.iter().map(f).collect() };
+    let curves = [curve("train", RGBColor(31, 119, 180), |r| r.train), curve("validation", RGBColor(214, 39, 40), |r| r.validation)];
+    let mark = history.get(best_epoch.wrapping_sub(1)).map(|b| crate::plot::Mark { epoch: best_epoch, value: b.validation, label: format!("kept: epoch {best_epoch}") });
+    crate::plot::loss_chart(path, title, "mean cross-entropy", &curves, mark).map_err(|e| VgmError::Checkpoint { path: e.path, message: e.message })
 }

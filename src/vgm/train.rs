@@ -356,26 +356,15 @@ impl TrainedVgm {
 pub fn save_checkpoint(path: &Path, varmap: &VarMap, config: &VgmConfig, record: &VgmTrainingRecord, preload: &[f32], preload_poses: &[[f64; 3]]) -> Result<(), VgmError> {
     {
         let bad = |m: String| VgmError::Checkpoint { path: path.display().to_string(), message: m };
-        let data = varmap.data().lock().expect("varmap lock");
-        let mut names: Vec<&String> = data.keys().collect();
-        names.sort();
-        let mut buffers: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
-        for n in names {
-            let t = data[n].as_tensor();
-            let v: Vec<f32> = t.flatten_all()?.to_vec1()?;
-            buffers.push((n.clone(), t.dims().to_vec(), v.iter().flat_map(|x| x.to_le_bytes()).collect()));
-        }
+        let mut tensors = crate::util::F32Tensors::new();
+        tensors.push_varmap(varmap)?;
         let dim = config.embed_dim;
-        buffers.push((PRELOAD_TENSOR.into(), vec![preload.len() / dim, dim], preload.iter().flat_map(|x| x.to_le_bytes()).collect()));
-        let views: Vec<(String, safetensors::tensor::TensorView)> = buffers
-            .iter()
-            .map(|(n, s, b)| (n.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).expect("consistent view")))
-            .collect();
+        tensors.push(PRELOAD_TENSOR, vec![preload.len() / dim, dim], preload);
         let mut meta = HashMap::new();
         meta.insert(META_CONFIG.to_string(), serde_json::to_string(config).expect("json"));
         meta.insert(META_RECORD.to_string(), serde_json::to_string(record).expect("json"));
         meta.insert(META_PRELOAD_POSES.to_string(), serde_json::to_string(preload_poses).expect("json"));
-        let bytes = crate::util::safetensors_bytes(views, Some(meta)).map_err(|e| bad(e.to_string()))?;
+        let bytes = tensors.to_bytes(meta).map_err(bad)?;
         crate::util::write_atomic(path, &bytes).map_err(|e| bad(format!("cannot write: {e}")))
     }
 }

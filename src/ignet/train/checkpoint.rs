@@ -32,19 +32,8 @@ pub fn save_checkpoint(
     encoder_sha256: Option<&str>,
 ) -> Result<(), IgNetError> {
     {
-        let data = varmap.data().lock().expect("varmap lock");
-        let mut names: Vec<&String> = data.keys().collect();
-        names.sort();
-        let mut buffers: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
-        for n in names {
-            let t = data[n].as_tensor();
-            let v: Vec<f32> = t.flatten_all()?.to_vec1()?;
-            buffers.push((n.clone(), t.dims().to_vec(), v.iter().flat_map(|x| x.to_le_bytes()).collect()));
-        }
-        let views: Vec<(String, safetensors::tensor::TensorView)> = buffers
-            .iter()
-            .map(|(n, s, b)| (n.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).expect("consistent view")))
-            .collect();
+        let mut tensors = crate::util::F32Tensors::new();
+        tensors.push_varmap(varmap)?;
         let mut meta = HashMap::new();
         meta.insert(META_CONFIG.to_string(), serde_json::to_string(config).expect("json"));
         meta.insert(META_NORMALIZER.to_string(), serde_json::to_string(normalizer).expect("json"));
@@ -52,7 +41,7 @@ pub fn save_checkpoint(
         if let Some(sha) = encoder_sha256 {
             meta.insert(META_ENCODER_SHA.to_string(), sha.to_string());
         }
-        let bytes = crate::util::safetensors_bytes(views, Some(meta)).map_err(|e| IgNetError::Checkpoint { path: path.display().to_string(), message: e.to_string() })?;
+        let bytes = tensors.to_bytes(meta).map_err(|message| IgNetError::Checkpoint { path: path.display().to_string(), message })?;
         crate::util::write_atomic(path, &bytes).map_err(|e| IgNetError::Checkpoint { path: path.display().to_string(), message: e.to_string() })
     }
 }

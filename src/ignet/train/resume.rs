@@ -54,33 +54,22 @@ fn err(path: &Path, message: impl ToString) -> IgNetError {
     IgNetError::Checkpoint { path: path.display().to_string(), message: message.to_string() }
 }
 
-fn f32_view(dims: Vec<usize>, v: &[f32]) -> (Vec<usize>, Vec<u8>) {
-    (dims, v.iter().flat_map(|x| x.to_le_bytes()).collect())
-}
-
 /// Write the run's state after `history.len()` epochs.
 pub(super) fn save(path: &Path, varmap: &VarMap, opt: &Adam, sampler: &Sampler, cfg: &TrainConfig, model: &IgNetConfig, data_fp: &str, history: &[LossRow]) -> Result<(), IgNetError> {
     let data = varmap.data().lock().expect("varmap lock");
     let (adam_step, moments) = opt.state();
     let by_id: HashMap<_, _> = moments.into_iter().map(|(id, m, v)| (id, (m, v))).collect();
-    let mut buffers: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
+    let mut tensors = crate::util::F32Tensors::new();
     let mut names: Vec<&String> = data.keys().collect();
     names.sort();
     for n in names {
         let t = data[n].as_tensor();
-        let (d, b) = f32_view(t.dims().to_vec(), &t.flatten_all()?.to_vec1::<f32>()?);
-        buffers.push((format!("w.{n}"), d, b));
+        tensors.push(format!("w.{n}"), t.dims().to_vec(), &t.flatten_all()?.to_vec1::<f32>()?);
         if let Some((m, v)) = by_id.get(&t.id()) {
-            let (d, b) = f32_view(vec![m.len()], m);
-            buffers.push((format!("m.{n}"), d, b));
-            let (d, b) = f32_view(vec![v.len()], v);
-            buffers.push((format!("v.{n}"), d, b));
+            tensors.push(format!("m.{n}"), vec![m.len()], m);
+            tensors.push(format!("v.{n}"), vec![v.len()], v);
         }
     }
-    let views: Vec<(String, safetensors::tensor::TensorView)> = buffers
-        .iter()
-        .map(|(n, s, b)| (n.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).expect("consistent view")))
-        .collect();
     let meta = Meta {
         train: cfg.clone(),
         model: model.clone(),
@@ -91,7 +80,7 @@ pub(super) fn save(path: &Path, varmap: &VarMap, opt: &Adam, sampler: &Sampler, 
         history: history.iter().map(|r| r.values().map(f64::to_bits)).collect(),
     };
     let meta = HashMap::from([(META.to_string(), serde_json::to_string(&meta).expect("json"))]);
-    let bytes = crate::util::safetensors_bytes(views, Some(meta)).map_err(|e| err(path, e))?;
+    let bytes = tensors.to_bytes(meta).map_err(|e| err(path, e))?;
     crate::util::write_atomic(path, &bytes).map_err(|e| err(path, e))
 }
 
