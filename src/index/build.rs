@@ -103,7 +103,9 @@ pub fn load_rgb(path: &Path) -> Result<RgbImage, IndexError> {
     crate::imageio::read_image_file(path).map_err(|e| IndexError::Image { path: path.display().to_string(), message: e.to_string() })
 }
 
-/// Embed every image of `set` with `extractor` and build the index (not yet saved).
+/// Embed every image of `set` with `extractor` and build the index (not yet saved). Files with
+/// the same bytes are embedded once (IG-Net's trajectories pass the same grid state's view many
+/// times: 30,785 frames of 13,264 distinct images on MAP12), their rows copied.
 pub fn build_from_set(set: &PosedImageSet, extractor: &dyn FeatureExtractor, opts: &BuildOptions) -> Result<PlaceIndex, IndexError> {
     if opts.batch == 0 {
         return Err(IndexError::Param("batch size 0".into()));
@@ -113,29 +115,52 @@ pub fn build_from_set(set: &PosedImageSet, extractor: &dyn FeatureExtractor, opt
     }
     let dim = extractor.dim();
     let n = set.entries.len();
-    let pb = crate::util::progress(n as u64, "embedding");
+    let hashes: Vec<String> = set
+        .entries
+        .par_iter()
+        .map(|e| {
+            let p = set.image_path(e);
+            crate::util::sha256_file(&p).map_err(|err| IndexError::Image { path: p.display().to_string(), message: err.to_string() })
+        })
+        .collect::<Result<_, _>>()?;
+    // Distinct contents in first-seen order; `slot[i]` = the distinct image entry i shows.
+    let mut first: std::collections::HashMap<&str, usize> = std::collections::HashMap::new();
+    let mut unique: Vec<usize> = Vec::new();
+    let slot: Vec<usize> = hashes
+        .iter()
+        .enumerate()
+        .map(|(i, h)| {
+            *first.entry(h.as_str()).or_insert_with(|| {
+                unique.push(i);
+                unique.len() - 1
+            })
+        })
+        .collect();
+    let m = unique.len();
+    let pb = crate::util::progress(m as u64, "embedding");
     if !opts.progress {
         pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
     }
     let t0 = Instant::now();
-    let mut descriptors = Vec::with_capacity(n * dim);
+    let mut descriptors = Vec::with_capacity(m * dim);
     let mut partial = None;
     if let Some(path) = &opts.resume {
         let info = dataset_info(set)?;
         let model = ModelInfo::of(extractor);
         let key = serde_json::json!({"model": model.name, "weights_sha256": model.weights_sha256, "dim": dim, "images": n,
-            "poses_sha256": info.poses_sha256, "root": info.path, "batch": opts.batch})
+            "distinct": m, "poses_sha256": info.poses_sha256, "root": info.path, "batch": opts.batch})
         .to_string();
-        let (p, done) = Partial::open(path, &key, dim, opts.batch, n)?;
+        let (p, done) = Partial::open(path, &key, dim, opts.batch, m)?;
         if !done.is_empty() {
-            eprintln!("resuming the embedding from {}: {} of {n} images done", path.display(), done.len() / dim);
+            eprintln!("resuming the embedding from {}: {} of {m} distinct images done", path.display(), done.len() / dim);
         }
         descriptors.extend_from_slice(&done);
         partial = Some(p);
     }
     let skip = descriptors.len() / dim.max(1);
     pb.inc(skip as u64);
-    for chunk in set.entries[skip..].chunks(opts.batch) {
+    for chunk in unique[skip..].chunks(opts.batch) {
+        let chunk: Vec<&crate::dataset::PosedImage> = chunk.iter().map(|&i| &set.entries[i]).collect();
         // Decoding is independent per image: spread it over the pool; the extractor then
         // parallelises the forward pass itself.
         let images: Vec<RgbImage> = chunk.par_iter().map(|e| load_rgb(&set.image_path(e))).collect::<Result<_, _>>()?;
@@ -158,6 +183,13 @@ pub fn build_from_set(set: &PosedImageSet, extractor: &dyn FeatureExtractor, opt
     pb.finish_and_clear();
     if let Some(p) = partial {
         p.remove();
+    }
+    if m < n {
+        let distinct = std::mem::take(&mut descriptors);
+        descriptors = Vec::with_capacity(n * dim);
+        for &u in &slot {
+            descriptors.extend_from_slice(&distinct[u * dim..(u + 1) * dim]);
+        }
     }
     let embed_s = t0.elapsed().as_secs_f64();
     let mut index = PlaceIndex::from_parts(ModelInfo::of(extractor), dim, descriptors, set.entries.clone(), Some(dataset_info(set)?))?;
