@@ -108,6 +108,18 @@ fn replica(port: u16, episodes: &str, log: &Path) -> Proc {
     spawn(&format!("replica :{port}"), &mut cmd, log)
 }
 
+/// A scratch redis-server on a free loopback port (no persistence), once it listens; its URL.
+fn start_redis(bin: &Path, log: &Path) -> (Proc, String) {
+    let port = free_port();
+    let p = spawn("redis-server", Command::new(bin).args(["--port", &port.to_string(), "--bind", "127.0.0.1", "--save", "", "--appendonly", "no"]), log);
+    let t = Instant::now();
+    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+        assert!(t.elapsed() < Duration::from_secs(10), "redis-server did not listen");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    (p, format!("redis://127.0.0.1:{port}"))
+}
+
 fn client() -> reqwest::blocking::Client {
     reqwest::blocking::Client::builder().timeout(Duration::from_secs(30)).build().unwrap()
 }
@@ -217,18 +229,7 @@ fn replicas_behind_haproxy_survive_a_kill_and_a_graceful_stop_with_the_actions_o
     };
 
     // Redis (no persistence: the replicas' shared memory), two replicas, the balancer.
-    let redis_port = free_port();
-    let _redis = spawn(
-        "redis-server",
-        Command::new(&redis_bin).args(["--port", &redis_port.to_string(), "--bind", "127.0.0.1", "--save", "", "--appendonly", "no"]),
-        &logs.join("redis.log"),
-    );
-    let redis_url = format!("redis://127.0.0.1:{redis_port}");
-    let t = Instant::now();
-    while std::net::TcpStream::connect(("127.0.0.1", redis_port)).is_err() {
-        assert!(t.elapsed() < Duration::from_secs(10), "redis-server did not listen");
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    let (_redis, redis_url) = start_redis(&redis_bin, &logs.join("redis.log"));
     let ports = [free_port(), free_port()];
     let mut replicas: Vec<Proc> = ports.iter().enumerate().map(|(i, &p)| replica(p, &redis_url, &logs.join(format!("replica{i}.log")))).collect();
     for &p in &ports {
@@ -323,6 +324,98 @@ fn replicas_behind_haproxy_survive_a_kill_and_a_graceful_stop_with_the_actions_o
     assert!(mixed >= eps.len() / 2, "only {mixed} episodes had steps on both replicas");
     eprintln!("fleet: {sent} steps, {failures} failed requests, {:.1} s", t0.elapsed().as_secs_f64());
     assert!(t0.elapsed() < Duration::from_secs(180), "the failover test must run within 3 minutes");
+}
+
+/// Two replicas in one process sharing one Redis, each episode's steps spread over both in
+/// runs of one to three, so that a step lands on the state its replica kept (one round trip), on
+/// a replica whose kept state another replica has stepped past since, or on one that never held
+/// the episode. With step numbers the stale state is caught by its history before any work;
+/// without them the step runs on it, the compare-and-set refuses the kept version and the step
+/// is run again on Redis's state. Retried steps on either replica answer from the history and
+/// write nothing. Every episode takes the actions it takes in a single process.
+#[test]
+fn replicas_stepping_the_same_episodes_in_turn_take_the_actions_of_one_process() {
+    if !crate::server::weights_present() {
+        return;
+    }
+    let Some(redis_bin) = binary("redis-server") else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let (_redis, url) = start_redis(&redis_bin, &tmp.path().join("redis.log"));
+    let w = world();
+    let load = |episodes: Option<&str>| {
+        vloc::server::AppState::load(vloc::server::ServeConfig {
+            index: index_dir(),
+            map: Some(w.dir.join("map.yaml")),
+            estimator: Some(vloc::localize::Estimator::Top1),
+            k: 5,
+            embed_workers: 1,
+            episodes: episodes.map(str::to_string),
+            ..Default::default()
+        })
+        .unwrap()
+    };
+    let (solo, replicas) = (load(None), [load(Some(&url)), load(Some(&url))]);
+    let rt = vloc::server::runtime().unwrap();
+    let create = |st: &std::sync::Arc<vloc::server::AppState>, goal: u32| {
+        let req: vloc::server::episodes::CreateEpisode = serde_json::from_value(serde_json::json!({"goal": {"state": goal}})).unwrap();
+        rt.block_on(vloc::server::episodes::create(st, req)).unwrap().id
+    };
+    let step = |st: &std::sync::Arc<vloc::server::AppState>, id: &str, at: u32, ok: bool, seq: Option<usize>| {
+        rt.block_on(vloc::server::episodes::step(st, id, png(&view(at as u64)).into(), ok, seq)).unwrap_or_else(|e| panic!("step {seq:?} of {id}: {e}"))
+    };
+    // The replica of each step (indexed by step + episode): runs of one, two and three.
+    const TURNS: [usize; 12] = [0, 0, 1, 0, 1, 1, 0, 0, 0, 1, 0, 1];
+    let g = &w.graph;
+    let (mut kept, mut stale_refused, mut read, mut replayed) = (0, 0, 0, 0);
+    for (e, (start, goal)) in episodes().into_iter().take(6).enumerate() {
+        let with_seq = e % 2 == 0;
+        let mut want = Vec::new();
+        let id = create(&solo, goal);
+        let (mut at, mut ok) = (start, true);
+        for seq in 0..STEPS {
+            let (out, _) = step(&solo, &id, at, ok, Some(seq));
+            want.push(out.action.clone());
+            (at, ok) = step_env(g, at, out.action.parse().unwrap());
+        }
+        let id = create(&replicas[e % 2], goal);
+        let (mut at, mut ok) = (start, true);
+        let mut got = Vec::new();
+        for seq in 0..STEPS {
+            let r = TURNS[(seq + e) % TURNS.len()];
+            let (out, t) = step(&replicas[r], &id, at, ok, with_seq.then_some(seq));
+            assert_eq!(out.step, seq, "episode {e}");
+            match (t.reused, t.round_trips) {
+                (true, 1) => kept += 1,
+                (true, 3) => stale_refused += 1,
+                (false, 2) => read += 1,
+                other => panic!("episode {e} step {seq} on replica {r}: (reused, round trips) = {other:?}"),
+            }
+            assert!(t.bytes_out > 0, "a step taken writes its state");
+            if with_seq && seq % 4 == 1 {
+                // The answer lost, the step sent again: to each replica.
+                for rr in [r, 1 - r] {
+                    let (again, t2) = step(&replicas[rr], &id, at, ok, Some(seq));
+                    assert_eq!((again.step, &again.action), (seq, &out.action), "episode {e}: a retried step answers from the history");
+                    // On the replica that took it, the kept state answers at once; the other
+                    // one may first step its stale state, whose write Redis refuses.
+                    if rr == r {
+                        assert_eq!(t2.bytes_out, 0, "episode {e}: a retried step on the replica that took it sends nothing");
+                    }
+                    assert_eq!(replicas[rr].episodes.read(&id).unwrap().1.len(), seq + 1, "episode {e}: a retried step is not taken again");
+                    replayed += 1;
+                }
+            }
+            got.push(out.action.clone());
+            (at, ok) = step_env(g, at, out.action.parse().unwrap());
+        }
+        assert_eq!(got, want, "episode {e} (step numbers: {with_seq}): actions differ from the single process");
+        for st in &replicas {
+            let (_, history) = st.episodes.read(&id).unwrap();
+            assert_eq!(history.len(), STEPS, "episode {e}: every step is in Redis");
+        }
+    }
+    eprintln!("replica steps: {kept} on the kept state, {stale_refused} on a stale one (refused, run again), {read} read from Redis, {replayed} retries");
+    assert!(kept > 0 && stale_refused > 0 && read > 0, "every path was taken: kept {kept}, stale {stale_refused}, read {read}");
 }
 
 /// SIGTERM on a lone replica: `/readyz` fails at once while requests are still served during

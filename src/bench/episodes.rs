@@ -6,8 +6,10 @@
 //! service's own step operation (`server::episodes::step`, what `POST /episodes/{id}/step`
 //! calls: decode, agent step with its localizations, store) in round-robin order, the
 //! observations being the export's grid images. Per step: the wall time and the store's share
-//! (read + rebuild, write). Beside them: memory per live episode (process RSS growth per episode
-//! in memory; Redis's `MEMORY USAGE` of one episode's key).
+//! (read + rebuild, write), its round trips to Redis and the bytes it wrote. Beside them: memory
+//! per live episode (process RSS growth per episode in memory; Redis's `MEMORY USAGE` of one
+//! episode's key), and the floor under the store's share: after each Redis step, a bare `PING`
+//! and a bare `SET` of as many bytes as the step wrote, on a connection of the bench's own.
 
 use crate::server::episodes::{self, CreateEpisode};
 use crate::server::service::{Place, PoseIn};
@@ -44,9 +46,15 @@ pub struct StoreRow {
     /// The store's share of a step (read + rebuild + write), p50.
     pub store_p50_ms: f64,
     pub store_p99_ms: f64,
-    /// Process RSS growth per live episode (MiB) at its first step (0 for Redis: the process
-    /// keeps nothing between steps).
-    pub rss_mib_per_episode: f64,
+    /// Process RSS growth per live episode (MiB) at its first step (in memory only: the Redis
+    /// side's first steps run first and warm the extractor's buffers).
+    pub rss_mib_per_episode: Option<f64>,
+    /// Round trips to the store per step (mean).
+    pub round_trips_per_step: f64,
+    /// Bytes written to the store per step (mean).
+    pub bytes_out_per_step: f64,
+    /// Steps that ran on the state the replica kept (no read).
+    pub reused_share: f64,
     /// Redis's own count for one episode's key (bytes), `None` in memory.
     pub stored_bytes: Option<u64>,
     /// Every episode's action sequence (the two stores must agree).
@@ -59,7 +67,14 @@ pub struct EpisodesReport {
     pub map_states: usize,
     pub rows: Vec<StoreRow>,
     pub added_p50_ms: f64,
+    pub added_p99_ms: f64,
     pub added_store_p50_ms: f64,
+    /// A bare `PING` to the same Redis, p50 / p99 (ms), timed after each Redis step.
+    pub ping_p50_ms: f64,
+    pub ping_p99_ms: f64,
+    /// A bare `SET` of as many bytes as the step before wrote, p50 / p99 (ms).
+    pub write_p50_ms: f64,
+    pub write_p99_ms: f64,
     pub target_ok: bool,
     pub same_actions: bool,
     pub loadavg: f64,
@@ -77,8 +92,11 @@ struct Side {
     open: Vec<(String, usize, bool)>,
     wall: Vec<f64>,
     in_store: Vec<f64>,
+    trips: Vec<u32>,
+    bytes_out: Vec<usize>,
+    reused: usize,
     actions: Vec<Vec<String>>,
-    rss_mib_per_episode: f64,
+    rss_mib_per_episode: Option<f64>,
 }
 
 fn side(cfg: &EpisodesBenchConfig, store: Option<&str>, export: &crate::dataset::export::ExportDir, rt: &tokio::runtime::Runtime) -> anyhow::Result<Side> {
@@ -105,7 +123,7 @@ fn side(cfg: &EpisodesBenchConfig, store: Option<&str>, export: &crate::dataset:
         open.push((created.id, start, true));
     }
     let n = open.len();
-    Ok(Side { state, open, wall: Vec::new(), in_store: Vec::new(), actions: vec![Vec::new(); n], rss_mib_per_episode: 0.0 })
+    Ok(Side { state, open, wall: Vec::new(), in_store: Vec::new(), trips: Vec::new(), bytes_out: Vec::new(), reused: 0, actions: vec![Vec::new(); n], rss_mib_per_episode: None })
 }
 
 /// One step of episode `e` of a side.
@@ -124,6 +142,9 @@ fn step_one(side: &mut Side, e: usize, seq: usize, export: &crate::dataset::expo
     let (out, st) = rt.block_on(episodes::step(&side.state, &id, bytes, moved, Some(seq))).map_err(|err| anyhow::anyhow!("step {seq} of {id}: {err}"))?;
     side.wall.push(t.elapsed().as_secs_f64() * 1e3);
     side.in_store.push(st.load_ms + st.save_ms);
+    side.trips.push(st.round_trips);
+    side.bytes_out.push(st.bytes_out);
+    side.reused += st.reused as usize;
     let action: crate::geometry::Action = out.action.parse().map_err(|_| anyhow::anyhow!("the server answered action {:?}", out.action))?;
     side.open[e] = match export.next(at, action) {
         Some(n) => (id, n, true),
@@ -141,9 +162,13 @@ fn row(side: Side, rt: &tokio::runtime::Runtime) -> anyhow::Result<StoreRow> {
     for (id, _, _) in &side.open {
         rt.block_on(episodes::remove(&side.state, id)).map_err(|e| anyhow::anyhow!("deleting {id}: {e}"))?;
     }
+    let n = side.wall.len().max(1) as f64;
     Ok(StoreRow {
         store: side.state.episodes.kind().into(),
         steps: side.wall.len(),
+        round_trips_per_step: side.trips.iter().map(|&t| t as f64).sum::<f64>() / n,
+        bytes_out_per_step: side.bytes_out.iter().sum::<usize>() as f64 / n,
+        reused_share: side.reused as f64 / n,
         p50_ms: quantile(side.wall.clone(), 0.5),
         p90_ms: quantile(side.wall.clone(), 0.9),
         p99_ms: quantile(side.wall, 0.99),
@@ -153,6 +178,42 @@ fn row(side: Side, rt: &tokio::runtime::Runtime) -> anyhow::Result<StoreRow> {
         stored_bytes,
         actions: side.actions,
     })
+}
+
+/// The floor under a Redis step's share: Redis's own round trips, without the agent.
+struct Floor {
+    conn: redis::Connection,
+    ping: Vec<f64>,
+    write: Vec<f64>,
+}
+
+/// The scratch key of the bare writes.
+const FLOOR_KEY: &str = "vloc:bench:floor";
+
+impl Floor {
+    fn connect(url: &str) -> anyhow::Result<Self> {
+        let conn = redis::Client::open(url)
+            .and_then(|c| c.get_connection_with_timeout(std::time::Duration::from_secs(2)))
+            .map_err(|e| anyhow::anyhow!("--redis {url}: {e}"))?;
+        Ok(Floor { conn, ping: Vec::new(), write: Vec::new() })
+    }
+
+    /// One bare PING, then one bare SET of `bytes` bytes.
+    fn measure(&mut self, bytes: usize) -> anyhow::Result<()> {
+        let t = Instant::now();
+        redis::cmd("PING").query::<String>(&mut self.conn)?;
+        self.ping.push(t.elapsed().as_secs_f64() * 1e3);
+        let payload = vec![0x5au8; bytes];
+        let t = Instant::now();
+        redis::cmd("SET").arg(FLOOR_KEY).arg(&payload).query::<()>(&mut self.conn)?;
+        self.write.push(t.elapsed().as_secs_f64() * 1e3);
+        Ok(())
+    }
+
+    fn clear(&mut self) -> anyhow::Result<()> {
+        redis::cmd("DEL").arg(FLOOR_KEY).query::<()>(&mut self.conn)?;
+        Ok(())
+    }
 }
 
 /// Both stores side by side: each its own server state over the same index and map, the same
@@ -176,23 +237,31 @@ pub fn run(cfg: &EpisodesBenchConfig) -> anyhow::Result<EpisodesReport> {
     for e in 0..mem.open.len() {
         step_one(&mut mem, e, 0, &export, &images, &mut cache, &rt)?;
     }
-    mem.rss_mib_per_episode = (crate::util::rss_mib() - rss0) / mem.open.len().max(1) as f64;
-    redis.rss_mib_per_episode = 0.0;
+    mem.rss_mib_per_episode = Some((crate::util::rss_mib() - rss0) / mem.open.len().max(1) as f64);
+    let mut floor = Floor::connect(&cfg.redis)?;
     for seq in 1..cfg.steps {
         for e in 0..mem.open.len() {
             step_one(&mut mem, e, seq, &export, &images, &mut cache, &rt)?;
             step_one(&mut redis, e, seq, &export, &images, &mut cache, &rt)?;
+            floor.measure(redis.bytes_out.last().copied().unwrap_or(0))?;
         }
     }
+    floor.clear()?;
     let (mem, redis) = (row(mem, &rt)?, row(redis, &rt)?);
     let added_p50_ms = redis.p50_ms - mem.p50_ms;
+    let added_p99_ms = redis.p99_ms - mem.p99_ms;
     let added_store_p50_ms = redis.store_p50_ms - mem.store_p50_ms;
     let same_actions = mem.actions == redis.actions;
     Ok(EpisodesReport {
         map_states,
         target_ok: added_p50_ms <= TARGET_ADDED_P50_MS,
         added_p50_ms,
+        added_p99_ms,
         added_store_p50_ms,
+        ping_p50_ms: quantile(floor.ping.clone(), 0.5),
+        ping_p99_ms: quantile(floor.ping, 0.99),
+        write_p50_ms: quantile(floor.write.clone(), 0.5),
+        write_p99_ms: quantile(floor.write, 0.99),
         same_actions,
         rows: vec![mem, redis],
         loadavg: crate::util::loadavg()[0],

@@ -138,14 +138,15 @@ impl EpisodeSpec {
 /// An episode's whole state as a shared store keeps it between steps (JSON).
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct EpisodeRecord {
-    /// 1: this layout. A replica of another layout refuses the record instead of misreading it.
+    /// 2: this layout (1 had the same fields, but its store counted versions up where 2 writes a
+    /// random token). A replica of another layout refuses the record instead of misreading it.
     pub format: u32,
     pub spec: EpisodeSpec,
     pub agent: LbState,
     pub history: Vec<StepOut>,
 }
 
-const RECORD_FORMAT: u32 = 1;
+const RECORD_FORMAT: u32 = 2;
 
 /// An open episode: the live agent, its creation parameters and its history.
 pub struct Episode {

@@ -7,12 +7,20 @@
 //! [`EpisodeRecord`]) but its Markov belief, `b`: the belief as raw f64 bytes}, expiring after the idle time, and the
 //! live episodes in one sorted set, `vloc:live` (`vloc:{map}:live`) (member id, score the expiry time in ms by
 //! Redis's clock). Concurrent steps of one episode are serialised by optimistic versioning: a
-//! step reads the state and its version, computes, and writes back with a Lua compare-and-set
-//! that succeeds only if the version is still the one read; a step that lost the race is run
+//! step computes on a state of a known version and writes back with a Lua compare-and-set
+//! that succeeds only if Redis still holds that version; a step that lost the race is run
 //! again on the newer state (a few times, then 409). No lock is held while a step computes, so
 //! a replica killed mid-step leaves nothing to expire: its step simply never happened. The cap
 //! on live episodes is checked and the episode created in one Lua script, so it holds across
 //! replicas.
+//!
+//! One round trip per step: a replica keeps the state it wrote last for each episode (the live
+//! agent and the version it wrote, at most `--max-episodes` of them). A step of an episode it
+//! keeps runs on that agent and is written by the compare-and-set alone; if another replica
+//! stepped the episode since, the version no longer matches and the step is run again on the
+//! state read from Redis, as a step that lost a race. A version is a random token chosen by its
+//! writer, not a counter, so a kept version can never match a different state that happens to
+//! have reached the same count (after a Redis restored from an older snapshot, say).
 
 use super::episodes::{Episode, EpisodeRecord, EpisodeSpec, StepOut};
 use super::ApiError;
@@ -38,11 +46,17 @@ pub enum StoreError {
 }
 
 /// Time a step spent in the store, in milliseconds: reading (and rebuilding) the episode, and
-/// writing it back.
+/// writing it back; and what it cost the shared store.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct StoreTime {
     pub load_ms: f64,
     pub save_ms: f64,
+    /// Requests to the shared store (0 in memory; 1 for a step on the state this replica kept).
+    pub round_trips: u32,
+    /// Bytes the step sent to the shared store (the record written back).
+    pub bytes_out: usize,
+    /// The step ran on the state this replica wrote last (no read).
+    pub reused: bool,
 }
 
 /// What a step did to its episode.
@@ -158,7 +172,7 @@ impl EpisodeStore for MemoryStore {
         let out = match step(&mut slot.ep)? {
             Stepped::Advanced(o) | Stepped::Replayed(o) => o,
         };
-        Ok((out, StoreTime { load_ms, save_ms: 0.0 }))
+        Ok((out, StoreTime { load_ms, ..StoreTime::default() }))
     }
 
     fn read(&self, id: &str) -> Result<(EpisodeSpec, Vec<StepOut>), StoreError> {
@@ -190,24 +204,35 @@ impl EpisodeStore for MemoryStore {
 /// Redis's own clock in ms (one clock for every replica).
 const NOW_MS: &str = "local t = redis.call('TIME') local now = tonumber(t[1]) * 1000 + math.floor(tonumber(t[2]) / 1000) ";
 
-/// KEYS: live set, episode. ARGV: cap, idle ms, record, id, belief. 1 created, 0 full, -1 id taken.
+/// KEYS: live set, episode. ARGV: cap, idle ms, record, id, belief, version. 1 created, 0 full,
+/// -1 id taken.
 const CREATE: &str = "redis.call('ZREMRANGEBYSCORE', KEYS[1], '-inf', now) \
     if redis.call('ZCARD', KEYS[1]) >= tonumber(ARGV[1]) then return 0 end \
     if redis.call('EXISTS', KEYS[2]) == 1 then return -1 end \
-    redis.call('HSET', KEYS[2], 'v', 1, 'r', ARGV[3], 'b', ARGV[5]) \
+    redis.call('HSET', KEYS[2], 'v', ARGV[6], 'r', ARGV[3], 'b', ARGV[5]) \
     redis.call('PEXPIRE', KEYS[2], ARGV[2]) \
     redis.call('ZADD', KEYS[1], now + tonumber(ARGV[2]), ARGV[4]) \
     return 1";
 
-/// KEYS: episode, live set. ARGV: version read, record, idle ms, id, belief. 1 written, 0 the version
-/// moved on (another step won), -1 the episode is gone.
+/// KEYS: episode, live set, the staged state. ARGV: version stepped on, new version, idle ms,
+/// id. The new state arrives beforehand as its own hash (staged by a plain `HSET` in the same
+/// pipeline: the state never passes through Lua, where a 64 KB argument alone costs Redis
+/// ~0.1 ms), and replaces the episode if Redis still holds the version stepped on. 1 written,
+/// 0 the version moved on (another step won), -1 the episode is gone, -2 nothing staged. Redis
+/// holding the new version already is this very write, sent again after its reply was lost:
+/// written.
 const SAVE: &str = "local v = redis.call('HGET', KEYS[1], 'v') \
-    if not v then return -1 end \
-    if v ~= ARGV[1] then return 0 end \
-    redis.call('HSET', KEYS[1], 'v', tonumber(v) + 1, 'r', ARGV[2], 'b', ARGV[5]) \
+    if v == ARGV[2] then return 1 end \
+    if not v or v ~= ARGV[1] then redis.call('DEL', KEYS[3]) return v and 0 or -1 end \
+    if redis.call('EXISTS', KEYS[3]) == 0 then return -2 end \
+    redis.call('RENAME', KEYS[3], KEYS[1]) \
     redis.call('PEXPIRE', KEYS[1], ARGV[3]) \
     redis.call('ZADD', KEYS[2], now + tonumber(ARGV[3]), ARGV[4]) \
     return 1";
+
+/// How long a staged state may wait for its compare-and-set (sent right behind it): it only
+/// outlives the pipeline when the connection breaks in between.
+const STAGED_MS: &str = "30000";
 
 /// KEYS: episode, live set. ARGV: id. Keys deleted (0: there was none).
 const REMOVE: &str = "local n = redis.call('DEL', KEYS[1]) redis.call('ZREM', KEYS[2], ARGV[1]) return n";
@@ -217,6 +242,41 @@ const SWEEP: &str = "local gone = redis.call('ZREMRANGEBYSCORE', KEYS[1], '-inf'
 
 /// How many times a step that lost the compare-and-set is run again on the newer state.
 const CAS_ATTEMPTS: usize = 5;
+
+/// A state this replica wrote, with the version it wrote.
+struct Kept {
+    version: String,
+    ep: Episode,
+    last_used: Instant,
+}
+
+/// What a compare-and-set did.
+enum Saved {
+    /// Written: the episode's new version.
+    Written(String),
+    /// Another step was written since the version stepped on.
+    Moved,
+    /// The episode is gone (deleted or expired).
+    Gone,
+}
+
+/// An `EVAL` of `text` (the whole script, clock included).
+fn eval(text: &str, keys: &[&str], args: &[&[u8]]) -> redis::Cmd {
+    let mut cmd = redis::cmd("EVAL");
+    cmd.arg(text).arg(keys.len());
+    for k in keys {
+        cmd.arg(*k);
+    }
+    for a in args {
+        cmd.arg(*a);
+    }
+    cmd
+}
+
+/// A fresh version token (random: see the module doc).
+fn new_version() -> String {
+    format!("{:016x}", rand::random::<u64>())
+}
 
 /// Episodes in Redis, shared by every replica pointed at the same server.
 pub struct RedisStore {
@@ -232,6 +292,9 @@ pub struct RedisStore {
     prefix: String,
     /// The live set's key.
     live_key: String,
+    /// The state this replica wrote last, by episode id (at most `max`): a step on one of them
+    /// needs no read.
+    kept: Mutex<HashMap<String, Kept>>,
 }
 
 impl RedisStore {
@@ -245,7 +308,7 @@ impl RedisStore {
         let client = redis::Client::open(url).map_err(|e| StoreError::BadUrl { url: shown.clone(), message: e.to_string() })?;
         let prefix = if namespace.is_empty() { "vloc:".to_string() } else { format!("vloc:{namespace}:") };
         let live_key = format!("{prefix}live");
-        let s = RedisStore { client, shown, max, idle: idle.max(Duration::from_millis(1)), pool: Mutex::new(Vec::new()), prefix, live_key };
+        let s = RedisStore { client, shown, max, idle: idle.max(Duration::from_millis(1)), pool: Mutex::new(Vec::new()), prefix, live_key, kept: Mutex::new(HashMap::new()) };
         s.with_conn(|c| redis::cmd("PING").query::<String>(c))?;
         Ok(s)
     }
@@ -299,21 +362,60 @@ impl RedisStore {
 
     fn script<T: redis::FromRedisValue>(&self, body: &str, keys: &[&str], args: &[&[u8]]) -> Result<T, StoreError> {
         let text = format!("{NOW_MS}{body}");
-        self.with_conn(|c| {
-            let mut cmd = redis::cmd("EVAL");
-            cmd.arg(&text).arg(keys.len());
-            for k in keys {
-                cmd.arg(*k);
-            }
-            for a in args {
-                cmd.arg(*a);
-            }
-            cmd.query::<T>(c)
-        })
+        self.with_conn(|c| eval(&text, keys, args).query::<T>(c))
     }
 
     fn idle_ms(&self) -> String {
         self.idle.as_millis().max(1).to_string()
+    }
+
+    /// Keep the state just written (the least recently used one makes room beyond the cap).
+    fn keep(&self, id: &str, version: String, ep: Episode) {
+        let mut kept = self.kept.lock().expect("kept episodes");
+        if kept.len() >= self.max && !kept.contains_key(id) {
+            if let Some(oldest) = kept.iter().min_by_key(|(_, k)| k.last_used).map(|(id, _)| id.clone()) {
+                kept.remove(&oldest);
+            }
+        }
+        kept.insert(id.to_string(), Kept { version, ep, last_used: Instant::now() });
+    }
+
+    /// Write a stepped episode back if Redis still holds `version`, the one it was stepped on.
+    fn save(&self, id: &str, version: &str, ep: &Episode, time: &mut StoreTime) -> Result<Saved, ApiError> {
+        let t = Instant::now();
+        let (key, idle) = (self.episode_key(id), self.idle_ms());
+        let (bytes, belief) = encode(ep.record()).map_err(|e| ApiError::Internal(format!("episode '{id}': cannot serialise its state: {e}")))?;
+        let next = new_version();
+        let staged = format!("{key}:next:{next}");
+        let text = format!("{NOW_MS}{SAVE}");
+        // One round trip: the state staged, then the compare-and-set that moves it in place.
+        let (r,): (i64,) = self.with_conn(|c| {
+            redis::pipe()
+                .cmd("HSET")
+                .arg(&staged)
+                .arg("v")
+                .arg(&next)
+                .arg("r")
+                .arg(&bytes)
+                .arg("b")
+                .arg(&belief)
+                .ignore()
+                .cmd("PEXPIRE")
+                .arg(&staged)
+                .arg(STAGED_MS)
+                .ignore()
+                .add_command(eval(&text, &[&key, &self.live_key, &staged], &[version.as_bytes(), next.as_bytes(), idle.as_bytes(), id.as_bytes()]))
+                .query(c)
+        })?;
+        time.save_ms += t.elapsed().as_secs_f64() * 1e3;
+        time.round_trips += 1;
+        time.bytes_out += bytes.len() + belief.len();
+        Ok(match r {
+            1 => Saved::Written(next),
+            0 => Saved::Moved,
+            -1 => Saved::Gone,
+            _ => return Err(self.unreachable(format!("episode '{id}': its new state, staged at {staged}, was gone when it was to be written")).into()),
+        })
     }
 
     /// (version, record) of an episode.
@@ -349,14 +451,17 @@ impl EpisodeStore for RedisStore {
     fn insert(&self, ep: Episode) -> Result<String, StoreError> {
         let (rec, belief) = encode(ep.record()).map_err(|e| StoreError::Corrupt { id: "(new)".into(), message: e.to_string() })?;
         let (cap, idle) = (self.max.to_string(), self.idle_ms());
+        let version = new_version();
         // Random ids: replicas create episodes independently and must never pick the same one.
         for _ in 0..4 {
             let id = format!("ep-{:016x}", rand::random::<u64>());
             let key = self.episode_key(&id);
-            let r: i64 = self.script(CREATE, &[&self.live_key, &key], &[cap.as_bytes(), idle.as_bytes(), &rec, id.as_bytes(), &belief])?;
+            let r: i64 = self.script(CREATE, &[&self.live_key, &key], &[cap.as_bytes(), idle.as_bytes(), &rec, id.as_bytes(), &belief, version.as_bytes()])?;
             match r {
                 1 => {
                     metrics::gauge!("vloc_episodes_open").increment(1.0);
+                    // Its first step (most often on this replica) needs no read.
+                    self.keep(&id, version, ep);
                     return Ok(id);
                 }
                 0 => return Err(StoreError::Full { max: self.max }),
@@ -367,28 +472,55 @@ impl EpisodeStore for RedisStore {
     }
 
     fn update(&self, id: &str, rebuild: &Rebuild<'_>, step: &mut StepFn<'_>) -> Result<(StepOut, StoreTime), ApiError> {
-        let key = self.episode_key(id);
-        let idle = self.idle_ms();
         let mut time = StoreTime::default();
+        // The state this replica wrote last, taken out while it is stepped (a concurrent step of
+        // the same episode here reads Redis instead, and the compare-and-set orders the two).
+        let kept = self.kept.lock().expect("kept episodes").remove(id);
+        if let Some(Kept { version, mut ep, last_used }) = kept {
+            match step(&mut ep) {
+                Ok(Stepped::Advanced(out)) => {
+                    time.reused = true;
+                    match self.save(id, &version, &ep, &mut time)? {
+                        Saved::Written(v) => {
+                            self.keep(id, v, ep);
+                            return Ok((out, time));
+                        }
+                        Saved::Gone => return Err(StoreError::NotFound { id: id.into() }.into()),
+                        // Another replica stepped it since: this step is run again on Redis's
+                        // state below.
+                        Saved::Moved => metrics::counter!("vloc_episode_steps_stale_total").increment(1),
+                    }
+                }
+                // A retried step, or a step number ahead of the kept history (another replica
+                // stepped it since): the kept state may be behind Redis's (or the episode
+                // deleted), so Redis's state answers. Neither touched the agent: it is kept
+                // (unless a concurrent step here kept a newer one meanwhile).
+                Ok(Stepped::Replayed(_)) | Err(ApiError::Conflict(_)) => {
+                    self.kept.lock().expect("kept episodes").entry(id.to_string()).or_insert(Kept { version, ep, last_used });
+                }
+                // Nothing was written; the kept state, perhaps half-stepped, is dropped.
+                Err(e) => return Err(e),
+            }
+        }
         for _ in 0..CAS_ATTEMPTS {
             let t = Instant::now();
             let (version, rec) = self.load(id)?;
             let mut ep = rebuild(rec)?;
             time.load_ms += t.elapsed().as_secs_f64() * 1e3;
+            time.round_trips += 1;
             let out = match step(&mut ep)? {
                 Stepped::Replayed(o) => return Ok((o, time)),
                 Stepped::Advanced(o) => o,
             };
-            let t = Instant::now();
-            let (bytes, belief) = encode(ep.record()).map_err(|e| ApiError::Internal(format!("episode '{id}': cannot serialise its state: {e}")))?;
-            let r: i64 = self.script(SAVE, &[&key, &self.live_key], &[version.as_bytes(), &bytes, idle.as_bytes(), id.as_bytes(), &belief])?;
-            time.save_ms += t.elapsed().as_secs_f64() * 1e3;
-            match r {
-                1 => return Ok((out, time)),
-                -1 => return Err(StoreError::NotFound { id: id.into() }.into()),
+            match self.save(id, &version, &ep, &mut time)? {
+                Saved::Written(v) => {
+                    self.keep(id, v, ep);
+                    return Ok((out, time));
+                }
+                Saved::Gone => return Err(StoreError::NotFound { id: id.into() }.into()),
                 // Another step of this episode was written since we read it: run this one again
                 // on the newer state (with a step number, the retry finds itself in the history).
-                _ => metrics::counter!("vloc_episode_step_conflicts_total").increment(1),
+                Saved::Moved => metrics::counter!("vloc_episode_step_conflicts_total").increment(1),
             }
         }
         Err(StoreError::Conflict { id: id.into(), attempts: CAS_ATTEMPTS }.into())
@@ -400,6 +532,7 @@ impl EpisodeStore for RedisStore {
     }
 
     fn remove(&self, id: &str) -> Result<(), StoreError> {
+        self.kept.lock().expect("kept episodes").remove(id);
         let key = self.episode_key(id);
         let n: i64 = self.script(REMOVE, &[&key, &self.live_key], &[id.as_bytes()])?;
         if n == 0 {
@@ -415,6 +548,10 @@ impl EpisodeStore for RedisStore {
     }
 
     fn sweep(&self) -> Result<usize, StoreError> {
+        // A state kept here and idle as long is expired in Redis too (or was stepped on by
+        // another replica since, which makes it stale): either way no step will reuse it.
+        let idle = self.idle;
+        self.kept.lock().expect("kept episodes").retain(|_, k| k.last_used.elapsed() < idle);
         let (gone, live): (i64, i64) = self.script(SWEEP, &[&self.live_key], &[])?;
         metrics::gauge!("vloc_episodes_open").set(live as f64);
         Ok(gone as usize)
