@@ -46,6 +46,8 @@ pub struct StoreRow {
     /// The store's share of a step (read + rebuild + write), p50.
     pub store_p50_ms: f64,
     pub store_p99_ms: f64,
+    /// Of the store's share: serialising the state, p50.
+    pub encode_p50_ms: f64,
     /// Process RSS growth per live episode (MiB) at its first step (in memory only: the Redis
     /// side's first steps run first and warm the extractor's buffers).
     pub rss_mib_per_episode: Option<f64>,
@@ -68,6 +70,10 @@ pub struct EpisodesReport {
     pub rows: Vec<StoreRow>,
     pub added_p50_ms: f64,
     pub added_p99_ms: f64,
+    /// The median of the per-step differences (the same step of the same episode in Redis
+    /// minus in memory, taken one right after the other): steadier under a varying machine
+    /// load than the difference of the two medians.
+    pub added_paired_p50_ms: f64,
     pub added_store_p50_ms: f64,
     /// A bare `PING` to the same Redis, p50 / p99 (ms), timed after each Redis step.
     pub ping_p50_ms: f64,
@@ -92,6 +98,7 @@ struct Side {
     open: Vec<(String, usize, bool)>,
     wall: Vec<f64>,
     in_store: Vec<f64>,
+    encode: Vec<f64>,
     trips: Vec<u32>,
     bytes_out: Vec<usize>,
     reused: usize,
@@ -123,7 +130,7 @@ fn side(cfg: &EpisodesBenchConfig, store: Option<&str>, export: &crate::dataset:
         open.push((created.id, start, true));
     }
     let n = open.len();
-    Ok(Side { state, open, wall: Vec::new(), in_store: Vec::new(), trips: Vec::new(), bytes_out: Vec::new(), reused: 0, actions: vec![Vec::new(); n], rss_mib_per_episode: None })
+    Ok(Side { state, open, wall: Vec::new(), in_store: Vec::new(), encode: Vec::new(), trips: Vec::new(), bytes_out: Vec::new(), reused: 0, actions: vec![Vec::new(); n], rss_mib_per_episode: None })
 }
 
 /// One step of episode `e` of a side.
@@ -142,6 +149,7 @@ fn step_one(side: &mut Side, e: usize, seq: usize, export: &crate::dataset::expo
     let (out, st) = rt.block_on(episodes::step(&side.state, &id, bytes, moved, Some(seq))).map_err(|err| anyhow::anyhow!("step {seq} of {id}: {err}"))?;
     side.wall.push(t.elapsed().as_secs_f64() * 1e3);
     side.in_store.push(st.load_ms + st.save_ms);
+    side.encode.push(st.encode_ms);
     side.trips.push(st.round_trips);
     side.bytes_out.push(st.bytes_out);
     side.reused += st.reused as usize;
@@ -174,6 +182,7 @@ fn row(side: Side, rt: &tokio::runtime::Runtime) -> anyhow::Result<StoreRow> {
         p99_ms: quantile(side.wall, 0.99),
         store_p50_ms: quantile(side.in_store.clone(), 0.5),
         store_p99_ms: quantile(side.in_store, 0.99),
+        encode_p50_ms: quantile(side.encode, 0.5),
         rss_mib_per_episode: side.rss_mib_per_episode,
         stored_bytes,
         actions: side.actions,
@@ -247,6 +256,8 @@ pub fn run(cfg: &EpisodesBenchConfig) -> anyhow::Result<EpisodesReport> {
         }
     }
     floor.clear()?;
+    // Both sides took their steps in the same (episode, step) order.
+    let paired: Vec<f64> = redis.wall.iter().zip(&mem.wall).map(|(r, m)| r - m).collect();
     let (mem, redis) = (row(mem, &rt)?, row(redis, &rt)?);
     let added_p50_ms = redis.p50_ms - mem.p50_ms;
     let added_p99_ms = redis.p99_ms - mem.p99_ms;
@@ -257,6 +268,7 @@ pub fn run(cfg: &EpisodesBenchConfig) -> anyhow::Result<EpisodesReport> {
         target_ok: added_p50_ms <= TARGET_ADDED_P50_MS,
         added_p50_ms,
         added_p99_ms,
+        added_paired_p50_ms: quantile(paired, 0.5),
         added_store_p50_ms,
         ping_p50_ms: quantile(floor.ping.clone(), 0.5),
         ping_p99_ms: quantile(floor.ping, 0.99),

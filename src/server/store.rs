@@ -51,6 +51,8 @@ pub enum StoreError {
 pub struct StoreTime {
     pub load_ms: f64,
     pub save_ms: f64,
+    /// The part of `save_ms` spent serialising the state (JSON and belief bytes).
+    pub encode_ms: f64,
     /// Requests to the shared store (0 in memory; 1 for a step on the state this replica kept).
     pub round_trips: u32,
     /// Bytes the step sent to the shared store (the record written back).
@@ -385,6 +387,7 @@ impl RedisStore {
         let t = Instant::now();
         let (key, idle) = (self.episode_key(id), self.idle_ms());
         let (bytes, belief) = encode(ep.record()).map_err(|e| ApiError::Internal(format!("episode '{id}': cannot serialise its state: {e}")))?;
+        time.encode_ms += t.elapsed().as_secs_f64() * 1e3;
         let next = new_version();
         let staged = format!("{key}:next:{next}");
         let text = format!("{NOW_MS}{SAVE}");
@@ -439,7 +442,13 @@ impl RedisStore {
 /// as raw little-endian bytes (empty: none). The belief is most of an episode (8 bytes per map
 /// state): as raw bytes it is neither base64-encoded nor scanned by the JSON parser.
 fn encode(mut rec: EpisodeRecord) -> Result<(Vec<u8>, Vec<u8>), serde_json::Error> {
-    let belief: Vec<u8> = rec.agent.markov.take().map(|p| p.iter().flat_map(|x| x.to_le_bytes()).collect()).unwrap_or_default();
+    let mut belief = Vec::new();
+    if let Some(p) = rec.agent.markov.take() {
+        belief.reserve_exact(8 * p.len());
+        for x in p {
+            belief.extend_from_slice(&x.to_le_bytes());
+        }
+    }
     Ok((serde_json::to_vec(&rec)?, belief))
 }
 

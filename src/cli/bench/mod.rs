@@ -114,12 +114,12 @@ pub fn run(c: BenchCmd) -> anyhow::Result<()> {
             }
             println!("{} episodes x {} steps on a map of {} states (round-robin; every step a real localization-and-plan step)", cfg.episodes, cfg.steps, rep.map_states);
             println!(
-                "{:>7} {:>6} {:>8} {:>8} {:>8} {:>10} {:>10} {:>6} {:>9} {:>7} {:>11} {:>12}",
-                "store", "steps", "p50 ms", "p90 ms", "p99 ms", "store p50", "store p99", "trips", "bytes out", "reused", "RSS MiB/ep", "stored bytes"
+                "{:>7} {:>6} {:>8} {:>8} {:>8} {:>10} {:>10} {:>10} {:>6} {:>9} {:>7} {:>11} {:>12}",
+                "store", "steps", "p50 ms", "p90 ms", "p99 ms", "store p50", "store p99", "encode p50", "trips", "bytes out", "reused", "RSS MiB/ep", "stored bytes"
             );
             for r in &rep.rows {
                 println!(
-                    "{:>7} {:>6} {:>8.3} {:>8.3} {:>8.2} {:>10.3} {:>10.3} {:>6.2} {:>9.0} {:>6.0}% {:>11} {:>12}",
+                    "{:>7} {:>6} {:>8.3} {:>8.3} {:>8.2} {:>10.3} {:>10.3} {:>10.3} {:>6.2} {:>9.0} {:>6.0}% {:>11} {:>12}",
                     r.store,
                     r.steps,
                     r.p50_ms,
@@ -127,6 +127,7 @@ pub fn run(c: BenchCmd) -> anyhow::Result<()> {
                     r.p99_ms,
                     r.store_p50_ms,
                     r.store_p99_ms,
+                    r.encode_p50_ms,
                     r.round_trips_per_step,
                     r.bytes_out_per_step,
                     100.0 * r.reused_share,
@@ -136,8 +137,8 @@ pub fn run(c: BenchCmd) -> anyhow::Result<()> {
             }
             let ok = if rep.target_ok { "met" } else { "NOT met" };
             println!(
-                "Redis adds {:.3} ms to the p50 step, {:.3} ms to the p99 (store share {:.3} ms) (target <= {} ms at the p50): {ok}; same actions in both stores: {}",
-                rep.added_p50_ms, rep.added_p99_ms, rep.added_store_p50_ms, crate::bench::episodes::TARGET_ADDED_P50_MS, rep.same_actions
+                "Redis adds {:.3} ms to the p50 step, {:.3} ms to the p99 (store share {:.3} ms; median per-step difference {:.3} ms) (target <= {} ms at the p50): {ok}; same actions in both stores: {}",
+                rep.added_p50_ms, rep.added_p99_ms, rep.added_store_p50_ms, rep.added_paired_p50_ms, crate::bench::episodes::TARGET_ADDED_P50_MS, rep.same_actions
             );
             println!(
                 "floor, the same Redis without the agent: PING p50 {:.3} / p99 {:.3} ms; SET of a step's bytes p50 {:.3} / p99 {:.3} ms",
