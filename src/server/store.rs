@@ -16,7 +16,9 @@
 //!
 //! One round trip per step: a replica keeps the state it wrote last for each episode (the live
 //! agent and the version it wrote, at most `--max-episodes` of them). A step of an episode it
-//! keeps runs on that agent and is written by the compare-and-set alone; if another replica
+//! keeps runs on that agent and is written by the compare-and-set alone (the new state staged
+//! beside the episode as `vloc:ep:{id}:next:{version}` in the same pipeline and renamed into
+//! place by the script, so that it never passes through Lua); if another replica
 //! stepped the episode since, the version no longer matches and the step is run again on the
 //! state read from Redis, as a step that lost a race. A version is a random token chosen by its
 //! writer, not a counter, so a kept version can never match a different state that happens to
@@ -224,7 +226,7 @@ const CREATE: &str = "redis.call('ZREMRANGEBYSCORE', KEYS[1], '-inf', now) \
 /// holding the new version already is this very write, sent again after its reply was lost:
 /// written.
 const SAVE: &str = "local v = redis.call('HGET', KEYS[1], 'v') \
-    if v == ARGV[2] then return 1 end \
+    if v == ARGV[2] then redis.call('DEL', KEYS[3]) return 1 end \
     if not v or v ~= ARGV[1] then redis.call('DEL', KEYS[3]) return v and 0 or -1 end \
     if redis.call('EXISTS', KEYS[3]) == 0 then return -2 end \
     redis.call('RENAME', KEYS[3], KEYS[1]) \
