@@ -68,7 +68,16 @@ pub fn process_cpu_ms() -> f64 {
 
 /// A `kB` field of `/proc/self/status` (`VmRSS:`, `VmHWM:`, ...), `None` where unreadable.
 pub fn proc_status_kib(name: &str) -> Option<f64> {
-    std::fs::read_to_string("/proc/self/status")
+    status_kib("/proc/self/status", name)
+}
+
+/// A `kB` field of another process's `/proc/PID/status` (`None` once it has exited).
+pub fn pid_status_kib(pid: u32, name: &str) -> Option<f64> {
+    status_kib(&format!("/proc/{pid}/status"), name)
+}
+
+fn status_kib(path: &str, name: &str) -> Option<f64> {
+    std::fs::read_to_string(path)
         .ok()?
         .lines()
         .find(|l| l.starts_with(name))

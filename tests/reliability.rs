@@ -217,3 +217,70 @@ fn episode_churn_frees_every_slot() {
     }
     assert_eq!(crate::server::error_of(create()), (429, "too_many_requests".into()));
 }
+
+/// The soak in short (`vloc bench soak`'s library function): four clients of mixed traffic
+/// against a child `vloc serve` for 28 s, a fault every 7 s (each kind once), limits scaled
+/// down so that every fault reaches them.
+#[test]
+fn a_short_soak_with_each_fault_has_no_5xx_outside_the_injected_saturation() {
+    if !weights_present() {
+        return;
+    }
+    use vloc::bench::soak::{run, SoakConfig, SoakWorld};
+    let w = world();
+    let d = tempfile::tempdir().unwrap();
+    let set = vloc::dataset::PosedImageSet::load(&w.dir).unwrap();
+    let extractor = vloc::features::load("efficientnet-lite0", None).unwrap();
+    let mut index = vloc::index::build_from_set(&set, extractor.as_ref(), &vloc::index::BuildOptions { progress: false, ..Default::default() }).unwrap();
+    let idx = d.path().join("index");
+    index.save(&idx, false).unwrap();
+    let views: Vec<Vec<u8>> = (0..w.graph.state_count() as u64).map(|s| crate::server::png(&view(s))).collect();
+    let graph = &w.graph;
+    let shown = views.clone();
+    let world = SoakWorld::new(views.len(), move |s| Ok(shown[s].clone()), move |s, a| graph.next_state(s as u32, a).map(|t| t as usize));
+    let cfg = SoakConfig {
+        exe: env!("CARGO_BIN_EXE_vloc").into(),
+        // Synthetic views alias under an ImageNet CNN: top-1 is exact for an identical view.
+        serve_args: ["--index", idx.to_str().unwrap(), "--map", w.dir.join("map.yaml").to_str().unwrap(), "--estimator", "top1", "--k", "5"].map(String::from).to_vec(),
+        duration: Duration::from_secs(28),
+        warmup: Duration::from_secs(3),
+        clients: 4,
+        fault_every: Duration::from_secs(7),
+        max_connections: 24,
+        max_episodes: 16,
+        read_timeout: Duration::from_secs(2),
+        body_limit_mib: 1,
+        burst_rounds: 3,
+        full_hold: Duration::from_secs(2),
+        seed: 7,
+    };
+    let t = Instant::now();
+    let rep = run(&cfg, world, views).unwrap();
+    let summary = serde_json::to_string(&serde_json::json!({"faults": rep.faults, "routes": rep.routes, "errors": rep.server_errors, "failures": rep.failures})).unwrap();
+
+    assert_eq!(rep.server_errors_outside, 0, "{summary}");
+    let kinds: Vec<&str> = rep.faults.iter().map(|f| f.kind.as_str()).collect();
+    assert_eq!(kinds, ["bad inputs", "slow-client storm", "full episode table"], "{summary}");
+    for f in &rep.faults {
+        assert!(f.ok && f.unexpected == 0, "{} answered otherwise than expected: {summary}", f.kind);
+    }
+    let has = |kind: &str, key: &str| rep.faults.iter().any(|f| f.kind == kind && f.answers.get(key).copied().unwrap_or(0) > 0);
+    for code in ["415", "413", "400"] {
+        assert!(has("bad inputs", code), "no {code} in the bad-input burst: {summary}");
+    }
+    assert!(has("slow-client storm", "503") && has("slow-client storm", "cut"), "{summary}");
+    assert!(has("full episode table", "429"), "{summary}");
+    // The storm's refusals are the saturation's 5xx, and nothing else is.
+    assert!(rep.server_errors_during_saturation >= 1, "{summary}");
+    assert!(rep.server_errors.iter().all(|e| e.status == 503), "{summary}");
+    // The traffic: every route answered, with 2xx (or 429 while the table was full).
+    for route in ["POST /localize", "POST /plan", "POST /episodes", "POST /episodes/{id}/step", "DELETE /episodes/{id}"] {
+        let r = rep.routes.iter().find(|r| r.route == route).unwrap_or_else(|| panic!("no {route} traffic: {summary}"));
+        assert!(r.answers.keys().any(|k| k.starts_with('2')), "{route}: {summary}");
+        assert!(r.answers.keys().all(|k| k.starts_with('2') || k == "429"), "{route}: {summary}");
+        assert!(r.p99_ms.is_finite() && r.p50_ms <= r.p99_ms, "{route}: {summary}");
+    }
+    assert!(rep.rss_start_mib > 10.0 && rep.rss_end_mib > 10.0 && rep.rss_growth_pct.is_finite(), "RSS not reported: {} -> {}", rep.rss_start_mib, rep.rss_end_mib);
+    assert_eq!(rep.server_exit, "exit status: 0");
+    assert!(t.elapsed() < Duration::from_secs(90), "took {:?}", t.elapsed());
+}

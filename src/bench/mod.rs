@@ -6,6 +6,7 @@
 //! - `index`: exact, 8-bit and HNSW search on synthetic descriptors;
 //! - `serve`: a loopback load test of `POST /localize` beside the bare forward pass;
 //! - `episodes`: a step with episodes in Redis next to the in-process store;
+//! - `soak`: a bounded run of mixed traffic against a child `vloc serve` with faults injected;
 //! - `plan`: planner timings on synthetic grids and real maps;
 //! - `ignet`: IG-Net training-step timings;
 //! - `refine`: the refine estimator's CPU per query and accuracy, configurations side by side.
@@ -17,4 +18,5 @@ pub mod index;
 pub mod plan;
 pub mod refine;
 pub mod serve;
+pub mod soak;
 pub mod stats;

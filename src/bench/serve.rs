@@ -156,7 +156,7 @@ fn minor_faults() -> f64 {
     }
 }
 
-use crate::util::quantile_sorted as percentile;
+pub(crate) use crate::util::quantile_sorted as percentile;
 
 /// The median of the finite values (a failed request's time is not a time).
 fn median(mut v: Vec<f64>) -> f64 {
@@ -165,23 +165,28 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 /// A keep-alive client connection (TCP_NODELAY, as HTTP clients set it).
-async fn connect(addr: std::net::SocketAddr) -> std::io::Result<BufReader<tokio::net::TcpStream>> {
+pub(crate) async fn connect(addr: std::net::SocketAddr) -> std::io::Result<BufReader<tokio::net::TcpStream>> {
     let s = tokio::net::TcpStream::connect(addr).await?;
     s.set_nodelay(true)?;
     Ok(BufReader::new(s))
 }
 
-/// One keep-alive connection: send `POST /localize` with `body`; the status and the body.
-async fn one_request(stream: &mut BufReader<tokio::net::TcpStream>, body: &[u8], ct: &str, buf: &mut Vec<u8>) -> std::io::Result<u16> {
-    // Head and body in one write, as HTTP clients do (Python's http.client joins them for this
-    // reason): two writes make the body wait for the server's delayed ACK of the head (Nagle).
-    let mut msg = format!("POST /localize HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: {ct}\r\nContent-Length: {}\r\n\r\n", body.len()).into_bytes();
-    msg.extend_from_slice(body);
-    stream.get_mut().write_all(&msg).await?;
+/// What a response said: its status, and whether the server closes the connection after it
+/// (`Connection: close`: the next request needs a new connection).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Answer {
+    pub status: u16,
+    pub close: bool,
+}
+
+/// Read one response (status line, headers, a `Content-Length` body into `buf`).
+pub(crate) async fn read_response<R: tokio::io::AsyncBufRead + Unpin>(stream: &mut R, buf: &mut Vec<u8>) -> std::io::Result<Answer> {
     let mut line = String::new();
-    stream.read_line(&mut line).await?;
+    if stream.read_line(&mut line).await? == 0 {
+        return Err(std::io::Error::new(std::io::ErrorKind::UnexpectedEof, "connection closed before an answer"));
+    }
     let status: u16 = line.split_whitespace().nth(1).and_then(|s| s.parse().ok()).unwrap_or(0);
-    let mut len = 0usize;
+    let (mut len, mut close) = (0usize, false);
     loop {
         line.clear();
         if stream.read_line(&mut line).await? == 0 {
@@ -194,12 +199,31 @@ async fn one_request(stream: &mut BufReader<tokio::net::TcpStream>, body: &[u8],
         if let Some((k, v)) = l.split_once(':') {
             if k.eq_ignore_ascii_case("content-length") {
                 len = v.trim().parse().unwrap_or(0);
+            } else if k.eq_ignore_ascii_case("connection") {
+                close = v.trim().eq_ignore_ascii_case("close");
             }
         }
     }
     buf.resize(len, 0);
     stream.read_exact(buf).await?;
-    Ok(status)
+    Ok(Answer { status, close })
+}
+
+/// One request on a keep-alive connection: `method path` with `body` of type `ct` (none when
+/// empty); the answer, its body in `buf`.
+pub(crate) async fn request(stream: &mut BufReader<tokio::net::TcpStream>, method: &str, path: &str, ct: &str, body: &[u8], buf: &mut Vec<u8>) -> std::io::Result<Answer> {
+    // Head and body in one write, as HTTP clients do (Python's http.client joins them for this
+    // reason): two writes make the body wait for the server's delayed ACK of the head (Nagle).
+    let typed = if ct.is_empty() { String::new() } else { format!("Content-Type: {ct}\r\n") };
+    let mut msg = format!("{method} {path} HTTP/1.1\r\nHost: 127.0.0.1\r\n{typed}Content-Length: {}\r\n\r\n", body.len()).into_bytes();
+    msg.extend_from_slice(body);
+    stream.get_mut().write_all(&msg).await?;
+    read_response(stream, buf).await
+}
+
+/// One keep-alive connection: send `POST /localize` with `body`; the status and the body.
+async fn one_request(stream: &mut BufReader<tokio::net::TcpStream>, body: &[u8], ct: &str, buf: &mut Vec<u8>) -> std::io::Result<u16> {
+    request(stream, "POST", "/localize", ct, body, buf).await.map(|a| a.status)
 }
 
 /// The `timing_ms` object of a `/localize` response.
@@ -218,7 +242,7 @@ struct TimingIn {
     batch_size: usize,
 }
 
-fn content_type(bytes: &[u8]) -> &'static str {
+pub(crate) fn content_type(bytes: &[u8]) -> &'static str {
     if bytes.starts_with(b"\x89PNG") {
         "image/png"
     } else {

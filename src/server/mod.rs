@@ -179,6 +179,11 @@ impl AppState {
         if let Some(why) = &localizer.refine_unavailable {
             tracing::info!("estimator refine unavailable: {why}");
         }
+        if let Some(r) = &localizer.refiner {
+            let t = std::time::Instant::now();
+            let n = r.preload().context("preparing the refine estimator's database keyframes")?;
+            tracing::info!("refine: {n} database keyframes prepared in {:.1} s", t.elapsed().as_secs_f64());
+        }
         let graph = match &cfg.map {
             Some(yaml) => {
                 let map = crate::map::StaticMap::load(yaml)
@@ -324,15 +329,35 @@ pub async fn serve_on(
 
 /// The Prometheus recorder keeps every histogram sample until it is drained, which `/metrics`
 /// does only when scraped; `install_recorder` leaves the periodic drain to the caller. Without
-/// it an unscraped server grows by ~60 bytes per request (seven samples) for ever.
+/// it an unscraped server grows by ~60 bytes per request (seven samples) for ever. The same
+/// tick gives the allocator's free pages back (`release_free_memory`).
 fn spawn_metrics_upkeep(handle: metrics_exporter_prometheus::PrometheusHandle) -> tokio::task::JoinHandle<()> {
     tokio::spawn(async move {
         let mut tick = tokio::time::interval(Duration::from_secs(5));
         loop {
             tick.tick().await;
             handle.run_upkeep();
+            let _ = tokio::task::spawn_blocking(release_free_memory).await;
         }
     })
+}
+
+/// Return the allocator's wholly free pages to the kernel. glibc gives memory back only from
+/// the top of a heap, so what a peak took and freed in the middle stays resident for ever: the
+/// buffers and tasks of a slow-client storm's 500 connections kept ~10 MiB after they were
+/// closed, and the peak of 16 concurrent requests' tensors as much again (`vloc bench soak`:
+/// +6 % of RSS in 2.5 minutes, all of it freed memory). `malloc_trim` releases the free pages
+/// inside the heaps too (glibc >= 2.8), walking the free lists with each arena locked in turn:
+/// 0.7 ms on an idle server, 4-20 ms (once 46) of wall time under 16 clients on 2 vCPU at load
+/// 10, once every 5 s.
+pub fn release_free_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim takes no pointer; it only returns free pages to the kernel.
+    unsafe {
+        let t = std::time::Instant::now();
+        libc::malloc_trim(0);
+        tracing::debug!(ms = t.elapsed().as_secs_f64() * 1e3, rss_mib = crate::util::rss_mib(), "free memory returned to the kernel");
+    }
 }
 
 async fn shutdown_signal() {

@@ -94,6 +94,7 @@ fn outer_layers(app: Router, state: &AppState) -> Router {
     let read_timeout = state.cfg.read_timeout;
     envelope_fallbacks(app)
         .layer(DefaultBodyLimit::max(limit))
+        .layer(middleware::from_fn(move |req, next| refuse_declared_oversize(limit, req, next)))
         .layer(middleware::from_fn(move |req, next| read_deadline(read_timeout, req, next)))
         .layer(middleware::from_fn(close_if_body_unread))
         .layer(tower_http::catch_panic::CatchPanicLayer::custom(|_| {
@@ -175,6 +176,32 @@ async fn close_if_body_unread(req: Request, next: Next) -> Response {
     if !done.load(Ordering::Relaxed) {
         resp.headers_mut().insert(header::CONNECTION, header::HeaderValue::from_static("close"));
     }
+    resp
+}
+
+/// A body whose `Content-Length` is over the limit is refused without being stored. The body
+/// extractors would first buffer it up to the limit (16 MiB by default, about twice that at the
+/// peak with the final copy), so every connection sending one cost its limit in memory, which
+/// the allocator then kept (the soak's bad-input burst: +20 MiB of RSS after two such 413s).
+/// The body is read and discarded instead, up to twice the limit (within the read deadline),
+/// so that the client, still sending, reads the 413 rather than a reset; then the connection
+/// is closed.
+async fn refuse_declared_oversize(limit: usize, req: Request, next: Next) -> Response {
+    let declared = req.headers().get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).and_then(|v| v.trim().parse::<u64>().ok());
+    let Some(declared) = declared.filter(|&n| n > limit as u64) else {
+        return next.run(req).await;
+    };
+    metrics::counter!("vloc_http_oversize_refused_total").increment(1);
+    let mut body = req.into_body();
+    let mut drained = 0usize;
+    while drained <= 2 * limit {
+        match std::future::poll_fn(|cx| Pin::new(&mut body).poll_frame(cx)).await {
+            Some(Ok(f)) => drained += f.data_ref().map_or(0, |d| d.len()),
+            _ => break,
+        }
+    }
+    let mut resp = ApiError::PayloadTooLarge(format!("request body over the limit: {declared} bytes declared, at most {limit} accepted")).into_response();
+    resp.headers_mut().insert(header::CONNECTION, header::HeaderValue::from_static("close"));
     resp
 }
 

@@ -6,6 +6,7 @@ use clap::Subcommand;
 mod ignet;
 mod index;
 mod plan;
+mod soak;
 
 #[derive(Debug, Subcommand)]
 pub enum BenchCmd {
@@ -67,6 +68,11 @@ pub enum BenchCmd {
         #[arg(long)]
         json: bool,
     },
+    /// Mixed traffic (localize, plan, episodes) against a child `vloc serve` for a bounded time,
+    /// with a fault every interval (bad inputs, a slow-client storm, a full episode table):
+    /// answers by class, p50/p99 per route, server RSS; exits 1 on a 5xx outside the injected
+    /// saturation, RSS growth of 5 % or more, or a fault answered otherwise than expected.
+    Soak(soak::BenchSoakArgs),
     /// HNSW vs exact search latency/recall, exact scan vs memory bandwidth, build cost.
     Index(index::BenchIndexArgs),
     /// IG-Net training step: ms per phase (batch, forward, backward, optimizer) at batch 16.
@@ -129,6 +135,7 @@ pub fn run(c: BenchCmd) -> anyhow::Result<()> {
             println!("load average (1 min): {:.2}", rep.loadavg);
             Ok(())
         }
+        BenchCmd::Soak(a) => soak::run(a),
         BenchCmd::Index(a) => index::run(a),
         BenchCmd::Plan(a) => plan::run(a),
         BenchCmd::Ignet(a) => ignet::run(a),

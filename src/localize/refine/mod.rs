@@ -305,6 +305,20 @@ impl Refiner {
         Ok(kf)
     }
 
+    /// Prepare every keyframe now, when they all fit in the cache (in parallel): a server's
+    /// memory is then what it holds after loading, rather than growing by ~65 KB for each
+    /// database image its queries happen to reach until the whole database is cached (+70 MiB
+    /// in the first minute of the soak on MAP01's 1,994 images), and no query pays for a
+    /// keyframe's decoding. The keyframes prepared: 0 when the database exceeds the cache.
+    pub fn preload(&self) -> Result<usize, RefineError> {
+        use rayon::prelude::*;
+        if self.cache_cap == 0 || self.files.len() > self.cache_cap {
+            return Ok(0);
+        }
+        (0..self.files.len()).into_par_iter().try_for_each(|id| self.keyframe(id).map(drop))?;
+        Ok(self.files.len())
+    }
+
     /// Refine: align the query with each of the first `params.candidates` matches, keep the best.
     /// `Ok(None)` when no candidate could be aligned (no hypothesis kept enough overlap).
     pub fn refine(&self, query: &RgbImage, matches: &[Match]) -> Result<Option<Refined>, RefineError> {
