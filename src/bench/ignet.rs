@@ -82,6 +82,54 @@ pub fn bench_step(model_cfg: &IgNetConfig, batch_size: usize, steps: usize, warm
     })
 }
 
+/// The hand-written training step (`ignet::train::FusedStep`, what `vloc train ignet` runs) on
+/// the same synthetic data and model.
+#[derive(Debug, Clone, Serialize)]
+pub struct FusedTimes {
+    pub steps: usize,
+    pub batch_ms: f64,
+    /// Forward, losses and backward.
+    pub forward_backward_ms: f64,
+    pub optimizer_ms: f64,
+    pub total_ms: f64,
+    pub cpu_ms_per_step: f64,
+}
+
+pub fn bench_fused_step(model_cfg: &IgNetConfig, batch_size: usize, steps: usize, warmup: usize) -> Result<FusedTimes, IgNetError> {
+    crate::ignet::ops::keep_freed_memory();
+    let dev = Device::Cpu;
+    let data = synthetic_data(model_cfg.embed_dim, 200, 40, 7);
+    let cfg = TrainConfig { batch_size, ..TrainConfig::paper() };
+    let varmap = VarMap::new();
+    let model = IgNet::new(VarBuilder::from_varmap(&varmap, DType::F32, &dev), model_cfg)?;
+    seeded_init(&varmap, cfg.seed, &dev)?;
+    let opt = Adam::new(varmap.all_vars(), cfg.lr)?;
+    let mut step = crate::ignet::train::FusedStep::new(&varmap, &model.config, cfg.ablation, &opt)?;
+    let mut sampler = Sampler::new(&data, &cfg, &dev)?;
+    let (mut tb, mut tf, mut to) = (Vec::new(), Vec::new(), Vec::new());
+    let mut cpu0 = 0.0;
+    for i in 0..warmup + steps {
+        if i == warmup {
+            cpu0 = crate::util::process_cpu_ms();
+        }
+        let t0 = Instant::now();
+        let batch = sampler.batch_raw(batch_size);
+        let t1 = Instant::now();
+        step.forward_backward(&batch)?;
+        let t2 = Instant::now();
+        step.adam();
+        let t3 = Instant::now();
+        if i >= warmup {
+            tb.push((t1 - t0).as_secs_f64() * 1e3);
+            tf.push((t2 - t1).as_secs_f64() * 1e3);
+            to.push((t3 - t2).as_secs_f64() * 1e3);
+        }
+    }
+    let cpu_ms_per_step = (crate::util::process_cpu_ms() - cpu0) / steps.max(1) as f64;
+    let (batch_ms, forward_backward_ms, optimizer_ms) = (median(&mut tb), median(&mut tf), median(&mut to));
+    Ok(FusedTimes { steps, batch_ms, forward_backward_ms, optimizer_ms, total_ms: batch_ms + forward_backward_ms + optimizer_ms, cpu_ms_per_step })
+}
+
 /// One linear layer's product at IG-Net's shapes, candle's `x W^T` vs `ignet::model::Linear`'s
 /// `(W x^T)^T`: CPU ms (this thread) per call, forward and forward + backward, and the largest
 /// output difference (0: the same products).

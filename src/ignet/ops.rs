@@ -103,8 +103,8 @@ pub fn gelu_grad_f32(x: f32) -> f32 {
 /// x86-64, i.e. SSE2); the arithmetic is the same either way (no fused multiply-adds are
 /// introduced: Rust never contracts `a * b + c`).
 macro_rules! dispatch_avx2 {
-    ($name:ident ( $($arg:ident : $ty:ty),* ) $body:block) => {
-        fn $name($($arg: $ty),*) {
+    ($vis:vis $name:ident ( $($arg:ident : $ty:ty),* ) $body:block) => {
+        $vis fn $name($($arg: $ty),*) {
             #[inline(always)]
             fn imp($($arg: $ty),*) $body
             #[cfg(target_arch = "x86_64")]
@@ -121,13 +121,13 @@ macro_rules! dispatch_avx2 {
     };
 }
 
-dispatch_avx2!(gelu_slice(x: &[f32], y: &mut [f32]) {
+dispatch_avx2!(pub(crate) gelu_slice(x: &[f32], y: &mut [f32]) {
     for (y, &x) in y.iter_mut().zip(x) {
         *y = gelu_f32(x);
     }
 });
 
-dispatch_avx2!(gelu_bwd_slice(x: &[f32], g: &[f32], dx: &mut [f32]) {
+dispatch_avx2!(pub(crate) gelu_bwd_slice(x: &[f32], g: &[f32], dx: &mut [f32]) {
     for ((d, &x), &g) in dx.iter_mut().zip(x).zip(g) {
         *d = g * gelu_grad_f32(x);
     }
@@ -268,7 +268,7 @@ pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
 // layer norm
 
 /// Per row of `x` (length `n`): mean and 1/sqrt(var + eps), in f64.
-fn row_stats(xr: &[f32], eps: f64) -> (f64, f64) {
+pub(crate) fn row_stats(xr: &[f32], eps: f64) -> (f64, f64) {
     let n = xr.len() as f64;
     let mean = xr.iter().map(|&v| v as f64).sum::<f64>() / n;
     let var = xr.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n;

@@ -89,6 +89,11 @@ impl Adam {
         Ok(Self { vars, lr, beta1: d.beta1, beta2: d.beta2, eps: d.eps, step_t: 0 })
     }
 
+    /// (lr, beta1, beta2, eps).
+    pub(crate) fn hyper(&self) -> (f64, f64, f64, f64) {
+        (self.lr, self.beta1, self.beta2, self.eps)
+    }
+
     /// The optimizer's state for a resumable run: the step count and each parameter's
     /// moments (m, v), keyed by the parameter's tensor id.
     pub(crate) fn state(&self) -> (i32, Vec<(candle_core::TensorId, Vec<f32>, Vec<f32>)>) {

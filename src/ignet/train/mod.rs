@@ -13,19 +13,21 @@
 
 mod adam;
 mod checkpoint;
+mod fused;
 mod policy;
 mod resume;
 mod sampler;
 mod synthetic;
 
 pub(crate) use adam::Adam;
+pub(crate) use fused::FusedStep;
 pub use checkpoint::save_checkpoint;
 pub use policy::{IgNetPolicy, PolicyOutput};
 pub use resume::resume_path;
 pub(crate) use sampler::Sampler;
 pub use synthetic::synthetic_data;
 
-use super::losses::{losses, Ablation, LossRow};
+use super::losses::{Ablation, LossRow};
 use super::model::{seeded_init, IgNet, IgNetConfig};
 use super::targets::{NavDistance, Normalizer};
 use super::IgNetError;
@@ -220,16 +222,18 @@ pub fn train_resumable(data: &TrainData, model_cfg: &IgNetConfig, cfg: &TrainCon
     for _ in 0..first * batches {
         hooks.step();
     }
+    // The hand-written step (see `fused`) works on copies of the weights and moments; they go
+    // back into `varmap` and `opt` after every epoch, before the resume file and the hooks'
+    // snapshots read them.
+    let mut step = FusedStep::new(&varmap, &model.config, cfg.ablation, &opt)?;
     for epoch in first..cfg.epochs {
         let mut sums = LossRow::default();
         for _ in 0..batches {
-            let (cur, goal, t) = sampler.batch(cfg.batch_size)?;
-            let out = model.forward(&cur, &goal)?;
-            let l = losses(&out, &t, cfg.ablation)?;
-            opt.step(&l.total.backward()?)?;
-            sums = sums.add(&l.row()?);
+            let batch = sampler.batch_raw(cfg.batch_size);
+            sums = sums.add(&step.step(&batch)?);
             hooks.step();
         }
+        step.write_back(&varmap, &mut opt)?;
         let means = sums.scale(1.0 / batches as f64);
         if !means.total.is_finite() {
             return Err(IgNetError::Diverged { epoch });
@@ -252,6 +256,7 @@ pub fn train_resumable(data: &TrainData, model_cfg: &IgNetConfig, cfg: &TrainCon
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::ignet::losses::losses;
     use candle_core::Tensor;
 
     fn synthetic(dim: usize) -> TrainData {

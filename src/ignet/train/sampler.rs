@@ -8,6 +8,22 @@ use candle_core::{Device, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+/// One batch as flat row-major vectors: embeddings (b x dim) and the targets of
+/// [`crate::ignet::losses::Targets`] in the same layout.
+#[derive(Clone)]
+pub(crate) struct RawBatch {
+    pub b: usize,
+    pub cur: Vec<f32>,
+    pub goal: Vec<f32>,
+    pub relative: Vec<f32>,
+    pub absolute: Vec<f32>,
+    pub distance: Vec<f32>,
+    pub local_path: Vec<f32>,
+    pub global_path: Vec<f32>,
+    pub action: Vec<u32>,
+    pub nav_mask: Vec<f32>,
+}
+
 pub(crate) struct Sampler<'a> {
     data: &'a TrainData,
     pub(crate) norm: Normalizer,
@@ -59,9 +75,9 @@ impl<'a> Sampler<'a> {
         v
     }
 
-    /// Build one batch: (current rows, goal rows, targets as flat vectors).
-    pub(crate) fn batch(&mut self, b: usize) -> candle_core::Result<(Tensor, Tensor, Targets)> {
-        let dev = &self.dev.clone();
+    /// Draw one batch as flat vectors (what the hand-written step reads; [`Sampler::batch`]
+    /// makes tensors of the same draw).
+    pub(crate) fn batch_raw(&mut self, b: usize) -> RawBatch {
         let d = self.data.dim;
         let (mut cur, mut goal) = (Vec::with_capacity(b * d), Vec::with_capacity(b * d));
         let (mut rel, mut abs, mut dist, mut lp, mut gp, mut act, mut mask) =
@@ -110,15 +126,30 @@ impl<'a> Sampler<'a> {
             }
         }
         let f = |v: Vec<f64>| v.into_iter().map(|x| x as f32).collect::<Vec<f32>>();
+        RawBatch { b, cur, goal, relative: f(rel), absolute: f(abs), distance: f(dist), local_path: f(lp), global_path: f(gp), action: act, nav_mask: mask }
+    }
+
+    /// Build one batch: (current rows, goal rows, targets).
+    pub(crate) fn batch(&mut self, b: usize) -> candle_core::Result<(Tensor, Tensor, Targets)> {
+        let dev = self.dev.clone();
+        self.batch_raw(b).tensors(&dev)
+    }
+}
+
+impl RawBatch {
+    /// The batch as the autograd path's tensors: (current rows, goal rows, targets).
+    pub(crate) fn tensors(self, dev: &Device) -> candle_core::Result<(Tensor, Tensor, Targets)> {
+        let r = self;
+        let (b, d) = (r.b, r.cur.len() / r.b.max(1));
         let targets = Targets {
-            relative: Tensor::from_vec(f(rel), (b, 5), dev)?,
-            absolute: Tensor::from_vec(f(abs), (b, 5), dev)?,
-            distance: Tensor::from_vec(f(dist), b, dev)?,
-            local_path: Tensor::from_vec(f(lp), (b, N_PATH, 5), dev)?,
-            global_path: Tensor::from_vec(f(gp), (b, N_PATH, 5), dev)?,
-            action: Tensor::from_vec(act, b, dev)?,
-            nav_mask: Tensor::from_vec(mask, b, dev)?,
+            relative: Tensor::from_vec(r.relative, (b, 5), dev)?,
+            absolute: Tensor::from_vec(r.absolute, (b, 5), dev)?,
+            distance: Tensor::from_vec(r.distance, b, dev)?,
+            local_path: Tensor::from_vec(r.local_path, (b, N_PATH, 5), dev)?,
+            global_path: Tensor::from_vec(r.global_path, (b, N_PATH, 5), dev)?,
+            action: Tensor::from_vec(r.action, b, dev)?,
+            nav_mask: Tensor::from_vec(r.nav_mask, b, dev)?,
         };
-        Ok((Tensor::from_vec(cur, (b, d), dev)?, Tensor::from_vec(goal, (b, d), dev)?, targets))
+        Ok((Tensor::from_vec(r.cur, (b, d), dev)?, Tensor::from_vec(r.goal, (b, d), dev)?, targets))
     }
 }
