@@ -447,3 +447,16 @@ mod tests {
 // Image decoding lives in `imageio` (the one place bytes become pixels); these names stay here
 // for the callers that have always used them.
 pub use crate::imageio::{decode_image, read_image_header, ImageDecodeError, ImageHeader};
+
+/// The working directory's git HEAD (12 hex digits, "+ uncommitted changes" when tracked files
+/// differ from it), for reports to name the code that made them; None outside a git checkout
+/// or without git. It is the checkout's, not necessarily the binary's: a report says so.
+pub fn git_head() -> Option<String> {
+    let run = |args: &[&str]| -> Option<String> {
+        let o = std::process::Command::new("git").args(args).stderr(std::process::Stdio::null()).output().ok()?;
+        o.status.success().then(|| String::from_utf8_lossy(&o.stdout).trim().to_string())
+    };
+    let head = run(&["rev-parse", "--short=12", "HEAD"]).filter(|h| !h.is_empty())?;
+    let dirty = run(&["status", "--porcelain", "--untracked-files=no"]).is_some_and(|s| !s.is_empty());
+    Some(if dirty { format!("{head} + uncommitted changes") } else { head })
+}

@@ -40,6 +40,9 @@ fn config(settings: NavSettings, agents: &[&str]) -> NavConfig {
         progress: false,
         targets_from: None,
         trials: 10,
+        training_targets: None,
+        table: None,
+        command: None,
     }
 }
 
@@ -228,6 +231,53 @@ fn cli_bad_env_agent_and_episode_file_exit_2_with_clear_errors() {
         assert!(String::from_utf8_lossy(&o.stderr).contains(needle), "{}", String::from_utf8_lossy(&o.stderr));
     }
     assert!(!out.exists(), "nothing written on bad input");
+}
+
+/// `--table`: a table's agents come with their checkpoints' default paths and training
+/// commands; rosano3 draws its own training targets (seeded), tests at 0/1/2/4/8 steps from
+/// them, and the report names the table, the command and the code.
+#[test]
+fn paper_tables_name_their_checkpoints_and_rosano3_runs_from_its_own_targets() {
+    if !have_venv() {
+        return;
+    }
+    let d = tempfile::tempdir().unwrap();
+    let g = grid_arg();
+    let out = d.path().join("t4");
+    let o = vloc_cmd(&["eval", "nav", "--env", &g, "--table", "ignet4", "--out", out.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("no IG-Net checkpoint at models/ignet-") && err.contains("vloc train ignet --data"), "{err}");
+    let o = vloc_cmd(&["eval", "nav", "--env", &g, "--table", "ignet3", "--protocol", "rosano", "--out", out.to_str().unwrap()]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--table ignet3 is the ignet protocol's"), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = vloc_cmd(&["eval", "nav", "--env", &g, "--table", "ignet5", "--out", out.to_str().unwrap()]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("expected ignet2, ignet3, ignet4 or rosano3"));
+    assert!(!out.exists());
+
+    let run = |name: &str| -> (PathBuf, String) {
+        let out = d.path().join(name);
+        let args = ["eval", "nav", "--env", &g, "--table", "rosano3", "--agents", "oracle,random", "--targets", "2", "--trials", "2", "--max-steps", "60", "--out", out.to_str().unwrap()];
+        let o = vloc_cmd(&args);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let md = std::fs::read_to_string(out.join("results.md")).unwrap();
+        (out, md)
+    };
+    let (out1, md) = run("r3a");
+    assert!(md.contains("- table: Rosano et al. Table 3"), "{md}");
+    assert!(md.contains("- command: `vloc eval nav --env grid:") && md.contains("--table rosano3"), "{md}");
+    assert!(md.contains("- code: git HEAD of the working directory"), "{md}");
+    assert!(md.contains("from 2 training targets drawn uniformly among the states (seed 1)"), "{md}");
+    let set: serde_json::Value = serde_json::from_slice(&std::fs::read(out1.join("episodes.json")).unwrap()).unwrap();
+    let ids: Vec<&str> = set["episodes"].as_array().unwrap().iter().map(|e| e["episode_id"].as_str().unwrap()).collect();
+    // 2 trials per (distance, training target) that has a state at that distance.
+    assert!(ids.iter().any(|i| i.starts_with("d0-")) && ids.iter().any(|i| i.starts_with("d8-")), "{ids:?}");
+    assert!(ids.len() % 2 == 0 && ids.len() <= 5 * 2 * 2, "{ids:?}");
+    // Seeded: the same command draws the same targets and episodes.
+    let (out2, _) = run("r3b");
+    assert_eq!(std::fs::read(out1.join("episodes.json")).unwrap(), std::fs::read(out2.join("episodes.json")).unwrap());
+    let o = vloc_cmd(&["eval", "nav", "--env", &g, "--protocol", "ignet", "--targets", "2", "--agents", "oracle", "--out", d.path().join("x").to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--targets: the test at distances from training targets is Rosano"));
 }
 
 /// The harness tells an agent nothing of its success test: every agent, driven over the same

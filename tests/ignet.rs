@@ -197,6 +197,19 @@ fn train_cli_writes_checkpoint_and_curves_and_the_agent_acts() {
     let (_, far) = run(1e9);
     assert!(far.iter().all(|&x| x), "every step is within a huge stop distance");
 
+    // The agent kind names the training settings: this checkpoint (the defaults) is IG-Net, not
+    // IG-Net without the auxiliary losses or with position noise; each refusal names both.
+    let env = format!("grid:{}", data.display());
+    for (kind, needle) in [("ignet-noaux", "ignet-noaux is IG-Net without the auxiliary losses"), ("ignet-noise0.2", "--pos-noise 0.2")] {
+        let agent = format!("{kind}:{}", out.display());
+        let rep = d.path().join("rep");
+        let o = vloc(&["eval", "nav", "--env", &env, "--protocol", "ignet", "--agents", &agent, "--episodes", "1", "--bin-edges", "2,4,6", "--out", rep.to_str().unwrap()]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{kind}: {err}");
+        assert!(err.contains("was trained with the defaults") && err.contains(needle), "{kind}: {err}");
+        assert!(!rep.exists());
+    }
+
     // A bad dataset directory: exit 2, naming the file.
     let o = vloc(&["train", "ignet", "--data", d.path().to_str().unwrap(), "--out", out.to_str().unwrap(), "--epochs", "1"]);
     assert_eq!(o.status.code(), Some(2));

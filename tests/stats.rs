@@ -137,6 +137,10 @@ fn hand_run(dir: &Path, provenance: bool) -> NavRun {
         notes: Vec::new(),
         descriptions,
         overlap,
+        table: None,
+        command: None,
+        git_head: None,
+        wall_s: 0.0,
     }
 }
 

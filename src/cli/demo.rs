@@ -97,12 +97,14 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
         let nav = super::eval::NavArgs {
             // The export and index of stages 1-2, whatever their settings.
             env: format!("grid:{}", out.display()),
-            protocol: "ignet".into(),
-            agents: "lb,lb-markov,oracle,random".into(),
+            protocol: Some("ignet".into()),
+            table: None,
+            agents: Some("lb,lb-markov,oracle,random".into()),
             episodes: Some(a.compare_episodes),
             seed: Some(a.seed),
             episodes_file: None,
             targets_from: None,
+            targets: None,
             trials: 10,
             max_steps: None,
             success_radius: None,

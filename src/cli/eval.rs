@@ -13,14 +13,23 @@ pub struct NavArgs {
     pub env: String,
     /// ignet (sec. 5: forward/turns, success within 8 m, 200 steps, 3 bins) or rosano (sec. 4:
     /// grid states, 4 actions, goal state within 100 steps, episodes up to 5000 steps).
+    #[arg(long, required_unless_present = "table")]
+    pub protocol: Option<String>,
+    /// One of the papers' tables: ignet2 (IG-Net Table 2: every seed agent, IG-Net, IG-Net no
+    /// auxiliary, the four VGM rows), ignet3 (position noise 0.1 / 0.2 / 0.4), ignet4 (the
+    /// auxiliary-loss ablations), rosano3 (Rosano et al. Table 3: LB, OR, RW at test targets 0,
+    /// 1, 2, 4, 8 steps from 10 training targets, 10 starts each). Sets the protocol, the agents
+    /// (checkpoints at models/KIND-<scene>.safetensors), the paired comparisons and, for
+    /// rosano3, --targets 10 unless given; the paper's printed rows go beside ours.
     #[arg(long)]
-    pub protocol: String,
+    pub table: Option<String>,
     /// Comma-separated agent specs: lb (Rosano et al.'s LB as printed), lb-markov (ours),
     /// lb-offline and lb-markov-offline (IG-Net's data only), ignet[:PATH], ignet-noaux[:PATH],
     /// vgm[:PATH], vgm-tuned[:PATH], vgm-loaded[:PATH], vgm-tuned-loaded[:PATH],
     /// a2c[:PATH], a2c-multi[:PATH] (Rosano protocol), oracle, random.
-    #[arg(long, default_value = "lb,lb-markov,oracle,random")]
-    pub agents: String,
+    /// Default: lb,lb-markov,oracle,random, or the agents of --table.
+    #[arg(long)]
+    pub agents: Option<String>,
     /// Episodes per difficulty bin (ignet, default 50) or in total (rosano, default 100).
     #[arg(long)]
     pub episodes: Option<usize>,
@@ -32,8 +41,13 @@ pub struct NavArgs {
     pub episodes_file: Option<PathBuf>,
     /// Rosano et al.'s multi-target test: goals at 0, 1, 2, 4 and 8 steps from the training
     /// targets of this A2C or A2C-multi checkpoint (rosano protocol; replaces --episodes).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "targets")]
     pub targets_from: Option<PathBuf>,
+    /// Rosano et al.'s multi-target test without a checkpoint: N training targets drawn
+    /// uniformly among the states (seeded by --seed), goals at 0, 1, 2, 4 and 8 steps from them
+    /// (rosano protocol; Rosano et al. Table 2: 10 on RBE's 979 states).
+    #[arg(long)]
+    pub targets: Option<usize>,
     /// With --targets-from: start states per test target (Rosano et al. Table 2: 10 on RBE).
     #[arg(long, default_value_t = 10)]
     pub trials: usize,
@@ -95,11 +109,36 @@ pub struct CompareArgs {
 /// The library calls of `vloc eval nav` (also used by the demo's last stage); returns the tables.
 pub fn run_nav_quiet(a: &NavArgs, progress: bool) -> anyhow::Result<(crate::eval::nav::NavRun, String)> {
     let spec: EnvSpec = a.env.parse()?;
-    let protocol: Protocol = a.protocol.parse()?;
-    let agents = parse_agent_list(&a.agents)?;
-    // Bad --compare names fail before anything is exported or run.
-    let pairs = crate::eval::compare::parse_pairs(&a.compare)?;
+    let table: Option<crate::eval::tables::PaperTable> = a.table.as_deref().map(str::parse).transpose()?;
+    let protocol: Protocol = match (&a.protocol, table) {
+        (Some(p), None) => p.parse()?,
+        (None, Some(t)) => t.protocol(),
+        (Some(p), Some(t)) => {
+            let p: Protocol = p.parse()?;
+            if p != t.protocol() {
+                return Err(crate::eval::EvalError::BadSettings(format!("--table {} is the {} protocol's, not --protocol {}", t.as_str(), t.protocol().as_str(), p.as_str())).into());
+            }
+            p
+        }
+        (None, None) => return Err(crate::eval::EvalError::BadSettings("--protocol ignet|rosano or --table NAME is required".into()).into()),
+    };
+    let agents = match (&a.agents, table) {
+        (Some(s), _) => parse_agent_list(s)?,
+        (None, Some(t)) => t.agents().iter().map(|s| s.to_string()).collect(),
+        (None, None) => parse_agent_list("lb,lb-markov,oracle,random")?,
+    };
+    // Bad --compare names fail before anything is exported or run; a table brings the pairs
+    // its paper argues from (those of its agents that are in the run).
+    let mut pairs = crate::eval::compare::parse_pairs(&a.compare)?;
+    if let (true, Some(t)) = (pairs.is_empty(), table) {
+        pairs = t.comparisons().iter().filter(|(x, y)| agents.iter().any(|g| g == x) && agents.iter().any(|g| g == y)).map(|(x, y)| (x.to_string(), y.to_string())).collect();
+    }
     crate::eval::compare::check_pairs(&pairs, &agents)?;
+    let training_targets = match (a.targets, table) {
+        (Some(n), _) => Some(n),
+        (None, Some(crate::eval::tables::PaperTable::Rosano3)) if a.targets_from.is_none() && a.episodes_file.is_none() => Some(crate::eval::tables::ROSANO_TARGETS),
+        _ => None,
+    };
     let mut settings = NavSettings::new(protocol);
     if let Some(n) = a.episodes {
         settings.episodes = n;
@@ -144,6 +183,9 @@ pub fn run_nav_quiet(a: &NavArgs, progress: bool) -> anyhow::Result<(crate::eval
         progress,
         targets_from: a.targets_from.clone(),
         trials: a.trials,
+        training_targets,
+        table,
+        command: Some(command_line()),
     };
     let run = crate::eval::nav::run(&env, &cfg)?;
     crate::eval::report::write_with_comparisons(&run, &a.out, &pairs)?;
@@ -153,6 +195,23 @@ pub fn run_nav_quiet(a: &NavArgs, progress: bool) -> anyhow::Result<(crate::eval
         tables.push_str(&crate::eval::compare::markdown(&crate::eval::report::comparisons(&run, &pairs)?));
     }
     Ok((run, tables))
+}
+
+/// The process's command line as a shell would take it back (arguments with spaces or quotes
+/// single-quoted), for the report.
+fn command_line() -> String {
+    let mut args = std::env::args();
+    let prog = args.next().map(|p| std::path::Path::new(&p).file_name().map_or(p.clone(), |f| f.to_string_lossy().to_string())).unwrap_or_else(|| "vloc".into());
+    std::iter::once(prog)
+        .chain(args.map(|x| {
+            if !x.is_empty() && x.chars().all(|c| c.is_ascii_alphanumeric() || "-_./:=,+@%".contains(c)) {
+                x
+            } else {
+                format!("'{}'", x.replace('\'', "'\\''"))
+            }
+        }))
+        .collect::<Vec<_>>()
+        .join(" ")
 }
 
 pub fn run_nav(a: NavArgs) -> anyhow::Result<()> {

@@ -18,6 +18,7 @@ pub mod provenance;
 pub mod report;
 pub mod stats;
 pub mod summary;
+pub mod tables;
 
 #[derive(Debug, thiserror::Error)]
 pub enum EvalError {

@@ -137,6 +137,9 @@ fn tables(run: &NavRun, sums: &[AgentSummary], links: Option<&HashMap<String, St
             for (b, why) in &run.set.impossible_bins {
                 let _ = writeln!(s, "\nn/a: the {b} bin is impossible on this map: {why}.");
             }
+            if let Some(t) = run.table {
+                s.push_str(&t.paper_markdown());
+            }
             let _ = writeln!(
                 s,
                 "\nSuccess with stop (the agent declared arrival within the radius), SPL-geo (habitat-lab's SPL: d0 = the geodesic distance from the start \
@@ -332,7 +335,19 @@ pub fn results_markdown(run: &NavRun, sums: &[AgentSummary], comparisons: &[Comp
         Protocol::Rosano => format!("the goal state within {} steps", st.success_steps),
     };
     let _ = writeln!(s, "- episodes: {} ({} episodes), at most {} steps, success = {success}, actions {}", run.episodes_source, run.set.episodes.len(), st.max_steps, acts.join(" / "));
-    let _ = writeln!(s, "- agents: {} (see [Agents](#agents))\n", run.agents.join(", "));
+    let _ = writeln!(s, "- agents: {} (see [Agents](#agents))", run.agents.join(", "));
+    if let Some(t) = run.table {
+        let _ = writeln!(s, "- table: {} (`--table {}`)", t.title(), t.as_str());
+    }
+    if let Some(c) = &run.command {
+        let _ = writeln!(s, "- command: `{c}`");
+    }
+    let _ = writeln!(
+        s,
+        "- code: git HEAD of the working directory {}; wall time of the run {:.0} s\n",
+        run.git_head.as_deref().unwrap_or("unknown (not run in a git checkout)"),
+        run.wall_s
+    );
     let links = anchors(&run.agents);
     s.push_str(&tables(run, sums, Some(&links)));
     s.push_str(&agents_markdown(run, &links));

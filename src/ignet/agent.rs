@@ -56,6 +56,11 @@ pub struct IgNetAgent {
 impl IgNetAgent {
     /// Load a checkpoint written by `vloc train ignet` and the frozen encoder its config names
     /// (default weights from the model manifest).
+    /// The training settings recorded in the checkpoint (ablation, noise, epochs, ...).
+    pub fn train_config(&self) -> &crate::ignet::TrainConfig {
+        &self.policy.train
+    }
+
     pub fn load(checkpoint: &Path, opts: IgNetAgentOptions) -> anyhow::Result<IgNetAgent> {
         let policy = IgNetPolicy::load(checkpoint)?;
         let cfg = &policy.model.config;

@@ -44,6 +44,13 @@ pub struct NavConfig {
     pub targets_from: Option<PathBuf>,
     /// Start states per test target with `targets_from` (Rosano et al. Table 2: 10 on RBE).
     pub trials: usize,
+    /// Rosano et al.'s multi-target test without a checkpoint: this many training targets drawn
+    /// uniformly (seeded) among the states, then goals at 0/1/2/4/8 steps from them.
+    pub training_targets: Option<usize>,
+    /// The paper table this run is (its printed rows go beside ours in the report).
+    pub table: Option<crate::eval::tables::PaperTable>,
+    /// The command line that made the run, for the report.
+    pub command: Option<String>,
 }
 
 /// Throughput and localization figures of one agent over the run.
@@ -80,6 +87,12 @@ pub struct NavRun {
     pub descriptions: Vec<super::provenance::AgentDescription>,
     /// How much of the episodes the learned agents' training data holds (IG-Net protocol).
     pub overlap: Option<super::provenance::TrainingOverlap>,
+    pub table: Option<crate::eval::tables::PaperTable>,
+    pub command: Option<String>,
+    /// The working directory's git HEAD when the run started (None outside a checkout).
+    pub git_head: Option<String>,
+    /// Wall time of the whole run (sampling and every agent), seconds.
+    pub wall_s: f64,
 }
 
 /// One line per agent with a graph memory (VGM): how many nodes its episodes made and how much
@@ -117,6 +130,7 @@ fn graph_notes(agents: &[String], results: &[EpisodeResult], export: &crate::dat
 
 /// Run every agent of `cfg` on the same episodes of the prepared environment.
 pub fn run(env: &PreparedEnv, cfg: &NavConfig) -> Result<NavRun, EvalError> {
+    let started = Instant::now();
     let mut settings = cfg.settings.clone();
     settings.validate()?;
     let mut grid = GridEnv::open(&env.export_dir).map_err(|e| EvalError::BadEnv(format!("{}: {e}", env.spec)))?;
@@ -149,11 +163,22 @@ pub fn run(env: &PreparedEnv, cfg: &NavConfig) -> Result<NavRun, EvalError> {
     let mut cx = AgentContext::new(&export, &settings, env, &cfg.model, cfg.progress);
     let mut agents = cfg.agents.iter().map(|s| build_agent(s, &mut cx)).collect::<Result<Vec<_>, _>>()?;
     let t0 = Instant::now();
+    let git_head = crate::util::git_head();
     // Read once: the sampler's held-out rule and the report's overlap counts both use it.
     let coverage = TrainingCoverage::of(&export)?;
     let (set, source, excluded) = match loaded {
         Some((set, f)) => (set, f, None),
         None => match &cfg.targets_from {
+            None if cfg.training_targets.is_some() => {
+                let n = cfg.training_targets.expect("matched");
+                if settings.protocol != Protocol::Rosano {
+                    return Err(EvalError::BadSettings("--targets: the test at distances from training targets is Rosano et al.'s (--protocol rosano)".into()));
+                }
+                let g = cx.true_graph()?;
+                let ids = sample_training_targets(&export, n, settings.seed)?;
+                let set = sample_target_distances(&export, &g, &ids, cfg.trials, &settings, &env.scene_id)?;
+                (set, format!("sampled at distances {TARGET_DISTANCES:?} from {n} training targets drawn uniformly among the states (seed {}): {ids:?}", settings.seed), None)
+            }
             Some(ck) => {
                 if settings.protocol != Protocol::Rosano {
                     return Err(EvalError::BadSettings("--targets-from: the test at distances from training targets is Rosano et al.'s (--protocol rosano)".into()));
@@ -247,5 +272,9 @@ pub fn run(env: &PreparedEnv, cfg: &NavConfig) -> Result<NavRun, EvalError> {
         notes,
         descriptions,
         overlap,
+        table: cfg.table,
+        command: cfg.command.clone(),
+        git_head,
+        wall_s: started.elapsed().as_secs_f64(),
     })
 }

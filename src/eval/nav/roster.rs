@@ -1,5 +1,6 @@
 //! The agent roster: `--agents` specs -> agents, each with the description of what it uses.
 
+use crate::ignet::Ablation;
 use crate::eval::prepare::{ensure_index, ensure_index_of, PreparedEnv};
 use crate::eval::provenance::AgentDescription;
 use crate::eval::EvalError;
@@ -216,7 +217,41 @@ const USES_LB_MARKOV: &str = "our LB: the printed LB plus a Markov belief over t
 const USES_LB_OFFLINE: &str = "the printed LB given only IG-Net's training data: graph of the offline trajectories and position samples, database of those same images and poses (no static map, no loc/)";
 const USES_LB_MARKOV_OFFLINE: &str = "lb-markov given only IG-Net's training data (offline graph and offline database, no static map, no loc/)";
 const USES_IGNET: &str = "IG-Net trained offline on the export's expert trajectories and position samples (offline/), with the auxiliary losses; sees only its views and the goal image";
-const USES_IGNET_NOAUX: &str = "IG-Net without the auxiliary losses, same data";
+const USES_IGNET_NOAUX: &str = "IG-Net without the auxiliary losses (action loss only), same data";
+
+/// The IG-Net agent kinds: the rows of the paper's Tables 2-4, each with the training settings
+/// its checkpoint must record (ablation, position-target noise) and its description.
+const IGNET_KINDS: [(&str, Ablation, f64, &str); 7] = [
+    ("ignet", Ablation::None, 0.0, USES_IGNET),
+    ("ignet-noaux", Ablation::Aux, 0.0, USES_IGNET_NOAUX),
+    ("ignet-nopos", Ablation::Position, 0.0, "IG-Net without the position losses (relative and absolute pose; Table 4), same data"),
+    ("ignet-nopathdist", Ablation::PathDist, 0.0, "IG-Net without the path and distance losses (Table 4), same data"),
+    ("ignet-noise0.1", Ablation::None, 0.1, "IG-Net trained with Gaussian noise of std 0.1 on the normalised position targets (Table 3), same data"),
+    ("ignet-noise0.2", Ablation::None, 0.2, "IG-Net trained with Gaussian noise of std 0.2 on the normalised position targets (Table 3), same data"),
+    ("ignet-noise0.4", Ablation::None, 0.4, "IG-Net trained with Gaussian noise of std 0.4 on the normalised position targets (Table 3), same data"),
+];
+
+fn ignet_kind(kind: &str) -> Option<(&'static str, Ablation, f64, &'static str)> {
+    IGNET_KINDS.iter().copied().find(|k| k.0 == kind)
+}
+
+/// The `vloc train ignet` flags of an ablation and a noise level ("" for the defaults).
+fn ignet_train_flags(ablation: Ablation, noise: f64) -> String {
+    let mut f = String::new();
+    let a = match ablation {
+        Ablation::None => None,
+        Ablation::Aux => Some("aux"),
+        Ablation::Position => Some("position"),
+        Ablation::PathDist => Some("path-dist"),
+    };
+    if let Some(a) = a {
+        f.push_str(&format!(" --ablate {a}"));
+    }
+    if noise != 0.0 {
+        f.push_str(&format!(" --pos-noise {noise}"));
+    }
+    f
+}
 const USES_VGM: &str = "VGM (Kwon et al. 2021): a graph of visual nodes built from its own views (a new node when the view's cosine to every node is below th), graph convolutions and attention of the view and the goal image over it, trained by imitation of the export's expert trajectories (offline/); no stop action";
 const USES_A2C: &str = "Rosano et al.'s A2C: one policy per training target state over the current view's EfficientNet-Lite0 features (the paper: ResNet-50), trained in the grid environment; picks the model of the given target state, none for other targets";
 const USES_A2C_MULTI: &str = "Zhu et al.'s multi-target model (last 4 views + goal image, siamese layer) trained by synchronous actors (A2C-multi, Rosano et al.'s A3C row) in the grid environment on the training targets; sees only its views and the goal image";
@@ -266,30 +301,42 @@ pub fn build_agent(spec: &str, cx: &mut AgentContext) -> Result<NavAgent, EvalEr
             cx.lb(spec, g, LbConfig::markov(), Database::Offline, e, USES_LB_MARKOV_OFFLINE)
         }
         "lb-rosano" => Err(EvalError::BadAgent { spec: spec.into(), message: "no longer an agent: `lb` is now Rosano et al.'s LB as printed, and `lb-markov` the LB with our additions".into() }),
-        // IG-Net from a checkpoint (`vloc train ignet`): `ignet:PATH`, or `ignet` / `ignet-noaux`
-        // = models/ignet[-noaux]-<scene>.safetensors (the README's training commands).
-        "ignet" | "ignet-noaux" => {
+        // IG-Net from a checkpoint (`vloc train ignet`): `KIND:PATH`, or
+        // models/KIND-<scene>.safetensors (the README's training commands). The kind names what
+        // the checkpoint was trained with, and the checkpoint's recorded settings must say so.
+        k if ignet_kind(k).is_some() => {
+            let (_, ablation, noise, uses) = ignet_kind(k).expect("matched");
+            let flags = ignet_train_flags(ablation, noise);
             let path = match arg {
                 Some(p) => std::path::PathBuf::from(p),
                 None => std::path::PathBuf::from(format!("models/{kind}-{}.safetensors", cx.env.scene_id)),
             };
             if !path.is_file() {
-                let ablate = if kind == "ignet-noaux" { " --ablate aux" } else { "" };
                 return Err(EvalError::BadAgent {
                     spec: spec.into(),
-                    message: format!(
-                        "no IG-Net checkpoint at {}: train it with `vloc train ignet --data {}{ablate} --out {}`",
-                        path.display(),
-                        cx.export.root.display(),
-                        path.display()
-                    ),
+                    message: format!("no IG-Net checkpoint at {}: train it with `vloc train ignet --data {}{flags} --out {}`", path.display(), cx.export.root.display(), path.display()),
                 });
             }
             let agent = crate::ignet::IgNetAgent::load(&path, crate::ignet::IgNetAgentOptions::default())
                 .map_err(|e| EvalError::BadAgent { spec: spec.into(), message: format!("{e:#}") })?
                 .with_name(spec);
-            let uses = if kind == "ignet" { USES_IGNET } else { USES_IGNET_NOAUX };
-            Ok(NavAgent::robot(spec, agent, &format!("{uses} (checkpoint {})", path.display())))
+            let t = agent.train_config().clone();
+            if t.ablation != ablation || (t.pos_noise - noise).abs() > 1e-9 {
+                return Err(EvalError::BadAgent {
+                    spec: spec.into(),
+                    message: format!(
+                        "checkpoint {} was trained with{}, but {kind} is {}: use the agent kind of those settings, or a checkpoint trained with{}",
+                        path.display(),
+                        match ignet_train_flags(t.ablation, t.pos_noise) {
+                            f if f.is_empty() => " the defaults".to_string(),
+                            f => f,
+                        },
+                        uses.split(',').next().unwrap_or(uses),
+                        if flags.is_empty() { " the defaults".to_string() } else { flags.clone() }
+                    ),
+                });
+            }
+            Ok(NavAgent::robot(spec, agent, &format!("{uses} (checkpoint {}, {} epochs)", path.display(), t.epochs)))
         }
         // VGM from a `vloc train vgm` checkpoint: `KIND:PATH`, or models/vgm-<scene>.safetensors
         // for all four variants (they differ in th and pre-loading, not in weights).

@@ -179,6 +179,24 @@ pub(super) fn resolve(ep: &Episode, export: &ExportDir, file: &str) -> Result<(u
 /// steps from the training targets.
 pub const TARGET_DISTANCES: [u32; 5] = [0, 1, 2, 4, 8];
 
+/// Rosano et al.'s training targets without a trained model (sec. 4.2: "a number of targets
+/// proportional to the environment size, following a uniform distribution"): `n` distinct
+/// states of the export drawn uniformly, seeded (a stream of its own, apart from the test
+/// sampler's).
+pub fn sample_training_targets(export: &ExportDir, n: usize, seed: u64) -> Result<Vec<u32>, EvalError> {
+    use rand::seq::SliceRandom;
+    use rand::SeedableRng;
+    let states = export.states.len();
+    if n == 0 || n > states {
+        return Err(EvalError::BadSettings(format!("--targets {n}: expected 1 to {states} (the states of {})", export.root.display())));
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x7461_7267_6574_7321);
+    let mut all: Vec<u32> = (0..states as u32).collect();
+    all.shuffle(&mut rng);
+    all.truncate(n);
+    Ok(all)
+}
+
 /// Rosano et al.'s multi-target test set (sec. 4.2, Table 2): for every distance and training
 /// target, a test target drawn uniformly among the states exactly that many steps from it (in
 /// the transition graph: a turn is a step), and `trials` start states drawn uniformly among the

@@ -1,0 +1,209 @@
+//! The papers' tables as one command each (`vloc eval nav --table NAME`): which protocol, which
+//! agents and which test set each table is, and the rows the paper printed, set beside ours in
+//! `results.md` (marked as the paper's: measured on the paper's environment, without intervals).
+
+use super::nav::Protocol;
+use super::EvalError;
+
+/// A table of one of the two papers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PaperTable {
+    /// IG-Net Table 2: every seed agent, IG-Net and IG-Net (no auxiliary), the four VGM rows.
+    Ignet2,
+    /// IG-Net Table 3: IG-Net trained with position noise n = 0.1, 0.2, 0.4.
+    Ignet3,
+    /// IG-Net Table 4: the auxiliary-loss ablations.
+    Ignet4,
+    /// Rosano et al. Table 3: steps and success per distance of the test targets from the
+    /// training targets.
+    Rosano3,
+}
+
+impl std::str::FromStr for PaperTable {
+    type Err = EvalError;
+    fn from_str(s: &str) -> Result<Self, EvalError> {
+        match s {
+            "ignet2" => Ok(PaperTable::Ignet2),
+            "ignet3" => Ok(PaperTable::Ignet3),
+            "ignet4" => Ok(PaperTable::Ignet4),
+            "rosano3" => Ok(PaperTable::Rosano3),
+            _ => Err(EvalError::BadSettings(format!("--table {s}: expected ignet2, ignet3, ignet4 or rosano3"))),
+        }
+    }
+}
+
+/// One printed row: SR, SPL and DDR per difficulty bin (easy, medium, hard).
+#[derive(Debug, Clone, Copy)]
+pub struct PaperRow {
+    pub label: &'static str,
+    /// The agent kind of ours that stands for it, when there is one.
+    pub ours: Option<&'static str>,
+    pub bins: [[f64; 3]; 3],
+}
+
+const fn row(label: &'static str, ours: Option<&'static str>, bins: [[f64; 3]; 3]) -> PaperRow {
+    PaperRow { label, ours, bins }
+}
+
+/// IG-Net's printed rows (ShooterGame, 50 episodes per bin): Tables 2, 3 and 4 share the
+/// IG-Net row.
+const IGNET: PaperRow = row("IG-Net", Some("ignet"), [[0.54, 0.24, 0.75], [0.26, 0.17, 0.65], [0.24, 0.15, 0.75]]);
+const IGNET_NOAUX: PaperRow = row("IG-Net (no auxiliary)", Some("ignet-noaux"), [[0.18, 0.09, 0.36], [0.14, 0.08, 0.42], [0.00, 0.00, 0.44]]);
+const TABLE2: [PaperRow; 6] = [
+    row("VGM", Some("vgm"), [[0.24, 0.09, 0.40], [0.00, 0.00, 0.30], [0.00, 0.00, 0.27]]),
+    row("VGM-Tuned", Some("vgm-tuned"), [[0.20, 0.09, 0.39], [0.08, 0.05, 0.39], [0.00, 0.00, 0.32]]),
+    row("VGM-Loaded", Some("vgm-loaded"), [[0.32, 0.14, 0.49], [0.04, 0.02, 0.26], [0.00, 0.00, 0.27]]),
+    row("VGM-Tuned-Loaded", Some("vgm-tuned-loaded"), [[0.20, 0.08, 0.32], [0.04, 0.02, 0.36], [0.08, 0.05, 0.42]]),
+    IGNET,
+    IGNET_NOAUX,
+];
+const TABLE3: [PaperRow; 4] = [
+    IGNET,
+    row("IG-Net (n = 0.1)", Some("ignet-noise0.1"), [[0.26, 0.13, 0.47], [0.22, 0.14, 0.61], [0.16, 0.11, 0.64]]),
+    row("IG-Net (n = 0.2)", Some("ignet-noise0.2"), [[0.42, 0.18, 0.58], [0.16, 0.09, 0.58], [0.30, 0.20, 0.74]]),
+    row("IG-Net (n = 0.4)", Some("ignet-noise0.4"), [[0.26, 0.12, 0.52], [0.18, 0.09, 0.61], [0.20, 0.12, 0.70]]),
+];
+const TABLE4: [PaperRow; 4] = [
+    IGNET,
+    row("IG-Net (no position)", Some("ignet-nopos"), [[0.30, 0.14, 0.43], [0.28, 0.14, 0.59], [0.12, 0.07, 0.55]]),
+    row("IG-Net (no path and dist)", Some("ignet-nopathdist"), [[0.38, 0.17, 0.58], [0.26, 0.14, 0.62], [0.30, 0.20, 0.66]]),
+    IGNET_NOAUX,
+];
+
+/// Rosano et al. Table 2: 10 training targets and 10 test trials per target on RBE (979
+/// states), the largest environment, the one with an LB row.
+pub const ROSANO_TARGETS: usize = 10;
+pub const ROSANO_TRIALS: usize = 10;
+
+impl PaperTable {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            PaperTable::Ignet2 => "ignet2",
+            PaperTable::Ignet3 => "ignet3",
+            PaperTable::Ignet4 => "ignet4",
+            PaperTable::Rosano3 => "rosano3",
+        }
+    }
+
+    pub fn title(self) -> &'static str {
+        match self {
+            PaperTable::Ignet2 => "IG-Net Table 2 (main results)",
+            PaperTable::Ignet3 => "IG-Net Table 3 (position noise)",
+            PaperTable::Ignet4 => "IG-Net Table 4 (auxiliary-loss ablations)",
+            PaperTable::Rosano3 => "Rosano et al. Table 3 (test targets at distances from the training targets)",
+        }
+    }
+
+    pub fn protocol(self) -> Protocol {
+        match self {
+            PaperTable::Rosano3 => Protocol::Rosano,
+            _ => Protocol::Ignet,
+        }
+    }
+
+    /// The table's agents (checkpoints at their default paths, models/KIND-<scene>.safetensors).
+    /// Table 2 has every seed row besides the paper's: the printed LB, ours, both given only
+    /// IG-Net's data, the oracle and the random walker. Rosano's Table 3 has the LB, OR and RW
+    /// rows; A2C and A3C (`a2c`, `a2c-multi`) are added with `--agents` when trained.
+    pub fn agents(self) -> &'static [&'static str] {
+        match self {
+            PaperTable::Ignet2 => &[
+                "lb",
+                "lb-markov",
+                "lb-offline",
+                "lb-markov-offline",
+                "ignet",
+                "ignet-noaux",
+                "vgm",
+                "vgm-tuned",
+                "vgm-loaded",
+                "vgm-tuned-loaded",
+                "oracle",
+                "random",
+            ],
+            PaperTable::Ignet3 => &["ignet", "ignet-noise0.1", "ignet-noise0.2", "ignet-noise0.4"],
+            PaperTable::Ignet4 => &["ignet", "ignet-nopos", "ignet-nopathdist", "ignet-noaux"],
+            PaperTable::Rosano3 => &["lb", "oracle", "random"],
+        }
+    }
+
+    /// The paired comparisons the table's text argues from.
+    pub fn comparisons(self) -> &'static [(&'static str, &'static str)] {
+        match self {
+            PaperTable::Ignet2 => &[("ignet", "ignet-noaux"), ("lb-markov", "lb"), ("ignet", "lb-offline"), ("ignet", "vgm"), ("lb-markov", "lb-markov-offline")],
+            PaperTable::Ignet3 => &[("ignet", "ignet-noise0.1"), ("ignet", "ignet-noise0.2"), ("ignet", "ignet-noise0.4")],
+            PaperTable::Ignet4 => &[("ignet", "ignet-nopos"), ("ignet", "ignet-nopathdist"), ("ignet", "ignet-noaux")],
+            PaperTable::Rosano3 => &[("lb", "random")],
+        }
+    }
+
+    /// The IG-Net paper's printed rows of this table (none for Rosano's: its RBE row is
+    /// printed per distance by the Rosano layout itself).
+    pub fn paper_rows(self) -> &'static [PaperRow] {
+        match self {
+            PaperTable::Ignet2 => &TABLE2,
+            PaperTable::Ignet3 => &TABLE3,
+            PaperTable::Ignet4 => &TABLE4,
+            PaperTable::Rosano3 => &[],
+        }
+    }
+
+    /// The printed rows as a markdown table in the layout of ours (empty without rows).
+    pub fn paper_markdown(self) -> String {
+        use std::fmt::Write as _;
+        let rows = self.paper_rows();
+        if rows.is_empty() {
+            return String::new();
+        }
+        let mut s = format!(
+            "\nThe paper's rows ({}, as printed: ShooterGame, 10,421 m2, 50 episodes per bin of 1500 < D < 4000, 4000 < D < 8000 and D > 8000 \
+             in Unreal units (cm, i.e. the same metres as ours); no intervals were published):\n\n",
+            self.title()
+        );
+        let _ = writeln!(s, "| Paper row | ours | easy SR | SPL | DDR | medium SR | SPL | DDR | hard SR | SPL | DDR |");
+        let _ = writeln!(s, "|---|---|{}", "---:|".repeat(9));
+        for r in rows {
+            let _ = write!(s, "| *{}* | {} |", r.label, r.ours.unwrap_or("-"));
+            for b in &r.bins {
+                let _ = write!(s, " *{:.2}* | *{:.2}* | *{:.2}* |", b[0], b[1], b[2]);
+            }
+            let _ = writeln!(s);
+        }
+        s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_round_trip_and_bad_names_are_refused() {
+        for t in [PaperTable::Ignet2, PaperTable::Ignet3, PaperTable::Ignet4, PaperTable::Rosano3] {
+            assert_eq!(t.as_str().parse::<PaperTable>().unwrap(), t);
+            // Every row of ours the paper rows name is an agent of the table, and every pair
+            // compared is too.
+            for r in t.paper_rows() {
+                assert!(t.agents().contains(&r.ours.unwrap()), "{t:?}: {}", r.label);
+            }
+            for (a, b) in t.comparisons() {
+                assert!(t.agents().contains(a) && t.agents().contains(b), "{t:?}: {a},{b}");
+            }
+        }
+        let e = "table2".parse::<PaperTable>().unwrap_err().to_string();
+        assert!(e.contains("ignet2, ignet3, ignet4 or rosano3"), "{e}");
+    }
+
+    #[test]
+    fn the_printed_rows_are_the_papers() {
+        let md = PaperTable::Ignet2.paper_markdown();
+        assert!(md.contains("| *VGM-Tuned-Loaded* | vgm-tuned-loaded | *0.20* | *0.08* | *0.32* | *0.04* | *0.02* | *0.36* | *0.08* | *0.05* | *0.42* |"), "{md}");
+        assert!(md.contains("| *IG-Net* | ignet | *0.54* | *0.24* | *0.75* | *0.26* | *0.17* | *0.65* | *0.24* | *0.15* | *0.75* |"));
+        let md = PaperTable::Ignet3.paper_markdown();
+        assert!(md.contains("| *IG-Net (n = 0.2)* | ignet-noise0.2 | *0.42* | *0.18* | *0.58* | *0.16* | *0.09* | *0.58* | *0.30* | *0.20* | *0.74* |"));
+        let md = PaperTable::Ignet4.paper_markdown();
+        assert!(md.contains("| *IG-Net (no position)* | ignet-nopos | *0.30* | *0.14* | *0.43* | *0.28* | *0.14* | *0.59* | *0.12* | *0.07* | *0.55* |"));
+        assert!(PaperTable::Rosano3.paper_markdown().is_empty());
+    }
+}
