@@ -40,7 +40,8 @@ fn strings(v: &[&str]) -> Vec<String> {
 
 /// A JSON value without the keys whose values are timings of the run.
 fn without_timings(v: &mut serde_json::Value) {
-    const VOLATILE: [&str; 9] = ["seconds", "wall_ms", "cpu_ms", "elapsed_s", "ms_per_step", "wall_s", "episodes_per_s", "sampling_s", "timing"];
+    // `resumed`: a report says whether its run continued an interrupted one.
+    const VOLATILE: [&str; 10] = ["seconds", "wall_ms", "cpu_ms", "elapsed_s", "ms_per_step", "wall_s", "episodes_per_s", "sampling_s", "timing", "resumed"];
     match v {
         serde_json::Value::Object(m) => {
             m.retain(|k, _| !VOLATILE.contains(&k.as_str()));

@@ -32,15 +32,7 @@ fn small_ignet() -> NavSettings {
 }
 
 fn config(settings: NavSettings, agents: &[&str]) -> NavConfig {
-    NavConfig {
-        settings,
-        agents: agents.iter().map(|s| s.to_string()).collect(),
-        episodes_file: None,
-        model: vloc::features::DEFAULT_MODEL.into(),
-        progress: false,
-        targets_from: None,
-        trials: 10,
-    }
+    NavConfig::new(settings, agents.iter().map(|s| s.to_string()).collect())
 }
 
 /// Results without the wall times (the only field that may differ between identical runs).
@@ -282,4 +274,165 @@ fn agents_act_the_same_whether_or_not_the_harness_would_end_the_episode() {
             assert!(ended_early > 0, "{spec}: no episode ended early");
         }
     }
+}
+
+/// `vloc eval nav` with an environment variable set (the resume hook).
+fn vloc_with(args: &[&str], env: &[(&str, &str)]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_vloc")).args(args).envs(env.iter().copied()).output().expect("run vloc")
+}
+
+fn strs(v: &[String]) -> Vec<&str> {
+    v.iter().map(|s| s.as_str()).collect()
+}
+
+/// A report file's JSON lines without their wall times.
+fn rows_without_wall(p: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(p)
+        .unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+        .lines()
+        .map(|l| {
+            let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+            v.as_object_mut().unwrap().remove("wall_ms");
+            v
+        })
+        .collect()
+}
+
+/// results.md without its "Run figures" section (wall times, memo counts, the resume line).
+fn results_without_figures(out: &Path) -> String {
+    let md = std::fs::read_to_string(out.join("results.md")).unwrap();
+    let (head, rest) = md.split_once("## Run figures").expect("a Run figures section");
+    let (_, tail) = rest.split_once("## Episode set").expect("an Episode set section");
+    format!("{head}{tail}")
+}
+
+/// A run stopped after 7 of its 18 results (as an interruption would stop it) and run again
+/// with the same command reads those 7 back, runs the other 11 and ends with the report of a
+/// run never stopped (apart from wall times and the line saying it was resumed); the worker
+/// count may differ between the two parts.
+#[test]
+fn an_interrupted_run_resumes_to_the_report_of_an_uninterrupted_one() {
+    if !have_venv() || !have_weights() {
+        return;
+    }
+    let d = tempfile::tempdir().unwrap();
+    let g = grid_arg();
+    let args = |out: &Path, jobs: &'static str| -> Vec<String> {
+        let mut a: Vec<String> = ["eval", "nav", "--env", &g, "--agents", "lb,oracle,random", "--jobs", jobs, "--out", out.to_str().unwrap()].iter().map(|s| s.to_string()).collect();
+        a.extend(SMALL.iter().map(|s| s.to_string()));
+        a
+    };
+    let reference = d.path().join("ref");
+    let o = vloc_cmd(&strs(&args(&reference, "1")));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(rows_without_wall(&reference.join("episodes.jsonl")).len(), 18);
+
+    let out = d.path().join("r");
+    let partial = d.path().join("r.partial");
+    let o = vloc_with(&strs(&args(&out, "2")), &[("VLOC_EVAL_STOP_AFTER", "7")]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.contains("stopped after 7 results") && err.contains("r.partial"), "{err}");
+    assert!(!out.exists(), "no report before the run ends");
+    for f in ["key.json", "episodes.json", "episodes.jsonl"] {
+        assert!(partial.join(f).is_file(), "{f} missing in the journal");
+    }
+    assert_eq!(std::fs::read_to_string(partial.join("episodes.jsonl")).unwrap().lines().count(), 7);
+    assert_eq!(std::fs::read(partial.join("episodes.json")).unwrap(), std::fs::read(reference.join("episodes.json")).unwrap(), "the set is journaled first");
+
+    let o = vloc_cmd(&strs(&args(&out, "1")));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("resuming: 7 of 18 results already done"), "{err}");
+    assert!(!partial.exists(), "the journal is removed once the report is in place");
+    for f in ["episodes.jsonl", "trajectories.jsonl"] {
+        assert_eq!(rows_without_wall(&out.join(f)), rows_without_wall(&reference.join(f)), "{f}");
+    }
+    assert_eq!(std::fs::read(out.join("episodes.json")).unwrap(), std::fs::read(reference.join("episodes.json")).unwrap());
+    assert_eq!(results_without_figures(&out), results_without_figures(&reference));
+    let md = std::fs::read_to_string(out.join("results.md")).unwrap();
+    assert!(md.contains("Resumed: 7 of the 18 results were read back"), "{md}");
+    let summary = |p: &Path| -> serde_json::Value { serde_json::from_slice(&std::fs::read(p.join("summary.json")).unwrap()).unwrap() };
+    let (a, b) = (summary(&out), summary(&reference));
+    assert_eq!(a["resumed"], serde_json::json!({"results": 7, "of": 18}));
+    assert!(b["resumed"].is_null());
+    assert_eq!(a["agents"].as_array().unwrap().len(), 3);
+    for k in ["settings", "episodes", "training_overlap", "agent_descriptions", "notes"] {
+        let (mut x, mut y) = (a[k].clone(), b[k].clone());
+        for v in [&mut x, &mut y] {
+            if let Some(m) = v.as_object_mut() {
+                m.remove("sampling_s");
+            }
+        }
+        assert_eq!(x, y, "summary.json {k}");
+    }
+}
+
+/// A partial run with other settings is kept and refused (exit 2, naming the field), and
+/// `--force` discards it and starts over.
+#[test]
+fn a_partial_run_with_other_settings_is_refused_and_force_starts_over() {
+    if !have_venv() {
+        return;
+    }
+    let d = tempfile::tempdir().unwrap();
+    let g = grid_arg();
+    let out = d.path().join("r");
+    let partial = d.path().join("r.partial");
+    let out_s = out.to_str().unwrap().to_string();
+    let args = |steps: &'static str, agents: &'static str, extra: &[&'static str]| -> Vec<String> {
+        let mut a: Vec<String> = ["eval", "nav", "--env", &g, "--agents", agents, "--protocol", "ignet", "--episodes", "2", "--success-radius", "1", "--bin-edges", "2,4,6"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        a.extend(["--max-steps", steps, "--out", &out_s].iter().map(|s| s.to_string()));
+        a.extend(extra.iter().map(|s| s.to_string()));
+        a
+    };
+    let o = vloc_with(&strs(&args("40", "oracle,random", &[])), &[("VLOC_EVAL_STOP_AFTER", "3")]);
+    assert_eq!(o.status.code(), Some(1), "{}", String::from_utf8_lossy(&o.stderr));
+    let journal = std::fs::read(partial.join("episodes.jsonl")).unwrap();
+    assert_eq!(String::from_utf8_lossy(&journal).lines().count(), 3);
+    for (steps, agents, field) in [("30", "oracle,random", "settings.max_steps"), ("40", "random,oracle", "agents")] {
+        let o = vloc_cmd(&strs(&args(steps, agents, &[])));
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{err}");
+        assert!(err.contains(field) && err.contains("--force") && err.contains("r.partial"), "expected '{field}' in: {err}");
+        assert_eq!(std::fs::read(partial.join("episodes.jsonl")).unwrap(), journal, "the partial run is kept untouched");
+        assert!(!out.exists());
+    }
+    let o = vloc_cmd(&strs(&args("30", "oracle,random", &["--force"])));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(!err.contains("resuming"), "{err}");
+    assert!(!partial.exists());
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["settings"]["max_steps"], 30);
+    assert!(summary["resumed"].is_null(), "a forced run starts over");
+    assert!(rows_without_wall(&out.join("episodes.jsonl")).iter().all(|r| r["steps"].as_u64().unwrap() <= 30));
+}
+
+/// Episodes on several workers (each with its own environment and agents, the localizer memo
+/// shared) give the results of one worker, result for result, in the same order.
+#[test]
+fn several_workers_give_the_results_of_one() {
+    if !have_venv() || !have_weights() {
+        return;
+    }
+    let agents = ["lb", "lb-markov", "oracle", "random"];
+    let mut one = config(small_ignet(), &agents);
+    one.jobs = 1;
+    let mut three = config(small_ignet(), &agents);
+    three.jobs = 3;
+    let a = run(env(), &one).unwrap();
+    let b = run(env(), &three).unwrap();
+    assert_eq!(a.results.len(), 36);
+    assert_eq!((a.jobs, b.jobs), (1, 3));
+    assert_eq!(timeless(&a.results), timeless(&b.results), "--jobs 3 differs from --jobs 1");
+    // The random walker's walks differ between episodes (seeded per episode, not per run).
+    let walks: Vec<_> = a.results.iter().filter(|r| r.agent == "random").map(|r| r.actions.clone()).collect();
+    assert!(walks.windows(2).any(|w| w[0] != w[1]));
+    let lb = |r: &vloc::eval::nav::NavRun| r.timing.iter().find(|t| t.agent == "lb").unwrap().memo.unwrap();
+    let (ma, mb) = (lb(&a), lb(&b));
+    assert_eq!(ma.hits + ma.misses, mb.hits + mb.misses, "the same localizer calls, wherever they ran");
 }

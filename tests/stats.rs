@@ -137,6 +137,8 @@ fn hand_run(dir: &Path, provenance: bool) -> NavRun {
         notes: Vec::new(),
         descriptions,
         overlap,
+        jobs: 1,
+        resumed: None,
     }
 }
 

@@ -79,6 +79,10 @@ impl Agent for RandomAgent {
         self.rng = ChaCha8Rng::seed_from_u64(self.seed ^ self.episode.wrapping_mul(0x9E37_79B9_7F4A_7C15));
         Ok(())
     }
+    fn number_next_episode(&mut self, n: u64) {
+        // `reset` counts up to n.
+        self.episode = n.saturating_sub(1);
+    }
     fn act(&mut self, _percept: &Percept<'_>) -> anyhow::Result<Action> {
         Ok(self.actions[self.rng.random_range(0..self.actions.len())])
     }

@@ -684,6 +684,11 @@ impl<P: PoseSource> Agent for LbAgent<P> {
         Ok(())
     }
 
+    fn number_next_episode(&mut self, n: u64) {
+        // `start_episode` counts up to n.
+        self.episode = n.saturating_sub(1);
+    }
+
     fn act(&mut self, percept: &Percept<'_>) -> anyhow::Result<Action> {
         let key = image_fingerprint(percept.image);
         let moved = percept.moved;

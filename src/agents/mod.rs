@@ -46,6 +46,12 @@ pub trait Agent {
     fn name(&self) -> &str;
     /// Start an episode toward `goal`.
     fn reset(&mut self, goal: &Goal<'_>) -> anyhow::Result<()>;
+    /// Number the episode the next `reset` starts (1-based: its place in the run's episode set).
+    /// An agent that draws random numbers seeds them per episode from its seed and this number,
+    /// so an episode's draws do not depend on which episodes the same agent ran before it (a run
+    /// spread over workers gives the walks of one run in order). Without a call, episodes are
+    /// numbered in the order they are reset.
+    fn number_next_episode(&mut self, _n: u64) {}
     /// The next action given what the robot senses now.
     fn act(&mut self, percept: &Percept<'_>) -> anyhow::Result<Action>;
     /// True when the agent believes it has reached the goal (its "stop" decision: what

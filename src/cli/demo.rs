@@ -109,6 +109,8 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
             success_steps: None,
             bin_edges: None,
             out: a.compare_out.clone(),
+            jobs: None,
+            force: a.force,
             model: a.model.clone(),
             index: Some(index_path.clone()),
             data_dir: a.data.clone(),

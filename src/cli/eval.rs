@@ -49,9 +49,19 @@ pub struct NavArgs {
     /// IG-Net bin edges in metres, easy,medium,hard lower bounds (default the paper's 15,40,80).
     #[arg(long, value_delimiter = ',')]
     pub bin_edges: Option<Vec<f64>>,
-    /// Report directory (replaced atomically).
+    /// Report directory (replaced atomically). Finished results are journaled in
+    /// `<out>.partial/` as they come; the same command after an interruption continues from
+    /// them.
     #[arg(long)]
     pub out: PathBuf,
+    /// Workers running episodes in parallel, each with its own environment and agents (default:
+    /// the number of cores; the results are the same for any number). Each worker's matmuls get
+    /// RAYON_NUM_THREADS / N threads (at least one).
+    #[arg(long)]
+    pub jobs: Option<usize>,
+    /// Discard the journal of an interrupted run made with other settings (refused otherwise).
+    #[arg(long)]
+    pub force: bool,
     /// Feature extractor of the LB localizer's index.
     #[arg(long, default_value = crate::features::DEFAULT_MODEL)]
     pub model: String,
@@ -123,6 +133,15 @@ pub fn run_nav_quiet(a: &NavArgs, progress: bool) -> anyhow::Result<(crate::eval
         settings.bin_edges_m = [lo, mid, hi];
     }
     settings.validate()?;
+    if a.jobs == Some(0) {
+        return Err(crate::eval::EvalError::BadSettings("--jobs 0: expected at least 1 worker".into()).into());
+    }
+    // The resume tests' hook: stop (as an interruption would) after this many results.
+    let stop_after = match std::env::var("VLOC_EVAL_STOP_AFTER") {
+        Ok(v) => Some(v.parse::<usize>().ok().filter(|k| *k > 0).ok_or_else(|| crate::eval::EvalError::BadSettings(format!("VLOC_EVAL_STOP_AFTER={v}: expected a positive number of results")))?),
+        Err(_) => None,
+    };
+    let journal = crate::eval::nav::journal_dir(&a.out);
     let po = PrepareOptions {
         data_dir: a.data_dir.clone(),
         index_dir: a.index_dir.clone(),
@@ -144,9 +163,15 @@ pub fn run_nav_quiet(a: &NavArgs, progress: bool) -> anyhow::Result<(crate::eval
         progress,
         targets_from: a.targets_from.clone(),
         trials: a.trials,
+        jobs: a.jobs.unwrap_or_else(crate::eval::nav::default_jobs),
+        journal: Some(journal.clone()),
+        force: a.force,
+        stop_after,
     };
     let run = crate::eval::nav::run(&env, &cfg)?;
     crate::eval::report::write_with_comparisons(&run, &a.out, &pairs)?;
+    // The report is in place: the journal has served.
+    crate::eval::nav::remove_journal(&journal)?;
     let mut tables = crate::eval::report::tables_markdown(&run, &crate::eval::report::summarize(&run));
     if !pairs.is_empty() {
         tables.push('\n');

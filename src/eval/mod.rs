@@ -43,6 +43,12 @@ pub enum EvalError {
     Sampling(#[from] episodes::BinTooSparse),
     #[error("plot {path}: {message}")]
     Plot { path: String, message: String },
+    /// The journal of an interrupted run made with other settings (`--force` discards it).
+    #[error("{dir}: an interrupted run with other settings ({fields}) is kept there; rerun it with the same settings to resume it, or pass --force to discard it")]
+    ResumeRefused { dir: String, fields: String },
+    /// The run stopped after `results` results as asked (`NavConfig::stop_after`).
+    #[error("stopped after {results} results as asked (VLOC_EVAL_STOP_AFTER); {resume}")]
+    Stopped { results: usize, resume: String },
     #[error(transparent)]
     Env(crate::env::EnvError),
     #[error(transparent)]
@@ -72,8 +78,8 @@ impl crate::util::Classify for EvalError {
     fn is_bad_input(&self) -> bool {
         use crate::util::Classify as C;
         match self {
-            EvalError::EpisodeFile { .. } | EvalError::BadEnv(_) | EvalError::BadAgent { .. } | EvalError::BadSettings(_) | EvalError::Sampling(_) => true,
-            EvalError::Io { .. } | EvalError::Plot { .. } => false,
+            EvalError::EpisodeFile { .. } | EvalError::BadEnv(_) | EvalError::BadAgent { .. } | EvalError::BadSettings(_) | EvalError::Sampling(_) | EvalError::ResumeRefused { .. } => true,
+            EvalError::Io { .. } | EvalError::Plot { .. } | EvalError::Stopped { .. } => false,
             EvalError::Env(e) => e.is_bad_input(),
             EvalError::Map(e) => e.is_bad_input(),
             EvalError::Plan(e) => e.is_bad_input(),

@@ -357,6 +357,15 @@ pub fn results_markdown(run: &NavRun, sums: &[AgentSummary], comparisons: &[Comp
             a.localizer_runs.map_or("-".into(), |n| n.to_string()),
         );
     }
+    let workers = if run.jobs == 1 { "1 worker".to_string() } else { format!("{} workers", run.jobs) };
+    let _ = writeln!(s, "\nEpisodes ran on {workers}; an agent's wall time is the sum of its episodes' wall times.");
+    if let Some(r) = run.resumed {
+        let _ = writeln!(
+            s,
+            "\nResumed: {} of the {} results were read back from the journal of an interrupted run; their wall times and memo counts are the recorded ones (the memo started empty for the others).",
+            r.results, r.of
+        );
+    }
     if let Some(m) = run.memo {
         let _ = writeln!(
             s,
@@ -453,6 +462,8 @@ pub fn summary_json(run: &NavRun, sums: &[AgentSummary], comparisons: &[Comparis
         "training_overlap": run.overlap,
         "paired_comparisons": comparisons,
         "timing": run.timing,
+        "jobs": run.jobs,
+        "resumed": run.resumed,
         "memo": run.memo,
         "notes": run.notes,
     })

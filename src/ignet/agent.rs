@@ -157,6 +157,11 @@ impl Agent for IgNetAgent {
         Ok(())
     }
 
+    fn number_next_episode(&mut self, n: u64) {
+        // `reset` counts up to n.
+        self.episode = n.saturating_sub(1);
+    }
+
     fn act(&mut self, percept: &Percept<'_>) -> anyhow::Result<Action> {
         let cur = self.embed(percept.image)?;
         let goal = self.goal.as_ref().context("IgNetAgent::act before reset")?;

@@ -312,6 +312,11 @@ impl Agent for A2cAgent {
         }
     }
 
+    fn number_next_episode(&mut self, n: u64) {
+        // `reset` counts up to n.
+        self.episode = n.saturating_sub(1);
+    }
+
     fn act(&mut self, percept: &Percept<'_>) -> anyhow::Result<Action> {
         let i = self.current.ok_or_else(|| anyhow::anyhow!("A2cAgent::act before a successful reset"))?;
         let f = self.feats.of(percept.image)?;

@@ -431,6 +431,11 @@ impl Agent for MultiAgent {
         Ok(())
     }
 
+    fn number_next_episode(&mut self, n: u64) {
+        // `reset` counts up to n.
+        self.episode = n.saturating_sub(1);
+    }
+
     fn act(&mut self, percept: &Percept<'_>) -> anyhow::Result<Action> {
         let ht = self.target.as_ref().ok_or_else(|| anyhow::anyhow!("MultiAgent::act before reset"))?;
         let f = self.feats.of(percept.image)?;

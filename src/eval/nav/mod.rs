@@ -8,15 +8,24 @@
 //! with their reasons and the localization estimate behind each (against the true pose), the
 //! wall time, and the outcome that `metrics` scores. An agent error ends that episode as a
 //! failure with the error kept: failures are counted, never dropped.
+//!
+//! The (agent, episode) work items run on `jobs` workers, each with its own `GridEnv` and its own
+//! agents built from the same context (the localizer memo stays shared); the results are
+//! collected in the order of one worker (agent-major, episodes in set order) and are the same
+//! for any number of workers: agents seed their randomness per episode from the run seed and
+//! the episode's place in the set. With a journal (`NavConfig::journal`) every finished result
+//! is recorded as it comes, and an interrupted run continues from it (`journal`).
 
 
 mod driver;
+mod journal;
 mod memo;
 mod roster;
 mod sampling;
 mod settings;
 
 pub use driver::*;
+pub use journal::*;
 pub use memo::*;
 pub use roster::*;
 pub use sampling::*;
@@ -27,7 +36,8 @@ use super::prepare::PreparedEnv;
 use super::EvalError;
 use crate::env::GridEnv;
 use serde::{Deserialize, Serialize};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::Instant;
 
 /// What a run needs beyond the prepared environment.
@@ -44,6 +54,41 @@ pub struct NavConfig {
     pub targets_from: Option<PathBuf>,
     /// Start states per test target with `targets_from` (Rosano et al. Table 2: 10 on RBE).
     pub trials: usize,
+    /// Workers running episodes in parallel (at least 1; the results do not depend on it).
+    pub jobs: usize,
+    /// Journal directory (`<out>.partial`): finished results are recorded there, and an
+    /// interrupted run with the same key continues from them. None: no journal.
+    pub journal: Option<PathBuf>,
+    /// Discard a journal of a run with other settings instead of refusing to start.
+    pub force: bool,
+    /// Stop with an error once this many results were run (the journal keeps them), as an
+    /// interruption would: the resume tests' hook (`VLOC_EVAL_STOP_AFTER` in the CLI).
+    pub stop_after: Option<usize>,
+}
+
+impl NavConfig {
+    /// A run of `agents` with `settings`: sampled episodes, the default model, one worker per
+    /// core, no journal.
+    pub fn new(settings: NavSettings, agents: Vec<String>) -> Self {
+        NavConfig {
+            settings,
+            agents,
+            episodes_file: None,
+            model: crate::features::DEFAULT_MODEL.into(),
+            progress: false,
+            targets_from: None,
+            trials: 10,
+            jobs: default_jobs(),
+            journal: None,
+            force: false,
+            stop_after: None,
+        }
+    }
+}
+
+/// The default `--jobs`: the number of cores.
+pub fn default_jobs() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
 /// Throughput and localization figures of one agent over the run.
@@ -52,6 +97,7 @@ pub struct AgentTiming {
     pub agent: String,
     pub episodes: usize,
     pub steps: u64,
+    /// The agent's episode wall times summed (its time on the workers).
     pub wall_s: f64,
     pub episodes_per_s: f64,
     /// Localizer calls answered by the memo / run (None for agents that do not localize).
@@ -80,6 +126,57 @@ pub struct NavRun {
     pub descriptions: Vec<super::provenance::AgentDescription>,
     /// How much of the episodes the learned agents' training data holds (IG-Net protocol).
     pub overlap: Option<super::provenance::TrainingOverlap>,
+    /// Workers the run was given (`--jobs`).
+    pub jobs: usize,
+    /// Set when the run continued an interrupted one: how many results it read back.
+    pub resumed: Option<Resumed>,
+}
+
+/// A run that continued an interrupted one: `results` of its `of` results were read back from
+/// the journal (their wall times and memo counts are the recorded ones).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Resumed {
+    pub results: usize,
+    pub of: usize,
+}
+
+/// sha256 of the running binary, once per process (a journal of another build is another run).
+fn binary_sha256() -> String {
+    static SHA: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    SHA.get_or_init(|| {
+        std::env::current_exe().and_then(|p| crate::util::sha256_file(&p)).unwrap_or_else(|e| format!("unknown ({e})"))
+    })
+    .clone()
+}
+
+/// Everything the results of a run depend on, as a journal's key: the binary, the export and the
+/// indexes (by the sha256 of their meta.json, which holds their files' hashes), the model, the
+/// protocol settings, the episode set (by the sha256 of its episodes.json), the agents and their
+/// checkpoints (by sha256). A run's worker count is not in it: it does not change the results.
+fn run_key(env: &PreparedEnv, cfg: &NavConfig, settings: &NavSettings, source: &str, set_json: &[u8], cx: &AgentContext, agents: &[NavAgent]) -> Result<serde_json::Value, EvalError> {
+    let sha = |p: &Path| crate::util::sha256_file(p).map_err(|e| EvalError::io(p, e));
+    let mut index = serde_json::Map::new();
+    for (name, dir) in &cx.index_dirs {
+        index.insert(name.to_string(), serde_json::json!({ "dir": dir.display().to_string(), "meta_sha256": sha(&dir.join("meta.json"))? }));
+    }
+    let mut checkpoints = serde_json::Map::new();
+    for a in agents {
+        if let Some(p) = &a.checkpoint {
+            checkpoints.insert(a.spec.clone(), serde_json::json!({ "path": p.display().to_string(), "sha256": sha(p)? }));
+        }
+    }
+    Ok(serde_json::json!({
+        "format": JOURNAL_FORMAT,
+        "vloc": { "version": env!("CARGO_PKG_VERSION"), "binary_sha256": binary_sha256() },
+        "env": env.spec,
+        "export": { "dir": env.export_dir.display().to_string(), "meta_sha256": sha(&env.export_dir.join("meta.json"))? },
+        "index": index,
+        "model": cfg.model,
+        "settings": settings,
+        "episodes": { "source": source, "sha256": crate::util::sha256_bytes(set_json) },
+        "agents": cfg.agents,
+        "checkpoints": checkpoints,
+    }))
 }
 
 /// One line per agent with a graph memory (VGM): how many nodes its episodes made and how much
@@ -119,7 +216,8 @@ fn graph_notes(agents: &[String], results: &[EpisodeResult], export: &crate::dat
 pub fn run(env: &PreparedEnv, cfg: &NavConfig) -> Result<NavRun, EvalError> {
     let mut settings = cfg.settings.clone();
     settings.validate()?;
-    let mut grid = GridEnv::open(&env.export_dir).map_err(|e| EvalError::BadEnv(format!("{}: {e}", env.spec)))?;
+    let open_grid = |cache: usize| GridEnv::with_cache(&env.export_dir, cache).map_err(|e| EvalError::BadEnv(format!("{}: {e}", env.spec)));
+    let grid = open_grid(crate::env::grid::DEFAULT_CACHE)?;
     let export = grid.export().clone();
     // A replayed set brings its own protocol settings (the file is the protocol's record).
     let loaded = match &cfg.episodes_file {
@@ -147,7 +245,7 @@ pub fn run(env: &PreparedEnv, cfg: &NavConfig) -> Result<NavRun, EvalError> {
     };
     // Agents first: a bad spec fails before any sampling.
     let mut cx = AgentContext::new(&export, &settings, env, &cfg.model, cfg.progress);
-    let mut agents = cfg.agents.iter().map(|s| build_agent(s, &mut cx)).collect::<Result<Vec<_>, _>>()?;
+    let crew = cfg.agents.iter().map(|s| build_agent(s, &mut cx)).collect::<Result<Vec<_>, _>>()?;
     let t0 = Instant::now();
     // Read once: the sampler's held-out rule and the report's overlap counts both use it.
     let coverage = TrainingCoverage::of(&export)?;
@@ -198,34 +296,147 @@ pub fn run(env: &PreparedEnv, cfg: &NavConfig) -> Result<NavRun, EvalError> {
         _ => None,
     };
     let sampling_s = t0.elapsed().as_secs_f64();
-    let pb = crate::util::progress((set.episodes.len() * agents.len()) as u64, "episodes");
+    let (n_eps, total) = (set.episodes.len(), set.episodes.len() * cfg.agents.len());
+    // Result slots in the report's order: agent-major, episodes in set order.
+    let mut slots: Vec<Option<(EpisodeResult, Option<MemoStats>)>> = (0..total).map(|_| None).collect();
+    let mut journal = None;
+    let mut resumed = None;
+    if let Some(dir) = &cfg.journal {
+        let set_json = serde_json::to_vec_pretty(&set).expect("episode set serialises");
+        let key = run_key(env, cfg, &settings, &source, &set_json, &cx, &crew)?;
+        let ids: Vec<&str> = set.episodes.iter().map(|e| e.episode_id.as_str()).collect();
+        let (j, done) = Journal::open(dir, &key, &set_json, &cfg.agents, &ids, cfg.force)?;
+        if !done.is_empty() {
+            if cfg.progress {
+                eprintln!("resuming: {} of {total} results already done (journal {})", done.len(), dir.display());
+            }
+            resumed = Some(Resumed { results: done.len(), of: total });
+        }
+        for f in done {
+            slots[f.agent * n_eps + f.episode] = Some((f.result, f.memo));
+        }
+        journal = Some(j);
+    }
+    let todo: Vec<usize> = (0..total).filter(|&i| slots[i].is_none()).collect();
+    let workers = cfg.jobs.max(1).min(todo.len()).max(1);
+    // One crew of agents and one GridEnv per worker; the decoded-image caches share the memory
+    // one run's cache had.
+    let mut crews = vec![crew];
+    while crews.len() < workers {
+        crews.push(cfg.agents.iter().map(|s| build_agent(s, &mut cx)).collect::<Result<Vec<_>, _>>()?);
+    }
+    let mut grids = vec![grid];
+    if workers > 1 {
+        let cache = (crate::env::grid::DEFAULT_CACHE / workers).max(256);
+        grids = (0..workers).map(|_| open_grid(cache)).collect::<Result<_, _>>()?;
+    }
+    // Each worker's matmuls get their share of the threads (RAYON_NUM_THREADS, default the
+    // cores), so workers x matmul threads stay within them; one worker keeps the global pool.
+    let threads = (rayon::current_num_threads() / workers).max(1);
+    let pools = if workers > 1 {
+        (0..workers)
+            .map(|w| rayon::ThreadPoolBuilder::new().num_threads(threads).thread_name(move |i| format!("eval-{w}-{i}")).build().map(Some))
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|e| EvalError::Io { path: "the workers' thread pools".into(), source: std::io::Error::other(e) })?
+    } else {
+        vec![None]
+    };
+    let pb = crate::util::progress(total as u64, "episodes");
     if !cfg.progress {
         pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
     }
-    let mut results = Vec::with_capacity(set.episodes.len() * agents.len());
-    let mut timing = Vec::new();
-    for a in agents.iter_mut() {
-        pb.set_message(a.spec.clone());
-        let t = Instant::now();
-        let first = results.len();
-        for (ep, &(s, g)) in set.episodes.iter().zip(&resolved) {
-            results.push(run_episode(&mut grid, a, ep, s, g, &settings));
-            pb.inc(1);
+    pb.inc((total - todo.len()) as u64);
+    let next = AtomicUsize::new(0);
+    let stop = AtomicBool::new(false);
+    let (tx, rx) = std::sync::mpsc::channel::<(usize, EpisodeResult, Option<MemoStats>)>();
+    let ran = std::thread::scope(|scope| -> Result<(), EvalError> {
+        for ((crew, grid), pool) in crews.iter_mut().zip(grids.iter_mut()).zip(&pools) {
+            let tx = tx.clone();
+            let (todo, next, stop, set, resolved, settings) = (&todo, &next, &stop, &set, &resolved, &settings);
+            scope.spawn(move || {
+                let mut work = move || {
+                    while !stop.load(Ordering::Relaxed) {
+                        let Some(&i) = todo.get(next.fetch_add(1, Ordering::Relaxed)) else { break };
+                        let (a, e) = (i / n_eps, i % n_eps);
+                        let agent = &mut crew[a];
+                        agent.agent.number_next_episode(e as u64 + 1);
+                        let before = agent.probe.as_ref().map(|p| p.stats());
+                        let (s, g) = resolved[e];
+                        let r = run_episode(grid, agent, &set.episodes[e], s, g, settings);
+                        let after = agent.probe.as_ref().map(|p| p.stats());
+                        let memo = before.zip(after).map(|(b, x)| MemoStats::new(x.hits - b.hits, x.misses - b.misses));
+                        if tx.send((i, r, memo)).is_err() {
+                            break;
+                        }
+                    }
+                };
+                match pool {
+                    Some(p) => p.install(work),
+                    None => work(),
+                }
+            });
         }
-        let wall_s = t.elapsed().as_secs_f64();
-        let steps = results[first..].iter().map(|r| r.actions.len() as u64).sum();
-        timing.push(AgentTiming {
-            agent: a.spec.clone(),
-            episodes: set.episodes.len(),
-            steps,
-            wall_s,
-            episodes_per_s: set.episodes.len() as f64 / wall_s.max(1e-9),
-            memo: a.probe.as_ref().map(|p| p.stats()),
-        });
-    }
+        drop(tx);
+        let mut count = 0;
+        for (i, r, memo) in rx {
+            let stopping = cfg.stop_after.is_some_and(|k| count + 1 >= k);
+            if stopping {
+                // Workers finish the episode they are on; those results are not kept.
+                stop.store(true, Ordering::Relaxed);
+            }
+            let kept = journal.as_mut().map_or(Ok(()), |j| j.append(i / n_eps, i % n_eps, memo, &r));
+            if let Err(e) = kept {
+                stop.store(true, Ordering::Relaxed);
+                return Err(e);
+            }
+            pb.set_message(r.agent.clone());
+            pb.inc(1);
+            slots[i] = Some((r, memo));
+            count += 1;
+            if stopping {
+                let resume = match &cfg.journal {
+                    Some(d) => format!("the same command resumes from {}", d.display()),
+                    None => "no journal was kept".into(),
+                };
+                return Err(EvalError::Stopped { results: count, resume });
+            }
+        }
+        Ok(())
+    });
     pb.finish_and_clear();
+    ran?;
+    let mut results = Vec::with_capacity(total);
+    let mut memos = Vec::with_capacity(total);
+    for (i, slot) in slots.into_iter().enumerate() {
+        let (r, m) = slot.ok_or_else(|| EvalError::Io { path: "the run's workers".into(), source: std::io::Error::other(format!("result {i} of {total} missing (a worker ended early)")) })?;
+        results.push(r);
+        memos.push(m);
+    }
+    let agents = crews.swap_remove(0);
+    let timing: Vec<AgentTiming> = agents
+        .iter()
+        .enumerate()
+        .map(|(a, ag)| {
+            let (rs, ms) = (&results[a * n_eps..(a + 1) * n_eps], &memos[a * n_eps..(a + 1) * n_eps]);
+            let wall_s = rs.iter().map(|r| r.wall_ms).sum::<f64>() / 1e3;
+            let memo = ag.probe.as_ref().map(|_| {
+                let (h, m) = ms.iter().flatten().fold((0, 0), |(h, m), s| (h + s.hits, m + s.misses));
+                MemoStats::new(h, m)
+            });
+            AgentTiming {
+                agent: ag.spec.clone(),
+                episodes: n_eps,
+                steps: rs.iter().map(|r| r.actions.len() as u64).sum(),
+                wall_s,
+                episodes_per_s: n_eps as f64 / wall_s.max(1e-9),
+                memo,
+            }
+        })
+        .collect();
+    // The shared memo over all localizing agents: their counts summed (a resumed run's recorded
+    // ones included).
     let memo = (!cx.localizers.is_empty()).then(|| {
-        let (h, m) = cx.localizers.values().map(|l| l.stats()).fold((0, 0), |(h, m), s| (h + s.hits, m + s.misses));
+        let (h, m) = timing.iter().filter_map(|t| t.memo).fold((0, 0), |(h, m), s| (h + s.hits, m + s.misses));
         MemoStats::new(h, m)
     });
     let descriptions = agents.iter().map(|a| a.description.clone()).collect();
@@ -247,5 +458,7 @@ pub fn run(env: &PreparedEnv, cfg: &NavConfig) -> Result<NavRun, EvalError> {
         notes,
         descriptions,
         overlap,
+        jobs: cfg.jobs.max(1),
+        resumed,
     })
 }

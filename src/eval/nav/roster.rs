@@ -16,10 +16,10 @@ use std::sync::Arc;
 
 /// How the harness drives an agent: a robot agent gets percepts only; a privileged reference
 /// (the oracle) gets the true pose. The split is the type-level guarantee that no robot agent
-/// reads the ground truth.
+/// reads the ground truth. `Send`: a run's workers each drive their own agents.
 pub enum Driven {
-    Robot(Box<dyn Agent>),
-    Privileged(Box<dyn PrivilegedAgent>),
+    Robot(Box<dyn Agent + Send>),
+    Privileged(Box<dyn PrivilegedAgent + Send>),
 }
 
 impl Driven {
@@ -35,20 +35,32 @@ impl Driven {
             Driven::Privileged(_) => &[],
         }
     }
+    /// See [`Agent::number_next_episode`] (the oracle draws no random numbers).
+    pub(super) fn number_next_episode(&mut self, n: u64) {
+        if let Driven::Robot(a) = self {
+            a.number_next_episode(n);
+        }
+    }
 }
 
 /// An agent of the run: its spec (the report's row name), the agent, its one-line description,
-/// and its localization probe when it localizes.
+/// its localization probe when it localizes, and the checkpoint it was loaded from (a resumed
+/// run checks that it is still the same file).
 pub struct NavAgent {
     pub spec: String,
     pub agent: Driven,
     pub description: AgentDescription,
     pub probe: Option<Arc<LocProbe>>,
+    pub checkpoint: Option<PathBuf>,
 }
 
 impl NavAgent {
-    fn robot(spec: &str, agent: impl Agent + 'static, uses: &str) -> NavAgent {
-        NavAgent { spec: spec.to_string(), agent: Driven::Robot(Box::new(agent)), description: describe(spec, uses, None, false), probe: None }
+    fn robot(spec: &str, agent: impl Agent + Send + 'static, uses: &str) -> NavAgent {
+        NavAgent { spec: spec.to_string(), agent: Driven::Robot(Box::new(agent)), description: describe(spec, uses, None, false), probe: None, checkpoint: None }
+    }
+    fn from_checkpoint(mut self, path: &std::path::Path) -> NavAgent {
+        self.checkpoint = Some(path.to_path_buf());
+        self
     }
 }
 
@@ -74,6 +86,8 @@ pub struct AgentContext<'a> {
     model: String,
     progress: bool,
     pub(super) localizers: HashMap<&'static str, Arc<MemoSource>>,
+    /// The index directory behind each localizer (a resumed run checks that it is unchanged).
+    pub(super) index_dirs: std::collections::BTreeMap<&'static str, PathBuf>,
     true_graph: Option<Arc<NavGraph>>,
     /// VGM checkpoints loaded so far, with the `th` tuned for each (shared by the four variants).
     vgm: HashMap<PathBuf, VgmLoaded>,
@@ -89,7 +103,7 @@ struct VgmLoaded {
 
 impl<'a> AgentContext<'a> {
     pub fn new(export: &'a ExportDir, settings: &'a NavSettings, env: &'a PreparedEnv, model: &str, progress: bool) -> Self {
-        AgentContext { export, settings, env, model: model.to_string(), progress, localizers: HashMap::new(), true_graph: None, vgm: HashMap::new(), notes: Vec::new() }
+        AgentContext { export, settings, env, model: model.to_string(), progress, localizers: HashMap::new(), index_dirs: Default::default(), true_graph: None, vgm: HashMap::new(), notes: Vec::new() }
     }
 
     /// The memoized Lite0 (or `--model`) localizer over a database, shared by every LB agent
@@ -125,6 +139,7 @@ impl<'a> AgentContext<'a> {
         }
         let l = Arc::new(MemoSource::new(loc));
         self.localizers.insert(name, l.clone());
+        self.index_dirs.insert(name, dir);
         Ok(l)
     }
 
@@ -169,7 +184,7 @@ impl<'a> AgentContext<'a> {
         let seed = self.settings.seed ^ tag;
         let cfg = LbConfig { actions: self.settings.protocol.actions().to_vec(), seed, ..base };
         let agent = LbAgent::new(Arc::new(graph), source, cfg).with_name(spec);
-        Ok(NavAgent { spec: spec.to_string(), agent: Driven::Robot(Box::new(agent)), description: describe(spec, uses, Some(estimator), false), probe: Some(probe) })
+        Ok(NavAgent { spec: spec.to_string(), agent: Driven::Robot(Box::new(agent)), description: describe(spec, uses, Some(estimator), false), probe: Some(probe), checkpoint: None })
     }
 
     /// A VGM agent from `path`: `tuned` picks `th` on the checkpoint's validation episodes (once
@@ -207,7 +222,7 @@ impl<'a> AgentContext<'a> {
         }
         uses.push_str(&format!(" (checkpoint {})", path.display()));
         let agent = crate::vgm::VgmAgent::new(spec, v.policy.clone(), v.encoder.clone(), th, loaded).with_memo(v.memo.clone());
-        Ok(NavAgent::robot(spec, agent, &uses))
+        Ok(NavAgent::robot(spec, agent, &uses).from_checkpoint(&path))
     }
 }
 
@@ -289,7 +304,7 @@ pub fn build_agent(spec: &str, cx: &mut AgentContext) -> Result<NavAgent, EvalEr
                 .map_err(|e| EvalError::BadAgent { spec: spec.into(), message: format!("{e:#}") })?
                 .with_name(spec);
             let uses = if kind == "ignet" { USES_IGNET } else { USES_IGNET_NOAUX };
-            Ok(NavAgent::robot(spec, agent, &format!("{uses} (checkpoint {})", path.display())))
+            Ok(NavAgent::robot(spec, agent, &format!("{uses} (checkpoint {})", path.display())).from_checkpoint(&path))
         }
         // VGM from a `vloc train vgm` checkpoint: `KIND:PATH`, or models/vgm-<scene>.safetensors
         // for all four variants (they differ in th and pre-loading, not in weights).
@@ -325,10 +340,10 @@ pub fn build_agent(spec: &str, cx: &mut AgentContext) -> Result<NavAgent, EvalEr
             let bad = |e: anyhow::Error| EvalError::BadAgent { spec: spec.into(), message: format!("{e:#}") };
             if kind == "a2c" {
                 let agent = crate::rl::A2cAgent::load(&path, seed, false).map_err(bad)?.with_name(spec);
-                Ok(NavAgent::robot(spec, agent, &format!("{USES_A2C} (checkpoint {})", path.display())))
+                Ok(NavAgent::robot(spec, agent, &format!("{USES_A2C} (checkpoint {})", path.display())).from_checkpoint(&path))
             } else {
                 let agent = crate::rl::MultiAgent::load(&path, seed, false).map_err(bad)?.with_name(spec);
-                Ok(NavAgent::robot(spec, agent, &format!("{USES_A2C_MULTI} (checkpoint {})", path.display())))
+                Ok(NavAgent::robot(spec, agent, &format!("{USES_A2C_MULTI} (checkpoint {})", path.display())).from_checkpoint(&path))
             }
         }
         "a3c" => Err(EvalError::BadAgent {
@@ -338,7 +353,7 @@ pub fn build_agent(spec: &str, cx: &mut AgentContext) -> Result<NavAgent, EvalEr
         "oracle" => {
             no_argument(spec, arg)?;
             let agent = OracleAgent::new(cx.true_graph()?);
-            Ok(NavAgent { spec: spec.into(), agent: Driven::Privileged(Box::new(agent)), description: describe(spec, USES_ORACLE, None, true), probe: None })
+            Ok(NavAgent { spec: spec.into(), agent: Driven::Privileged(Box::new(agent)), description: describe(spec, USES_ORACLE, None, true), probe: None, checkpoint: None })
         }
         "random" => no_argument(spec, arg).map(|_| NavAgent::robot(spec, RandomAgent::new(cx.settings.protocol.actions(), cx.settings.seed), USES_RANDOM)),
         _ => Err(EvalError::BadAgent {

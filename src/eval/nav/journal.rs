@@ -1,0 +1,246 @@
+//! The journal of a comparison run, so that an interrupted run continues where it stopped: each
+//! finished episode x agent result is appended to `<out>.partial/episodes.jsonl` (one JSON line,
+//! written whole and flushed), beside the run's episode set (`episodes.json`, written first) and
+//! its key (`key.json`: everything the results depend on). The same command after an
+//! interruption reads the finished results back and runs only the others; a partial run whose
+//! key differs is refused, naming the differing fields, unless `--force` discards it. A line cut
+//! by a kill, and any after it, are dropped on reading. These are the rules of the export's
+//! render journal (`vloc doom export`).
+
+use super::driver::EpisodeResult;
+use super::memo::MemoStats;
+use crate::eval::EvalError;
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+use std::collections::{BTreeMap, HashSet};
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+
+/// The key file's format tag (a journal of another format is another key).
+pub const JOURNAL_FORMAT: &str = "vloc-eval-nav-journal/1";
+
+const KEY: &str = "key.json";
+const EPISODES: &str = "episodes.json";
+const RESULTS: &str = "episodes.jsonl";
+
+/// The journal directory of a report directory: `<out>.partial`, beside it.
+pub fn journal_dir(out: &Path) -> PathBuf {
+    let mut p = out.as_os_str().to_owned();
+    p.push(".partial");
+    PathBuf::from(p)
+}
+
+/// One journal line: the result of agent `agent` (index in the run's agent list) on episode
+/// `episode` (index in the set), with the localizer memo counts of that episode.
+#[derive(Serialize, Deserialize)]
+struct Line {
+    agent: usize,
+    episode: usize,
+    memo: Option<MemoStats>,
+    result: EpisodeResult,
+}
+
+/// A finished result read back from the journal.
+pub struct Finished {
+    pub agent: usize,
+    pub episode: usize,
+    pub memo: Option<MemoStats>,
+    pub result: EpisodeResult,
+}
+
+/// An open journal: results are appended as they finish.
+pub struct Journal {
+    dir: PathBuf,
+    file: std::fs::File,
+}
+
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), EvalError> {
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = PathBuf::from(tmp);
+    std::fs::write(&tmp, bytes).map_err(|e| EvalError::io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| EvalError::io(path, e))
+}
+
+/// `key` as dotted paths to its leaves (objects are walked into, arrays are leaves), so that a
+/// refusal names the fields that differ (`settings.max_steps`, `checkpoints.ignet.sha256`).
+fn flatten(prefix: &str, v: &Value, out: &mut BTreeMap<String, Value>) {
+    match v {
+        Value::Object(m) => {
+            for (k, x) in m {
+                let p = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                flatten(&p, x, out);
+            }
+        }
+        _ => {
+            out.insert(prefix.to_string(), v.clone());
+        }
+    }
+}
+
+/// The fields of two keys that differ (present in one only, or with other values).
+pub fn differing_fields(old: &Value, new: &Value) -> Vec<String> {
+    let (mut a, mut b) = (BTreeMap::new(), BTreeMap::new());
+    flatten("", old, &mut a);
+    flatten("", new, &mut b);
+    let names: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
+    names.into_iter().filter(|k| a.get(*k) != b.get(*k)).cloned().collect()
+}
+
+impl Journal {
+    /// Open the journal in `dir` for a run with `key`, whose episode set serialises to
+    /// `episodes_json` and whose results are `agents` x `episode_ids`. Returns the journal and
+    /// the results an interrupted run with the same key had finished (none for a new journal).
+    /// A partial run with another key is an error naming the differing fields, unless `force`
+    /// (then it is discarded); one without a key (stopped before its first result) is redone.
+    pub fn open(dir: &Path, key: &Value, episodes_json: &[u8], agents: &[String], episode_ids: &[&str], force: bool) -> Result<(Journal, Vec<Finished>), EvalError> {
+        if dir.exists() {
+            let saved: Option<Value> = std::fs::read(dir.join(KEY)).ok().and_then(|b| serde_json::from_slice(&b).ok());
+            match saved {
+                Some(old) if &old == key => return Self::resume(dir, agents, episode_ids),
+                Some(old) if !force => {
+                    return Err(EvalError::ResumeRefused { dir: dir.display().to_string(), fields: differing_fields(&old, key).join(", ") });
+                }
+                _ => std::fs::remove_dir_all(dir).map_err(|e| EvalError::io(dir, e))?,
+            }
+        }
+        std::fs::create_dir_all(dir).map_err(|e| EvalError::io(dir, e))?;
+        // The set first, then the key: a directory with a key always has its episodes.
+        write_atomic(&dir.join(EPISODES), episodes_json)?;
+        write_atomic(&dir.join(KEY), &serde_json::to_vec_pretty(key).expect("key serialises"))?;
+        let p = dir.join(RESULTS);
+        let file = std::fs::File::create(&p).map_err(|e| EvalError::io(&p, e))?;
+        Ok((Journal { dir: dir.to_path_buf(), file }, Vec::new()))
+    }
+
+    /// Read back the finished results of a journal with the same key; the file is rewritten with
+    /// the whole lines kept, then opened for appending.
+    fn resume(dir: &Path, agents: &[String], episode_ids: &[&str]) -> Result<(Journal, Vec<Finished>), EvalError> {
+        let p = dir.join(RESULTS);
+        let text = match std::fs::read(&p) {
+            Ok(b) => b,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Vec::new(),
+            Err(e) => return Err(EvalError::io(&p, e)),
+        };
+        let mut kept = Vec::new();
+        let mut seen = HashSet::new();
+        let mut lines = Vec::new();
+        for raw in text.split(|b| *b == b'\n') {
+            if raw.is_empty() {
+                continue;
+            }
+            let Ok(l) = serde_json::from_slice::<Line>(raw) else { break };
+            // A line naming another agent or episode than its indices is not this run's.
+            let fits = agents.get(l.agent).is_some_and(|a| *a == l.result.agent) && episode_ids.get(l.episode).is_some_and(|e| *e == l.result.episode_id);
+            if !fits || !seen.insert((l.agent, l.episode)) {
+                break;
+            }
+            lines.extend_from_slice(raw);
+            lines.push(b'\n');
+            kept.push(Finished { agent: l.agent, episode: l.episode, memo: l.memo, result: l.result });
+        }
+        write_atomic(&p, &lines)?;
+        let file = std::fs::OpenOptions::new().append(true).open(&p).map_err(|e| EvalError::io(&p, e))?;
+        Ok((Journal { dir: dir.to_path_buf(), file }, kept))
+    }
+
+    /// Append one finished result (a single write of the whole line, so a kill leaves it whole
+    /// or cut, never interleaved).
+    pub fn append(&mut self, agent: usize, episode: usize, memo: Option<MemoStats>, result: &EpisodeResult) -> Result<(), EvalError> {
+        #[derive(Serialize)]
+        struct LineRef<'a> {
+            agent: usize,
+            episode: usize,
+            memo: Option<MemoStats>,
+            result: &'a EpisodeResult,
+        }
+        let mut buf = serde_json::to_vec(&LineRef { agent, episode, memo, result }).expect("results serialise");
+        buf.push(b'\n');
+        let p = self.dir.join(RESULTS);
+        self.file.write_all(&buf).and_then(|_| self.file.flush()).map_err(|e| EvalError::io(&p, e))
+    }
+
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+}
+
+/// Remove a finished run's journal (once its report is in place).
+pub fn remove_journal(dir: &Path) -> Result<(), EvalError> {
+    match std::fs::remove_dir_all(dir) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(EvalError::io(dir, e)),
+        _ => Ok(()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::eval::metrics::EpisodeOutcome;
+
+    fn result(agent: &str, ep: &str, steps: u32) -> EpisodeResult {
+        let o = EpisodeOutcome { success: true, success_stop: false, steps, path_length_m: 0.1 + 0.2, euclidean_distance: 1.0 / 3.0, geodesic_distance: Some(2.0_f64.sqrt()), min_distance: 0.7 };
+        let mut r = EpisodeResult::unstarted(ep, agent, None, o);
+        r.wall_ms = 12.5;
+        r.trajectory = vec![[0.1, 0.2, 90.0], [std::f64::consts::PI, -0.3, 180.0]];
+        r
+    }
+
+    #[test]
+    fn finished_results_come_back_bit_for_bit_and_a_cut_line_is_dropped() {
+        let d = tempfile::tempdir().unwrap();
+        let dir = d.path().join("r.partial");
+        let key = serde_json::json!({"format": JOURNAL_FORMAT, "settings": {"max_steps": 60, "seed": 0}, "agents": ["a", "b"]});
+        let agents = vec!["a".to_string(), "b".to_string()];
+        let eps = ["e0", "e1"];
+        let (mut j, done) = Journal::open(&dir, &key, b"{}", &agents, &eps, false).unwrap();
+        assert!(done.is_empty());
+        let r0 = result("a", "e0", 3);
+        let r1 = result("a", "e1", 4);
+        j.append(0, 0, Some(MemoStats::new(2, 1)), &r0).unwrap();
+        j.append(0, 1, None, &r1).unwrap();
+        drop(j);
+        // A kill in the middle of the third line.
+        let mut f = std::fs::OpenOptions::new().append(true).open(dir.join(RESULTS)).unwrap();
+        f.write_all(br#"{"agent":1,"episode":0,"memo":null,"res"#).unwrap();
+        drop(f);
+        let (mut j, done) = Journal::open(&dir, &key, b"{}", &agents, &eps, false).unwrap();
+        assert_eq!(done.len(), 2);
+        assert_eq!((done[0].agent, done[0].episode, done[0].memo), (0, 0, Some(MemoStats::new(2, 1))));
+        assert_eq!(done[0].result, r0, "every float read back exactly");
+        assert_eq!(done[1].result, r1);
+        // The cut line is gone: a line appended now is whole and read back.
+        j.append(1, 0, None, &result("b", "e0", 5)).unwrap();
+        drop(j);
+        let (_, done) = Journal::open(&dir, &key, b"{}", &agents, &eps, false).unwrap();
+        assert_eq!(done.len(), 3);
+        assert_eq!(std::fs::read(dir.join(EPISODES)).unwrap(), b"{}");
+    }
+
+    #[test]
+    fn another_key_is_refused_naming_the_fields_unless_forced() {
+        let d = tempfile::tempdir().unwrap();
+        let dir = d.path().join("r.partial");
+        let agents = vec!["a".to_string()];
+        let key = serde_json::json!({"settings": {"max_steps": 60, "seed": 0}, "agents": ["a"], "model": "m"});
+        let (mut j, _) = Journal::open(&dir, &key, b"{}", &agents, &["e0"], false).unwrap();
+        j.append(0, 0, None, &result("a", "e0", 1)).unwrap();
+        drop(j);
+        let other = serde_json::json!({"settings": {"max_steps": 40, "seed": 0}, "agents": ["a"], "model": "m", "index": "x"});
+        let e = Journal::open(&dir, &other, b"{}", &agents, &["e0"], false).err().expect("refused");
+        let msg = e.to_string();
+        assert!(msg.contains("settings.max_steps, index") || msg.contains("index, settings.max_steps"), "{msg}");
+        assert!(msg.contains("--force") && msg.contains("r.partial"), "{msg}");
+        assert!(crate::util::Classify::is_bad_input(&e));
+        // Still there, untouched; --force starts over.
+        let (_, done) = Journal::open(&dir, &key, b"{}", &agents, &["e0"], false).unwrap();
+        assert_eq!(done.len(), 1);
+        let (_, done) = Journal::open(&dir, &other, b"{}", &agents, &["e0"], true).unwrap();
+        assert!(done.is_empty());
+        let (_, done) = Journal::open(&dir, &other, b"{}", &agents, &["e0"], false).unwrap();
+        assert!(done.is_empty(), "the forced journal is the new run's");
+        remove_journal(&dir).unwrap();
+        assert!(!dir.exists());
+        remove_journal(&dir).unwrap();
+    }
+}
