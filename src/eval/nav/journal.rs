@@ -23,9 +23,10 @@ const KEY: &str = "key.json";
 const EPISODES: &str = "episodes.json";
 const RESULTS: &str = "episodes.jsonl";
 
-/// The journal directory of a report directory: `<out>.partial`, beside it.
+/// The journal directory of a report directory: `<out>.partial`, beside it (`reports/x/` too:
+/// the trailing separator is dropped, so the journal never lands inside the report).
 pub fn journal_dir(out: &Path) -> PathBuf {
-    let mut p = out.as_os_str().to_owned();
+    let mut p = out.components().as_path().as_os_str().to_owned();
     p.push(".partial");
     PathBuf::from(p)
 }
@@ -215,6 +216,13 @@ mod tests {
         let (_, done) = Journal::open(&dir, &key, b"{}", &agents, &eps, false).unwrap();
         assert_eq!(done.len(), 3);
         assert_eq!(std::fs::read(dir.join(EPISODES)).unwrap(), b"{}");
+    }
+
+    #[test]
+    fn the_journal_sits_beside_the_report() {
+        assert_eq!(journal_dir(Path::new("reports/x")), PathBuf::from("reports/x.partial"));
+        assert_eq!(journal_dir(Path::new("reports/x/")), PathBuf::from("reports/x.partial"));
+        assert_eq!(journal_dir(Path::new("x")), PathBuf::from("x.partial"));
     }
 
     #[test]

@@ -216,8 +216,7 @@ fn graph_notes(agents: &[String], results: &[EpisodeResult], export: &crate::dat
 pub fn run(env: &PreparedEnv, cfg: &NavConfig) -> Result<NavRun, EvalError> {
     let mut settings = cfg.settings.clone();
     settings.validate()?;
-    let open_grid = |cache: usize| GridEnv::with_cache(&env.export_dir, cache).map_err(|e| EvalError::BadEnv(format!("{}: {e}", env.spec)));
-    let grid = open_grid(crate::env::grid::DEFAULT_CACHE)?;
+    let grid = GridEnv::open(&env.export_dir).map_err(|e| EvalError::BadEnv(format!("{}: {e}", env.spec)))?;
     let export = grid.export().clone();
     // A replayed set brings its own protocol settings (the file is the protocol's record).
     let loaded = match &cfg.episodes_file {
@@ -319,16 +318,15 @@ pub fn run(env: &PreparedEnv, cfg: &NavConfig) -> Result<NavRun, EvalError> {
     }
     let todo: Vec<usize> = (0..total).filter(|&i| slots[i].is_none()).collect();
     let workers = cfg.jobs.max(1).min(todo.len()).max(1);
-    // One crew of agents and one GridEnv per worker; the decoded-image caches share the memory
-    // one run's cache had.
+    // One crew of agents and one GridEnv per worker (the environments share the export and the
+    // decoded images).
     let mut crews = vec![crew];
     while crews.len() < workers {
         crews.push(cfg.agents.iter().map(|s| build_agent(s, &mut cx)).collect::<Result<Vec<_>, _>>()?);
     }
     let mut grids = vec![grid];
-    if workers > 1 {
-        let cache = (crate::env::grid::DEFAULT_CACHE / workers).max(256);
-        grids = (0..workers).map(|_| open_grid(cache)).collect::<Result<_, _>>()?;
+    while grids.len() < workers {
+        grids.push(grids[0].worker());
     }
     // Each worker's matmuls get their share of the threads (RAYON_NUM_THREADS, default the
     // cores), so workers x matmul threads stay within them; one worker keeps the global pool.
