@@ -46,6 +46,9 @@ pub enum EvalError {
     /// The journal of an interrupted run made with other settings (`--force` discards it).
     #[error("{dir}: an interrupted run with other settings ({fields}) is kept there; rerun it with the same settings to resume it, or pass --force to discard it")]
     ResumeRefused { dir: String, fields: String },
+    /// Another run holds the journal's lock (the same `--out` twice at once).
+    #[error("{dir}: another `vloc eval nav` of the same --out is writing this journal; wait for it to end or give another --out")]
+    JournalBusy { dir: String },
     /// The run stopped after `results` results as asked (`NavConfig::stop_after`).
     #[error("stopped after {results} results as asked (VLOC_EVAL_STOP_AFTER); {resume}")]
     Stopped { results: usize, resume: String },
@@ -78,7 +81,7 @@ impl crate::util::Classify for EvalError {
     fn is_bad_input(&self) -> bool {
         use crate::util::Classify as C;
         match self {
-            EvalError::EpisodeFile { .. } | EvalError::BadEnv(_) | EvalError::BadAgent { .. } | EvalError::BadSettings(_) | EvalError::Sampling(_) | EvalError::ResumeRefused { .. } => true,
+            EvalError::EpisodeFile { .. } | EvalError::BadEnv(_) | EvalError::BadAgent { .. } | EvalError::BadSettings(_) | EvalError::Sampling(_) | EvalError::ResumeRefused { .. } | EvalError::JournalBusy { .. } => true,
             EvalError::Io { .. } | EvalError::Plot { .. } | EvalError::Stopped { .. } => false,
             EvalError::Env(e) => e.is_bad_input(),
             EvalError::Map(e) => e.is_bad_input(),

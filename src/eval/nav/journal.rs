@@ -5,7 +5,8 @@
 //! interruption reads the finished results back and runs only the others; a partial run whose
 //! key differs is refused, naming the differing fields, unless `--force` discards it. A line cut
 //! by a kill, and any after it, are dropped on reading. These are the rules of the export's
-//! render journal (`vloc doom export`).
+//! render journal (`vloc doom export`). The run writing a journal holds an exclusive lock on its
+//! results file: a second run of the same `--out` is refused instead of interleaving with it.
 
 use super::driver::EpisodeResult;
 use super::memo::MemoStats;
@@ -13,7 +14,7 @@ use crate::eval::EvalError;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 use std::collections::{BTreeMap, HashSet};
-use std::io::Write as _;
+use std::io::{Read as _, Write as _};
 use std::path::{Path, PathBuf};
 
 /// The key file's format tag (a journal of another format is another key).
@@ -53,6 +54,18 @@ pub struct Finished {
 pub struct Journal {
     dir: PathBuf,
     file: std::fs::File,
+}
+
+/// Open (creating) the results file of `dir` and take its exclusive lock (released when the
+/// run's process ends, however it ends).
+fn lock_results(dir: &Path) -> Result<std::fs::File, EvalError> {
+    let p = dir.join(RESULTS);
+    let f = std::fs::OpenOptions::new().read(true).append(true).create(true).open(&p).map_err(|e| EvalError::io(&p, e))?;
+    match f.try_lock() {
+        Ok(()) => Ok(f),
+        Err(std::fs::TryLockError::WouldBlock) => Err(EvalError::JournalBusy { dir: dir.display().to_string() }),
+        Err(std::fs::TryLockError::Error(e)) => Err(EvalError::io(&p, e)),
+    }
 }
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), EvalError> {
@@ -96,9 +109,11 @@ impl Journal {
     /// (then it is discarded); one without a key (stopped before its first result) is redone.
     pub fn open(dir: &Path, key: &Value, episodes_json: &[u8], agents: &[String], episode_ids: &[&str], force: bool) -> Result<(Journal, Vec<Finished>), EvalError> {
         if dir.exists() {
+            // Taken before anything is read or removed: a journal another run is writing is left alone.
+            let held = lock_results(dir)?;
             let saved: Option<Value> = std::fs::read(dir.join(KEY)).ok().and_then(|b| serde_json::from_slice(&b).ok());
             match saved {
-                Some(old) if &old == key => return Self::resume(dir, agents, episode_ids),
+                Some(old) if &old == key => return Self::resume(dir, held, agents, episode_ids),
                 Some(old) if !force => {
                     return Err(EvalError::ResumeRefused { dir: dir.display().to_string(), fields: differing_fields(&old, key).join(", ") });
                 }
@@ -109,39 +124,37 @@ impl Journal {
         // The set first, then the key: a directory with a key always has its episodes.
         write_atomic(&dir.join(EPISODES), episodes_json)?;
         write_atomic(&dir.join(KEY), &serde_json::to_vec_pretty(key).expect("key serialises"))?;
-        let p = dir.join(RESULTS);
-        let file = std::fs::File::create(&p).map_err(|e| EvalError::io(&p, e))?;
+        let file = lock_results(dir)?;
         Ok((Journal { dir: dir.to_path_buf(), file }, Vec::new()))
     }
 
-    /// Read back the finished results of a journal with the same key; the file is rewritten with
-    /// the whole lines kept, then opened for appending.
-    fn resume(dir: &Path, agents: &[String], episode_ids: &[&str]) -> Result<(Journal, Vec<Finished>), EvalError> {
+    /// Read back the finished results of a journal with the same key from its locked results
+    /// file, cut after the whole lines kept (in place: the lock stays on the file appended to).
+    fn resume(dir: &Path, mut file: std::fs::File, agents: &[String], episode_ids: &[&str]) -> Result<(Journal, Vec<Finished>), EvalError> {
         let p = dir.join(RESULTS);
-        let text = match std::fs::read(&p) {
-            Ok(b) => b,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Vec::new(),
-            Err(e) => return Err(EvalError::io(&p, e)),
-        };
+        let mut text = Vec::new();
+        file.read_to_end(&mut text).map_err(|e| EvalError::io(&p, e))?;
         let mut kept = Vec::new();
         let mut seen = HashSet::new();
-        let mut lines = Vec::new();
+        // Bytes of the whole lines kept, and whether the last of them lacks its newline.
+        let (mut len, mut open_line) = (0usize, false);
         for raw in text.split(|b| *b == b'\n') {
-            if raw.is_empty() {
-                continue;
+            if !raw.is_empty() {
+                let Ok(l) = serde_json::from_slice::<Line>(raw) else { break };
+                // A line naming another agent or episode than its indices is not this run's.
+                let fits = agents.get(l.agent).is_some_and(|a| *a == l.result.agent) && episode_ids.get(l.episode).is_some_and(|e| *e == l.result.episode_id);
+                if !fits || !seen.insert((l.agent, l.episode)) {
+                    break;
+                }
+                kept.push(Finished { agent: l.agent, episode: l.episode, memo: l.memo, result: l.result });
+                open_line = len + raw.len() == text.len();
             }
-            let Ok(l) = serde_json::from_slice::<Line>(raw) else { break };
-            // A line naming another agent or episode than its indices is not this run's.
-            let fits = agents.get(l.agent).is_some_and(|a| *a == l.result.agent) && episode_ids.get(l.episode).is_some_and(|e| *e == l.result.episode_id);
-            if !fits || !seen.insert((l.agent, l.episode)) {
-                break;
-            }
-            lines.extend_from_slice(raw);
-            lines.push(b'\n');
-            kept.push(Finished { agent: l.agent, episode: l.episode, memo: l.memo, result: l.result });
+            len = (len + raw.len() + 1).min(text.len());
         }
-        write_atomic(&p, &lines)?;
-        let file = std::fs::OpenOptions::new().append(true).open(&p).map_err(|e| EvalError::io(&p, e))?;
+        file.set_len(len as u64).map_err(|e| EvalError::io(&p, e))?;
+        if open_line && len > 0 {
+            file.write_all(b"\n").map_err(|e| EvalError::io(&p, e))?;
+        }
         Ok((Journal { dir: dir.to_path_buf(), file }, kept))
     }
 
@@ -216,6 +229,35 @@ mod tests {
         let (_, done) = Journal::open(&dir, &key, b"{}", &agents, &eps, false).unwrap();
         assert_eq!(done.len(), 3);
         assert_eq!(std::fs::read(dir.join(EPISODES)).unwrap(), b"{}");
+        // A whole last line without its newline is kept, and the next one starts on a line of its own.
+        let text = std::fs::read(dir.join(RESULTS)).unwrap();
+        std::fs::write(dir.join(RESULTS), &text[..text.len() - 1]).unwrap();
+        let (mut j, done) = Journal::open(&dir, &key, b"{}", &agents, &eps, false).unwrap();
+        assert_eq!(done.len(), 3);
+        j.append(1, 1, None, &result("b", "e1", 6)).unwrap();
+        drop(j);
+        let (_, done) = Journal::open(&dir, &key, b"{}", &agents, &eps, false).unwrap();
+        assert_eq!(done.len(), 4);
+        let text = std::fs::read_to_string(dir.join(RESULTS)).unwrap();
+        assert!(text.ends_with('\n') && !text.contains("\n\n") && text.lines().count() == 4, "{text}");
+    }
+
+    #[test]
+    fn a_journal_another_run_is_writing_is_left_alone() {
+        let d = tempfile::tempdir().unwrap();
+        let dir = d.path().join("r.partial");
+        let agents = vec!["a".to_string()];
+        let key = serde_json::json!({"agents": ["a"]});
+        let (mut j, _) = Journal::open(&dir, &key, b"{}", &agents, &["e0"], false).unwrap();
+        for force in [false, true] {
+            let e = Journal::open(&dir, &serde_json::json!({"agents": ["b"]}), b"{}", &agents, &["e0"], force).err().expect("refused while locked");
+            assert!(e.to_string().contains("another"), "{e}");
+            assert!(dir.join(KEY).is_file(), "nothing removed");
+        }
+        j.append(0, 0, None, &result("a", "e0", 1)).unwrap();
+        drop(j);
+        let (_, done) = Journal::open(&dir, &key, b"{}", &agents, &["e0"], false).unwrap();
+        assert_eq!(done.len(), 1);
     }
 
     #[test]
