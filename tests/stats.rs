@@ -141,6 +141,8 @@ fn hand_run(dir: &Path, provenance: bool) -> NavRun {
         command: None,
         git_head: None,
         wall_s: 0.0,
+        jobs: 1,
+        resumed: None,
     }
 }
 
