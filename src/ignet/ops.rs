@@ -164,6 +164,25 @@ dispatch_avx2!(adam_slice(theta: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [
     }
 });
 
+impl AdamConsts {
+    /// The constants of update number `step_t` (1-based): candle's AdamW bias corrections in
+    /// f64, then everything cast to f32 as its `affine` does.
+    pub(crate) fn at_step(lr: f64, beta1: f64, beta2: f64, eps: f64, step_t: i32) -> Self {
+        let scale_m = 1f64 / (1f64 - beta1.powi(step_t));
+        let scale_v = 1f64 / (1f64 - beta2.powi(step_t));
+        AdamConsts {
+            beta1: beta1 as f32,
+            one_minus_beta1: (1.0 - beta1) as f32,
+            beta2: beta2 as f32,
+            one_minus_beta2: (1.0 - beta2) as f32,
+            scale_m: scale_m as f32,
+            scale_v: scale_v as f32,
+            eps: eps as f32,
+            lr: lr as f32,
+        }
+    }
+}
+
 /// One in-place Adam update of `theta` (lengths must match; the caller checks).
 pub(crate) fn adam_update(theta: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: AdamConsts) {
     adam_slice(theta, g, m, v, c)

@@ -24,17 +24,10 @@ struct AdamMoments {
     v: std::sync::Mutex<Vec<f32>>,
 }
 
-/// One fused update; f32 constants as candle's `affine` casts them (`T::from_f64`).
+/// One fused update with the step's constants.
 struct AdamUpdate<'a> {
     mom: &'a AdamMoments,
-    beta1: f32,
-    one_minus_beta1: f32,
-    beta2: f32,
-    one_minus_beta2: f32,
-    scale_m: f32,
-    scale_v: f32,
-    eps: f32,
-    lr: f32,
+    c: crate::ignet::ops::AdamConsts,
 }
 
 impl candle_core::InplaceOp2 for AdamUpdate<'_> {
@@ -60,17 +53,7 @@ impl candle_core::InplaceOp2 for AdamUpdate<'_> {
         if theta.len() != g.len() || m.len() != g.len() {
             candle_core::bail!("ignet-adam: {} parameters, {} gradients, {} moments", theta.len(), g.len(), m.len());
         }
-        let c = crate::ignet::ops::AdamConsts {
-            beta1: self.beta1,
-            one_minus_beta1: self.one_minus_beta1,
-            beta2: self.beta2,
-            one_minus_beta2: self.one_minus_beta2,
-            scale_m: self.scale_m,
-            scale_v: self.scale_v,
-            eps: self.eps,
-            lr: self.lr,
-        };
-        crate::ignet::ops::adam_update(theta, g, &mut m, &mut v, c);
+        crate::ignet::ops::adam_update(theta, g, &mut m, &mut v, self.c);
         Ok(())
     }
 }
@@ -121,22 +104,11 @@ impl Adam {
 
     pub(crate) fn step(&mut self, grads: &candle_core::backprop::GradStore) -> candle_core::Result<()> {
         self.step_t += 1;
-        let scale_m = 1f64 / (1f64 - self.beta1.powi(self.step_t));
-        let scale_v = 1f64 / (1f64 - self.beta2.powi(self.step_t));
+        let c = crate::ignet::ops::AdamConsts::at_step(self.lr, self.beta1, self.beta2, self.eps, self.step_t);
         for (var, mom) in &self.vars {
             if let Some(g) = grads.get(var.as_tensor()) {
                 let g = g.contiguous()?;
-                let op = AdamUpdate {
-                    mom,
-                    beta1: self.beta1 as f32,
-                    one_minus_beta1: (1.0 - self.beta1) as f32,
-                    beta2: self.beta2 as f32,
-                    one_minus_beta2: (1.0 - self.beta2) as f32,
-                    scale_m: scale_m as f32,
-                    scale_v: scale_v as f32,
-                    eps: self.eps as f32,
-                    lr: self.lr as f32,
-                };
+                let op = AdamUpdate { mom, c };
                 var.as_tensor().inplace_op2(&g, &op)?;
             }
         }

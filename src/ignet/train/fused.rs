@@ -746,18 +746,7 @@ impl FusedStep {
 
     pub(crate) fn adam(&mut self) {
         self.step_t += 1;
-        let scale_m = 1f64 / (1f64 - self.beta1.powi(self.step_t));
-        let scale_v = 1f64 / (1f64 - self.beta2.powi(self.step_t));
-        let c = AdamConsts {
-            beta1: self.beta1 as f32,
-            one_minus_beta1: (1.0 - self.beta1) as f32,
-            beta2: self.beta2 as f32,
-            one_minus_beta2: (1.0 - self.beta2) as f32,
-            scale_m: scale_m as f32,
-            scale_v: scale_v as f32,
-            eps: self.eps as f32,
-            lr: self.lr as f32,
-        };
+        let c = AdamConsts::at_step(self.lr, self.beta1, self.beta2, self.eps, self.step_t);
         for s in self.slots.iter().filter(|s| s.trained) {
             let r = s.off..s.off + s.len;
             adam_update(&mut self.theta[r.clone()], &self.grad[r.clone()], &mut self.m[r.clone()], &mut self.v[r], c);
