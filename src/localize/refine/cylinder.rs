@@ -106,10 +106,13 @@ struct Grid<'a> {
 }
 
 impl<'a> Grid<'a> {
-    fn new(cyl: &'a Cylinder, k: &Intrinsics, p: &'a RefineParams) -> Self {
+    /// `lanes`: the yaws summed per vector (16 for AVX-512, 8 for AVX2): the yaws are padded
+    /// to whole vectors of that width (at most [`LANES`], what the cylinder is padded for).
+    fn new(cyl: &'a Cylinder, k: &Intrinsics, p: &'a RefineParams, lanes: usize) -> Self {
+        debug_assert!(lanes <= LANES && LANES % lanes == 0);
         let ny = cyl.ny;
         let nyaw = 2 * ny + 1;
-        let npad = nyaw.div_ceil(LANES) * LANES;
+        let npad = nyaw.div_ceil(lanes) * lanes;
         let plane_len = cyl.pw * cyl.rows;
         Self {
             cyl,
@@ -165,6 +168,13 @@ impl<'a> Grid<'a> {
     }
 }
 
+/// Whether a (translation, dz) with `visible` of `total` points in view can yield no valid
+/// cell: every yaw of it sees at most those points, and a cell needs 8 of them and
+/// `min_overlap` of all ([`Grid::push_cells`] would conclude the same from the sums).
+fn too_few(visible: usize, total: usize, min_overlap: f64) -> bool {
+    visible < 8 || (visible as f64) < min_overlap * total as f64
+}
+
 /// Per grid yaw (lane): n, sa, saa, sb, sab, sbb over the points that yaw sees.
 type Sums = [Vec<f32>; 6];
 
@@ -185,12 +195,12 @@ pub(super) fn coarse_grid_with(kf: &Keyframe, cyl: &Cylinder, k: &Intrinsics, p:
     #[cfg(target_arch = "x86_64")]
     if simd && super::kernels::avx512() {
         // SAFETY: the CPU has AVX-512F and FMA (checked above).
-        return unsafe { coarse_grid_avx512(&Grid::new(cyl, k, p), pts, out) };
+        return unsafe { coarse_grid_avx512(&Grid::new(cyl, k, p, LANES), pts, out) };
     }
     #[cfg(target_arch = "x86_64")]
     if simd && super::kernels::avx2() {
         // SAFETY: the CPU has AVX2 and FMA (checked above).
-        return unsafe { coarse_grid_avx2_taps(&Grid::new(cyl, k, p), pts, out) };
+        return unsafe { coarse_grid_avx2_taps(&Grid::new(cyl, k, p, 8), pts, out) };
     }
     let _ = simd;
     #[cfg(target_arch = "x86_64")]
@@ -201,64 +211,104 @@ pub(super) fn coarse_grid_with(kf: &Keyframe, cyl: &Cylinder, k: &Intrinsics, p:
     coarse_grid_portable(pts, cyl, k, p, out)
 }
 
-/// The coarse grid for CPUs with AVX2 but not AVX-512, organised as the AVX-512 kernel: the
-/// visible points' taps compacted once per (translation, dz), then every 8-yaw block summed
-/// over all taps in registers (the portable kernel instead streams six accumulator arrays
-/// through memory for every point).
+/// The coarse grid for CPUs with AVX2 but not AVX-512, organised as the AVX-512 kernel and
+/// vectorised like it: per translation the points' bearings and ranges 8 at a time
+/// ([`atan2_avx2`]), per dz their taps built 8 at a time and the visible ones packed with a
+/// permutation table (AVX2 has no compress), then every 8-yaw block summed over all taps in
+/// registers, for the 24 lanes that hold the 19 grid yaws (the AVX-512 layout's 32 would
+/// waste a block), two blocks per pass over the taps. A (translation, dz) with too few points
+/// in view for any valid cell is not summed. The sums equal the portable kernel's up to
+/// rounding (the projection is the scalar's operations in its order: bit for bit the same taps).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn coarse_grid_avx2_taps(g: &Grid, pts: &Points, out: &mut Vec<(f64, Hyp)>) -> usize {
+    use std::arch::x86_64::*;
     let cyl = g.cyl;
     let total = pts.len();
+    // Whole vectors plus one for the packed stores' spill.
+    let cap = total.div_ceil(8) * 8 + 8;
+    let set = _mm256_set1_ps;
     let mut evals = 0;
-    let (mut inv, mut fxs) = (vec![0f32; total], vec![0f32; total]);
-    let (mut ca, mut cb) = (vec![0i32; total], vec![0i32; total]);
-    let (mut ta, mut tb) = (vec![0i32; total], vec![0i32; total]);
-    let mut tw: [Vec<f32>; 5] = std::array::from_fn(|_| vec![0f32; total]);
+    // Per point at the current translation: 1 / rho (0 = out of view), fractional column,
+    // offsets of columns c0 and c0 + 1 at row 0.
+    let (mut inv, mut fxs) = (vec![0f32; cap], vec![0f32; cap]);
+    let (mut ca, mut cb) = (vec![0i32; cap], vec![0i32; cap]);
+    // Packed taps of the visible points at the current dz.
+    let (mut ta, mut tb) = (vec![0i32; cap], vec![0i32; cap]);
+    let mut tw: [Vec<f32>; 5] = std::array::from_fn(|_| vec![0f32; cap]);
     let mut sums: Sums = std::array::from_fn(|_| vec![0f32; g.npad]);
-    let lim = g.xmax - g.span_hi - 1.0;
-    let ny_sub = (cyl.ny * cyl.sub) as i64;
-    let ylim = g.ymax - 1e-3;
+    let (near, phi0, inv_dphi, span, lim) = (set(g.near), set(g.phi0), set(g.inv_dphi), set(g.span), set(g.xmax - g.span_hi - 1.0));
+    let ny_sub = set((cyl.ny * cyl.sub) as f32);
+    let (s0, inv_ds, ylim) = (set(g.s0), set(g.inv_ds), set(g.ymax - 1e-3));
+    let pw = _mm256_set1_epi32(cyl.pw as i32);
+    // Column c's offset at row 0, (c mod sub) plane_len + c / sub, in exact f32 integer
+    // arithmetic (every value < 2^24): q = floor((c + 0.5) / sub) is c / sub for all c >= 0.
+    let (sub, inv_sub, plane_len) = (set(cyl.sub as f32), set(1.0 / cyl.sub as f32), set((cyl.pw * cyl.rows) as f32));
+    assert!(((cyl.sub * cyl.pw * cyl.rows) as f64) < (1u32 << 24) as f64, "cylinder offsets exact in f32");
+    let col_of = |c: __m256| {
+        let q = _mm256_floor_ps(_mm256_mul_ps(_mm256_add_ps(c, set(0.5)), inv_sub));
+        let r = _mm256_sub_ps(c, _mm256_mul_ps(q, sub));
+        _mm256_cvttps_epi32(_mm256_add_ps(_mm256_mul_ps(r, plane_len), q))
+    };
+    let (zero, one) = (_mm256_setzero_ps(), set(1.0));
+    let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    let tail_of = |i: usize| _mm256_cmpgt_epi32(_mm256_set1_epi32((total - i).min(8) as i32), lane);
     for ix in -g.nt..=g.nt {
         for iy in -g.nt..=g.nt {
             let (dx, dy) = g.translation(ix, iy);
-            for i in 0..total {
-                let (ox, oy) = (pts.ahead[i] - dx, pts.left[i] - dy);
-                let rho = (ox * ox + oy * oy).sqrt();
-                let x = (fast_atan2(oy, ox) - g.phi0) * g.inv_dphi;
-                if rho >= g.near && x >= g.span && x < lim {
-                    let xf = x.floor();
-                    let c0 = (xf as i64 - ny_sub) as usize;
-                    inv[i] = 1.0 / rho;
-                    fxs[i] = x - xf;
-                    ca[i] = g.col_at[c0] as i32;
-                    cb[i] = g.col_at[c0 + 1] as i32;
-                } else {
-                    inv[i] = 0.0;
-                }
+            let (vdx, vdy) = (set(dx), set(dy));
+            for i in (0..total).step_by(8) {
+                let tail = tail_of(i);
+                let ox = _mm256_sub_ps(_mm256_maskload_ps(pts.ahead.as_ptr().add(i), tail), vdx);
+                let oy = _mm256_sub_ps(_mm256_maskload_ps(pts.left.as_ptr().add(i), tail), vdy);
+                let rho = _mm256_sqrt_ps(_mm256_add_ps(_mm256_mul_ps(ox, ox), _mm256_mul_ps(oy, oy)));
+                let x = _mm256_mul_ps(_mm256_sub_ps(atan2_avx2(oy, ox), phi0), inv_dphi);
+                let m = _mm256_and_ps(_mm256_castsi256_ps(tail), _mm256_cmp_ps::<_CMP_GE_OQ>(rho, near));
+                let m = _mm256_and_ps(m, _mm256_and_ps(_mm256_cmp_ps::<_CMP_GE_OQ>(x, span), _mm256_cmp_ps::<_CMP_LT_OQ>(x, lim)));
+                let xf = _mm256_floor_ps(x);
+                _mm256_storeu_ps(inv.as_mut_ptr().add(i), _mm256_and_ps(m, _mm256_div_ps(one, rho)));
+                _mm256_storeu_ps(fxs.as_mut_ptr().add(i), _mm256_sub_ps(x, xf));
+                // Lanes out of view: column 0 (never read: their inverse range is 0).
+                let c0 = _mm256_and_ps(m, _mm256_sub_ps(xf, ny_sub));
+                _mm256_storeu_si256(ca.as_mut_ptr().add(i) as *mut __m256i, col_of(c0));
+                _mm256_storeu_si256(cb.as_mut_ptr().add(i) as *mut __m256i, col_of(_mm256_add_ps(c0, one)));
             }
             for iz in -g.nz..=g.nz {
-                let fdz = g.fdz(iz);
+                let fdz = set(g.fdz(iz));
                 let mut nt = 0usize;
-                for i in 0..total {
-                    let vi = inv[i];
-                    if vi == 0.0 {
+                for i in (0..total).step_by(8) {
+                    let vi = _mm256_loadu_ps(inv.as_ptr().add(i));
+                    let hz = _mm256_maskload_ps(pts.hz.as_ptr().add(i), tail_of(i));
+                    let yf = _mm256_mul_ps(_mm256_sub_ps(_mm256_mul_ps(_mm256_add_ps(hz, fdz), vi), s0), inv_ds);
+                    // Lanes past the end have vi = 0 (stored so above).
+                    let m = _mm256_and_ps(_mm256_cmp_ps::<_CMP_NEQ_OQ>(vi, zero), _mm256_cmp_ps::<_CMP_GE_OQ>(yf, zero));
+                    let bits = _mm256_movemask_ps(_mm256_and_ps(m, _mm256_cmp_ps::<_CMP_LT_OQ>(yf, ylim))) as usize;
+                    if bits == 0 {
                         continue;
                     }
-                    let yf = ((pts.hz[i] + fdz) * vi - g.s0) * g.inv_ds;
-                    if !(yf >= 0.0 && yf < ylim) {
-                        continue;
+                    let yfl = _mm256_floor_ps(yf);
+                    let fy = _mm256_sub_ps(yf, yfl);
+                    let fx = _mm256_loadu_ps(fxs.as_ptr().add(i));
+                    let (gx, gy) = (_mm256_sub_ps(one, fx), _mm256_sub_ps(one, fy));
+                    let row = _mm256_mullo_epi32(_mm256_cvttps_epi32(yfl), pw);
+                    let a = _mm256_add_epi32(_mm256_loadu_si256(ca.as_ptr().add(i) as *const __m256i), row);
+                    let b = _mm256_add_epi32(_mm256_loadu_si256(cb.as_ptr().add(i) as *const __m256i), row);
+                    let val = _mm256_maskload_ps(pts.val.as_ptr().add(i), tail_of(i));
+                    // The visible lanes moved to the front, in order, and stored at nt (the
+                    // lanes behind them are overwritten by the next store or ignored).
+                    let perm = _mm256_loadu_si256(PACK[bits].as_ptr() as *const __m256i);
+                    let put_i = |dst: &mut Vec<i32>, v: __m256i| _mm256_storeu_si256(dst.as_mut_ptr().add(nt) as *mut __m256i, _mm256_permutevar8x32_epi32(v, perm));
+                    put_i(&mut ta, a);
+                    put_i(&mut tb, b);
+                    let ws = [_mm256_mul_ps(gx, gy), _mm256_mul_ps(fx, gy), _mm256_mul_ps(gx, fy), _mm256_mul_ps(fx, fy), val];
+                    for (dst, v) in tw.iter_mut().zip(ws) {
+                        _mm256_storeu_ps(dst.as_mut_ptr().add(nt), _mm256_permutevar8x32_ps(v, perm));
                     }
-                    let yfl = yf.floor();
-                    let (fx, fy) = (fxs[i], yf - yfl);
-                    let (gx, gy) = (1.0 - fx, 1.0 - fy);
-                    let row = yfl as i32 * cyl.pw as i32;
-                    ta[nt] = ca[i] + row;
-                    tb[nt] = cb[i] + row;
-                    for (dst, v) in tw.iter_mut().zip([gx * gy, fx * gy, gx * fy, fx * fy, pts.val[i]]) {
-                        dst[nt] = v;
-                    }
-                    nt += 1;
+                    nt += bits.count_ones() as usize;
+                }
+                if too_few(nt, total, g.p.min_overlap) {
+                    evals += g.nyaw;
+                    continue;
                 }
                 accumulate_avx2(&cyl.cells, cyl.pw, (&ta[..nt], &tb[..nt]), &tw, &mut sums);
                 evals += g.push_cells(&sums, (dx, dy), iz, total, out);
@@ -268,20 +318,71 @@ unsafe fn coarse_grid_avx2_taps(g: &Grid, pts: &Points, out: &mut Vec<(f64, Hyp)
     evals
 }
 
-/// The sums of every yaw lane over the compacted taps, 8 yaws per step (overwrites `sums`).
+/// Per 8-bit lane mask, the permutation that moves the set lanes to the front in order (the
+/// AVX2 stand-in for AVX-512's compress).
+static PACK: [[u32; 8]; 256] = {
+    let mut t = [[0u32; 8]; 256];
+    let mut m = 0;
+    while m < 256 {
+        let (mut k, mut lane) = (0, 0);
+        while lane < 8 {
+            if m & (1 << lane) != 0 {
+                t[m][k] = lane as u32;
+                k += 1;
+            }
+            lane += 1;
+        }
+        m += 1;
+    }
+    t
+};
+
+/// [`fast_atan2`] on 8 lanes: the scalar's operations in its order (no fused multiply-adds),
+/// so that the coarse grid's columns are the portable kernel's bit for bit.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn atan2_avx2(y: std::arch::x86_64::__m256, x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
+    use std::arch::x86_64::*;
+    let sign = _mm256_set1_ps(-0.0);
+    let (ax, ay) = (_mm256_andnot_ps(sign, x), _mm256_andnot_ps(sign, y));
+    let (mn, mx) = (_mm256_min_ps(ax, ay), _mm256_max_ps(ax, ay));
+    let zero = _mm256_setzero_ps();
+    // mx == 0 (both zero): 0 / 0 would be NaN; the scalar version returns 0.
+    let a = _mm256_and_ps(_mm256_cmp_ps::<_CMP_GT_OQ>(mx, zero), _mm256_div_ps(mn, mx));
+    let s = _mm256_mul_ps(a, a);
+    let c = _mm256_set1_ps;
+    let (add, mul) = (|p, q| _mm256_add_ps(p, q), |p, q| _mm256_mul_ps(p, q));
+    let mut p = _mm256_sub_ps(c(0.054_082_715), mul(c(0.012_299_74), s));
+    p = add(c(-0.117_695_17), mul(s, p));
+    p = add(c(0.194_019_86), mul(s, p));
+    p = add(c(-0.332_694_42), mul(s, p));
+    p = add(c(0.999_980_07), mul(s, p));
+    let mut r = mul(a, p);
+    r = _mm256_blendv_ps(r, _mm256_sub_ps(c(std::f32::consts::FRAC_PI_2), r), _mm256_cmp_ps::<_CMP_GT_OQ>(ay, ax));
+    r = _mm256_blendv_ps(r, _mm256_sub_ps(c(std::f32::consts::PI), r), _mm256_cmp_ps::<_CMP_LT_OQ>(x, zero));
+    _mm256_blendv_ps(r, _mm256_xor_ps(r, sign), _mm256_cmp_ps::<_CMP_LT_OQ>(y, zero))
+}
+
+/// The sums of every yaw lane over the packed taps, 8 yaws per step (overwrites `sums`). The
+/// count is kept as integers (a true mask lane is -1), which saves the masking of a 1.0.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn accumulate_avx2(cells: &[f32], pw: usize, (ta, tb): (&[i32], &[i32]), tw: &[Vec<f32>; 5], sums: &mut Sums) {
     use std::arch::x86_64::*;
     let npad = sums[0].len();
-    assert!(ta.iter().chain(tb).all(|&o| o >= 0 && o as usize + pw + npad <= cells.len()), "taps inside the cylinder");
+    assert!(npad % 8 == 0 && ta.iter().chain(tb).all(|&o| o >= 0 && o as usize + pw + npad <= cells.len()), "taps inside the cylinder");
     let c = cells.as_ptr();
-    let one = _mm256_set1_ps(1.0);
-    for j0 in (0..npad).step_by(8) {
+    let mut first = 0;
+    while first + 16 <= npad {
+        accumulate2_avx2(c, pw, (ta, tb), tw, sums, first);
+        first += 16;
+    }
+    for j0 in (first..npad).step_by(8) {
         let z = _mm256_setzero_ps();
-        let (mut n, mut sa, mut saa, mut sb, mut sab, mut sbb) = (z, z, z, z, z, z);
+        let mut n = _mm256_setzero_si256();
+        let (mut sa, mut saa, mut sb, mut sab, mut sbb) = (z, z, z, z, z);
         for t in 0..ta.len() {
-            let (a0, b0) = (c.add(ta[t] as usize + j0), c.add(tb[t] as usize + j0));
+            let (a0, b0) = (c.add(*ta.get_unchecked(t) as usize + j0), c.add(*tb.get_unchecked(t) as usize + j0));
             let w = |k: usize| _mm256_set1_ps(*tw[k].get_unchecked(t));
             let v = _mm256_mul_ps(w(0), _mm256_loadu_ps(a0));
             let v = _mm256_fmadd_ps(w(1), _mm256_loadu_ps(b0), v);
@@ -289,17 +390,65 @@ unsafe fn accumulate_avx2(cells: &[f32], pw: usize, (ta, tb): (&[i32], &[i32]), 
             let b = _mm256_fmadd_ps(w(3), _mm256_loadu_ps(b0.add(pw)), v);
             // Ordered (not NaN) lanes: the yaws that see the point; the others add zero.
             let m = _mm256_cmp_ps::<_CMP_ORD_Q>(b, b);
-            let (am, bm) = (_mm256_and_ps(m, w(4)), _mm256_and_ps(m, b));
-            n = _mm256_add_ps(n, _mm256_and_ps(m, one));
+            let a = w(4);
+            let (am, bm) = (_mm256_and_ps(m, a), _mm256_and_ps(m, b));
+            n = _mm256_sub_epi32(n, _mm256_castps_si256(m));
             sa = _mm256_add_ps(sa, am);
             saa = _mm256_fmadd_ps(am, am, saa);
             sb = _mm256_add_ps(sb, bm);
-            sab = _mm256_fmadd_ps(am, bm, sab);
+            sab = _mm256_fmadd_ps(a, bm, sab);
             sbb = _mm256_fmadd_ps(bm, bm, sbb);
         }
-        for (s, v) in sums.iter_mut().zip([n, sa, saa, sb, sab, sbb]) {
+        for (s, v) in sums.iter_mut().zip([_mm256_cvtepi32_ps(n), sa, saa, sb, sab, sbb]) {
             _mm256_storeu_ps(s.as_mut_ptr().add(j0), v);
         }
+    }
+}
+
+/// Two 8-yaw blocks per pass over the taps: each tap's offsets and weights are loaded once for
+/// 16 yaws (one block per pass is bound by those loads: 11 per 8 yaws).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn accumulate2_avx2(c: *const f32, pw: usize, (ta, tb): (&[i32], &[i32]), tw: &[Vec<f32>; 5], sums: &mut Sums, j0: usize) {
+    use std::arch::x86_64::*;
+    let z = _mm256_setzero_ps();
+    let zi = _mm256_setzero_si256();
+    let (mut n0, mut sa0, mut saa0, mut sb0, mut sab0, mut sbb0) = (zi, z, z, z, z, z);
+    let (mut n1, mut sa1, mut saa1, mut sb1, mut sab1, mut sbb1) = (zi, z, z, z, z, z);
+    let (w0p, w1p, w2p, w3p, vp) = (tw[0].as_ptr(), tw[1].as_ptr(), tw[2].as_ptr(), tw[3].as_ptr(), tw[4].as_ptr());
+    for t in 0..ta.len() {
+        let (a0, b0) = (c.add(*ta.get_unchecked(t) as usize + j0), c.add(*tb.get_unchecked(t) as usize + j0));
+        let w = |p: *const f32| _mm256_broadcast_ss(&*p.add(t));
+        let interp = |o: usize| {
+            let v = _mm256_mul_ps(w(w0p), _mm256_loadu_ps(a0.add(o)));
+            let v = _mm256_fmadd_ps(w(w1p), _mm256_loadu_ps(b0.add(o)), v);
+            let v = _mm256_fmadd_ps(w(w2p), _mm256_loadu_ps(a0.add(pw + o)), v);
+            _mm256_fmadd_ps(w(w3p), _mm256_loadu_ps(b0.add(pw + o)), v)
+        };
+        let (bv0, bv1) = (interp(0), interp(8));
+        let a = w(vp);
+        let m = _mm256_cmp_ps::<_CMP_ORD_Q>(bv0, bv0);
+        let (am, bm) = (_mm256_and_ps(m, a), _mm256_and_ps(m, bv0));
+        n0 = _mm256_sub_epi32(n0, _mm256_castps_si256(m));
+        sa0 = _mm256_add_ps(sa0, am);
+        saa0 = _mm256_fmadd_ps(am, am, saa0);
+        sb0 = _mm256_add_ps(sb0, bm);
+        sab0 = _mm256_fmadd_ps(a, bm, sab0);
+        sbb0 = _mm256_fmadd_ps(bm, bm, sbb0);
+        let m = _mm256_cmp_ps::<_CMP_ORD_Q>(bv1, bv1);
+        let (am, bm) = (_mm256_and_ps(m, a), _mm256_and_ps(m, bv1));
+        n1 = _mm256_sub_epi32(n1, _mm256_castps_si256(m));
+        sa1 = _mm256_add_ps(sa1, am);
+        saa1 = _mm256_fmadd_ps(am, am, saa1);
+        sb1 = _mm256_add_ps(sb1, bm);
+        sab1 = _mm256_fmadd_ps(a, bm, sab1);
+        sbb1 = _mm256_fmadd_ps(bm, bm, sbb1);
+    }
+    for (s, v) in sums.iter_mut().zip([_mm256_cvtepi32_ps(n0), sa0, saa0, sb0, sab0, sbb0]) {
+        _mm256_storeu_ps(s.as_mut_ptr().add(j0), v);
+    }
+    for (s, v) in sums.iter_mut().zip([_mm256_cvtepi32_ps(n1), sa1, saa1, sb1, sab1, sbb1]) {
+        _mm256_storeu_ps(s.as_mut_ptr().add(j0 + 8), v);
     }
 }
 
@@ -520,6 +669,10 @@ unsafe fn coarse_grid_avx512(g: &Grid, pts: &Points, out: &mut Vec<(f64, Hyp)>) 
                     }
                     nt += m.count_ones() as usize;
                 }
+                if too_few(nt, total, g.p.min_overlap) {
+                    evals += g.nyaw;
+                    continue;
+                }
                 accumulate_avx512(&cyl.cells, cyl.pw, (&ta[..nt], &tb[..nt]), &tw, &mut sums);
                 evals += g.push_cells(&sums, (dx, dy), iz, total, out);
             }
@@ -592,7 +745,7 @@ mod tests {
         #[cfg(target_arch = "x86_64")]
         if super::super::kernels::avx2() {
             let mut v = Vec::new();
-            let n = unsafe { coarse_grid_avx2_taps(&Grid::new(&cyl, &kc, &p), &kf.levels[COARSE], &mut v) };
+            let n = unsafe { coarse_grid_avx2_taps(&Grid::new(&cyl, &kc, &p, 8), &kf.levels[COARSE], &mut v) };
             runs.push(("avx2", n, v));
         }
         assert!(want.len() > evals / 4, "{} valid cells of {evals}", want.len());
@@ -639,5 +792,74 @@ mod tests {
         assert_eq!(best, direct, "the cylinder and the direct warp peak at the same cell");
         let r = relative(&truth, &db);
         assert!((best[0] - r.dx).abs() <= 0.5 && (best[1] - r.dy).abs() <= 0.5 && (best[2] - r.dyaw).abs() <= 5.1f64.to_radians(), "{best:?} vs {r:?}");
+    }
+
+    /// A keyframe and a query cylinder of the synthetic room: database pose (x, y, yaw deg),
+    /// the query displaced from it by (dx, dy, dyaw deg).
+    fn scene(db: (f64, f64, f64), d: (f64, f64, f64)) -> (Keyframe, QueryPyramid, Intrinsics, RefineParams) {
+        let k = Intrinsics::from_hfov(224, 224, 73.74f64.to_radians());
+        let (im, dm) = test_view(&Pose::from_degrees(db.0, db.1, 0.0, db.2), &k);
+        let (qi, _) = test_view(&Pose::from_degrees(db.0 + d.0, db.1 + d.1, 0.0, db.2 + d.2), &k);
+        let p = RefineParams::default();
+        let kf = Keyframe::new(&im, &dm, &k, &p.max_points);
+        (kf, QueryPyramid::new(&qi), k.level(LEVELS[COARSE]), p)
+    }
+
+    #[test]
+    fn the_pack_table_moves_the_set_lanes_to_the_front_in_order() {
+        for m in 0..256usize {
+            let set: Vec<u32> = (0..8).filter(|l| m & (1 << l) != 0).collect();
+            assert_eq!(&PACK[m][..set.len()], &set[..], "mask {m:08b}");
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn atan2_avx2_is_the_scalar_bit_for_bit() {
+        if !super::super::kernels::avx2() {
+            return;
+        }
+        use std::arch::x86_64::*;
+        let mut cases: Vec<(f32, f32)> = vec![(0.0, 0.0), (-0.0, 0.0), (0.0, -1.0), (-0.0, -1.0), (1.0, 1.0), (-1.0, -1.0), (3.0, 0.0), (0.0, 3.0)];
+        for i in 0..4000 {
+            let t = -3.2 + i as f32 * 0.0016;
+            let r = [1e-3f32, 0.7, 9.0, 250.0][i % 4];
+            cases.push((r * t.sin(), r * t.cos()));
+        }
+        for c in cases.chunks(8) {
+            let mut ys = [0f32; 8];
+            let mut xs = [0f32; 8];
+            for (j, &(y, x)) in c.iter().enumerate() {
+                (ys[j], xs[j]) = (y, x);
+            }
+            let mut got = [0f32; 8];
+            unsafe { _mm256_storeu_ps(got.as_mut_ptr(), atan2_avx2(_mm256_loadu_ps(ys.as_ptr()), _mm256_loadu_ps(xs.as_ptr()))) };
+            for j in 0..8 {
+                assert_eq!(got[j].to_bits(), fast_atan2(ys[j], xs[j]).to_bits(), "atan2({}, {})", ys[j], xs[j]);
+            }
+        }
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig { cases: 12, ..Default::default() })]
+        #[test]
+        fn the_avx2_coarse_grid_is_the_portable_one(x in 1.0f64..6.0, y in 1.0f64..6.0, yaw in -180.0f64..180.0,
+                                                    dx in -2.5f64..2.5, dy in -2.5f64..2.5, dyaw in -40.0f64..40.0) {
+            #[cfg(target_arch = "x86_64")]
+            if super::super::kernels::avx2() {
+                let (kf, q, kc, p) = scene((x, y, yaw), (dx, dy, dyaw));
+                let cyl = Cylinder::new(&q, &kc, &p);
+                let pts = &kf.levels[COARSE];
+                let (mut want, mut got) = (Vec::new(), Vec::new());
+                let n = coarse_grid_portable(pts, &cyl, &kc, &p, &mut want);
+                let m = unsafe { coarse_grid_avx2_taps(&Grid::new(&cyl, &kc, &p, 8), pts, &mut got) };
+                proptest::prop_assert_eq!(n, m);
+                proptest::prop_assert_eq!(want.len(), got.len());
+                for ((a, ha), (b, hb)) in want.iter().zip(&got) {
+                    proptest::prop_assert_eq!(ha, hb);
+                    proptest::prop_assert!((a - b).abs() < 1e-3, "{:?}: {} vs {}", ha, b, a);
+                }
+            }
+        }
     }
 }

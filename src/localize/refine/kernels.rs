@@ -223,7 +223,11 @@ unsafe fn score_avx512(kf: &Keyframe, q: &QueryPyramid, k: &Intrinsics, li: usiz
 }
 
 /// [`score_impl`] 8 points at a time for CPUs with AVX2 and FMA but not AVX-512: the same warp
-/// and bilinear sample, masked gathers, and lanes outside the view zeroed before the sums.
+/// and bilinear sample, and lanes outside the view zeroed before the sums. No gathers: a
+/// sample's two horizontal neighbours are adjacent in memory, so each row's pair is one 64-bit
+/// load, 16 per 8 points (the 4 masked gathers of 8 floats of a direct port of the AVX-512
+/// kernel were most of its time on Zen 3: AVX2 gathers cost per element, and 64-bit pair
+/// gathers still more than the plain loads). Lanes out of view read pixel 0 and are zeroed.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 pub(super) unsafe fn score_avx2_simd(kf: &Keyframe, q: &QueryPyramid, k: &Intrinsics, li: usize, h: Hyp, min_overlap: f64) -> Option<f64> {
@@ -237,9 +241,13 @@ pub(super) unsafe fn score_avx2_simd(kf: &Keyframe, q: &QueryPyramid, k: &Intrin
     let (xmax, ymax) = (set((w - 1) as f32), set((hh - 1) as f32));
     let (x0max, y0max) = (set((w - 2) as f32), set((hh - 2) as f32));
     let wi = _mm256_set1_epi32(w as i32);
-    let (one_i, w1_i) = (_mm256_set1_epi32(1), _mm256_set1_epi32(w as i32 + 1));
     let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-    let base = img.v.as_ptr();
+    // Points 0, 1, 4, 5 in the first vector of pairs and 2, 3, 6, 7 in the second: the even and
+    // odd floats of the two, shuffled within 128-bit lanes, are then in point order.
+    let split = _mm256_setr_epi32(0, 1, 4, 5, 2, 3, 6, 7);
+    // The rows below are `w` floats further.
+    let (top_row, bot_row) = (img.v.as_ptr(), img.v.as_ptr().add(w));
+    let mut o = [0i32; 8];
     let (mut sa, mut sb, mut sab, mut saa, mut sbb) = (zero, zero, zero, zero, zero);
     let mut n = 0u32;
     let mut i = 0;
@@ -266,10 +274,18 @@ pub(super) unsafe fn score_avx2_simd(kf: &Keyframe, q: &QueryPyramid, k: &Intrin
             let y0 = _mm256_min_ps(_mm256_floor_ps(y), y0max);
             let (fx, fy) = (_mm256_sub_ps(x, x0), _mm256_sub_ps(y, y0));
             let idx = _mm256_add_epi32(_mm256_mullo_epi32(_mm256_cvttps_epi32(y0), wi), _mm256_cvttps_epi32(x0));
-            // Masked-off lanes are not read (their indices may be garbage).
-            let g = |o: __m256i| _mm256_mask_i32gather_ps::<4>(zero, base, o, m);
-            let (p00, p01) = (g(idx), g(_mm256_add_epi32(idx, one_i)));
-            let (p10, p11) = (g(_mm256_add_epi32(idx, wi)), g(_mm256_add_epi32(idx, w1_i)));
+            // Lanes out of view (whose indices may be garbage) read pixel 0 and are zeroed below.
+            let idx = _mm256_permutevar8x32_epi32(_mm256_and_si256(idx, _mm256_castps_si256(m)), split);
+            _mm256_storeu_si256(o.as_mut_ptr() as *mut __m256i, idx);
+            // Row pairs of points (0, 1, 4, 5) and (2, 3, 6, 7): 64-bit loads, two per 128-bit half.
+            let ld = |row: *const f32, k: usize| {
+                let pr = |j: usize| _mm_castpd_ps(_mm_load_sd(row.add(o[j] as usize) as *const f64));
+                _mm256_set_m128(_mm_movelh_ps(pr(k + 2), pr(k + 3)), _mm_movelh_ps(pr(k), pr(k + 1)))
+            };
+            let (t0, t1) = (ld(top_row, 0), ld(top_row, 4));
+            let (b0, b1) = (ld(bot_row, 0), ld(bot_row, 4));
+            let (p00, p01) = (_mm256_shuffle_ps::<0x88>(t0, t1), _mm256_shuffle_ps::<0xDD>(t0, t1));
+            let (p10, p11) = (_mm256_shuffle_ps::<0x88>(b0, b1), _mm256_shuffle_ps::<0xDD>(b0, b1));
             let top = _mm256_fmadd_ps(fx, _mm256_sub_ps(p01, p00), p00);
             let bot = _mm256_fmadd_ps(fx, _mm256_sub_ps(p11, p10), p10);
             let b = _mm256_fmadd_ps(fy, _mm256_sub_ps(bot, top), top);
@@ -393,5 +409,34 @@ mod tests {
             }
         }
         assert_eq!(fast_atan2(0.0, 0.0), 0.0);
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig { cases: 24, ..Default::default() })]
+        #[test]
+        fn the_avx2_score_is_the_point_by_point_one(x in 1.0f64..6.0, y in 1.0f64..6.0, yaw in -180.0f64..180.0,
+                                                    h0 in -2.0f64..2.0, h1 in -2.0f64..2.0, h2 in -0.8f64..0.8, h3 in -0.6f64..0.6) {
+            // Any database pose of the synthetic room and any hypothesis, at every level: the
+            // AVX2 kernel (pair gathers) agrees with the portable one on validity and score.
+            #[cfg(target_arch = "x86_64")]
+            if avx2() {
+                let k = Intrinsics::from_hfov(224, 224, 73.74f64.to_radians());
+                let (im, d) = test_view(&Pose::from_degrees(x, y, 0.0, yaw), &k);
+                let (qi, _) = test_view(&Pose::from_degrees(x + 0.4, y - 0.3, 0.0, yaw + 8.0), &k);
+                let kf = Keyframe::new(&im, &d, &k, &RefineParams::default().max_points);
+                let q = QueryPyramid::new(&qi);
+                for li in 0..kf.levels.len() {
+                    let kl = k.level(super::super::LEVELS[li]);
+                    let h = [h0, h1, h2, h3];
+                    let want = score_impl(&kf, &q, &kl, li, h, 0.2);
+                    let got = unsafe { score_avx2_simd(&kf, &q, &kl, li, h, 0.2) };
+                    match (want, got) {
+                        (Some(a), Some(b)) => proptest::prop_assert!((a - b).abs() < 1e-4, "level {} {:?}: {} vs {}", li, h, b, a),
+                        (None, None) => {}
+                        (a, b) => proptest::prop_assert!(false, "level {} {:?}: {:?} vs {:?}", li, h, b, a),
+                    }
+                }
+            }
+        }
     }
 }

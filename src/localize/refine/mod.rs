@@ -119,6 +119,10 @@ pub struct RefineParams {
     /// more than `prune` below the best one so far is not searched at 1/2 resolution (infinite =
     /// every candidate is).
     pub prune: f64,
+    /// Early exit: once a candidate's best 1/4-resolution score reaches `stop`, the candidates
+    /// ranked after it are not aligned (infinite = every candidate is). A score that high is a
+    /// match the later candidates do not beat in practice (measured in docs/measurements.md).
+    pub stop: f64,
     /// The AVX-512 kernels where the CPU has them (false: the portable ones, AVX2 at best,
     /// the speed before the AVX-512 kernels; the results agree up to rounding).
     pub simd: bool,
@@ -143,6 +147,7 @@ impl Default for RefineParams {
             expand_radius_m: 2.5,
             expand_yaw: 40f64.to_radians(),
             prune: 0.1,
+            stop: f64::INFINITY,
             simd: true,
         }
     }
@@ -150,12 +155,14 @@ impl Default for RefineParams {
 
 impl RefineParams {
     /// Named configurations (`vloc bench refine --configs`): `default`; `baseline`, the search
-    /// as it was before the changes measured in docs/localization.md.
+    /// as it was before the changes measured in docs/localization.md (portable kernels, every
+    /// candidate aligned); `all-candidates`, the default without the early exit (`stop`).
     pub fn preset(name: &str) -> Result<Self, RefineError> {
         match name {
             "default" => Ok(Self::default()),
-            "baseline" => Ok(Self { simd: false, ..Self::default() }),
-            _ => Err(RefineError::Param { name: "preset".into(), value: name.into(), expected: "default or baseline".into() }),
+            "baseline" => Ok(Self { simd: false, stop: f64::INFINITY, ..Self::default() }),
+            "all-candidates" => Ok(Self { stop: f64::INFINITY, ..Self::default() }),
+            _ => Err(RefineError::Param { name: "preset".into(), value: name.into(), expected: "default, baseline or all-candidates".into() }),
         }
     }
 
@@ -175,6 +182,9 @@ impl RefineParams {
         }
         if !(self.prune >= 0.0) {
             return bad("prune", self.prune.to_string(), ">= 0 (infinity: no pruning)");
+        }
+        if !(self.stop > 0.0) {
+            return bad("stop", self.stop.to_string(), "> 0 (infinity: every candidate aligned)");
         }
         if !(0.0..1.0).contains(&self.min_overlap) {
             return bad("min_overlap", self.min_overlap.to_string(), "in [0, 1)");

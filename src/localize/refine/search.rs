@@ -163,6 +163,9 @@ pub(super) fn refine_query(r: &Refiner, query: &RgbImage, matches: &[Match]) -> 
         used.push(m.id);
         if let Some((h, s1, _)) = coarse_align(&kf, &q, &cyl, &ks, p, &mut cpu, &mut laps) {
             coarse.push((rank, m.pose, kf, h, s1));
+            if s1 >= p.stop {
+                break;
+            }
         }
     }
     // Phase 2, at 1/2 resolution only the candidates whose 1/4-resolution score is within
