@@ -37,9 +37,10 @@
 //! at 1/8 resolution for a wide basin, scored on a cylindrical resampling of the query where a
 //! yaw is a column shift ([`cylinder`]); the best few grid cells refined by a pattern search
 //! (coordinate steps, halved when no step improves) at 1/8 and 1/4, the best of them at 1/2
-//! resolution if the candidate's 1/4 score is within `prune` of the best candidate's. The
-//! candidate with the best final score gives the pose; its score (clamped to [0, 1]) is the
-//! confidence.
+//! resolution if the candidate's 1/4 score is within `prune` of the best candidate's. A
+//! candidate whose 1/4 score reaches `stop` ends the search: the ones ranked after it are not
+//! aligned. The candidate with the best final score gives the pose; its score (clamped to
+//! [0, 1]) is the confidence.
 
 mod cylinder;
 mod pyramid;
@@ -121,10 +122,11 @@ pub struct RefineParams {
     pub prune: f64,
     /// Early exit: once a candidate's best 1/4-resolution score reaches `stop`, the candidates
     /// ranked after it are not aligned (infinite = every candidate is). A score that high is a
-    /// match the later candidates do not beat in practice (measured in docs/measurements.md).
+    /// match the later candidates rarely beat: on MAP01 the median error moved by < 1 cm at 0.6
+    /// while the mean CPU time fell by a fifth (docs/measurements.md).
     pub stop: f64,
-    /// The AVX-512 kernels where the CPU has them (false: the portable ones, AVX2 at best,
-    /// the speed before the AVX-512 kernels; the results agree up to rounding).
+    /// The vector kernels where the CPU has them, AVX-512 or else AVX2 (false: the portable
+    /// ones, the speed before the vector kernels; the results agree up to rounding).
     pub simd: bool,
 }
 
@@ -140,14 +142,16 @@ impl Default for RefineParams {
             grid_dz_step_m: 0.6,
             rescore: 24,
             seeds: 3,
-            max_points: [2500, 1200, 300],
+            // 150 coarse points: the grid's cost is linear in them, and its best cells are
+            // re-scored with 1,200 (300 measured the same median error within 1 cm).
+            max_points: [2500, 1200, 150],
             min_overlap: 0.15,
             expand: 3,
             expand_images: 3,
             expand_radius_m: 2.5,
             expand_yaw: 40f64.to_radians(),
             prune: 0.1,
-            stop: f64::INFINITY,
+            stop: 0.6,
             simd: true,
         }
     }
@@ -155,15 +159,21 @@ impl Default for RefineParams {
 
 impl RefineParams {
     /// Named configurations (`vloc bench refine --configs`): `default`; `baseline`, the search
-    /// as it was before the changes measured in docs/localization.md (portable kernels, every
-    /// candidate aligned); `all-candidates`, the default without the early exit (`stop`).
+    /// as it was before the changes measured in docs/localization.md (portable kernels, 300
+    /// coarse points, every candidate aligned); `exhaustive`, that search with the vector kernels.
     pub fn preset(name: &str) -> Result<Self, RefineError> {
         match name {
             "default" => Ok(Self::default()),
-            "baseline" => Ok(Self { simd: false, stop: f64::INFINITY, ..Self::default() }),
-            "all-candidates" => Ok(Self { stop: f64::INFINITY, ..Self::default() }),
-            _ => Err(RefineError::Param { name: "preset".into(), value: name.into(), expected: "default, baseline or all-candidates".into() }),
+            "baseline" => Ok(Self { simd: false, ..Self::exhaustive() }),
+            "exhaustive" => Ok(Self::exhaustive()),
+            _ => Err(RefineError::Param { name: "preset".into(), value: name.into(), expected: "default, baseline or exhaustive".into() }),
         }
+    }
+
+    /// The search before the early exit and the smaller coarse level (docs/measurements.md):
+    /// 300 points at 1/8 resolution, every candidate aligned.
+    fn exhaustive() -> Self {
+        Self { max_points: [2500, 1200, 300], stop: f64::INFINITY, ..Self::default() }
     }
 
     pub fn validate(&self) -> Result<(), RefineError> {
