@@ -350,6 +350,8 @@ fn results_without_figures(out: &Path) -> String {
     let md = std::fs::read_to_string(out.join("results.md")).unwrap();
     let (head, rest) = md.split_once("## Run figures").expect("a Run figures section");
     let (_, tail) = rest.split_once("## Episode set").expect("an Episode set section");
+    // The command (its --out) and the run's wall time are the run's own.
+    let head: String = head.lines().filter(|l| !l.starts_with("- command: ") && !l.starts_with("- code: ")).map(|l| format!("{l}\n")).collect();
     format!("{head}{tail}")
 }
 
