@@ -29,6 +29,10 @@ pub struct TrainVgmArgs {
     /// Fraction of the trajectories held out for validation.
     #[arg(long, default_value_t = 0.1)]
     val_fraction: f64,
+    /// Stop when this many epochs in a row have not lowered the validation loss (default: run
+    /// all --epochs). The checkpoint keeps the best epoch either way.
+    #[arg(long)]
+    patience: Option<usize>,
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Model width (VGM: 512).
@@ -81,8 +85,8 @@ impl vgm::train::VgmHooks for Log {
 
 pub fn run_train(a: TrainVgmArgs) -> anyhow::Result<()> {
     let bad = |m: String| -> anyhow::Error { super::BadInput(m).into() };
-    if a.epochs == 0 || a.batch == 0 {
-        return Err(bad("--epochs and --batch must be positive".into()));
+    if a.epochs == 0 || a.batch == 0 || a.patience == Some(0) {
+        return Err(bad("--epochs, --batch and --patience must be positive".into()));
     }
     if !(a.lr > 0.0 && a.lr.is_finite()) || !(a.val_fraction > 0.0 && a.val_fraction < 1.0) {
         return Err(bad(format!("--lr {} must be positive and --val-fraction {} in (0, 1)", a.lr, a.val_fraction)));
@@ -97,7 +101,7 @@ pub fn run_train(a: TrainVgmArgs) -> anyhow::Result<()> {
     probe.validate().map_err(|m| bad(format!("--width {} --heads {}: {m}", a.width, a.heads)))?;
     let (enc, data, emb) = super::train::embedded_export(&a.data, &a.encoder, a.encoder_weights.as_deref())?;
     let model_cfg = VgmConfig { width: a.width, heads: a.heads, ..VgmConfig::vloc_default(enc.name(), emb.dim(), a.th) };
-    let cfg = VgmTrainConfig { epochs: a.epochs, batch_size: a.batch, lr: a.lr, seed: a.seed, val_fraction: a.val_fraction };
+    let cfg = VgmTrainConfig { epochs: a.epochs, batch_size: a.batch, lr: a.lr, seed: a.seed, val_fraction: a.val_fraction, patience: a.patience };
     let counts = vgm::train::node_counts(&data, a.th, model_cfg.max_nodes);
     let steps: usize = data.trajectories.iter().map(|t| t.actions.len()).sum();
     eprintln!(
@@ -112,7 +116,10 @@ pub fn run_train(a: TrainVgmArgs) -> anyhow::Result<()> {
     let pb = crate::util::progress(0, "vgm");
     let mut log = Log { pb, out: a.out.clone(), csv: csv.clone(), png: png.clone(), title: title.clone(), encoder_sha256: enc.weights_sha256().to_string() };
     let t1 = Instant::now();
-    let mut trained = vgm::train(&data, &model_cfg, &cfg, &mut log)?;
+    // The run's state goes to `<out>.resume` after every epoch; the same command continues an
+    // interrupted run from it.
+    let resume = crate::ignet::train::resume_path(&a.out);
+    let mut trained = vgm::train_resumable(&data, &model_cfg, &cfg, &mut log, Some(&resume))?;
     log.pb.finish_and_clear();
     let secs = t1.elapsed().as_secs_f64();
     trained.record.encoder_sha256 = Some(enc.weights_sha256().to_string());
@@ -121,6 +128,9 @@ pub fn run_train(a: TrainVgmArgs) -> anyhow::Result<()> {
     vgm::report::plot_losses(&png, &trained.record.history, trained.record.best_epoch, &title)?;
     let r = &trained.record;
     let best = r.history[r.best_epoch - 1];
+    if r.history.len() < a.epochs {
+        println!("stopped after epoch {}: no lower validation loss in the last {} epochs", r.history.len(), a.patience.unwrap_or(0));
+    }
     println!(
         "trained {} epochs in {:.1} s; kept epoch {} (validation loss {:.4}, accuracy {:.3}; train {:.4}); pre-load trajectory {} ({} nodes)",
         r.history.len(),

@@ -12,6 +12,7 @@ pub mod graph;
 pub mod model;
 pub mod policy;
 pub mod report;
+mod resume;
 pub mod train;
 pub mod tune;
 
@@ -19,7 +20,7 @@ pub use agent::VgmAgent;
 pub use graph::GraphMemory;
 pub use model::{Vgm, VgmConfig};
 pub use policy::VgmPolicy;
-pub use train::{train, TrainedVgm, VgmTrainConfig};
+pub use train::{train, train_resumable, TrainedVgm, VgmTrainConfig};
 
 #[derive(Debug, thiserror::Error)]
 pub enum VgmError {

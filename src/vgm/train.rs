@@ -32,12 +32,16 @@ pub struct VgmTrainConfig {
     pub seed: u64,
     /// Fraction of the trajectories held out for validation.
     pub val_fraction: f64,
+    /// Stop when this many epochs in a row have not lowered the validation loss (None: run
+    /// every epoch). The kept weights are the best epoch's either way.
+    #[serde(default)]
+    pub patience: Option<usize>,
 }
 
 impl VgmTrainConfig {
     /// IG-Net A.2: lr 1e-4, batch 4, at most 250 epochs; 10 % of the trajectories for validation.
     pub fn paper() -> Self {
-        VgmTrainConfig { epochs: 250, batch_size: 4, lr: 1e-4, seed: 0, val_fraction: 0.1 }
+        VgmTrainConfig { epochs: 250, batch_size: 4, lr: 1e-4, seed: 0, val_fraction: 0.1, patience: None }
     }
 }
 
@@ -236,6 +240,14 @@ fn restore(varmap: &VarMap, snap: &[(String, Tensor)]) -> candle_core::Result<()
 
 /// Train from scratch (see the module doc).
 pub fn train(data: &TrainData, model_cfg: &VgmConfig, cfg: &VgmTrainConfig, hooks: &mut dyn VgmHooks) -> Result<TrainedVgm, VgmError> {
+    train_resumable(data, model_cfg, cfg, hooks, None)
+}
+
+/// [`train`], resumable: with `resume` = Some(file), the run's state is written to the file
+/// after every epoch, and a run that finds a file written for the same settings, model and data
+/// continues from it (bit-identical to a run never stopped). The file is removed when the run
+/// ends; one for other settings is replaced.
+pub fn train_resumable(data: &TrainData, model_cfg: &VgmConfig, cfg: &VgmTrainConfig, hooks: &mut dyn VgmHooks, resume: Option<&Path>) -> Result<TrainedVgm, VgmError> {
     data.validate().map_err(|e| VgmError::Data(e.to_string()))?;
     model_cfg.validate().map_err(VgmError::Data)?;
     if model_cfg.embed_dim != data.dim {
@@ -243,6 +255,9 @@ pub fn train(data: &TrainData, model_cfg: &VgmConfig, cfg: &VgmTrainConfig, hook
     }
     if cfg.epochs == 0 || cfg.batch_size == 0 || !(cfg.lr > 0.0) || !(cfg.val_fraction > 0.0 && cfg.val_fraction < 1.0) {
         return Err(VgmError::Data("epochs, batch size and lr must be positive, the validation fraction in (0, 1)".into()));
+    }
+    if cfg.patience == Some(0) {
+        return Err(VgmError::Data("patience must be at least 1 epoch".into()));
     }
     let n_traj = data.trajectories.len();
     let n_val = ((n_traj as f64 * cfg.val_fraction).round() as usize).max(1);
@@ -287,8 +302,25 @@ pub fn train(data: &TrainData, model_cfg: &VgmConfig, cfg: &VgmTrainConfig, hook
         preload_poses: pre.poses.iter().map(|p| [p.x, p.y, p.yaw_deg()]).collect(),
     };
     let mut best: Option<(f64, Vec<(String, Tensor)>)> = None;
+    let fp = resume.map(|_| crate::ignet::train::fingerprint(data));
+    if let (Some(path), Some(fp)) = (resume, &fp) {
+        if let Some(r) = super::resume::load(path, &out.varmap, &mut opt, cfg, model_cfg, fp)? {
+            eprintln!("resuming the training from {} after epoch {} of {}", path.display(), r.history.len(), cfg.epochs);
+            rng.set_word_pos(r.stream);
+            best = Some((r.history[r.best_epoch - 1].validation, r.best));
+            out.record.best_epoch = r.best_epoch;
+            out.record.history = r.history;
+        }
+    }
+    let first = out.record.history.len();
+    for _ in 0..first * batches {
+        hooks.step();
+    }
     let width = model_cfg.width;
-    for epoch in 0..cfg.epochs {
+    for epoch in first..cfg.epochs {
+        if cfg.patience.is_some_and(|p| epoch >= out.record.best_epoch + p) {
+            break;
+        }
         let mut order = train_ids.clone();
         order.shuffle(&mut rng);
         let (mut sum, mut count) = (0.0, 0usize);
@@ -314,10 +346,19 @@ pub fn train(data: &TrainData, model_cfg: &VgmConfig, cfg: &VgmTrainConfig, hook
             best = Some((validation, snapshot(&out.varmap)?));
             out.record.best_epoch = epoch + 1;
         }
+        if let (Some(path), Some(fp), Some((_, snap))) = (resume, &fp, &best) {
+            if epoch + 1 < cfg.epochs {
+                let state = super::resume::State { varmap: &out.varmap, opt: &opt, stream: rng.get_word_pos(), best_epoch: out.record.best_epoch, best: snap, history: &out.record.history };
+                super::resume::save(path, &state, cfg, model_cfg, fp)?;
+            }
+        }
         hooks.epoch(epoch, &loss, is_best, &out)?;
     }
     if let Some((_, snap)) = &best {
         restore(&out.varmap, snap)?;
+    }
+    if let Some(path) = resume {
+        let _ = std::fs::remove_file(path);
     }
     Ok(out)
 }
@@ -517,6 +558,75 @@ mod tests {
         std::fs::write(&p, b"garbage").unwrap();
         let e = VgmPolicy::load(&p).err().unwrap().to_string();
         assert!(e.contains("vgm.safetensors"), "{e}");
+    }
+
+    fn weights(v: &VarMap) -> Vec<(String, Vec<u32>)> {
+        let d = v.data().lock().unwrap();
+        let mut w: Vec<_> = d.iter().map(|(n, x)| (n.clone(), x.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|f| f.to_bits()).collect())).collect();
+        w.sort();
+        w
+    }
+
+    /// A run stopped after some epochs (a hook failing, as an interrupted process would leave
+    /// it) and started again ends with the same history and the same kept weights, bit for bit,
+    /// as one never stopped; a resume file for other settings is not used.
+    #[test]
+    fn a_stopped_run_resumes_to_the_same_weights() {
+        struct StopAt(usize);
+        impl VgmHooks for StopAt {
+            fn epoch(&mut self, e: usize, _: &EpochLoss, _: bool, _: &TrainedVgm) -> Result<(), VgmError> {
+                if e + 1 == self.0 {
+                    return Err(VgmError::Data("stopped".into()));
+                }
+                Ok(())
+            }
+        }
+        let env = Tiny::new(3);
+        let data = env.data(&[id(2, 2, 0), id(0, 2, 1)], 6, 5);
+        let cfg = VgmTrainConfig { epochs: 6, lr: 3e-3, seed: 1, ..VgmTrainConfig::paper() };
+        let model = VgmConfig::tiny(DIM, 0.9);
+        let straight = train(&data, &model, &cfg, &mut ()).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let rp = crate::ignet::train::resume_path(&dir.path().join("vgm.safetensors"));
+        assert!(train_resumable(&data, &model, &cfg, &mut StopAt(4), Some(&rp)).is_err());
+        assert!(rp.is_file(), "the state after epoch 4 is kept");
+        let resumed = train_resumable(&data, &model, &cfg, &mut (), Some(&rp)).unwrap();
+        assert_eq!(resumed.record.history, straight.record.history);
+        assert_eq!(resumed.record.best_epoch, straight.record.best_epoch);
+        assert_eq!(weights(&resumed.varmap), weights(&straight.varmap));
+        assert!(!rp.exists(), "removed at the end");
+        // Other settings: the file is not resumed from (the run starts at epoch 1).
+        assert!(train_resumable(&data, &model, &cfg, &mut StopAt(2), Some(&rp)).is_err());
+        let other = VgmTrainConfig { seed: 9, ..cfg.clone() };
+        let fresh = train_resumable(&data, &model, &other, &mut (), Some(&rp)).unwrap();
+        assert_eq!(fresh.record.history, train(&data, &model, &other, &mut ()).unwrap().record.history);
+    }
+
+    /// With a patience of P epochs the run stops P epochs after its best one (its history is
+    /// the start of the full run's) and keeps the best epoch's weights; without one every epoch
+    /// runs.
+    #[test]
+    fn patience_stops_after_epochs_without_a_better_validation_loss() {
+        let env = Tiny::new(3);
+        let data = env.data(&[id(2, 2, 0), id(0, 2, 1)], 6, 5);
+        let model = VgmConfig::tiny(DIM, 0.9);
+        // A learning rate high enough that the validation loss turns up within the run.
+        let full_cfg = VgmTrainConfig { epochs: 40, lr: 3e-2, seed: 1, ..VgmTrainConfig::paper() };
+        let full = train(&data, &model, &full_cfg, &mut ()).unwrap();
+        assert_eq!(full.record.history.len(), 40);
+        let p = 3;
+        let cfg = VgmTrainConfig { patience: Some(p), ..full_cfg.clone() };
+        let early = train(&data, &model, &cfg, &mut ()).unwrap();
+        let (h, b) = (&early.record.history, early.record.best_epoch);
+        assert!(h.len() < 40, "the full run's validation loss never rose for {p} epochs: {:?}", full.record.history);
+        assert_eq!(h.len(), b + p, "stopped {p} epochs after the best one");
+        assert_eq!(h[..], full.record.history[..h.len()]);
+        assert!(h[..b - 1].iter().chain(&h[b..]).all(|l| l.validation >= h[b - 1].validation));
+        // The kept weights are the best epoch's: a run of exactly that many epochs ends there.
+        let upto = train(&data, &model, &VgmTrainConfig { epochs: b, ..full_cfg.clone() }, &mut ()).unwrap();
+        assert_eq!(weights(&early.varmap), weights(&upto.varmap));
+        let e = train(&data, &model, &VgmTrainConfig { patience: Some(0), ..full_cfg }, &mut ()).err().unwrap().to_string();
+        assert!(e.contains("patience"), "{e}");
     }
 
     #[test]

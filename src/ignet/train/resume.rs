@@ -38,7 +38,7 @@ struct Meta {
 }
 
 /// sha256 over the data a run trains on (embeddings, trajectories, posed images).
-pub(super) fn fingerprint(data: &TrainData) -> String {
+pub(crate) fn fingerprint(data: &TrainData) -> String {
     use sha2::{Digest, Sha256};
     let mut h = Sha256::new();
     h.update(data.dim.to_le_bytes());
@@ -56,20 +56,8 @@ fn err(path: &Path, message: impl ToString) -> IgNetError {
 
 /// Write the run's state after `history.len()` epochs.
 pub(super) fn save(path: &Path, varmap: &VarMap, opt: &Adam, sampler: &Sampler, cfg: &TrainConfig, model: &IgNetConfig, data_fp: &str, history: &[LossRow]) -> Result<(), IgNetError> {
-    let data = varmap.data().lock().expect("varmap lock");
-    let (adam_step, moments) = opt.state();
-    let by_id: HashMap<_, _> = moments.into_iter().map(|(id, m, v)| (id, (m, v))).collect();
     let mut tensors = crate::util::F32Tensors::new();
-    let mut names: Vec<&String> = data.keys().collect();
-    names.sort();
-    for n in names {
-        let t = data[n].as_tensor();
-        tensors.push(format!("w.{n}"), t.dims().to_vec(), &t.flatten_all()?.to_vec1::<f32>()?);
-        if let Some((m, v)) = by_id.get(&t.id()) {
-            tensors.push(format!("m.{n}"), vec![m.len()], m);
-            tensors.push(format!("v.{n}"), vec![v.len()], v);
-        }
-    }
+    let adam_step = push_weights_and_moments(&mut tensors, varmap, opt)?;
     let meta = Meta {
         train: cfg.clone(),
         model: model.clone(),
@@ -82,6 +70,61 @@ pub(super) fn save(path: &Path, varmap: &VarMap, opt: &Adam, sampler: &Sampler, 
     let meta = HashMap::from([(META.to_string(), serde_json::to_string(&meta).expect("json"))]);
     let bytes = tensors.to_bytes(meta).map_err(|e| err(path, e))?;
     crate::util::write_atomic(path, &bytes).map_err(|e| err(path, e))
+}
+
+/// Every parameter of `varmap` as `w.NAME` and its Adam moments as `m.NAME` / `v.NAME` (the
+/// part of a resume file every optimizer-trained model shares); returns Adam's step count.
+pub(crate) fn push_weights_and_moments(tensors: &mut crate::util::F32Tensors, varmap: &VarMap, opt: &Adam) -> candle_core::Result<i32> {
+    let data = varmap.data().lock().expect("varmap lock");
+    let (adam_step, moments) = opt.state();
+    let by_id: HashMap<_, _> = moments.into_iter().map(|(id, m, v)| (id, (m, v))).collect();
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    for n in names {
+        let t = data[n].as_tensor();
+        tensors.push(format!("w.{n}"), t.dims().to_vec(), &t.flatten_all()?.to_vec1::<f32>()?);
+        if let Some((m, v)) = by_id.get(&t.id()) {
+            tensors.push(format!("m.{n}"), vec![m.len()], m);
+            tensors.push(format!("v.{n}"), vec![v.len()], v);
+        }
+    }
+    Ok(adam_step)
+}
+
+/// An f32 tensor of a resume file as values (an error naming it when absent or not f32).
+pub(crate) fn read_f32(st: &safetensors::SafeTensors, name: &str) -> Result<Vec<f32>, String> {
+    let t = st.tensor(name).map_err(|e| format!("{name}: {e}"))?;
+    if t.dtype() != safetensors::Dtype::F32 {
+        return Err(format!("{name}: expected f32"));
+    }
+    Ok(t.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+}
+
+/// Set every parameter of `varmap` from `PREFIX.NAME` (checking its size).
+fn read_weights(st: &safetensors::SafeTensors, prefix: &str, varmap: &VarMap) -> Result<(), String> {
+    let data = varmap.data().lock().expect("varmap lock");
+    for (n, var) in data.iter() {
+        let w = read_f32(st, &format!("{prefix}.{n}"))?;
+        if w.len() != var.elem_count() {
+            return Err(format!("{prefix}.{n}: {} values for a parameter of {}", w.len(), var.elem_count()));
+        }
+        let t = Tensor::from_vec(w, var.shape(), &Device::Cpu).and_then(|t| t.to_dtype(DType::F32)).map_err(|e| e.to_string())?;
+        var.set(&t).map_err(|e| e.to_string())?;
+    }
+    Ok(())
+}
+
+/// What [`push_weights_and_moments`] wrote, back into `varmap` and `opt`.
+pub(crate) fn read_weights_and_moments(st: &safetensors::SafeTensors, varmap: &VarMap, opt: &mut Adam, adam_step: i32) -> Result<(), String> {
+    read_weights(st, "w", varmap)?;
+    let data = varmap.data().lock().expect("varmap lock");
+    let mut moments = HashMap::new();
+    for (n, var) in data.iter() {
+        if var.dtype() == DType::F32 {
+            moments.insert(var.as_tensor().id(), (read_f32(st, &format!("m.{n}"))?, read_f32(st, &format!("v.{n}"))?));
+        }
+    }
+    opt.restore(adam_step, |id| moments.remove(&id))
 }
 
 /// Restore a run's state from `path` when it was written for these settings, model and data:
@@ -104,26 +147,7 @@ pub(super) fn load(path: &Path, varmap: &VarMap, opt: &mut Adam, sampler: &mut S
         return Ok(None);
     }
     let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| err(path, e))?;
-    let read = |name: &str| -> Result<Vec<f32>, IgNetError> {
-        let t = st.tensor(name).map_err(|e| err(path, format!("{name}: {e}")))?;
-        if t.dtype() != safetensors::Dtype::F32 {
-            return Err(err(path, format!("{name}: expected f32")));
-        }
-        Ok(t.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
-    };
-    let data = varmap.data().lock().expect("varmap lock");
-    let mut moments = HashMap::new();
-    for (n, var) in data.iter() {
-        let w = read(&format!("w.{n}"))?;
-        if w.len() != var.elem_count() {
-            return Err(err(path, format!("w.{n}: {} values for a parameter of {}", w.len(), var.elem_count())));
-        }
-        var.set(&Tensor::from_vec(w, var.shape(), &Device::Cpu)?.to_dtype(DType::F32)?)?;
-        if var.dtype() == DType::F32 {
-            moments.insert(var.as_tensor().id(), (read(&format!("m.{n}"))?, read(&format!("v.{n}"))?));
-        }
-    }
-    opt.restore(meta.adam_step, |id| moments.remove(&id)).map_err(|e| err(path, e))?;
+    read_weights_and_moments(&st, varmap, opt, meta.adam_step).map_err(|e| err(path, e))?;
     sampler.set_stream_pos(meta.stream.parse::<u128>().map_err(|e| err(path, format!("stream position: {e}")))?);
     Ok(Some(meta.history.iter().map(|r| LossRow::from_values(r.map(f64::from_bits))).collect()))
 }
