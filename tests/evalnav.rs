@@ -264,6 +264,19 @@ fn paper_tables_name_their_checkpoints_and_rosano3_runs_from_its_own_targets() {
     // Seeded: the same command draws the same targets and episodes.
     let (out2, _) = run("r3b");
     assert_eq!(std::fs::read(out1.join("episodes.json")).unwrap(), std::fs::read(out2.join("episodes.json")).unwrap());
+    // Without --targets / --trials the table takes those of the paper's environment nearest in
+    // size (Rosano et al. Table 2) and sets that environment's printed rows beside ours.
+    let states = vloc::dataset::export::ExportDir::open(&env().export_dir).unwrap().states.len();
+    let paper = vloc::eval::tables::rosano_env_nearest(states);
+    let out3 = d.path().join("r3c");
+    let o = vloc_cmd(&["eval", "nav", "--env", &g, "--table", "rosano3", "--agents", "oracle", "--max-steps", "60", "--out", out3.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let md = std::fs::read_to_string(out3.join("results.md")).unwrap();
+    assert!(md.contains(&format!("from {} training targets drawn uniformly", paper.targets)), "{md}");
+    assert!(md.contains(&format!("Paper: {} ({} states, {} training targets x {} trials; the paper's environment nearest in size to this one's {states} states)", paper.name, paper.states, paper.targets, paper.trials)), "{md}");
+    let set: serde_json::Value = serde_json::from_slice(&std::fs::read(out3.join("episodes.json")).unwrap()).unwrap();
+    let n = set["episodes"].as_array().unwrap().len();
+    assert!(n % paper.trials == 0 && n <= 5 * paper.targets * paper.trials && n >= paper.targets * paper.trials, "{n} episodes");
     let o = vloc_cmd(&["eval", "nav", "--env", &g, "--protocol", "ignet", "--targets", "2", "--agents", "oracle", "--out", d.path().join("x").to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("--targets: the test at distances from training targets is Rosano"));

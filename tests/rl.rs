@@ -58,7 +58,10 @@ fn train_and_evaluate_the_rl_agents_on_a_region() {
     assert!(d0[4].ends_with("(100)"), "the oracle reaches every goal: {d0:?}");
     let d1 = row(1).expect("distance 1 row");
     assert_eq!(d1[2], "-", "A2C has no model for other targets: {d1:?}");
-    assert_eq!(d1[6], "1987.6 (32)", "the paper's RBE A3C figure beside: {d1:?}");
+    // 80 states: beside ours the rows of the paper's environment nearest in size, RSE (148).
+    assert!(md.contains("Paper: RSE (148 states, 3 training targets x 3 trials"), "{md}");
+    assert_eq!(d1[6], "1725.2 (44)", "the paper's RSE A3C figure beside: {d1:?}");
+    assert_eq!((d1[8].as_str(), d1[9].as_str()), ("-", "653.0 (11)"), "the paper ran no LB on RSE; its RW figure beside: {d1:?}");
     let (code, _, err) = vloc_text(&["eval", "nav", "--env", &env, "--protocol", "rosano", "--agents", "a3c", "--out", &s(&d.path().join("x"))]);
     assert_eq!(code, 2, "{err}");
 }

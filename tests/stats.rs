@@ -143,6 +143,8 @@ fn hand_run(dir: &Path, provenance: bool) -> NavRun {
         wall_s: 0.0,
         jobs: 1,
         resumed: None,
+        paper_env: None,
+        env_states: 0,
     }
 }
 

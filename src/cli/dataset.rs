@@ -177,16 +177,17 @@ pub fn run(c: DatasetCmd) -> anyhow::Result<()> {
             }
             let e = crate::dataset::export::ExportDir::open(&data)?;
             let r = crate::dataset::region::select(&e, xy[0], xy[1], states)?;
-            crate::dataset::region::write(&e, &r, (xy[0], xy[1]), &out)?;
+            let loc = crate::dataset::region::write(&e, &r, (xy[0], xy[1]), &out)?;
             println!(
-                "wrote {}: {} states in {} cells around ({}, {}) (grown from state {} of {})",
+                "wrote {}: {} states in {} cells around ({}, {}) (grown from state {} of {}); map: the region's cells; localization database: the {loc} of {} images whose poses fall in them",
                 out.display(),
                 r.states.len(),
                 r.cells,
                 xy[0],
                 xy[1],
                 r.seed_state,
-                data.display()
+                data.display(),
+                e.meta.counts.loc_images
             );
             Ok(())
         }

@@ -105,7 +105,7 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
             episodes_file: None,
             targets_from: None,
             targets: None,
-            trials: 10,
+            trials: None,
             max_steps: None,
             success_radius: None,
             success_steps: None,

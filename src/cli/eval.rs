@@ -45,12 +45,15 @@ pub struct NavArgs {
     pub targets_from: Option<PathBuf>,
     /// Rosano et al.'s multi-target test without a checkpoint: N training targets drawn
     /// uniformly among the states (seeded by --seed), goals at 0, 1, 2, 4 and 8 steps from them
-    /// (rosano protocol; Rosano et al. Table 2: 10 on RBE's 979 states).
+    /// (rosano protocol; under --table rosano3 those of the paper's environment nearest in
+    /// size, Rosano et al. Table 2: 3 on 148-180 states, 5 on 408-468, 7 on 676, 10 on 979).
     #[arg(long)]
     pub targets: Option<usize>,
-    /// With --targets-from: start states per test target (Rosano et al. Table 2: 10 on RBE).
-    #[arg(long, default_value_t = 10)]
-    pub trials: usize,
+    /// With --targets-from or --targets: start states per test target (default 10; under
+    /// --table rosano3 those of the paper's environment nearest in size, Rosano et al. Table 2:
+    /// 3 on its 148- and 180-state rooms, 10 on RBE's 979 states).
+    #[arg(long)]
+    pub trials: Option<usize>,
     /// Step limit (default: ignet 200, rosano 5000).
     #[arg(long)]
     pub max_steps: Option<u32>,
@@ -144,11 +147,6 @@ pub fn run_nav_quiet(a: &NavArgs, progress: bool) -> anyhow::Result<(crate::eval
         pairs = t.comparisons().iter().filter(|(x, y)| agents.iter().any(|g| g == x) && agents.iter().any(|g| g == y)).map(|(x, y)| (x.to_string(), y.to_string())).collect();
     }
     crate::eval::compare::check_pairs(&pairs, &agents)?;
-    let training_targets = match (a.targets, table) {
-        (Some(n), _) => Some(n),
-        (None, Some(crate::eval::tables::PaperTable::Rosano3)) if a.targets_from.is_none() && a.episodes_file.is_none() => Some(crate::eval::tables::ROSANO_TARGETS),
-        _ => None,
-    };
     let mut settings = NavSettings::new(protocol);
     if let Some(n) = a.episodes {
         settings.episodes = n;
@@ -202,7 +200,7 @@ pub fn run_nav_quiet(a: &NavArgs, progress: bool) -> anyhow::Result<(crate::eval
         progress,
         targets_from: a.targets_from.clone(),
         trials: a.trials,
-        training_targets,
+        training_targets: a.targets,
         table,
         command: Some(command_line()),
         jobs: a.jobs.unwrap_or_else(crate::eval::nav::default_jobs),

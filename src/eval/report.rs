@@ -208,27 +208,18 @@ fn tables(run: &NavRun, sums: &[AgentSummary], links: Option<&HashMap<String, St
     s
 }
 
-/// Rosano et al.'s Table 3 on RBE (979 states, 10 training targets), the environment nearest in
-/// size to a ~1,000-state region: (distance, A3C, A2C, LB, RW, OR), average steps (SR %).
-const PAPER_RBE: [(u32, &str, &str, &str, &str, &str); 5] = [
-    (0, "23 (100)", "36.7 (100)", "39.8 (98)", "5672.7 (7)", "19 (100)"),
-    (1, "1987.6 (32)", "-", "40.2 (95)", "6246.7 (3)", "17.9 (100)"),
-    (2, "2317.9 (15)", "-", "38.6 (97)", "6434 (3)", "21.1 (100)"),
-    (4, "3454.2 (19)", "-", "38.7 (96)", "7549.9 (5)", "17.3 (100)"),
-    (8, "2650.5 (32)", "-", "55 (95)", "4586.1 (7)", "18.6 (100)"),
-];
-
 /// The table by target distance of a run sampled with `--targets-from` (empty otherwise): per
 /// distance and agent, the capped mean steps / the mean steps over the episodes that reached the
 /// goal (SR within the threshold, %), `-` where every episode of the agent failed with an error
-/// (A2C has no model for a target it was not trained on: the paper's "-"); the paper's RBE row
-/// beside.
+/// (A2C has no model for a target it was not trained on: the paper's "-"); beside it the paper's
+/// rows of its environment nearest in size to this one.
 fn distance_markdown(run: &NavRun) -> String {
     let dist: HashMap<&str, u32> = run.set.episodes.iter().filter_map(|e| e.info.target_distance.map(|d| (e.episode_id.as_str(), d))).collect();
     if dist.is_empty() {
         return String::new();
     }
     let st = &run.settings;
+    let paper = run.paper_env.as_deref().and_then(|n| crate::eval::tables::ROSANO_ENVS.iter().find(|e| e.name == n));
     let mut ds: Vec<u32> = dist.values().copied().collect();
     ds.sort_unstable();
     ds.dedup();
@@ -238,9 +229,11 @@ fn distance_markdown(run: &NavRun) -> String {
         "
 ### By target distance (Rosano et al. Table 3)
 
-Goals at each distance in steps from the learned agents' training targets. Cell: capped mean steps (a failure counts {}) / mean steps over the episodes that reached the goal (SR %, the goal within {} steps); episodes per distance in the header. Paper: RBE, average steps (SR %).
+Goals at each distance in steps from the learned agents' training targets. Cell: capped mean steps (a failure counts {}) / mean steps over the episodes that reached the goal (SR %, the goal within {} steps); episodes per distance in the header. Paper: {}, average steps (SR %) as printed (\"-\": no figure printed; LB was run on RBE only).
 ",
-        st.max_steps, st.success_steps
+        st.max_steps,
+        st.success_steps,
+        paper.map_or("none".to_string(), |e| format!("{} ({} states, {} training targets x {} trials; the paper's environment nearest in size to this one's {} states)", e.name, e.states, e.targets, e.trials, run.env_states))
     );
     let per_d = |d: u32| run.set.episodes.iter().filter(|e| e.info.target_distance == Some(d)).count();
     let mut head = String::from("| distance (episodes) |");
@@ -265,7 +258,7 @@ Goals at each distance in steps from the learned agents' training targets. Cell:
             let c = super::metrics::rosano_cell(&steps, st.max_steps, st.success_steps);
             let _ = write!(s, " {:.1} / {} ({:.0}) |", c.capped_mean_steps, opt(c.mean_steps_reached, 1), 100.0 * c.sr);
         }
-        match PAPER_RBE.iter().find(|p| p.0 == d) {
+        match paper.and_then(|e| e.rows.iter().find(|p| p.0 == d)) {
             Some(p) => {
                 let _ = writeln!(s, " {} | {} | {} | {} | {} |", p.1, p.2, p.3, p.4, p.5);
             }

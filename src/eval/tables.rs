@@ -71,10 +71,108 @@ const TABLE4: [PaperRow; 4] = [
     IGNET_NOAUX,
 ];
 
-/// Rosano et al. Table 2: 10 training targets and 10 test trials per target on RBE (979
-/// states), the largest environment, the one with an LB row.
-pub const ROSANO_TARGETS: usize = 10;
-pub const ROSANO_TRIALS: usize = 10;
+/// One of Rosano et al.'s six environments: its size (Table 1), training targets and test
+/// trials per target (Table 2: "a number of targets proportional to the environment size") and
+/// its Table 3 rows per target distance: (distance, A3C, A2C, LB, RW, OR), average steps (SR %)
+/// as printed ("-" where the paper has no figure: A2C has no model for a target it was not
+/// trained on; LB was run on RBE only).
+#[derive(Debug)]
+pub struct RosanoEnv {
+    pub name: &'static str,
+    pub states: usize,
+    pub targets: usize,
+    pub trials: usize,
+    pub rows: [(u32, &'static str, &'static str, &'static str, &'static str, &'static str); 5],
+}
+
+/// Rosano et al. Tables 1-3 (bedroom_04's A2C cell at distance 0 is printed without its SR).
+pub const ROSANO_ENVS: [RosanoEnv; 6] = [
+    RosanoEnv {
+        name: "RSE",
+        states: 148,
+        targets: 3,
+        trials: 3,
+        rows: [
+            (0, "7.1 (100)", "7.3 (100)", "-", "263.3 (11)", "6.0 (100)"),
+            (1, "1725.2 (44)", "-", "-", "653.0 (11)", "8.3 (100)"),
+            (2, "1805.7 (33)", "-", "-", "813.8 (0)", "7.8 (100)"),
+            (4, "2864.4 (33)", "-", "-", "598.2 (0)", "7.6 (100)"),
+            (8, "4331.7 (0)", "-", "-", "961.3 (11)", "7.8 (100)"),
+        ],
+    },
+    RosanoEnv {
+        name: "bathroom_02",
+        states: 180,
+        targets: 3,
+        trials: 3,
+        rows: [
+            (0, "8.4 (100)", "10 (100)", "-", "661.1 (11)", "7.8 (100)"),
+            (1, "85.4 (66)", "-", "-", "1348.4 (33)", "8 (100)"),
+            (2, "1921 (44)", "-", "-", "353.8 (33)", "5.8 (100)"),
+            (4, "2273.4 (11)", "-", "-", "409.1 (22)", "5.6 (100)"),
+            (8, "3561.6 (22)", "-", "-", "478.3 (33)", "7.4 (100)"),
+        ],
+    },
+    RosanoEnv {
+        name: "bedroom_04",
+        states: 408,
+        targets: 5,
+        trials: 5,
+        rows: [
+            (0, "12.9 (100)", "13.1", "-", "2221.7 (8)", "11.8 (100)"),
+            (1, "1961.5 (52)", "-", "-", "2052.1 (4)", "12.8 (100)"),
+            (2, "1068.4 (60)", "-", "-", "2149.6 (12)", "12.4 (100)"),
+            (4, "4210.1 (8)", "-", "-", "2229.4 (8)", "14.2 (100)"),
+            (8, "2961.1 (4)", "-", "-", "1723.2 (12)", "13.4 (100)"),
+        ],
+    },
+    RosanoEnv {
+        name: "living_room_08",
+        states: 468,
+        targets: 5,
+        trials: 5,
+        rows: [
+            (0, "15.8 (100)", "19.2 (100)", "-", "2836 (8)", "14.2 (100)"),
+            (1, "504.9 (64)", "-", "-", "3780.6 (4)", "15.8 (100)"),
+            (2, "3950 (0)", "-", "-", "2766.3 (4)", "15.4 (100)"),
+            (4, "3117.4 (28)", "-", "-", "3117.4 (4)", "15.4 (100)"),
+            (8, "2563.2 (20)", "-", "-", "4322.9 (16)", "15.6 (100)"),
+        ],
+    },
+    RosanoEnv {
+        name: "kitchen_02",
+        states: 676,
+        targets: 7,
+        trials: 7,
+        rows: [
+            (0, "19.9 (100)", "21.5 (100)", "-", "5912.9 (4)", "18 (100)"),
+            (1, "1449.1 (61)", "-", "-", "6056 (8)", "19.3 (100)"),
+            (2, "1704.1 (38)", "-", "-", "3947.4 (6)", "16.8 (100)"),
+            (4, "2213 (22)", "-", "-", "4560.2 (8)", "18.1 (100)"),
+            (8, "3272.4 (6)", "-", "-", "5031.9 (8)", "18.2 (100)"),
+        ],
+    },
+    RosanoEnv {
+        name: "RBE",
+        states: 979,
+        targets: 10,
+        trials: 10,
+        rows: [
+            (0, "23 (100)", "36.7 (100)", "39.8 (98)", "5672.7 (7)", "19 (100)"),
+            (1, "1987.6 (32)", "-", "40.2 (95)", "6246.7 (3)", "17.9 (100)"),
+            (2, "2317.9 (15)", "-", "38.6 (97)", "6434 (3)", "21.1 (100)"),
+            (4, "3454.2 (19)", "-", "38.7 (96)", "7549.9 (5)", "17.3 (100)"),
+            (8, "2650.5 (32)", "-", "55 (95)", "4586.1 (7)", "18.6 (100)"),
+        ],
+    },
+];
+
+/// The paper's environment nearest in size (by ratio of state counts) to one of `states`: the
+/// one whose targets, trials and printed rows a room-scale region is compared with.
+pub fn rosano_env_nearest(states: usize) -> &'static RosanoEnv {
+    let gap = |e: &RosanoEnv| (states.max(1) as f64 / e.states as f64).ln().abs();
+    ROSANO_ENVS.iter().min_by(|a, b| gap(a).total_cmp(&gap(b))).expect("six environments")
+}
 
 impl PaperTable {
     pub fn as_str(self) -> &'static str {
@@ -138,8 +236,8 @@ impl PaperTable {
         }
     }
 
-    /// The IG-Net paper's printed rows of this table (none for Rosano's: its RBE row is
-    /// printed per distance by the Rosano layout itself).
+    /// The IG-Net paper's printed rows of this table (none for Rosano's: the rows of the
+    /// environment nearest in size are printed per distance by the Rosano layout itself).
     pub fn paper_rows(self) -> &'static [PaperRow] {
         match self {
             PaperTable::Ignet2 => &TABLE2,
@@ -193,6 +291,25 @@ mod tests {
         }
         let e = "table2".parse::<PaperTable>().unwrap_err().to_string();
         assert!(e.contains("ignet2, ignet3, ignet4 or rosano3"), "{e}");
+    }
+
+    /// A region is compared with the paper's environment nearest in size, whose training
+    /// targets and trials grow with it as in the paper's Table 2.
+    #[test]
+    fn regions_meet_the_paper_environment_nearest_in_size() {
+        let name = |n| rosano_env_nearest(n).name;
+        assert_eq!(name(980), "RBE");
+        assert_eq!(name(5000), "RBE");
+        assert_eq!(name(200), "bathroom_02");
+        assert_eq!(name(100), "RSE");
+        assert_eq!(name(468), "living_room_08");
+        assert_eq!(name(420), "bedroom_04");
+        assert_eq!(name(700), "kitchen_02");
+        assert!(ROSANO_ENVS.windows(2).all(|w| w[0].states < w[1].states && w[0].targets <= w[1].targets));
+        let rbe = rosano_env_nearest(979);
+        assert_eq!((rbe.targets, rbe.trials, rbe.rows[4].3), (10, 10, "55 (95)"));
+        assert!(ROSANO_ENVS.iter().all(|e| e.rows.iter().map(|r| r.0).eq(crate::eval::nav::TARGET_DISTANCES)));
+        assert!(ROSANO_ENVS[..5].iter().all(|e| e.rows.iter().all(|r| r.3 == "-")), "LB was run on RBE only");
     }
 
     #[test]

@@ -52,10 +52,13 @@ pub struct NavConfig {
     /// Rosano et al.'s multi-target test: sample the goals at 0/1/2/4/8 steps from the
     /// training targets of this A2C or A2C-multi checkpoint (Rosano protocol only).
     pub targets_from: Option<PathBuf>,
-    /// Start states per test target with `targets_from` (Rosano et al. Table 2: 10 on RBE).
-    pub trials: usize,
+    /// Start states per test target at distances from training targets (None: those of the
+    /// paper's environment nearest in size under `--table rosano3`, else 10).
+    pub trials: Option<usize>,
     /// Rosano et al.'s multi-target test without a checkpoint: this many training targets drawn
-    /// uniformly (seeded) among the states, then goals at 0/1/2/4/8 steps from them.
+    /// uniformly (seeded) among the states, then goals at 0/1/2/4/8 steps from them. Under
+    /// `--table rosano3` without targets or episodes given: the training targets of the paper's
+    /// environment nearest in size (proportional to the size, as Rosano et al. Table 2).
     pub training_targets: Option<usize>,
     /// The paper table this run is (its printed rows go beside ours in the report).
     pub table: Option<crate::eval::tables::PaperTable>,
@@ -84,7 +87,7 @@ impl NavConfig {
             model: crate::features::DEFAULT_MODEL.into(),
             progress: false,
             targets_from: None,
-            trials: 10,
+            trials: None,
             training_targets: None,
             table: None,
             command: None,
@@ -146,6 +149,11 @@ pub struct NavRun {
     pub jobs: usize,
     /// Set when the run continued an interrupted one: how many results it read back.
     pub resumed: Option<Resumed>,
+    /// Rosano protocol: the paper's environment nearest in size to this one (its printed rows
+    /// go beside ours).
+    pub paper_env: Option<String>,
+    /// Grid states of the environment.
+    pub env_states: usize,
 }
 
 /// A run that continued an interrupted one: `results` of its `of` results were read back from
@@ -266,17 +274,30 @@ pub fn run(env: &PreparedEnv, cfg: &NavConfig) -> Result<NavRun, EvalError> {
     let git_head = crate::util::git_head();
     // Read once: the sampler's held-out rule and the report's overlap counts both use it.
     let coverage = TrainingCoverage::of(&export)?;
+    // Rosano et al.'s environment nearest in size: the targets and trials a table run takes
+    // from it, the printed rows the report sets beside ours.
+    let paper_env = (settings.protocol == Protocol::Rosano).then(|| crate::eval::tables::rosano_env_nearest(export.states.len()));
+    let rosano_table = cfg.table == Some(crate::eval::tables::PaperTable::Rosano3);
+    let training_targets = match (cfg.training_targets, paper_env) {
+        (None, Some(e)) if rosano_table && cfg.targets_from.is_none() && loaded.is_none() => Some(e.targets),
+        (n, _) => n,
+    };
+    let trials = match (cfg.trials, paper_env) {
+        (Some(t), _) => t,
+        (None, Some(e)) if rosano_table => e.trials,
+        (None, _) => 10,
+    };
     let (set, source, excluded) = match loaded {
         Some((set, f)) => (set, f, None),
         None => match &cfg.targets_from {
-            None if cfg.training_targets.is_some() => {
-                let n = cfg.training_targets.expect("matched");
+            None if training_targets.is_some() => {
+                let n = training_targets.expect("matched");
                 if settings.protocol != Protocol::Rosano {
                     return Err(EvalError::BadSettings("--targets: the test at distances from training targets is Rosano et al.'s (--protocol rosano)".into()));
                 }
                 let g = cx.true_graph()?;
                 let ids = sample_training_targets(&export, n, settings.seed)?;
-                let set = sample_target_distances(&export, &g, &ids, cfg.trials, &settings, &env.scene_id)?;
+                let set = sample_target_distances(&export, &g, &ids, trials, &settings, &env.scene_id)?;
                 (set, format!("sampled at distances {TARGET_DISTANCES:?} from {n} training targets drawn uniformly among the states (seed {}): {ids:?}", settings.seed), None)
             }
             Some(ck) => {
@@ -300,7 +321,7 @@ pub fn run(env: &PreparedEnv, cfg: &NavConfig) -> Result<NavRun, EvalError> {
                 }
                 let ids: Vec<u32> = targets.iter().map(|t| t.0).collect();
                 let g = cx.true_graph()?;
-                let set = sample_target_distances(&export, &g, &ids, cfg.trials, &settings, &env.scene_id)?;
+                let set = sample_target_distances(&export, &g, &ids, trials, &settings, &env.scene_id)?;
                 (set, format!("sampled at distances {TARGET_DISTANCES:?} from the training targets of {} (seed {})", ck.display(), settings.seed), None)
             }
             None => {
@@ -490,5 +511,7 @@ pub fn run(env: &PreparedEnv, cfg: &NavConfig) -> Result<NavRun, EvalError> {
         wall_s: started.elapsed().as_secs_f64(),
         jobs: cfg.jobs.max(1),
         resumed,
+        paper_env: paper_env.map(|e| e.name.to_string()),
+        env_states: export.states.len(),
     })
 }
