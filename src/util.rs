@@ -181,6 +181,26 @@ pub fn median(values: &[f64]) -> f64 {
     quantile(values, 0.5)
 }
 
+/// Distinct contents in first-seen order: `(unique, slot)` where `unique[u]` is the index of the
+/// first item with the u-th distinct key and `slot[i]` the distinct key item i has (so work done
+/// once per distinct content, e.g. embedding an image file stored several times, is spread back
+/// by `slot`).
+pub fn distinct_first_seen<K: std::hash::Hash + Eq>(keys: impl IntoIterator<Item = K>) -> (Vec<usize>, Vec<usize>) {
+    let mut first: std::collections::HashMap<K, usize> = std::collections::HashMap::new();
+    let mut unique = Vec::new();
+    let slot = keys
+        .into_iter()
+        .enumerate()
+        .map(|(i, k)| {
+            *first.entry(k).or_insert_with(|| {
+                unique.push(i);
+                unique.len() - 1
+            })
+        })
+        .collect();
+    (unique, slot)
+}
+
 pub fn sha256_file(path: &Path) -> io::Result<String> {
     let mut f = std::fs::File::open(path)?;
     let mut h = Sha256::new();
@@ -347,6 +367,15 @@ impl Drop for LogLines {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn distinct_contents_keep_first_seen_order() {
+        let (unique, slot) = distinct_first_seen(["b", "a", "b", "c", "a"]);
+        assert_eq!(unique, vec![0, 1, 3]);
+        assert_eq!(slot, vec![0, 1, 0, 2, 1]);
+        let (u, s) = distinct_first_seen(Vec::<u8>::new());
+        assert!(u.is_empty() && s.is_empty());
+    }
 
     /// A shared buffer standing in for stderr.
     #[derive(Clone, Default)]

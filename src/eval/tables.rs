@@ -203,7 +203,8 @@ impl PaperTable {
     /// The table's agents (checkpoints at their default paths, models/KIND-<scene>.safetensors).
     /// Table 2 has every seed row besides the paper's: the printed LB, ours, both given only
     /// IG-Net's data, the oracle and the random walker. Rosano's Table 3 has the LB, OR and RW
-    /// rows; A2C and A3C (`a2c`, `a2c-multi`) are added with `--agents` when trained.
+    /// rows and ours beside the printed LB; A2C and A3C (`a2c`, `a2c-multi`) are added with
+    /// `--agents` when trained.
     pub fn agents(self) -> &'static [&'static str] {
         match self {
             PaperTable::Ignet2 => &[
@@ -222,7 +223,7 @@ impl PaperTable {
             ],
             PaperTable::Ignet3 => &["ignet", "ignet-noise0.1", "ignet-noise0.2", "ignet-noise0.4"],
             PaperTable::Ignet4 => &["ignet", "ignet-nopos", "ignet-nopathdist", "ignet-noaux"],
-            PaperTable::Rosano3 => &["lb", "oracle", "random"],
+            PaperTable::Rosano3 => &["lb", "lb-markov", "oracle", "random"],
         }
     }
 
@@ -232,7 +233,7 @@ impl PaperTable {
             PaperTable::Ignet2 => &[("ignet", "ignet-noaux"), ("lb-markov", "lb"), ("ignet", "lb-offline"), ("ignet", "vgm"), ("lb-markov", "lb-markov-offline")],
             PaperTable::Ignet3 => &[("ignet", "ignet-noise0.1"), ("ignet", "ignet-noise0.2"), ("ignet", "ignet-noise0.4")],
             PaperTable::Ignet4 => &[("ignet", "ignet-nopos"), ("ignet", "ignet-nopathdist"), ("ignet", "ignet-noaux")],
-            PaperTable::Rosano3 => &[("lb", "random")],
+            PaperTable::Rosano3 => &[("lb", "random"), ("lb-markov", "lb")],
         }
     }
 

@@ -133,19 +133,8 @@ pub fn embeddings(dataset: &Path, images: &[String], enc: &dyn FeatureExtractor,
         return Ok(Embeddings { key, data, path, from_cache: true });
     }
     // Distinct contents in first-seen order; `slot[i]` = the distinct image row i shows.
-    let mut first: HashMap<&str, usize> = HashMap::new();
-    let mut unique: Vec<&str> = Vec::new();
-    let slot: Vec<usize> = key
-        .images
-        .iter()
-        .enumerate()
-        .map(|(i, (_, sha))| {
-            *first.entry(sha.as_str()).or_insert_with(|| {
-                unique.push(images[i].as_str());
-                unique.len() - 1
-            })
-        })
-        .collect();
+    let (first, slot) = crate::util::distinct_first_seen(key.images.iter().map(|(_, sha)| sha.as_str()));
+    let unique: Vec<&str> = first.iter().map(|&i| images[i].as_str()).collect();
     let pb = if progress { crate::util::progress(unique.len() as u64, "embedding") } else { indicatif::ProgressBar::hidden() };
     let log_lines = progress && pb.is_hidden();
     let mut distinct = Vec::with_capacity(unique.len() * key.dim);

@@ -124,18 +124,7 @@ pub fn build_from_set(set: &PosedImageSet, extractor: &dyn FeatureExtractor, opt
         })
         .collect::<Result<_, _>>()?;
     // Distinct contents in first-seen order; `slot[i]` = the distinct image entry i shows.
-    let mut first: std::collections::HashMap<&str, usize> = std::collections::HashMap::new();
-    let mut unique: Vec<usize> = Vec::new();
-    let slot: Vec<usize> = hashes
-        .iter()
-        .enumerate()
-        .map(|(i, h)| {
-            *first.entry(h.as_str()).or_insert_with(|| {
-                unique.push(i);
-                unique.len() - 1
-            })
-        })
-        .collect();
+    let (unique, slot) = crate::util::distinct_first_seen(hashes.iter());
     let m = unique.len();
     let pb = crate::util::progress(m as u64, "embedding");
     if !opts.progress {
