@@ -80,18 +80,9 @@ pub(super) fn save(path: &Path, s: &State, cfg: &VgmTrainConfig, model: &VgmConf
 /// None when there is nothing (valid) to resume: no file, or one for other settings (the run
 /// then starts at epoch 1 and replaces it).
 pub(super) fn load(path: &Path, varmap: &VarMap, opt: &mut Adam, cfg: &VgmTrainConfig, model: &VgmConfig, data_fp: &str) -> Result<Option<Restored>, VgmError> {
-    let bytes = match std::fs::read(path) {
-        Ok(b) => b,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-        Err(e) => return Err(err(path, e)),
+    let Some((bytes, meta)) = crate::ignet::train::read_meta::<Meta>(path, META).map_err(|e| err(path, e))? else {
+        return Ok(None);
     };
-    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| err(path, e))?;
-    let meta: Meta = header
-        .metadata()
-        .as_ref()
-        .and_then(|m| m.get(META))
-        .ok_or_else(|| err(path, format!("not a VGM training resume file (no {META} metadata)")))
-        .and_then(|s| serde_json::from_str(s).map_err(|e| err(path, e)))?;
     let done = meta.history.len();
     if meta.train != *cfg || meta.model != *model || meta.data != data_fp || meta.epochs_done != done || done >= cfg.epochs || meta.best_epoch == 0 || meta.best_epoch > done {
         return Ok(None);

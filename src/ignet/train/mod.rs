@@ -24,7 +24,7 @@ pub(crate) use fused::FusedStep;
 pub use checkpoint::save_checkpoint;
 pub use policy::{IgNetPolicy, PolicyOutput};
 pub use resume::resume_path;
-pub(crate) use resume::{fingerprint, push_weights_and_moments, read_f32, read_weights_and_moments};
+pub(crate) use resume::{fingerprint, push_weights_and_moments, read_f32, read_meta, read_weights_and_moments};
 pub(crate) use sampler::Sampler;
 pub use synthetic::synthetic_data;
 

@@ -127,22 +127,26 @@ pub(crate) fn read_weights_and_moments(st: &safetensors::SafeTensors, varmap: &V
     opt.restore(adam_step, |id| moments.remove(&id))
 }
 
+/// A resume file's bytes and its JSON metadata entry `key`; None when there is no file.
+pub(crate) fn read_meta<T: serde::de::DeserializeOwned>(path: &Path, key: &str) -> Result<Option<(Vec<u8>, T)>, String> {
+    let bytes = match std::fs::read(path) {
+        Ok(b) => b,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(e.to_string()),
+    };
+    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| e.to_string())?;
+    let text = header.metadata().as_ref().and_then(|m| m.get(key)).ok_or_else(|| format!("not a training resume file of this kind (no {key} metadata)"))?;
+    let meta = serde_json::from_str(text).map_err(|e| format!("{key}: {e}"))?;
+    Ok(Some((bytes, meta)))
+}
+
 /// Restore a run's state from `path` when it was written for these settings, model and data:
 /// Some(history so far), or None when there is nothing (valid) to resume (a file for other
 /// settings is left alone and reported by the caller's `None`).
 pub(super) fn load(path: &Path, varmap: &VarMap, opt: &mut Adam, sampler: &mut Sampler, cfg: &TrainConfig, model: &IgNetConfig, data_fp: &str) -> Result<Option<Vec<LossRow>>, IgNetError> {
-    let bytes = match std::fs::read(path) {
-        Ok(b) => b,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-        Err(e) => return Err(err(path, e)),
+    let Some((bytes, meta)) = read_meta::<Meta>(path, META).map_err(|e| err(path, e))? else {
+        return Ok(None);
     };
-    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| err(path, e))?;
-    let meta: Meta = header
-        .metadata()
-        .as_ref()
-        .and_then(|m| m.get(META))
-        .ok_or_else(|| err(path, "not a training resume file (no vloc.ignet.resume metadata)"))
-        .and_then(|s| serde_json::from_str(s).map_err(|e| err(path, e)))?;
     if meta.train != *cfg || meta.model != *model || meta.data != data_fp || meta.epochs_done != meta.history.len() || meta.epochs_done >= cfg.epochs {
         return Ok(None);
     }
