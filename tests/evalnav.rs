@@ -256,6 +256,8 @@ fn paper_tables_name_their_checkpoints_and_rosano3_runs_from_its_own_targets() {
     assert!(md.contains("- command: `vloc eval nav --env grid:") && md.contains("--table rosano3"), "{md}");
     assert!(md.contains("- code: git HEAD of the working directory"), "{md}");
     assert!(md.contains("from 2 training targets drawn uniformly among the states (seed 1)"), "{md}");
+    // Every failure is counted under one kind; the oracle has none.
+    assert!(md.contains("Failures by kind") && md.contains("| oracle (OR) | 0 | 0 | 0 | 0 | 0 | 0 |"), "{md}");
     let set: serde_json::Value = serde_json::from_slice(&std::fs::read(out1.join("episodes.json")).unwrap()).unwrap();
     let ids: Vec<&str> = set["episodes"].as_array().unwrap().iter().map(|e| e["episode_id"].as_str().unwrap()).collect();
     // 2 trials per (distance, training target) that has a state at that distance.

@@ -208,9 +208,88 @@ pub fn rosano_cell(steps_to_goal: &[Option<u32>], budget: u32, threshold: u32) -
     }
 }
 
+/// Why a failed episode failed, from what the harness recorded (the agent never sees it).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum FailureKind {
+    /// The episode ended with an error.
+    Error,
+    /// Half or more of its steps were moves the environment refused: the agent kept pushing
+    /// into a wall.
+    AtWall,
+    /// Its last steps (the last half, at most 1000, at least 20) visited at most
+    /// [`CYCLE_STATES`] distinct poses: the agent went round a short cycle.
+    Cycle,
+    /// It reached the goal, after the success threshold (Rosano protocol).
+    ReachedLate,
+    /// It kept moving over more of the map without reaching the goal.
+    Other,
+}
+
+/// Distinct poses of the last steps at or under which a failure counts as a cycle.
+pub const CYCLE_STATES: usize = 8;
+
+impl FailureKind {
+    pub const ALL: [FailureKind; 5] = [FailureKind::Error, FailureKind::AtWall, FailureKind::Cycle, FailureKind::ReachedLate, FailureKind::Other];
+    pub fn as_str(self) -> &'static str {
+        match self {
+            FailureKind::Error => "error",
+            FailureKind::AtWall => "at a wall (>= half the moves refused)",
+            FailureKind::Cycle => "in a cycle (<= 8 poses in its last steps)",
+            FailureKind::ReachedLate => "reached after the threshold",
+            FailureKind::Other => "other (kept moving)",
+        }
+    }
+}
+
+/// The kind of a failed episode (None when it succeeded); `trajectory` holds the true poses
+/// from the start (one more than the steps), of which the first `steps + 1` are the episode's.
+pub fn failure_kind(succeeded: bool, error: bool, steps: u32, blocked: u32, reached: bool, trajectory: &[[f64; 3]]) -> Option<FailureKind> {
+    if succeeded {
+        return None;
+    }
+    if error {
+        return Some(FailureKind::Error);
+    }
+    if steps > 0 && 2 * blocked as u64 >= steps as u64 {
+        return Some(FailureKind::AtWall);
+    }
+    let poses = &trajectory[..trajectory.len().min(steps as usize + 1)];
+    let window = (poses.len() / 2).min(1000);
+    if window >= 20 {
+        let key = |p: &[f64; 3]| ((p[0] * 100.0).round() as i64, (p[1] * 100.0).round() as i64, crate::geometry::wrap_degrees(p[2]).round() as i64);
+        let distinct: std::collections::HashSet<_> = poses[poses.len() - window..].iter().map(key).collect();
+        if distinct.len() <= CYCLE_STATES {
+            return Some(FailureKind::Cycle);
+        }
+    }
+    Some(if reached { FailureKind::ReachedLate } else { FailureKind::Other })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn failures_are_told_apart_by_what_the_harness_recorded() {
+        let still = vec![[1.0, 2.0, 90.0]; 101];
+        // 100 steps, all refused: at a wall; success wins over everything.
+        assert_eq!(failure_kind(false, false, 100, 100, false, &still), Some(FailureKind::AtWall));
+        assert_eq!(failure_kind(true, false, 100, 100, false, &still), None);
+        assert_eq!(failure_kind(false, true, 100, 0, false, &still), Some(FailureKind::Error));
+        // Back and forth between two cells, none refused: a cycle.
+        let osc: Vec<[f64; 3]> = (0..101).map(|i| [(i % 2) as f64, 0.0, 0.0]).collect();
+        assert_eq!(failure_kind(false, false, 100, 0, false, &osc), Some(FailureKind::Cycle));
+        // A straight walk of 100 cells: not a cycle; reached late or other.
+        let walk: Vec<[f64; 3]> = (0..101).map(|i| [i as f64, 0.0, 0.0]).collect();
+        assert_eq!(failure_kind(false, false, 100, 10, false, &walk), Some(FailureKind::Other));
+        assert_eq!(failure_kind(false, false, 100, 10, true, &walk), Some(FailureKind::ReachedLate));
+        // Poses recorded past the episode's steps are not its own: the walk then the cycle.
+        let mut both = walk.clone();
+        both.extend(osc.iter().map(|p| [p[0] + 200.0, p[1], p[2]]));
+        assert_eq!(failure_kind(false, false, 100, 0, false, &both), Some(FailureKind::Other));
+        // Too short to call a cycle.
+        assert_eq!(failure_kind(false, false, 10, 0, false, &osc[..11]), Some(FailureKind::Other));
+    }
 
     fn ep(success: bool, d: f64, p: f64, dmin: f64) -> EpisodeOutcome {
         EpisodeOutcome {

@@ -268,6 +268,45 @@ Goals at each distance in steps from the learned agents' training targets. Cell:
     s
 }
 
+/// The "Failures" table: per agent, its failed episodes by kind (`metrics::failure_kind`), so
+/// that every failure is counted under one reason.
+fn failures_markdown(run: &NavRun) -> String {
+    use super::metrics::{failure_kind, FailureKind};
+    let st = &run.settings;
+    let mut s = String::new();
+    let mut rows = Vec::new();
+    for a in &run.agents {
+        let mut n = std::collections::BTreeMap::new();
+        for r in run.results.iter().filter(|r| &r.agent == a) {
+            let succeeded = match st.protocol {
+                Protocol::Ignet => r.outcome.success,
+                Protocol::Rosano => r.reached_step.is_some_and(|k| k <= st.success_steps),
+            };
+            if let Some(k) = failure_kind(succeeded, r.error.is_some(), r.episode_steps, r.blocked, r.reached_step.is_some(), &r.trajectory) {
+                *n.entry(k).or_insert(0usize) += 1;
+            }
+        }
+        rows.push((a, n));
+    }
+    if rows.iter().all(|(_, n)| n.is_empty()) {
+        return s;
+    }
+    let _ = writeln!(s, "\nFailures by kind (from the recorded true poses and refused moves; the agents see none of it):\n");
+    let mut head = String::from("| Agent | failures |");
+    for k in FailureKind::ALL {
+        let _ = write!(head, " {} |", k.as_str());
+    }
+    let _ = writeln!(s, "{head}\n|---|---:|{}", "---:|".repeat(FailureKind::ALL.len()));
+    for (a, n) in rows {
+        let _ = write!(s, "| {} | {} |", label(a), n.values().sum::<usize>());
+        for k in FailureKind::ALL {
+            let _ = write!(s, " {} |", n.get(&k).copied().unwrap_or(0));
+        }
+        let _ = writeln!(s);
+    }
+    s
+}
+
 /// SPL-geo with its interval, `-` when no episode of the group has a geodesic distance.
 fn geo(g: &Aggregate) -> String {
     g.spl_geodesic.map_or("-".into(), |v| with_ci(v, g.spl_geodesic_ci))
@@ -365,6 +404,7 @@ pub fn results_markdown(run: &NavRun, sums: &[AgentSummary], comparisons: &[Comp
             a.localizer_runs.map_or("-".into(), |n| n.to_string()),
         );
     }
+    s.push_str(&failures_markdown(run));
     let workers = if run.jobs == 1 { "1 worker".to_string() } else { format!("{} workers", run.jobs) };
     let _ = writeln!(s, "\nEpisodes ran on {workers}; an agent's wall time is the sum of its episodes' wall times.");
     if let Some(r) = run.resumed {
