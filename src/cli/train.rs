@@ -163,13 +163,15 @@ fn run_ignet(a: TrainIgnetArgs) -> anyhow::Result<()> {
     ignet::report::write_losses_csv(&csv_path, &trained.history)?;
     ignet::report::plot_losses(&png_path, &trained.history, &title)?;
     let last = trained.history.last().copied().unwrap_or_default();
+    // A resumed run times only the epochs it ran itself.
+    let here = if log.ran < cfg.epochs { format!(", the last {} of them in this run", log.ran) } else { String::new() };
     println!(
-        "trained {} epochs x {} steps (batch {}) in {:.1} s ({:.2} ms/step); final total {:.4} action {:.4}",
+        "trained {} epochs x {} steps (batch {}){here} in {:.1} s ({:.2} ms/step); final total {:.4} action {:.4}",
         cfg.epochs,
         steps,
         cfg.batch_size,
         secs,
-        secs * 1e3 / (steps * cfg.epochs) as f64,
+        secs * 1e3 / (steps * log.ran.max(1)) as f64,
         last.total,
         last.action
     );

@@ -26,6 +26,8 @@ pub struct TrainLog {
     encoder_sha256: String,
     snapshot_every: usize,
     epochs: usize,
+    /// Epochs this process ran (fewer than the run's when it resumed an interrupted one).
+    pub ran: usize,
 }
 
 impl TrainLog {
@@ -37,7 +39,7 @@ impl TrainLog {
                 .expect("static template")
                 .progress_chars("=> "),
         );
-        TrainLog { pb, checkpoint: checkpoint.to_path_buf(), csv, png, title: title.into(), encoder_sha256: encoder_sha256.into(), snapshot_every, epochs: 0 }
+        TrainLog { pb, checkpoint: checkpoint.to_path_buf(), csv, png, title: title.into(), encoder_sha256: encoder_sha256.into(), snapshot_every, epochs: 0, ran: 0 }
     }
 
     pub fn finish(&self) {
@@ -56,6 +58,7 @@ impl super::train::TrainHooks for TrainLog {
 
     fn epoch(&mut self, e: usize, m: &LossRow, view: &super::train::EpochView) -> Result<(), IgNetError> {
         self.epochs = view.train.epochs;
+        self.ran += 1;
         let epochs = self.epochs;
         self.pb.set_message(format!("epoch {}/{epochs} loss {:.4} (action {:.4})", (e + 2).min(epochs), m.total, m.action));
         let line = format!(
