@@ -318,6 +318,11 @@ fn agents_act_the_same_whether_or_not_the_harness_would_end_the_episode() {
     for (spec, want) in [("lb", "top1"), ("lb-markov", "refine"), ("lb-offline", "top1"), ("lb-markov-offline", "consensus"), ("lb-markov:top1", "top1")] {
         assert_eq!(build_agent(spec, &mut cx).unwrap().description.estimator.as_deref(), Some(want), "{spec}");
     }
+    // A printed row with another estimator says it is not the LB as printed.
+    for (spec, printed) in [("lb", true), ("lb:top1", true), ("lb:refine", false), ("lb-offline", true), ("lb-offline:consensus", false)] {
+        let uses = build_agent(spec, &mut cx).unwrap().description.uses;
+        assert_eq!(!uses.contains("not as printed"), printed, "{spec}: {uses}");
+    }
     for spec in ["lb", "lb-markov", "lb-offline", "lb-markov-offline", ignet.as_str(), "random", "oracle"] {
         let mut ends = build_agent(spec, &mut cx).unwrap();
         let mut runs_on = build_agent(spec, &mut cx).unwrap();
@@ -335,7 +340,23 @@ fn agents_act_the_same_whether_or_not_the_harness_would_end_the_episode() {
         if spec == "oracle" || spec == "lb-markov" {
             assert!(ended_early > 0, "{spec}: no episode ended early");
         }
+        if spec == ignet.as_str() {
+            // IG-Net embedding with its own encoder walks as the one sharing the run's
+            // descriptor memo with the LB agents.
+            let own = vloc::ignet::IgNetAgent::load(&ck, Default::default()).unwrap();
+            let mut own = vloc::eval::nav::NavAgent { spec: spec.into(), agent: vloc::eval::nav::Driven::Robot(Box::new(own)), description: runs_on.description.clone(), probe: None, checkpoint: None };
+            for (ep, &(s, g)) in sampled.set.episodes.iter().zip(&states) {
+                let a = run_episode_with(&mut grid, &mut own, ep, s, g, &settings, EndRule::StepLimit);
+                let b = run_episode_with(&mut grid, &mut runs_on, ep, s, g, &settings, EndRule::StepLimit);
+                assert_eq!(a.actions, b.actions, "{spec} on {}: own encoder vs the shared memo", ep.episode_id);
+            }
+        }
     }
+    // One descriptor memo for the run: the LB localizers and IG-Net embedded with the same
+    // model, so the views the LB agents saw first (every start view, every goal image) cost
+    // IG-Net no forward pass.
+    let (hits, passes) = cx.encoder_counts();
+    assert!(passes > 0 && hits > 0, "descriptor memo: {hits} hits, {passes} forward passes");
 }
 
 /// `vloc eval nav` with an environment variable set (the resume hook).

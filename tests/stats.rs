@@ -133,6 +133,7 @@ fn hand_run(dir: &Path, provenance: bool) -> NavRun {
         results,
         timing,
         memo: None,
+        descriptor_memo: None,
         sampling_s: 0.0,
         notes: Vec::new(),
         descriptions,
@@ -212,6 +213,27 @@ fn report_has_intervals_agents_heldout_and_paired_comparisons() {
     let e = report::write_with_comparisons(&run, &d.path().join("r3"), &pairs(&[("lb", "ignet")])).unwrap_err();
     assert!(e.is_bad_input() && e.to_string().contains("unknown agent 'ignet'") && e.to_string().contains("lb, random, oracle"), "{e}");
     assert!(!d.path().join("r3").exists());
+}
+
+/// The goal-image localization table: error quantiles and SR split at the success radius.
+#[test]
+fn goal_localization_splits_success_at_the_radius() {
+    let d = tempfile::tempdir().unwrap();
+    let mut run = hand_run(d.path(), true);
+    // lb placed the goal image of easy-i i m off and of medium-i 10 + i m off.
+    for r in run.results.iter_mut().filter(|r| r.agent == "lb") {
+        let (bin, i) = r.episode_id.split_once('-').unwrap();
+        let i: f64 = i.parse().unwrap();
+        r.goal_loc_error_m = Some(if bin == "easy" { i } else { 10.0 + i });
+    }
+    let md = report::write_with_comparisons(&run, &d.path().join("report"), &[]).unwrap();
+    // 20 errors 0..9 and 10..19: median 9.5, 75th percentile 14.25; within 1 m: 0 and 1; within
+    // 8 m: 0..8. lb succeeds on easy 0-7 and medium 0-4: 8 of the 9 within 8 m, 5 of the 11
+    // beyond (easy 9, medium 0-9), with their Wilson intervals.
+    let row = "| lb | 20 | 9.50 | 14.25 | 10 % | 45 % | 0.89 [0.56, 0.98] of 9 | 0.45 [0.21, 0.72] of 11 |";
+    assert!(md.contains("Goal-image localization") && md.contains(row), "{md}");
+    // Agents that do not localize the goal image have no row.
+    assert!(!md.contains("| random (RW) | 20 |"), "{md}");
 }
 
 #[test]

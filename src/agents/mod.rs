@@ -187,19 +187,5 @@ macro_rules! forward_pose_source {
 }
 forward_pose_source!(&T, Box<T>, Arc<T>);
 
-/// A fast 64-bit fingerprint of an image (size + pixels): equal renders give equal keys.
-pub fn image_fingerprint(img: &RgbImage) -> u64 {
-    const K: u64 = 0x9E37_79B9_7F4A_7C15;
-    let mut h = (img.width() as u64) << 32 | img.height() as u64;
-    let raw = img.as_raw();
-    let mut chunks = raw.chunks_exact(8);
-    for c in &mut chunks {
-        let w = u64::from_le_bytes(c.try_into().expect("8 bytes"));
-        h = (h ^ w).wrapping_mul(K).rotate_left(29);
-    }
-    for &b in chunks.remainder() {
-        h = (h ^ b as u64).wrapping_mul(K).rotate_left(29);
-    }
-    h ^ (h >> 31)
-}
-
+/// The image fingerprint every memo of the agents keys on (defined with the extractors' memo).
+pub use crate::features::image_fingerprint;

@@ -242,7 +242,7 @@ pub fn run_nav(a: NavArgs) -> anyhow::Result<()> {
     print!("{tables}");
     println!();
     for t in &run.timing {
-        let memo = t.memo.map_or(String::new(), |m| format!(", localizer memo {:.0} % hits ({} forward passes)", 100.0 * m.hit_rate, m.misses));
+        let memo = t.memo.map_or(String::new(), |m| format!(", localizer memo {:.0} % hits ({} searches)", 100.0 * m.hit_rate, m.misses));
         println!("{}: {} episodes in {:.1} s ({:.2} episodes/s, {} steps){memo}", t.agent, t.episodes, t.wall_s, t.episodes_per_s, t.steps);
     }
     println!("report: {} (results.md, episodes.jsonl, trajectories.jsonl, summary.json, episodes.json, PNG plots)", a.out.display());

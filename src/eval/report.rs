@@ -307,6 +307,51 @@ fn failures_markdown(run: &NavRun) -> String {
     s
 }
 
+/// How far each localizing agent placed the goal image, and how its success depends on it
+/// (IG-Net protocol: the goal is an image the agent must localize; Rosano's gives the state).
+fn goal_localization_markdown(run: &NavRun) -> String {
+    let st = &run.settings;
+    let mut s = String::new();
+    if st.protocol != Protocol::Ignet {
+        return s;
+    }
+    let mut rows = Vec::new();
+    for a in &run.agents {
+        let eps: Vec<_> = run.results.iter().filter(|r| &r.agent == a).filter_map(|r| r.goal_loc_error_m.map(|e| (e, r.outcome.success))).collect();
+        if !eps.is_empty() {
+            rows.push((a, eps));
+        }
+    }
+    if rows.is_empty() {
+        return s;
+    }
+    let r = st.success_radius;
+    let _ = writeln!(
+        s,
+        "\nGoal-image localization (the agent's estimate of the goal image's pose against the goal's true pose; the agents never see the error), and SR split by it:\n"
+    );
+    let _ = writeln!(s, "| Agent | goal images | median error (m) | 75th percentile (m) | within 1 m | within {r} m | SR, goal within {r} m | SR, goal beyond {r} m |\n|---|---:|---:|---:|---:|---:|---:|---:|");
+    for (a, eps) in rows {
+        let mut e: Vec<f64> = eps.iter().map(|x| x.0).collect();
+        e.sort_by(f64::total_cmp);
+        let q = |p: f64| crate::util::quantile_sorted(&e, p);
+        let n = e.len() as f64;
+        let share = |lim: f64| 100.0 * e.iter().filter(|&&x| x <= lim).count() as f64 / n;
+        let sr = |near: bool| {
+            let g: Vec<bool> = eps.iter().filter(|x| (x.0 <= r) == near).map(|x| x.1).collect();
+            if g.is_empty() {
+                "-".to_string()
+            } else {
+                let k = g.iter().filter(|&&x| x).count();
+                let ci = super::stats::wilson(k, g.len(), 1.96).expect("a non-empty group");
+                format!("{:.2} [{:.2}, {:.2}] of {}", k as f64 / g.len() as f64, ci.lo, ci.hi, g.len())
+            }
+        };
+        let _ = writeln!(s, "| {} | {} | {:.2} | {:.2} | {:.0} % | {:.0} % | {} | {} |", label(a), e.len(), q(0.5), q(0.75), share(1.0), share(r), sr(true), sr(false));
+    }
+    s
+}
+
 /// SPL-geo with its interval, `-` when no episode of the group has a geodesic distance.
 fn geo(g: &Aggregate) -> String {
     g.spl_geodesic.map_or("-".into(), |v| with_ci(v, g.spl_geodesic_ci))
@@ -405,6 +450,7 @@ pub fn results_markdown(run: &NavRun, sums: &[AgentSummary], comparisons: &[Comp
         );
     }
     s.push_str(&failures_markdown(run));
+    s.push_str(&goal_localization_markdown(run));
     let workers = if run.jobs == 1 { "1 worker".to_string() } else { format!("{} workers", run.jobs) };
     let _ = writeln!(s, "\nEpisodes ran on {workers}; an agent's wall time is the sum of its episodes' wall times.");
     if let Some(r) = run.resumed {
@@ -417,7 +463,16 @@ pub fn results_markdown(run: &NavRun, sums: &[AgentSummary], comparisons: &[Comp
     if let Some(m) = run.memo {
         let _ = writeln!(
             s,
-            "\nLocalizer memo (shared by the LB agents, keyed by image fingerprint; GridEnv shows one image per state): {} hits, {} forward passes ({:.0} % hits).",
+            "\nLocalizer memo (shared by the LB agents, keyed by image fingerprint; GridEnv shows one image per state): {} hits, {} searches ({:.0} % hits).",
+            m.hits,
+            m.misses,
+            100.0 * m.hit_rate
+        );
+    }
+    if let Some(m) = run.descriptor_memo {
+        let _ = writeln!(
+            s,
+            "\nDescriptor memo (one per model, shared by every agent that embeds with it: the LB localizers, IG-Net, VGM; keyed by image fingerprint; this process only): {} hits, {} forward passes ({:.0} % hits).",
             m.hits,
             m.misses,
             100.0 * m.hit_rate

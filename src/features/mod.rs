@@ -16,6 +16,7 @@ use std::path::{Path, PathBuf};
 pub mod efficientnet_lite0;
 pub mod kernels;
 pub mod mae;
+pub mod memo;
 pub mod preprocess;
 pub mod profile;
 pub mod vgg16;
@@ -60,6 +61,7 @@ pub(crate) fn images_per_thread(n: usize) -> Option<usize> {
     (threads > 1 && n >= threads && n.is_multiple_of(threads)).then(|| n / threads)
 }
 
+pub use memo::{image_fingerprint, Memoized};
 pub use preprocess::{for_model as preprocess_for, Preprocess};
 
 /// The default extractor of the project (its weights are obtainable on every machine).
@@ -81,6 +83,8 @@ pub enum FeatureError {
     BadManifest { path: String, message: String },
     #[error("model error: {0}")]
     Candle(#[from] candle_core::Error),
+    #[error("{model} returned {actual} descriptors for {expected} images")]
+    BatchSize { model: String, expected: usize, actual: usize },
 }
 
 impl crate::util::Classify for FeatureError {
@@ -89,7 +93,7 @@ impl crate::util::Classify for FeatureError {
     fn is_bad_input(&self) -> bool {
         match self {
             FeatureError::MissingWeights { .. } | FeatureError::UnknownModel(_) | FeatureError::BadWeights { .. } | FeatureError::BadImage { .. } => true,
-            FeatureError::BadManifest { .. } | FeatureError::Candle(_) => false,
+            FeatureError::BadManifest { .. } | FeatureError::Candle(_) | FeatureError::BatchSize { .. } => false,
         }
     }
 }

@@ -11,17 +11,17 @@
 //! depend on it.
 
 use super::train::{IgNetPolicy, IGNET_ACTIONS};
-use crate::agents::{image_fingerprint, Agent, Goal, Percept};
-use crate::features::FeatureExtractor;
+use crate::agents::{Agent, Goal, Percept};
+use crate::features::{FeatureExtractor, Memoized};
 use crate::geometry::Action;
 use anyhow::Context;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use std::collections::HashMap;
 use std::path::Path;
+use std::sync::Arc;
 
-/// Observation embeddings kept per agent: a grid env of a whole map has ~8k distinct images
-/// (1280 f32 each: ~40 MB); past this the memo is cleared rather than grown without bound.
+/// Observation embeddings kept by an agent with its own encoder: a grid env of a whole map has
+/// ~8k distinct images (1280 f32 each: ~40 MB); past this the memo starts again.
 const MEMO_MAX: usize = 16_384;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -43,10 +43,11 @@ impl Default for IgNetAgentOptions {
 pub struct IgNetAgent {
     name: String,
     policy: IgNetPolicy,
-    encoder: Box<dyn FeatureExtractor>,
+    /// The frozen encoder behind a memo of its descriptors (its own, or one shared with the
+    /// other agents of a run that embed with the same model).
+    encoder: Memoized,
     opts: IgNetAgentOptions,
-    memo: HashMap<u64, Vec<f32>>,
-    goal: Option<Vec<f32>>,
+    goal: Option<Arc<[f32]>>,
     /// The distance head's last prediction (metres), after the last `act`.
     last_distance_m: Option<f64>,
     rng: ChaCha8Rng,
@@ -76,6 +77,12 @@ impl IgNetAgent {
         encoder: Box<dyn FeatureExtractor>,
         opts: IgNetAgentOptions,
     ) -> anyhow::Result<IgNetAgent> {
+        Self::with_shared_encoder(checkpoint, policy, Memoized::with_capacity(encoder, MEMO_MAX), opts)
+    }
+
+    /// Build from a loaded policy and `encoder`, a memoized model shared with other agents (it
+    /// must be the model the checkpoint names).
+    pub fn with_shared_encoder(checkpoint: &Path, policy: IgNetPolicy, encoder: Memoized, opts: IgNetAgentOptions) -> anyhow::Result<IgNetAgent> {
         let cfg = &policy.model.config;
         if encoder.dim() != cfg.embed_dim || encoder.name() != cfg.encoder {
             anyhow::bail!(
@@ -101,7 +108,6 @@ impl IgNetAgent {
             policy,
             encoder,
             opts,
-            memo: HashMap::new(),
             goal: None,
             last_distance_m: None,
             rng: ChaCha8Rng::seed_from_u64(opts.seed),
@@ -124,17 +130,8 @@ impl IgNetAgent {
         &self.policy
     }
 
-    fn embed(&mut self, img: &image::RgbImage) -> anyhow::Result<Vec<f32>> {
-        let key = image_fingerprint(img);
-        if let Some(e) = self.memo.get(&key) {
-            return Ok(e.clone());
-        }
-        let e = self.encoder.embed(std::slice::from_ref(img))?.pop().context("encoder returned no embedding")?;
-        if self.memo.len() >= MEMO_MAX {
-            self.memo.clear();
-        }
-        self.memo.insert(key, e.clone());
-        Ok(e)
+    fn embed(&mut self, img: &image::RgbImage) -> anyhow::Result<Arc<[f32]>> {
+        Ok(self.encoder.embed_one(img)?)
     }
 }
 

@@ -40,18 +40,24 @@ pub struct VgmAgent {
 impl VgmAgent {
     /// Load a `vloc train vgm` checkpoint and the frozen encoder its config names.
     pub fn load(checkpoint: &Path) -> anyhow::Result<(Arc<VgmPolicy>, Arc<dyn FeatureExtractor>)> {
+        Self::load_with(checkpoint, |name| Ok(Arc::from(crate::features::load(name, None)?)))
+    }
+
+    /// Load a checkpoint with the encoder `encoder(name)` gives for the model its config names
+    /// (e.g. a memoized model shared with the other agents of a run), checked against it.
+    pub fn load_with(checkpoint: &Path, encoder: impl FnOnce(&str) -> anyhow::Result<Arc<dyn FeatureExtractor>>) -> anyhow::Result<(Arc<VgmPolicy>, Arc<dyn FeatureExtractor>)> {
         let policy = VgmPolicy::load(checkpoint)?;
         let cfg = policy.config();
-        let encoder = crate::features::load(&cfg.encoder, None).with_context(|| format!("loading encoder '{}' named in {}", cfg.encoder, checkpoint.display()))?;
-        if encoder.dim() != cfg.embed_dim {
-            anyhow::bail!("{}: the checkpoint reads {}-d '{}' embeddings, the encoder is {}-d", checkpoint.display(), cfg.embed_dim, cfg.encoder, encoder.dim());
+        let encoder = encoder(&cfg.encoder).with_context(|| format!("loading encoder '{}' named in {}", cfg.encoder, checkpoint.display()))?;
+        if encoder.dim() != cfg.embed_dim || encoder.name() != cfg.encoder {
+            anyhow::bail!("{}: the checkpoint reads {}-d '{}' embeddings, the encoder is {}-d '{}'", checkpoint.display(), cfg.embed_dim, cfg.encoder, encoder.dim(), encoder.name());
         }
         if let Some(want) = &policy.record.encoder_sha256 {
             if want != encoder.weights_sha256() {
                 tracing::warn!(checkpoint = %checkpoint.display(), want, got = encoder.weights_sha256(), "encoder weights differ from the ones the checkpoint was trained on");
             }
         }
-        Ok((Arc::new(policy), Arc::from(encoder)))
+        Ok((Arc::new(policy), encoder))
     }
 
     /// An agent over a loaded policy at node threshold `th`, pre-loading the training

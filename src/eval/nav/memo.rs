@@ -11,14 +11,14 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
 /// The localizer of a run, memoized per image fingerprint: it keeps the ranked matches of each
-/// image (one forward pass and one search), from which every agent's estimator makes its pose.
-/// `GridEnv` shows one image per state, so a revisited state, or the same state seen by another
-/// agent, costs nothing; the answers are identical to calling the localizer every time.
+/// image (one search), from which every agent's estimator makes its pose. `GridEnv` shows one
+/// image per state, so a revisited state, or the same state seen by another agent, costs
+/// nothing; the answers are identical to calling the localizer every time. The localizer's
+/// extractor is the run's descriptor memo ([`crate::features::Memoized`]), so a view another
+/// agent already embedded costs no forward pass either.
 pub struct MemoSource {
     localizer: Localizer,
     cache: Mutex<HashMap<u64, Arc<[Match]>>>,
-    /// Descriptors by image fingerprint (views compared with the goal image).
-    descriptors: Mutex<HashMap<u64, Arc<[f32]>>>,
     /// Refined estimates (the costly estimator) by image fingerprint.
     refined: Mutex<HashMap<u64, PoseEstimate>>,
     hits: AtomicU64,
@@ -30,7 +30,6 @@ impl MemoSource {
         MemoSource {
             localizer,
             cache: Mutex::new(HashMap::new()),
-            descriptors: Mutex::new(HashMap::new()),
             refined: Mutex::new(HashMap::new()),
             hits: AtomicU64::new(0),
             misses: AtomicU64::new(0),
@@ -57,15 +56,10 @@ impl MemoSource {
         self.misses.fetch_add(1, Ordering::Relaxed);
         Ok((m, false))
     }
-    /// The descriptor of `image` (memoized).
-    pub fn descriptor(&self, image: &RgbImage) -> anyhow::Result<Arc<[f32]>> {
-        let key = image_fingerprint(image);
-        if let Some(d) = self.descriptors.lock().expect("memo").get(&key) {
-            return Ok(d.clone());
-        }
-        let d: Arc<[f32]> = self.localizer.embed(std::slice::from_ref(image))?.remove(0).into();
-        self.descriptors.lock().expect("memo").insert(key, d.clone());
-        Ok(d)
+    /// The descriptor of `image` (memoized by the localizer's extractor when it is the run's
+    /// descriptor memo).
+    pub fn descriptor(&self, image: &RgbImage) -> anyhow::Result<Vec<f32>> {
+        Ok(self.localizer.embed(std::slice::from_ref(image))?.remove(0))
     }
     /// The estimate of `estimator` from memoized matches (refined estimates memoized too).
     pub fn estimate(&self, image: &RgbImage, estimator: Estimator) -> anyhow::Result<(PoseEstimate, bool)> {

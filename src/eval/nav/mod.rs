@@ -133,6 +133,9 @@ pub struct NavRun {
     pub timing: Vec<AgentTiming>,
     /// The shared localizer memo over all LB agents.
     pub memo: Option<MemoStats>,
+    /// The run's descriptor memo (one per model, shared by every agent embedding with it), in
+    /// this process: hits, and misses = forward passes.
+    pub descriptor_memo: Option<MemoStats>,
     pub sampling_s: f64,
     pub notes: Vec<String>,
     /// One line per agent: what it uses (map, database, data, ground truth).
@@ -501,6 +504,10 @@ pub fn run(env: &PreparedEnv, cfg: &NavConfig) -> Result<NavRun, EvalError> {
         results,
         timing,
         memo,
+        descriptor_memo: {
+            let (h, m) = cx.encoder_counts();
+            (h + m > 0).then(|| MemoStats::new(h, m))
+        },
         sampling_s,
         notes,
         descriptions,

@@ -92,6 +92,9 @@ pub struct AgentContext<'a> {
     true_graph: Option<Arc<NavGraph>>,
     /// VGM checkpoints loaded so far, with the `th` tuned for each (shared by the four variants).
     vgm: HashMap<PathBuf, VgmLoaded>,
+    /// One memoized model per extractor name, shared by every agent of the run that embeds
+    /// with it (the LB localizers, IG-Net, VGM): one forward pass per distinct image.
+    encoders: HashMap<String, crate::features::Memoized>,
     pub notes: Vec<String>,
 }
 
@@ -104,7 +107,23 @@ struct VgmLoaded {
 
 impl<'a> AgentContext<'a> {
     pub fn new(export: &'a ExportDir, settings: &'a NavSettings, env: &'a PreparedEnv, model: &str, progress: bool) -> Self {
-        AgentContext { export, settings, env, model: model.to_string(), progress, localizers: HashMap::new(), index_dirs: Default::default(), true_graph: None, vgm: HashMap::new(), notes: Vec::new() }
+        AgentContext { export, settings, env, model: model.to_string(), progress, localizers: HashMap::new(), index_dirs: Default::default(), true_graph: None, vgm: HashMap::new(), encoders: HashMap::new(), notes: Vec::new() }
+    }
+
+    /// The run's memoized model `name` with its default weights (loaded on first use).
+    fn encoder(&mut self, name: &str) -> Result<crate::features::Memoized, crate::features::FeatureError> {
+        if let Some(e) = self.encoders.get(name) {
+            return Ok(e.clone());
+        }
+        let e = crate::features::Memoized::new(crate::features::load(name, None)?);
+        self.encoders.insert(name.to_string(), e.clone());
+        Ok(e)
+    }
+
+    /// Forward passes the run's shared models made and answers they gave from memory, over all
+    /// models: (hits, forward passes).
+    pub fn encoder_counts(&self) -> (u64, u64) {
+        self.encoders.values().map(|e| e.counts()).fold((0, 0), |a, b| (a.0 + b.0, a.1 + b.1))
     }
 
     /// The memoized Lite0 (or `--model`) localizer over a database, shared by every LB agent
@@ -134,7 +153,9 @@ impl<'a> AgentContext<'a> {
             }
         };
         // The refine estimator needs the database's depth; without it, agents asking for it are refused.
-        let loc = Localizer::open(&dir, &crate::localize::OpenOptions::default())?;
+        let index = crate::index::PlaceIndex::load(&dir)?;
+        let encoder = self.encoder(&index.meta.model.name)?;
+        let loc = Localizer::from_parts(index, encoder.boxed(), &crate::localize::OpenOptions::default())?;
         if let Some(why) = &loc.refine_unavailable {
             self.notes.push(format!("{name} database: no refine estimator ({why})"));
         }
@@ -193,7 +214,7 @@ impl<'a> AgentContext<'a> {
     fn vgm(&mut self, spec: &str, path: PathBuf, tuned: bool, loaded: bool) -> Result<NavAgent, EvalError> {
         let bad = |e: anyhow::Error| EvalError::BadAgent { spec: spec.into(), message: format!("{e:#}") };
         if !self.vgm.contains_key(&path) {
-            let (policy, encoder) = crate::vgm::VgmAgent::load(&path).map_err(bad)?;
+            let (policy, encoder) = crate::vgm::VgmAgent::load_with(&path, |name| Ok(Arc::new(self.encoder(name)?))).map_err(bad)?;
             self.vgm.insert(path.clone(), VgmLoaded { policy, encoder, tuned: None, memo: Default::default() });
         }
         let (max_steps, radius) = (self.settings.max_steps, self.settings.success_radius);
@@ -245,6 +266,19 @@ const IGNET_KINDS: [(&str, Ablation, f64, &str); 7] = [
     ("ignet-noise0.2", Ablation::None, 0.2, "IG-Net trained with Gaussian noise of std 0.2 on the normalised position targets (Table 3), same data"),
     ("ignet-noise0.4", Ablation::None, 0.4, "IG-Net trained with Gaussian noise of std 0.4 on the normalised position targets (Table 3), same data"),
 ];
+
+/// The printed LB's description, or, with another estimator than its top-1, the one change
+/// named first: such a row is not the LB as printed.
+fn printed_with(uses: &str, estimator: Option<Estimator>) -> String {
+    const PRINTED: &str = "Rosano et al.'s LB as printed: the nearest neighbour's pose (top-1)";
+    match estimator {
+        Some(Estimator::Top1) | None => uses.to_string(),
+        Some(e) => match uses.strip_prefix(PRINTED) {
+            Some(rest) => format!("Rosano et al.'s LB with one change, so not as printed: the {} estimator's pose in place of the nearest neighbour's (top-1){rest}", e.as_str()),
+            None => format!("{uses}; with the {} estimator's pose in place of the printed nearest neighbour's (top-1), so not as printed", e.as_str()),
+        },
+    }
+}
 
 fn ignet_kind(kind: &str) -> Option<(&'static str, Ablation, f64, &'static str)> {
     IGNET_KINDS.iter().copied().find(|k| k.0 == kind)
@@ -298,7 +332,7 @@ pub fn build_agent(spec: &str, cx: &mut AgentContext) -> Result<NavAgent, EvalEr
         "lb" => {
             let e = estimator(Some(Estimator::Top1))?;
             let g = cx.static_map_graph()?;
-            cx.lb(spec, g, LbConfig::printed(), Database::Loc, e, USES_LB)
+            cx.lb(spec, g, LbConfig::printed(), Database::Loc, e, &printed_with(USES_LB, e))
         }
         "lb-markov" => {
             let e = estimator(None)?;
@@ -308,7 +342,7 @@ pub fn build_agent(spec: &str, cx: &mut AgentContext) -> Result<NavAgent, EvalEr
         "lb-offline" => {
             let e = estimator(Some(Estimator::Top1))?;
             let g = from_export_offline(cx.export)?;
-            cx.lb(spec, g, LbConfig::printed(), Database::Offline, e, USES_LB_OFFLINE)
+            cx.lb(spec, g, LbConfig::printed(), Database::Offline, e, &printed_with(USES_LB_OFFLINE, e))
         }
         "lb-markov-offline" => {
             let e = estimator(None)?;
@@ -332,7 +366,12 @@ pub fn build_agent(spec: &str, cx: &mut AgentContext) -> Result<NavAgent, EvalEr
                     message: format!("no IG-Net checkpoint at {}: train it with `vloc train ignet --data {}{flags} --out {}`", path.display(), cx.export.root.display(), path.display()),
                 });
             }
-            let agent = crate::ignet::IgNetAgent::load(&path, crate::ignet::IgNetAgentOptions::default())
+            let agent = crate::ignet::IgNetPolicy::load(&path)
+                .map_err(anyhow::Error::from)
+                .and_then(|p| {
+                    let encoder = cx.encoder(&p.model.config.encoder)?;
+                    crate::ignet::IgNetAgent::with_shared_encoder(&path, p, encoder, crate::ignet::IgNetAgentOptions::default())
+                })
                 .map_err(|e| EvalError::BadAgent { spec: spec.into(), message: format!("{e:#}") })?
                 .with_name(spec);
             let t = agent.train_config().clone();
