@@ -3,7 +3,7 @@
 #![allow(clippy::needless_range_loop)]
 
 use super::layers::{same_padding, Act};
-use super::{act_scalar, avx512, for_items, to_vec, AlignedBuf, SendConst, SendPtr, LANES};
+use super::{act_scalar, avx512, for_items, simd, to_vec, AlignedBuf, SendConst, SendPtr, LANES};
 use candle_core::{Result, Tensor};
 
 #[cfg(target_arch = "x86_64")]
@@ -83,7 +83,7 @@ impl Depthwise {
     /// Output rows `oy` of the full `(h, w)` map into `out` (which starts at row `oy.start`), from
     /// `x` holding input rows from `x_row0` on (at least [`Self::input_rows`]).
     pub fn run_rows(&self, x: &[f32], x_row0: usize, (h, w): (usize, usize), oy: std::ops::Range<usize>, out: &mut [f32], par: bool) {
-        self.run_rows_with(x, x_row0, (h, w), oy, out, par, avx512())
+        self.run_rows_with(x, x_row0, (h, w), oy, out, par, simd())
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -115,7 +115,7 @@ impl Depthwise {
 
     /// `n` whole images `[n, h, w, c]` -> `[n, oh, ow, c]`, all their rows as work items of one call.
     pub fn run_images(&self, x: &[f32], n: usize, (h, w): (usize, usize), out: &mut [f32], par: bool) {
-        self.run_images_with(x, n, (h, w), out, par, avx512())
+        self.run_images_with(x, n, (h, w), out, par, simd())
     }
 
     pub(super) fn run_images_with(&self, x: &[f32], n: usize, (h, w): (usize, usize), out: &mut [f32], par: bool, fast: bool) {
@@ -140,8 +140,19 @@ impl Depthwise {
         });
     }
 
-    /// Output row `y`, channel vectors `v0..v1`, on the AVX-512 path when `fast`.
+    /// Output row `y`, channel vectors `v0..v1`, on the SIMD path when `fast` (AVX-512, else
+    /// AVX2 + FMA: `fast` is `simd()`).
     unsafe fn row(&self, r: &Rows, y: usize, v0: usize, v1: usize, out: *mut f32, fast: bool) {
+        #[cfg(target_arch = "x86_64")]
+        if fast && !avx512() {
+            match (self.k, self.stride) {
+                (3, 1) => self.row_avx2::<3, 1>(r, y, v0, v1, out),
+                (3, 2) => self.row_avx2::<3, 2>(r, y, v0, v1, out),
+                (5, 1) => self.row_avx2::<5, 1>(r, y, v0, v1, out),
+                _ => self.row_avx2::<5, 2>(r, y, v0, v1, out),
+            }
+            return;
+        }
         #[cfg(target_arch = "x86_64")]
         if fast {
             match (self.k, self.stride) {
@@ -227,6 +238,78 @@ impl Depthwise {
                 _ => dw_tile::<K, S, 7>(&args, ox, coff),
             }
         }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+impl Depthwise {
+    /// [`Self::row_avx512`]'s tiles on 8 lanes: each 16-channel vector as two halves. With 8
+    /// pixels a tile holds 8 accumulators, K weights and the input column: 14 of 16 registers.
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn row_avx2<const K: usize, const S: usize>(&self, r: &Rows, oy: usize, v0: usize, v1: usize, out: *mut f32) {
+        let c = self.c;
+        let (h, w, ow) = (r.h, r.w, r.ow);
+        let (pt, _) = same_padding(h, K, S);
+        let (pl, _) = same_padding(w, K, S);
+        let mut rows = [std::ptr::null::<f32>(); K];
+        for (ky, p) in rows.iter_mut().enumerate() {
+            let iy = (oy * S + ky) as isize - pt as isize;
+            if iy >= 0 && iy < h as isize {
+                *p = r.x.add((iy as usize - r.row0) * w * c);
+            }
+        }
+        let args = DwArgs { rows, c, w, pl, wts: self.w.as_ptr(), bias: self.bias.as_ptr(), out: out.add((oy - r.oy0) * ow * c), act: self.act };
+        let full = ow / 8 * 8;
+        for coff in (v0 * LANES..v1 * LANES).step_by(8) {
+            let mut ox = 0;
+            while ox < full {
+                dw_tile_avx2::<K, S, 8>(&args, ox, coff);
+                ox += 8;
+            }
+            match ow - full {
+                0 => {}
+                1 => dw_tile_avx2::<K, S, 1>(&args, ox, coff),
+                2 => dw_tile_avx2::<K, S, 2>(&args, ox, coff),
+                3 => dw_tile_avx2::<K, S, 3>(&args, ox, coff),
+                4 => dw_tile_avx2::<K, S, 4>(&args, ox, coff),
+                5 => dw_tile_avx2::<K, S, 5>(&args, ox, coff),
+                6 => dw_tile_avx2::<K, S, 6>(&args, ox, coff),
+                _ => dw_tile_avx2::<K, S, 7>(&args, ox, coff),
+            }
+        }
+    }
+}
+
+/// [`dw_tile`] on 8 channels from `coff`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn dw_tile_avx2<const K: usize, const S: usize, const T: usize>(a: &DwArgs<K>, ox0: usize, coff: usize) {
+    let b = _mm256_loadu_ps(a.bias.add(coff));
+    let mut acc = [b; T];
+    let ix0 = (ox0 * S) as isize - a.pl as isize;
+    for ky in 0..K {
+        let row = a.rows[ky];
+        if row.is_null() {
+            continue;
+        }
+        let mut wv = [b; K];
+        for kx in 0..K {
+            wv[kx] = _mm256_loadu_ps(a.wts.add((ky * K + kx) * a.c + coff));
+        }
+        for j in 0..(T - 1) * S + K {
+            let ix = ix0 + j as isize;
+            // A column in the padding is a zero vector; its address is never read.
+            let v = if ix >= 0 && ix < a.w as isize { _mm256_loadu_ps(row.offset(ix * a.c as isize).add(coff)) } else { _mm256_setzero_ps() };
+            for t in 0..T {
+                if j >= t * S && j - t * S < K {
+                    acc[t] = _mm256_fmadd_ps(v, wv[j - t * S], acc[t]);
+                }
+            }
+        }
+    }
+    for t in 0..T {
+        _mm256_storeu_ps(a.out.add((ox0 + t) * a.c + coff), super::pointwise::act8(a.act, acc[t]));
     }
 }
 

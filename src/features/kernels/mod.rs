@@ -60,6 +60,25 @@ pub fn avx512() -> bool {
     }
 }
 
+/// Whether the AVX2 + FMA kernels can run here (the 1x1 and depthwise layers' path on CPUs
+/// without AVX-512, e.g. AMD Zen 1-3).
+pub fn avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Whether the 1x1 and depthwise layers have a SIMD path here (AVX-512, else AVX2 + FMA): what
+/// their `fast` flag selects.
+pub fn simd() -> bool {
+    avx512() || avx2()
+}
+
 #[derive(Clone, Copy)]
 pub(crate) struct SendPtr(pub(crate) *mut f32);
 // SAFETY: only used to hand rayon workers disjoint regions of one output buffer.

@@ -46,7 +46,7 @@ fn depthwise_matches_grouped_conv() {
         let xin = nchw_to_nhwc(&x);
         let (oh, ow) = op.out_size(h, w);
         assert_eq!(oh * ow * c, want.len());
-        for fast in [false, avx512()] {
+        for fast in [false, simd()] {
             for par in [false, true] {
                 // Whole map, then in bands of 1 and 3 output rows fed only the input rows they need.
                 for band in [oh, 1, 3] {
@@ -87,7 +87,7 @@ fn pointwise_matches_conv2d() {
         }
         let op = Pointwise::new(&wt, &b, Act::Relu6).unwrap();
         let xin = nchw_to_nhwc(&x);
-        for fast in [false, avx512()] {
+        for fast in [false, simd()] {
             for par in [false, true] {
                 let mut got = vec![f32::NAN; p * cout];
                 op.run_with(&xin, p, &mut got, skip.then_some(&res[..]), par, fast);

@@ -3,7 +3,7 @@
 #![allow(clippy::needless_range_loop)]
 
 use super::layers::Act;
-use super::{avx512, for_items, to_vec, AlignedBuf, SendConst, SendPtr, LANES, PANEL_V, PW_ROWS};
+use super::{avx512, for_items, simd, to_vec, AlignedBuf, SendConst, SendPtr, LANES, PANEL_V, PW_ROWS};
 use candle_core::{Result, Tensor};
 
 #[cfg(target_arch = "x86_64")]
@@ -83,7 +83,7 @@ impl Pointwise {
 
     /// `out[P, cout] = act(x[P, cin] W + b) + residual[P, cout]`.
     pub fn run(&self, x: &[f32], p: usize, out: &mut [f32], residual: Option<&[f32]>, par: bool) {
-        self.run_with(x, p, out, residual, par, avx512())
+        self.run_with(x, p, out, residual, par, simd())
     }
 
     pub(super) fn run_with(&self, x: &[f32], p: usize, out: &mut [f32], residual: Option<&[f32]>, par: bool, fast: bool) {
@@ -96,6 +96,7 @@ impl Pointwise {
         }
         #[cfg(target_arch = "x86_64")]
         if fast {
+            let wide = avx512();
             let chunks = p.div_ceil(PW_ROWS);
             let np = self.panels.len();
             let (xp, op) = (SendConst(x.as_ptr()), SendPtr(out.as_mut_ptr()));
@@ -105,9 +106,16 @@ impl Pointwise {
                 let (ch, pi) = (i / np, i % np);
                 let (r0, r1) = (ch * PW_ROWS, ((ch + 1) * PW_ROWS).min(p));
                 let _ = (&xp, &op, &rp);
-                // SAFETY: AVX-512 was detected; item (ch, pi) writes only rows r0..r1 x the panel's
-                // columns of `out`, disjoint from every other item; sizes were checked above.
-                unsafe { self.panel_rows(xp.0, r0, r1, self.panels[pi], op.0, rp.0) }
+                // SAFETY: AVX-512 (or, without it, AVX2 + FMA: `fast` is `simd()`) was detected;
+                // item (ch, pi) writes only rows r0..r1 x the panel's columns of `out`, disjoint
+                // from every other item; sizes were checked above.
+                unsafe {
+                    if wide {
+                        self.panel_rows(xp.0, r0, r1, self.panels[pi], op.0, rp.0)
+                    } else {
+                        self.panel_rows_avx2(xp.0, r0, r1, self.panels[pi], op.0, rp.0)
+                    }
+                }
             });
             return;
         }
@@ -152,6 +160,103 @@ impl Pointwise {
             3 => pw_rows::<8, 3>(&a, r0, r1),
             2 => pw_rows::<12, 2>(&a, r0, r1),
             _ => pw_rows::<16, 1>(&a, r0, r1),
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+impl Pointwise {
+    /// The AVX2 + FMA path: the same packed panels, one 16-column strip (two 8-lane vectors) of
+    /// the panel at a time in 6-row tiles: 12 accumulators, the strip's two weight vectors and
+    /// the broadcast input fill 15 of the 16 registers (the shape of gemm's own 2x6 AVX2 kernel,
+    /// without its per-call packing).
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn panel_rows_avx2(&self, x: *const f32, r0: usize, r1: usize, panel: (usize, usize, usize), out: *mut f32, res: *const f32) {
+        let (c0, nv, off) = panel;
+        let ncols = (self.cout - c0).min(nv * LANES);
+        let a = PwArgs { x, cin: self.cin, w: self.packed.as_ptr().add(off), b: self.bias.as_ptr().add(c0), out, cout: self.cout, c0, ncols, res, act: self.act };
+        for v in 0..nv {
+            if v * LANES >= ncols {
+                break;
+            }
+            let mut t = r0;
+            while t < r1 {
+                let m = (r1 - t).min(6);
+                pw_tile_avx2::<6>(&a, nv, v, t, m);
+                t += m;
+            }
+        }
+    }
+}
+
+/// Lanes `0..n` of an 8-lane mask (`n` in 1..=8).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+pub(super) unsafe fn mask8(n: usize) -> __m256i {
+    _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7))
+}
+
+/// `act(y)` on 8 lanes.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+pub(super) unsafe fn act8(act: Act, y: __m256) -> __m256 {
+    match act {
+        Act::None => y,
+        Act::Relu => _mm256_max_ps(y, _mm256_setzero_ps()),
+        Act::Relu6 => _mm256_min_ps(_mm256_max_ps(y, _mm256_setzero_ps()), _mm256_set1_ps(6.0)),
+    }
+}
+
+/// One `MR x 16` tile (strip `v` of a panel of `nv` vectors) over the whole `cin`; rows past
+/// `m` re-read row `m-1` and are not stored.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn pw_tile_avx2<const MR: usize>(a: &PwArgs, nv: usize, v: usize, row0: usize, m: usize) {
+    let col = v * LANES;
+    // The bias is padded to a multiple of 16 and the packed columns past `cout` are zero.
+    let (b0, b1) = (_mm256_loadu_ps(a.b.add(col)), _mm256_loadu_ps(a.b.add(col + 8)));
+    let mut acc = [[b0, b1]; MR];
+    let mut xr = [a.x; MR];
+    for r in 0..MR {
+        xr[r] = a.x.add((row0 + r.min(m - 1)) * a.cin);
+    }
+    let stride = nv * LANES;
+    let mut wp = a.w.add(col);
+    for k in 0..a.cin {
+        let (w0, w1) = (_mm256_loadu_ps(wp), _mm256_loadu_ps(wp.add(8)));
+        for r in 0..MR {
+            let x = _mm256_set1_ps(*xr[r].add(k));
+            acc[r][0] = _mm256_fmadd_ps(x, w0, acc[r][0]);
+            acc[r][1] = _mm256_fmadd_ps(x, w1, acc[r][1]);
+        }
+        wp = wp.add(stride);
+    }
+    let left = a.ncols - col;
+    for r in 0..MR {
+        if r < m {
+            let at = (row0 + r) * a.cout + a.c0 + col;
+            for h in 0..2 {
+                let off = h * 8;
+                if off < left {
+                    let n = (left - off).min(8);
+                    let mut y = act8(a.act, acc[r][h]);
+                    if n == 8 {
+                        if !a.res.is_null() {
+                            y = _mm256_add_ps(y, _mm256_loadu_ps(a.res.add(at + off)));
+                        }
+                        _mm256_storeu_ps(a.out.add(at + off), y);
+                    } else {
+                        let mask = mask8(n);
+                        if !a.res.is_null() {
+                            y = _mm256_add_ps(y, _mm256_maskload_ps(a.res.add(at + off), mask));
+                        }
+                        _mm256_maskstore_ps(a.out.add(at + off), mask, y);
+                    }
+                }
+            }
         }
     }
 }
