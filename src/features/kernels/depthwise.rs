@@ -207,18 +207,8 @@ impl Depthwise {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,fma")]
     unsafe fn row_avx512<const K: usize, const S: usize>(&self, r: &Rows, oy: usize, v0: usize, v1: usize, out: *mut f32) {
-        let c = self.c;
-        let (h, w, ow) = (r.h, r.w, r.ow);
-        let (pt, _) = same_padding(h, K, S);
-        let (pl, _) = same_padding(w, K, S);
-        let mut rows = [std::ptr::null::<f32>(); K];
-        for (ky, p) in rows.iter_mut().enumerate() {
-            let iy = (oy * S + ky) as isize - pt as isize;
-            if iy >= 0 && iy < h as isize {
-                *p = r.x.add((iy as usize - r.row0) * w * c);
-            }
-        }
-        let args = DwArgs { rows, c, w, pl, wts: self.w.as_ptr(), bias: self.bias.as_ptr(), out: out.add((oy - r.oy0) * ow * c), act: self.act };
+        let ow = r.ow;
+        let args = self.row_args::<K, S>(r, oy, out);
         let full = ow / 8 * 8;
         for v in v0..v1 {
             let coff = v * LANES;
@@ -243,10 +233,9 @@ impl Depthwise {
 
 #[cfg(target_arch = "x86_64")]
 impl Depthwise {
-    /// [`Self::row_avx512`]'s tiles on 8 lanes: each 16-channel vector as two halves. With 8
-    /// pixels a tile holds 8 accumulators, K weights and the input column: 14 of 16 registers.
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn row_avx2<const K: usize, const S: usize>(&self, r: &Rows, oy: usize, v0: usize, v1: usize, out: *mut f32) {
+    /// The tiles' view of output row `oy`: the K input rows its taps read (null in the
+    /// padding), the left padding and the start of the output row. Shared by both ISAs' rows.
+    unsafe fn row_args<const K: usize, const S: usize>(&self, r: &Rows, oy: usize, out: *mut f32) -> DwArgs<K> {
         let c = self.c;
         let (h, w, ow) = (r.h, r.w, r.ow);
         let (pt, _) = same_padding(h, K, S);
@@ -258,7 +247,15 @@ impl Depthwise {
                 *p = r.x.add((iy as usize - r.row0) * w * c);
             }
         }
-        let args = DwArgs { rows, c, w, pl, wts: self.w.as_ptr(), bias: self.bias.as_ptr(), out: out.add((oy - r.oy0) * ow * c), act: self.act };
+        DwArgs { rows, c, w, pl, wts: self.w.as_ptr(), bias: self.bias.as_ptr(), out: out.add((oy - r.oy0) * ow * c), act: self.act }
+    }
+
+    /// [`Self::row_avx512`]'s tiles on 8 lanes: each 16-channel vector as two halves. With 8
+    /// pixels a tile holds 8 accumulators, K weights and the input column: 14 of 16 registers.
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn row_avx2<const K: usize, const S: usize>(&self, r: &Rows, oy: usize, v0: usize, v1: usize, out: *mut f32) {
+        let ow = r.ow;
+        let args = self.row_args::<K, S>(r, oy, out);
         let full = ow / 8 * 8;
         for coff in (v0 * LANES..v1 * LANES).step_by(8) {
             let mut ox = 0;
