@@ -290,7 +290,7 @@ impl EfficientNetLite {
         if c != self.stem.cin() {
             candle_core::bail!("efficientnet-lite0: input has {c} channels, expected {}", self.stem.cin());
         }
-        let out = with_f32(x, |data| self.pooled_rows(data, n, (c, h, w)))?;
+        let out = with_f32(x, |data| super::on_pool(|| self.pooled_rows(data, n, (c, h, w))))?;
         Tensor::from_vec(out, (n, self.config.head), x.device())
     }
 

@@ -214,7 +214,7 @@ impl MaeEncoder {
         if let Some(per) = super::images_per_thread(n) {
             buf.par_chunks_mut(per * nt * d).for_each(|g| super::kernels::fused::serial(|| run(g, per)));
         } else {
-            run(&mut buf, n);
+            super::on_pool(|| run(&mut buf, n));
         }
         let _s = profile::span("layernorm", || "final ln".into());
         self.norm.forward(&Tensor::from_vec(buf, (n, nt, d), x.device())?)

@@ -61,6 +61,22 @@ pub(crate) fn images_per_thread(n: usize) -> Option<usize> {
     (threads > 1 && n >= threads && n.is_multiple_of(threads)).then(|| n / threads)
 }
 
+/// `f` on a thread of the rayon pool (here when this is one already, or the pool has one thread).
+///
+/// A single image spreads each layer over the pool, dozens of fork-joins per pass. Started from
+/// a thread outside the pool, every one of them queues a job and puts the caller to sleep until
+/// the pool has finished it: on a 2-vCPU VM that wake-up per layer cost as much as the layers
+/// gained from the second thread (Lite0 at batch 1: 1.25x over one thread). From inside the
+/// pool a fork-join is a push onto this thread's deque that the other (spinning) worker steals,
+/// and this thread works on its own half meanwhile.
+pub(crate) fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    if rayon::current_thread_index().is_some() || rayon::current_num_threads() < 2 {
+        f()
+    } else {
+        rayon::scope(|_| f())
+    }
+}
+
 pub use memo::{image_fingerprint, Memoized};
 pub use preprocess::{for_model as preprocess_for, Preprocess};
 

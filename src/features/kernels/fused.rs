@@ -106,17 +106,34 @@ pub enum LinAct {
 /// `y = act(x W^T + b)` (or `x + b + x W^T` into a residual) over all rows at once.
 #[derive(Debug, Clone)]
 pub struct Linear {
-    /// `(din, dout)` row-major, i.e. W^T, so the gemm's right-hand side is read row by row.
-    wt: Vec<f32>,
+    weights: Weights,
     bias: Vec<f32>,
     din: usize,
     dout: usize,
+}
+
+/// Where the product runs. With AVX-512: the `gemm` crate (measured there against the 1x1
+/// kernel's AVX-512 tiles, which were built for Lite0's short rows). Without it: the 1x1
+/// kernel's AVX2 tiles over weights packed once at load, bias (and the residual) in the
+/// epilogue: on a Zen 3 core the ViT-B/16 projections ran at 58 / 58 / 54 GFLOP/s on one thread
+/// against gemm's 47-50, 115-125 on two, because gemm packs the 2-9 MB of weights again on every
+/// call.
+#[derive(Debug, Clone)]
+enum Weights {
+    /// `(din, dout)` row-major, i.e. W^T, so the gemm's right-hand side is read row by row.
+    Gemm(Vec<f32>),
+    Packed(super::Pointwise),
 }
 
 impl Linear {
     /// `weights`: `(dout_i, din)` row-major blocks stacked along the output (several PyTorch
     /// linears with the same input fused into one, e.g. q, k, v), `biases` likewise.
     pub fn stacked(weights: &[Vec<f32>], biases: &[Vec<f32>], din: usize) -> Self {
+        Self::stacked_as(weights, biases, din, !avx512() && super::avx2())
+    }
+
+    /// [`Self::stacked`] on the packed AVX2 path (`packed`, which needs AVX2 + FMA) or on gemm.
+    fn stacked_as(weights: &[Vec<f32>], biases: &[Vec<f32>], din: usize, packed: bool) -> Self {
         let dout: usize = biases.iter().map(|b| b.len()).sum();
         let mut wt = vec![0f32; din * dout];
         let mut col = 0;
@@ -130,7 +147,14 @@ impl Linear {
             }
             col += d;
         }
-        Self { wt, bias: biases.concat(), din, dout }
+        let bias = biases.concat();
+        let weights = if packed {
+            let rows: Vec<f32> = weights.concat();
+            Weights::Packed(super::Pointwise::from_rows(&rows, bias.clone(), super::layers::Act::None))
+        } else {
+            Weights::Gemm(wt)
+        };
+        Self { weights, bias, din, dout }
     }
 
     pub fn dout(&self) -> usize {
@@ -148,10 +172,20 @@ impl Linear {
     pub fn forward_into(&self, x: &[f32], rows: usize, act: LinAct, y: &mut [f32]) {
         assert_eq!(x.len(), rows * self.din, "linear input size");
         assert_eq!(y.len(), rows * self.dout, "linear output size");
-        // SAFETY: y is rows x dout, x rows x din, wt din x dout, all row-major and dense.
-        unsafe { self.gemm(x, rows, y, false) };
-        let fast = avx512();
         let dout = self.dout;
+        let wt = match &self.weights {
+            Weights::Packed(pw) => {
+                pw.run(x, rows, y, None, !is_serial());
+                if act == LinAct::Gelu {
+                    for_chunks(y, (4096 / dout).max(1) * dout, |c| gelu_rows(c));
+                }
+                return;
+            }
+            Weights::Gemm(wt) => wt,
+        };
+        // SAFETY: y is rows x dout, x rows x din, wt din x dout, all row-major and dense.
+        unsafe { self.gemm(wt, x, rows, y, false) };
+        let fast = avx512();
         let per = (4096 / dout).max(1) * dout;
         for_chunks(y, per, |c| {
             if fast {
@@ -167,6 +201,10 @@ impl Linear {
     pub fn forward_add(&self, x: &[f32], rows: usize, acc: &mut [f32]) {
         assert_eq!(x.len(), rows * self.din, "linear input size");
         assert_eq!(acc.len(), rows * self.dout, "residual size");
+        let wt = match &self.weights {
+            Weights::Packed(pw) => return pw.run_accumulate(x, rows, acc, !is_serial()),
+            Weights::Gemm(wt) => wt,
+        };
         let dout = self.dout;
         for_chunks(acc, dout * 16, |c| {
             for r in c.chunks_exact_mut(dout) {
@@ -174,18 +212,28 @@ impl Linear {
             }
         });
         // SAFETY: as in `forward`; read_dst accumulates into acc.
-        unsafe { self.gemm(x, rows, acc, true) };
+        unsafe { self.gemm(wt, x, rows, acc, true) };
     }
 
-    unsafe fn gemm(&self, x: &[f32], rows: usize, dst: &mut [f32], read_dst: bool) {
+    unsafe fn gemm(&self, wt: &[f32], x: &[f32], rows: usize, dst: &mut [f32], read_dst: bool) {
         gemm::gemm(
             rows, self.dout, self.din,
             dst.as_mut_ptr(), 1, self.dout as isize, read_dst,
             x.as_ptr(), 1, self.din as isize,
-            self.wt.as_ptr(), 1, self.dout as isize,
+            wt.as_ptr(), 1, self.dout as isize,
             1.0f32, 1.0f32, false, false, false, par(),
         );
     }
+}
+
+/// GELU in place over whole rows (the bias is already in), 8 lanes at a time with AVX2 + FMA.
+fn gelu_rows(c: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if super::avx2() {
+        // SAFETY: features detected.
+        return unsafe { gelu_avx2(c) };
+    }
+    c.iter_mut().for_each(|v| *v = gelu_erf(*v));
 }
 
 #[inline(always)]
@@ -267,6 +315,52 @@ unsafe fn gelu16(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
     let erf_abs = _mm512_fnmadd_ps(poly, e, one);
     let erf = _mm512_castsi512_ps(_mm512_or_si512(_mm512_castps_si512(erf_abs), _mm512_and_si512(sign, _mm512_castps_si512(x))));
     _mm512_mul_ps(_mm512_mul_ps(_mm512_set1_ps(0.5), x), _mm512_add_ps(one, erf))
+}
+
+/// [`gelu_erf`] on 8 lanes (the same erf and exp approximations as [`gelu16`]; the reciprocal
+/// from `rcp_ps` plus one Newton step, ~2e-7 relative), scalar on the tail.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn gelu_avx2(c: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let n8 = c.len() / 8 * 8;
+    let p = c.as_mut_ptr();
+    let sign = _mm256_set1_ps(-0.0);
+    let one = _mm256_set1_ps(1.0);
+    let round = _mm256_set1_ps(12_582_912.0);
+    for j in (0..n8).step_by(8) {
+        let x = _mm256_loadu_ps(p.add(j));
+        let z = _mm256_andnot_ps(sign, _mm256_mul_ps(x, _mm256_set1_ps(std::f32::consts::FRAC_1_SQRT_2)));
+        let den = _mm256_fmadd_ps(z, _mm256_set1_ps(0.327_591_1), one);
+        let r0 = _mm256_rcp_ps(den);
+        let r1 = _mm256_mul_ps(r0, _mm256_fnmadd_ps(den, r0, _mm256_set1_ps(2.0)));
+        let t = _mm256_mul_ps(r1, _mm256_fnmadd_ps(den, r1, _mm256_set1_ps(2.0)));
+        let mut poly = _mm256_set1_ps(1.061_405_4);
+        for k in [-1.453_152_1, 1.421_413_8, -0.284_496_74, 0.254_829_6] {
+            poly = _mm256_fmadd_ps(poly, t, _mm256_set1_ps(k));
+        }
+        poly = _mm256_mul_ps(poly, t);
+        // e^(-z^2), as `exp_f32`.
+        let e = {
+            let v = _mm256_max_ps(_mm256_mul_ps(_mm256_sub_ps(_mm256_setzero_ps(), z), z), _mm256_set1_ps(-87.0));
+            let kr = _mm256_fmadd_ps(v, _mm256_set1_ps(std::f32::consts::LOG2_E), round);
+            let k = _mm256_sub_ps(kr, round);
+            let ki = _mm256_sub_epi32(_mm256_castps_si256(kr), _mm256_castps_si256(round));
+            let r = _mm256_fnmadd_ps(k, _mm256_set1_ps(0.693_145_75), v);
+            let r = _mm256_fnmadd_ps(k, _mm256_set1_ps(1.428_606_8e-6), r);
+            let mut q = _mm256_set1_ps(1.0 / 5040.0);
+            for c in [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+                q = _mm256_fmadd_ps(q, r, _mm256_set1_ps(c));
+            }
+            _mm256_mul_ps(q, _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(ki, _mm256_set1_epi32(127)))))
+        };
+        let erf_abs = _mm256_fnmadd_ps(poly, e, one);
+        let erf = _mm256_or_ps(erf_abs, _mm256_and_ps(sign, x));
+        _mm256_storeu_ps(p.add(j), _mm256_mul_ps(_mm256_mul_ps(_mm256_set1_ps(0.5), x), _mm256_add_ps(one, erf)));
+    }
+    for v in &mut c[n8..] {
+        *v = gelu_erf(*v);
+    }
 }
 
 /// LayerNorm over rows of `d` (biased variance, as PyTorch), in f32 with a two-pass variance.
@@ -575,6 +669,57 @@ mod tests {
             for r in b.chunks(t) {
                 assert!((r.iter().sum::<f32>() - 1.0).abs() < 1e-5);
             }
+        }
+    }
+
+    /// Both paths of the linear layer (gemm; the packed AVX2 tiles where the CPU has them) equal
+    /// a float64 product: stacked q/k/v-like blocks, odd row counts, GELU, the residual form.
+    #[test]
+    fn linear_paths_match_f64() {
+        let (din, douts) = (40usize, [24usize, 8, 17]);
+        let val = |i: usize, s: usize| (((i * 7919 + s * 104_729) % 1000) as f32 / 500.0) - 1.0;
+        let weights: Vec<Vec<f32>> = douts.iter().enumerate().map(|(b, &d)| (0..d * din).map(|i| val(i, b)).collect()).collect();
+        let biases: Vec<Vec<f32>> = douts.iter().enumerate().map(|(b, &d)| (0..d).map(|i| val(i, 10 + b)).collect()).collect();
+        let dout: usize = douts.iter().sum();
+        let (wall, ball) = (weights.concat(), biases.concat());
+        for rows in [1usize, 7, 197] {
+            let x: Vec<f32> = (0..rows * din).map(|i| val(i, 20)).collect();
+            let want: Vec<f64> = (0..rows * dout)
+                .map(|e| {
+                    let (r, o) = (e / dout, e % dout);
+                    ball[o] as f64 + (0..din).map(|i| x[r * din + i] as f64 * wall[o * din + i] as f64).sum::<f64>()
+                })
+                .collect();
+            for packed in [false, super::super::avx2()] {
+                let lin = Linear::stacked_as(&weights, &biases, din, packed);
+                let y = lin.forward(&x, rows, LinAct::None);
+                let g = lin.forward(&x, rows, LinAct::Gelu);
+                let mut acc: Vec<f32> = (0..rows * dout).map(|i| val(i, 30)).collect();
+                let acc0 = acc.clone();
+                lin.forward_add(&x, rows, &mut acc);
+                for e in 0..rows * dout {
+                    let w = want[e];
+                    assert!((y[e] as f64 - w).abs() < 1e-4, "rows {rows} packed {packed} {e}: {} vs {w}", y[e]);
+                    let gw = 0.5 * w * (1.0 + candle_core::cpu::erf::erf_f64(w / std::f64::consts::SQRT_2));
+                    assert!((g[e] as f64 - gw).abs() < 1e-4, "gelu rows {rows} packed {packed} {e}: {} vs {gw}", g[e]);
+                    assert!((acc[e] as f64 - acc0[e] as f64 - w).abs() < 1e-4, "residual rows {rows} packed {packed} {e}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn avx2_gelu_matches_scalar() {
+        if !super::super::avx2() {
+            return;
+        }
+        let x: Vec<f32> = (0..8003).map(|i| (i as f32 - 4000.0) * 0.0031).collect();
+        let mut b = x.clone();
+        // SAFETY: features checked above.
+        unsafe { gelu_avx2(&mut b) };
+        for (i, (v, q)) in x.iter().zip(&b).enumerate() {
+            let p = gelu_erf(*v);
+            assert!((p - q).abs() <= 3e-7 * p.abs().max(1.0), "gelu {i} ({v}): {p} vs {q}");
         }
     }
 

@@ -19,8 +19,9 @@
 //! ran the activation and the skip add as separate passes, and the depthwise kernel could only
 //! vectorise along rows of 7..112 pixels; 1x1 convs on NCHW were gemms with n = h*w, k = 16..24.
 //!
-//! Every kernel has a portable path (no AVX-512: the `gemm` crate for the 1x1 convs, scalar loops
-//! otherwise) that the tests compare the AVX-512 path against. `par` spreads a layer over the rayon
+//! The 1x1, depthwise and stem kernels also have AVX2 + FMA paths (8-lane tiles, chosen at run
+//! time where AVX-512 is absent). Every kernel has a portable path (the `gemm` crate for the 1x1
+//! convs, scalar loops otherwise) that the tests compare the SIMD path of the machine against. `par` spreads a layer over the rayon
 //! pool in coarse work items; callers pass `false` when each pool thread already runs its own image.
 
 // Register tiles are indexed with constant-bound loops on purpose (see `pw_tile`).

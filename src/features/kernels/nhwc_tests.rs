@@ -100,7 +100,8 @@ fn pointwise_matches_conv2d() {
 
 #[test]
 fn stem_matches_padded_conv2d() {
-    // Rows of one checked pixel, a checked tile of 8 and unchecked tiles of 8 (40 wide, s1 19 wide).
+    // Rows of one checked pixel, checked and unchecked tiles of 8 (AVX-512) and 6 (AVX2) pixels
+    // (40 wide, s1 19 wide), channel counts that are and are not multiples of 16.
     for &(h, w, cout, s) in &[(16, 16, 32, 2), (15, 9, 24, 2), (5, 6, 32, 1), (6, 40, 32, 2), (4, 19, 16, 1), (3, 40, 64, 2), (3, 19, 48, 1)] {
         let x = rand(&[1, 3, h, w], 8);
         let wt = rand(&[cout, 3, 3, 3], 9);
@@ -112,7 +113,7 @@ fn stem_matches_padded_conv2d() {
         let want = nchw_to_nhwc(&y.clamp(0f32, 6f32).unwrap());
         let op = Stem::new(&wt, &b, s, Act::Relu6).unwrap();
         let xin: Vec<f32> = x.flatten_all().unwrap().to_vec1().unwrap();
-        for fast in [false, avx512()] {
+        for fast in [false, simd()] {
             let mut got = vec![f32::NAN; want.len()];
             op.run_with(&xin, h, w, &mut got, true, fast);
             let d = max_diff(&got, &want);

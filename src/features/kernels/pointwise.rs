@@ -36,16 +36,29 @@ impl Pointwise {
     /// `weight` `(cout, cin, 1, 1)` or `(cout, cin)` (PyTorch layout), `bias` `(cout,)`.
     pub fn new(weight: &Tensor, bias: &Tensor, act: Act) -> Result<Self> {
         let cout = weight.dim(0)?;
-        let cin = weight.elem_count() / cout;
-        let w = to_vec(weight)?;
-        let mut b = to_vec(bias)?;
+        let b = to_vec(bias)?;
         if b.len() != cout {
             candle_core::bail!("pointwise: bias of {} for {cout} outputs", b.len());
         }
+        Ok(Self::from_rows(&to_vec(weight)?, b, act))
+    }
+
+    /// From `w` `(cout, cin)` row-major (PyTorch's linear layout) and `b` `(cout,)`: the same
+    /// kernel as a dense layer over rows (the ViT's projections on CPUs without AVX-512).
+    pub fn from_rows(w: &[f32], mut b: Vec<f32>, act: Act) -> Self {
+        let cout = b.len();
+        assert!(cout > 0 && w.len() % cout == 0, "pointwise: {} weights for {cout} outputs", w.len());
+        let cin = w.len() / cout;
+        // Panel width: 4 vectors for the AVX-512 tiles, which read a whole 256-byte panel row
+        // per input channel. The AVX2 tiles read one 16-column strip at a time, so there each
+        // panel is one strip, contiguous: strips of a 4-vector panel sat 256 bytes apart per input
+        // channel, which maps a strip onto a quarter of the L1 sets (8 KB of 32 KB), so a strip
+        // of 192+ channels no longer stayed in L1 between row tiles (every weight load missed).
+        let panel_v = if avx512() { PANEL_V } else { 1 };
         let mut panels = Vec::new();
         let mut packed = Vec::new();
-        for c0 in (0..cout).step_by(PANEL_V * LANES) {
-            let nv = (cout - c0).min(PANEL_V * LANES).div_ceil(LANES);
+        for c0 in (0..cout).step_by(panel_v * LANES) {
+            let nv = (cout - c0).min(panel_v * LANES).div_ceil(LANES);
             panels.push((c0, nv, packed.len()));
             for ci in 0..cin {
                 for j in 0..nv * LANES {
@@ -55,7 +68,7 @@ impl Pointwise {
         }
         b.resize(cout.next_multiple_of(LANES), 0.0);
         let (packed, bias) = (AlignedBuf::from_slice(&packed), AlignedBuf::from_slice(&b));
-        Ok(Self { cin, cout, panels, packed, wt: std::sync::OnceLock::new(), bias, act })
+        Self { cin, cout, panels, packed, wt: std::sync::OnceLock::new(), bias, act }
     }
 
     /// `[cin, cout]` row-major, from the panels.
@@ -86,6 +99,23 @@ impl Pointwise {
         self.run_with(x, p, out, residual, par, simd())
     }
 
+    /// `acc[P, cout] += act(x[P, cin] W + b)`: the residual read from and written to the same
+    /// buffer, each element read before it is written, in the SIMD tiles' epilogue.
+    pub fn run_accumulate(&self, x: &[f32], p: usize, acc: &mut [f32], par: bool) {
+        assert!(x.len() >= p * self.cin && acc.len() >= p * self.cout, "pointwise buffers too small");
+        #[cfg(target_arch = "x86_64")]
+        if simd() {
+            let o = acc.as_mut_ptr();
+            // SAFETY: sizes checked; every item reads its residual elements before it writes them
+            // (the same elements) and items cover disjoint output regions.
+            unsafe { self.run_simd(x.as_ptr(), p, SendPtr(o), SendConst(o as *const f32), par) };
+            return;
+        }
+        let mut y = vec![0f32; p * self.cout];
+        self.run_portable(x, p, &mut y, None, par);
+        acc[..p * self.cout].iter_mut().zip(&y).for_each(|(a, v)| *a += v);
+    }
+
     pub(super) fn run_with(&self, x: &[f32], p: usize, out: &mut [f32], residual: Option<&[f32]>, par: bool, fast: bool) {
         assert!(x.len() >= p * self.cin && out.len() >= p * self.cout, "pointwise buffers too small");
         if let Some(r) = residual {
@@ -96,27 +126,9 @@ impl Pointwise {
         }
         #[cfg(target_arch = "x86_64")]
         if fast {
-            let wide = avx512();
-            let chunks = p.div_ceil(PW_ROWS);
-            let np = self.panels.len();
-            let (xp, op) = (SendConst(x.as_ptr()), SendPtr(out.as_mut_ptr()));
             let rp = SendConst(residual.map_or(std::ptr::null(), |r| r.as_ptr()));
-            // Items run panel-minor so consecutive items of one thread reuse the same input rows.
-            for_items(chunks * np, par, |i| {
-                let (ch, pi) = (i / np, i % np);
-                let (r0, r1) = (ch * PW_ROWS, ((ch + 1) * PW_ROWS).min(p));
-                let _ = (&xp, &op, &rp);
-                // SAFETY: AVX-512 (or, without it, AVX2 + FMA: `fast` is `simd()`) was detected;
-                // item (ch, pi) writes only rows r0..r1 x the panel's columns of `out`, disjoint
-                // from every other item; sizes were checked above.
-                unsafe {
-                    if wide {
-                        self.panel_rows(xp.0, r0, r1, self.panels[pi], op.0, rp.0)
-                    } else {
-                        self.panel_rows_avx2(xp.0, r0, r1, self.panels[pi], op.0, rp.0)
-                    }
-                }
-            });
+            // SAFETY: sizes checked above; `fast` is `simd()` (or a test's choice on this machine).
+            unsafe { self.run_simd(x.as_ptr(), p, SendPtr(out.as_mut_ptr()), rp, par) };
             return;
         }
         let _ = fast;
@@ -145,6 +157,38 @@ impl Pointwise {
         if let Some(r) = residual {
             out.iter_mut().zip(&r[..p * cout]).for_each(|(o, r)| *o += r);
         }
+    }
+
+    /// The SIMD path over raw buffers: `x` `[p, cin]`, `out` `[p, cout]`, `res` null or
+    /// `[p, cout]` (it may be `out` itself: each element is read before it is written).
+    ///
+    /// # Safety
+    /// AVX-512 or AVX2 + FMA present; the buffers hold at least the sizes above.
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn run_simd(&self, x: *const f32, p: usize, op: SendPtr, rp: SendConst, par: bool) {
+        if p == 0 {
+            return;
+        }
+        let wide = avx512();
+        let np = self.panels.len();
+        let rows = if wide { PW_ROWS } else { avx2_chunk_rows(p, np, par) };
+        let chunks = p.div_ceil(rows);
+        let xp = SendConst(x);
+        // Items run panel-minor so consecutive items of one thread reuse the same input rows.
+        for_items(chunks * np, par, |i| {
+            let (ch, pi) = (i / np, i % np);
+            let (r0, r1) = (ch * rows, ((ch + 1) * rows).min(p));
+            let _ = (&xp, &op, &rp);
+            // SAFETY: as the caller promised; item (ch, pi) writes only rows r0..r1 x the
+            // panel's columns of `out`, disjoint from every other item.
+            unsafe {
+                if wide {
+                    self.panel_rows(xp.0, r0, r1, self.panels[pi], op.0, rp.0)
+                } else {
+                    self.panel_rows_avx2(xp.0, r0, r1, self.panels[pi], op.0, rp.0)
+                }
+            }
+        });
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -187,6 +231,25 @@ impl Pointwise {
             }
         }
     }
+}
+
+/// Pixel rows per work item of the AVX2 path, a multiple of its 6-row tile: maps of up to 256
+/// rows in one piece, larger ones in near-equal pieces of at most 256; with `par`, enough pieces
+/// for 4 items per pool thread when there are few 16-column strips (e.g. 40 or 80 outputs).
+///
+/// Why so many rows: an item streams its strip's weights through every row tile, and the next
+/// piece of rows streams them again. In 48-row pieces the ViT-B/16 projections read their 2-9 MB
+/// of weights 5 times per image from L3, and a 7x7 map's 49 rows were a 48-row and a 1-row
+/// piece; in one piece the two threads also split the weights, not the rows (each reads half).
+/// Side by side on a Zen 3 core, 198-row against 48-row pieces: the Lite0 1x1 shapes 48-69 ->
+/// 57-85 GFLOP/s on one thread, the ViT-B/16 ones 44-49 -> 59-66.
+fn avx2_chunk_rows(p: usize, strips: usize, par: bool) -> usize {
+    const MAX_ROWS: usize = 256;
+    let mut chunks = p.div_ceil(MAX_ROWS);
+    if par {
+        chunks = chunks.max((4 * rayon::current_num_threads()).div_ceil(strips.max(1)));
+    }
+    p.div_ceil(chunks.max(1)).next_multiple_of(6).max(6)
 }
 
 /// Lanes `0..n` of an 8-lane mask (`n` in 1..=8).

@@ -3,7 +3,7 @@
 #![allow(clippy::needless_range_loop)]
 
 use super::layers::{same_padding, Act};
-use super::{act_scalar, avx512, for_items, to_vec, AlignedBuf, SendConst, SendPtr, LANES};
+use super::{act_scalar, avx2, avx512, for_items, to_vec, AlignedBuf, SendConst, SendPtr, LANES};
 use candle_core::{Result, Tensor};
 
 #[cfg(target_arch = "x86_64")]
@@ -69,13 +69,14 @@ impl Stem {
 
     /// `x` one NCHW image `[cin, h, w]` -> `out` `[oh, ow, cout]`; returns `(oh, ow)`.
     pub fn run(&self, x: &[f32], h: usize, w: usize, out: &mut [f32], par: bool) -> (usize, usize) {
-        self.run_with(x, h, w, out, par, avx512())
+        self.run_with(x, h, w, out, par, super::simd())
     }
 
     pub(super) fn run_with(&self, x: &[f32], h: usize, w: usize, out: &mut [f32], par: bool, fast: bool) -> (usize, usize) {
         let (oh, ow) = self.out_size(h, w);
         assert!(x.len() >= self.cin * h * w && out.len() >= oh * ow * self.cout, "stem buffers too small");
-        let fast = fast && self.coutp <= 4 * LANES;
+        let wide = fast && avx512() && self.coutp <= 4 * LANES;
+        let narrow = fast && !wide && avx2();
         let rows_per = 4usize;
         let (xp, op) = (SendConst(x.as_ptr()), SendPtr(out.as_mut_ptr()));
         for_items(oh.div_ceil(rows_per), par, |i| {
@@ -84,7 +85,12 @@ impl Stem {
                 // SAFETY: each item writes its own output rows; sizes checked above.
                 unsafe {
                     #[cfg(target_arch = "x86_64")]
-                    if fast {
+                    if narrow {
+                        self.row_avx2(xp.0, h, w, oy, ow, op.0);
+                        continue;
+                    }
+                    #[cfg(target_arch = "x86_64")]
+                    if wide {
                         match self.coutp / LANES {
                             1 => self.row_avx512::<1>(xp.0, h, w, oy, ow, op.0),
                             2 => self.row_avx512::<2>(xp.0, h, w, oy, ow, op.0),
@@ -218,6 +224,85 @@ impl Stem {
                 }
                 let mask: __mmask16 = if left >= LANES { 0xffff } else { ((1u32 << left) - 1) as u16 };
                 _mm512_mask_storeu_ps(dst.add(v * LANES), mask, y);
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+impl Stem {
+    /// The AVX2 + FMA path: 16 output channels (two 8-lane vectors) of 6 pixels at a time, 12
+    /// accumulators, the tap's two weight vectors and the broadcast input in 15 of the 16
+    /// registers; the channel halves of a tile run one after the other.
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn row_avx2(&self, x: *const f32, h: usize, w: usize, oy: usize, ow: usize, out: *mut f32) {
+        let (k, s, pl) = (self.k, self.stride, same_padding(w, self.k, self.stride).0);
+        let mut ox = 0;
+        while ox < ow {
+            let t = (ow - ox).min(6);
+            let inside = ox * s >= pl && (ox + t - 1) * s + k - pl <= w;
+            for half in 0..self.coutp / LANES {
+                match (t, inside) {
+                    (6, true) => self.tile_avx2::<6, false>(x, h, w, oy, ox, half, out),
+                    (6, false) => self.tile_avx2::<6, true>(x, h, w, oy, ox, half, out),
+                    _ => {
+                        for o in ox..ox + t {
+                            self.tile_avx2::<1, true>(x, h, w, oy, o, half, out);
+                        }
+                    }
+                }
+            }
+            ox += t;
+        }
+    }
+
+    /// Output pixels `ox0..ox0 + T` of row `oy`, channels `16 half..16 half + 16`; `CHECK`: test
+    /// every tap column against the image.
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn tile_avx2<const T: usize, const CHECK: bool>(&self, x: *const f32, h: usize, w: usize, oy: usize, ox0: usize, half: usize, out: *mut f32) {
+        let (k, s, cin, coutp, cout) = (self.k, self.stride, self.cin, self.coutp, self.cout);
+        let (pt, _) = same_padding(h, k, s);
+        let (pl, _) = same_padding(w, k, s);
+        let ow = w.div_ceil(s);
+        let c0 = half * LANES;
+        let b = [_mm256_loadu_ps(self.bias.as_ptr().add(c0)), _mm256_loadu_ps(self.bias.as_ptr().add(c0 + 8))];
+        let mut acc = [b; T];
+        for ky in 0..k {
+            let iy = (oy * s + ky) as isize - pt as isize;
+            if iy < 0 || iy >= h as isize {
+                continue;
+            }
+            for kx in 0..k {
+                for ci in 0..cin {
+                    let row = x.add((ci * h + iy as usize) * w);
+                    let wp = self.w.as_ptr().add(((ky * k + kx) * cin + ci) * coutp + c0);
+                    let (w0, w1) = (_mm256_loadu_ps(wp), _mm256_loadu_ps(wp.add(8)));
+                    for t in 0..T {
+                        let ix = ((ox0 + t) * s + kx) as isize - pl as isize;
+                        if CHECK && (ix < 0 || ix >= w as isize) {
+                            continue;
+                        }
+                        let xv = _mm256_set1_ps(*row.offset(ix));
+                        acc[t][0] = _mm256_fmadd_ps(xv, w0, acc[t][0]);
+                        acc[t][1] = _mm256_fmadd_ps(xv, w1, acc[t][1]);
+                    }
+                }
+            }
+        }
+        for t in 0..T {
+            let dst = out.add((oy * ow + ox0 + t) * cout + c0);
+            for v in 0..2 {
+                let left = cout.saturating_sub(c0 + v * 8);
+                if left == 0 {
+                    break;
+                }
+                let y = super::pointwise::act8(self.act, acc[t][v]);
+                if left >= 8 {
+                    _mm256_storeu_ps(dst.add(v * 8), y);
+                } else {
+                    _mm256_maskstore_ps(dst.add(v * 8), super::pointwise::mask8(left), y);
+                }
             }
         }
     }
