@@ -110,6 +110,13 @@ pub fn ensure_export(r: &ExportRequest) -> Result<(ExportDir, Made, Option<Expor
             }
         }
     }
+    let t = std::time::Instant::now();
+    let summary = export_with(r, None)?;
+    Ok((ExportDir::open(&r.out)?, Made::Built { seconds: t.elapsed().as_secs_f64() }, Some(summary)))
+}
+
+/// The exporter run for `r` (no reuse check), telling `loc_ready` when `loc/` is written.
+fn export_with(r: &ExportRequest, loc_ready: Option<std::sync::mpsc::Sender<PathBuf>>) -> Result<ExportSummary, PipelineError> {
     let o = ExportOptions {
         wad: r.wad.clone(),
         map: r.map.clone(),
@@ -123,9 +130,7 @@ pub fn ensure_export(r: &ExportRequest) -> Result<(ExportDir, Made, Option<Expor
         progress: r.progress,
         ..ExportOptions::default()
     };
-    let t = std::time::Instant::now();
-    let summary = crate::env::doom::export(&o)?;
-    Ok((ExportDir::open(&r.out)?, Made::Built { seconds: t.elapsed().as_secs_f64() }, Some(summary)))
+    Ok(crate::env::doom::export_notify(&o, loc_ready)?)
 }
 
 /// The index at `dir` when it was built from `set` (same poses.csv) with `model`'s extractor
@@ -162,6 +167,73 @@ pub fn ensure_index(set: &PosedImageSet, dir: &Path, model: &str, user: bool, fo
     let seconds = t.elapsed().as_secs_f64();
     let note = format!("{}indexed {} images of {} into {} in {seconds:.0} s", stale.unwrap_or_default(), idx.len(), set.root.display(), dir.display());
     Ok((idx, Made::Built { seconds }, note))
+}
+
+/// [`ensure_export`], then [`ensure_index`] of its localization images (`loc/`) into
+/// `index_dir`, the two overlapped when the export is made: the index is built from the
+/// localization set as soon as the exporter reports it written, while the trajectories and
+/// positions still render, then saved with the export's final path once the export is in place
+/// (its `poses.csv` checked to be the one indexed). A reused export, an exporter that never
+/// reports the set, or an early build that failed fall back to [`ensure_index`] after it.
+/// Returns the export, how each was made, the exporter's summary, the index, and whether the
+/// index was built during the export.
+pub fn ensure_export_and_index(r: &ExportRequest, index_dir: &Path, model: &str, force: bool) -> Result<ExportAndIndex, PipelineError> {
+    let reusable = !r.force && ExportDir::open(&r.out).is_ok_and(|e| r.settings.matches(&e));
+    if reusable {
+        let (export, made, summary) = ensure_export(r)?;
+        let (index, index_made, _) = ensure_index(&export.loc_set()?, index_dir, model, false, force, r.progress)?;
+        return Ok(ExportAndIndex { export, made, summary, index, index_made, overlapped: false });
+    }
+    let (tx, rx) = std::sync::mpsc::channel::<PathBuf>();
+    let (exported, early) = std::thread::scope(|s| {
+        let early = s.spawn(move || -> Option<Result<(PlaceIndex, f64), PipelineError>> {
+            let loc = rx.recv().ok()?;
+            let t = std::time::Instant::now();
+            Some((|| {
+                let set = PosedImageSet::load(&loc).map_err(ExportError::from)?;
+                let extractor = crate::features::load(model, None)?;
+                // No bars: the exporter's bars own the terminal meanwhile.
+                let opts = BuildOptions { progress: false, resume: Some(crate::index::resume_file(index_dir)), ..BuildOptions::default() };
+                let idx = crate::index::build_from_set(&set, extractor.as_ref(), &opts)?;
+                Ok((idx, t.elapsed().as_secs_f64()))
+            })())
+        });
+        let t = std::time::Instant::now();
+        let exported = export_with(r, Some(tx)).map(|summary| (summary, t.elapsed().as_secs_f64()));
+        // An export that failed after the set was reported waits here for its index build.
+        (exported, early.join().unwrap_or(None))
+    });
+    let (summary, seconds) = exported?;
+    let export = ExportDir::open(&r.out)?;
+    let set = export.loc_set()?;
+    if let Some(Ok((mut idx, build_s))) = early {
+        let want = crate::index::dataset_info(&set)?;
+        if idx.meta.dataset.as_ref().is_some_and(|d| d.poses_sha256 == want.poses_sha256) {
+            idx.meta.dataset = Some(want);
+            idx.save(index_dir, true)?;
+            return Ok(ExportAndIndex {
+                export,
+                made: Made::Built { seconds },
+                summary: Some(summary),
+                index: idx,
+                index_made: Made::Built { seconds: build_s },
+                overlapped: true,
+            });
+        }
+    }
+    let (index, index_made, _) = ensure_index(&set, index_dir, model, false, true, r.progress)?;
+    Ok(ExportAndIndex { export, made: Made::Built { seconds }, summary: Some(summary), index, index_made, overlapped: false })
+}
+
+/// What [`ensure_export_and_index`] made.
+pub struct ExportAndIndex {
+    pub export: ExportDir,
+    pub made: Made,
+    pub summary: Option<ExportSummary>,
+    pub index: PlaceIndex,
+    pub index_made: Made,
+    /// The index was built while the export's last stages ran.
+    pub overlapped: bool,
 }
 
 /// A seeded random sample of `n` entries of `set` (0 or at least its size: all of them, in

@@ -287,3 +287,47 @@ fn an_interrupted_export_resumes_to_the_same_export() {
         }
     }
 }
+
+/// A new export is indexed while it renders its trajectories and positions; the index is saved
+/// with the final path of the database (not the hidden build directory's), is the one a later
+/// run reuses, and equals an index built from the finished export.
+#[test]
+fn a_new_export_is_indexed_while_its_last_stages_render() {
+    use vloc::pipeline::{ensure_export_and_index, ensure_index, ExportRequest, ExportSettings, Made};
+    if !have_venv() {
+        return;
+    }
+    let d = tempfile::tempdir().unwrap();
+    let req = ExportRequest {
+        wad: "freedoom2".into(),
+        map: "MAP01".into(),
+        out: d.path().join("export"),
+        settings: ExportSettings { max_cells: 24, seed: 3, loc_density: 0.5, ..ExportSettings::default() },
+        static_maps: d.path().join("static-maps"),
+        force: false,
+        progress: false,
+    };
+    // Under a directory that does not exist yet (as `vloc demo --index-dir NEW`).
+    let dir = d.path().join("indexes").join("freedoom2-map01");
+    let model = vloc::features::DEFAULT_MODEL;
+    let r = ensure_export_and_index(&req, &dir, model, false).unwrap();
+    assert!(r.overlapped, "built during the export");
+    assert!(matches!(r.made, Made::Built { .. }) && matches!(r.index_made, Made::Built { .. }));
+    let loc = std::fs::canonicalize(req.out.join("loc")).unwrap();
+    let info = r.index.meta.dataset.clone().unwrap();
+    assert_eq!(info.path, loc.display().to_string());
+    let set = r.export.loc_set().unwrap();
+    assert_eq!(r.index.len(), set.entries.len());
+    // What a later command finds: the same index, recognised as built from this export.
+    let (again, made, _) = ensure_index(&set, &dir, model, true, false, false).unwrap();
+    assert_eq!(made, Made::Reused);
+    assert_eq!(again.descriptors(), r.index.descriptors());
+    // The same descriptors as an index built from the finished export.
+    let extractor = vloc::features::load(model, None).unwrap();
+    let fresh = vloc::index::build_from_set(&set, extractor.as_ref(), &vloc::index::BuildOptions { progress: false, ..Default::default() }).unwrap();
+    assert_eq!(fresh.descriptors(), r.index.descriptors());
+    assert_eq!(fresh.entries().iter().map(|e| &e.image).collect::<Vec<_>>(), r.index.entries().iter().map(|e| &e.image).collect::<Vec<_>>());
+    // Run again: both reused, nothing rebuilt.
+    let r2 = ensure_export_and_index(&req, &dir, model, false).unwrap();
+    assert!(!r2.overlapped && r2.made == Made::Reused && r2.index_made == Made::Reused);
+}

@@ -1172,6 +1172,10 @@ class Exporter:
         prog.finish(len(loc_rows))
         write_csv(os.path.join(work, "loc", "poses.csv"), ["image", "x", "y", "z", "yaw_deg", "depth"], loc_rows)
         self.seconds["loc_images"] = round(time.monotonic() - t0, 3)
+        # The localization set is complete (nothing later touches loc/): a caller may index it
+        # while the trajectories and positions render. The directory is renamed at the end.
+        sys.stderr.write(f"stage-done loc {os.path.abspath(os.path.join(work, 'loc'))}\n")
+        sys.stderr.flush()
 
         # offline IG-Net data: expert trajectories (shortest paths, forward/turn_left/turn_right)
         t0 = time.monotonic()

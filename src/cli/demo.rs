@@ -2,7 +2,8 @@
 //! (hloc style: each stage is also its own subcommand, and its artifact is reused when present).
 //!
 //! 1. `vloc doom export` of the map into `data/<wad>-<map>` (+ `static-maps/<wad>-<map>`);
-//! 2. `vloc index build` of its localization images (`loc/`) into `index/<wad>-<map>`;
+//! 2. `vloc index build` of its localization images (`loc/`) into `index/<wad>-<map>` (for a
+//!    new export, built while the export renders its last two stages);
 //! 3. `vloc eval localization` of a seeded sample of grid-state views against that index;
 //! 4. a short `vloc eval nav --protocol ignet` comparison (lb, lb-markov, oracle, random) on
 //!    the same export and index, into `reports/demo`.
@@ -59,25 +60,25 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
         force: a.force,
         progress: true,
     };
-    let (export, _, summary) = pipeline::ensure_export(&req)?;
+    let index_path = a.index_dir.join(&name);
+    // A new export is indexed while its last two stages render (see the pipeline function).
+    let pipeline::ExportAndIndex { export, summary, index, index_made, overlapped, .. } = pipeline::ensure_export_and_index(&req, &index_path, &a.model, a.force)?;
     match summary {
         None => println!("reusing the export {} ({} states; --force to redo)", out.display(), export.states.len()),
         Some(s) => super::doom::print_export_summary(&req.wad, &req.map, &s),
     }
 
-    let index_path = a.index_dir.join(&name);
     eprintln!("[2/4] index {} -> {}", out.join("loc").display(), index_path.display());
-    let set = export.loc_set()?;
-    let (index, made, _) = pipeline::ensure_index(&set, &index_path, &a.model, false, a.force, true)?;
-    match made {
+    match index_made {
         Made::Reused => println!("reusing the index {} ({} images; --force to redo)", index_path.display(), index.len()),
         Made::Built { seconds } => println!(
-            "indexed {} images ({}-d {}) into {} in {seconds:.1} s ({:.1} images/s)",
+            "indexed {} images ({}-d {}) into {} in {seconds:.1} s ({:.1} images/s){}",
             index.len(),
             index.dim(),
             index.meta.model.name,
             index_path.display(),
-            index.len() as f64 / seconds
+            index.len() as f64 / seconds,
+            if overlapped { ", while the export rendered its trajectories and positions" } else { "" }
         ),
     }
 

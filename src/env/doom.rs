@@ -187,6 +187,13 @@ pub fn engines(n: usize) -> usize {
 
 /// Run the sidecar's export; its progress lines drive progress bars on stderr.
 pub fn export(o: &ExportOptions) -> Result<ExportSummary, EnvError> {
+    export_notify(o, None)
+}
+
+/// [`export`], sending `loc_ready` the path of the finished localization set (`loc/` inside the
+/// export's hidden build directory, renamed into place when the export ends) as soon as its
+/// last image and `poses.csv` are written, while the trajectories and positions still render.
+pub fn export_notify(o: &ExportOptions, loc_ready: Option<std::sync::mpsc::Sender<PathBuf>>) -> Result<ExportSummary, EnvError> {
     let mut args: Vec<String> = vec![
         "--wad".into(),
         o.wad.clone(),
@@ -221,7 +228,15 @@ pub fn export(o: &ExportOptions) -> Result<ExportSummary, EnvError> {
     }
     let show = o.progress;
     let bar: Mutex<Option<(String, indicatif::ProgressBar)>> = Mutex::new(None);
+    let loc_ready = Mutex::new(loc_ready);
     let on_line = move |line: &str| {
+        if let Some(path) = line.strip_prefix("stage-done loc ") {
+            if let Some(tx) = loc_ready.lock().expect("sender").take() {
+                // A receiver that has gone away only means nobody waits for it.
+                let _ = tx.send(PathBuf::from(path.trim_end()));
+            }
+            return;
+        }
         let mut it = line.split_whitespace();
         if it.next() == Some("progress") {
             if !show {

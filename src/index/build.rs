@@ -69,6 +69,11 @@ impl Partial {
                 return Ok((Self { file: f, path: path.to_path_buf(), done_path, header_len: header.len() as u64, synced: Instant::now() }, rows_f32));
             }
         }
+        // The file sits beside the index directory, whose parent may not exist yet (a new
+        // `--index-dir`): the save would create it, the first batch comes before that.
+        if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+            std::fs::create_dir_all(parent).map_err(io)?;
+        }
         let mut f = std::fs::File::create(path).map_err(io)?;
         f.write_all(header.as_bytes()).map_err(io)?;
         crate::util::write_atomic(&done_path, b"0").map_err(io)?;

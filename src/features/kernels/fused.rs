@@ -177,7 +177,7 @@ impl Linear {
             Weights::Packed(pw) => {
                 pw.run(x, rows, y, None, !is_serial());
                 if act == LinAct::Gelu {
-                    for_chunks(y, (4096 / dout).max(1) * dout, |c| gelu_rows(c));
+                    for_chunks(y, (4096 / dout).max(1) * dout, gelu_rows);
                 }
                 return;
             }
@@ -673,10 +673,17 @@ mod tests {
     }
 
     /// Both paths of the linear layer (gemm; the packed AVX2 tiles where the CPU has them) equal
-    /// a float64 product: stacked q/k/v-like blocks, odd row counts, GELU, the residual form.
+    /// a float64 product: stacked q/k/v-like blocks, odd row counts, GELU, the residual form
+    /// accumulated in place; 40 inputs (one K block) and 520 (three).
     #[test]
     fn linear_paths_match_f64() {
-        let (din, douts) = (40usize, [24usize, 8, 17]);
+        for din in [40usize, 520] {
+            linear_paths_match_f64_at(din);
+        }
+    }
+
+    fn linear_paths_match_f64_at(din: usize) {
+        let douts = [24usize, 8, 17];
         let val = |i: usize, s: usize| (((i * 7919 + s * 104_729) % 1000) as f32 / 500.0) - 1.0;
         let weights: Vec<Vec<f32>> = douts.iter().enumerate().map(|(b, &d)| (0..d * din).map(|i| val(i, b)).collect()).collect();
         let biases: Vec<Vec<f32>> = douts.iter().enumerate().map(|(b, &d)| (0..d).map(|i| val(i, 10 + b)).collect()).collect();
@@ -699,10 +706,11 @@ mod tests {
                 lin.forward_add(&x, rows, &mut acc);
                 for e in 0..rows * dout {
                     let w = want[e];
-                    assert!((y[e] as f64 - w).abs() < 1e-4, "rows {rows} packed {packed} {e}: {} vs {w}", y[e]);
+                    let tol = 1e-4 * (din as f64 / 40.0).sqrt();
+                    assert!((y[e] as f64 - w).abs() < tol, "din {din} rows {rows} packed {packed} {e}: {} vs {w}", y[e]);
                     let gw = 0.5 * w * (1.0 + candle_core::cpu::erf::erf_f64(w / std::f64::consts::SQRT_2));
-                    assert!((g[e] as f64 - gw).abs() < 1e-4, "gelu rows {rows} packed {packed} {e}: {} vs {gw}", g[e]);
-                    assert!((acc[e] as f64 - acc0[e] as f64 - w).abs() < 1e-4, "residual rows {rows} packed {packed} {e}");
+                    assert!((g[e] as f64 - gw).abs() < tol, "gelu din {din} rows {rows} packed {packed} {e}: {} vs {gw}", g[e]);
+                    assert!((acc[e] as f64 - acc0[e] as f64 - w).abs() < tol, "residual din {din} rows {rows} packed {packed} {e}");
                 }
             }
         }

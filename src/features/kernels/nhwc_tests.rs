@@ -72,10 +72,11 @@ fn depthwise_matches_grouped_conv() {
 }
 
 /// The 1x1 kernel with every panel width (cout 16, 24, 40, 112, 200: masked tails), tile
-/// remainders (p not a multiple of 6/8/12/16/48), ReLU6 and the fused residual.
+/// remainders (p not a multiple of 6/8/12/16/48), ReLU6 and the fused residual, and input
+/// channels past 384 (the AVX2 path's K blocks, ReLU6 applied after the last one).
 #[test]
 fn pointwise_matches_conv2d() {
-    for &(p, cin, cout, skip) in &[(37, 5, 16, false), (53, 16, 24, true), (7, 24, 40, false), (100, 33, 112, true), (49, 64, 200, false)] {
+    for &(p, cin, cout, skip) in &[(37, 5, 16, false), (53, 16, 24, true), (7, 24, 40, false), (100, 33, 112, true), (49, 64, 200, false), (30, 600, 24, false), (45, 700, 40, true)] {
         let x = rand(&[1, cin, 1, p], 4);
         let wt = rand(&[cout, cin, 1, 1], 5);
         let b = rand(&[cout], 6);
@@ -92,7 +93,8 @@ fn pointwise_matches_conv2d() {
                 let mut got = vec![f32::NAN; p * cout];
                 op.run_with(&xin, p, &mut got, skip.then_some(&res[..]), par, fast);
                 let d = max_diff(&got, &want);
-                assert!(d < 1e-4, "p {p} {cin}->{cout} skip {skip} fast {fast} par {par}: max diff {d}");
+                let tol = 1e-4 * (cin as f32 / 64.0).max(1.0);
+                assert!(d < tol, "p {p} {cin}->{cout} skip {skip} fast {fast} par {par}: max diff {d}");
             }
         }
     }
