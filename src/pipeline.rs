@@ -103,16 +103,20 @@ pub struct ExportRequest {
 /// The export at `r.out` when it exists with `r.settings` (and not `force`), else a new one
 /// (with the exporter's summary).
 pub fn ensure_export(r: &ExportRequest) -> Result<(ExportDir, Made, Option<ExportSummary>), PipelineError> {
-    if !r.force {
-        if let Ok(e) = ExportDir::open(&r.out) {
-            if r.settings.matches(&e) {
-                return Ok((e, Made::Reused, None));
-            }
-        }
+    if let Some(e) = reusable_export(r) {
+        return Ok((e, Made::Reused, None));
     }
     let t = std::time::Instant::now();
     let summary = export_with(r, None)?;
     Ok((ExportDir::open(&r.out)?, Made::Built { seconds: t.elapsed().as_secs_f64() }, Some(summary)))
+}
+
+/// The export at `r.out` when it may be reused: not `force`, and made with `r.settings`.
+fn reusable_export(r: &ExportRequest) -> Option<ExportDir> {
+    if r.force {
+        return None;
+    }
+    ExportDir::open(&r.out).ok().filter(|e| r.settings.matches(e))
 }
 
 /// The exporter run for `r` (no reuse check), telling `loc_ready` when `loc/` is written.
@@ -178,11 +182,9 @@ pub fn ensure_index(set: &PosedImageSet, dir: &Path, model: &str, user: bool, fo
 /// Returns the export, how each was made, the exporter's summary, the index, and whether the
 /// index was built during the export.
 pub fn ensure_export_and_index(r: &ExportRequest, index_dir: &Path, model: &str, force: bool) -> Result<ExportAndIndex, PipelineError> {
-    let reusable = !r.force && ExportDir::open(&r.out).is_ok_and(|e| r.settings.matches(&e));
-    if reusable {
-        let (export, made, summary) = ensure_export(r)?;
+    if let Some(export) = reusable_export(r) {
         let (index, index_made, _) = ensure_index(&export.loc_set()?, index_dir, model, false, force, r.progress)?;
-        return Ok(ExportAndIndex { export, made, summary, index, index_made, overlapped: false });
+        return Ok(ExportAndIndex { export, made: Made::Reused, summary: None, index, index_made, overlapped: false });
     }
     let (tx, rx) = std::sync::mpsc::channel::<PathBuf>();
     let (exported, early) = std::thread::scope(|s| {

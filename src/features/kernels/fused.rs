@@ -107,7 +107,6 @@ pub enum LinAct {
 #[derive(Debug, Clone)]
 pub struct Linear {
     weights: Weights,
-    bias: Vec<f32>,
     din: usize,
     dout: usize,
 }
@@ -120,8 +119,9 @@ pub struct Linear {
 /// call.
 #[derive(Debug, Clone)]
 enum Weights {
-    /// `(din, dout)` row-major, i.e. W^T, so the gemm's right-hand side is read row by row.
-    Gemm(Vec<f32>),
+    /// `wt` `(din, dout)` row-major, i.e. W^T, so the gemm's right-hand side is read row by row.
+    Gemm { wt: Vec<f32>, bias: Vec<f32> },
+    /// Packed panels with the bias (padded) inside.
     Packed(super::Pointwise),
 }
 
@@ -135,11 +135,19 @@ impl Linear {
     /// [`Self::stacked`] on the packed AVX2 path (`packed`, which needs AVX2 + FMA) or on gemm.
     fn stacked_as(weights: &[Vec<f32>], biases: &[Vec<f32>], din: usize, packed: bool) -> Self {
         let dout: usize = biases.iter().map(|b| b.len()).sum();
+        for (w, b) in weights.iter().zip(biases) {
+            assert_eq!(w.len(), b.len() * din, "linear weight size");
+        }
+        let bias = biases.concat();
+        if packed {
+            let rows: Vec<f32> = weights.concat();
+            let pw = super::Pointwise::from_rows(&rows, bias, super::layers::Act::None);
+            return Self { weights: Weights::Packed(pw), din, dout };
+        }
         let mut wt = vec![0f32; din * dout];
         let mut col = 0;
         for (w, b) in weights.iter().zip(biases) {
             let d = b.len();
-            assert_eq!(w.len(), d * din, "linear weight size");
             for o in 0..d {
                 for i in 0..din {
                     wt[i * dout + col + o] = w[o * din + i];
@@ -147,14 +155,7 @@ impl Linear {
             }
             col += d;
         }
-        let bias = biases.concat();
-        let weights = if packed {
-            let rows: Vec<f32> = weights.concat();
-            Weights::Packed(super::Pointwise::from_rows(&rows, bias.clone(), super::layers::Act::None))
-        } else {
-            Weights::Gemm(wt)
-        };
-        Self { weights, bias, din, dout }
+        Self { weights: Weights::Gemm { wt, bias }, din, dout }
     }
 
     pub fn dout(&self) -> usize {
@@ -173,7 +174,7 @@ impl Linear {
         assert_eq!(x.len(), rows * self.din, "linear input size");
         assert_eq!(y.len(), rows * self.dout, "linear output size");
         let dout = self.dout;
-        let wt = match &self.weights {
+        let (wt, bias) = match &self.weights {
             Weights::Packed(pw) => {
                 pw.run(x, rows, y, None, !is_serial());
                 if act == LinAct::Gelu {
@@ -181,7 +182,7 @@ impl Linear {
                 }
                 return;
             }
-            Weights::Gemm(wt) => wt,
+            Weights::Gemm { wt, bias } => (wt, bias),
         };
         // SAFETY: y is rows x dout, x rows x din, wt din x dout, all row-major and dense.
         unsafe { self.gemm(wt, x, rows, y, false) };
@@ -190,9 +191,9 @@ impl Linear {
         for_chunks(y, per, |c| {
             if fast {
                 // SAFETY: features detected.
-                unsafe { bias_act_avx512(c, &self.bias, act) }
+                unsafe { bias_act_avx512(c, bias, act) }
             } else {
-                bias_act(c, &self.bias, act)
+                bias_act(c, bias, act)
             }
         });
     }
@@ -201,14 +202,14 @@ impl Linear {
     pub fn forward_add(&self, x: &[f32], rows: usize, acc: &mut [f32]) {
         assert_eq!(x.len(), rows * self.din, "linear input size");
         assert_eq!(acc.len(), rows * self.dout, "residual size");
-        let wt = match &self.weights {
+        let (wt, bias) = match &self.weights {
             Weights::Packed(pw) => return pw.run_accumulate(x, rows, acc, !is_serial()),
-            Weights::Gemm(wt) => wt,
+            Weights::Gemm { wt, bias } => (wt, bias),
         };
         let dout = self.dout;
         for_chunks(acc, dout * 16, |c| {
             for r in c.chunks_exact_mut(dout) {
-                r.iter_mut().zip(&self.bias).for_each(|(v, b)| *v += b);
+                r.iter_mut().zip(bias).for_each(|(v, b)| *v += b);
             }
         });
         // SAFETY: as in `forward`; read_dst accumulates into acc.
@@ -317,6 +318,26 @@ unsafe fn gelu16(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
     _mm512_mul_ps(_mm512_mul_ps(_mm512_set1_ps(0.5), x), _mm512_add_ps(one, erf))
 }
 
+/// 8 lanes of [`exp_f32`] (as [`exp16`]: the same range reduction, polynomial and clamping).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn exp8(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
+    use std::arch::x86_64::*;
+    let round = _mm256_set1_ps(12_582_912.0);
+    let x = _mm256_min_ps(_mm256_max_ps(x, _mm256_set1_ps(-87.0)), _mm256_set1_ps(88.0));
+    let kr = _mm256_fmadd_ps(x, _mm256_set1_ps(std::f32::consts::LOG2_E), round);
+    let k = _mm256_sub_ps(kr, round);
+    let ki = _mm256_sub_epi32(_mm256_castps_si256(kr), _mm256_castps_si256(round));
+    let r = _mm256_fnmadd_ps(k, _mm256_set1_ps(0.693_145_75), x);
+    let r = _mm256_fnmadd_ps(k, _mm256_set1_ps(1.428_606_8e-6), r);
+    let mut p = _mm256_set1_ps(1.0 / 5040.0);
+    for c in [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+        p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(c));
+    }
+    _mm256_mul_ps(p, _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(ki, _mm256_set1_epi32(127)))))
+}
+
 /// [`gelu_erf`] on 8 lanes (the same erf and exp approximations as [`gelu16`]; the reciprocal
 /// from `rcp_ps` plus one Newton step, ~2e-7 relative), scalar on the tail.
 #[cfg(target_arch = "x86_64")]
@@ -327,7 +348,6 @@ unsafe fn gelu_avx2(c: &mut [f32]) {
     let p = c.as_mut_ptr();
     let sign = _mm256_set1_ps(-0.0);
     let one = _mm256_set1_ps(1.0);
-    let round = _mm256_set1_ps(12_582_912.0);
     for j in (0..n8).step_by(8) {
         let x = _mm256_loadu_ps(p.add(j));
         let z = _mm256_andnot_ps(sign, _mm256_mul_ps(x, _mm256_set1_ps(std::f32::consts::FRAC_1_SQRT_2)));
@@ -340,20 +360,7 @@ unsafe fn gelu_avx2(c: &mut [f32]) {
             poly = _mm256_fmadd_ps(poly, t, _mm256_set1_ps(k));
         }
         poly = _mm256_mul_ps(poly, t);
-        // e^(-z^2), as `exp_f32`.
-        let e = {
-            let v = _mm256_max_ps(_mm256_mul_ps(_mm256_sub_ps(_mm256_setzero_ps(), z), z), _mm256_set1_ps(-87.0));
-            let kr = _mm256_fmadd_ps(v, _mm256_set1_ps(std::f32::consts::LOG2_E), round);
-            let k = _mm256_sub_ps(kr, round);
-            let ki = _mm256_sub_epi32(_mm256_castps_si256(kr), _mm256_castps_si256(round));
-            let r = _mm256_fnmadd_ps(k, _mm256_set1_ps(0.693_145_75), v);
-            let r = _mm256_fnmadd_ps(k, _mm256_set1_ps(1.428_606_8e-6), r);
-            let mut q = _mm256_set1_ps(1.0 / 5040.0);
-            for c in [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
-                q = _mm256_fmadd_ps(q, r, _mm256_set1_ps(c));
-            }
-            _mm256_mul_ps(q, _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(ki, _mm256_set1_epi32(127)))))
-        };
+        let e = exp8(_mm256_mul_ps(_mm256_sub_ps(_mm256_setzero_ps(), z), z));
         let erf_abs = _mm256_fnmadd_ps(poly, e, one);
         let erf = _mm256_or_ps(erf_abs, _mm256_and_ps(sign, x));
         _mm256_storeu_ps(p.add(j), _mm256_mul_ps(_mm256_mul_ps(_mm256_set1_ps(0.5), x), _mm256_add_ps(one, erf)));

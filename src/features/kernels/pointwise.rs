@@ -358,29 +358,26 @@ unsafe fn pw_tile_avx2<const MR: usize>(a: &PwArgs, nv: usize, v: usize, row0: u
         wp = wp.add(stride);
     }
     let epilogue = matches!(kind, Block::Whole | Block::Last);
+    let res_last = epilogue && !res_first && !a.res.is_null();
     for r in 0..MR {
         if r < m {
             let at = at(r);
-            for h in 0..2 {
-                let off = h * 8;
-                if off < left {
-                    let n = (left - off).min(8);
-                    let mut y = acc[r][h];
-                    if epilogue {
-                        y = act8(a.act, y);
-                    }
-                    if n == 8 {
-                        if epilogue && !res_first && !a.res.is_null() {
-                            y = _mm256_add_ps(y, _mm256_loadu_ps(a.res.add(at + off)));
-                        }
-                        _mm256_storeu_ps(a.out.add(at + off), y);
-                    } else {
-                        let mask = mask8(n);
-                        if epilogue && !res_first && !a.res.is_null() {
-                            y = _mm256_add_ps(y, _mm256_maskload_ps(a.res.add(at + off), mask));
-                        }
-                        _mm256_maskstore_ps(a.out.add(at + off), mask, y);
-                    }
+            for (h, (n, mask)) in [(n0, m0), (n1, m1)].into_iter().enumerate() {
+                if n == 0 {
+                    continue;
+                }
+                let mut y = acc[r][h];
+                if epilogue {
+                    y = act8(a.act, y);
+                }
+                if res_last {
+                    y = _mm256_add_ps(y, load16(a.res.add(at), h, n, mask));
+                }
+                let o = a.out.add(at + h * 8);
+                if n == 8 {
+                    _mm256_storeu_ps(o, y);
+                } else {
+                    _mm256_maskstore_ps(o, mask, y);
                 }
             }
         }
