@@ -1,6 +1,7 @@
 //! The extractor speed benchmark (`vloc bench features`): candle forward passes at 224x224 per model
 //! and batch size, next to onnxruntime on the same machine in the same run (the venv's python runs
-//! `tests/reference/onnx_models.py bench`, the same graphs the agreement checks use).
+//! `tests/reference/onnx_models.py serve`, the same graphs the agreement checks use, one session
+//! per model whose blocks of passes alternate with vloc's).
 //!
 //! VGG16 and the ViT run on random weights (speed does not depend on the values); Lite0 on its
 //! real weights when present. Timing: one warm-up pass, then the median of `iters` passes.
@@ -78,7 +79,7 @@ pub struct BenchConfig {
     pub profile: bool,
     /// Measure the fp32 FMA peak of the pool's threads first (for `peak_fraction`).
     pub peak: bool,
-    /// Back-to-back (vloc, onnxruntime) rounds per model (default: env `VLOC_BENCH_REPEAT`, else 1).
+    /// Rounds of adjacent (vloc, onnxruntime) blocks per model and batch size (default: env `VLOC_BENCH_REPEAT`, else 1).
     pub repeats: usize,
 }
 
@@ -137,31 +138,81 @@ fn build(model: &str) -> Result<Built, FeatureError> {
     })
 }
 
-#[derive(serde::Deserialize)]
-struct RefLine {
-    batch: usize,
-    ms_per_image: f64,
+/// onnxruntime in one python process kept for the model's whole benchmark
+/// (`onnx_models.py serve`): its passes run in blocks right beside vloc's, so both sides of a
+/// pair see the same host (the shared cores here swing by up to 2x within minutes).
+struct RefWorker {
+    child: std::process::Child,
+    stdin: std::process::ChildStdin,
+    stdout: std::io::BufReader<std::process::ChildStdout>,
 }
 
-fn run_reference(cfg: &BenchConfig, model: &str, weights: Option<&Path>) -> Result<Vec<RefLine>, String> {
-    let py = cfg.python.as_ref().ok_or("no .venv (run ./setup.sh)")?;
-    let batches: Vec<String> = cfg.batches.iter().map(|b| b.to_string()).collect();
-    let mut cmd = std::process::Command::new(py);
-    cmd.arg(cfg.reference_dir.join("onnx_models.py"))
-        .args(["bench", "--model", model, "--batch", &batches.join(","), "--iters", &cfg.iters.to_string()])
-        .args(["--threads", &rayon::current_num_threads().to_string()]);
-    if let Some(w) = weights {
-        cmd.arg("--weights").arg(w);
+#[derive(serde::Deserialize)]
+struct RefReply {
+    #[serde(default)]
+    times: Vec<f64>,
+    #[serde(default)]
+    error: Option<String>,
+}
+
+impl RefWorker {
+    fn spawn(cfg: &BenchConfig, model: &str, weights: Option<&Path>) -> Result<Self, String> {
+        use std::process::Stdio;
+        let py = cfg.python.as_ref().ok_or("no .venv (run ./setup.sh)")?;
+        let mut cmd = std::process::Command::new(py);
+        cmd.arg(cfg.reference_dir.join("onnx_models.py"))
+            .args(["serve", "--model", model])
+            .args(["--threads", &rayon::current_num_threads().to_string()])
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped());
+        if let Some(w) = weights {
+            cmd.arg("--weights").arg(w);
+        }
+        let mut child = cmd.spawn().map_err(|e| format!("cannot run {}: {e}", py.display()))?;
+        let stdin = child.stdin.take().expect("piped stdin");
+        let stdout = std::io::BufReader::new(child.stdout.take().expect("piped stdout"));
+        let mut w = RefWorker { child, stdin, stdout };
+        // The first line says the session is built (or the process died saying why).
+        w.line()?;
+        Ok(w)
     }
-    let out = cmd.output().map_err(|e| format!("cannot run {}: {e}", py.display()))?;
-    if !out.status.success() {
-        return Err(format!("onnx_models.py failed: {}", String::from_utf8_lossy(&out.stderr).trim()));
+
+    fn line(&mut self) -> Result<String, String> {
+        use std::io::{BufRead, Read};
+        let mut l = String::new();
+        let n = self.stdout.read_line(&mut l).map_err(|e| format!("onnx_models.py serve: {e}"))?;
+        if n == 0 {
+            let mut err = String::new();
+            if let Some(e) = self.child.stderr.as_mut() {
+                let _ = e.read_to_string(&mut err);
+            }
+            let _ = self.child.wait();
+            let last: Vec<&str> = err.trim().lines().rev().take(3).collect();
+            return Err(format!("onnx_models.py serve ended: {}", last.into_iter().rev().collect::<Vec<_>>().join(" / ")));
+        }
+        Ok(l)
     }
-    String::from_utf8_lossy(&out.stdout)
-        .lines()
-        .filter(|l| !l.trim().is_empty())
-        .map(|l| serde_json::from_str::<RefLine>(l).map_err(|e| format!("bad line '{l}': {e}")))
-        .collect()
+
+    /// Seconds per pass of `iters` timed passes at batch `b`.
+    fn times(&mut self, b: usize, iters: usize) -> Result<Vec<f64>, String> {
+        use std::io::Write;
+        writeln!(self.stdin, "{b} {iters}").and_then(|_| self.stdin.flush()).map_err(|e| format!("onnx_models.py serve: {e}"))?;
+        let l = self.line()?;
+        let r: RefReply = serde_json::from_str(&l).map_err(|e| format!("bad line '{}': {e}", l.trim()))?;
+        match r.error {
+            Some(e) => Err(e),
+            None if r.times.len() == iters => Ok(r.times),
+            None => Err(format!("asked for {iters} passes, got {}", r.times.len())),
+        }
+    }
+}
+
+impl Drop for RefWorker {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
 }
 
 /// The fp32 FMA throughput of the rayon pool: every thread runs 12 independent chains of 16-lane
@@ -240,7 +291,7 @@ pub fn run(cfg: &BenchConfig) -> Result<Vec<BenchRow>, FeatureError> {
         let flop = 2.0 * macs(model)? as f64;
         let (m, weights, wpath) = build(model)?;
         // Per batch size: vloc seconds per pass (all repeats), onnxruntime ms/img, ratios of each
-        // back-to-back (vloc, onnxruntime) pair, the profile.
+        // adjacent (vloc, onnxruntime) pair of blocks, the profile.
         let nb = cfg.batches.len();
         let mut ours: Vec<Vec<f64>> = vec![Vec::new(); nb];
         let mut cpu_ms: Vec<(f64, usize)> = vec![(0.0, 0); nb];
@@ -248,14 +299,35 @@ pub fn run(cfg: &BenchConfig) -> Result<Vec<BenchRow>, FeatureError> {
         let mut ratios: Vec<Vec<f64>> = vec![Vec::new(); nb];
         let mut profiles: Vec<Vec<crate::features::profile::Entry>> = vec![Vec::new(); nb];
         let mut ref_err = None;
+        let mut worker = match RefWorker::spawn(cfg, model, wpath.as_deref()) {
+            Ok(w) => Some(w),
+            Err(e) => {
+                ref_err = Some(e);
+                None
+            }
+        };
         for rep in 0..reps {
-            let mut this = Vec::with_capacity(nb);
             for (bi, &b) in cfg.batches.iter().enumerate() {
                 let x = Tensor::randn(0f32, 1., (b, 3, 224, 224), &Device::Cpu)?;
                 m.forward(&x)?; // warm-up
-                let mut t = Vec::with_capacity(cfg.iters);
+                let iters = cfg.iters.max(1);
+                // One block of vloc passes and one of onnxruntime's, adjacent in time; which goes
+                // first alternates by round, so a drift of the host's speed favours neither.
+                let mut theirs_block = |worker: &mut Option<RefWorker>| -> Option<f64> {
+                    let w = worker.as_mut()?;
+                    match w.times(b, iters) {
+                        Ok(mut t) => Some(1e3 * median(&mut t) / b as f64),
+                        Err(e) => {
+                            ref_err = Some(e);
+                            *worker = None;
+                            None
+                        }
+                    }
+                };
+                let ref_first = if rep % 2 == 1 { theirs_block(&mut worker) } else { None };
+                let mut t = Vec::with_capacity(iters);
                 let c0 = crate::util::process_cpu_ms();
-                for _ in 0..cfg.iters.max(1) {
+                for _ in 0..iters {
                     let t0 = Instant::now();
                     m.forward(&x)?;
                     t.push(t0.elapsed().as_secs_f64());
@@ -263,7 +335,12 @@ pub fn run(cfg: &BenchConfig) -> Result<Vec<BenchRow>, FeatureError> {
                 cpu_ms[bi].0 += crate::util::process_cpu_ms() - c0;
                 cpu_ms[bi].1 += b * t.len();
                 ours[bi].extend(&t);
-                this.push(1e3 * median(&mut t) / b as f64);
+                let this = 1e3 * median(&mut t) / b as f64;
+                let ref_ms = if rep % 2 == 1 { ref_first } else { theirs_block(&mut worker) };
+                if let Some(r) = ref_ms {
+                    theirs[bi].push(r);
+                    ratios[bi].push(r / this);
+                }
                 if cfg.profile && rep == 0 {
                     crate::features::profile::set_enabled(true);
                     let r = m.forward(&x);
@@ -274,19 +351,9 @@ pub fn run(cfg: &BenchConfig) -> Result<Vec<BenchRow>, FeatureError> {
                 }
                 pb.inc(1);
             }
-            match run_reference(cfg, model, wpath.as_deref()) {
-                Ok(lines) => {
-                    for (bi, &b) in cfg.batches.iter().enumerate() {
-                        if let Some(l) = lines.iter().find(|l| l.batch == b) {
-                            theirs[bi].push(l.ms_per_image);
-                            ratios[bi].push(l.ms_per_image / this[bi]);
-                        }
-                    }
-                }
-                Err(e) => ref_err = Some(e),
-            }
             pb.inc(1);
         }
+        drop(worker);
         drop(m);
         for (bi, &b) in cfg.batches.iter().enumerate() {
             let ms = 1e3 * median(&mut ours[bi]) / b as f64;
@@ -344,7 +411,7 @@ pub fn run(cfg: &BenchConfig) -> Result<Vec<BenchRow>, FeatureError> {
         }
     }
     if reps > 1 {
-        eprintln!("{reps} repeats of (vloc, onnxruntime) back to back; ms = medians, ratio = median of the per-repeat ratios");
+        eprintln!("{reps} rounds of adjacent (vloc, onnxruntime) blocks per batch size, the order alternating; ms = medians, ratio = median of the per-round ratios");
     }
     pb.finish_and_clear();
     Ok(rows)

@@ -44,6 +44,10 @@ pub struct TrainRlArgs {
     /// Adam learning rate (default: a2c 7e-4, a2c-multi 3e-5).
     #[arg(long)]
     lr: Option<f32>,
+    /// a2c-multi only: per-layer rates inversely proportional to each layer's fan-in (the
+    /// siamese layer at --lr, the 512-1,024-input trunk layers 5-10x higher).
+    #[arg(long)]
+    fan_in_rates: bool,
     /// Frozen image encoder of the state features.
     #[arg(long, default_value = crate::features::DEFAULT_MODEL)]
     encoder: String,
@@ -128,6 +132,9 @@ fn apply(a: &TrainRlArgs, c: &mut rl::LoopConfig) {
 }
 
 pub fn run_a2c(a: TrainRlArgs) -> anyhow::Result<()> {
+    if a.fan_in_rates {
+        anyhow::bail!("--fan-in-rates: only for a2c-multi (the per-target A2C keeps one rate)");
+    }
     let s = setup(&a)?;
     let mut cfg = A2cConfig::paper(a.seed);
     apply(&a, &mut cfg.train);
@@ -158,6 +165,7 @@ pub fn run_a2c(a: TrainRlArgs) -> anyhow::Result<()> {
 pub fn run_multi(a: TrainRlArgs) -> anyhow::Result<()> {
     let s = setup(&a)?;
     let mut cfg = MultiConfig::paper(a.seed);
+    cfg.fan_in_rates = a.fan_in_rates;
     apply(&a, &mut cfg.train);
     let pb = crate::util::progress(cfg.train.max_episodes, "a2c-multi episodes");
     let m = multi::train(&s.env, &s.feats, &s.targets, &cfg, &s.export.root.display().to_string(), &mut |e| pb.set_position(e))?;

@@ -42,6 +42,13 @@ pub struct MultiConfig {
     /// `[s, s, s, s]` of a rollout's first step (once per episode), and its greedy choice there
     /// stays a coin toss between the two turns long after the rest of the policy is optimal.
     pub check_slack: u32,
+    /// Per-layer rates inversely proportional to the layer's fan-in, the siamese layer at the
+    /// base rate (`--rates fan-in`). Adam moves every weight by about its rate per step, so a
+    /// unit's input moves by about rate x fan-in: with one rate for all, the rate the
+    /// 5,120-input siamese layer tolerates (3e-5) leaves the 512-1,024-input trunk 5-10x
+    /// slower than it need be. False (one rate) in checkpoints written before the option.
+    #[serde(default)]
+    pub fan_in_rates: bool,
     pub train: LoopConfig,
 }
 
@@ -57,6 +64,7 @@ impl MultiConfig {
             hidden: [512, 512],
             check_starts: 20,
             check_slack: 2,
+            fan_in_rates: false,
             train: LoopConfig {
                 envs: 16,
                 t_max: 5,
@@ -143,6 +151,18 @@ impl MultiTrainer {
     pub fn new(net: MultiNet, lr: f32, clip: f32) -> Self {
         let shapes: Vec<usize> = net.params().iter().map(|p| p.len()).collect();
         MultiTrainer { grad: net.zeros_like(), opt: Adam::new(lr, &shapes), net, clip, pass: Pass::default() }
+    }
+
+    /// Each layer's rate scaled by (siamese fan-in / its fan-in), weights and bias alike.
+    pub fn with_fan_in_rates(mut self) -> Self {
+        let base = self.net.siamese.inp as f32;
+        let mut scales = vec![1.0, 1.0];
+        for l in &self.net.trunk.layers {
+            let s = base / l.inp as f32;
+            scales.extend([s, s]);
+        }
+        self.opt = std::mem::replace(&mut self.opt, Adam::new(0.0, &[])).with_scales(scales);
+        self
     }
 
     fn run(&mut self, feats: &StateFeatures, obs: &[Obs]) {
@@ -290,6 +310,9 @@ pub fn train(env: &TableEnv, feats: &StateFeatures, targets: &[(u32, Pose)], cfg
     }
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.train.seed);
     let mut t = MultiTrainer::new(MultiNet::new(feats.dim, cfg, &mut rng), cfg.train.lr, cfg.train.clip);
+    if cfg.fan_in_rates {
+        t = t.with_fan_in_rates();
+    }
     let ids: Vec<u32> = targets.iter().map(|t| t.0).collect();
     let mut last = 0.0;
     let check_seed = cfg.train.seed ^ 0xC0FFEE;

@@ -300,12 +300,21 @@ pub struct Adam {
     pub eps: f32,
     m: Vec<Vec<f32>>,
     v: Vec<Vec<f32>>,
+    /// Per parameter tensor: its rate is `lr * scale` (all 1 unless set by `with_scales`).
+    scale: Vec<f32>,
     t: i32,
 }
 
 impl Adam {
     pub fn new(lr: f32, shapes: &[usize]) -> Self {
-        Adam { lr, beta1: 0.9, beta2: 0.999, eps: 1e-8, m: shapes.iter().map(|&n| vec![0.0; n]).collect(), v: shapes.iter().map(|&n| vec![0.0; n]).collect(), t: 0 }
+        Adam { lr, beta1: 0.9, beta2: 0.999, eps: 1e-8, m: shapes.iter().map(|&n| vec![0.0; n]).collect(), v: shapes.iter().map(|&n| vec![0.0; n]).collect(), scale: vec![1.0; shapes.len()], t: 0 }
+    }
+
+    /// Rates per parameter tensor: tensor `i` steps with `lr * scales[i]`.
+    pub fn with_scales(mut self, scales: Vec<f32>) -> Self {
+        assert_eq!(scales.len(), self.m.len(), "Adam: one scale per parameter tensor");
+        self.scale = scales;
+        self
     }
 
     /// One step: `params[i] -= lr * m_hat / (sqrt(v_hat) + eps)` from `grads[i]`.
@@ -318,7 +327,7 @@ impl Adam {
             assert!(m.len() == p.len() && v.len() == p.len() && g.len() == p.len(), "Adam: parameter {i} changed shape");
             // Zipped iterators, no indexing: without bounds checks the loop vectorizes (the
             // indexed form was a fifth of A2C-multi's update time over its 3.4 M parameters).
-            let (b1, b2, lr, eps) = (self.beta1, self.beta2, self.lr, self.eps);
+            let (b1, b2, lr, eps) = (self.beta1, self.beta2, self.lr * self.scale[i], self.eps);
             for (((p, m), v), &g) in p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g) {
                 *m = b1 * *m + (1.0 - b1) * g;
                 *v = b2 * *v + (1.0 - b2) * g * g;

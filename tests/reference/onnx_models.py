@@ -4,6 +4,9 @@ framework of the agreement checks (VGG16) and of the speed benchmark (all three)
 
   onnx_models.py bench --model vgg16|efficientnet-lite0|mae-vit-b16 --batch 1,8 [--weights F] [--iters N]
 prints one JSON line per batch size: {"model", "batch", "ms_per_image", "images_per_s", "threads"}.
+  onnx_models.py serve --model M [--weights F]
+keeps one session and answers `BATCH ITERS` lines on stdin with {"batch", "times"} (what
+`vloc bench features` alternates its own passes with).
 """
 import argparse
 import json
@@ -188,7 +191,7 @@ MAE_BASE = dict(hidden=768, layers=12, heads=12, mlp=3072, patch=16, image=224)
 # ---------------------------------------------------------------- benchmark
 
 
-def bench(args):
+def bench_session(args):
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     import reference
 
@@ -203,17 +206,46 @@ def bench(args):
         model = mae_graph(reference.mae_random(rng, MAE_BASE), MAE_BASE)
     else:
         raise SystemExit(f"unknown model {args.model}")
-    s = session(model, args.threads)
+    return session(model, args.threads), rng
+
+
+def timed(s, x, iters):
+    times = []
+    for _ in range(iters):
+        t0 = time.perf_counter()
+        s.run(None, {"x": x})
+        times.append(time.perf_counter() - t0)
+    return times
+
+
+def bench(args):
+    s, rng = bench_session(args)
     for b in [int(v) for v in args.batch.split(",")]:
         x = rng.normal(0, 1, (b, 3, 224, 224)).astype(np.float32)
         s.run(None, {"x": x})  # warm-up
-        times = []
-        for _ in range(args.iters):
-            t0 = time.perf_counter()
-            s.run(None, {"x": x})
-            times.append(time.perf_counter() - t0)
-        best = float(np.median(times))
+        best = float(np.median(timed(s, x, args.iters)))
         print(json.dumps({"model": args.model, "batch": b, "ms_per_image": 1e3 * best / b, "images_per_s": b / best, "threads": args.threads}), flush=True)
+
+
+def serve(args):
+    """One session kept for the whole benchmark, so that its passes can alternate with vloc's in
+    blocks a second or two apart: reads `BATCH ITERS` lines, answers each with
+    {"batch", "times"} (seconds per pass; the first request of a batch size warms up first)."""
+    s, rng = bench_session(args)
+    inputs = {}
+    print(json.dumps({"ready": args.model, "threads": args.threads}), flush=True)
+    for line in sys.stdin:
+        parts = line.split()
+        if not parts:
+            continue
+        if len(parts) != 2 or not all(p.isdigit() for p in parts) or int(parts[0]) == 0:
+            print(json.dumps({"error": f"expected 'BATCH ITERS' (two positive integers), got {line.strip()!r}"}), flush=True)
+            continue
+        b, n = int(parts[0]), int(parts[1])
+        if b not in inputs:
+            inputs[b] = rng.normal(0, 1, (b, 3, 224, 224)).astype(np.float32)
+            s.run(None, {"x": inputs[b]})  # warm-up
+        print(json.dumps({"batch": b, "times": timed(s, inputs[b], n)}), flush=True)
 
 
 def main():
@@ -225,8 +257,12 @@ def main():
     b.add_argument("--weights")
     b.add_argument("--iters", type=int, default=3)
     b.add_argument("--threads", type=int, default=int(os.environ.get("RAYON_NUM_THREADS", "0")) or os.cpu_count())
+    v = sub.add_parser("serve")
+    v.add_argument("--model", required=True)
+    v.add_argument("--weights")
+    v.add_argument("--threads", type=int, default=int(os.environ.get("RAYON_NUM_THREADS", "0")) or os.cpu_count())
     args = ap.parse_args()
-    bench(args)
+    serve(args) if args.cmd == "serve" else bench(args)
 
 
 if __name__ == "__main__":

@@ -250,8 +250,9 @@ impl Depthwise {
         DwArgs { rows, c, w, pl, wts: self.w.as_ptr(), bias: self.bias.as_ptr(), out: out.add((oy - r.oy0) * ow * c), act: self.act }
     }
 
-    /// [`Self::row_avx512`]'s tiles on 8 lanes: each 16-channel vector as two halves. With 8
-    /// pixels a tile holds 8 accumulators, K weights and the input column: 14 of 16 registers.
+    /// [`Self::row_avx512`]'s tiles on 8 lanes: each 16-channel vector as two halves, 8 pixels a
+    /// tile. A tile whose taps reach into the padding runs on a zero-padded copy of the input
+    /// columns it spans (every tile of a 7x7 or 14x14 row is such a tile).
     #[target_feature(enable = "avx2,fma")]
     unsafe fn row_avx2<const K: usize, const S: usize>(&self, r: &Rows, oy: usize, v0: usize, v1: usize, out: *mut f32) {
         let ow = r.ow;
@@ -277,36 +278,79 @@ impl Depthwise {
     }
 }
 
-/// [`dw_tile`] on 8 channels from `coff`.
+/// Floats of an AVX2 edge tile's padded copy: K <= 5 rows of `(T - 1) * S + K <= 19` columns
+/// of 8 channels.
+#[cfg(target_arch = "x86_64")]
+const DW_EDGE_FLOATS: usize = 5 * 19 * 8;
+
+/// `T` consecutive output pixels of 8 channels from `coff` (AVX2). Inside the row the taps read
+/// the input in place; a tile that reaches into the padding first copies the columns it spans
+/// (zeros outside the map) into a small buffer and runs the same loop on that.
+///
+/// Why not [`dw_tile`]'s scheme (K weights and T accumulators live across an unrolled column
+/// loop, each input loaded once, a zero vector in the padding): on 16 registers LLVM spilled
+/// the weights and accumulators to the stack and kept the per-column bounds tests, and perf
+/// showed those stack moves and tests as the hottest instructions. Here the registers hold the
+/// T accumulators and one weight vector, each input vector is read by the FMA that uses it
+/// (one load per FMA fits Zen 3's two loads per cycle) and no tap is tested.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline]
 unsafe fn dw_tile_avx2<const K: usize, const S: usize, const T: usize>(a: &DwArgs<K>, ox0: usize, coff: usize) {
-    let b = _mm256_loadu_ps(a.bias.add(coff));
-    let mut acc = [b; T];
-    let ix0 = (ox0 * S) as isize - a.pl as isize;
+    let span = (T - 1) * S + K;
+    let first = (ox0 * S) as isize - a.pl as isize;
+    if first >= 0 && first as usize + span <= a.w {
+        let mut rows = [std::ptr::null::<f32>(); K];
+        for (p, row) in rows.iter_mut().zip(a.rows) {
+            if !row.is_null() {
+                *p = row.add(first as usize * a.c + coff);
+            }
+        }
+        return dw_taps_avx2::<K, S, T>(&rows, a.c, a, ox0, coff);
+    }
+    debug_assert!(K * span * 8 <= DW_EDGE_FLOATS);
+    // Every column of a non-null row is written below (zeros outside the map), so the buffer
+    // needs no initialisation (zeroing all of it per tile was 8 % of a Lite0 pass).
+    let mut buf = std::mem::MaybeUninit::<[f32; DW_EDGE_FLOATS]>::uninit();
+    let base = buf.as_mut_ptr() as *mut f32;
+    let mut rows = [std::ptr::null::<f32>(); K];
     for ky in 0..K {
         let row = a.rows[ky];
         if row.is_null() {
             continue;
         }
-        let mut wv = [b; K];
-        for kx in 0..K {
-            wv[kx] = _mm256_loadu_ps(a.wts.add((ky * K + kx) * a.c + coff));
+        let dst = base.add(ky * span * 8);
+        for j in 0..span {
+            let ix = first + j as isize;
+            let v = if ix >= 0 && (ix as usize) < a.w { _mm256_loadu_ps(row.add(ix as usize * a.c + coff)) } else { _mm256_setzero_ps() };
+            _mm256_storeu_ps(dst.add(j * 8), v);
         }
-        for j in 0..(T - 1) * S + K {
-            let ix = ix0 + j as isize;
-            // A column in the padding is a zero vector; its address is never read.
-            let v = if ix >= 0 && ix < a.w as isize { _mm256_loadu_ps(row.offset(ix * a.c as isize).add(coff)) } else { _mm256_setzero_ps() };
-            for t in 0..T {
-                if j >= t * S && j - t * S < K {
-                    acc[t] = _mm256_fmadd_ps(v, wv[j - t * S], acc[t]);
-                }
+        rows[ky] = dst;
+    }
+    dw_taps_avx2::<K, S, T>(&rows, 8, a, ox0, coff)
+}
+
+/// The taps of one AVX2 tile: `rows[ky]` points at the tile's first input column (channel
+/// `coff`), columns `cs` floats apart; null rows lie in the padding.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn dw_taps_avx2<const K: usize, const S: usize, const T: usize>(rows: &[*const f32; K], cs: usize, a: &DwArgs<K>, ox0: usize, coff: usize) {
+    let b = _mm256_loadu_ps(a.bias.add(coff));
+    let mut acc = [b; T];
+    for (ky, &row) in rows.iter().enumerate() {
+        if row.is_null() {
+            continue;
+        }
+        for kx in 0..K {
+            let w = _mm256_loadu_ps(a.wts.add((ky * K + kx) * a.c + coff));
+            for (t, acc) in acc.iter_mut().enumerate() {
+                *acc = _mm256_fmadd_ps(_mm256_loadu_ps(row.add((t * S + kx) * cs)), w, *acc);
             }
         }
     }
-    for t in 0..T {
-        _mm256_storeu_ps(a.out.add((ox0 + t) * a.c + coff), super::pointwise::act8(a.act, acc[t]));
+    for (t, acc) in acc.iter().enumerate() {
+        _mm256_storeu_ps(a.out.add((ox0 + t) * a.c + coff), super::pointwise::act8(a.act, *acc));
     }
 }
 

@@ -681,7 +681,7 @@ mod tests {
 
     /// Both paths of the linear layer (gemm; the packed AVX2 tiles where the CPU has them) equal
     /// a float64 product: stacked q/k/v-like blocks, odd row counts, GELU, the residual form
-    /// accumulated in place; 40 inputs (one K block) and 520 (three).
+    /// accumulated in place; 40 and 520 inputs.
     #[test]
     fn linear_paths_match_f64() {
         for din in [40usize, 520] {

@@ -174,37 +174,25 @@ impl Pointwise {
         let rows = if wide { PW_ROWS } else { avx2_chunk_rows(p, np, par) };
         let chunks = p.div_ceil(rows);
         let xp = SendConst(x);
-        // K blocks only without AVX-512, and not where a residual that is the output itself
-        // would have to wait for an activation (partial sums would overwrite it first).
-        // And only where the partial sums stay in L2 (256 KB): the ViT's 197-token outputs of
-        // 0.6-2.4 MB went through L3 once per block and made its projections 1.2x slower.
-        let small_out = p * self.cout <= 1 << 16;
-        let blocks = if wide || !small_out || (self.act != Act::None && !rp.0.is_null()) { vec![(0, self.cin)] } else { k_blocks(self.cin) };
-        let nb = blocks.len();
-        for (bi, &ks) in blocks.iter().enumerate() {
-            let kind = match (bi, nb) {
-                (_, 1) => Block::Whole,
-                (0, _) => Block::First,
-                (b, n) if b + 1 == n => Block::Last,
-                _ => Block::Middle,
-            };
-            // Items run panel-minor so consecutive items of one thread reuse the same input rows;
-            // a block's pass ends (its fork-join) before the next reads its partial sums.
-            for_items(chunks * np, par, |i| {
-                let (ch, pi) = (i / np, i % np);
-                let (r0, r1) = (ch * rows, ((ch + 1) * rows).min(p));
-                let _ = (&xp, &op, &rp);
-                // SAFETY: as the caller promised; item (ch, pi) writes only rows r0..r1 x the
-                // panel's columns of `out`, disjoint from every other item of the pass.
-                unsafe {
-                    if wide {
-                        self.panel_rows(xp.0, r0, r1, self.panels[pi], op.0, rp.0)
-                    } else {
-                        self.panel_rows_avx2(xp.0, r0, r1, self.panels[pi], op.0, rp.0, ks, kind)
-                    }
+        // No blocking of the input channels: a strip streams its weights from L2 through every
+        // row tile, and the prefetchers keep up. Blocks of 256 channels (partial sums in the
+        // output, between passes or inside an item) were 3-14 % slower on every Lite0 and
+        // ViT-B/16 shape, the variants alternated in one process on a Zen 3 core.
+        // Items run panel-minor so consecutive items of one thread reuse the same input rows.
+        for_items(chunks * np, par, |i| {
+            let (ch, pi) = (i / np, i % np);
+            let (r0, r1) = (ch * rows, ((ch + 1) * rows).min(p));
+            let _ = (&xp, &op, &rp);
+            // SAFETY: as the caller promised; item (ch, pi) writes only rows r0..r1 x the
+            // panel's columns of `out`, disjoint from every other item.
+            unsafe {
+                if wide {
+                    self.panel_rows(xp.0, r0, r1, self.panels[pi], op.0, rp.0)
+                } else {
+                    self.panel_rows_avx2(xp.0, r0, r1, self.panels[pi], op.0, rp.0)
                 }
-            });
-        }
+            }
+        });
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -230,13 +218,8 @@ impl Pointwise {
     /// the panel at a time in 6-row tiles: 12 accumulators, the strip's two weight vectors and
     /// the broadcast input fill 15 of the 16 registers (the shape of gemm's own 2x6 AVX2 kernel,
     /// without its per-call packing).
-    ///
-    /// `ks`: the input channels of this pass (all of them, or one block of a K-blocked product,
-    /// see [`k_blocks`]); `kind` says whether the tile starts from the bias or from the partial
-    /// sums in `out`, and whether it ends with the epilogue or stores partial sums.
     #[target_feature(enable = "avx2,fma")]
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn panel_rows_avx2(&self, x: *const f32, r0: usize, r1: usize, panel: (usize, usize, usize), out: *mut f32, res: *const f32, ks: (usize, usize), kind: Block) {
+    unsafe fn panel_rows_avx2(&self, x: *const f32, r0: usize, r1: usize, panel: (usize, usize, usize), out: *mut f32, res: *const f32) {
         let (c0, nv, off) = panel;
         let ncols = (self.cout - c0).min(nv * LANES);
         let a = PwArgs { x, cin: self.cin, w: self.packed.as_ptr().add(off), b: self.bias.as_ptr().add(c0), out, cout: self.cout, c0, ncols, res, act: self.act };
@@ -247,7 +230,7 @@ impl Pointwise {
             let mut t = r0;
             while t < r1 {
                 let m = (r1 - t).min(6);
-                pw_tile_avx2::<6>(&a, nv, v, t, m, ks, kind);
+                pw_tile_avx2::<6>(&a, nv, v, t, m);
                 t += m;
             }
         }
@@ -293,25 +276,12 @@ pub(super) unsafe fn act8(act: Act, y: __m256) -> __m256 {
     }
 }
 
-/// Which part of a K-blocked product a pass computes (a product of one block is `Whole`).
-#[derive(Clone, Copy, PartialEq, Eq, Debug)]
-pub(super) enum Block {
-    /// All input channels: bias, products, epilogue (activation, residual), store.
-    Whole,
-    /// The first block: bias (and, without an activation, the residual), store partial sums.
-    First,
-    /// A middle block: partial sums from `out`, store partial sums.
-    Middle,
-    /// The last block: partial sums from `out`, epilogue, store.
-    Last,
-}
-
-/// One `MR x 16` tile (strip `v` of a panel of `nv` vectors) over input channels `ks.0..ks.1`;
-/// rows past `m` re-read row `m-1` and are not stored.
+/// One `MR x 16` tile (strip `v` of a panel of `nv` vectors) over all input channels; rows past
+/// `m` re-read row `m-1` and are not stored.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-unsafe fn pw_tile_avx2<const MR: usize>(a: &PwArgs, nv: usize, v: usize, row0: usize, m: usize, ks: (usize, usize), kind: Block) {
+unsafe fn pw_tile_avx2<const MR: usize>(a: &PwArgs, nv: usize, v: usize, row0: usize, m: usize) {
     let col = v * LANES;
     let left = a.ncols - col;
     let at = |r: usize| -> usize { (row0 + r.min(m - 1)) * a.cout + a.c0 + col };
@@ -319,27 +289,16 @@ unsafe fn pw_tile_avx2<const MR: usize>(a: &PwArgs, nv: usize, v: usize, row0: u
     let n0 = left.min(8);
     let n1 = left.saturating_sub(8).min(8);
     let (m0, m1) = (mask8(n0), mask8(n1.max(1)));
-    // The residual joins at the start when there is no activation to apply after the sum: the
-    // partial sums of a K-blocked product then need no second buffer even when `res` is `out`.
+    // The residual joins at the start when there is no activation to apply after the sum, so
+    // a residual that is the output itself (`run_accumulate`) is read before it is written.
     let res_first = !a.res.is_null() && a.act == Act::None;
-    let mut acc = [[_mm256_setzero_ps(); 2]; MR];
-    match kind {
-        Block::Whole | Block::First => {
-            // The bias is padded to a multiple of 16 and the packed columns past `cout` are zero.
-            let (b0, b1) = (_mm256_loadu_ps(a.b.add(col)), _mm256_loadu_ps(a.b.add(col + 8)));
-            for r in 0..MR {
-                acc[r] = [b0, b1];
-                if res_first {
-                    let p = a.res.add(at(r));
-                    acc[r] = [_mm256_add_ps(b0, load16(p, 0, n0, m0)), _mm256_add_ps(b1, load16(p, 1, n1, m1))];
-                }
-            }
-        }
-        Block::Middle | Block::Last => {
-            for r in 0..MR {
-                let p = a.out.add(at(r)) as *const f32;
-                acc[r] = [load16(p, 0, n0, m0), load16(p, 1, n1, m1)];
-            }
+    // The bias is padded to a multiple of 16 and the packed columns past `cout` are zero.
+    let (b0, b1) = (_mm256_loadu_ps(a.b.add(col)), _mm256_loadu_ps(a.b.add(col + 8)));
+    let mut acc = [[b0, b1]; MR];
+    if res_first {
+        for (r, acc) in acc.iter_mut().enumerate() {
+            let p = a.res.add(at(r));
+            *acc = [_mm256_add_ps(b0, load16(p, 0, n0, m0)), _mm256_add_ps(b1, load16(p, 1, n1, m1))];
         }
     }
     let mut xr = [a.x; MR];
@@ -347,8 +306,8 @@ unsafe fn pw_tile_avx2<const MR: usize>(a: &PwArgs, nv: usize, v: usize, row0: u
         xr[r] = a.x.add((row0 + r.min(m - 1)) * a.cin);
     }
     let stride = nv * LANES;
-    let mut wp = a.w.add(col + ks.0 * stride);
-    for k in ks.0..ks.1 {
+    let mut wp = a.w.add(col);
+    for k in 0..a.cin {
         let (w0, w1) = (_mm256_loadu_ps(wp), _mm256_loadu_ps(wp.add(8)));
         for r in 0..MR {
             let x = _mm256_set1_ps(*xr[r].add(k));
@@ -357,8 +316,7 @@ unsafe fn pw_tile_avx2<const MR: usize>(a: &PwArgs, nv: usize, v: usize, row0: u
         }
         wp = wp.add(stride);
     }
-    let epilogue = matches!(kind, Block::Whole | Block::Last);
-    let res_last = epilogue && !res_first && !a.res.is_null();
+    let res_last = !res_first && !a.res.is_null();
     for r in 0..MR {
         if r < m {
             let at = at(r);
@@ -366,10 +324,7 @@ unsafe fn pw_tile_avx2<const MR: usize>(a: &PwArgs, nv: usize, v: usize, row0: u
                 if n == 0 {
                     continue;
                 }
-                let mut y = acc[r][h];
-                if epilogue {
-                    y = act8(a.act, y);
-                }
+                let mut y = act8(a.act, acc[r][h]);
                 if res_last {
                     y = _mm256_add_ps(y, load16(a.res.add(at), h, n, mask));
                 }
@@ -397,19 +352,6 @@ unsafe fn load16(p: *const f32, h: usize, n: usize, m: __m256i) -> __m256 {
     }
 }
 
-/// Input-channel blocks of the AVX2 path: one block up to 384 channels, else near-equal blocks
-/// of at most 256, so that a block of a 16-column strip (16 KB) stays in L1 across the row
-/// tiles (a whole strip of 480-1152 channels, 30-72 KB, did not). The blocks run as separate
-/// passes over all strips, partial sums in the output; used where the output is small (Lite0's
-/// 14x14 and 7x7 projections), which made Lite0's batch-1 pass 1.1x faster.
-pub(super) fn k_blocks(cin: usize) -> Vec<(usize, usize)> {
-    if cin <= 384 {
-        return vec![(0, cin)];
-    }
-    let n = cin.div_ceil(256);
-    let per = cin.div_ceil(n);
-    (0..n).map(|i| (i * per, ((i + 1) * per).min(cin))).filter(|(a, b)| a < b).collect()
-}
 
 #[cfg(target_arch = "x86_64")]
 struct PwArgs {
