@@ -246,3 +246,47 @@ fn lite0_classifies_real_photos_with_its_preprocessing() {
         assert!(p > alt_p, "{file}: (x-127)/128 p={p:.3} <= ImageNet mean/std p={alt_p:.3}");
     }
 }
+
+/// `vloc bench features` pairs each block of its own passes with a block of onnxruntime's from
+/// one kept session (`onnx_models.py serve`): every row names onnxruntime, has its ms and a
+/// ratio; the serving script answers a malformed request with an error line and goes on.
+#[test]
+fn bench_features_pairs_blocks_with_one_onnxruntime_session() {
+    let (Some(py), Some(_)) = (python(), lite0_weights()) else { return };
+    let out = Command::new(env!("CARGO_BIN_EXE_vloc"))
+        .current_dir(repo())
+        .env("VLOC_BENCH_REPEAT", "2")
+        .args(["bench", "features", "--models", "efficientnet-lite0", "--batch", "1,2", "--iters", "2", "--json"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let rows: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let rows = rows.as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    for (r, b) in rows.iter().zip([1, 2]) {
+        assert_eq!((r["batch"].as_u64(), r["reference"].as_str()), (Some(b), Some("onnxruntime")), "{r}");
+        assert!(r["ref_ms_per_image"].as_f64().unwrap() > 0.0 && r["speed_ratio"].as_f64().unwrap() > 0.0, "{r}");
+    }
+    assert!(String::from_utf8_lossy(&out.stderr).contains("2 rounds of adjacent (vloc, onnxruntime) blocks"));
+
+    use std::io::{BufRead, Write};
+    let mut child = Command::new(&py)
+        .arg(repo().join("tests/reference/onnx_models.py"))
+        .args(["serve", "--model", "efficientnet-lite0", "--threads", "1", "--weights"])
+        .arg(lite0_weights().unwrap())
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stdin = child.stdin.take().unwrap();
+    let mut lines = std::io::BufReader::new(child.stdout.take().unwrap()).lines();
+    let mut next = || -> serde_json::Value { serde_json::from_str(&lines.next().unwrap().unwrap()).unwrap() };
+    assert_eq!(next()["ready"], "efficientnet-lite0");
+    writeln!(stdin, "one 2").unwrap();
+    assert!(next()["error"].as_str().unwrap().contains("BATCH ITERS"));
+    writeln!(stdin, "1 3").unwrap();
+    let r = next();
+    assert_eq!((r["batch"].as_u64(), r["times"].as_array().map(|t| t.len())), (Some(1), Some(3)), "{r}");
+    drop(stdin);
+    assert!(child.wait().unwrap().success());
+}

@@ -76,8 +76,15 @@ pub struct Obs {
 pub trait ActorCritic {
     /// Outputs `(obs.len() x 5)`.
     fn forward(&mut self, feats: &StateFeatures, obs: &[Obs], out: &mut Vec<f32>);
-    /// One update: forward `obs`, ask `grad` for `dL/d(outputs)` given the outputs, backward,
-    /// clip, optimizer step.
+    /// [`Self::forward`] of one rollout step: a model may keep the activations, appended, for
+    /// the next `update`, whose batch is the rollout's steps in order (the weights do not change
+    /// in between, so the update need not run the same forward again).
+    fn forward_rollout(&mut self, feats: &StateFeatures, obs: &[Obs], out: &mut Vec<f32>) {
+        self.forward(feats, obs, out)
+    }
+    /// One update: forward `obs` (or take the kept rollout activations when they are of
+    /// exactly these observations), ask `grad` for `dL/d(outputs)` given the outputs, backward,
+    /// clip, optimizer step; the kept activations are dropped.
     fn update(&mut self, feats: &StateFeatures, obs: &[Obs], grad: &mut dyn FnMut(&[f32], &mut [f32]));
 }
 
@@ -222,7 +229,7 @@ pub fn train_loop<M: ActorCritic>(
         cut_next.clear();
         for t in 0..tm {
             let now: Vec<Obs> = actors.iter().map(|a| a.obs).collect();
-            model.forward(feats, &now, &mut out);
+            model.forward_rollout(feats, &now, &mut out);
             for (e, a) in actors.iter_mut().enumerate() {
                 let k = t * n + e;
                 nn::log_softmax(&out[e * 5..e * 5 + 4], &mut logp);

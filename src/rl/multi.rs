@@ -138,6 +138,33 @@ struct Pass {
     trace: Trace,
 }
 
+impl Pass {
+    /// Append another pass's rows (its target rows after ours, its slots shifted to them).
+    fn append(&mut self, o: &Pass, w: usize) {
+        let u = self.ht.len() / w;
+        self.xh.extend_from_slice(&o.xh);
+        self.xt.extend_from_slice(&o.xt);
+        self.hs.extend_from_slice(&o.hs);
+        self.ht.extend_from_slice(&o.ht);
+        self.slot.extend(o.slot.iter().map(|s| s + u));
+        self.z.extend_from_slice(&o.z);
+        self.trace.acts.resize_with(o.trace.acts.len(), Vec::new);
+        for (a, b) in self.trace.acts.iter_mut().zip(&o.trace.acts) {
+            a.extend_from_slice(b);
+        }
+        self.trace.n += o.trace.n;
+    }
+
+    fn clear(&mut self) {
+        for v in [&mut self.xh, &mut self.xt, &mut self.hs, &mut self.ht, &mut self.z] {
+            v.clear();
+        }
+        self.slot.clear();
+        self.trace.acts.iter_mut().for_each(Vec::clear);
+        self.trace.n = 0;
+    }
+}
+
 /// The network with its training state.
 pub struct MultiTrainer {
     pub net: MultiNet,
@@ -145,12 +172,19 @@ pub struct MultiTrainer {
     opt: Adam,
     clip: f32,
     pass: Pass,
+    /// The rollout's passes since the last update, and their observations.
+    kept: Pass,
+    kept_obs: Vec<Obs>,
+    /// Target-branch rows computed since the last update (the weights have not changed since):
+    /// target id -> its siamese output. A rollout's 16 actors share ~8 of 10 targets, which
+    /// every step's forward computed again (a third of its siamese rows).
+    target_rows: HashMap<u32, Vec<f32>>,
 }
 
 impl MultiTrainer {
     pub fn new(net: MultiNet, lr: f32, clip: f32) -> Self {
         let shapes: Vec<usize> = net.params().iter().map(|p| p.len()).collect();
-        MultiTrainer { grad: net.zeros_like(), opt: Adam::new(lr, &shapes), net, clip, pass: Pass::default() }
+        MultiTrainer { grad: net.zeros_like(), opt: Adam::new(lr, &shapes), net, clip, pass: Pass::default(), kept: Pass::default(), kept_obs: Vec::new(), target_rows: HashMap::new() }
     }
 
     /// Each layer's rate scaled by (siamese fan-in / its fan-in), weights and bias alike.
@@ -192,8 +226,21 @@ impl MultiTrainer {
         debug_assert_eq!(p.xh.len(), obs.len() * HISTORY * d);
         self.net.siamese.forward(&p.xh, obs.len(), &mut p.hs);
         nn::relu(&mut p.hs);
-        self.net.siamese.forward(&p.xt, targets.len(), &mut p.ht);
-        nn::relu(&mut p.ht);
+        // Only the targets not yet computed since the last update go through the layer.
+        let fresh: Vec<usize> = (0..targets.len()).filter(|&u| !self.target_rows.contains_key(&targets[u])).collect();
+        if !fresh.is_empty() {
+            let x: Vec<f32> = fresh.iter().flat_map(|&u| p.xt[u * HISTORY * d..(u + 1) * HISTORY * d].iter().copied()).collect();
+            let mut y = Vec::new();
+            self.net.siamese.forward(&x, fresh.len(), &mut y);
+            nn::relu(&mut y);
+            for (i, &u) in fresh.iter().enumerate() {
+                self.target_rows.insert(targets[u], y[i * w..(i + 1) * w].to_vec());
+            }
+        }
+        p.ht.clear();
+        for t in &targets {
+            p.ht.extend_from_slice(&self.target_rows[t]);
+        }
         p.z.clear();
         for (i, &u) in p.slot.iter().enumerate() {
             p.z.extend_from_slice(&p.hs[i * w..(i + 1) * w]);
@@ -239,8 +286,24 @@ impl ActorCritic for MultiTrainer {
         out.extend_from_slice(self.pass.trace.output());
     }
 
+    fn forward_rollout(&mut self, feats: &StateFeatures, obs: &[Obs], out: &mut Vec<f32>) {
+        self.forward(feats, obs, out);
+        self.kept.append(&self.pass, self.net.siamese.out);
+        self.kept_obs.extend_from_slice(obs);
+    }
+
     fn update(&mut self, feats: &StateFeatures, obs: &[Obs], grad: &mut dyn FnMut(&[f32], &mut [f32])) {
-        self.run(feats, obs);
+        // The rollout's kept activations are this batch's forward (same weights, same rows, the
+        // same kernel per row): about a quarter of an update's arithmetic saved.
+        if self.kept_obs == obs {
+            std::mem::swap(&mut self.pass, &mut self.kept);
+        } else {
+            self.run(feats, obs);
+        }
+        self.kept.clear();
+        self.kept_obs.clear();
+        // The step below changes the weights.
+        self.target_rows.clear();
         let mut d = vec![0f32; obs.len() * 5];
         grad(self.pass.trace.output(), &mut d);
         self.backward(&d);
@@ -540,6 +603,86 @@ mod tests {
             worst = worst.max((fd - g.trunk.layers[0].w[j] as f64).abs() / (1e-2 + fd.abs()));
         }
         assert!(worst < 2e-2, "gradient off by {worst}");
+    }
+
+    #[test]
+    fn an_update_from_the_kept_rollout_and_target_rows_equals_one_that_runs_the_forward_again() {
+        let env = TableEnv::corridor(4);
+        let feats = synthetic(env.len(), 6, 5);
+        let cfg = small(3);
+        let net = MultiNet::new(6, &cfg, &mut ChaCha8Rng::seed_from_u64(9));
+        let h = |a: u32, b: u32| {
+            let mut h = crate::rl::History::start(a);
+            h.push(b);
+            h
+        };
+        // Two rollout steps of three actors sharing two targets, then the update on all six.
+        let s1 = [Obs { hist: h(0, 1), target: 9 }, Obs { hist: h(4, 5), target: 3 }, Obs { hist: h(7, 7), target: 9 }];
+        let s2 = [Obs { hist: h(1, 2), target: 9 }, Obs { hist: h(5, 6), target: 3 }, Obs { hist: h(7, 8), target: 9 }];
+        let batch: Vec<Obs> = s1.iter().chain(&s2).copied().collect();
+        let d: Vec<f32> = (0..30).map(|i| ((i * 7) % 5) as f32 * 0.1 - 0.2).collect();
+        let mut grad = |_o: &[f32], g: &mut [f32]| g.copy_from_slice(&d);
+        let mut out = Vec::new();
+        let mut kept = MultiTrainer::new(net.clone(), 1e-3, 40.0);
+        kept.forward_rollout(&feats, &s1, &mut out);
+        kept.forward_rollout(&feats, &s2, &mut out);
+        // A bootstrap forward between the rollout and the update is not part of the batch.
+        kept.forward(&feats, &s1[..1], &mut out);
+        assert_eq!(kept.kept_obs, batch);
+        // The two targets' siamese rows were computed once for the three forwards.
+        assert_eq!(kept.target_rows.len(), 2);
+        kept.update(&feats, &batch, &mut grad);
+        assert!(kept.kept_obs.is_empty() && kept.kept.slot.is_empty());
+        assert!(kept.target_rows.is_empty(), "the update's weight change drops the target rows");
+        let mut again = MultiTrainer::new(net.clone(), 1e-3, 40.0);
+        again.update(&feats, &batch, &mut grad);
+        let diff = |a: &MultiNet, b: &MultiNet| a.params().iter().zip(b.params()).flat_map(|(x, y)| x.iter().zip(y).map(|(p, q)| (p - q).abs())).fold(0f32, f32::max);
+        // The same arithmetic up to the forward kernel's grouping of rows (~1 ulp).
+        assert!(diff(&kept.net, &again.net) < 1e-6, "kept vs recomputed: {}", diff(&kept.net, &again.net));
+        assert!(diff(&kept.net, &net) > 1e-4, "the update moved the weights");
+        // Kept activations of other observations are not used.
+        let mut other = MultiTrainer::new(net.clone(), 1e-3, 40.0);
+        other.forward_rollout(&feats, &s2, &mut out);
+        other.update(&feats, &batch, &mut grad);
+        assert!(diff(&other.net, &again.net) < 1e-6);
+    }
+
+    #[test]
+    fn fan_in_rates_step_each_layer_by_the_siamese_fan_in_over_its_own() {
+        let env = TableEnv::corridor(3);
+        let feats = synthetic(env.len(), 5, 2);
+        let cfg = small(1);
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let net = MultiNet::new(5, &cfg, &mut rng);
+        let obs = [Obs { hist: crate::rl::History::start(0), target: 8 }, Obs { hist: crate::rl::History::start(3), target: 1 }];
+        let c: Vec<f32> = (0..10).map(|i| ((i * 7) % 5) as f32 * 0.1 - 0.2).collect();
+        // Adam's first step moves every weight with a non-zero gradient by its rate (m/sqrt(v) =
+        // +-1), so the largest move per layer is the layer's rate.
+        let moved = |fan_in: bool| -> Vec<f32> {
+            let mut t = MultiTrainer::new(net.clone(), 1e-3, 1e9);
+            if fan_in {
+                t = t.with_fan_in_rates();
+            }
+            t.update(&feats, &obs, &mut |_o: &[f32], d: &mut [f32]| d.copy_from_slice(&c));
+            let before = net.params();
+            let after = t.net.params();
+            before.iter().zip(&after).step_by(2).map(|(b, a)| b.iter().zip(a.iter()).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max)).collect()
+        };
+        let (one, fan) = (moved(false), moved(true));
+        let fan_ins = [HISTORY * 5, 2 * cfg.siamese, cfg.hidden[0], cfg.hidden[1]];
+        for (i, (&o, &f)) in one.iter().zip(&fan).enumerate() {
+            assert!((o - 1e-3).abs() < 1e-5, "layer {i}: one rate moved {o}");
+            let want = 1e-3 * (HISTORY * 5) as f32 / fan_ins[i] as f32;
+            assert!((f - want).abs() < 1e-2 * want, "layer {i}: moved {f}, want {want}");
+        }
+        // The choice is recorded with the checkpoint's hyperparameters; older ones had one rate.
+        let mut c = cfg.clone();
+        c.fan_in_rates = true;
+        let back: MultiConfig = serde_json::from_str(&serde_json::to_string(&c).unwrap()).unwrap();
+        assert!(back.fan_in_rates);
+        let mut old = serde_json::to_value(&cfg).unwrap();
+        old.as_object_mut().unwrap().remove("fan_in_rates");
+        assert!(!serde_json::from_value::<MultiConfig>(old).unwrap().fan_in_rates);
     }
 
     #[test]
