@@ -48,6 +48,10 @@ pub struct TrainRlArgs {
     /// siamese layer at --lr, the 512-1,024-input trunk layers 5-10x higher).
     #[arg(long)]
     fan_in_rates: bool,
+    /// a2c-multi only: continue from this checkpoint's weights (same widths, features and
+    /// training targets; the optimiser starts afresh; the new checkpoint lists the earlier runs).
+    #[arg(long)]
+    init: Option<PathBuf>,
     /// Frozen image encoder of the state features.
     #[arg(long, default_value = crate::features::DEFAULT_MODEL)]
     encoder: String,
@@ -132,8 +136,8 @@ fn apply(a: &TrainRlArgs, c: &mut rl::LoopConfig) {
 }
 
 pub fn run_a2c(a: TrainRlArgs) -> anyhow::Result<()> {
-    if a.fan_in_rates {
-        anyhow::bail!("--fan-in-rates: only for a2c-multi (the per-target A2C keeps one rate)");
+    if a.fan_in_rates || a.init.is_some() {
+        return Err(super::BadInput("--fan-in-rates and --init: only for a2c-multi".into()).into());
     }
     let s = setup(&a)?;
     let mut cfg = A2cConfig::paper(a.seed);
@@ -168,7 +172,8 @@ pub fn run_multi(a: TrainRlArgs) -> anyhow::Result<()> {
     cfg.fan_in_rates = a.fan_in_rates;
     apply(&a, &mut cfg.train);
     let pb = crate::util::progress(cfg.train.max_episodes, "a2c-multi episodes");
-    let m = multi::train(&s.env, &s.feats, &s.targets, &cfg, &s.export.root.display().to_string(), &mut |e| pb.set_position(e))?;
+    let init = a.init.as_deref().map(multi::MultiModel::load).transpose()?;
+    let m = multi::train_from(init.as_ref(), &s.env, &s.feats, &s.targets, &cfg, &s.export.root.display().to_string(), &mut |e| pb.set_position(e))?;
     pb.finish_and_clear();
     m.save(&a.out)?;
     let (csv, png) = rl::write_curves(&a.out, &format!("A2C-multi: {}", a.data.display()), &[("all targets".to_string(), m.summary.curve.clone())])?;
@@ -184,6 +189,10 @@ pub fn run_multi(a: TrainRlArgs) -> anyhow::Result<()> {
         100.0 * m.optimal_fraction,
         cfg.check_starts
     );
+    if !m.earlier.is_empty() {
+        let (f, e, sec) = m.earlier.iter().fold((0u64, 0u64, 0f64), |(f, e, s), x| (f + x.frames, e + x.episodes, s + x.seconds));
+        println!("continued {} earlier run(s): {} steps, {} episodes, {:.1} s before this one", m.earlier.len(), f, e, sec);
+    }
     println!("wrote {}, {}, {}", a.out.display(), csv.display(), png.display());
     Ok(())
 }

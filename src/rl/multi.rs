@@ -350,6 +350,9 @@ struct MultiMeta {
     summary: TrainSummary,
     /// The last optimality check's fraction of optimal greedy rollouts.
     optimal_fraction: f64,
+    /// The runs this one continued (`--init`), oldest first.
+    #[serde(default)]
+    earlier: Vec<TrainSummary>,
 }
 
 /// A trained multi-target model and what it needs at test time.
@@ -363,20 +366,53 @@ pub struct MultiModel {
     pub targets: Vec<(u32, [f64; 3])>,
     pub summary: TrainSummary,
     pub optimal_fraction: f64,
+    /// The training runs this model continued from (`vloc train a2c-multi --init`), oldest
+    /// first; `summary` is this run's alone.
+    pub earlier: Vec<TrainSummary>,
     pub net: MultiNet,
 }
 
 /// Train one model on all `targets` of the environment; `tick` gets the finished episodes.
 pub fn train(env: &TableEnv, feats: &StateFeatures, targets: &[(u32, Pose)], cfg: &MultiConfig, data: &str, tick: &mut dyn FnMut(u64)) -> Result<MultiModel, RlError> {
+    train_from(None, env, feats, targets, cfg, data, tick)
+}
+
+/// [`train`], starting from `init`'s weights when given (a continued run: the same widths,
+/// features, standardisation and training targets, checked; the optimiser's moments start
+/// afresh). The result lists `init`'s runs in `earlier`.
+pub fn train_from(init: Option<&MultiModel>, env: &TableEnv, feats: &StateFeatures, targets: &[(u32, Pose)], cfg: &MultiConfig, data: &str, tick: &mut dyn FnMut(u64)) -> Result<MultiModel, RlError> {
     if cfg.siamese == 0 || cfg.hidden.contains(&0) {
         return Err(RlError::Settings(format!("layer widths {} {:?}: expected positive", cfg.siamese, cfg.hidden)));
     }
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.train.seed);
-    let mut t = MultiTrainer::new(MultiNet::new(feats.dim, cfg, &mut rng), cfg.train.lr, cfg.train.clip);
+    let ids: Vec<u32> = targets.iter().map(|t| t.0).collect();
+    let (net, earlier) = match init {
+        None => (MultiNet::new(feats.dim, cfg, &mut rng), Vec::new()),
+        Some(m) => {
+            let theirs: Vec<u32> = m.targets.iter().map(|t| t.0).collect();
+            let why = if (m.config.siamese, m.config.hidden) != (cfg.siamese, cfg.hidden) {
+                Some(format!("layer widths {} {:?}, these settings {} {:?}", m.config.siamese, m.config.hidden, cfg.siamese, cfg.hidden))
+            } else if m.dim() != feats.dim || m.encoder != feats.encoder {
+                Some(format!("{}-d {} features, these {}-d {}", m.dim(), m.encoder, feats.dim, feats.encoder))
+            } else if theirs != ids {
+                Some(format!("training targets {theirs:?}, these {ids:?}"))
+            } else if m.standardizer != feats.standardizer {
+                Some("another feature standardisation (another environment's states)".to_string())
+            } else {
+                None
+            };
+            if let Some(why) = why {
+                return Err(RlError::Settings(format!("--init: the checkpoint has {why}")));
+            }
+            let mut earlier = m.earlier.clone();
+            earlier.push(m.summary.clone());
+            (m.net.clone(), earlier)
+        }
+    };
+    let mut t = MultiTrainer::new(net, cfg.train.lr, cfg.train.clip);
     if cfg.fan_in_rates {
         t = t.with_fan_in_rates();
     }
-    let ids: Vec<u32> = targets.iter().map(|t| t.0).collect();
     let mut last = 0.0;
     let check_seed = cfg.train.seed ^ 0xC0FFEE;
     let summary = train_loop(env, feats, &ids, &mut t, &cfg.train, &mut |m: &mut MultiTrainer| {
@@ -395,6 +431,7 @@ pub fn train(env: &TableEnv, feats: &StateFeatures, targets: &[(u32, Pose)], cfg
         targets: targets.iter().map(|(s, p)| (*s, [p.x, p.y, p.yaw_deg()])).collect(),
         summary,
         optimal_fraction: last,
+        earlier,
         net: t.net,
     })
 }
@@ -428,6 +465,7 @@ impl MultiModel {
             targets: self.targets.clone(),
             summary: self.summary.clone(),
             optimal_fraction: self.optimal_fraction,
+            earlier: self.earlier.clone(),
         };
         let bytes = nn::serialize(&t, HashMap::from([(META.to_string(), serde_json::to_string(&meta).expect("json"))])).map_err(|m| ck(path, m))?;
         crate::util::write_atomic(path, &bytes).map_err(|e| ck(path, format!("cannot write: {e}")))
@@ -457,6 +495,7 @@ impl MultiModel {
             targets: meta.targets,
             summary: meta.summary,
             optimal_fraction: meta.optimal_fraction,
+            earlier: meta.earlier,
             net: MultiNet { siamese, trunk },
         })
     }
@@ -645,6 +684,34 @@ mod tests {
         other.forward_rollout(&feats, &s2, &mut out);
         other.update(&feats, &batch, &mut grad);
         assert!(diff(&other.net, &again.net) < 1e-6);
+    }
+
+    #[test]
+    fn a_run_continues_from_a_checkpoint_of_the_same_setting_only() {
+        let env = TableEnv::corridor(4);
+        let feats = synthetic(env.len(), 6, 5);
+        let mut cfg = small(3);
+        cfg.train.max_frames = 16 * 5 * 4;
+        cfg.train.check_every = 0;
+        let targets = [(3u32, Pose::from_degrees(1.5, 0.5, 0.0, 0.0)), (9u32, Pose::from_degrees(2.5, 0.5, 0.0, 90.0))];
+        let first = train(&env, &feats, &targets, &cfg, "corridor", &mut |_| {}).unwrap();
+        let next = train_from(Some(&first), &env, &feats, &targets, &cfg, "corridor", &mut |_| {}).unwrap();
+        assert_eq!(next.earlier, vec![first.summary.clone()]);
+        assert_ne!(next.net, first.net, "trained on");
+        // Four updates from the first run's weights stay near them; a fresh start does not.
+        let d = |a: &MultiNet, b: &MultiNet| a.siamese.w.iter().zip(&b.siamese.w).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+        assert!(d(&next.net, &first.net) < 0.05, "{}", d(&next.net, &first.net));
+        let d2 = tempfile::tempdir().unwrap();
+        let p = d2.path().join("next.safetensors");
+        next.save(&p).unwrap();
+        assert_eq!(MultiModel::load(&p).unwrap().earlier, next.earlier);
+        let other = [targets[0], (5u32, Pose::from_degrees(1.5, 0.5, 0.0, 90.0))];
+        let e = train_from(Some(&first), &env, &feats, &other, &cfg, "corridor", &mut |_| {}).unwrap_err().to_string();
+        assert!(e.contains("training targets [3, 9], these [3, 5]"), "{e}");
+        let mut wide = cfg.clone();
+        wide.siamese = 32;
+        let e = train_from(Some(&first), &env, &feats, &targets, &wide, "corridor", &mut |_| {}).unwrap_err().to_string();
+        assert!(e.contains("layer widths 64"), "{e}");
     }
 
     #[test]
