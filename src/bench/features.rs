@@ -173,7 +173,7 @@ impl RefWorker {
         let stdin = child.stdin.take().expect("piped stdin");
         let stdout = std::io::BufReader::new(child.stdout.take().expect("piped stdout"));
         let mut w = RefWorker { child, stdin, stdout };
-        // The first line says the session is built (or the process died saying why).
+        // The first line says the InferenceSession is built (or the process died saying why).
         w.line()?;
         Ok(w)
     }
