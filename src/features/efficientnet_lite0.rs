@@ -8,7 +8,7 @@
 //! global-average-pooled 1280-d output of the head; `_fc` gives the 1000 ImageNet logits.
 
 use super::kernels::layers::{fold_bn, Act};
-use super::kernels::{for_items, mean_rows, with_f32, AlignedBuf, Depthwise, Pointwise, SendPtr, Stem};
+use super::kernels::{for_items, mean_rows, with_f32, AlignedBuf, Depthwise, Pointwise, SendPtr, Stem, LANES};
 use super::profile;
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
@@ -85,6 +85,18 @@ pub struct MbConv {
     depthwise: Depthwise,
     project: Pointwise,
     skip: bool,
+    /// The block split by channels of its expanded map, one part per pool thread (see
+    /// [`MbConv::run_split`]); made on a pass that first needs it, for that pool size.
+    parts: std::sync::OnceLock<Option<(usize, Vec<Part>)>>,
+}
+
+/// The channels `ch` of a block's expanded map: their expand outputs, their depthwise filters
+/// and the project layer's sum over them (the bias only in the first part).
+#[derive(Debug, Clone)]
+struct Part {
+    expand: Pointwise,
+    depthwise: Depthwise,
+    project: Pointwise,
 }
 
 impl MbConv {
@@ -103,7 +115,7 @@ impl MbConv {
         let w = vb.pp("_project_conv").get((cout, mid, 1, 1), "weight")?;
         let (w, b) = fold_bn(&w, vb.pp("_bn2"), eps)?;
         let project = Pointwise::new(&w, &b, Act::None)?;
-        Ok(Self { expand: expand_conv, depthwise, project, skip: stride == 1 && cin == cout })
+        Ok(Self { expand: expand_conv, depthwise, project, skip: stride == 1 && cin == cout, parts: Default::default() })
     }
 
     /// Output rows per band when the block runs fused in row bands (`>= oh`: layer by layer).
@@ -138,6 +150,11 @@ impl MbConv {
                 format!("k{} s{} {h}x{w} {}->{}->{} in bands of {rows}", self.depthwise.k(), self.depthwise.stride(), self.cin(), self.depthwise.channels(), self.project.cout())
             });
             self.run_banded(s, (h, w), rows, par);
+        } else if let Some(parts) = (n == 1 && par).then(|| self.parts()).flatten() {
+            let _s = profile::span("split block", || {
+                format!("k{} s{} {h}x{w} {}->{}->{} in {} parts", self.depthwise.k(), self.depthwise.stride(), self.cin(), self.depthwise.channels(), self.project.cout(), parts.len())
+            });
+            self.run_split(s, (h, w), parts);
         } else {
             self.run_layers(s, n, (h, w), par);
         }
@@ -182,6 +199,75 @@ impl MbConv {
                 self.project.run(d, oy.len() * ow, o, res, false);
             });
         });
+    }
+
+    /// One part per pool thread, made for the current pool size on first use; `None` without an
+    /// expand layer, on one thread, or when the pool size has changed since.
+    fn parts(&self) -> Option<&[Part]> {
+        let threads = rayon::current_num_threads();
+        let made = self.parts.get_or_init(|| {
+            let ex = self.expand.as_ref()?;
+            let mid = self.depthwise.channels();
+            let vecs = mid / LANES;
+            if threads < 2 || !mid.is_multiple_of(LANES) || vecs < threads {
+                return None;
+            }
+            // Near-equal parts on 16-channel boundaries (the depthwise kernel's vector width).
+            let at = |t: usize| vecs * t / threads * LANES;
+            let parts = (0..threads)
+                .map(|t| {
+                    let ch = at(t)..at(t + 1);
+                    Part { expand: ex.output_range(ch.clone()), depthwise: self.depthwise.channel_range(ch.clone()), project: self.project.input_range(ch, t == 0) }
+                })
+                .collect();
+            Some((threads, parts))
+        });
+        made.as_ref().filter(|(t, _)| *t == threads).map(|(_, p)| &p[..])
+    }
+
+    /// One image through the block with the expanded map's channels split over the pool: each
+    /// thread runs its part's expand, depthwise and its share of the project layer's sum on its
+    /// own band buffers, and the partial sums are added at the end; `s.a` -> `s.b`.
+    ///
+    /// Why: layer by layer, each of the three convolutions was a fork-join of its own and each
+    /// thread read the other's half of the map it had just written (from the other core's L2);
+    /// split by channels there is one fork-join per block, every expanded and depthwise value stays
+    /// on the core that made it, and each thread reads only its part's weights. Batch-1 passes
+    /// alternated in one process on a 2-vCPU Zen 5 (60 rounds of 10): the pass 1.03-1.05x faster
+    /// than layer by layer; splitting only the 14x14 and 7x7 blocks gave the same, only the 7x7
+    /// ones 2-4 % less.
+    fn run_split(&self, s: &mut Scratch, (h, w): (usize, usize), parts: &[Part]) {
+        let (oh, ow) = self.depthwise.out_size(h, w);
+        let cout = self.project.cout();
+        let (p, op) = (h * w, oh * ow);
+        let len = op * cout;
+        s.b.grow(len);
+        s.c.grow((parts.len() - 1) * len);
+        let Scratch { a, b, c } = s;
+        let a: &[f32] = a;
+        let (out, partial) = (SendPtr(b.as_mut_ptr()), SendPtr(c.as_mut_ptr()));
+        for_items(parts.len(), true, |i| {
+            let _ = (&out, &partial);
+            let part = &parts[i];
+            BAND.with(|cell| {
+                let mut g = cell.borrow_mut();
+                let (e, d) = &mut *g;
+                let m = part.depthwise.channels();
+                e.grow(p * m);
+                part.expand.run(a, p, e, None, false);
+                d.grow(op * m);
+                part.depthwise.run(e, h, w, d, false);
+                // SAFETY: part 0 writes the first `len` floats of `s.b`, part i >= 1 the i-th
+                // `len` floats of `s.c` (both grown above): disjoint.
+                let o = unsafe { std::slice::from_raw_parts_mut(if i == 0 { out.0 } else { partial.0.add((i - 1) * len) }, len) };
+                let res = (i == 0 && self.skip).then(|| &a[..len]);
+                part.project.run(d, op, o, res, false);
+            });
+        });
+        let (b, c) = (&mut s.b[..len], &s.c[..]);
+        for q in c[..(parts.len() - 1) * len].chunks_exact(len) {
+            b.iter_mut().zip(q).for_each(|(o, v)| *o += v);
+        }
     }
 
     /// Whole maps of `n` images layer by layer, each layer spread over the pool when `par`;
@@ -278,7 +364,8 @@ impl EfficientNetLite {
 
     /// `(n, 3, h, w)` normalised input -> `(n, 1280)` pooled head features (the descriptor, before L2).
     ///
-    /// A single image spreads every layer (or every row band) over the pool. A batch that
+    /// A single image spreads its work over the pool: the large early maps in row bands, the
+    /// blocks after them split by channels (one part per thread), the head by output channels. A batch that
     /// splits evenly over the pool runs one group of images per thread, single-threaded: the
     /// blocks on maps larger than [`LATE_PX`] one image at a time (its activations stay in
     /// cache), then the 7x7 tail (blocks 12-15 and the head: 9 MB of the 13 MB of convolution
@@ -406,6 +493,60 @@ impl Module for EfficientNetLite {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Random folded-BN tensors for one block under the checkpoint's names.
+    fn block_weights(cin: usize, mid: usize, cout: usize, k: usize) -> VarBuilder<'static> {
+        use candle_core::{DType, Device};
+        let dev = Device::Cpu;
+        let mut t = std::collections::HashMap::new();
+        let mut put = |name: &str, dims: &[usize], seed: u64| {
+            let n: usize = dims.iter().product();
+            // Seed 0: ones (the BN variances).
+            let v: Vec<f32> = (0..n).map(|i| if seed == 0 { 1.0 } else { (((i as u64 * 7919 + seed * 104_729) % 997) as f32 / 498.5 - 1.0) * 0.4 }).collect();
+            t.insert(name.to_string(), Tensor::from_vec(v, dims, &dev).unwrap());
+        };
+        put("_expand_conv.weight", &[mid, cin, 1, 1], 1);
+        put("_depthwise_conv.weight", &[mid, 1, k, k], 2);
+        put("_project_conv.weight", &[cout, mid, 1, 1], 3);
+        for (i, (bn, c)) in [("_bn0", mid), ("_bn1", mid), ("_bn2", cout)].into_iter().enumerate() {
+            let s = 10 * i as u64;
+            put(&format!("{bn}.weight"), &[c], s + 4);
+            put(&format!("{bn}.bias"), &[c], s + 5);
+            put(&format!("{bn}.running_mean"), &[c], s + 6);
+            put(&format!("{bn}.running_var"), &[c], 0);
+        }
+        VarBuilder::from_tensors(t, DType::F32, &dev)
+    }
+
+    /// A block split by channels over a 2-thread pool (one part per thread, uneven parts: 336 or
+    /// 48 expanded channels in 16-channel steps) gives what the same block gives layer by layer
+    /// on one thread: with and without the skip, stride 1 and 2, k 3 and 5.
+    #[test]
+    fn split_block_matches_layers() {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+        for &(cin, mid, cout, k, stride, (h, w)) in &[(112, 672, 112, 5, 1, (14, 14)), (112, 672, 192, 5, 2, (14, 14)), (8, 48, 8, 3, 1, (7, 9)), (8, 48, 24, 3, 2, (9, 7))] {
+            let block = MbConv::new(block_weights(cin, mid, cout, k), cin, cout, k, stride, mid / cin, 1e-3).unwrap();
+            let x: Vec<f32> = (0..h * w * cin).map(|i| ((i * 31 % 113) as f32 / 56.5) - 1.0).collect();
+            let run = |split: bool| {
+                let mut s = Scratch { a: AlignedBuf::from_slice(&x), ..Default::default() };
+                let (oh, ow) = block.depthwise.out_size(h, w);
+                pool.install(|| {
+                    if split {
+                        let parts = block.parts().expect("two parts on two threads");
+                        assert_eq!(parts.len(), 2);
+                        block.run_split(&mut s, (h, w), parts);
+                    } else {
+                        block.run_layers(&mut s, 1, (h, w), false);
+                    }
+                });
+                s.b[..oh * ow * cout].to_vec()
+            };
+            let (want, got) = (run(false), run(true));
+            let worst = want.iter().zip(&got).map(|(a, b)| (a - b).abs() / a.abs().max(1.0)).fold(0f32, f32::max);
+            assert!(worst < 1e-4, "{cin}->{mid}->{cout} k{k} s{stride}: worst difference {worst}");
+            assert!(want.iter().any(|v| v.abs() > 1e-3), "degenerate block output");
+        }
+    }
 
     #[test]
     fn lite0_has_16_blocks_and_about_0_4_gmac() {

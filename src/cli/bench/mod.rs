@@ -192,7 +192,7 @@ pub fn run(c: BenchCmd) -> anyhow::Result<()> {
                     opt(r.ref_gflop_per_s, 1),
                     opt(r.speed_ratio, 2)
                 );
-                if r.ref_ms_per_image.is_none() {
+                if r.ref_ms_per_image.is_none() && !no_reference {
                     eprintln!("  {} reference: {}", r.model, r.reference);
                 }
             }

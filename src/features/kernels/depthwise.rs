@@ -48,6 +48,17 @@ impl Depthwise {
         Ok(Self { c, k, stride, w: AlignedBuf::from_slice(&w), bias: AlignedBuf::from_slice(&bias), act })
     }
 
+    /// The same convolution on channels `ch` only (a map of `ch.len()` channels in, the same out).
+    pub fn channel_range(&self, ch: std::ops::Range<usize>) -> Self {
+        assert!(ch.start < ch.end && ch.end <= self.c, "depthwise: channels {ch:?} of {}", self.c);
+        let mut w = Vec::with_capacity(self.k * self.k * ch.len());
+        for t in 0..self.k * self.k {
+            w.extend_from_slice(&self.w[t * self.c + ch.start..t * self.c + ch.end]);
+        }
+        let bias = AlignedBuf::from_slice(&self.bias[ch.clone()]);
+        Self { c: ch.len(), k: self.k, stride: self.stride, w: AlignedBuf::from_slice(&w), bias, act: self.act }
+    }
+
     pub fn k(&self) -> usize {
         self.k
     }

@@ -111,12 +111,13 @@ pub struct Linear {
     dout: usize,
 }
 
-/// Where the product runs. With AVX-512: the `gemm` crate (measured there against the 1x1
-/// kernel's AVX-512 tiles, which were built for Lite0's short rows). Without it: the 1x1
-/// kernel's AVX2 tiles over weights packed once at load, bias (and the residual) in the
-/// epilogue: on a Zen 3 core the ViT-B/16 projections ran at 58 / 58 / 54 GFLOP/s on one thread
-/// against gemm's 47-50, 115-125 on two, because gemm packs the 2-9 MB of weights again on every
-/// call.
+/// Where the product runs. With AVX-512 or AVX2 + FMA: the 1x1 kernel's register tiles over
+/// weights packed once at load, bias (and the residual) in the epilogue. On a Zen 3 core (AVX2)
+/// the ViT-B/16 projections ran at 58 / 58 / 54 GFLOP/s on one thread against the `gemm`
+/// crate's 47-50, 115-125 on two, because gemm packs the 2-9 MB of weights again on every call;
+/// on a Zen 5 (AVX-512, two threads, 197 rows: one image) 355-397 against 276-307, and 183-202
+/// against 165-181 on one thread at 788 rows (a thread's four images of a batch of 8). Elsewhere
+/// the `gemm` crate (the portable path).
 #[derive(Debug, Clone)]
 enum Weights {
     /// `wt` `(din, dout)` row-major, i.e. W^T, so the gemm's right-hand side is read row by row.
@@ -129,10 +130,11 @@ impl Linear {
     /// `weights`: `(dout_i, din)` row-major blocks stacked along the output (several PyTorch
     /// linears with the same input fused into one, e.g. q, k, v), `biases` likewise.
     pub fn stacked(weights: &[Vec<f32>], biases: &[Vec<f32>], din: usize) -> Self {
-        Self::stacked_as(weights, biases, din, !avx512() && super::avx2())
+        Self::stacked_as(weights, biases, din, super::simd())
     }
 
-    /// [`Self::stacked`] on the packed AVX2 path (`packed`, which needs AVX2 + FMA) or on gemm.
+    /// [`Self::stacked`] on the packed SIMD path (`packed`, which needs AVX-512 or AVX2 + FMA) or
+    /// on gemm.
     fn stacked_as(weights: &[Vec<f32>], biases: &[Vec<f32>], din: usize, packed: bool) -> Self {
         let dout: usize = biases.iter().map(|b| b.len()).sum();
         for (w, b) in weights.iter().zip(biases) {
@@ -186,16 +188,8 @@ impl Linear {
         };
         // SAFETY: y is rows x dout, x rows x din, wt din x dout, all row-major and dense.
         unsafe { self.gemm(wt, x, rows, y, false) };
-        let fast = avx512();
         let per = (4096 / dout).max(1) * dout;
-        for_chunks(y, per, |c| {
-            if fast {
-                // SAFETY: features detected.
-                unsafe { bias_act_avx512(c, bias, act) }
-            } else {
-                bias_act(c, bias, act)
-            }
-        });
+        for_chunks(y, per, |c| bias_act(c, bias, act));
     }
 
     /// `acc += x W^T + b` (the residual connection fused into the projection).
@@ -227,8 +221,14 @@ impl Linear {
     }
 }
 
-/// GELU in place over whole rows (the bias is already in), 8 lanes at a time with AVX2 + FMA.
+/// GELU in place over whole rows (the bias is already in), 16 lanes at a time with AVX-512, 8
+/// with AVX2 + FMA.
 fn gelu_rows(c: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if avx512() {
+        // SAFETY: features detected.
+        return unsafe { gelu_avx512(c) };
+    }
     #[cfg(target_arch = "x86_64")]
     if super::avx2() {
         // SAFETY: features detected.
@@ -247,29 +247,21 @@ fn bias_act(c: &mut [f32], bias: &[f32], act: LinAct) {
     }
 }
 
-/// [`bias_act`] with explicit AVX-512: the auto-vectorised `gelu_erf` loop ran at ~2.5 cycles per
-/// element (a full-precision `vdivps` and scalar tails per row); [`gelu16`] uses a refined
-/// reciprocal estimate instead.
+/// [`gelu_erf`] on 16 lanes at a time: the auto-vectorised `gelu_erf` loop ran at ~2.5 cycles per
+/// element (a full-precision `vdivps`); [`gelu16`] uses a refined reciprocal estimate instead.
+/// The tail (fewer than 16) is scalar.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
-unsafe fn bias_act_avx512(c: &mut [f32], bias: &[f32], act: LinAct) {
+unsafe fn gelu_avx512(c: &mut [f32]) {
     use std::arch::x86_64::*;
-    let d = bias.len();
-    if act == LinAct::None || d % 16 != 0 {
-        return bias_act(c, bias, act);
+    let n16 = c.len() / 16 * 16;
+    let p = c.as_mut_ptr();
+    for j in (0..n16).step_by(16) {
+        _mm512_storeu_ps(p.add(j), gelu16(_mm512_loadu_ps(p.add(j))));
     }
-    for r in c.chunks_exact_mut(d) {
-        let (rp, bp) = (r.as_mut_ptr(), bias.as_ptr());
-        for j in (0..d).step_by(16) {
-            let v = _mm512_add_ps(_mm512_loadu_ps(rp.add(j)), _mm512_loadu_ps(bp.add(j)));
-            _mm512_storeu_ps(rp.add(j), gelu16(v));
-        }
+    for v in &mut c[n16..] {
+        *v = gelu_erf(*v);
     }
-}
-
-#[cfg(not(target_arch = "x86_64"))]
-unsafe fn bias_act_avx512(c: &mut [f32], bias: &[f32], act: LinAct) {
-    bias_act(c, bias, act)
 }
 
 /// 16 lanes of [`exp_f32`] (same range reduction, polynomial and clamping).
@@ -654,15 +646,14 @@ mod tests {
         if !avx512() {
             return;
         }
-        let d = 64usize;
-        let bias: Vec<f32> = (0..d).map(|i| (i as f32 * 0.1).cos()).collect();
-        let x: Vec<f32> = (0..d * 50).map(|i| (i as f32 - 1600.0) * 0.0047).collect();
-        let (mut a, mut b) = (x.clone(), x.clone());
-        bias_act(&mut a, &bias, LinAct::Gelu);
+        // 3,203 values: 200 vectors of 16 and a scalar tail of 3.
+        let x: Vec<f32> = (0..3203).map(|i| (i as f32 - 1600.0) * 0.0047).collect();
+        let mut b = x.clone();
         // SAFETY: features checked above.
-        unsafe { bias_act_avx512(&mut b, &bias, LinAct::Gelu) };
-        for (i, (p, q)) in a.iter().zip(&b).enumerate() {
-            assert!((p - q).abs() <= 2e-7 * p.abs().max(1.0), "gelu {i}: {p} vs {q}");
+        unsafe { gelu_avx512(&mut b) };
+        for (i, (v, q)) in x.iter().zip(&b).enumerate() {
+            let p = gelu_erf(*v);
+            assert!((p - q).abs() <= 2e-7 * p.abs().max(1.0), "gelu {i} ({v}): {p} vs {q}");
         }
         for t in [5usize, 16, 197] {
             let s0: Vec<f32> = (0..t * 3).map(|i| ((i * 29 % 61) as f32 - 30.0) * 0.3).collect();
@@ -679,7 +670,7 @@ mod tests {
         }
     }
 
-    /// Both paths of the linear layer (gemm; the packed AVX2 tiles where the CPU has them) equal
+    /// Both paths of the linear layer (gemm; the packed SIMD tiles where the CPU has them) equal
     /// a float64 product: stacked q/k/v-like blocks, odd row counts, GELU, the residual form
     /// accumulated in place; 40 and 520 inputs.
     #[test]
@@ -704,7 +695,7 @@ mod tests {
                     ball[o] as f64 + (0..din).map(|i| x[r * din + i] as f64 * wall[o * din + i] as f64).sum::<f64>()
                 })
                 .collect();
-            for packed in [false, super::super::avx2()] {
+            for packed in [false, super::super::simd()] {
                 let lin = Linear::stacked_as(&weights, &biases, din, packed);
                 let y = lin.forward(&x, rows, LinAct::None);
                 let g = lin.forward(&x, rows, LinAct::Gelu);

@@ -46,8 +46,6 @@ use rayon::prelude::*;
 pub(crate) const LANES: usize = 16;
 /// Output-channel panel width of the 1x1 kernel: 4 vectors of 16.
 pub(crate) const PANEL_V: usize = 4;
-/// Pixel rows per 1x1 work item: a multiple of every tile height (6, 8, 12, 16).
-pub(crate) const PW_ROWS: usize = 48;
 
 /// Whether the AVX-512 kernels can run here (std caches the CPUID result).
 pub fn avx512() -> bool {

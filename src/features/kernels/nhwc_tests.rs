@@ -72,11 +72,11 @@ fn depthwise_matches_grouped_conv() {
 }
 
 /// The 1x1 kernel with every panel width (cout 16, 24, 40, 112, 200: masked tails), tile
-/// remainders (p not a multiple of 6/8/12/16/48), ReLU6 and the fused residual, and 600-700
-/// input channels (weight strips longer than L1).
+/// remainders (p not a multiple of 6/8/12/16), maps of more than 256 rows (several pieces per
+/// panel), ReLU6 and the fused residual, and 600-700 input channels (weight strips longer than L1).
 #[test]
 fn pointwise_matches_conv2d() {
-    for &(p, cin, cout, skip) in &[(37, 5, 16, false), (53, 16, 24, true), (7, 24, 40, false), (100, 33, 112, true), (49, 64, 200, false), (30, 600, 24, false), (45, 700, 40, true)] {
+    for &(p, cin, cout, skip) in &[(37, 5, 16, false), (53, 16, 24, true), (7, 24, 40, false), (100, 33, 112, true), (49, 64, 200, false), (30, 600, 24, false), (45, 700, 40, true), (197, 48, 64, false), (301, 20, 72, true), (530, 9, 136, false)] {
         let x = rand(&[1, cin, 1, p], 4);
         let wt = rand(&[cout, cin, 1, 1], 5);
         let b = rand(&[cout], 6);

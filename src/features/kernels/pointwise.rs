@@ -3,7 +3,7 @@
 #![allow(clippy::needless_range_loop)]
 
 use super::layers::Act;
-use super::{avx512, for_items, simd, to_vec, AlignedBuf, SendConst, SendPtr, LANES, PANEL_V, PW_ROWS};
+use super::{avx512, for_items, simd, to_vec, AlignedBuf, SendConst, SendPtr, LANES, PANEL_V};
 use candle_core::{Result, Tensor};
 
 #[cfg(target_arch = "x86_64")]
@@ -69,6 +69,42 @@ impl Pointwise {
         b.resize(cout.next_multiple_of(LANES), 0.0);
         let (packed, bias) = (AlignedBuf::from_slice(&packed), AlignedBuf::from_slice(&b));
         Self { cin, cout, panels, packed, wt: std::sync::OnceLock::new(), bias, act }
+    }
+
+    /// `(cout, cin)` row-major (the [`Self::from_rows`] layout), from the panels.
+    fn weight_rows(&self) -> Vec<f32> {
+        let mut w = vec![0f32; self.cout * self.cin];
+        for &(c0, nv, off) in &self.panels {
+            let width = nv * LANES;
+            for ci in 0..self.cin {
+                for j in 0..width.min(self.cout - c0) {
+                    w[(c0 + j) * self.cin + ci] = self.packed[off + ci * width + j];
+                }
+            }
+        }
+        w
+    }
+
+    /// The layer's output channels `cols` only: `[P, cin] -> [P, cols.len()]`, the same activation.
+    pub fn output_range(&self, cols: std::ops::Range<usize>) -> Self {
+        assert!(cols.start < cols.end && cols.end <= self.cout, "pointwise: outputs {cols:?} of {}", self.cout);
+        let w = self.weight_rows();
+        Self::from_rows(&w[cols.start * self.cin..cols.end * self.cin], self.bias[cols].to_vec(), self.act)
+    }
+
+    /// The layer's sum over input channels `rows` only: `[P, rows.len()] -> [P, cout]`, with the
+    /// bias when `with_bias` (else zero), no activation (a partial sum: the parts of a split add
+    /// up to the layer only where it has none).
+    pub fn input_range(&self, rows: std::ops::Range<usize>, with_bias: bool) -> Self {
+        assert!(rows.start < rows.end && rows.end <= self.cin, "pointwise: inputs {rows:?} of {}", self.cin);
+        assert_eq!(self.act, Act::None, "pointwise: a partial sum over inputs needs a layer without activation");
+        let w = self.weight_rows();
+        let mut part = Vec::with_capacity(self.cout * rows.len());
+        for o in 0..self.cout {
+            part.extend_from_slice(&w[o * self.cin + rows.start..o * self.cin + rows.end]);
+        }
+        let bias = if with_bias { self.bias[..self.cout].to_vec() } else { vec![0.0; self.cout] };
+        Self::from_rows(&part, bias, Act::None)
     }
 
     /// `[cin, cout]` row-major, from the panels.
@@ -171,7 +207,9 @@ impl Pointwise {
         }
         let wide = avx512();
         let np = self.panels.len();
-        let rows = if wide { PW_ROWS } else { avx2_chunk_rows(p, np, par) };
+        // The AVX-512 tile height of a full panel (`panel_rows`), the AVX2 tile's otherwise.
+        let tile = if wide { tile_rows(self.panels[0].1) } else { 6 };
+        let rows = chunk_rows(p, np, par, tile);
         let chunks = p.div_ceil(rows);
         let xp = SendConst(x);
         // No blocking of the input channels: a strip streams its weights from L2 through every
@@ -203,6 +241,7 @@ impl Pointwise {
         let b = self.bias.as_ptr().add(c0);
         let ncols = (self.cout - c0).min(nv * LANES);
         let a = PwArgs { x, cin: self.cin, w, b, out, cout: self.cout, c0, ncols, res, act: self.act };
+        // The row counts here are `tile_rows(nv)`.
         match nv {
             4 => pw_rows::<6, 4>(&a, r0, r1),
             3 => pw_rows::<8, 3>(&a, r0, r1),
@@ -237,23 +276,38 @@ impl Pointwise {
     }
 }
 
-/// Pixel rows per work item of the AVX2 path, a multiple of its 6-row tile: maps of up to 256
-/// rows in one piece, larger ones in near-equal pieces of at most 256; with `par`, enough pieces
-/// for 4 items per pool thread when there are few 16-column strips (e.g. 40 or 80 outputs).
+/// Pixel rows of the AVX-512 register tile over a panel of `nv` 16-column vectors: 6 x 4,
+/// 8 x 3, 12 x 2 or 16 x 1 accumulators (24-16 of the 32 registers).
+fn tile_rows(nv: usize) -> usize {
+    match nv {
+        4 => 6,
+        3 => 8,
+        2 => 12,
+        _ => 16,
+    }
+}
+
+/// Pixel rows per work item of both SIMD paths, a multiple of the `tile` height: maps of up to
+/// 256 rows in one piece, larger ones in near-equal pieces of at most 256; with `par`, enough
+/// pieces for 4 items per pool thread when there are few panels (e.g. 40 or 80 outputs).
 ///
-/// Why so many rows: an item streams its strip's weights through every row tile, and the next
+/// Why so many rows: an item streams its panel's weights through every row tile, and the next
 /// piece of rows streams them again. In 48-row pieces the ViT-B/16 projections read their 2-9 MB
 /// of weights 5 times per image from L3, and a 7x7 map's 49 rows were a 48-row and a 1-row
 /// piece; in one piece the two threads also split the weights, not the rows (each reads half).
-/// Side by side on a Zen 3 core, 198-row against 48-row pieces: the Lite0 1x1 shapes 48-69 ->
-/// 57-85 GFLOP/s on one thread, the ViT-B/16 ones 44-49 -> 59-66.
-fn avx2_chunk_rows(p: usize, strips: usize, par: bool) -> usize {
+/// Side by side on a Zen 3 core (AVX2), 198-row against 48-row pieces: the Lite0 1x1 shapes
+/// 48-69 -> 57-85 GFLOP/s on one thread, the ViT-B/16 ones 44-49 -> 59-66. On a Zen 5 (AVX-512,
+/// two threads, the variants alternated in one process): the ViT-B/16 projections at 197 rows
+/// 295-315 -> 355-397 GFLOP/s, the Lite0 14x14 and 7x7 shapes 244-347 -> 320-376 (one shape,
+/// 49 x 1152 -> 320, 356 -> 340); pieces of at most 128 or 512 rows, or 2 items per thread,
+/// were within 3 % of these.
+fn chunk_rows(p: usize, panels: usize, par: bool, tile: usize) -> usize {
     const MAX_ROWS: usize = 256;
     let mut chunks = p.div_ceil(MAX_ROWS);
     if par {
-        chunks = chunks.max((4 * rayon::current_num_threads()).div_ceil(strips.max(1)));
+        chunks = chunks.max((4 * rayon::current_num_threads()).div_ceil(panels.max(1)));
     }
-    p.div_ceil(chunks.max(1)).next_multiple_of(6).max(6)
+    p.div_ceil(chunks.max(1)).next_multiple_of(tile).max(tile)
 }
 
 /// Lanes `0..n` of an 8-lane mask (`n` in 1..=8).
