@@ -647,14 +647,8 @@ mod tests {
             return;
         }
         // 3,203 values: 200 vectors of 16 and a scalar tail of 3.
-        let x: Vec<f32> = (0..3203).map(|i| (i as f32 - 1600.0) * 0.0047).collect();
-        let mut b = x.clone();
-        // SAFETY: features checked above.
-        unsafe { gelu_avx512(&mut b) };
-        for (i, (v, q)) in x.iter().zip(&b).enumerate() {
-            let p = gelu_erf(*v);
-            assert!((p - q).abs() <= 2e-7 * p.abs().max(1.0), "gelu {i} ({v}): {p} vs {q}");
-        }
+        // SAFETY (the closure): features checked above.
+        gelu_matches_scalar(3203, 0.0047, 2e-7, |b| unsafe { gelu_avx512(b) });
         for t in [5usize, 16, 197] {
             let s0: Vec<f32> = (0..t * 3).map(|i| ((i * 29 % 61) as f32 - 30.0) * 0.3).collect();
             let (mut a, mut b) = (s0.clone(), s0.clone());
@@ -719,13 +713,18 @@ mod tests {
         if !super::super::avx2() {
             return;
         }
-        let x: Vec<f32> = (0..8003).map(|i| (i as f32 - 4000.0) * 0.0031).collect();
+        // SAFETY (the closure): features checked above.
+        gelu_matches_scalar(8003, 0.0031, 3e-7, |b| unsafe { gelu_avx2(b) });
+    }
+
+    /// `vector` on `n` values centred on 0, `step` apart, equals [`gelu_erf`] within `tol` relative.
+    fn gelu_matches_scalar(n: usize, step: f32, tol: f32, vector: impl Fn(&mut [f32])) {
+        let x: Vec<f32> = (0..n).map(|i| (i as f32 - (n / 2) as f32) * step).collect();
         let mut b = x.clone();
-        // SAFETY: features checked above.
-        unsafe { gelu_avx2(&mut b) };
+        vector(&mut b);
         for (i, (v, q)) in x.iter().zip(&b).enumerate() {
             let p = gelu_erf(*v);
-            assert!((p - q).abs() <= 3e-7 * p.abs().max(1.0), "gelu {i} ({v}): {p} vs {q}");
+            assert!((p - q).abs() <= tol * p.abs().max(1.0), "gelu {i} ({v}): {p} vs {q}");
         }
     }
 
