@@ -601,13 +601,20 @@ mod tests {
         c
     }
 
-    #[test]
-    fn the_backward_through_the_siamese_branches_matches_finite_differences() {
+    /// Features of a 3-cell corridor (5-d), the small configuration and a net drawn from it: the
+    /// gradient tests' fixture.
+    fn corridor_net() -> (StateFeatures, MultiConfig, MultiNet) {
         let env = TableEnv::corridor(3);
         let feats = synthetic(env.len(), 5, 2);
         let cfg = small(1);
         let mut rng = ChaCha8Rng::seed_from_u64(4);
         let net = MultiNet::new(5, &cfg, &mut rng);
+        (feats, cfg, net)
+    }
+
+    #[test]
+    fn the_backward_through_the_siamese_branches_matches_finite_differences() {
+        let (feats, _, net) = corridor_net();
         let mut h = crate::rl::History::start(0);
         h.push(4);
         let obs = [Obs { hist: h, target: 8 }, Obs { hist: crate::rl::History::start(3), target: 8 }, Obs { hist: h, target: 1 }];
@@ -716,11 +723,7 @@ mod tests {
 
     #[test]
     fn fan_in_rates_step_each_layer_by_the_siamese_fan_in_over_its_own() {
-        let env = TableEnv::corridor(3);
-        let feats = synthetic(env.len(), 5, 2);
-        let cfg = small(1);
-        let mut rng = ChaCha8Rng::seed_from_u64(4);
-        let net = MultiNet::new(5, &cfg, &mut rng);
+        let (feats, cfg, net) = corridor_net();
         let obs = [Obs { hist: crate::rl::History::start(0), target: 8 }, Obs { hist: crate::rl::History::start(3), target: 1 }];
         let c: Vec<f32> = (0..10).map(|i| ((i * 7) % 5) as f32 * 0.1 - 0.2).collect();
         // Adam's first step moves every weight with a non-zero gradient by its rate (m/sqrt(v) =
