@@ -71,17 +71,22 @@ impl Pointwise {
         Self { cin, cout, panels, packed, wt: std::sync::OnceLock::new(), bias, act }
     }
 
-    /// `(cout, cin)` row-major (the [`Self::from_rows`] layout), from the panels.
-    fn weight_rows(&self) -> Vec<f32> {
-        let mut w = vec![0f32; self.cout * self.cin];
+    /// `f(output, input, weight)` for every weight, read from the panels.
+    fn each_weight(&self, mut f: impl FnMut(usize, usize, f32)) {
         for &(c0, nv, off) in &self.panels {
             let width = nv * LANES;
             for ci in 0..self.cin {
                 for j in 0..width.min(self.cout - c0) {
-                    w[(c0 + j) * self.cin + ci] = self.packed[off + ci * width + j];
+                    f(c0 + j, ci, self.packed[off + ci * width + j]);
                 }
             }
         }
+    }
+
+    /// `(cout, cin)` row-major (the [`Self::from_rows`] layout), from the panels.
+    fn weight_rows(&self) -> Vec<f32> {
+        let mut w = vec![0f32; self.cout * self.cin];
+        self.each_weight(|o, i, v| w[o * self.cin + i] = v);
         w
     }
 
@@ -111,13 +116,7 @@ impl Pointwise {
     fn wt(&self) -> &[f32] {
         self.wt.get_or_init(|| {
             let mut wt = vec![0f32; self.cin * self.cout];
-            for &(c0, nv, off) in &self.panels {
-                for ci in 0..self.cin {
-                    for j in 0..(nv * LANES).min(self.cout - c0) {
-                        wt[ci * self.cout + c0 + j] = self.packed[off + ci * nv * LANES + j];
-                    }
-                }
-            }
+            self.each_weight(|o, i, v| wt[i * self.cout + o] = v);
             wt
         })
     }
