@@ -147,12 +147,12 @@ impl MbConv {
         let rows = self.band_rows((h, w), par);
         if n == 1 && rows < oh {
             let _s = profile::span("fused block", || {
-                format!("k{} s{} {h}x{w} {}->{}->{} in bands of {rows}", self.depthwise.k(), self.depthwise.stride(), self.cin(), self.depthwise.channels(), self.project.cout())
+                format!("{} in bands of {rows}", self.shape((h, w)))
             });
             self.run_banded(s, (h, w), rows, par);
         } else if let Some(parts) = (n == 1 && par).then(|| self.parts()).flatten() {
             let _s = profile::span("split block", || {
-                format!("k{} s{} {h}x{w} {}->{}->{} in {} parts", self.depthwise.k(), self.depthwise.stride(), self.cin(), self.depthwise.channels(), self.project.cout(), parts.len())
+                format!("{} in {} parts", self.shape((h, w)), parts.len())
             });
             self.run_split(s, (h, w), parts);
         } else {
@@ -160,6 +160,11 @@ impl MbConv {
         }
         std::mem::swap(&mut s.a, &mut s.b);
         (oh, ow)
+    }
+
+    /// The block's profile label: `k5 s1 14x14 112->672->112`.
+    fn shape(&self, (h, w): (usize, usize)) -> String {
+        format!("k{} s{} {h}x{w} {}->{}->{}", self.depthwise.k(), self.depthwise.stride(), self.cin(), self.depthwise.channels(), self.project.cout())
     }
 
     fn cin(&self) -> usize {
